@@ -1,0 +1,88 @@
+"""The ``flexstate`` command line: one dispatcher, one module per subcommand.
+
+Each subcommand lives in its own module exposing ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``. Modules keep heavy imports
+(OpenCV, scikit-learn, zenoh) inside ``run`` so ``flexstate --help`` stays fast
+and the client commands never pull in the learning stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from flexstate.errors import FlexstateError
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+# name -> module implementing it. Order is the order shown in --help.
+COMMANDS: dict[str, str] = {
+    "demo": "flexstate_clients.demo",
+    "train": "flexstate_service.commands.train",
+    "classify": "flexstate_service.commands.classify",
+    "evaluate": "flexstate_service.commands.evaluate",
+    "info": "flexstate_service.commands.info",
+    "simulate": "flexstate_service.commands.simulate",
+    "serve": "flexstate_service.serve",
+    "sub": "flexstate_clients.sub",
+    "query": "flexstate_clients.query",
+    "replay": "flexstate_clients.replay",
+}
+
+
+def _load(name: str):
+    try:
+        return importlib.import_module(COMMANDS[name])
+    except ModuleNotFoundError as exc:
+        if exc.name and COMMANDS[name].startswith(exc.name):
+            return None  # command not built yet in this checkout
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flexstate",
+        description="Learn temporal state models of flexible objects from video and "
+        "tell, while a manipulation happens, what state it is in and whether it will succeed.",
+    )
+    parser.add_argument("--version", action="version", version=f"flexstate {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        module = _load(name)
+        if module is None:
+            continue
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("flexstate")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except FlexstateError as exc:
+        # Expected failures (bad dataset, damaged model file, bad config): one clear line.
+        print(f"flexstate {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

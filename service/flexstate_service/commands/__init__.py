@@ -1,0 +1,1 @@
+"""Subcommands of the learning core: train, classify, evaluate, info, simulate."""
