@@ -1,0 +1,73 @@
+"""The standard Zenoh flags, shared by the daemon and every client (as in zenoh-python's
+``examples/common/common.py``), and the session configuration built from them.
+
+Embedded default (no flag given): peer mode listening on ``tcp/127.0.0.1:7447``, multicast
+scouting off, so the daemon and a client on the same machine find each other without a
+router and without touching the network. A client connects to that endpoint by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "zenoh_config"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", "-m", choices=["peer", "client", "router"], default=None,
+                   help="Zenoh session mode (default: peer)")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--zenoh-config", "-c", dest="zenoh_config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 configuration file; the flags above override it")
+    g.add_argument("--cfg", action="append", default=None, metavar="KEY:VALUE",
+                   help="one Zenoh config entry as KEY:JSON5VALUE, e.g. "
+                        "'scouting/multicast/enabled:true' (repeatable)")
+    g.add_argument("--multicast-scouting", action="store_true", default=False,
+                   help="enable multicast scouting (off by default: explicit endpoints only)")
+
+
+def zenoh_config(args: argparse.Namespace | None = None, *, role: str = "client",
+                 **overrides: Any):
+    """Build a ``zenoh.Config`` from the parsed flags.
+
+    role="server" (the daemon) listens on DEFAULT_ENDPOINT when neither --listen nor
+    --connect is given; role="client" connects to it. ``overrides`` (mode, connect,
+    listen) take the place of flags for programmatic use.
+    """
+    import zenoh
+
+    def opt(name: str) -> Any:
+        if name in overrides:
+            return overrides[name]
+        return getattr(args, name, None) if args is not None else None
+
+    path = opt("zenoh_config")
+    conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+    mode, connect, listen = opt("mode"), opt("connect"), opt("listen")
+    if not path or mode:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+    if not path and not connect and not listen:
+        if role == "server":
+            listen = [DEFAULT_ENDPOINT]
+        else:
+            connect = [DEFAULT_ENDPOINT]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not opt("multicast_scouting") and not path:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    for entry in opt("cfg") or []:
+        key, sep, value = entry.partition(":")
+        if not sep:
+            raise ValueError(f"--cfg {entry!r}: expected KEY:VALUE")
+        conf.insert_json5(key, value)
+    return conf
