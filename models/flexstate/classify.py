@@ -1,0 +1,323 @@
+"""The fitted pipeline (frames -> emissions -> per-action HMMs), its online read-out, the
+early-decision rule, and the paper's two SVM baselines.
+
+``fit_model`` trains from frames; ``fit_from_features`` from cached shape contexts (the
+evaluation protocol computes those once and refits everything else per split).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flexstate.config import DecisionConfig, ModelConfig
+from flexstate.features import frame_features
+from flexstate.hmm import (
+    ForwardFilter,
+    sample_states,
+    start_distribution,
+    transition_counts,
+    transition_matrix,
+)
+from flexstate.shapemes import ShapemeCodebook, shapeme_histograms
+from flexstate.states import StateSpace
+
+__all__ = [
+    "SequenceFeatures",
+    "Decision",
+    "EarlyDecision",
+    "ClassifyResult",
+    "FlexModel",
+    "extract_features",
+    "fit_from_features",
+    "fit_model",
+    "BagOfStatesSVM",
+    "LastFrameSVM",
+    "state_histograms",
+]
+
+
+@dataclass
+class SequenceFeatures:
+    """The split-independent part of one sequence: shape contexts of its (strided) frames.
+
+    descriptors : (T, M, D) float32; missing : (T,) bool; frame_numbers : (T,) source indices
+    """
+
+    descriptors: np.ndarray
+    missing: np.ndarray
+    frame_numbers: np.ndarray
+
+
+@dataclass(frozen=True)
+class Decision:
+    action_index: int
+    action: str
+    probability: float
+    frame: int          # source frame number at which the rule fired
+
+
+class EarlyDecision:
+    """Fires once when one action's posterior stays >= threshold for k consecutive processed
+    frames, counting from the first frame, and not before ``min_frames`` processed frames."""
+
+    def __init__(self, config: DecisionConfig, actions: Sequence[str]) -> None:
+        self.config = config
+        self.actions = tuple(actions)
+        self.reset()
+
+    def reset(self) -> None:
+        self.decision: Decision | None = None
+        self.n_seen = 0
+        self._streak = 0
+        self._leader = -1
+
+    def update(self, posterior: np.ndarray, frame: int) -> Decision | None:
+        """Feed the posterior after one processed frame; returns the Decision when it fires."""
+        self.n_seen += 1
+        if self.decision is not None:
+            return None
+        a = int(np.argmax(posterior))
+        p = float(posterior[a])
+        if p >= self.config.threshold:
+            self._streak = self._streak + 1 if a == self._leader else 1
+            self._leader = a
+        else:
+            self._streak, self._leader = 0, -1
+        if self.n_seen >= self.config.min_frames and self._streak >= self.config.k:
+            self.decision = Decision(a, self.actions[a], p, int(frame))
+            return self.decision
+        return None
+
+
+@dataclass
+class ClassifyResult:
+    action: str
+    posterior: dict[str, float]
+    log_likelihood: np.ndarray              # (A,)
+    decision: Decision | None               # the early decision, if it fired
+    trace: np.ndarray = field(repr=False)   # (T, A) per-frame action posterior
+    frame_numbers: np.ndarray = field(repr=False)
+
+
+class FlexModel:
+    """A fitted flexstate model: everything the daemon needs, as plain arrays.
+
+    Attributes
+    ----------
+    config : ModelConfig
+    actions : tuple of str, length A
+    shapemes : (K, D) codebook
+    state_space : StateSpace (PCA + GMM)
+    startprob : (A, R); transmat : (A, R, R); counts : (A, R, R) raw transition counts
+    meta : dict, training metadata (data path, counts, date, library versions, frame_shape)
+    """
+
+    def __init__(self, *, config: ModelConfig, actions: Sequence[str], shapemes: np.ndarray,
+                 state_space: StateSpace, startprob: np.ndarray, transmat: np.ndarray,
+                 counts: np.ndarray, meta: dict[str, Any] | None = None) -> None:
+        self.config = config
+        self.actions = tuple(actions)
+        self.shapemes = np.asarray(shapemes, dtype=np.float32)
+        self.state_space = state_space
+        self.startprob = np.asarray(startprob, dtype=np.float64)
+        self.transmat = np.asarray(transmat, dtype=np.float64)
+        self.counts = np.asarray(counts, dtype=np.float64)
+        self.meta = dict(meta or {})
+
+    @property
+    def n_states(self) -> int:
+        return self.state_space.n_states
+
+    @property
+    def model_id(self) -> str:
+        """A short content hash of the fitted arrays and config (stable across save/load)."""
+        h = hashlib.sha256()
+        h.update(repr(sorted(self.config.to_dict().items())).encode())
+        h.update("\0".join(self.actions).encode())
+        for a in (self.shapemes, self.state_space.means_, self.state_space.covariances_,
+                  self.state_space.weights_, self.transmat, self.startprob):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:12]
+
+    # -- per-frame hot path -------------------------------------------------------------
+    def shapeme_histograms(self, frames: np.ndarray, rng: np.random.Generator
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W) uint8 -> SH (B, K), missing (B,)."""
+        desc, missing = frame_features(frames, self.config.features, rng)
+        return shapeme_histograms(desc, self.shapemes), missing
+
+    def frame_log_emissions(self, frames: np.ndarray, rng: np.random.Generator
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W) uint8 -> log O_i(x) (B, R) float64, missing (B,) bool."""
+        sh, missing = self.shapeme_histograms(frames, rng)
+        return self.log_emissions_from_sh(sh), missing
+
+    def log_emissions_from_sh(self, sh: np.ndarray) -> np.ndarray:
+        return self.state_space.log_emission(sh, include_weights=self.config.emission_weights)
+
+    def new_filter(self) -> ForwardFilter:
+        return ForwardFilter(self.startprob, self.transmat)
+
+    def new_decision_rule(self) -> EarlyDecision:
+        return EarlyDecision(self.config.decision, self.actions)
+
+    # -- whole sequences ------------------------------------------------------------------
+    def classify_emissions(self, log_em: np.ndarray, missing: np.ndarray,
+                           frame_numbers: np.ndarray | None = None) -> ClassifyResult:
+        """Run the online filter and the early-decision rule over one sequence."""
+        T = len(log_em)
+        if frame_numbers is None:
+            frame_numbers = np.arange(T) * self.config.stride
+        filt, rule = self.new_filter(), self.new_decision_rule()
+        trace = np.empty((T, len(self.actions)))
+        step = None
+        for t in range(T):
+            step = filt.step(None if missing[t] else log_em[t])
+            trace[t] = step.posterior
+            rule.update(step.posterior, int(frame_numbers[t]))
+        if step is None:
+            raise ValueError("cannot classify an empty sequence")
+        a = int(np.argmax(step.log_likelihood))
+        return ClassifyResult(
+            action=self.actions[a],
+            posterior={n: float(p) for n, p in zip(self.actions, step.posterior, strict=True)},
+            log_likelihood=step.log_likelihood, decision=rule.decision, trace=trace,
+            frame_numbers=np.asarray(frame_numbers))
+
+    def classify_frames(self, frames: np.ndarray, rng: np.random.Generator | None = None,
+                        frame_numbers: np.ndarray | None = None) -> ClassifyResult:
+        """Classify one sequence of already strided frames (T, H, W)."""
+        rng = rng if rng is not None else np.random.default_rng(self.config.seed)
+        log_em, missing = self.frame_log_emissions(frames, rng)
+        return self.classify_emissions(log_em, missing, frame_numbers)
+
+    # -- generative use -------------------------------------------------------------------
+    def sample(self, action: str, n_steps: int, rng: np.random.Generator
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Synthesise a state sequence (n_steps,) and PCA-space emissions (n_steps, Q)."""
+        a = self.actions.index(action)
+        states = sample_states(self.startprob[a], self.transmat[a], n_steps, rng)
+        return states, self.state_space.sample_emissions(states, rng)
+
+
+def extract_features(sequences: Sequence[np.ndarray], config: ModelConfig, *,
+                     frame_numbers: Sequence[np.ndarray] | None = None,
+                     progress: Callable[[int], None] | None = None) -> list[SequenceFeatures]:
+    """Shape contexts of every (strided) frame of every sequence, seeded by ``config.seed``."""
+    rng = np.random.default_rng(config.seed)
+    out = []
+    for i, frames in enumerate(sequences):
+        desc, missing = frame_features(frames, config.features, rng)
+        fn = (np.asarray(frame_numbers[i]) if frame_numbers is not None
+              else np.arange(len(frames)) * config.stride)
+        out.append(SequenceFeatures(desc, missing, fn))
+        if progress:
+            progress(1)
+    return out
+
+
+def _hard_states(state_space: StateSpace, sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    s = state_space.predict(sh)
+    s[missing] = -1
+    return s
+
+
+def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str],
+                      config: ModelConfig, *, actions: Sequence[str] | None = None,
+                      meta: dict[str, Any] | None = None) -> FlexModel:
+    """Shapemes -> SH -> PCA + GMM -> counted HMM transitions, from cached shape contexts."""
+    if len(features) != len(labels):
+        raise ValueError(f"{len(features)} sequences but {len(labels)} labels")
+    actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
+    if len(actions) < 2:
+        raise ValueError(f"need at least two actions to tell apart, got {list(actions)}")
+    valid = [f.descriptors[~f.missing] for f in features]
+    D = features[0].descriptors.shape[2]
+    all_desc = np.concatenate([v.reshape(-1, D) for v in valid])
+    codebook = ShapemeCodebook(n_shapemes=config.n_shapemes, kmeans=config.kmeans,
+                               max_samples=config.kmeans_max_samples, seed=config.seed)
+    codebook.fit(all_desc)
+    sh = [codebook.histograms(f.descriptors) for f in features]
+    state_space = StateSpace(n_components=config.n_components, n_states=config.n_states,
+                             reg_covar=config.gmm_reg_covar, n_init=config.gmm_n_init,
+                             seed=config.seed)
+    state_space.fit(np.concatenate([h[~f.missing] for h, f in zip(sh, features, strict=True)]))
+    states = [_hard_states(state_space, h, f.missing) for h, f in zip(sh, features, strict=True)]
+    R = config.n_states
+    A = len(actions)
+    counts = np.zeros((A, R, R))
+    startprob = np.zeros((A, R))
+    for a, name in enumerate(actions):
+        seqs = [s for s, lab in zip(states, labels, strict=True) if lab == name]
+        if not seqs:
+            raise ValueError(f"action {name!r} has no training sequence")
+        counts[a] = transition_counts(seqs, R)
+        startprob[a] = start_distribution(seqs, R, learned=config.learned_prior,
+                                          pseudo_count=config.pseudo_count)
+    transmat = transition_matrix(counts, config.pseudo_count)
+    return FlexModel(config=config, actions=actions, shapemes=codebook.shapemes_,
+                     state_space=state_space, startprob=startprob, transmat=transmat,
+                     counts=counts, meta=meta)
+
+
+def fit_model(sequences: Sequence[np.ndarray], labels: Sequence[str], config: ModelConfig, *,
+              progress: Callable[[int], None] | None = None,
+              meta: dict[str, Any] | None = None) -> FlexModel:
+    """Fit the whole pipeline on (strided) frame sequences (T_i, H, W) uint8 with labels."""
+    feats = extract_features(sequences, config, progress=progress)
+    meta = dict(meta or {})
+    if sequences:
+        meta.setdefault("frame_shape", [int(s) for s in sequences[0].shape[1:3]])
+    return fit_from_features(feats, labels, config, meta=meta)
+
+
+# -- the paper's baselines ------------------------------------------------------------------
+def state_histograms(states: Sequence[np.ndarray], n_states: int, t: int | None = None
+                     ) -> np.ndarray:
+    """Bag of states: normalised histogram of the hard states of frames 1..t; (N, R)."""
+    out = np.zeros((len(states), n_states))
+    for i, s in enumerate(states):
+        s = np.asarray(s)[:t]
+        s = s[s >= 0]
+        if len(s):
+            out[i] = np.bincount(s, minlength=n_states) / len(s)
+    return out
+
+
+class BagOfStatesSVM:
+    """SVM on the histogram of states over frames 1..t (paper's baseline: no temporal order)."""
+
+    def __init__(self, *, n_states: int, C: float = 1.0) -> None:
+        self.n_states = n_states
+        self.C = C
+
+    def fit(self, states: Sequence[np.ndarray], labels: Sequence[str]) -> BagOfStatesSVM:
+        from sklearn.svm import SVC
+
+        self.svm_ = SVC(kernel="rbf", C=self.C, gamma="scale").fit(
+            state_histograms(states, self.n_states), list(labels))
+        return self
+
+    def predict(self, states: Sequence[np.ndarray], t: int | None = None) -> np.ndarray:
+        return self.svm_.predict(state_histograms(states, self.n_states, t))
+
+
+class LastFrameSVM:
+    """SVM on the shapeme histogram of a sequence's last frame (single-frame shape only)."""
+
+    def __init__(self, *, C: float = 1.0) -> None:
+        self.C = C
+
+    def fit(self, last_sh: np.ndarray, labels: Sequence[str]) -> LastFrameSVM:
+        from sklearn.svm import SVC
+
+        self.svm_ = SVC(kernel="rbf", C=self.C, gamma="scale").fit(last_sh, list(labels))
+        return self
+
+    def predict(self, last_sh: np.ndarray) -> np.ndarray:
+        return self.svm_.predict(last_sh)

@@ -1,0 +1,159 @@
+"""Datasets on disk: ``DATA/<action>/<sequence>.{avi,mp4,mkv}`` or ``DATA/<action>/<sequence>/``
+holding image files (png, jpg), colour or grey, any resolution. Frames come back grey uint8.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flexstate.errors import DatasetError
+
+__all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
+           "read_frames", "source_fps", "is_sequence"]
+
+VIDEO_EXTS = (".avi", ".mp4", ".mkv")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+
+
+@dataclass(frozen=True)
+class SequenceRef:
+    path: Path
+    action: str
+    name: str
+
+
+@dataclass(frozen=True)
+class Dataset:
+    root: Path
+    actions: tuple[str, ...]
+    sequences: list[SequenceRef]
+    manifest: dict | None = None
+
+    def labels(self) -> list[str]:
+        return [s.action for s in self.sequences]
+
+    def counts(self) -> dict[str, int]:
+        return {a: sum(s.action == a for s in self.sequences) for a in self.actions}
+
+
+def _image_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+
+
+def is_sequence(path: Path) -> bool:
+    path = Path(path)
+    if path.is_file():
+        return path.suffix.lower() in VIDEO_EXTS
+    return path.is_dir() and bool(_image_files(path))
+
+
+def find_dataset(root: str | os.PathLike, *, min_actions: int = 2) -> Dataset:
+    """Discover actions (sub-folders) and their sequences; clear errors naming the path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset folder does not exist (expected DATA/<action>/<sequence>)")
+    actions, seqs = [], []
+    for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        found = [SequenceRef(p, sub.name, p.stem)
+                 for p in sorted(sub.iterdir()) if not p.name.startswith(".") and is_sequence(p)]
+        if not found:
+            raise DatasetError(f"{sub}: action folder holds no sequence (videos {', '.join(VIDEO_EXTS)} "
+                               f"or folders of {', '.join(IMAGE_EXTS)} images)")
+        actions.append(sub.name)
+        seqs.extend(found)
+    if not actions:
+        raise DatasetError(f"{root}: no action folders; expected DATA/<action>/<sequence>.avi|mp4|mkv "
+                           "or DATA/<action>/<sequence>/<frames>.png")
+    if len(actions) < min_actions:
+        raise DatasetError(f"{root}: only one action ({actions[0]!r}); need at least {min_actions} "
+                           "action folders to learn to tell them apart")
+    manifest = None
+    mpath = root / "manifest.json"
+    if mpath.is_file():
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{mpath}: unreadable manifest ({exc})") from None
+    return Dataset(root, tuple(actions), seqs, manifest)
+
+
+def _to_grey(img: np.ndarray, where: str) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        if img.dtype == np.uint16:
+            img = (img >> 8).astype(np.uint8)
+        else:
+            raise DatasetError(f"{where}: unsupported pixel type {img.dtype}")
+    return img
+
+
+def iter_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
+    """Every frame of a video file or image folder, grey uint8 (H, W)."""
+    path = Path(path)
+    if path.is_dir():
+        files = _image_files(path)
+        if not files:
+            raise DatasetError(f"{path}: folder holds no {', '.join(IMAGE_EXTS)} images")
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise DatasetError(f"{f}: unreadable image")
+            yield _to_grey(img, str(f))
+        return
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such video file or frame folder")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise DatasetError(f"{path}: OpenCV cannot open this video (unsupported codec or not a video)")
+    n = 0
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            n += 1
+            yield _to_grey(img, str(path))
+    finally:
+        cap.release()
+    if n == 0:
+        raise DatasetError(f"{path}: video has no readable frames")
+
+
+def read_frames(path: str | os.PathLike, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
+    """Source frames 0, stride, 2*stride, ... as (T, H, W) uint8."""
+    if stride < 1:
+        raise DatasetError(f"stride={stride}: must be >= 1")
+    frames = []
+    shape = None
+    for i, img in enumerate(iter_frames(path)):
+        if i % stride:
+            continue
+        if shape is None:
+            shape = img.shape
+        elif img.shape != shape:
+            raise DatasetError(f"{path}: frame {i} has shape {img.shape}, earlier frames {shape}")
+        frames.append(img)
+        if max_frames is not None and len(frames) >= max_frames:
+            break
+    return np.stack(frames)
+
+
+def source_fps(path: str | os.PathLike) -> float | None:
+    """The frame rate a video file declares (None for image folders or unknown)."""
+    path = Path(path)
+    if path.is_dir():
+        return None
+    cap = cv2.VideoCapture(str(path))
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+    finally:
+        cap.release()
+    return float(fps) if fps and fps > 0 else None

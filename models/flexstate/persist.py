@@ -1,0 +1,141 @@
+"""The model file: one msgpack document, data only (never pickle), with a checksum.
+
+Layout: an outer msgpack map ``{magic, format_version, sha256, body}`` where ``body`` is the
+msgpack bytes of ``{config, actions, meta, arrays}`` and ``sha256`` its digest. Arrays are
+``{dtype, shape, data}`` with little-endian raw bytes. Loading checks the magic, the version,
+the digest, then every array's dtype and shape against the config, and fails with one
+``ModelFileError`` naming the file and what to do.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from flexstate.classify import FlexModel
+from flexstate.config import ModelConfig
+from flexstate.errors import FlexstateError, ModelFileError
+from flexstate.states import StateSpace
+
+__all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions"]
+
+MAGIC = "flexstate-model"
+FORMAT_VERSION = 1
+_DTYPES = {"float32": "<f4", "float64": "<f8"}
+
+
+def library_versions() -> dict[str, str]:
+    import cv2
+    import sklearn
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scikit-learn": sklearn.__version__, "opencv": cv2.__version__,
+            "msgpack": ".".join(map(str, msgpack.version))}
+
+
+def _enc(a: np.ndarray) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    name = a.dtype.name
+    return {"dtype": name, "shape": list(a.shape), "data": a.astype(_DTYPES[name]).tobytes()}
+
+
+def _dec(d: Any, name: str) -> np.ndarray:
+    if not isinstance(d, dict) or d.get("dtype") not in _DTYPES:
+        raise ValueError(f"array {name!r} is malformed")
+    shape = tuple(int(s) for s in d["shape"])
+    a = np.frombuffer(d["data"], dtype=_DTYPES[d["dtype"]])
+    if a.size != int(np.prod(shape)):
+        raise ValueError(f"array {name!r} holds {a.size} values, its shape {shape} needs {int(np.prod(shape))}")
+    return a.reshape(shape).astype(d["dtype"])
+
+
+def save_model(model: FlexModel, path: str | os.PathLike) -> Path:
+    """Write ``model`` to ``path`` atomically (a temporary file, then rename)."""
+    ss = model.state_space
+    arrays = {
+        "shapemes": model.shapemes, "pca_mean": ss.pca_mean_, "pca_components": ss.pca_components_,
+        "gmm_weights": ss.weights_, "gmm_means": ss.means_, "gmm_covariances": ss.covariances_,
+        "startprob": model.startprob, "transmat": model.transmat, "transition_counts": model.counts,
+    }
+    body = msgpack.packb({
+        "config": model.config.to_dict(), "actions": list(model.actions), "meta": model.meta,
+        "arrays": {k: _enc(v) for k, v in arrays.items()},
+    }, use_bin_type=True)
+    doc = msgpack.packb({"magic": MAGIC, "format_version": FORMAT_VERSION,
+                         "sha256": hashlib.sha256(body).hexdigest(), "body": body},
+                        use_bin_type=True)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(doc)
+    os.replace(tmp, path)
+    return path
+
+
+def _outer(path: Path) -> dict[str, Any]:
+    hint = "retrain it with `flexstate train` or pass the right file"
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot read model file ({exc.strerror})") from None
+    try:
+        doc = msgpack.unpackb(raw, raw=False)
+    except Exception:  # msgpack raises several types on garbage or truncation
+        raise ModelFileError(f"{path}: not a flexstate model file (undecodable or truncated); {hint}") from None
+    if not isinstance(doc, dict) or doc.get("magic") != MAGIC:
+        raise ModelFileError(f"{path}: not a flexstate model file (no '{MAGIC}' header); {hint}")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise ModelFileError(f"{path}: model format version {doc.get('format_version')!r}, this flexstate "
+                             f"reads version {FORMAT_VERSION}; {hint}")
+    body = doc.get("body")
+    if not isinstance(body, bytes) or hashlib.sha256(body).hexdigest() != doc.get("sha256"):
+        raise ModelFileError(f"{path}: checksum mismatch, the file is damaged or was altered; {hint}")
+    doc["body"] = msgpack.unpackb(body, raw=False)
+    return doc
+
+
+def read_header(path: str | os.PathLike) -> dict[str, Any]:
+    """The verified document: format version, digest, config, actions, meta, array shapes."""
+    doc = _outer(Path(path))
+    body = doc["body"]
+    return {"format_version": doc["format_version"], "sha256": doc["sha256"],
+            "config": body.get("config"), "actions": body.get("actions"), "meta": body.get("meta"),
+            "arrays": {k: {"dtype": v.get("dtype"), "shape": v.get("shape")}
+                       for k, v in (body.get("arrays") or {}).items()}}
+
+
+def load_model(path: str | os.PathLike) -> FlexModel:
+    """Load and validate a model file; one ModelFileError for anything wrong with it."""
+    path = Path(path)
+    body = _outer(path)["body"]
+    try:
+        config = ModelConfig.from_dict(body["config"])
+        actions = [str(a) for a in body["actions"]]
+        arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
+        K, D, Q, R, A = (config.n_shapemes, config.features.n_bins, config.n_components,
+                         config.n_states, len(actions))
+        expected = {"shapemes": (K, D), "pca_mean": (K,), "pca_components": (Q, K),
+                    "gmm_weights": (R,), "gmm_means": (R, Q), "gmm_covariances": (R, Q, Q),
+                    "startprob": (A, R), "transmat": (A, R, R), "transition_counts": (A, R, R)}
+        for name, shape in expected.items():
+            if name not in arr:
+                raise ValueError(f"array {name!r} is missing")
+            if arr[name].shape != shape:
+                raise ValueError(f"array {name!r} has shape {arr[name].shape}, the config needs {shape}")
+            if not np.all(np.isfinite(arr[name])):
+                raise ValueError(f"array {name!r} holds non-finite values")
+        ss = StateSpace(n_components=Q, n_states=R).set_params_from_arrays(
+            arr["pca_mean"], arr["pca_components"], arr["gmm_weights"], arr["gmm_means"],
+            arr["gmm_covariances"])
+        return FlexModel(config=config, actions=actions, shapemes=arr["shapemes"], state_space=ss,
+                         startprob=arr["startprob"], transmat=arr["transmat"],
+                         counts=arr["transition_counts"], meta=body.get("meta") or {})
+    except FlexstateError as exc:
+        raise ModelFileError(f"{path}: invalid model: {exc}") from None
+    except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
+        raise ModelFileError(f"{path}: invalid model contents ({exc}); retrain it with `flexstate train`") from None
