@@ -189,6 +189,12 @@ class FlexModel:
             log_likelihood=step.log_likelihood, decision=rule.decision, trace=trace,
             frame_numbers=np.asarray(frame_numbers))
 
+    def classify_features(self, features: SequenceFeatures) -> ClassifyResult:
+        """Classify one sequence from its cached shape contexts."""
+        sh = shapeme_histograms(features.descriptors, self.shapemes)
+        return self.classify_emissions(self.log_emissions_from_sh(sh), features.missing,
+                                       features.frame_numbers)
+
     def classify_frames(self, frames: np.ndarray, rng: np.random.Generator | None = None,
                         frame_numbers: np.ndarray | None = None) -> ClassifyResult:
         """Classify one sequence of already strided frames (T, H, W)."""

@@ -1,0 +1,66 @@
+"""Pieces shared by the learning subcommands: preset/flag handling and dataset loading."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["add_model_flags", "config_from_args", "load_sequences", "progress_bar"]
+
+
+def add_model_flags(p: argparse.ArgumentParser) -> None:
+    """--preset and the paper's parameters; a flag given overrides the preset."""
+    p.add_argument("--preset", choices=["dynamic", "static"], default="dynamic",
+                   help="the paper's settings: dynamic = stride 3, M=128, K=32, R=13, Q=5; "
+                        "static = stride 5, M=250, K=32, R=11, Q=7 (default: dynamic)")
+    p.add_argument("--stride", type=int, help="use every N-th source frame")
+    p.add_argument("--keypoints", "-M", type=int, help="key points per frame (M)")
+    p.add_argument("--shapemes", "-K", type=int, help="k-means codebook size (K)")
+    p.add_argument("--states", "-R", type=int, help="GMM components = HMM states (R)")
+    p.add_argument("--components", "-Q", type=int, help="PCA dimensions (Q)")
+    p.add_argument("--pseudo-count", type=float, help="additive smoothing of transition counts "
+                   "(0 = the paper's pure counts; default 0.1)")
+    p.add_argument("--seed", type=int, help="random seed (key-point starts, k-means, GMM)")
+
+
+def config_from_args(args: argparse.Namespace):
+    from flexstate.config import preset
+
+    cfg = preset(args.preset)
+    changes = {}
+    for flag, field in (("stride", "stride"), ("shapemes", "n_shapemes"), ("states", "n_states"),
+                        ("components", "n_components"), ("pseudo_count", "pseudo_count"),
+                        ("seed", "seed")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            changes[field] = value
+    if getattr(args, "keypoints", None) is not None:
+        # The missing-frame threshold follows M: fewer edge pixels than key points is no shape.
+        changes["features__n_keypoints"] = args.keypoints
+        changes["features__min_edge_points"] = args.keypoints
+    return cfg.replace(**changes) if changes else cfg
+
+
+def progress_bar(total: int, desc: str, unit: str = "seq"):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False,
+                disable=not sys.stderr.isatty() and None)
+
+
+def load_sequences(paths: Sequence[Path], stride: int, desc: str = "reading"):
+    """Strided frames of each path, with a progress bar; (list of (T,H,W), list of frame numbers)."""
+    import numpy as np
+
+    from flexstate.data import read_frames
+
+    frames, numbers = [], []
+    with progress_bar(len(paths), desc) as bar:
+        for p in paths:
+            f = read_frames(p, stride)
+            frames.append(f)
+            numbers.append(np.arange(len(f)) * stride)
+            bar.update(1)
+    return frames, numbers
