@@ -33,6 +33,8 @@ __all__ = [
     "ClassifyResult",
     "FlexModel",
     "extract_features",
+    "hard_states",
+    "fit_codebook",
     "fit_from_features",
     "fit_model",
     "BagOfStatesSVM",
@@ -227,33 +229,44 @@ def extract_features(sequences: Sequence[np.ndarray], config: ModelConfig, *,
     return out
 
 
-def _hard_states(state_space: StateSpace, sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+def hard_states(state_space: StateSpace, sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    """Hard state per frame (argmax_i pi_i N(x | mu_i, Sigma_i)); -1 for missing frames."""
     s = state_space.predict(sh)
     s[missing] = -1
     return s
 
 
+def fit_codebook(features: Sequence[SequenceFeatures], config: ModelConfig) -> np.ndarray:
+    """k-means shapemes (K, D) over the shape contexts of all non-missing training frames."""
+    D = features[0].descriptors.shape[2]
+    all_desc = np.concatenate([f.descriptors[~f.missing].reshape(-1, D) for f in features])
+    codebook = ShapemeCodebook(n_shapemes=config.n_shapemes, kmeans=config.kmeans,
+                               max_samples=config.kmeans_max_samples, seed=config.seed)
+    return codebook.fit(all_desc).shapemes_
+
+
 def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str],
                       config: ModelConfig, *, actions: Sequence[str] | None = None,
-                      meta: dict[str, Any] | None = None) -> FlexModel:
-    """Shapemes -> SH -> PCA + GMM -> counted HMM transitions, from cached shape contexts."""
+                      meta: dict[str, Any] | None = None,
+                      shapemes: np.ndarray | None = None) -> FlexModel:
+    """Shapemes -> SH -> PCA + GMM -> counted HMM transitions, from cached shape contexts.
+
+    ``shapemes`` (K, D) reuses a codebook fitted on the same training sequences (the
+    evaluation grid refits only what depends on R and Q).
+    """
     if len(features) != len(labels):
         raise ValueError(f"{len(features)} sequences but {len(labels)} labels")
     actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
     if len(actions) < 2:
         raise ValueError(f"need at least two actions to tell apart, got {list(actions)}")
-    valid = [f.descriptors[~f.missing] for f in features]
-    D = features[0].descriptors.shape[2]
-    all_desc = np.concatenate([v.reshape(-1, D) for v in valid])
-    codebook = ShapemeCodebook(n_shapemes=config.n_shapemes, kmeans=config.kmeans,
-                               max_samples=config.kmeans_max_samples, seed=config.seed)
-    codebook.fit(all_desc)
-    sh = [codebook.histograms(f.descriptors) for f in features]
+    if shapemes is None:
+        shapemes = fit_codebook(features, config)
+    sh = [shapeme_histograms(f.descriptors, shapemes) for f in features]
     state_space = StateSpace(n_components=config.n_components, n_states=config.n_states,
                              reg_covar=config.gmm_reg_covar, n_init=config.gmm_n_init,
                              seed=config.seed)
     state_space.fit(np.concatenate([h[~f.missing] for h, f in zip(sh, features, strict=True)]))
-    states = [_hard_states(state_space, h, f.missing) for h, f in zip(sh, features, strict=True)]
+    states = [hard_states(state_space, h, f.missing) for h, f in zip(sh, features, strict=True)]
     R = config.n_states
     A = len(actions)
     counts = np.zeros((A, R, R))
@@ -266,7 +279,7 @@ def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str
         startprob[a] = start_distribution(seqs, R, learned=config.learned_prior,
                                           pseudo_count=config.pseudo_count)
     transmat = transition_matrix(counts, config.pseudo_count)
-    return FlexModel(config=config, actions=actions, shapemes=codebook.shapemes_,
+    return FlexModel(config=config, actions=actions, shapemes=shapemes,
                      state_space=state_space, startprob=startprob, transmat=transmat,
                      counts=counts, meta=meta)
 

@@ -1,0 +1,306 @@
+"""The paper's evaluation protocol (Sec. VI) and its tables and figures.
+
+Repeated random splits: ``train_per_class`` sequences of each action train, the rest test;
+everything that learns (shapemes, PCA, GMM, HMMs, the SVM baselines) is refitted on each
+training split only. The split-independent work (edges, key points, shape contexts) is done
+once by the caller (``extract_features``) and passed in.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexstate.classify import (
+    BagOfStatesSVM,
+    FlexModel,
+    LastFrameSVM,
+    SequenceFeatures,
+    fit_codebook,
+    fit_from_features,
+    hard_states,
+)
+from flexstate.config import ModelConfig
+from flexstate.shapemes import shapeme_histograms
+
+__all__ = ["GridResult", "Evaluation", "evaluate", "write_report", "plot_rate_over_time",
+           "plot_state_distribution", "plot_pca_trajectories", "PAPER_TABLE_I"]
+
+# METHOD.md: paper Table I (dynamic), (R, Q) -> (TP = success recall, TN = failure recall).
+PAPER_TABLE_I: dict[tuple[int, int], tuple[float, float]] = {
+    (9, 3): (0.72, 0.70), (9, 5): (0.75, 0.67), (9, 7): (0.70, 0.63), (9, 9): (0.67, 0.67),
+    (11, 3): (0.74, 0.69), (11, 5): (0.77, 0.68), (11, 7): (0.70, 0.69), (11, 9): (0.77, 0.66),
+    (13, 3): (0.68, 0.70), (13, 5): (0.72, 0.72), (13, 7): (0.69, 0.70), (13, 9): (0.73, 0.68),
+}
+
+
+@dataclass
+class GridResult:
+    """Pooled over all repeats' test sequences for one (R, Q)."""
+
+    n_states: int
+    n_components: int
+    recall: dict[str, float]                  # HMM, per action
+    balanced_accuracy: float                  # HMM, mean of per-action recalls
+    bos_svm_recall: dict[str, float]          # bag-of-states SVM on frames 1..T
+    bos_svm_balanced_accuracy: float
+    last_frame_svm_recall: dict[str, float]
+    last_frame_svm_balanced_accuracy: float
+    rate_over_time: list[float]               # HMM correct-rate at processed frame t (argmax posterior)
+    bos_rate_over_time: list[float]           # bag-of-states SVM on frames 1..t
+    early_fired: float                        # fraction of test sequences with an early decision
+    early_accuracy: float | None              # accuracy of the early decisions that fired
+    early_frame_mean: float | None            # mean source frame of the early decision
+    early_fraction_mean: float | None         # mean decision frame / sequence length
+
+
+@dataclass
+class Evaluation:
+    actions: list[str]
+    repeats: int
+    train_per_class: int
+    counts: dict[str, int]
+    stride: int
+    grid: list[GridResult]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def _recalls(pred: list[str], truth: list[str], actions: Sequence[str]) -> dict[str, float]:
+    p, t = np.asarray(pred), np.asarray(truth)
+    return {a: float((p[t == a] == a).mean()) if (t == a).any() else float("nan") for a in actions}
+
+
+def _balanced(rec: dict[str, float]) -> float:
+    return float(np.nanmean(list(rec.values())))
+
+
+def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config: ModelConfig, *,
+             grid: Sequence[tuple[int, int]] | None = None, repeats: int = 100,
+             train_per_class: int = 6, seed: int = 0,
+             progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Run the repeated-split protocol for every (R, Q) in ``grid`` (default: the config's)."""
+    labels = list(labels)
+    actions = sorted(set(labels))
+    counts = {a: labels.count(a) for a in actions}
+    for a, n in counts.items():
+        if n <= train_per_class:
+            raise ValueError(f"action {a!r} has {n} sequences; need more than "
+                             f"train_per_class={train_per_class} to leave some for testing")
+    grid = list(grid) if grid else [(config.n_states, config.n_components)]
+    rng = np.random.default_rng(seed)
+    by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
+    T_max = max(len(f.missing) for f in features)
+    acc: dict[tuple[int, int], dict[str, Any]] = {
+        g: {"pred": [], "truth": [], "bos": [], "last": [], "hit_t": np.zeros(T_max),
+            "bos_hit_t": np.zeros(T_max), "n_t": np.zeros(T_max), "early": []} for g in grid}
+    for rep in range(repeats):
+        train, test = [], []
+        for a in actions:
+            perm = rng.permutation(by_action[a])
+            train += list(perm[:train_per_class])
+            test += list(perm[train_per_class:])
+        cfg_split = config.replace(seed=config.seed + rep)
+        tr_feats = [features[i] for i in train]
+        tr_labels = [labels[i] for i in train]
+        shapemes = fit_codebook(tr_feats, cfg_split)
+        sh_all = {i: shapeme_histograms(features[i].descriptors, shapemes) for i in train + test}
+        last_svm = LastFrameSVM().fit(np.stack([_last_valid(sh_all[i], features[i].missing) for i in train]),
+                                      tr_labels)
+        last_pred = last_svm.predict(np.stack([_last_valid(sh_all[i], features[i].missing) for i in test]))
+        for R, Q in grid:
+            cfg = cfg_split.replace(n_states=R, n_components=Q)
+            model = fit_from_features(tr_feats, tr_labels, cfg, actions=actions, shapemes=shapemes)
+            st = {i: hard_states(model.state_space, sh_all[i], features[i].missing) for i in train + test}
+            bos = BagOfStatesSVM(n_states=R).fit([st[i] for i in train], tr_labels)
+            a_ = acc[(R, Q)]
+            for j, i in enumerate(test):
+                f = features[i]
+                res = model.classify_emissions(model.log_emissions_from_sh(sh_all[i]), f.missing,
+                                               f.frame_numbers)
+                truth = labels[i]
+                a_["pred"].append(res.action)
+                a_["truth"].append(truth)
+                a_["last"].append(str(last_pred[j]))
+                T = len(f.missing)
+                correct_t = np.asarray(actions)[res.trace.argmax(axis=1)] == truth
+                a_["hit_t"][:T] += correct_t
+                a_["n_t"][:T] += 1
+                bos_t = [bos.predict([st[i]], t)[0] for t in range(1, T + 1)]
+                a_["bos_hit_t"][:T] += np.asarray(bos_t) == truth
+                a_["bos"].append(bos_t[-1])
+                d = res.decision
+                n_src = int(f.frame_numbers[-1]) + 1
+                a_["early"].append(None if d is None else (d.action == truth, d.frame, d.frame / n_src))
+        if progress:
+            progress(1)
+    results = []
+    for (R, Q), a_ in acc.items():
+        rec = _recalls(a_["pred"], a_["truth"], actions)
+        bos_rec = _recalls(a_["bos"], a_["truth"], actions)
+        last_rec = _recalls(a_["last"], a_["truth"], actions)
+        fired = [e for e in a_["early"] if e is not None]
+        n_t = np.maximum(a_["n_t"], 1)
+        results.append(GridResult(
+            n_states=R, n_components=Q, recall=rec, balanced_accuracy=_balanced(rec),
+            bos_svm_recall=bos_rec, bos_svm_balanced_accuracy=_balanced(bos_rec),
+            last_frame_svm_recall=last_rec, last_frame_svm_balanced_accuracy=_balanced(last_rec),
+            rate_over_time=(a_["hit_t"] / n_t).tolist(), bos_rate_over_time=(a_["bos_hit_t"] / n_t).tolist(),
+            early_fired=len(fired) / max(len(a_["early"]), 1),
+            early_accuracy=float(np.mean([e[0] for e in fired])) if fired else None,
+            early_frame_mean=float(np.mean([e[1] for e in fired])) if fired else None,
+            early_fraction_mean=float(np.mean([e[2] for e in fired])) if fired else None))
+    return Evaluation(actions=actions, repeats=repeats, train_per_class=train_per_class,
+                      counts=counts, stride=config.stride, grid=results)
+
+
+def _last_valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    ok = np.flatnonzero(~missing)
+    return sh[ok[-1]] if len(ok) else np.zeros(sh.shape[1])
+
+
+# -- report ---------------------------------------------------------------------------------
+def _fmt(x: float | None) -> str:
+    return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.2f}"
+
+
+def markdown_table(ev: Evaluation, paper: dict[tuple[int, int], tuple[float, float]] | None = None) -> str:
+    """Table-I-style: one row per (R, Q); per-action recall, balanced accuracy, both baselines."""
+    head = (["(R,Q)"] + [f"recall {a}" for a in ev.actions] + ["balanced acc.", "bag-of-states SVM",
+            "last-frame SVM", "early fired", "early acc.", "early at (fraction)"])
+    if paper:
+        head += ["paper TP / TN"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g in ev.grid:
+        row = [f"({g.n_states},{g.n_components})"] + [_fmt(g.recall[a]) for a in ev.actions]
+        row += [f"**{_fmt(g.balanced_accuracy)}**", _fmt(g.bos_svm_balanced_accuracy),
+                _fmt(g.last_frame_svm_balanced_accuracy), _fmt(g.early_fired), _fmt(g.early_accuracy),
+                _fmt(g.early_fraction_mean)]
+        if paper:
+            p = paper.get((g.n_states, g.n_components))
+            row.append(f"{p[0]:.2f} / {p[1]:.2f}" if p else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path:
+    """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = ev.grid[grid_index]
+    t = np.arange(1, len(g.rate_over_time) + 1) * ev.stride
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
+    ax.plot(t, g.rate_over_time, label=f"HMM (R={g.n_states}, Q={g.n_components})", lw=2)
+    ax.plot(t, g.bos_rate_over_time, label="bag-of-states SVM", lw=1.5, ls="--")
+    ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
+    ax.set_xlabel("source frame")
+    ax.set_ylabel("classification rate")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"Classification rate over time ({ev.repeats} random splits)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeatures],
+                            labels: Sequence[str], path: Path) -> Path:
+    """Paper Fig. 7: how often each state is visited, per action (nearly the same)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    R = model.n_states
+    fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
+    w = 0.8 / len(model.actions)
+    for k, a in enumerate(model.actions):
+        states = np.concatenate([hard_states(model.state_space, shapeme_histograms(f.descriptors, model.shapemes),
+                                             f.missing) for f, lab in zip(features, labels, strict=True) if lab == a])
+        states = states[states >= 0]
+        ax.bar(np.arange(R) + k * w - 0.4 + w / 2, np.bincount(states, minlength=R) / max(len(states), 1),
+               width=w, label=a)
+    ax.set_xlabel("state")
+    ax.set_ylabel("fraction of frames")
+    ax.set_xticks(range(R))
+    ax.set_title("State distribution per action")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_pca_trajectories(model: FlexModel, features: Sequence[SequenceFeatures],
+                          labels: Sequence[str], path: Path) -> Path:
+    """Paper Fig. 4: the first three PCA components of SH over time, per action."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(3, model.state_space.n_components)
+    fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.9 * n + 0.6), dpi=110, sharex=True, squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for f, lab in zip(features, labels, strict=True):
+        x = model.state_space.transform(shapeme_histograms(f.descriptors, model.shapemes))
+        x[f.missing] = np.nan
+        c = colors[model.actions.index(lab) % len(colors)]
+        for d in range(n):
+            axes[d, 0].plot(f.frame_numbers, x[:, d], color=c, alpha=0.5, lw=1)
+    for d in range(n):
+        axes[d, 0].set_ylabel(f"PC {d + 1}")
+    axes[-1, 0].set_xlabel("source frame")
+    handles = [plt.Line2D([], [], color=colors[k % len(colors)], label=a) for k, a in enumerate(model.actions)]
+    axes[0, 0].legend(handles=handles, fontsize=8, loc="upper left")
+    axes[0, 0].set_title("First PCA components of the shapeme histogram over time")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(ev: Evaluation, features: Sequence[SequenceFeatures], labels: Sequence[str],
+                 config: ModelConfig, out: Path, *, title: str = "flexstate evaluation",
+                 paper: dict[tuple[int, int], tuple[float, float]] | None = None) -> dict[str, Path]:
+    """Write results.md, results.json and the three PNG figures into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    best = int(np.argmax([g.balanced_accuracy for g in ev.grid]))
+    g = ev.grid[best]
+    full = fit_from_features(features, labels, config.replace(n_states=g.n_states, n_components=g.n_components),
+                             actions=ev.actions)
+    paths = {
+        "rate": plot_rate_over_time(ev, out / "rate_over_time.png", best),
+        "states": plot_state_distribution(full, features, labels, out / "state_distribution.png"),
+        "pca": plot_pca_trajectories(full, features, labels, out / "pca_trajectories.png"),
+    }
+    (out / "results.json").write_text(json.dumps(ev.to_dict(), indent=1))
+    paths["json"] = out / "results.json"
+    md = [f"# {title}", "",
+          f"{ev.repeats} random splits, {ev.train_per_class} training sequences per action, the rest "
+          f"tested; sequences: {', '.join(f'{a} {n}' for a, n in ev.counts.items())}; stride {ev.stride}. "
+          "Everything that learns is refitted on each training split.", "",
+          markdown_table(ev, paper), "",
+          f"Best (R,Q) = ({g.n_states},{g.n_components}): balanced accuracy {g.balanced_accuracy:.2f} "
+          f"(bag-of-states SVM {g.bos_svm_balanced_accuracy:.2f}, last-frame SVM "
+          f"{g.last_frame_svm_balanced_accuracy:.2f}).", "",
+          "![classification rate over time](rate_over_time.png)", "",
+          "![state distribution per action](state_distribution.png)", "",
+          "![PCA trajectories](pca_trajectories.png)", ""]
+    (out / "results.md").write_text("\n".join(md))
+    paths["md"] = out / "results.md"
+    return paths
