@@ -1,0 +1,145 @@
+"""Helpers every client shares: target flags, session opening, queries with a timeout.
+
+Nothing here imports OpenCV or scikit-learn; ``zenoh`` itself is imported inside the
+functions so that ``flexstate --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+from flexstate.errors import FlexstateError
+
+from . import wire
+from .zenoh_args import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+
+__all__ = [
+    "NoAnswerError",
+    "add_target_arguments",
+    "add_client_arguments",
+    "keys_from_args",
+    "key_for",
+    "client_config",
+    "describe_endpoints",
+    "encoding",
+    "decode_sample",
+    "query_all",
+    "query_one",
+    "wait_matching",
+]
+
+
+class NoAnswerError(FlexstateError, TimeoutError):
+    """No daemon answered a query (or matched a publisher) within the timeout."""
+
+
+def add_target_arguments(parser: argparse.ArgumentParser, *, any_cam: bool = False) -> None:
+    """``--prefix`` and ``--cam``; with ``any_cam`` the camera may be ``*`` (every camera)."""
+    parser.add_argument("--prefix", default=wire.DEFAULT_PREFIX,
+                        help=f"key expression prefix (default: {wire.DEFAULT_PREFIX})")
+    extra = "; '*' for every camera" if any_cam else ""
+    parser.add_argument("--cam", default=wire.DEFAULT_CAM,
+                        help=f"camera id (default: {wire.DEFAULT_CAM}{extra})")
+
+
+def add_client_arguments(parser: argparse.ArgumentParser, *, any_cam: bool = False) -> None:
+    """The target flags plus the standard Zenoh flags."""
+    add_target_arguments(parser, any_cam=any_cam)
+    add_zenoh_arguments(parser)
+
+
+def keys_from_args(args: argparse.Namespace) -> wire.Keys:
+    """Keys for ``--prefix``/``--cam``; a bad value is a user error, not a traceback."""
+    try:
+        return wire.Keys(args.prefix, args.cam)
+    except wire.WireError as exc:
+        raise FlexstateError(str(exc)) from None
+
+
+def key_for(args: argparse.Namespace, what: str) -> str:
+    """``<prefix>/<cam>/<what>``, where ``--cam '*'`` means every camera."""
+    if args.cam == "*":
+        wire.Keys(args.prefix, wire.DEFAULT_CAM)  # validates the prefix
+        return wire.Keys.any_cam(args.prefix, what)
+    return getattr(keys_from_args(args), what)
+
+
+def client_config(args: argparse.Namespace):
+    """The session configuration of a client (connects to the daemon's endpoint by default)."""
+    try:
+        return zenoh_config(args, role="client")
+    except ValueError as exc:
+        raise FlexstateError(str(exc)) from None
+
+
+def describe_endpoints(args: argparse.Namespace) -> str:
+    """Where the client looks for the daemon, for error messages."""
+    if getattr(args, "connect", None):
+        return ", ".join(args.connect)
+    if getattr(args, "zenoh_config", None):
+        return f"the endpoints of {args.zenoh_config}"
+    if getattr(args, "listen", None):
+        return "peers connecting to " + ", ".join(args.listen)
+    return DEFAULT_ENDPOINT
+
+
+def encoding(schema: str, mime: str = "application/msgpack"):
+    """``mime`` with the schema name: how every flexstate message travels (frames use
+    ``application/octet-stream``)."""
+    import zenoh
+
+    return zenoh.Encoding(mime).with_schema(schema)
+
+
+def decode_sample(sample: Any, schema: str) -> dict[str, Any]:
+    """The msgpack map of a sample or reply (WireError when it is not one)."""
+    return wire.unpack(sample.payload.to_bytes(), schema)
+
+
+def query_all(session: Any, key: str, timeout: float, schema: str) -> list[tuple[str, dict[str, Any]]]:
+    """Every answer to ``get(key)`` within ``timeout`` seconds as ``(key, message)`` pairs.
+
+    Error replies and undecodable answers raise FlexstateError: they mean a daemon is there
+    but something is wrong, which the user must see.
+    """
+    answers: list[tuple[str, dict[str, Any]]] = []
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is None:
+            err = reply.err.payload.to_bytes().decode("utf-8", "replace") if reply.err else "?"
+            raise FlexstateError(f"{key}: the daemon answered with an error: {err}")
+        try:
+            answers.append((str(reply.ok.key_expr), decode_sample(reply.ok, schema)))
+        except wire.WireError as exc:
+            raise FlexstateError(f"{key}: {exc}") from None
+    return answers
+
+
+def query_one(session: Any, key: str, timeout: float, schema: str, where: str = "") -> dict[str, Any]:
+    """The first answer to ``get(key)``; NoAnswerError when nobody answers in time."""
+    deadline = time.monotonic() + timeout
+    # A freshly opened peer may not have its route to the daemon yet: ask again until the
+    # deadline rather than failing on the first empty round.
+    while True:
+        remaining = deadline - time.monotonic()
+        answers = query_all(session, key, max(0.05, min(remaining, 1.0)), schema)
+        if answers:
+            return answers[0][1]
+        if time.monotonic() >= deadline:
+            raise NoAnswerError(
+                f"no daemon answered on {key} within {timeout:g} s (looked at "
+                f"{where or 'the configured endpoints'}); is `flexstate serve` running there "
+                "with the same --prefix and --cam?")
+        time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+
+
+def wait_matching(publisher: Any, timeout: float, what: str) -> None:
+    """Block until some subscriber matches ``publisher``; NoAnswerError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    # matching_status is a MatchingStatus object (always truthy); read .matching.
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            raise NoAnswerError(f"nobody subscribes to {publisher.key_expr} after {timeout:g} s: "
+                                f"{what}")
+        time.sleep(0.01)

@@ -1,0 +1,570 @@
+"""``flexstate replay DATA``: the load test. Plays recorded frames to a daemon over Zenoh.
+
+Each sequence of the dataset becomes one episode: an ``episode`` ``start`` message (unique
+episode id, the sequence's action as ``label``), its frames on ``<prefix>/<cam>/frames`` at
+``--rate`` x ``--speed`` frames a second, an ``end`` message; then the client waits (up to
+``--settle``) for the episode's final decision before the next one. Meanwhile it listens to
+beliefs and decisions, and it asks the daemon's ``status`` before and after so the report
+can account for every frame: ``sent = processed + decimated + dropped + rejected`` where
+``rejected`` = the daemon's ``bad`` + ``outside_episode`` counters (deltas over the run).
+
+Frames: payload = the H*W grey pixels, attachment = ``wire.frame_meta(seq, t_capture_ns,
+H, W)``. ``seq`` counts source frames over the whole run (0, 1, 2, ... across episodes and
+loops), like a camera's counter that never restarts, so a daemon that rejects duplicate or
+out-of-order numbers sees none. ``t_capture_ns`` is ``time.time_ns()`` when the frame is
+sent: the replay plays the camera.
+
+Pacing: an absolute schedule (frame i is due at t0 + i/rate, so errors do not accumulate);
+the client sleeps until ~0.25 ms before a deadline and spins on the clock for the rest. The
+achieved rate and the lateness of the frames are measured and reported.
+
+Latency: ``latency_ms`` is capture -> belief received by this client (end to end, same
+host clock); ``daemon_latency_ms`` is capture -> belief published, from the belief's own
+``t_publish_ns``. Across hosts only the second is meaningful unless the clocks are synced.
+
+OpenCV (to read videos) is imported only inside :func:`run`, through ``flexstate.data``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flexstate.errors import FlexstateError
+
+from . import wire
+from ._session import (
+    NoAnswerError,
+    add_client_arguments,
+    client_config,
+    describe_endpoints,
+    encoding,
+    keys_from_args,
+    query_one,
+    wait_matching,
+)
+from ._view import Style, format_decision, format_table
+
+__all__ = [
+    "HELP",
+    "EXIT_NO_DAEMON",
+    "add_arguments",
+    "run",
+    "ReplaySequence",
+    "ReplayOptions",
+    "Pacer",
+    "replay",
+    "find_sequences",
+    "report_table",
+    "percentiles",
+]
+
+HELP = "replay a dataset's frames to a daemon over Zenoh and report rate, latency and decisions"
+
+EXIT_NO_DAEMON = 3
+# Decoded sequences are kept for --loop while they fit in this many bytes.
+_CACHE_BYTES = 1 << 30
+# The counters whose deltas must add up to the frames the daemon received.
+_OUTCOMES = ("processed", "decimated", "dropped", "bad", "outside_episode")
+
+
+@dataclass(frozen=True)
+class ReplaySequence:
+    """One sequence to replay: where its frames are and its ground-truth action (or None)."""
+
+    path: str
+    label: str | None
+    name: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReplayOptions:
+    rate: float = 1000.0          # frames a second; 0 = as fast as possible
+    speed: float = 1.0            # multiplies rate
+    loop: int = 1                 # passes over the dataset
+    settle: float = 3.0           # seconds to wait for a final decision / the counters
+    connect_timeout: float = 10.0  # seconds to wait for the daemon at the start
+    where: str = ""               # endpoints, for error messages
+
+    def __post_init__(self) -> None:
+        if not self.rate >= 0:
+            raise FlexstateError(f"--rate={self.rate}: must be >= 0 (0 = as fast as possible)")
+        if not self.speed > 0:
+            raise FlexstateError(f"--speed={self.speed}: must be > 0")
+        if self.loop < 1:
+            raise FlexstateError(f"--loop={self.loop}: must be >= 1")
+        if not self.settle > 0 or not self.connect_timeout > 0:
+            raise FlexstateError("--settle and --connect-timeout must be > 0")
+
+    @property
+    def effective_rate(self) -> float:
+        return self.rate * self.speed
+
+
+class Pacer:
+    """Hands out send times on an absolute schedule at ``rate`` Hz (0: no pacing).
+
+    Sleeps until ``spin_ns`` before each deadline, then spins on ``perf_counter_ns``:
+    ``time.sleep`` alone overshoots by ~0.1 ms here, a pure spin burns a core. A frame
+    more than ``max_behind`` periods late re-anchors the schedule instead of bursting.
+    """
+
+    def __init__(self, rate: float, spin_ns: int = 250_000, max_behind: int = 20) -> None:
+        self.period_ns = int(round(1e9 / rate)) if rate > 0 else 0
+        self.spin_ns = spin_ns
+        self.max_behind = max_behind
+        self.t0 = 0
+        self.i = 0
+        self.late_ns: list[int] = []
+
+    def start(self) -> None:
+        self.t0 = time.perf_counter_ns()
+        self.i = 0
+
+    def wait(self) -> int:
+        """Block until the next frame is due; return perf_counter_ns at release."""
+        if not self.period_ns:
+            self.i += 1
+            return time.perf_counter_ns()
+        deadline = self.t0 + self.i * self.period_ns
+        now = time.perf_counter_ns()
+        if deadline - now > self.spin_ns:
+            time.sleep((deadline - now - self.spin_ns) / 1e9)
+        while (now := time.perf_counter_ns()) < deadline:
+            pass
+        late = now - deadline
+        self.late_ns.append(late)
+        if late > self.max_behind * self.period_ns:
+            self.t0, self.i = now, 0  # a long stall: restart the schedule, do not burst
+        self.i += 1
+        return now
+
+
+def percentiles(values_ms: Sequence[float]) -> dict[str, float | int | None]:
+    """p50/p99/max/mean (ms) and the count; None when there are no values."""
+    import numpy as np
+
+    if not len(values_ms):
+        return {"p50": None, "p99": None, "max": None, "mean": None, "n": 0}
+    a = np.asarray(values_ms, dtype=np.float64)
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
+            "max": round(float(a.max()), 4), "mean": round(float(a.mean()), 4), "n": int(a.size)}
+
+
+def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> list[ReplaySequence]:
+    """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), or a
+    single video file or frame folder (label from ``label``)."""
+    from flexstate.data import find_dataset, is_sequence  # OpenCV: only when replaying
+
+    root = Path(data)
+    if not root.exists():
+        raise FlexstateError(f"{root}: no such file or directory")
+    if is_sequence(root):
+        return [ReplaySequence(str(root), label, root.stem)]
+    if root.is_file():
+        raise FlexstateError(f"{root}: not a video (.avi, .mp4, .mkv), a frame folder or a dataset")
+    ds = find_dataset(root, min_actions=1)
+    return [ReplaySequence(str(s.path), s.action if label is None else label, f"{s.action}/{s.name}")
+            for s in ds.sequences]
+
+
+class _Inbox:
+    """What arrives from the daemon while replaying; filled from Zenoh's threads.
+
+    Beliefs are stamped on arrival and kept raw (decoded after the run, to keep the callback
+    short); decisions are decoded at once, they are few and shown live.
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.beliefs: collections.deque[tuple[int, bytes]] = collections.deque()
+        self.decisions: list[dict[str, Any]] = []
+        self.new_decisions: collections.deque[dict[str, Any]] = collections.deque()
+        self.bad_decisions = 0
+        self.changed = threading.Condition(self.lock)
+
+    def on_belief(self, sample: Any) -> None:
+        self.beliefs.append((time.time_ns(), sample.payload.to_bytes()))
+
+    def on_decision(self, sample: Any) -> None:
+        try:
+            msg = wire.unpack(sample.payload.to_bytes(), wire.SCHEMA_DECISION)
+        except wire.WireError:
+            with self.lock:
+                self.bad_decisions += 1
+            return
+        with self.changed:
+            self.decisions.append(msg)
+            self.new_decisions.append(msg)
+            self.changed.notify_all()
+
+    def wait_decision(self, episode: str, kind: str, timeout: float,
+                      show: Callable[[], None]) -> bool:
+        deadline = time.monotonic() + timeout
+        while True:
+            show()
+            with self.changed:
+                if any(d.get("episode") == episode and d.get("kind") == kind
+                       for d in self.decisions):
+                    return True
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.changed.wait(min(remaining, 0.05))
+
+
+@dataclass
+class _EpisodeRecord:
+    seq: ReplaySequence
+    episode: str
+    frames: int = 0
+    first_seq: int = 0
+    shape: tuple[int, int] = (0, 0)
+    intervals_ns: list[int] = field(default_factory=list)
+
+
+def _counters(status: dict[str, Any]) -> dict[str, int]:
+    c = status.get("counters")
+    if not isinstance(c, dict):
+        raise FlexstateError("status: the daemon's answer has no 'counters' map")
+    return {k: int(v) for k, v in c.items() if isinstance(v, int)}
+
+
+def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
+           opts: ReplayOptions, *, load: Callable[[str], Any],
+           on_decision: Callable[[dict[str, Any]], None] | None = None,
+           log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Replay ``sequences`` through ``session``; return the report (a JSON-able dict).
+
+    ``load(path)`` returns the frames of one sequence as a (T, H, W) uint8 array.
+    """
+    import numpy as np
+    import zenoh
+
+    log = log or (lambda _msg: None)
+    inbox = _Inbox()
+    run_id = f"replay-{os.getpid():x}{os.urandom(3).hex()}"
+    subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
+            session.declare_subscriber(keys.decision, inbox.on_decision)]
+    # Same priority and express flag for frames and episode messages: they then share one
+    # ordered lane, so an ``end`` never overtakes the last frames of its episode.
+    frames_pub = session.declare_publisher(
+        keys.frames, encoding=encoding(wire.SCHEMA_FRAME, "application/octet-stream"),
+        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    episode_pub = session.declare_publisher(
+        keys.episode, encoding=encoding(wire.SCHEMA_EPISODE),
+        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+    def show() -> None:
+        while inbox.new_decisions:
+            msg = inbox.new_decisions.popleft()
+            if on_decision is not None and str(msg.get("episode", "")).startswith(run_id):
+                on_decision(msg)
+
+    try:
+        wait_matching(frames_pub, opts.connect_timeout,
+                      f"no daemon listens for frames (looked at {opts.where or 'the endpoints'})")
+        wait_matching(episode_pub, opts.connect_timeout, "the daemon takes no episode messages")
+        status_before = query_one(session, keys.status, opts.connect_timeout, wire.SCHEMA_STATUS,
+                                  opts.where)
+        before = _counters(status_before)
+
+        records: list[_EpisodeRecord] = []
+        cache: dict[str, Any] = {}
+        cached_bytes = 0
+        next_seq = 0
+        rate = opts.effective_rate
+        t_start = time.monotonic()
+        old_switch = sys.getswitchinterval()
+        for n_pass in range(opts.loop):
+            for index, sequence in enumerate(sequences):
+                frames = cache.get(sequence.path)
+                if frames is None:
+                    frames = np.ascontiguousarray(load(sequence.path))
+                    if frames.ndim != 3 or frames.dtype != np.uint8 or not len(frames):
+                        raise FlexstateError(f"{sequence.path}: expected grey uint8 frames "
+                                             f"(T, H, W), got {frames.dtype} {frames.shape}")
+                    if opts.loop > 1 and cached_bytes + frames.nbytes <= _CACHE_BYTES:
+                        cache[sequence.path] = frames
+                        cached_bytes += frames.nbytes
+                payloads = [f.tobytes() for f in frames]
+                h, w = frames.shape[1:]
+                rec = _EpisodeRecord(sequence, f"{run_id}-{n_pass}-{index}", len(payloads),
+                                     next_seq, (int(h), int(w)))
+                records.append(rec)
+                episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
+                                                 sequence.label))
+                pacer = Pacer(rate)
+                last = None
+                # A short switch interval lets the belief callbacks take the GIL from the
+                # spinning pacer within 0.2 ms, so their arrival stamps stay honest.
+                sys.setswitchinterval(2e-4)
+                try:
+                    pacer.start()
+                    for payload in payloads:
+                        released = pacer.wait()
+                        frames_pub.put(payload, attachment=wire.frame_meta(
+                            next_seq, time.time_ns(), h, w))
+                        next_seq += 1
+                        if last is not None:
+                            rec.intervals_ns.append(released - last)
+                        last = released
+                        if inbox.new_decisions:
+                            show()
+                finally:
+                    sys.setswitchinterval(old_switch)
+                episode_pub.put(wire.episode_msg("end", rec.episode, time.time_ns(),
+                                                 sequence.label))
+                if not inbox.wait_decision(rec.episode, "final", opts.settle, show):
+                    log(f"no final decision for {rec.episode} ({sequence.path}) "
+                        f"within {opts.settle:g} s")
+        send_s = time.monotonic() - t_start
+        sent = next_seq
+
+        # Let the daemon finish: its counters must cover every frame sent.
+        deadline = time.monotonic() + opts.settle
+        while True:
+            status_after = query_one(session, keys.status, opts.connect_timeout,
+                                     wire.SCHEMA_STATUS, opts.where)
+            after = _counters(status_after)
+            delta = {k: after.get(k, 0) - before.get(k, 0) for k in set(after) | set(before)}
+            done = sum(delta.get(k, 0) for k in _OUTCOMES)
+            if (delta.get("received", 0) >= sent and done >= delta.get("received", 0)) \
+                    or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        # Beliefs of the last frames may still be on the way.
+        ours = len(inbox.beliefs)
+        while ours < delta.get("processed", 0) and time.monotonic() < deadline + 1.0:
+            time.sleep(0.02)
+            ours = len(inbox.beliefs)
+        show()
+    finally:
+        for s in subs:
+            s.undeclare()
+        frames_pub.undeclare()
+        episode_pub.undeclare()
+
+    return _build_report(records, inbox, run_id, sent, send_s, delta, status_before, opts)
+
+
+def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sent: int,
+                  send_s: float, delta: dict[str, int], status: dict[str, Any],
+                  opts: ReplayOptions) -> dict[str, Any]:
+    import numpy as np
+
+    by_episode: dict[str, list[dict[str, Any]]] = collections.defaultdict(list)
+    e2e: list[float] = []
+    at_daemon: list[float] = []
+    other = bad_beliefs = 0
+    for t_recv, payload in list(inbox.beliefs):
+        try:
+            msg = wire.unpack(payload, wire.SCHEMA_BELIEF)
+        except wire.WireError:
+            bad_beliefs += 1
+            continue
+        ep = str(msg.get("episode", ""))
+        if not ep.startswith(run_id):
+            other += 1
+            continue
+        by_episode[ep].append(msg)
+        t_cap = msg.get("t_capture_ns")
+        if isinstance(t_cap, int):
+            e2e.append((t_recv - t_cap) / 1e6)
+            if isinstance(msg.get("t_publish_ns"), int):
+                at_daemon.append((msg["t_publish_ns"] - t_cap) / 1e6)
+
+    decisions: dict[tuple[str, str], dict[str, Any]] = {}
+    for d in inbox.decisions:
+        decisions.setdefault((str(d.get("episode")), str(d.get("kind"))), d)
+
+    seqs = []
+    for rec in records:
+        early = decisions.get((rec.episode, "early"))
+        final = decisions.get((rec.episode, "final"))
+        first = early or final
+        seqs.append({
+            "path": rec.seq.path,
+            "name": rec.seq.name,
+            "label": rec.seq.label,
+            "episode": rec.episode,
+            "frames": rec.frames,
+            "first_seq": rec.first_seq,
+            "shape": list(rec.shape),
+            "beliefs": len(by_episode.get(rec.episode, [])),
+            "decision": first.get("action") if first else None,
+            "decision_kind": first.get("kind") if first else None,
+            "decision_frame": first.get("frame") if first else None,
+            "decision_probability": first.get("probability") if first else None,
+            "final_decision": final.get("action") if final else None,
+            "final_frame": final.get("frame") if final else None,
+            "correct": (first.get("action") == rec.seq.label)
+            if first and rec.seq.label is not None else None,
+        })
+
+    intervals = np.concatenate([np.asarray(r.intervals_ns, dtype=np.float64)
+                                for r in records]) if records else np.zeros(0)
+    achieved = float(1e9 / intervals.mean()) if intervals.size else None
+    rejected = delta.get("bad", 0) + delta.get("outside_episode", 0)
+    processed, decimated, dropped = (delta.get(k, 0) for k in ("processed", "decimated", "dropped"))
+    labelled = [s for s in seqs if s["label"] is not None]
+
+    def acc(key: str) -> float | None:
+        if not labelled:
+            return None
+        return round(sum(1 for s in labelled if s[key] == s["label"]) / len(labelled), 4)
+
+    return {
+        "sent": sent,
+        "beliefs_received": sum(len(v) for v in by_episode.values()),
+        "processed": processed,
+        "decimated": decimated,
+        "dropped": dropped,
+        "rejected": rejected,
+        "received": delta.get("received", 0),
+        "lost_in_transit": sent - delta.get("received", 0),
+        "accounted": sent == processed + decimated + dropped + rejected,
+        "latency_ms": percentiles(e2e),
+        "daemon_latency_ms": percentiles(at_daemon),
+        "rate": {
+            "target_hz": opts.effective_rate or None,
+            "achieved_hz": round(achieved, 3) if achieved else None,
+            "interval_ms": percentiles((intervals / 1e6).tolist()),
+            "send_s": round(send_s, 3),
+        },
+        "sequences": seqs,
+        "decisions_received": len([d for d in inbox.decisions
+                                   if str(d.get("episode", "")).startswith(run_id)]),
+        "accuracy": acc("decision"),
+        "final_accuracy": acc("final_decision"),
+        "counters_delta": dict(sorted(delta.items())),
+        "beliefs_other": other,
+        "undecodable": bad_beliefs + inbox.bad_decisions,
+        "seq": "global: 0.. over the whole run, across episodes and loops",
+        "run_id": run_id,
+        "daemon": {k: status.get(k) for k in ("cam", "model_id", "actions", "source")},
+    }
+
+
+def report_table(report: dict[str, Any]) -> str:
+    """The report as text: a summary block and one row per sequence."""
+    lat, dlat, rate = report["latency_ms"], report["daemon_latency_ms"], report["rate"]
+
+    def ms(v: Any) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = [
+        f"frames sent        {report['sent']}   (daemon received {report['received']})",
+        f"  processed        {report['processed']}",
+        f"  decimated        {report['decimated']}",
+        f"  dropped          {report['dropped']}",
+        f"  rejected         {report['rejected']}",
+        f"  accounted        {'yes' if report['accounted'] else 'NO'}",
+        f"beliefs received   {report['beliefs_received']}",
+        f"rate               target {rate['target_hz'] or 'max'} Hz, achieved "
+        f"{rate['achieved_hz'] if rate['achieved_hz'] is not None else '-'} Hz "
+        f"(interval p99 {ms(rate['interval_ms']['p99'])} ms)",
+        f"latency capture->belief received   p50 {ms(lat['p50'])}  p99 {ms(lat['p99'])}  "
+        f"max {ms(lat['max'])} ms",
+        f"latency capture->belief published  p50 {ms(dlat['p50'])}  p99 {ms(dlat['p99'])}  "
+        f"max {ms(dlat['max'])} ms",
+        "",
+    ]
+    rows = [[s["name"], s["label"], s["frames"], s["beliefs"], s["decision"], s["decision_kind"],
+             s["decision_frame"], s["final_decision"],
+             "-" if s["correct"] is None else ("yes" if s["correct"] else "no")]
+            for s in report["sequences"]]
+    lines.append(format_table(["sequence", "label", "frames", "beliefs", "decision", "kind",
+                               "at frame", "final", "right"], rows))
+    if report["accuracy"] is not None:
+        lines.append(f"\naccuracy {report['accuracy']:.3f} (first decision), "
+                     f"{report['final_accuracy']:.3f} (final)")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", metavar="DATA",
+                        help="dataset folder (DATA/<action>/<sequence>), or one video / frame folder")
+    parser.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
+                        help="frames a second (default: 1000; 0 = as fast as possible)")
+    parser.add_argument("--speed", type=float, default=1.0, metavar="X",
+                        help="multiply the rate by X (default: 1)")
+    parser.add_argument("--loop", type=int, default=1, metavar="N",
+                        help="replay the dataset N times (default: 1)")
+    parser.add_argument("--label", default=None,
+                        help="the ground-truth action of a single sequence (or override all)")
+    parser.add_argument("--report", default=None, metavar="FILE",
+                        help="write the report as JSON to FILE")
+    parser.add_argument("--json", action="store_true",
+                        help="print the report as JSON instead of the table")
+    parser.add_argument("--settle", type=float, default=3.0, metavar="S",
+                        help="seconds to wait for each final decision and the counters (default: 3)")
+    parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                        help="seconds to wait for the daemon to answer (default: 10)")
+    parser.add_argument("--quiet", action="store_true", help="do not show decisions live")
+    parser.add_argument("--check", action="store_true",
+                        help="exit 1 unless every frame is accounted for, every sequence got a "
+                             "final decision and every processed frame a belief")
+    add_client_arguments(parser)
+
+
+def check_report(report: dict[str, Any]) -> list[str]:
+    """What a clean run promises, as a list of failures (empty: all good)."""
+    problems = []
+    if not report["accounted"]:
+        problems.append("sent != processed + decimated + dropped + rejected")
+    if report["beliefs_received"] != report["processed"]:
+        problems.append(f"{report['beliefs_received']} beliefs for {report['processed']} "
+                        "processed frames")
+    missing = [s["name"] for s in report["sequences"] if s["final_decision"] is None]
+    if missing:
+        problems.append(f"no final decision for {', '.join(missing)}")
+    return problems
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from flexstate.data import read_frames  # OpenCV comes in here, never at import
+
+    opts = ReplayOptions(rate=args.rate, speed=args.speed, loop=args.loop, settle=args.settle,
+                         connect_timeout=args.connect_timeout, where=describe_endpoints(args))
+    keys = keys_from_args(args)
+    sequences = find_sequences(args.data, args.label)
+    if not sequences:
+        raise FlexstateError(f"{args.data}: no sequences to replay")
+    style = Style.for_stream(sys.stderr)
+
+    def on_decision(msg: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(format_decision(msg, style), file=sys.stderr, flush=True)
+
+    def log(text: str) -> None:
+        print(f"flexstate replay: {text}", file=sys.stderr, flush=True)
+
+    with zenoh.open(client_config(args)) as session:
+        try:
+            report = replay(session, keys, sequences, opts, load=read_frames,
+                            on_decision=on_decision, log=log)
+        except NoAnswerError as exc:
+            print(f"flexstate replay: error: {exc}", file=sys.stderr)
+            return EXIT_NO_DAEMON
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2) if args.json else report_table(report))
+    if args.check:
+        problems = check_report(report)
+        for p in problems:
+            log(f"check failed: {p}")
+        return 1 if problems else 0
+    return 0

@@ -1,0 +1,161 @@
+"""``flexstate sub``: a live view of the daemon's beliefs and decisions.
+
+Text view: one line per belief (at most ``--max-rate`` lines a second per camera; at 1 kHz
+a terminal cannot show every belief) with the per-action posteriors as bars, and every
+decision as a highlighted line. ``--json``: every message as one JSON object per line, with
+a ``topic`` field (``belief`` or ``decision``) added.
+
+Decisions are received through an advanced subscriber asking for history, so a view started
+after an early decision still shows it when the daemon keeps a decision cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import sys
+import time
+from typing import Any, TextIO
+
+from . import wire
+from ._session import add_client_arguments, client_config, key_for
+from ._view import Style, format_belief, format_decision
+
+__all__ = ["HELP", "add_arguments", "run", "View"]
+
+HELP = "watch the daemon's beliefs and decisions live (text or --json lines)"
+
+# Bounded hand-over from Zenoh's threads to the printing loop; when it is full, beliefs are
+# skipped (and counted) rather than stalling Zenoh.
+QUEUE_CAPACITY = 4096
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--decisions-only", action="store_true",
+                        help="show decisions only, no beliefs")
+    parser.add_argument("--json", action="store_true",
+                        help="print every message as a JSON line (adds a 'topic' field)")
+    parser.add_argument("--max-rate", type=float, default=None, metavar="HZ",
+                        help="belief lines per second and camera; 0 = every belief "
+                             "(default: 20 in the text view, 0 with --json)")
+    parser.add_argument("--count", type=int, default=None, metavar="N",
+                        help="exit after N decisions")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="exit after S seconds")
+    parser.add_argument("--no-history", action="store_true",
+                        help="do not ask for decisions published before the view started")
+    color = parser.add_mutually_exclusive_group()
+    color.add_argument("--color", dest="color", action="store_true", default=None,
+                       help="colour even when the output is not a terminal")
+    color.add_argument("--no-color", dest="color", action="store_false",
+                       help="never colour")
+    add_client_arguments(parser, any_cam=True)
+
+
+class View:
+    """Turns decoded messages into output lines, throttling beliefs per camera."""
+
+    def __init__(self, out: TextIO, *, as_json: bool, max_rate: float, style: Style,
+                 decisions_only: bool = False) -> None:
+        self.out = out
+        self.as_json = as_json
+        self.min_interval = 1.0 / max_rate if max_rate > 0 else 0.0
+        self.style = style
+        self.decisions_only = decisions_only
+        self.last_shown: dict[str, float] = {}
+        self.beliefs = 0
+        self.decisions = 0
+        self.shown_beliefs = 0
+        self.seen_decisions: set[tuple[Any, ...]] = set()
+
+    def belief(self, msg: dict[str, Any], now: float) -> None:
+        self.beliefs += 1
+        if self.decisions_only:
+            return
+        cam = str(msg.get("cam"))
+        if self.min_interval and now - self.last_shown.get(cam, -1e9) < self.min_interval:
+            return
+        self.last_shown[cam] = now
+        self.shown_beliefs += 1
+        self._write("belief", msg, format_belief)
+
+    def decision(self, msg: dict[str, Any]) -> bool:
+        """Show a decision once (history and live delivery may overlap); True if new."""
+        ident = (msg.get("cam"), msg.get("episode"), msg.get("kind"), msg.get("t_publish_ns"))
+        if ident in self.seen_decisions:
+            return False
+        self.seen_decisions.add(ident)
+        self.decisions += 1
+        self._write("decision", msg, format_decision)
+        return True
+
+    def _write(self, topic: str, msg: dict[str, Any], fmt: Any) -> None:
+        if self.as_json:
+            line = json.dumps({"topic": topic, **msg}, default=str)
+        else:
+            line = fmt(msg, self.style)
+        self.out.write(line + "\n")
+        self.out.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+    from zenoh import ext
+
+    max_rate = args.max_rate if args.max_rate is not None else (0.0 if args.json else 20.0)
+    if max_rate < 0 or (args.count is not None and args.count <= 0) or (
+            args.duration is not None and args.duration <= 0):
+        print("flexstate sub: error: --max-rate must be >= 0, --count and --duration > 0",
+              file=sys.stderr)
+        return 2
+    view = View(sys.stdout, as_json=args.json, max_rate=max_rate,
+                style=Style.for_stream(sys.stdout, args.color), decisions_only=args.decisions_only)
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=QUEUE_CAPACITY)
+    skipped = {"belief": 0, "decision": 0}
+
+    def handover(topic: str):
+        def callback(sample: Any) -> None:
+            try:
+                inbox.put_nowait((topic, sample.payload.to_bytes()))
+            except queue.Full:
+                skipped[topic] += 1
+        return callback
+
+    deadline = time.monotonic() + args.duration if args.duration else None
+    bad = 0
+    with zenoh.open(client_config(args)) as session:
+        history = None if args.no_history else ext.HistoryConfig(detect_late_publishers=True)
+        subs = [ext.declare_advanced_subscriber(session, key_for(args, "decision"),
+                                                handover("decision"), history=history)]
+        if not args.decisions_only:
+            subs.append(session.declare_subscriber(key_for(args, "belief"), handover("belief")))
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                timeout = 0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic()))
+                try:
+                    topic, payload = inbox.get(timeout=timeout)
+                except queue.Empty:
+                    continue
+                schema = wire.SCHEMA_BELIEF if topic == "belief" else wire.SCHEMA_DECISION
+                try:
+                    msg = wire.unpack(payload, schema)
+                except wire.WireError as exc:
+                    bad += 1
+                    print(f"flexstate sub: skipped a message: {exc}", file=sys.stderr)
+                    continue
+                if topic == "belief":
+                    view.belief(msg, time.monotonic())
+                elif view.decision(msg) and args.count and view.decisions >= args.count:
+                    break
+        except KeyboardInterrupt:
+            pass  # Ctrl-C is how a live view normally ends
+        finally:
+            for s in subs:
+                s.undeclare()
+    if not args.json:
+        extra = f", {skipped['belief']} skipped (queue full)" if skipped["belief"] else ""
+        extra += f", {bad} undecodable" if bad else ""
+        print(f"flexstate sub: {view.beliefs} beliefs, {view.decisions} decisions{extra}",
+              file=sys.stderr)
+    return 0
