@@ -23,6 +23,51 @@ Messages (fields every version-1 message carries):
 - status (``<prefix>/<cam>/status``, queryable): ``{v, cam, uptime_s, model_id, actions, config,
   source, episode, counters: {received, decimated, dropped, bad, processed, published,
   outside_episode, episodes, decisions, control_rejected}}``.
+
+Additions the daemon makes (version 1, additive; readers ignore fields they do not know):
+
+- belief also carries ``t_receive_ns`` (when the daemon took the frame in) and
+  ``n_processed`` (processed frames of this episode, this one included).
+- decision also carries ``first_frame`` (source frame number of the episode's first frame,
+  so ``frame - first_frame`` is the frame within the sequence) and ``reason``: why it was
+  published: ``"early"`` for the early rule; for a final one ``"end"`` (an end message),
+  ``"superseded"`` (a new start while it was open), ``"max_length"``, ``"stillness"``,
+  ``"source_end"`` (a file pass ended), ``"shutdown"`` (SIGINT/SIGTERM). A final decision of an
+  episode with no processed frame has ``action``, ``probability`` and ``frame`` = null,
+  ``posterior`` = {} and ``n_processed`` = 0.
+- status also carries ``counters.pending`` (frames taken in, not yet accounted) and
+  ``counters.bad_reasons`` ({reason: count}). ``received == processed + decimated + dropped +
+  bad + outside_episode + pending`` holds in every status answer; with no frames in flight
+  pending is 0.
+
+Frames and episodes, as the daemon reads them:
+
+- ``seq`` must strictly increase within an episode (gaps are fine: the daemon numbers
+  beliefs by it); a frame whose seq is not above the last accepted one is rejected as bad
+  (duplicate or out of order). An episode ``start`` resets this check, so a publisher may
+  restart seq at 0 for every sequence. Decimation is counted from the episode's first frame:
+  frames with ``(seq - first_seq) % stride == 0`` are processed.
+- Episode messages take effect at their place in the frame stream (after the frames that
+  arrived before them). ``start`` while another episode is open ends that one (final
+  decision, reason ``superseded``); a second ``start`` of the open episode, an ``end`` without
+  a ``start`` or with another id are rejected (``control_rejected``).
+- All-black / edge-less frames are not errors: they are *missing evidence* (belief
+  ``missing: true``, the filter advances by the transitions only). Empty payloads, payloads
+  that do not match the metadata, frames of another shape than the daemon's and undecodable
+  metadata are rejected (``bad``).
+
+Late joiners (a subscriber that starts after a decision was published) get the recent
+decisions in either of two ways; both are served by the daemon at all times:
+
+1. ``zenoh.ext.declare_advanced_subscriber(session, keys.decision, handler,
+   history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=N))``: the
+   daemon's decision publisher is a ``zenoh.ext`` AdvancedPublisher with a cache (the last
+   ``decision_history`` decisions, default 64) and publisher detection, so the history
+   arrives through the same handler as live decisions, oldest first.
+2. A plain subscriber on ``keys.decision`` plus ``session.get(keys.decision,
+   consolidation=zenoh.ConsolidationMode.NONE)``: the daemon's queryable on the decision key
+   answers with one reply per recent decision (oldest first). Without ``NONE`` Zenoh's
+   default consolidation keeps only the last reply. De-duplicate by ``(episode, kind)``.
 """
 
 from __future__ import annotations
@@ -48,6 +93,16 @@ __all__ = [
     "check_frame_meta",
     "episode_msg",
     "check_episode_msg",
+    "MSGPACK_ENCODING",
+    "encoding_for",
+    "belief_msg",
+    "check_belief",
+    "decision_msg",
+    "check_decision",
+    "status_msg",
+    "check_status",
+    "COUNTERS",
+    "FINAL_REASONS",
 ]
 
 VERSION = 1
@@ -61,6 +116,11 @@ SCHEMA_DECISION = "flexstate.decision.v1"
 SCHEMA_STATUS = "flexstate.status.v1"
 
 MAX_FRAME_SIDE = 4096
+MSGPACK_ENCODING = "application/msgpack"
+
+COUNTERS = ("received", "decimated", "dropped", "bad", "processed", "published",
+            "outside_episode", "episodes", "decisions", "control_rejected")
+FINAL_REASONS = ("end", "superseded", "max_length", "stillness", "source_end", "shutdown")
 
 
 class WireError(ValueError):
@@ -154,4 +214,109 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     label = msg.get("label")
     if label is not None and not isinstance(label, str):
         raise WireError(f"episode: label={label!r} must be a string")
+    return msg
+
+
+def encoding_for(schema: str) -> str:
+    """The Zenoh encoding string of a message: ``application/msgpack;<schema>``
+    (``zenoh.Encoding(encoding_for(SCHEMA_BELIEF))``)."""
+    return f"{MSGPACK_ENCODING};{schema}"
+
+
+def _floats(values: Any) -> list[float]:
+    return [float(x) for x in values]
+
+
+def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: int, t_publish_ns: int,
+               missing: bool, map_state: int, state_posterior: Any, actions: Any, log_likelihood: Any,
+               posterior: Any, decision: dict[str, Any] | None = None, t_receive_ns: int | None = None,
+               n_processed: int | None = None) -> dict[str, Any]:
+    """The belief after one processed frame (a dict; ``pack`` it to send)."""
+    msg: dict[str, Any] = {
+        "v": VERSION, "cam": cam, "episode": episode, "frame": int(frame), "seq": int(seq),
+        "t_capture_ns": int(t_capture_ns), "t_publish_ns": int(t_publish_ns), "missing": bool(missing),
+        "map_state": int(map_state), "state_posterior": _floats(state_posterior),
+        "actions": [str(a) for a in actions], "log_likelihood": _floats(log_likelihood),
+        "posterior": _floats(posterior), "decision": decision,
+    }
+    if t_receive_ns is not None:
+        msg["t_receive_ns"] = int(t_receive_ns)
+    if n_processed is not None:
+        msg["n_processed"] = int(n_processed)
+    return msg
+
+
+def _need(msg: dict[str, Any], schema: str, **types: Any) -> None:
+    for name, typ in types.items():
+        value = msg.get(name)
+        if not isinstance(value, typ) or (isinstance(value, bool) and typ in (int, (int, float))):
+            raise WireError(f"{schema}: {name}={value!r} has the wrong type")
+
+
+def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    msg = unpack(data, SCHEMA_BELIEF)
+    _need(msg, "belief", cam=str, episode=str, frame=int, seq=int, t_capture_ns=int, t_publish_ns=int,
+          missing=bool, map_state=int, state_posterior=list, actions=list, log_likelihood=list,
+          posterior=list)
+    a = len(msg["actions"])
+    if len(msg["posterior"]) != a or len(msg["log_likelihood"]) != a:
+        raise WireError(f"belief: {a} actions but {len(msg['posterior'])} posteriors and "
+                        f"{len(msg['log_likelihood'])} log-likelihoods")
+    if msg["decision"] is not None and not isinstance(msg["decision"], dict):
+        raise WireError(f"belief: decision={msg['decision']!r} must be null or a map")
+    return msg
+
+
+def decision_msg(*, cam: str, episode: str, kind: str, action: str | None, probability: float | None,
+                 posterior: dict[str, float], frame: int | None, first_frame: int | None, n_processed: int,
+                 t_capture_ns: int | None, t_publish_ns: int, reason: str,
+                 label: str | None = None) -> dict[str, Any]:
+    """An early or final decision. ``latency_ms`` is computed here (publish - capture)."""
+    if kind not in ("early", "final"):
+        raise WireError(f"decision: kind={kind!r} must be 'early' or 'final'")
+    latency = None if t_capture_ns is None else (int(t_publish_ns) - int(t_capture_ns)) / 1e6
+    msg: dict[str, Any] = {
+        "v": VERSION, "cam": cam, "episode": episode, "kind": kind, "action": action,
+        "probability": None if probability is None else float(probability),
+        "posterior": {str(k): float(p) for k, p in posterior.items()},
+        "frame": None if frame is None else int(frame),
+        "first_frame": None if first_frame is None else int(first_frame),
+        "n_processed": int(n_processed),
+        "t_capture_ns": None if t_capture_ns is None else int(t_capture_ns),
+        "t_publish_ns": int(t_publish_ns), "latency_ms": latency, "reason": reason,
+    }
+    if label is not None:
+        msg["label"] = str(label)
+    return msg
+
+
+def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    msg = unpack(data, SCHEMA_DECISION)
+    _need(msg, "decision", cam=str, episode=str, kind=str, posterior=dict, n_processed=int,
+          t_publish_ns=int)
+    if msg["kind"] not in ("early", "final"):
+        raise WireError(f"decision: kind={msg['kind']!r} must be 'early' or 'final'")
+    if msg.get("action") is not None and not isinstance(msg["action"], str):
+        raise WireError(f"decision: action={msg['action']!r} must be a string or null")
+    return msg
+
+
+def status_msg(*, cam: str, uptime_s: float, model_id: str, actions: Any, config: dict[str, Any],
+               source: dict[str, Any], episode: dict[str, Any] | None, counters: dict[str, Any],
+               **extra: Any) -> dict[str, Any]:
+    missing = [c for c in COUNTERS if c not in counters]
+    if missing:
+        raise WireError(f"status: counters lack {missing}")
+    return {"v": VERSION, "cam": cam, "uptime_s": float(uptime_s), "model_id": model_id,
+            "actions": [str(a) for a in actions], "config": config, "source": source,
+            "episode": episode, "counters": counters, **extra}
+
+
+def check_status(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    msg = unpack(data, SCHEMA_STATUS)
+    _need(msg, "status", cam=str, uptime_s=(int, float), model_id=str, actions=list, config=dict,
+          counters=dict)
+    missing = [c for c in COUNTERS if not isinstance(msg["counters"].get(c), int)]
+    if missing:
+        raise WireError(f"status: counters {missing} missing or not integers")
     return msg

@@ -1,0 +1,209 @@
+"""The daemon's configuration: one frozen dataclass, loaded from a TOML file, then CLI flags.
+
+TOML layout (every key optional; names as the fields below)::
+
+    model = "models/dynamic.flexmodel"
+    source = "zenoh"            # or "camera:0", "camera:rtsp://...", "file:clip.avi"
+    cam = "cam0"
+    stride = 3
+    episodes = "control"        # "control" | "source" | "motion"
+
+    [zenoh]                     # defaults for the standard Zenoh flags
+    mode = "peer"
+    listen = ["tcp/127.0.0.1:7447"]
+
+Unknown keys are errors (a typo must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flexstate.errors import ConfigError
+from flexstate_clients.wire import DEFAULT_CAM, DEFAULT_PREFIX, Keys, WireError
+
+__all__ = ["ServiceConfig", "SourceSpec", "parse_source", "parse_pace", "parse_shape", "load_config"]
+
+EPISODE_MODES = ("auto", "control", "source", "motion")
+LOG_FORMATS = ("kv", "json")
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """A parsed ``--source``: kind is "zenoh", "camera" or "file"; target the index/URL/path."""
+
+    kind: str
+    target: str | int | None = None
+
+    def __str__(self) -> str:
+        return self.kind if self.target is None else f"{self.kind}:{self.target}"
+
+
+def parse_source(text: str) -> SourceSpec:
+    if text == "zenoh":
+        return SourceSpec("zenoh")
+    kind, sep, target = text.partition(":")
+    if not sep or not target or kind not in ("camera", "file"):
+        raise ConfigError(f"source={text!r}: use 'zenoh', 'camera:INDEX_OR_URL' or 'file:PATH'")
+    if kind == "camera":
+        return SourceSpec("camera", int(target) if target.isdigit() else target)
+    return SourceSpec("file", target)
+
+
+def parse_pace(value: str | float | int) -> str | float:
+    """"native" (the file's frame rate), "max" (as fast as the pipeline takes frames) or a
+    positive multiple of the native rate (2 = twice as fast)."""
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("native", "max"):
+            return v
+        try:
+            value = float(v.rstrip("x"))
+        except ValueError:
+            raise ConfigError(f"pace={value!r}: use 'native', 'max' or a multiple such as 2 or '0.5x'") from None
+    if isinstance(value, bool) or not float(value) > 0:
+        raise ConfigError(f"pace={value!r}: a multiple of the native rate must be > 0")
+    return float(value)
+
+
+def parse_shape(value: str | list[int] | tuple[int, ...] | None) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        parts = value.lower().replace(",", "x").split("x")
+        try:
+            value = [int(p) for p in parts]
+        except ValueError:
+            raise ConfigError(f"frame_shape={value!r}: use HEIGHTxWIDTH, e.g. 256x256") from None
+    if len(value) != 2 or not all(isinstance(v, int) and 0 < v <= 4096 for v in value):
+        raise ConfigError(f"frame_shape={value!r}: need [height, width] with sides in 1..4096")
+    return (int(value[0]), int(value[1]))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    """Everything ``flexstate serve`` needs besides the model file's own contents."""
+
+    model: str | None = None            # None: the shipped default (flexstate.zoo)
+    source: str = "zenoh"
+    cam: str = DEFAULT_CAM
+    prefix: str = DEFAULT_PREFIX
+    stride: int | None = None           # None: the model's training stride
+    batch: int = 32                     # B: most frames per feature-extraction call
+    ring_capacity: int = 512            # frame slots (0.5 s at 1 kHz)
+    frame_shape: tuple[int, int] | None = None  # None: the model's meta["frame_shape"], else 256x256
+    pace: str | float = "native"        # file source: "native", "max" or a multiple
+    fps: float | None = None            # file source: rate of a frame folder (no rate of its own)
+    loop: int = 1                       # file source: passes over the file; 0 = forever
+    exit_when_done: bool = False        # file source: exit 0 after the last pass is scored
+    episodes: str = "auto"              # auto = control for zenoh, source for file/camera
+    motion_threshold: float = 6.0       # motion mode: mean |frame - previous| that starts an episode
+    still_threshold: float = 1.5        # motion mode: below this a frame counts as still
+    still_frames: int = 20              # motion mode: this many still frames in a row end it
+    max_episode_frames: int = 0         # any mode: end an episode after this many source frames; 0 = off
+    decision_history: int = 64          # recent decisions kept for late joiners
+    retry_initial_s: float = 0.5        # source back-off: first wait ...
+    retry_max_s: float = 10.0           # ... doubling up to this
+    seed: int | None = None             # key-point sampling seed per episode; None: the model's
+    log_level: str = "info"
+    log_format: str = "kv"
+    zenoh_mode: str | None = None
+    zenoh_connect: tuple[str, ...] | None = None
+    zenoh_listen: tuple[str, ...] | None = None
+    zenoh_config: str | None = None
+
+    def __post_init__(self) -> None:
+        def check(cond: bool, name: str, what: str) -> None:
+            if not cond:
+                raise ConfigError(f"{name}={getattr(self, name)!r}: {what}")
+
+        parse_source(self.source)  # a bad --source fails here, not when the daemon starts
+        try:
+            Keys(self.prefix, self.cam)
+        except WireError as exc:
+            raise ConfigError(str(exc)) from None
+        check(self.stride is None or (isinstance(self.stride, int) and self.stride >= 1), "stride", "must be >= 1")
+        check(1 <= self.batch <= 4096, "batch", "must be in 1..4096")
+        check(self.ring_capacity >= 1, "ring_capacity", "must be >= 1")
+        object.__setattr__(self, "frame_shape", parse_shape(self.frame_shape))
+        object.__setattr__(self, "pace", parse_pace(self.pace))
+        check(self.fps is None or self.fps > 0, "fps", "must be > 0")
+        check(self.loop >= 0, "loop", "must be >= 0 (0 = forever)")
+        check(self.episodes in EPISODE_MODES, "episodes", f"choose one of {EPISODE_MODES}")
+        check(self.motion_threshold > self.still_threshold >= 0, "motion_threshold",
+              f"must exceed still_threshold={self.still_threshold} >= 0")
+        check(self.still_frames >= 1, "still_frames", "must be >= 1")
+        check(self.max_episode_frames >= 0, "max_episode_frames", "must be >= 0 (0 = off)")
+        check(1 <= self.decision_history <= 10_000, "decision_history", "must be in 1..10000")
+        check(0 < self.retry_initial_s <= self.retry_max_s, "retry_initial_s", "must be in (0, retry_max_s]")
+        check(self.log_level in LOG_LEVELS, "log_level", f"choose one of {LOG_LEVELS}")
+        check(self.log_format in LOG_FORMATS, "log_format", f"choose one of {LOG_FORMATS}")
+        check(self.zenoh_mode in (None, "peer", "client", "router"), "zenoh_mode", "peer, client or router")
+        for name in ("zenoh_connect", "zenoh_listen"):
+            v = getattr(self, name)
+            if v is not None:
+                if isinstance(v, str) or not all(isinstance(e, str) for e in v):
+                    raise ConfigError(f"{name}={v!r}: must be a list of endpoint strings")
+                object.__setattr__(self, name, tuple(v))
+
+    @property
+    def source_spec(self) -> SourceSpec:
+        return parse_source(self.source)
+
+    @property
+    def episode_mode(self) -> str:
+        """The resolved episode mode ("auto" becomes control for Zenoh frames, else source)."""
+        if self.episodes != "auto":
+            return self.episodes
+        return "control" if self.source_spec.kind == "zenoh" else "source"
+
+    def replace(self, **changes: Any) -> ServiceConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any], where: str = "config") -> ServiceConfig:
+        data = dict(data)
+        zen = data.pop("zenoh", None) or {}
+        if not isinstance(zen, dict):
+            raise ConfigError(f"{where}: [zenoh] must be a table")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields) + sorted(f"zenoh.{k}" for k in set(zen) - {"mode", "connect", "listen", "config"})
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+        for k, v in zen.items():
+            data[f"zenoh_{k}"] = v
+        try:
+            return cls(**data)
+        except TypeError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConfig:
+    """The TOML file (if any), then ``overrides`` (CLI flags; None values are ignored)."""
+    data: dict[str, Any] = {}
+    where = "config"
+    if path is not None:
+        p = Path(path)
+        where = str(p)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: no such config file") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+        if "serve" in data and isinstance(data["serve"], dict):
+            data = {**data.pop("serve"), **data}  # a [serve] table is accepted too
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    return ServiceConfig.from_mapping(data, where)

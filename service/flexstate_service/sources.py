@@ -1,0 +1,358 @@
+"""Frame sources and the producer side of the FrameRing.
+
+- ``Ingest``: validates every frame where it enters (shape, dtype, wire metadata), counts it
+  (received, bad by reason) and pushes it into the ring. Frames of another shape or type than
+  the daemon's are rejected, never resized: a silent resize would feed the model a picture it
+  was not trained on.
+- ``ControlInbox``: episode start/end messages, validated, stamped with the ring position at
+  which they arrived, so the pipeline applies them in order with the frames around them.
+- ``FileSource`` (video file or frame folder, at its own rate, a multiple of it, or as fast
+  as the pipeline takes frames), ``CameraSource`` (OpenCV index or URL). Each runs in its
+  own thread; a failure is logged and retried with exponential back-off, never fatal. Zenoh
+  frames need no thread: the subscriber callback calls ``Ingest.offer_wire`` (daemon.py).
+
+Ring overflow: live sources (camera, Zenoh, a file at a real-time pace) drop the newest
+frame when the ring is full (counted in ``dropped``); a file read at ``pace="max"`` waits
+for space instead, since nothing is lost by reading a file later.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexstate_clients.wire import WireError, check_episode_msg, check_frame_meta
+from flexstate_service.logs import RateLimitedLog, event
+from flexstate_service.ring import FrameRing
+
+__all__ = ["IngestCounters", "Ingest", "ControlEvent", "ControlInbox", "SourceStatus", "Backoff",
+           "FileSource", "CameraSource", "to_grey"]
+
+_rl = RateLimitedLog()
+
+
+@dataclass
+class IngestCounters:
+    """Producer-side counts (written by the one producer thread at a time)."""
+
+    received: int = 0
+    bad: dict[str, int] = field(default_factory=dict)
+    control_rejected: int = 0
+    control_received: int = 0
+
+    def bad_total(self) -> int:
+        return sum(self.bad.values())
+
+
+class Ingest:
+    """The one door into the ring. Thread-safe for several producers (Zenoh may call the
+    frames callback from more than one thread), through a lock that is uncontended when
+    frames come from one source; the ring itself stays lock-free between producer and
+    consumer."""
+
+    def __init__(self, ring: FrameRing, counters: IngestCounters, clock: Callable[[], int] = time.time_ns) -> None:
+        self.ring = ring
+        self.counters = counters
+        self.shape = ring.shape
+        self.clock = clock
+        self._lock = threading.Lock()
+
+    def _bad(self, reason: str, **fields: Any) -> bool:
+        c = self.counters
+        c.bad[reason] = c.bad.get(reason, 0) + 1
+        _rl(logging.WARNING, "frame_rejected", reason, **fields)
+        return False
+
+    def offer_frame(self, frame: np.ndarray, seq: int, t_capture_ns: int,
+                    wait_while_full: threading.Event | None = None) -> bool:
+        """A decoded frame from a camera or file. With ``wait_while_full`` (a stop event) the
+        call waits for ring space until the event is set, instead of dropping."""
+        with self._lock:
+            self.counters.received += 1
+            if frame.dtype != np.uint8:
+                return self._bad("dtype", seq=seq, dtype=str(frame.dtype))
+            if frame.shape != self.shape:
+                return self._bad("shape", seq=seq, shape=list(frame.shape), expected=list(self.shape))
+            if wait_while_full is not None:
+                while self.ring.full() and not wait_while_full.is_set():
+                    time.sleep(0.0005)
+            return self.ring.try_push(frame, seq, t_capture_ns, self.clock())
+
+    def offer_wire(self, payload: bytes, attachment: bytes | None) -> bool:
+        """A frame sample from Zenoh: raw pixels + msgpack metadata (wire.check_frame_meta)."""
+        t_rx = self.clock()
+        with self._lock:
+            self.counters.received += 1
+            if len(payload) == 0:
+                return self._bad("empty", bytes=0)
+            try:
+                meta = check_frame_meta(attachment, len(payload))
+            except WireError as exc:
+                return self._bad("wire", error=str(exc))
+            if tuple(meta["shape"]) != self.shape:
+                return self._bad("shape", seq=meta["seq"], shape=meta["shape"], expected=list(self.shape))
+            return self.ring.try_push_bytes(payload, meta["seq"], meta["t_capture_ns"], t_rx)
+
+
+@dataclass(frozen=True)
+class ControlEvent:
+    position: int          # applies before the frame with this absolute ring index
+    kind: str              # "start" | "end"
+    episode: str
+    label: str | None = None
+    origin: str = "control"  # "control" (a message), "source" (a file pass), "motion"
+
+
+class ControlInbox:
+    """Bounded FIFO of episode events, written by the control callback (or a source), read
+    by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
+
+    def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024) -> None:
+        self.ring = ring
+        self.counters = counters
+        self.capacity = capacity
+        self.events: deque[ControlEvent] = deque()
+
+    def offer_wire(self, payload: bytes) -> bool:
+        self.counters.control_received += 1
+        try:
+            msg = check_episode_msg(payload)
+        except WireError as exc:
+            return self.reject("invalid", error=str(exc))
+        return self.offer(msg["kind"], msg["episode"], msg.get("label"))
+
+    def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control") -> bool:
+        if len(self.events) >= self.capacity:
+            return self.reject("inbox_full", episode=episode)
+        self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin))
+        return True
+
+    def reject(self, reason: str, **fields: Any) -> bool:
+        self.counters.control_rejected += 1
+        _rl(logging.WARNING, "control_rejected", reason, **fields)
+        return False
+
+
+class Backoff:
+    """Exponential back-off: initial, 2x initial, ... capped at maximum; reset on success."""
+
+    def __init__(self, initial_s: float, maximum_s: float) -> None:
+        self.initial_s = initial_s
+        self.maximum_s = maximum_s
+        self.delay_s = initial_s
+
+    def next(self) -> float:
+        d = self.delay_s
+        self.delay_s = min(self.delay_s * 2, self.maximum_s)
+        return d
+
+    def reset(self) -> None:
+        self.delay_s = self.initial_s
+
+
+@dataclass
+class SourceStatus:
+    """What ``status`` reports about the source."""
+
+    spec: str
+    state: str = "starting"       # starting | running | retrying | done | stopped
+    frames: int = 0
+    retries: int = 0
+    last_error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"spec": self.spec, "state": self.state, "frames": self.frames,
+                "retries": self.retries, "last_error": self.last_error}
+
+
+def to_grey(img: np.ndarray) -> np.ndarray:
+    """BGR/BGRA/grey camera output -> grey uint8 (H, W); other types pass through to be rejected."""
+    import cv2
+
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.ndim == 3 and img.shape[2] == 1:
+        return img[:, :, 0]
+    return img
+
+
+class _SourceThread:
+    """A source running in a daemon thread until ``stop`` is set or it runs out."""
+
+    def __init__(self, spec: str, ingest: Ingest, inbox: ControlInbox, stop: threading.Event, *,
+                 retry_initial_s: float = 0.5, retry_max_s: float = 10.0) -> None:
+        self.ingest = ingest
+        self.inbox = inbox
+        self.stop = stop
+        self.status = SourceStatus(spec)
+        self.backoff = Backoff(retry_initial_s, retry_max_s)
+        self.finished = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=f"source:{spec}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    def _main(self) -> None:
+        try:
+            self.run()
+        finally:
+            if self.status.state != "done":
+                self.status.state = "stopped"
+            self.finished.set()
+
+    def run(self) -> None:
+        raise NotImplementedError
+
+    def _failed(self, error: str) -> None:
+        """Report a failure and wait out the back-off (returns early on stop)."""
+        self.status.state = "retrying"
+        self.status.retries += 1
+        self.status.last_error = error
+        delay = self.backoff.next()
+        _rl(logging.WARNING, "source_failed", "source", source=self.status.spec, error=error,
+            retry_in_s=round(delay, 3), retries=self.status.retries)
+        self.stop.wait(delay)
+
+
+class FileSource(_SourceThread):
+    """Frames of a video file or frame folder, ``loop`` passes (0 = forever).
+
+    Frame numbers (seq) count the file's frames: pass p, frame i -> p * n_frames + i, so
+    they keep increasing over passes. With ``episode_per_pass`` each pass is one episode
+    (id ``<name>#<pass>``), started before its first frame and ended after its last.
+    """
+
+    def __init__(self, path: str | Path, ingest: Ingest, inbox: ControlInbox, stop: threading.Event, *,
+                 pace: str | float = "native", fps: float | None = None, loop: int = 1,
+                 episode_per_pass: bool = False, **kw: Any) -> None:
+        super().__init__(f"file:{path}", ingest, inbox, stop, **kw)
+        self.path = Path(path)
+        self.pace = pace
+        self.fps = fps
+        self.loop = loop
+        self.episode_per_pass = episode_per_pass
+
+    def _rate(self) -> float | None:
+        """Frames per second to emit at, None for as fast as possible."""
+        if self.pace == "max":
+            return None
+        from flexstate.data import source_fps
+
+        native = self.fps or source_fps(self.path)
+        if native is None:
+            raise ValueError(f"{self.path}: no frame rate of its own; give fps or pace='max'")
+        return native * (1.0 if self.pace == "native" else float(self.pace))
+
+    def run(self) -> None:
+        from flexstate.data import iter_frames
+        from flexstate.errors import DatasetError
+
+        n_per_pass: int | None = None
+        p = 0
+        while not self.stop.is_set() and (self.loop == 0 or p < self.loop):
+            try:
+                rate = self._rate()
+                frames = iter_frames(self.path)
+                first = next(frames)
+            except (DatasetError, ValueError, OSError, StopIteration) as exc:
+                self._failed(str(exc) or type(exc).__name__)
+                continue
+            self.status.state = "running"
+            self.backoff.reset()
+            base = p * (n_per_pass or 0)
+            episode = f"{self.path.stem}#{p}"
+            if self.episode_per_pass:
+                self.inbox.offer("start", episode, origin="source")
+            i = 0
+            t0 = time.perf_counter()
+            wait = self.stop if rate is None else None
+            try:
+                frame: np.ndarray | None = first
+                while frame is not None and not self.stop.is_set():
+                    if rate is not None:
+                        due = t0 + i / rate
+                        delay = due - time.perf_counter()
+                        if delay > 0:
+                            time.sleep(delay)
+                    self.ingest.offer_frame(frame, base + i, time.time_ns(), wait)
+                    self.status.frames += 1
+                    i += 1
+                    frame = next(frames, None)
+            except (DatasetError, OSError) as exc:
+                # A frame that cannot be decoded mid-file ends this pass; the next pass retries.
+                event(logging.WARNING, "source_read_error", source=self.status.spec, frame=base + i, error=str(exc))
+            if self.episode_per_pass:
+                self.inbox.offer("end", episode, origin="source")
+            n_per_pass = max(n_per_pass or 0, i)
+            p += 1
+        if not self.stop.is_set():
+            self.status.state = "done"
+            event(logging.INFO, "source_done", source=self.status.spec, passes=p, frames=self.status.frames)
+
+
+class CameraSource(_SourceThread):
+    """An OpenCV camera (``cv2.VideoCapture(index_or_url)``), reopened with back-off when it
+    fails to open or stops delivering frames. ``capture_factory`` stands in for
+    ``cv2.VideoCapture`` (tests feed it from a video file: a camera is hardware).
+    Frame numbers (seq) count the frames delivered since the daemon started."""
+
+    def __init__(self, target: int | str, ingest: Ingest, inbox: ControlInbox, stop: threading.Event, *,
+                 episode_per_stream: bool = False, capture_factory: Callable[[Any], Any] | None = None,
+                 max_read_failures: int = 5, **kw: Any) -> None:
+        super().__init__(f"camera:{target}", ingest, inbox, stop, **kw)
+        self.target = target
+        self.episode_per_stream = episode_per_stream
+        self.capture_factory = capture_factory
+        self.max_read_failures = max_read_failures
+
+    def _open(self) -> Any:
+        factory = self.capture_factory
+        if factory is None:
+            import cv2
+
+            factory = cv2.VideoCapture
+        return factory(self.target)
+
+    def run(self) -> None:
+        seq = 0
+        started = False
+        while not self.stop.is_set():
+            cap = self._open()
+            try:
+                if not cap.isOpened():
+                    self._failed(f"cannot open camera {self.target!r}")
+                    continue
+                self.status.state = "running"
+                if self.episode_per_stream and not started:
+                    self.inbox.offer("start", f"camera-{self.target}", origin="source")
+                    started = True
+                failures = 0
+                while not self.stop.is_set():
+                    ok, img = cap.read()
+                    if not ok or img is None:
+                        failures += 1
+                        if failures >= self.max_read_failures:
+                            break
+                        continue
+                    failures = 0
+                    self.backoff.reset()
+                    self.ingest.offer_frame(to_grey(np.asarray(img)), seq, time.time_ns())
+                    self.status.frames += 1
+                    seq += 1
+            finally:
+                cap.release()
+            if not self.stop.is_set():
+                self._failed(f"camera {self.target!r} stopped delivering frames")
+        # The stream episode, if any, is closed by the pipeline at shutdown.
+
