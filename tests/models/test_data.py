@@ -1,0 +1,58 @@
+"""Datasets on disk: videos and image folders, strides, and errors naming the path."""
+
+import cv2
+import numpy as np
+import pytest
+
+from flexstate.data import find_dataset, iter_frames, read_frames, source_fps
+from flexstate.errors import DatasetError
+from synth import make_sequence, write_video
+
+
+def test_video_and_image_folder_sequences(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = make_sequence("tri_to_square", rng, 20)
+    write_video(tmp_path / "a" / "v.avi", frames, fps=250)
+    folder = tmp_path / "b" / "s1"
+    folder.mkdir(parents=True)
+    for i, f in enumerate(frames):            # colour PNGs: read back as grey
+        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    ds = find_dataset(tmp_path)
+    assert ds.actions == ("a", "b") and ds.labels() == ["a", "b"]
+    assert np.array_equal(read_frames(ds.sequences[0].path), frames)   # FFV1 is lossless
+    assert np.array_equal(read_frames(ds.sequences[1].path, stride=3), frames[::3])
+    assert read_frames(ds.sequences[0].path, stride=4).shape == (5, 96, 96)
+    assert source_fps(ds.sequences[0].path) == pytest.approx(250)
+    assert source_fps(folder) is None
+
+
+def test_errors_name_the_path(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        find_dataset(tmp_path / "nope")
+    with pytest.raises(DatasetError, match="no action folders"):
+        find_dataset(tmp_path)
+    (tmp_path / "only").mkdir()
+    with pytest.raises(DatasetError, match="only"):
+        find_dataset(tmp_path)
+    write_video(tmp_path / "only" / "v.avi", make_sequence("tri_to_square", np.random.default_rng(0), 5))
+    with pytest.raises(DatasetError, match="only one action"):
+        find_dataset(tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match=r"empty.*holds no sequence"):
+        find_dataset(tmp_path)
+
+
+def test_unreadable_and_zero_frame_videos(tmp_path):
+    bad = tmp_path / "bad.avi"
+    bad.write_bytes(b"this is not a video")
+    with pytest.raises(DatasetError, match="bad.avi"):
+        read_frames(bad)
+    empty = tmp_path / "empty.avi"
+    vw = cv2.VideoWriter(str(empty), cv2.VideoWriter_fourcc(*"FFV1"), 30, (32, 32), isColor=False)
+    vw.release()
+    with pytest.raises(DatasetError, match="empty.avi"):
+        read_frames(empty)
+    with pytest.raises(DatasetError, match="stride"):
+        read_frames(bad, stride=0)
+    with pytest.raises(DatasetError, match="no such"):
+        list(iter_frames(tmp_path / "missing.avi"))
