@@ -47,7 +47,7 @@ def progress_bar(total: int, desc: str, unit: str = "seq"):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False,
-                disable=not sys.stderr.isatty() and None)
+                disable=None)  # None: shown on a terminal, silent in pipes and CI
 
 
 def load_sequences(paths: Sequence[Path], stride: int, desc: str = "reading"):
