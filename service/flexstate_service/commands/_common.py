@@ -22,6 +22,8 @@ def add_model_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--components", "-Q", type=int, help="PCA dimensions (Q)")
     p.add_argument("--pseudo-count", type=float, help="additive smoothing of transition counts "
                    "(0 = the paper's pure counts; default 0.1)")
+    p.add_argument("--learned-prior", action="store_true", default=None,
+                   help="count the start state distribution instead of the paper's uniform one")
     p.add_argument("--seed", type=int, help="random seed (key-point starts, k-means, GMM)")
 
 
@@ -32,7 +34,7 @@ def config_from_args(args: argparse.Namespace):
     changes = {}
     for flag, field in (("stride", "stride"), ("shapemes", "n_shapemes"), ("states", "n_states"),
                         ("components", "n_components"), ("pseudo_count", "pseudo_count"),
-                        ("seed", "seed")):
+                        ("learned_prior", "learned_prior"), ("seed", "seed")):
         value = getattr(args, flag, None)
         if value is not None:
             changes[field] = value
