@@ -256,8 +256,10 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     run_id = f"replay-{os.getpid():x}{os.urandom(3).hex()}"
     subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
             session.declare_subscriber(keys.decision, inbox.on_decision)]
-    # Same priority and express flag for frames and episode messages: they then share one
-    # ordered lane, so an ``end`` never overtakes the last frames of its episode.
+    # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
+    # achieved rate shows it. Frames and episode messages travel on different keys, and a
+    # receiver's callbacks for different keys may run on different threads, so the order
+    # between them is not guaranteed: the episode boundaries are synchronised below.
     frames_pub = session.declare_publisher(
         keys.frames, encoding=encoding(wire.SCHEMA_FRAME, "application/octet-stream"),
         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -271,20 +273,42 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
             if on_decision is not None and str(msg.get("episode", "")).startswith(run_id):
                 on_decision(msg)
 
+    def status() -> dict[str, Any]:
+        return query_one(session, keys.status, opts.connect_timeout, wire.SCHEMA_STATUS, opts.where)
+
+    def delta_of(st: dict[str, Any]) -> dict[str, int]:
+        after = _counters(st)
+        return {k: after.get(k, 0) - before.get(k, 0) for k in set(after) | set(before)}
+
+    def wait_status(pred: Callable[[dict[str, Any], dict[str, int]], bool], timeout: float,
+                    what: str) -> dict[str, int]:
+        deadline = time.monotonic() + timeout
+        while True:
+            st = status()
+            delta = delta_of(st)
+            if pred(st, delta):
+                return delta
+            if time.monotonic() >= deadline:
+                log(f"{what}: not seen within {timeout:g} s; going on")
+                return delta
+            show()
+            time.sleep(0.002)
+
+    def finished(delta: dict[str, int]) -> int:
+        return sum(delta.get(k, 0) for k in _OUTCOMES)
+
+    records: list[_EpisodeRecord] = []
     try:
         wait_matching(frames_pub, opts.connect_timeout,
                       f"no daemon listens for frames (looked at {opts.where or 'the endpoints'})")
         wait_matching(episode_pub, opts.connect_timeout, "the daemon takes no episode messages")
-        status_before = query_one(session, keys.status, opts.connect_timeout, wire.SCHEMA_STATUS,
-                                  opts.where)
+        status_before = status()
         before = _counters(status_before)
 
-        records: list[_EpisodeRecord] = []
         cache: dict[str, Any] = {}
         cached_bytes = 0
         next_seq = 0
-        rate = opts.effective_rate
-        t_start = time.monotonic()
+        send_ns = 0
         old_switch = sys.getswitchinterval()
         for n_pass in range(opts.loop):
             for index, sequence in enumerate(sequences):
@@ -298,14 +322,18 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                         cache[sequence.path] = frames
                         cached_bytes += frames.nbytes
                 payloads = [f.tobytes() for f in frames]
-                h, w = frames.shape[1:]
+                h, w = (int(x) for x in frames.shape[1:])
                 rec = _EpisodeRecord(sequence, f"{run_id}-{n_pass}-{index}", len(payloads),
-                                     next_seq, (int(h), int(w)))
+                                     next_seq, (h, w))
                 records.append(rec)
                 episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
                                                  sequence.label))
-                pacer = Pacer(rate)
-                last = None
+                # The first frame must not overtake the start: wait until the daemon has it.
+                n_started = len(records)
+                wait_status(lambda st, d, ep=rec.episode, n=n_started: st.get("episode") == ep
+                            or d.get("episodes", 0) >= n, opts.settle, f"start of {rec.episode}")
+                pacer = Pacer(opts.effective_rate)
+                first = last = 0
                 # A short switch interval lets the belief callbacks take the GIL from the
                 # spinning pacer within 0.2 ms, so their arrival stamps stay honest.
                 sys.setswitchinterval(2e-4)
@@ -316,46 +344,41 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                         frames_pub.put(payload, attachment=wire.frame_meta(
                             next_seq, time.time_ns(), h, w))
                         next_seq += 1
-                        if last is not None:
+                        if last:
                             rec.intervals_ns.append(released - last)
+                        else:
+                            first = released
                         last = released
                         if inbox.new_decisions:
                             show()
+                    send_ns += last - first
                 finally:
                     sys.setswitchinterval(old_switch)
+                # The end must not overtake the last frames: wait until the daemon is through
+                # every frame sent so far.
+                wait_status(lambda st, d, n=next_seq: finished(d) >= n, opts.settle,
+                            f"the last frames of {rec.episode}")
                 episode_pub.put(wire.episode_msg("end", rec.episode, time.time_ns(),
                                                  sequence.label))
                 if not inbox.wait_decision(rec.episode, "final", opts.settle, show):
                     log(f"no final decision for {rec.episode} ({sequence.path}) "
                         f"within {opts.settle:g} s")
-        send_s = time.monotonic() - t_start
         sent = next_seq
-
         # Let the daemon finish: its counters must cover every frame sent.
-        deadline = time.monotonic() + opts.settle
-        while True:
-            status_after = query_one(session, keys.status, opts.connect_timeout,
-                                     wire.SCHEMA_STATUS, opts.where)
-            after = _counters(status_after)
-            delta = {k: after.get(k, 0) - before.get(k, 0) for k in set(after) | set(before)}
-            done = sum(delta.get(k, 0) for k in _OUTCOMES)
-            if (delta.get("received", 0) >= sent and done >= delta.get("received", 0)) \
-                    or time.monotonic() >= deadline:
-                break
-            time.sleep(0.05)
+        delta = wait_status(lambda st, d: d.get("received", 0) >= sent and finished(d) >= sent,
+                            opts.settle, "the daemon's counters for every frame sent")
         # Beliefs of the last frames may still be on the way.
-        ours = len(inbox.beliefs)
-        while ours < delta.get("processed", 0) and time.monotonic() < deadline + 1.0:
-            time.sleep(0.02)
-            ours = len(inbox.beliefs)
+        deadline = time.monotonic() + 1.0
+        while len(inbox.beliefs) < delta.get("processed", 0) and time.monotonic() < deadline:
+            time.sleep(0.01)
         show()
     finally:
-        for s in subs:
-            s.undeclare()
+        for s_ in subs:
+            s_.undeclare()
         frames_pub.undeclare()
         episode_pub.undeclare()
 
-    return _build_report(records, inbox, run_id, sent, send_s, delta, status_before, opts)
+    return _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts)
 
 
 def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sent: int,

@@ -29,6 +29,8 @@ HELP = "watch the daemon's beliefs and decisions live (text or --json lines)"
 # Bounded hand-over from Zenoh's threads to the printing loop; when it is full, beliefs are
 # skipped (and counted) rather than stalling Zenoh.
 QUEUE_CAPACITY = 4096
+# After the --count-th decision, keep showing what arrives for this long.
+GRACE_S = 0.2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="belief lines per second and camera; 0 = every belief "
                              "(default: 20 in the text view, 0 with --json)")
     parser.add_argument("--count", type=int, default=None, metavar="N",
-                        help="exit after N decisions")
+                        help=f"exit after N decisions (and what arrives in the next {GRACE_S:g} s)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="exit after S seconds")
     parser.add_argument("--no-history", action="store_true",
@@ -146,8 +148,10 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 if topic == "belief":
                     view.belief(msg, time.monotonic())
-                elif view.decision(msg) and args.count and view.decisions >= args.count:
-                    break
+                elif view.decision(msg) and args.count and view.decisions == args.count:
+                    # Beliefs and decisions come through different subscribers (threads):
+                    # the beliefs up to the last decision may still be on their way.
+                    deadline = min(deadline or float("inf"), time.monotonic() + GRACE_S)
         except KeyboardInterrupt:
             pass  # Ctrl-C is how a live view normally ends
         finally:

@@ -1,0 +1,105 @@
+"""``flexstate sub``: the live view of beliefs and decisions, text and JSON lines."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import zenoh
+from standin_daemon import StandInDaemon, peer_config, send_episode, wait_until
+
+from flexstate_service.cli import main
+
+
+def _run_sub(argv: list[str]) -> tuple[threading.Thread, list[int]]:
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(["sub", *argv])), daemon=True)
+    t.start()
+    return t, rc
+
+
+def _frames(values: list[int]) -> np.ndarray:
+    return np.stack([np.full((6, 10), v, np.uint8) for v in values])
+
+
+def test_json_lines_carry_every_belief_and_both_decisions(standin: StandInDaemon, capsys) -> None:
+    values = [30, 60, 90, 120, 150, 180, 210, 240]
+    t, rc = _run_sub(["-e", standin.endpoint, "--json", "--count", "2", "--duration", "20"])
+    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-json", _frames(values), label="fold_ok", seq0=7)
+        t.join(20)
+    assert rc == [0]
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    beliefs = [m for m in lines if m["topic"] == "belief"]
+    decisions = [m for m in lines if m["topic"] == "decision"]
+    assert [b["seq"] for b in beliefs] == list(range(7, 15))
+    assert [b["posterior"][0] for b in beliefs] == [v / 255 for v in values]
+    assert [d["kind"] for d in decisions] == ["early", "final"]
+    assert all(d["episode"] == "ep-json" and d["label"] == "fold_ok" for d in decisions)
+    assert decisions == [{"topic": "decision", **d} for d in standin.decisions]
+
+
+def test_text_view_draws_bars_and_highlights_decisions(standin: StandInDaemon, capsys) -> None:
+    t, rc = _run_sub(["-e", standin.endpoint, "--max-rate", "0", "--count", "2", "--color",
+                      "--duration", "20"])
+    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-text", _frames([255, 0, 0, 0, 0, 0]), label="fold_fail")
+        t.join(20)
+    assert rc == [0]
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    belief_lines = [x for x in lines if "ep-text f" in x]
+    assert len(belief_lines) == 6
+    assert "fold_ok ██████████ 1.00" in belief_lines[0]
+    assert "fold_fail ██████████ 1.00" in belief_lines[-1]
+    decision_lines = [x for x in lines if "decision" in x]
+    assert len(decision_lines) == 2
+    assert "EARLY decision" in decision_lines[0] and "FINAL decision" in decision_lines[1]
+    assert all("\033[1;30;43m" in x for x in decision_lines)   # highlighted
+    assert all("label fold_fail" in x for x in decision_lines)
+    assert "6 beliefs, 2 decisions" in captured.err
+
+
+def test_text_view_throttles_beliefs_but_never_decisions(standin: StandInDaemon, capsys) -> None:
+    t, rc = _run_sub(["-e", standin.endpoint, "--max-rate", "1", "--count", "2", "--no-color",
+                      "--duration", "20"])
+    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-fast", _frames([100] * 40))
+        t.join(20)
+    assert rc == [0]
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert len([x for x in lines if "ep-fast f" in x]) < 5     # 40 beliefs in well under 1 s
+    assert len([x for x in lines if "decision" in x]) == 2
+    assert "40 beliefs, 2 decisions" in captured.err
+
+
+def test_a_late_view_still_gets_the_early_decision(standin: StandInDaemon, capsys) -> None:
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-late", _frames([200] * 9), label="fold_ok")
+        wait_until(lambda: len(standin.decisions) == 2, what="both decisions")
+    # Started after both decisions were published: they come from the decision cache.
+    assert main(["sub", "-e", standin.endpoint, "--decisions-only", "--json", "--count", "2",
+                 "--duration", "10"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [(m["episode"], m["kind"]) for m in lines] == [("ep-late", "early"), ("ep-late", "final")]
+
+
+def test_undecodable_messages_are_skipped_with_a_note(standin: StandInDaemon, capsys) -> None:
+    t, rc = _run_sub(["-e", standin.endpoint, "--json", "--count", "1", "--duration", "20"])
+    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
+    standin.belief_pub.put(b"\xc1 not msgpack")
+    standin.belief_pub.put(b"\x81\xa1v\x07")  # {"v": 7}: a version this build does not speak
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-bad", _frames([1, 2, 3, 4, 5]))
+        t.join(20)
+    assert rc == [0]
+    captured = capsys.readouterr()
+    assert "undecodable payload" in captured.err and "v=7" in captured.err
+    shown = [json.loads(x) for x in captured.out.splitlines()]
+    assert [m["seq"] for m in shown if m["topic"] == "belief"] == [0, 1, 2, 3, 4]
+    assert "early" in [m["kind"] for m in shown if m["topic"] == "decision"]

@@ -1,0 +1,66 @@
+"""The terminal rendering of beliefs and decisions."""
+
+from __future__ import annotations
+
+import io
+
+from flexstate_clients._view import Style, bar, format_belief, format_decision, format_table
+
+PLAIN = Style(color=False, unicode=True)
+
+
+def test_bar_fills_in_proportion_with_eighth_cells() -> None:
+    assert bar(0.75, 8, PLAIN) == "██████··"
+    assert bar(0.0, 4, PLAIN) == "····"
+    assert bar(1.0, 4, PLAIN) == "████"
+    assert bar(1 / 16, 2, PLAIN) == "▏·"        # an eighth of a cell
+    assert bar(0.25, 2, PLAIN) == "▌·"          # half a cell
+    assert bar(1.7, 3, PLAIN) == "███"          # clipped, never longer than the width
+    assert bar(float("nan"), 3, PLAIN) == "···"
+    assert bar(0.5, 4, Style(unicode=False)) == "##.."
+
+
+def test_belief_line_shows_every_action_and_marks_the_most_probable() -> None:
+    msg = {"cam": "cam0", "episode": "ep1", "frame": 42, "map_state": 3, "missing": False,
+           "actions": ["fold_ok", "fold_fail"], "posterior": [0.25, 0.75],
+           "decision": {"action": "fold_fail", "probability": 0.9, "frame": 40}}
+    line = format_belief(msg, PLAIN, width=4)
+    assert "fold_ok █··· 0.25" in line and "fold_fail ███· 0.75" in line
+    assert "ep1" in line and "42" in line and "-> fold_fail@40" in line
+    coloured = format_belief(msg, Style(color=True), width=4)
+    assert "\033[1mfold_fail ███· 0.75\033[0m" in coloured   # the leader in bold
+    assert "\033[1mfold_ok" not in coloured
+
+
+def test_missing_evidence_is_said() -> None:
+    msg = {"cam": "c", "episode": "e", "frame": 1, "map_state": 2, "missing": True,
+           "actions": ["a"], "posterior": [1.0]}
+    assert "no evidence" in format_belief(msg, PLAIN)
+
+
+def test_decision_line_checks_the_label() -> None:
+    msg = {"cam": "cam0", "episode": "e", "kind": "early", "action": "fold_ok",
+           "probability": 0.93, "frame": 87, "n_processed": 30, "latency_ms": 1.25}
+    text = format_decision({**msg, "label": "fold_ok"}, PLAIN)
+    assert "EARLY" in text and "fold_ok p=0.930 at frame 87" in text and "right" in text
+    assert "wrong" in format_decision({**msg, "label": "fold_fail"}, PLAIN)
+    assert "label" not in format_decision(msg, PLAIN)
+
+
+def test_style_colours_only_terminals() -> None:
+    class Tty(io.StringIO):
+        encoding = "utf-8"
+
+        def isatty(self) -> bool:
+            return True
+
+    assert not Style.for_stream(io.StringIO()).color
+    assert Style.for_stream(Tty()).color or "NO_COLOR" in __import__("os").environ
+    assert Style.for_stream(Tty(), color=False).color is False
+
+
+def test_table_aligns_columns() -> None:
+    text = format_table(["name", "n"], [["a", 1], ["bbb", 22]])
+    rows = text.splitlines()
+    assert rows[0].split() == ["name", "n"]
+    assert rows[2] == "a      1" and rows[3] == "bbb   22"
