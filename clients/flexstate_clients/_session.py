@@ -24,11 +24,16 @@ __all__ = [
     "client_config",
     "describe_endpoints",
     "encoding",
+    "decode",
     "decode_sample",
     "query_all",
     "query_one",
     "wait_matching",
 ]
+
+
+_VALIDATORS = {wire.SCHEMA_BELIEF: wire.check_belief, wire.SCHEMA_DECISION: wire.check_decision,
+               wire.SCHEMA_STATUS: wire.check_status, wire.SCHEMA_EPISODE: wire.check_episode_msg}
 
 
 class NoAnswerError(FlexstateError, TimeoutError):
@@ -90,12 +95,21 @@ def encoding(schema: str, mime: str = "application/msgpack"):
     ``application/octet-stream``)."""
     import zenoh
 
+    if mime == wire.MSGPACK_ENCODING:
+        return zenoh.Encoding(wire.encoding_for(schema))
     return zenoh.Encoding(mime).with_schema(schema)
 
 
+def decode(payload: bytes, schema: str) -> dict[str, Any]:
+    """A message checked against the contract (wire's validator for the schema, where there
+    is one); WireError when it does not follow it."""
+    check = _VALIDATORS.get(schema)
+    return check(payload) if check is not None else wire.unpack(payload, schema)
+
+
 def decode_sample(sample: Any, schema: str) -> dict[str, Any]:
-    """The msgpack map of a sample or reply (WireError when it is not one)."""
-    return wire.unpack(sample.payload.to_bytes(), schema)
+    """The checked message of a sample or reply (WireError when it is not one)."""
+    return decode(sample.payload.to_bytes(), schema)
 
 
 def query_all(session: Any, key: str, timeout: float, schema: str) -> list[tuple[str, dict[str, Any]]]:

@@ -65,6 +65,7 @@ __all__ = [
     "replay",
     "find_sequences",
     "report_table",
+    "check_report",
     "percentiles",
 ]
 
@@ -198,7 +199,7 @@ class _Inbox:
 
     def on_decision(self, sample: Any) -> None:
         try:
-            msg = wire.unpack(sample.payload.to_bytes(), wire.SCHEMA_DECISION)
+            msg = wire.check_decision(sample.payload.to_bytes())
         except wire.WireError:
             with self.lock:
                 self.bad_decisions += 1
@@ -231,6 +232,21 @@ class _EpisodeRecord:
     first_seq: int = 0
     shape: tuple[int, int] = (0, 0)
     intervals_ns: list[int] = field(default_factory=list)
+
+
+def _episode_id(status: dict[str, Any]) -> str | None:
+    """The open episode's id in a status answer (``episode`` is a summary map or null)."""
+    ep = status.get("episode")
+    return ep.get("id") if isinstance(ep, dict) else ep
+
+
+def _frame_in_sequence(decision: dict[str, Any] | None) -> int | None:
+    """The decision's frame counted from the sequence's first frame: the daemon numbers
+    frames by seq and says where the episode began (``first_frame``)."""
+    if decision is None or not isinstance(decision.get("frame"), int):
+        return None
+    first = decision.get("first_frame")
+    return decision["frame"] - first if isinstance(first, int) else decision["frame"]
 
 
 def _counters(status: dict[str, Any]) -> dict[str, int]:
@@ -330,7 +346,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                                                  sequence.label))
                 # The first frame must not overtake the start: wait until the daemon has it.
                 n_started = len(records)
-                wait_status(lambda st, d, ep=rec.episode, n=n_started: st.get("episode") == ep
+                wait_status(lambda st, d, ep=rec.episode, n=n_started: _episode_id(st) == ep
                             or d.get("episodes", 0) >= n, opts.settle, f"start of {rec.episode}")
                 pacer = Pacer(opts.effective_rate)
                 first = last = 0
@@ -392,7 +408,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
     other = bad_beliefs = 0
     for t_recv, payload in list(inbox.beliefs):
         try:
-            msg = wire.unpack(payload, wire.SCHEMA_BELIEF)
+            msg = wire.check_belief(payload)
         except wire.WireError:
             bad_beliefs += 1
             continue
@@ -427,10 +443,11 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
             "beliefs": len(by_episode.get(rec.episode, [])),
             "decision": first.get("action") if first else None,
             "decision_kind": first.get("kind") if first else None,
-            "decision_frame": first.get("frame") if first else None,
+            "decision_frame": _frame_in_sequence(first),
+            "decision_source_frame": first.get("frame") if first else None,
             "decision_probability": first.get("probability") if first else None,
             "final_decision": final.get("action") if final else None,
-            "final_frame": final.get("frame") if final else None,
+            "final_frame": _frame_in_sequence(final),
             "correct": (first.get("action") == rec.seq.label)
             if first and rec.seq.label is not None else None,
         })

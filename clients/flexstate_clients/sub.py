@@ -19,7 +19,7 @@ import time
 from typing import Any, TextIO
 
 from . import wire
-from ._session import add_client_arguments, client_config, key_for
+from ._session import add_client_arguments, client_config, decode, key_for
 from ._view import Style, format_belief, format_decision
 
 __all__ = ["HELP", "add_arguments", "run", "View"]
@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 schema = wire.SCHEMA_BELIEF if topic == "belief" else wire.SCHEMA_DECISION
                 try:
-                    msg = wire.unpack(payload, schema)
+                    msg = decode(payload, schema)
                 except wire.WireError as exc:
                     bad += 1
                     print(f"flexstate sub: skipped a message: {exc}", file=sys.stderr)

@@ -1,0 +1,172 @@
+"""``flexstate replay``: frames over Zenoh at a paced rate, episodes, and an honest report."""
+
+from __future__ import annotations
+
+import json
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import free_endpoint
+from standin_daemon import StandInDaemon
+
+from flexstate.data import find_dataset, read_frames
+from flexstate.errors import FlexstateError
+from flexstate_clients.replay import Pacer, check_report, find_sequences
+from flexstate_service.cli import main
+from synth import ACTIONS, write_dataset, write_video
+
+N_FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("replay") / "data", n_per_action=2,
+                         n_frames=N_FRAMES, size=48, seed=3)
+
+
+def _replay(argv: list[str], capsys) -> tuple[int, str, str]:
+    rc = main(["replay", *argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_replay_sends_every_frame_in_episodes_and_accounts_for_it(dataset: Path, tmp_path: Path,
+                                                                 capsys) -> None:
+    endpoint = free_endpoint()
+    report_file = tmp_path / "report.json"
+    with StandInDaemon(endpoint, actions=ACTIONS, stride=2, decide_at=4, reject_every=7) as daemon:
+        rc, out, err = _replay([str(dataset), "-e", endpoint, "--report", str(report_file),
+                                "--json", "--check"], capsys)
+        counters = dict(daemon.counters)
+        frames, control, decisions = list(daemon.frames), list(daemon.control), list(daemon.decisions)
+    assert rc == 0, err
+    report = json.loads(out)
+    assert json.loads(report_file.read_text()) == report
+
+    refs = find_dataset(dataset).sequences
+    videos = [read_frames(r.path) for r in refs]
+    total = sum(len(v) for v in videos)
+    assert report["sent"] == total == counters["received"]
+    # Every frame is accounted for, by the daemon's own counters.
+    assert report["processed"] == counters["processed"] > 0
+    assert report["decimated"] == counters["decimated"] > 0
+    assert report["rejected"] == counters["bad"] + counters["outside_episode"] > 0
+    assert report["dropped"] == 0 and report["accounted"] is True
+    assert report["sent"] == (report["processed"] + report["decimated"] + report["dropped"]
+                              + report["rejected"])
+    assert report["beliefs_received"] == counters["processed"]
+
+    # One episode per sequence, start before end, the label from the folder.
+    episodes = [c["episode"] for c in control[::2]]
+    assert len(set(episodes)) == len(refs)
+    assert [(c["kind"], c["episode"], c.get("label")) for c in control] == [
+        (k, ep, r.action) for ep, r in zip(episodes, refs, strict=True) for k in ("start", "end")]
+    assert counters["outside_episode"] == 0
+    # seq counts source frames over the whole run; the pixels are the video's, row-major.
+    accepted = {f["seq"]: f for f in frames}
+    assert sorted(accepted) == [s for s in range(total) if (s + 1) % 7]
+    expected = [(ep, zlib.crc32(f.tobytes()))
+                for ep, video in zip(episodes, videos, strict=True) for f in video]
+    for seq, f in accepted.items():
+        assert (f["episode"], f["crc"]) == expected[seq]
+        assert f["shape"] == [48, 48] and f["dtype"] == "uint8"
+
+    # Each sequence: the decision the daemon published, against its label.
+    by_ep = {(d["episode"], d["kind"]): d for d in decisions}
+    for s, ref, ep in zip(report["sequences"], refs, episodes, strict=True):
+        early, final = by_ep[(ep, "early")], by_ep[(ep, "final")]
+        assert (s["path"], s["label"], s["episode"]) == (str(ref.path), ref.action, ep)
+        assert (s["decision"], s["decision_frame"], s["decision_kind"]) == (
+            early["action"], early["frame"], "early")
+        assert s["final_decision"] == final["action"]
+        assert s["correct"] is (early["action"] == ref.action)
+    right = sum(s["correct"] for s in report["sequences"])
+    assert report["accuracy"] == right / len(refs)
+
+    lat = report["latency_ms"]
+    assert lat["n"] == report["beliefs_received"]
+    assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert set(report["daemon_latency_ms"]) >= {"p50", "p99", "max"}
+    assert report["rate"]["target_hz"] == 1000.0 and report["rate"]["achieved_hz"] > 0
+
+
+def test_the_table_and_live_decisions(dataset: Path, capsys) -> None:
+    endpoint = free_endpoint()
+    with StandInDaemon(endpoint, actions=ACTIONS, decide_at=3):
+        rc, out, err = _replay([str(dataset), "-e", endpoint], capsys)
+    assert rc == 0
+    assert f"frames sent        {4 * N_FRAMES}" in out and "accounted        yes" in out
+    assert "latency capture->belief received" in out
+    rows = [line for line in out.splitlines() if line.startswith(ACTIONS)]
+    assert len(rows) == 4 and all(f" {N_FRAMES} " in r for r in rows)
+    assert err.count("EARLY decision") == 4 and err.count("FINAL decision") == 4
+
+
+def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, capsys) -> None:
+    video = write_video(tmp_path / "one.avi", np.full((60, 16, 16), 90, np.uint8))
+    endpoint = free_endpoint()
+    with StandInDaemon(endpoint) as daemon:
+        rc, out, _ = _replay([str(video), "--label", "fold_ok", "--rate", "400", "-e", endpoint,
+                              "--json"], capsys)
+        stamps = [f["t_capture_ns"] for f in daemon.frames]
+    assert rc == 0
+    report = json.loads(out)
+    assert report["sequences"][0]["label"] == "fold_ok" and report["sent"] == 60
+    # 60 frames at 400 Hz span at least 59 periods of 2.5 ms (measured at the receiver).
+    assert (stamps[-1] - stamps[0]) / 1e6 >= 59 * 2.5 - 0.5
+    assert report["rate"]["achieved_hz"] <= 400 * 1.01
+
+
+def test_speed_and_loop(tmp_path: Path, capsys) -> None:
+    video = write_video(tmp_path / "one.avi", np.full((10, 16, 16), 90, np.uint8))
+    endpoint = free_endpoint()
+    with StandInDaemon(endpoint) as daemon:
+        rc, out, _ = _replay([str(video), "--rate", "100", "--speed", "4", "--loop", "3",
+                              "-e", endpoint, "--json"], capsys)
+        seqs = [f["seq"] for f in daemon.frames]
+        episodes = {c["episode"] for c in daemon.control}
+    report = json.loads(out)
+    assert rc == 0 and report["sent"] == 30 and seqs == list(range(30))
+    assert len(episodes) == 3 and len(report["sequences"]) == 3
+    assert report["rate"]["target_hz"] == 400.0
+
+
+def test_no_daemon_is_exit_3_not_a_hang(tmp_path: Path, capsys) -> None:
+    video = write_video(tmp_path / "one.avi", np.full((5, 16, 16), 90, np.uint8))
+    t = time.monotonic()
+    rc, _, err = _replay([str(video), "-e", free_endpoint(), "--connect-timeout", "0.5"], capsys)
+    assert rc == 3 and "nobody subscribes to flexstate/cam0/frames" in err
+    assert time.monotonic() - t < 10
+
+
+def test_bad_data_paths_are_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(FlexstateError, match="no such file"):
+        find_sequences(tmp_path / "missing")
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(FlexstateError, match="not a video"):
+        find_sequences(tmp_path / "notes.txt")
+    with pytest.raises(FlexstateError):
+        find_sequences(tmp_path)  # a folder of neither frames nor action folders
+
+
+def test_check_names_what_is_missing() -> None:
+    good = {"accounted": True, "beliefs_received": 5, "processed": 5,
+            "sequences": [{"name": "a/s0", "final_decision": "a"}]}
+    assert check_report(good) == []
+    bad = {**good, "accounted": False, "beliefs_received": 4,
+           "sequences": [{"name": "a/s0", "final_decision": None}]}
+    problems = check_report(bad)
+    assert len(problems) == 3 and "a/s0" in problems[2] and "4 beliefs" in problems[1]
+
+
+def test_pacer_holds_the_schedule() -> None:
+    pacer = Pacer(2000.0)
+    pacer.start()
+    t0 = pacer.t0
+    stamps = [pacer.wait() for _ in range(200)]
+    assert stamps[-1] - t0 >= 199 * 500_000   # frame i is never released before t0 + i/rate
+    assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert len(pacer.late_ns) == 200 and min(pacer.late_ns) >= 0
