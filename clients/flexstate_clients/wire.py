@@ -47,10 +47,18 @@ Frames and episodes, as the daemon reads them:
   (duplicate or out of order). An episode ``start`` resets this check, so a publisher may
   restart seq at 0 for every sequence. Decimation is counted from the episode's first frame:
   frames with ``(seq - first_seq) % stride == 0`` are processed.
-- Episode messages take effect at their place in the frame stream (after the frames that
-  arrived before them). ``start`` while another episode is open ends that one (final
-  decision, reason ``superseded``); a second ``start`` of the open episode, an ``end`` without
-  a ``start`` or with another id are rejected (``control_rejected``).
+- Episode messages are ordered with the frames by the sender's clock, not by arrival:
+  Zenoh does not keep the order between samples of different keys (measured: an ``end``
+  put after 40 frames can be delivered before some of them). A ``start``/``end`` with
+  ``t_ns`` = T applies before the first frame whose ``t_capture_ns`` >= T. So stamp frames
+  and episode messages from one clock (the replay client's ``time.time_ns()``, or clocks
+  synchronised to well under a frame period). The daemon waits at most 50 ms for frames to
+  arrive after a message, and 0.5 s for a frame stamped after it (then it applies the
+  message where the stream is), and holds frames that arrive with no episode open for
+  50 ms in case their ``start`` is on its way.
+- ``start`` while another episode is open ends that one (final decision, reason
+  ``superseded``); a second ``start`` of the open episode, an ``end`` without a ``start`` or
+  with another id are rejected (``control_rejected``).
 - All-black / edge-less frames are not errors: they are *missing evidence* (belief
   ``missing: true``, the filter advances by the transitions only). Empty payloads, payloads
   that do not match the metadata, frames of another shape than the daemon's and undecodable

@@ -104,11 +104,22 @@ class Ingest:
 
 @dataclass(frozen=True)
 class ControlEvent:
-    position: int          # applies before the frame with this absolute ring index
+    """An episode start/end waiting to be applied between two frames.
+
+    With ``t_ns`` (a control message's send time) it applies before the first frame captured
+    at or after ``t_ns``: Zenoh does not keep the order between samples of different keys
+    (measured here: an ``end`` put after 40 frames is delivered before some of them), so the
+    sender's clock, shared by its frames and its control messages, orders them. Without
+    ``t_ns`` (events a source makes itself) it applies before ring index ``position``.
+    """
+
+    position: int          # ring write count when the event arrived
     kind: str              # "start" | "end"
     episode: str
     label: str | None = None
-    origin: str = "control"  # "control" (a message), "source" (a file pass), "motion"
+    origin: str = "control"  # "control" (a message), "source" (a file pass / camera stream)
+    t_ns: int | None = None
+    arrival_s: float = 0.0   # time.monotonic() on arrival
 
 
 class ControlInbox:
@@ -127,12 +138,16 @@ class ControlInbox:
             msg = check_episode_msg(payload)
         except WireError as exc:
             return self.reject("invalid", error=str(exc))
-        return self.offer(msg["kind"], msg["episode"], msg.get("label"))
+        t_ns = msg.get("t_ns")
+        t_ns = t_ns if isinstance(t_ns, int) and not isinstance(t_ns, bool) else None
+        return self.offer(msg["kind"], msg["episode"], msg.get("label"), t_ns=t_ns)
 
-    def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control") -> bool:
+    def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control",
+              t_ns: int | None = None) -> bool:
         if len(self.events) >= self.capacity:
             return self.reject("inbox_full", episode=episode)
-        self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin))
+        self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin, t_ns,
+                                        time.monotonic()))
         return True
 
     def reject(self, reason: str, **fields: Any) -> bool:

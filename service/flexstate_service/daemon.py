@@ -1,0 +1,271 @@
+"""The daemon: one Zenoh session, the source, the ring, the pipeline, and the Zenoh I/O.
+
+Threads, not processes (measured, see docs in the README/bench): the pipeline runs in the
+main thread; Zenoh's own threads run the frames/episode callbacks (producer side) and the
+queryables; a file or camera source has one reader thread. The feature code spends most of
+its time in OpenCV/NumPy calls that release the GIL, and the producer's work per frame is a
+validation and one copy, so the two cores are used without a second process and without
+shared memory between processes (DESIGN.md: ``fork`` after a session is open breaks the
+child, so a worker process would need spawn and a shared-memory ring).
+
+Zenoh entities (``Keys(prefix, cam)``):
+- subscriber ``frames`` (Zenoh source only) -> Ingest.offer_wire
+- subscriber ``episode`` (always) -> ControlInbox.offer_wire
+- publisher ``belief``: congestion control DROP, so a slow subscriber never stalls us
+- publisher ``decision``: a zenoh.ext AdvancedPublisher, reliable, BLOCK, with a cache of
+  the last ``decision_history`` decisions and publisher detection (late joiners with an
+  AdvancedSubscriber + history get them); it needs ``timestamping/enabled`` in the config,
+  which the daemon sets
+- queryables ``belief`` (latest belief), ``status``, ``decision`` (recent decisions, one
+  reply each, oldest first)
+- liveliness token ``alive``
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from flexstate_clients import wire
+from flexstate_clients.wire import Keys
+from flexstate_service.config import ServiceConfig
+from flexstate_service.logs import RateLimitedLog, event
+from flexstate_service.pipeline import Pipeline
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import (
+    CameraSource,
+    ControlInbox,
+    FileSource,
+    Ingest,
+    IngestCounters,
+    SourceStatus,
+)
+
+__all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers"]
+
+DEFAULT_FRAME_SHAPE = (256, 256)
+DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
+_rl = RateLimitedLog()
+
+
+class ZenohSink:
+    """Publishes beliefs and decisions; keeps the latest belief and the recent decisions for
+    the queryables. Called from the pipeline thread; the queryables read from Zenoh's."""
+
+    def __init__(self, session: Any, keys: Keys, decision_history: int) -> None:
+        import zenoh
+        from zenoh import ext
+
+        self.keys = keys
+        self.belief_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_BELIEF))
+        self.decision_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_DECISION))
+        self.belief_pub = session.declare_publisher(
+            keys.belief, encoding=self.belief_encoding,
+            congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
+        try:
+            self.decision_pub = ext.declare_advanced_publisher(
+                session, keys.decision, encoding=self.decision_encoding,
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
+                cache=ext.CacheConfig(max_samples=decision_history), publisher_detection=True)
+            self.advanced = True
+        except zenoh.ZError as exc:
+            # Still serve late joiners through the decision queryable.
+            event(logging.WARNING, "advanced_publisher_unavailable", error=str(exc))
+            self.decision_pub = session.declare_publisher(
+                keys.decision, encoding=self.decision_encoding,
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            self.advanced = False
+        self.latest_belief: bytes | None = None
+        self.recent: deque[bytes] = deque(maxlen=decision_history)  # the history window, by design
+        self.publish_errors = 0
+        self._zerror = zenoh.ZError
+
+    def belief(self, msg: dict[str, Any], packed: bytes) -> None:
+        self.latest_belief = packed
+        try:
+            self.belief_pub.put(packed)
+        except self._zerror as exc:
+            self.publish_errors += 1
+            _rl(logging.WARNING, "publish_failed", "belief", error=str(exc))
+
+    def decision(self, msg: dict[str, Any], packed: bytes) -> None:
+        self.recent.append(packed)
+        try:
+            self.decision_pub.put(packed)
+        except self._zerror as exc:
+            self.publish_errors += 1
+            _rl(logging.WARNING, "publish_failed", "decision", error=str(exc))
+
+    def undeclare(self) -> None:
+        for pub in (self.belief_pub, self.decision_pub):
+            pub.undeclare()
+
+
+class Daemon:
+    """``flexstate serve``: build everything from a ServiceConfig and a loaded model."""
+
+    def __init__(self, cfg: ServiceConfig, model: Any, model_path: str | Path) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.model_path = str(model_path)
+        self.keys = Keys(cfg.prefix, cfg.cam)
+        shape = cfg.frame_shape or tuple(model.meta.get("frame_shape") or DEFAULT_FRAME_SHAPE)
+        self.frame_shape = (int(shape[0]), int(shape[1]))
+        self.stride = cfg.stride or int(model.config.stride)
+        self.seed = cfg.seed if cfg.seed is not None else int(model.config.seed)
+        self.ring = FrameRing(cfg.ring_capacity, self.frame_shape)
+        self.ingest_counters = IngestCounters()
+        self.ingest = Ingest(self.ring, self.ingest_counters)
+        self.inbox = ControlInbox(self.ring, self.ingest_counters)
+        self.stop = threading.Event()
+        self.t_start = time.monotonic()
+        self.source_spec = cfg.source_spec
+        self.source_status = SourceStatus(str(self.source_spec), state="running")
+        self.source: FileSource | CameraSource | None = None
+        self.sink: ZenohSink | None = None
+        self.pipeline: Pipeline | None = None
+
+    # -- status ---------------------------------------------------------------------------
+    def resolved_config(self) -> dict[str, Any]:
+        d = self.cfg.to_dict()
+        d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
+                 seed=self.seed, episodes=self.cfg.episode_mode)
+        return d
+
+    def status(self) -> dict[str, Any]:
+        assert self.pipeline is not None
+        counters = self.pipeline.counter_snapshot()
+        ep = self.pipeline.episode
+        src = self.source.status if self.source is not None else self.source_status
+        return wire.status_msg(
+            cam=self.cfg.cam, uptime_s=time.monotonic() - self.t_start, model_id=self.model.model_id,
+            actions=self.model.actions, config=self.resolved_config(), source=src.to_dict(),
+            episode=None if ep is None else ep.summary(), counters=counters,
+            ring={"capacity": self.ring.capacity, "pending": self.ring.pending()},
+            publish_errors=0 if self.sink is None else self.sink.publish_errors,
+            advanced_decisions=bool(self.sink and self.sink.advanced))
+
+    # -- the run --------------------------------------------------------------------------
+    def _zenoh_conf(self, args: Any) -> Any:
+        from flexstate_clients.zenoh_args import zenoh_config
+
+        cfg = self.cfg
+        over = {
+            "mode": getattr(args, "mode", None) or cfg.zenoh_mode,
+            "connect": getattr(args, "connect", None) or (list(cfg.zenoh_connect) if cfg.zenoh_connect else None),
+            "listen": getattr(args, "listen", None) or (list(cfg.zenoh_listen) if cfg.zenoh_listen else None),
+            "zenoh_config": getattr(args, "zenoh_config", None) or cfg.zenoh_config,
+        }
+        conf = zenoh_config(args, role="server", **over)
+        conf.insert_json5("timestamping/enabled", "true")  # the AdvancedPublisher's cache needs it
+        return conf
+
+    def run(self, args: Any = None) -> int:
+        import zenoh
+
+        cfg, keys = self.cfg, self.keys
+        conf = self._zenoh_conf(args)
+        with zenoh.open(conf) as session:
+            self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
+            self.pipeline = pipe = Pipeline(
+                self.model, self.ring, self.inbox, self.ingest_counters, sink, cam=cfg.cam,
+                stride=self.stride, batch=cfg.batch, seed=self.seed, episode_mode=cfg.episode_mode,
+                motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
+                still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames)
+            status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
+
+            def on_status(query: Any) -> None:
+                query.reply(keys.status, wire.pack(self.status()), encoding=status_enc)
+
+            def on_belief(query: Any) -> None:
+                latest = sink.latest_belief
+                if latest is not None:
+                    query.reply(keys.belief, latest, encoding=sink.belief_encoding)
+
+            def on_decision(query: Any) -> None:
+                for packed in list(sink.recent):
+                    query.reply(keys.decision, packed, encoding=sink.decision_encoding)
+
+            entities = [
+                session.declare_queryable(keys.status, on_status),
+                session.declare_queryable(keys.belief, on_belief),
+                session.declare_queryable(keys.decision, on_decision),
+                session.declare_subscriber(keys.episode, lambda s: self.inbox.offer_wire(s.payload.to_bytes())),
+            ]
+            frames_sub = None
+            if self.source_spec.kind == "zenoh":
+                def on_frame(s: Any) -> None:
+                    att = s.attachment
+                    self.ingest.offer_wire(s.payload.to_bytes(), None if att is None else att.to_bytes())
+
+                frames_sub = session.declare_subscriber(keys.frames, on_frame)
+            token = session.liveliness().declare_token(keys.alive)
+            self._start_source()
+            event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
+                  model=self.model_path, model_id=self.model.model_id, stride=self.stride,
+                  frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,
+                  advanced_decisions=sink.advanced)
+            try:
+                self._loop(pipe)
+            finally:
+                # Stop intake first, then score what is waiting, then say the final word.
+                if frames_sub is not None:
+                    frames_sub.undeclare()
+                if self.source is not None:
+                    self.stop.set()
+                    self.source.join(timeout=0.5)
+                pipe.drain(DRAIN_S)
+                event(logging.INFO, "stopped", **{k: v for k, v in pipe.counter_snapshot().items()
+                                                  if not isinstance(v, dict)})
+                token.undeclare()
+                for e in entities:
+                    e.undeclare()
+                sink.undeclare()
+        return 0
+
+    def _start_source(self) -> None:
+        cfg, spec = self.cfg, self.source_spec
+        per_source = cfg.episode_mode == "source"
+        kw = {"retry_initial_s": cfg.retry_initial_s, "retry_max_s": cfg.retry_max_s}
+        if spec.kind == "file":
+            self.source = FileSource(str(spec.target), self.ingest, self.inbox, self.stop, pace=cfg.pace,
+                                     fps=cfg.fps, loop=cfg.loop, episode_per_pass=per_source, **kw)
+        elif spec.kind == "camera":
+            assert spec.target is not None
+            self.source = CameraSource(spec.target, self.ingest, self.inbox, self.stop,
+                                       episode_per_stream=per_source, **kw)
+        if self.source is not None:
+            self.source.start()
+
+    def _loop(self, pipe: Pipeline) -> None:
+        idle = 0
+        while not self.stop.is_set():
+            if pipe.run_once():
+                idle = 0
+                continue
+            src = self.source
+            if (self.cfg.exit_when_done and src is not None and src.finished.is_set()
+                    and self.ring.pending() == 0 and not self.inbox.events):
+                event(logging.INFO, "source_finished_exiting", source=str(self.source_spec))
+                return
+            # Poll with a short, growing sleep: no lock or condition variable on the hot
+            # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
+            idle = min(idle + 1, 20)
+            time.sleep(0.00005 * idle)
+
+
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set ``stop``; the loop finishes the current batch and shuts down."""
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        event(logging.INFO, "signal", signal=signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)

@@ -1,0 +1,370 @@
+"""The consumer side: ring -> episodes, decimation -> batched features -> filters -> messages.
+
+One thread runs ``Pipeline.run_once`` in a loop. It walks the frames waiting in the ring in
+order and, for each: applies the episode events that arrived before it, rejects a seq that
+does not increase (bad), counts it outside_episode when no episode is open, decimated when
+``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
+most B frames, never spanning an episode change) goes through ``model.frame_log_emissions``
+in one call; the episode's ForwardFilter then steps once per frame (incremental, O(R^2)), the
+early-decision rule sees each posterior, and a belief is handed to the sink per frame.
+
+Key-point sampling uses a generator seeded per episode, so the daemon's beliefs for an
+episode equal ``model.classify_frames(strided_frames, rng=default_rng(seed))``.
+
+Every frame taken from the ring lands in exactly one counter:
+``received == processed + decimated + dropped + bad + outside_episode + pending``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from flexstate_clients import wire
+from flexstate_service.logs import RateLimitedLog, event
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import ControlEvent, ControlInbox, IngestCounters
+
+__all__ = ["Sink", "PipelineCounters", "Episode", "Pipeline", "MotionDetector"]
+
+_rl = RateLimitedLog()
+
+
+class Sink(Protocol):
+    """Where messages go (Zenoh publishers in the daemon)."""
+
+    def belief(self, msg: dict[str, Any], packed: bytes) -> None: ...
+    def decision(self, msg: dict[str, Any], packed: bytes) -> None: ...
+
+
+@dataclass
+class PipelineCounters:
+    """Consumer-side counts (written by the pipeline thread only)."""
+
+    decimated: int = 0
+    processed: int = 0
+    published: int = 0
+    outside_episode: int = 0
+    episodes: int = 0
+    decisions: int = 0
+    bad_seq: int = 0
+    dropped_at_shutdown: int = 0
+    missing: int = 0
+    control_rejected: int = 0
+
+
+@dataclass
+class Episode:
+    id: str
+    label: str | None
+    origin: str
+    rng: np.random.Generator
+    filter: Any
+    rule: Any
+    first_seq: int | None = None
+    n_frames: int = 0            # source frames of this episode taken from the ring, in order
+    n_processed: int = 0
+    last_step: Any = None
+    last_seq: int | None = None
+    last_t_capture_ns: int | None = None
+    still_run: int = 0
+    t_start_ns: int = field(default_factory=time.time_ns)
+
+    def summary(self) -> dict[str, Any]:
+        return {"id": self.id, "label": self.label, "origin": self.origin, "first_frame": self.first_seq,
+                "frames": self.n_frames, "n_processed": self.n_processed,
+                "decision": None if self.rule.decision is None else self.rule.decision.action}
+
+
+class MotionDetector:
+    """Mean absolute grey-level change between consecutive frames, on a 4x subsampled view
+    (a 256x256 frame costs ~4k pixel reads, next to nothing beside the features)."""
+
+    def __init__(self) -> None:
+        self._prev: np.ndarray | None = None
+
+    def activity(self, frame: np.ndarray) -> float:
+        small = frame[::4, ::4].astype(np.int16)
+        prev, self._prev = self._prev, small
+        if prev is None:
+            return 0.0
+        return float(np.abs(small - prev).mean())
+
+
+class Pipeline:
+    """Parameters
+    ----------
+    model : FlexModel; ring : FrameRing; inbox : ControlInbox; ingest_counters : the
+    producer's counts (for status); sink : Sink.
+    stride : process every stride-th source frame of an episode; batch : B.
+    episode_mode : "control" | "source" | "motion"; motion thresholds as in ServiceConfig.
+    """
+
+    def __init__(self, model: Any, ring: FrameRing, inbox: ControlInbox, ingest_counters: IngestCounters,
+                 sink: Sink, *, cam: str, stride: int, batch: int = 32, seed: int = 0,
+                 episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
+                 still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
+                 control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns) -> None:
+        self.model = model
+        self.ring = ring
+        self.inbox = inbox
+        self.ingest_counters = ingest_counters
+        self.sink = sink
+        self.cam = cam
+        self.stride = int(stride)
+        self.batch_size = int(batch)
+        self.seed = seed
+        self.episode_mode = episode_mode
+        self.motion_threshold = motion_threshold
+        self.still_threshold = still_threshold
+        self.still_frames = still_frames
+        self.max_episode_frames = max_episode_frames
+        self.control_grace_s = control_grace_s
+        self.control_max_wait_s = control_max_wait_s
+        self._hold_ns = int(control_grace_s * 1e9) if episode_mode == "control" else 0
+        self.clock = clock
+        self.actions = list(model.actions)
+        self.counters = PipelineCounters()
+        self.episode: Episode | None = None
+        self.last_seq: int | None = None      # across the stream; reset by a start
+        self.motion = MotionDetector() if episode_mode == "motion" else None
+        self._auto_n = 0
+        H, W = ring.shape
+        self._batch = np.empty((self.batch_size, H, W), dtype=np.uint8)
+        self._bseq = np.empty(self.batch_size, dtype=np.int64)
+        self._btc = np.empty(self.batch_size, dtype=np.int64)
+        self._btr = np.empty(self.batch_size, dtype=np.int64)
+        self._bn = 0
+
+    # -- the loop body --------------------------------------------------------------------
+    def run_once(self) -> int:
+        """Handle what is waiting: returns the number of ring frames consumed (0 = idle)."""
+        ring = self.ring
+        r0 = ring.read_count
+        n = ring.pending()
+        consumed = released = 0
+        events = self.inbox.events
+        now = time.monotonic()
+        while consumed < n and self._bn < self.batch_size:
+            idx = r0 + consumed
+            s = ring.slot(idx)
+            tc = int(ring.t_capture_ns[s])
+            while events and self._due(events[0], idx, tc, now):
+                ring.release(consumed - released)
+                released = consumed
+                self._flush()
+                self._apply(events.popleft())
+            if (self.episode is None and self._hold_ns and self.clock() - int(ring.t_receive_ns[s]) < self._hold_ns):
+                # No episode open: give a start message that is still on its way (Zenoh does
+                # not order it with the frames) the grace time before calling this frame
+                # outside any episode. The frame waits in the ring meanwhile.
+                break
+            seq = int(ring.seq[s])
+            frame = ring.frames[s]
+            # Motion decides before the frame is taken: a start or end flushes the batch first.
+            if self.motion is not None:
+                change = self._motion_change(frame)
+                if change is not None:
+                    ring.release(consumed - released)
+                    released = consumed
+                    self._flush()
+                    change()
+            consumed += 1
+            self._take(frame, seq, tc, int(ring.t_receive_ns[s]))
+            ep = self.episode
+            if ep is not None and self.max_episode_frames and ep.n_frames >= self.max_episode_frames:
+                ring.release(consumed - released)
+                released = consumed
+                self._flush()
+                self._close("max_length")
+        ring.release(consumed - released)
+        self._flush()
+        # With nothing left waiting, events apply once the frames that may precede them had
+        # time to arrive (control_grace_s), or at once if they carry no time.
+        if ring.pending() == 0:
+            while events and (events[0].position <= r0 + consumed if events[0].t_ns is None
+                              else now - events[0].arrival_s >= self.control_grace_s):
+                self._apply(events.popleft())
+        return consumed
+
+    def _due(self, ev: ControlEvent, idx: int, t_capture_ns: int, now: float) -> bool:
+        """Does ``ev`` apply before the frame at ring index ``idx``?"""
+        if ev.t_ns is None:
+            return ev.position <= idx
+        # A frame captured at/after the event's time comes after it; an event that waited
+        # too long (clocks that disagree) applies where the stream is now.
+        return t_capture_ns >= ev.t_ns or now - ev.arrival_s >= self.control_max_wait_s
+
+    def _take(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_receive_ns: int) -> None:
+        c = self.counters
+        if self.last_seq is not None and seq <= self.last_seq:
+            c.bad_seq += 1
+            _rl(logging.WARNING, "frame_rejected", "seq", seq=seq, last_seq=self.last_seq)
+            return
+        self.last_seq = seq
+        ep = self.episode
+        if ep is None:
+            c.outside_episode += 1
+            return
+        if ep.first_seq is None:
+            ep.first_seq = seq
+        ep.n_frames += 1
+        if (seq - ep.first_seq) % self.stride:
+            c.decimated += 1
+            return
+        b = self._bn
+        np.copyto(self._batch[b], frame)
+        self._bseq[b], self._btc[b], self._btr[b] = seq, t_capture_ns, t_receive_ns
+        self._bn = b + 1
+
+    def _flush(self) -> None:
+        n = self._bn
+        if n == 0:
+            return
+        self._bn = 0
+        ep = self.episode
+        assert ep is not None  # a batch never outlives its episode: every change flushes first
+        log_em, missing = self.model.frame_log_emissions(self._batch[:n], ep.rng)
+        c = self.counters
+        for j in range(n):
+            miss = bool(missing[j])
+            step = ep.filter.step(None if miss else log_em[j])
+            seq = int(self._bseq[j])
+            ep.n_processed += 1
+            ep.last_step, ep.last_seq, ep.last_t_capture_ns = step, seq, int(self._btc[j])
+            fired = ep.rule.update(step.posterior, seq)
+            c.processed += 1
+            c.missing += miss
+            d = ep.rule.decision
+            belief = wire.belief_msg(
+                cam=self.cam, episode=ep.id, frame=seq, seq=seq, t_capture_ns=int(self._btc[j]),
+                t_publish_ns=self.clock(), missing=miss, map_state=step.map_state,
+                state_posterior=step.state_posterior, actions=self.actions,
+                log_likelihood=step.log_likelihood, posterior=step.posterior,
+                decision=None if d is None else {"action": d.action, "probability": d.probability, "frame": d.frame},
+                t_receive_ns=int(self._btr[j]), n_processed=ep.n_processed)
+            self.sink.belief(belief, wire.pack(belief))
+            c.published += 1
+            if fired is not None:
+                self._decide(ep, "early", "early", step.posterior, fired.action, fired.probability,
+                             fired.frame, int(self._btc[j]))
+
+    # -- episodes -------------------------------------------------------------------------
+    def _apply(self, ev: ControlEvent) -> None:
+        ep = self.episode
+        if ev.kind == "start":
+            if ep is not None and ep.id == ev.episode:
+                self._reject("duplicate_start", episode=ev.episode)
+                return
+            if ep is not None:
+                self._close("superseded")
+            self._open(ev.episode, ev.label, ev.origin)
+        else:
+            if ep is None:
+                self._reject("end_without_start", episode=ev.episode)
+            elif ep.id != ev.episode:
+                self._reject("unknown_episode", episode=ev.episode, open_episode=ep.id)
+            else:
+                self._close("source_end" if ev.origin == "source" else "end")
+
+    def _reject(self, reason: str, **fields: Any) -> None:
+        self.counters.control_rejected += 1
+        _rl(logging.WARNING, "control_rejected", reason, **fields)
+
+    def _open(self, episode_id: str, label: str | None, origin: str) -> None:
+        m = self.model
+        self.episode = Episode(id=episode_id, label=label, origin=origin,
+                               rng=np.random.default_rng(self.seed), filter=m.new_filter(),
+                               rule=m.new_decision_rule())
+        self.last_seq = None  # a publisher may restart seq at 0 for every sequence
+        self.counters.episodes += 1
+        event(logging.INFO, "episode_start", episode=episode_id, origin=origin, label=label)
+
+    def _close(self, reason: str) -> None:
+        """End the open episode with a final decision (flush first)."""
+        self._flush()
+        ep = self.episode
+        if ep is None:
+            return
+        self.episode = None
+        step = ep.last_step
+        if step is None:
+            self._decide(ep, "final", reason, None, None, None, None, None)
+        else:
+            a = int(np.argmax(step.posterior))
+            self._decide(ep, "final", reason, step.posterior, self.actions[a], float(step.posterior[a]),
+                         ep.last_seq, ep.last_t_capture_ns)
+
+    def _decide(self, ep: Episode, kind: str, reason: str, posterior: np.ndarray | None, action: str | None,
+                probability: float | None, frame: int | None, t_capture_ns: int | None) -> None:
+        post = {} if posterior is None else dict(zip(self.actions, (float(p) for p in posterior), strict=True))
+        msg = wire.decision_msg(cam=self.cam, episode=ep.id, kind=kind, action=action, probability=probability,
+                                posterior=post, frame=frame, first_frame=ep.first_seq,
+                                n_processed=ep.n_processed, t_capture_ns=t_capture_ns,
+                                t_publish_ns=self.clock(), reason=reason, label=ep.label)
+        self.sink.decision(msg, wire.pack(msg))
+        self.counters.decisions += 1
+        event(logging.INFO, "decision", episode=ep.id, kind=kind, reason=reason, action=action,
+              probability=None if probability is None else round(probability, 4), frame=frame,
+              n_processed=ep.n_processed, label=ep.label, latency_ms=msg["latency_ms"])
+
+    def _motion_change(self, frame: np.ndarray) -> Callable[[], None] | None:
+        """In motion mode: the episode change this frame causes, if any (applied by the caller)."""
+        activity = self.motion.activity(frame)  # type: ignore[union-attr]
+        ep = self.episode
+        if ep is None:
+            if activity >= self.motion_threshold:
+                self._auto_n += 1
+                name = f"motion-{self._auto_n}"
+                return lambda: self._open(name, None, "motion")
+            return None
+        if ep.origin != "motion":
+            return None
+        ep.still_run = ep.still_run + 1 if activity < self.still_threshold else 0
+        if ep.still_run >= self.still_frames:
+            return lambda: self._close("stillness")
+        return None
+
+    # -- shutdown and status --------------------------------------------------------------
+    def drain(self, deadline_s: float) -> None:
+        """Finish: score what is waiting until the deadline, count the rest as dropped,
+        apply pending events, and end an open episode (final decision, reason shutdown)."""
+        t_end = time.monotonic() + deadline_s
+        while self.ring.pending() and time.monotonic() < t_end:
+            self.run_once()
+        left = self.ring.pending()
+        if left:
+            self.ring.release(left)
+            self.counters.dropped_at_shutdown += left
+        while self.inbox.events:
+            self._apply(self.inbox.events.popleft())
+        self._close("shutdown")
+
+    def counter_snapshot(self) -> dict[str, Any]:
+        """The status counters. Read from another thread while frames flow: the consumer's
+        counts first, then the producer's, ``received`` last, so a frame in flight shows in
+        ``pending`` (never negative) rather than twice or nowhere."""
+        c, ic = self.counters, self.ingest_counters
+        snap: dict[str, Any] = {
+            "decimated": c.decimated, "processed": c.processed, "published": c.published,
+            "outside_episode": c.outside_episode, "episodes": c.episodes, "decisions": c.decisions,
+            "missing": c.missing,
+        }
+        bad_seq, dropped_late = c.bad_seq, c.dropped_at_shutdown
+        bad_reasons = dict(ic.bad)
+        if bad_seq:
+            bad_reasons["seq"] = bad_seq
+        dropped = self.ring.dropped + dropped_late
+        control_rejected = ic.control_rejected + c.control_rejected
+        received = ic.received
+        bad = sum(bad_reasons.values())
+        snap.update(received=received, dropped=dropped, bad=bad, bad_reasons=bad_reasons,
+                    control_rejected=control_rejected)
+        snap["pending"] = received - (snap["processed"] + snap["decimated"] + snap["outside_episode"]
+                                      + dropped + bad)
+        return snap

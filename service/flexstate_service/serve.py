@@ -1,0 +1,97 @@
+"""``flexstate serve``: the streaming daemon (frames in, beliefs and decisions out over Zenoh).
+
+Also runnable as ``python -m flexstate_service.serve [flags]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from flexstate_clients.zenoh_args import add_zenoh_arguments
+
+__all__ = ["HELP", "add_arguments", "run", "main"]
+
+HELP = "run the streaming daemon: frames in, beliefs and early decisions out over Zenoh"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # Every default is None so the TOML file (--config) shows through where a flag is absent.
+    a = parser.add_argument
+    a("--model", default=None, metavar="FILE",
+      help="model file (default: the shipped 'dynamic' model)")
+    a("--source", default=None, metavar="SRC",
+      help="zenoh (frames on <prefix>/<cam>/frames; default), camera:INDEX_OR_URL or file:PATH")
+    a("--cam", default=None, help="camera id, one key chunk (default cam0)")
+    a("--prefix", default=None, help="key prefix (default flexstate)")
+    a("--stride", type=int, default=None, metavar="N",
+      help="process every N-th frame of an episode (default: the model's training stride)")
+    a("--config", default=None, metavar="FILE.toml", help="TOML configuration; flags override it")
+    a("--batch", type=int, default=None, metavar="B", help="most frames per feature batch (default 32)")
+    a("--ring", dest="ring_capacity", type=int, default=None, metavar="SLOTS",
+      help="frame ring capacity (default 512)")
+    a("--frame-shape", default=None, metavar="HxW",
+      help="frame size the daemon accepts (default: the model's training frames, else 256x256)")
+    a("--pace", default=None, help="file source: native (default), max, or a multiple such as 2")
+    a("--fps", type=float, default=None, help="file source: rate of a frame folder")
+    a("--loop", type=int, default=None, help="file source: passes over the file, 0 = forever (default 1)")
+    a("--exit-when-done", action="store_const", const=True, default=None,
+      help="file source: exit after the last pass is scored")
+    a("--episodes", default=None, choices=["auto", "control", "source", "motion"],
+      help="what delimits an episode: control messages, each file pass / the camera stream, "
+           "or motion (default auto: control for zenoh, source otherwise)")
+    a("--max-episode-frames", type=int, default=None, metavar="N",
+      help="end an episode after N source frames (default 0 = never)")
+    a("--decision-history", type=int, default=None, metavar="N",
+      help="recent decisions kept for late subscribers (default 64)")
+    a("--seed", type=int, default=None, help="key-point sampling seed (default: the model's)")
+    a("--log-level", default=None, choices=["debug", "info", "warning", "error"])
+    a("--log-format", default=None, choices=["kv", "json"], help="log lines on stderr (default kv)")
+    add_zenoh_arguments(parser)
+
+
+_FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "frame_shape",
+                "pace", "fps", "loop", "exit_when_done", "episodes", "max_episode_frames",
+                "decision_history", "seed", "log_level", "log_format")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from flexstate.errors import FlexstateError, ModelFileError
+    from flexstate.persist import load_model
+    from flexstate_service.config import load_config
+    from flexstate_service.daemon import Daemon, install_signal_handlers
+    from flexstate_service.logs import setup_logging
+
+    cfg = load_config(args.config, **{f: getattr(args, f, None) for f in _FLAG_FIELDS})
+    setup_logging(cfg.log_level, cfg.log_format)
+    spec = cfg.source_spec
+    if spec.kind == "file" and not Path(str(spec.target)).exists():
+        raise FlexstateError(f"--source file:{spec.target}: no such video file or frame folder")
+    if cfg.model is None:
+        from flexstate.zoo import default_model_path
+
+        try:
+            model_path = default_model_path("dynamic")
+        except FlexstateError as exc:
+            raise FlexstateError(f"no --model given and no shipped default model: {exc}") from None
+    else:
+        model_path = Path(cfg.model)
+        if not model_path.is_file():
+            raise ModelFileError(f"--model {model_path}: no such file (train one with `flexstate train`)")
+    model = load_model(model_path)
+    daemon = Daemon(cfg, model, model_path)
+    install_signal_handlers(daemon.stop)
+    return daemon.run(args)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from flexstate_service.cli import main as cli_main
+
+    return cli_main(["serve", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
