@@ -93,8 +93,14 @@ def format_decision(msg: dict[str, Any], style: Style = Style()) -> str:
     prob_s = f"p={prob:.3f}" if isinstance(prob, int | float) else "p=?"
     lat = msg.get("latency_ms")
     lat_s = f", {lat:.2f} ms" if isinstance(lat, int | float) else ""
+    frame, first = msg.get("frame"), msg.get("first_frame")
+    # The daemon numbers frames by the source's seq; first_frame says where the episode began.
+    if isinstance(frame, int) and isinstance(first, int):
+        where = f"frame {frame - first} (seq {frame})"
+    else:
+        where = f"frame {'?' if frame is None else frame}"
     text = (f"{kind:<5} decision {msg.get('cam', '?')} {msg.get('episode', '?')}: "
-            f"{action} {prob_s} at frame {msg.get('frame', '?')} "
+            f"{action} {prob_s} at {where} "
             f"(after {msg.get('n_processed', '?')} processed{lat_s})")
     line = style.highlight(f" {text} ")
     label = msg.get("label")

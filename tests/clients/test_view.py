@@ -45,6 +45,8 @@ def test_decision_line_checks_the_label() -> None:
     assert "EARLY" in text and "fold_ok p=0.930 at frame 87" in text and "right" in text
     assert "wrong" in format_decision({**msg, "label": "fold_fail"}, PLAIN)
     assert "label" not in format_decision(msg, PLAIN)
+    # A daemon numbering frames by seq says where the episode began: show both.
+    assert "at frame 7 (seq 87)" in format_decision({**msg, "first_frame": 80}, PLAIN)
 
 
 def test_style_colours_only_terminals() -> None:
