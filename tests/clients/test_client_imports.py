@@ -29,8 +29,9 @@ for module in sys.argv[1:]:
     if hasattr(m, "add_arguments"):
         import argparse
         m.add_arguments(argparse.ArgumentParser())
-heavy = sorted(n for n in sys.modules if n.split(".")[0] in ("cv2", "sklearn", "flexstate.data"))
-heavy += [n for n in ("flexstate.data", "flexstate.classify") if n in sys.modules]
+# The poison entries themselves are None; anything else by those names got imported.
+heavy = sorted(n for n, m in sys.modules.items() if m is not None
+               and (n.split(".")[0] in ("cv2", "sklearn") or n in ("flexstate.data", "flexstate.classify")))
 if heavy:
     raise SystemExit(f"heavy modules pulled in: {heavy}")
 print("ok")
