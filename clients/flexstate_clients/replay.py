@@ -2,11 +2,16 @@
 
 Each sequence of the dataset becomes one episode: an ``episode`` ``start`` message (unique
 episode id, the sequence's action as ``label``), its frames on ``<prefix>/<cam>/frames`` at
-``--rate`` x ``--speed`` frames a second, an ``end`` message; then the client waits (up to
-``--settle``) for the episode's final decision before the next one. Meanwhile it listens to
-beliefs and decisions, and it asks the daemon's ``status`` before and after so the report
-can account for every frame: ``sent = processed + decimated + dropped + rejected`` where
-``rejected`` = the daemon's ``bad`` + ``outside_episode`` counters (deltas over the run).
+``--rate`` x ``--speed`` frames a second, an ``end`` message, and straight on to the next
+sequence (the only gap is decoding it). Zenoh does not keep the order between the frames
+and episode keys; the daemon orders them by the sender's clock, so frames (``t_capture_ns``)
+and episode messages (``t_ns``) are stamped with this process's ``time.time_ns()``. After
+the last sequence the client waits (up to ``--settle``) for every final decision and for the
+daemon's counters. Meanwhile it listens to beliefs and decisions, and it asks the daemon's
+``status`` before and after so the report can account for every frame: ``sent = processed +
+decimated + dropped + rejected`` where ``rejected`` = the daemon's ``bad`` +
+``outside_episode`` counters (deltas over the run; another source feeding the same daemon
+meanwhile would show up in them too).
 
 Frames: payload = the H*W grey pixels, attachment = ``wire.frame_meta(seq, t_capture_ns,
 H, W)``. ``seq`` counts source frames over the whole run (0, 1, 2, ... across episodes and
@@ -234,12 +239,6 @@ class _EpisodeRecord:
     intervals_ns: list[int] = field(default_factory=list)
 
 
-def _episode_id(status: dict[str, Any]) -> str | None:
-    """The open episode's id in a status answer (``episode`` is a summary map or null)."""
-    ep = status.get("episode")
-    return ep.get("id") if isinstance(ep, dict) else ep
-
-
 def _frame_in_sequence(decision: dict[str, Any] | None) -> int | None:
     """The decision's frame counted from the sequence's first frame: the daemon numbers
     frames by seq and says where the episode began (``first_frame``)."""
@@ -273,9 +272,9 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
             session.declare_subscriber(keys.decision, inbox.on_decision)]
     # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
-    # achieved rate shows it. Frames and episode messages travel on different keys, and a
-    # receiver's callbacks for different keys may run on different threads, so the order
-    # between them is not guaranteed: the episode boundaries are synchronised below.
+    # achieved rate shows it. Frames and episode messages travel on different keys, whose
+    # relative order Zenoh does not keep: the daemon orders them by the sender's clock, so
+    # both are stamped with this process's time.time_ns().
     frames_pub = session.declare_publisher(
         keys.frames, encoding=encoding(wire.SCHEMA_FRAME, "application/octet-stream"),
         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -344,10 +343,6 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                 records.append(rec)
                 episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
                                                  sequence.label))
-                # The first frame must not overtake the start: wait until the daemon has it.
-                n_started = len(records)
-                wait_status(lambda st, d, ep=rec.episode, n=n_started: _episode_id(st) == ep
-                            or d.get("episodes", 0) >= n, opts.settle, f"start of {rec.episode}")
                 pacer = Pacer(opts.effective_rate)
                 first = last = 0
                 # A short switch interval lets the belief callbacks take the GIL from the
@@ -370,16 +365,16 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                     send_ns += last - first
                 finally:
                     sys.setswitchinterval(old_switch)
-                # The end must not overtake the last frames: wait until the daemon is through
-                # every frame sent so far.
-                wait_status(lambda st, d, n=next_seq: finished(d) >= n, opts.settle,
-                            f"the last frames of {rec.episode}")
                 episode_pub.put(wire.episode_msg("end", rec.episode, time.time_ns(),
                                                  sequence.label))
-                if not inbox.wait_decision(rec.episode, "final", opts.settle, show):
-                    log(f"no final decision for {rec.episode} ({sequence.path}) "
-                        f"within {opts.settle:g} s")
+                show()
         sent = next_seq
+        # The daemon applies an end once it knows no earlier frame is still on the way, so
+        # the final decisions come a little after the last frame.
+        for rec in records:
+            if not inbox.wait_decision(rec.episode, "final", opts.settle, show):
+                log(f"no final decision for {rec.episode} ({rec.seq.path}) "
+                    f"within {opts.settle:g} s")
         # Let the daemon finish: its counters must cover every frame sent.
         delta = wait_status(lambda st, d: d.get("received", 0) >= sent and finished(d) >= sent,
                             opts.settle, "the daemon's counters for every frame sent")
