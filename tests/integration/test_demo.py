@@ -1,0 +1,110 @@
+"""``flexstate demo``: daemon subprocess + replay + live decisions + summary, exit 0."""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import ellipse_sequence, free_port
+from synthetic import write_video
+
+from flexstate_service.cli import COMMANDS
+
+N_FRAMES = 40
+PLAN = [("heighten", 701), ("widen", 702), ("widen", 703)]
+
+
+def _demo(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "flexstate_service.cli", "demo", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _nobody_listens(port: int) -> bool:
+    # connect, not bind: the daemon's closed connections may linger in TIME_WAIT.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    for i, (action, seed) in enumerate(PLAN):
+        (data / action).mkdir(parents=True, exist_ok=True)
+        write_video(data / action / f"seq{i}.avi", ellipse_sequence(action, N_FRAMES, seed=seed))
+    report_path = tmp_path / "report.json"
+    # Someone already holds the endpoint asked for: the demo must move to a free port.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        taken = busy.getsockname()[1]
+        proc = _demo("--model", str(tiny_model_path), "--data", str(data),
+                     "--endpoint", f"tcp/127.0.0.1:{taken}", "--report", str(report_path))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert f"tcp/127.0.0.1:{taken} is taken" in out
+    used = int(re.search(r"daemon up on tcp/127\.0\.0\.1:(\d+)", out).group(1))
+    assert used != taken
+
+    # Live decisions, then one summary row per sequence.
+    assert out.count("EARLY decision") == len(PLAN) and out.count("FINAL decision") == len(PLAN)
+    assert out.index("FINAL decision") < out.index("every frame accounted for")
+    for i, (action, _) in enumerate(PLAN):
+        assert re.search(rf"^{action}/seq{i}\s+{action}\s", out, re.M), out
+    assert "every frame accounted for: yes" in out
+    report = json.loads(report_path.read_text())
+    assert all(s["final_decision"] is not None for s in report["sequences"])
+    right = sum(s["correct"] for s in report["sequences"])
+    assert f"accuracy: {right}/{len(PLAN)} first decisions right" in out
+    # The daemon was stopped: nobody listens on its port any more.
+    assert _nobody_listens(used)
+
+
+def test_demo_says_why_when_the_daemon_cannot_start(tmp_path: Path) -> None:
+    bad = tmp_path / "broken.flexmodel"
+    bad.write_bytes(b"not a model at all")
+    data = tmp_path / "data" / "widen"
+    data.mkdir(parents=True)
+    write_video(data / "s.avi", ellipse_sequence("widen", 10, seed=1))
+    proc = _demo("--model", str(bad), "--data", str(data.parent),
+                 "--endpoint", f"tcp/127.0.0.1:{free_port()}", timeout=60)
+    assert proc.returncode == 2
+    assert "the daemon exited with code" in proc.stderr and "broken.flexmodel" in proc.stderr
+    assert "Traceback (most recent call last)" not in proc.stderr.split("daemon exited")[0]
+
+
+def test_demo_missing_model_file_is_one_clear_line(tmp_path: Path) -> None:
+    proc = _demo("--model", str(tmp_path / "nope.flexmodel"), "--data", str(tmp_path))
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"flexstate demo: error: --model {tmp_path / 'nope.flexmodel'}: no such file"
+
+
+def _default_demo_possible() -> str | None:
+    from flexstate.zoo import available
+
+    if "dynamic" not in available():
+        return "no shipped 'dynamic' model yet"
+    if "simulate" not in COMMANDS:
+        return "no simulate command"
+    try:
+        import importlib
+
+        importlib.import_module(COMMANDS["simulate"])
+    except ModuleNotFoundError:
+        return "the simulate command is not built yet"
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_default_demo_possible() is not None, reason=str(_default_demo_possible()))
+def test_demo_default_simulates_and_uses_the_shipped_model(tmp_path: Path) -> None:
+    proc = _demo("-n", "2", "--seed", "5", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
+                 "--report", str(tmp_path / "r.json"), timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "simulating 2 sequences (seed 5)" in proc.stdout
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert len(report["sequences"]) == 2 and report["accounted"] is True
+    assert all(s["final_decision"] is not None and s["label"] for s in report["sequences"])
