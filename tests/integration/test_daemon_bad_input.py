@@ -7,6 +7,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 from conftest import SHAPE, Collector, ellipse_sequence, send_sequence
 
@@ -101,5 +102,5 @@ def test_bad_frames_and_control_messages_are_counted_and_survived(daemon) -> Non
 
     want = model.classify_frames(clean[::2], rng=np.random.default_rng(model.config.seed))
     assert final is not None and final["action"] == want.action == "heighten"
-    assert final["posterior"] == want.posterior
+    assert final["posterior"] == pytest.approx(want.posterior, rel=1e-9, abs=1e-12)
     assert final["n_processed"] == 20

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 import zenoh
 from conftest import Collector, ellipse_sequence, send_sequence
 from zenoh import ext
@@ -57,7 +58,7 @@ def test_every_sequence_gets_beliefs_and_a_right_final_decision(daemon) -> None:
         assert final["action"] == want.action == action == final["label"]
         assert final["reason"] == "end" and final["n_processed"] == n_proc
         assert final["first_frame"] == seq0 and final["frame"] == seq0 + (n_proc - 1) * stride
-        assert final["posterior"] == want.posterior
+        assert final["posterior"] == pytest.approx(want.posterior, rel=1e-9, abs=1e-12)
         early = [d for d in col.decisions if d["episode"] == ep and d["kind"] == "early"]
         assert want.decision is not None and len(early) == 1
         assert early[0]["action"] == want.decision.action

@@ -7,9 +7,10 @@ import time
 
 import numpy as np
 import pytest
-from flexstate_service.ring import FrameRing
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from flexstate_service.ring import FrameRing
 
 SHAPE = (8, 12)
 

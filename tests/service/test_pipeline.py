@@ -1,0 +1,167 @@
+"""The pipeline without Zenoh: frames pushed into a real ring, messages collected from the
+sink. Episodes, ordering by sender time, decimation, batching, motion, max length, drain."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from synthetic import SHAPE, ellipse_sequence, train_tiny_model
+
+from flexstate_clients import wire
+from flexstate_service.pipeline import Pipeline
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import ControlInbox, IngestCounters
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.beliefs: list[dict[str, Any]] = []
+        self.decisions: list[dict[str, Any]] = []
+
+    def belief(self, msg: dict[str, Any], packed: bytes) -> None:
+        assert wire.check_belief(packed) == msg
+        self.beliefs.append(msg)
+
+    def decision(self, msg: dict[str, Any], packed: bytes) -> None:
+        assert wire.check_decision(packed) == msg
+        self.decisions.append(msg)
+
+    def finals(self) -> list[dict[str, Any]]:
+        return [d for d in self.decisions if d["kind"] == "final"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return train_tiny_model()
+
+
+class Rig:
+    def __init__(self, model, **kw: Any) -> None:
+        self.ring = FrameRing(kw.pop("capacity", 256), SHAPE)
+        self.counters = IngestCounters()
+        self.inbox = ControlInbox(self.ring, self.counters)
+        self.sink = ListSink()
+        self.pipe = Pipeline(model, self.ring, self.inbox, self.counters, self.sink, cam="c",
+                             stride=kw.pop("stride", model.config.stride), seed=model.config.seed, **kw)
+
+    def push(self, frames: np.ndarray, seq0: int = 0, t0: int = 1000) -> None:
+        for i, f in enumerate(frames):
+            self.counters.received += 1
+            # t_receive 0: long ago, so frames outside an episode are not held for a start
+            assert self.ring.try_push(f, seq0 + i, t0 + seq0 + i, 0)
+
+    def run(self) -> None:
+        while self.pipe.run_once():
+            pass
+        self.pipe.run_once()
+
+    def counters_add_up(self) -> dict[str, Any]:
+        c = self.pipe.counter_snapshot()
+        assert c["received"] == (c["processed"] + c["decimated"] + c["dropped"] + c["bad"]
+                                 + c["outside_episode"] + c["pending"])
+        return c
+
+
+@pytest.mark.parametrize("batch", [1, 3, 32])
+def test_beliefs_match_the_offline_model_at_any_batch_size(model, batch: int) -> None:
+    frames = ellipse_sequence("widen", 30, seed=12)
+    rig = Rig(model, batch=batch)
+    rig.inbox.offer("start", "e", "widen")
+    rig.push(frames)
+    rig.inbox.offer("end", "e")
+    rig.run()
+    want = model.classify_frames(frames[::2], rng=np.random.default_rng(model.config.seed))
+    np.testing.assert_allclose([b["posterior"] for b in rig.sink.beliefs], want.trace, rtol=1e-9, atol=1e-12)
+    assert [b["frame"] for b in rig.sink.beliefs] == list(range(0, 30, 2))
+    (final,) = rig.sink.finals()
+    assert final["action"] == want.action and final["posterior"] == pytest.approx(want.posterior, rel=1e-9)
+    c = rig.counters_add_up()
+    assert c["processed"] == 15 and c["decimated"] == 15 and c["pending"] == 0
+
+
+def test_control_events_are_ordered_by_sender_time(model) -> None:
+    frames = ellipse_sequence("heighten", 40, seed=1)
+    rig = Rig(model, stride=1)
+    # The start and the end both arrive before most of their frames (Zenoh reorders keys).
+    rig.inbox.offer("start", "e", t_ns=1000 + 5)
+    rig.push(frames[:10])
+    rig.inbox.offer("end", "e", t_ns=1000 + 20)
+    rig.push(frames[10:], seq0=10)
+    rig.run()
+    assert [b["frame"] for b in rig.sink.beliefs] == list(range(5, 20))
+    c = rig.counters_add_up()
+    assert c["outside_episode"] == 5 + 20 and c["processed"] == 15
+
+
+def test_seq_must_increase_and_resets_at_start(model) -> None:
+    f = ellipse_sequence("widen", 10, seed=2)
+    rig = Rig(model, stride=1)
+    rig.inbox.offer("start", "a")
+    rig.push(f[:5], seq0=10)
+    for seq in (12, 15, 15):  # out of order, fine, duplicate
+        rig.counters.received += 1
+        rig.ring.try_push(f[5], seq, 0, 0)
+    rig.run()
+    rig.inbox.offer("start", "b")   # a new episode: seq may start over
+    rig.push(f[:3], seq0=0)
+    rig.run()
+    assert [b["frame"] for b in rig.sink.beliefs if b["episode"] == "a"] == [10, 11, 12, 13, 14, 15]
+    assert [b["frame"] for b in rig.sink.beliefs if b["episode"] == "b"] == [0, 1, 2]
+    c = rig.counters_add_up()
+    assert c["bad_reasons"] == {"seq": 2}
+    assert [d["reason"] for d in rig.sink.finals()] == ["superseded"]
+
+
+def test_motion_starts_and_stillness_ends_an_episode(model) -> None:
+    still = np.repeat(ellipse_sequence("widen", 1, seed=5), 10, axis=0)
+    moving = ellipse_sequence("widen", 30, seed=6)   # jitters by a few pixels every frame
+    still_after = np.repeat(moving[-1:], 12, axis=0)
+    rig = Rig(model, stride=1, episode_mode="motion", motion_threshold=2.0, still_threshold=0.5,
+              still_frames=5)
+    rig.push(np.concatenate([still, moving, still_after]))
+    rig.run()
+    (final,) = rig.sink.finals()
+    assert final["episode"] == "motion-1" and final["reason"] == "stillness"
+    assert final["first_frame"] == 10
+    # Still frames 40..43 are still scored; the 5th still one (44) ends it before it is taken.
+    assert final["frame"] == 43 and final["n_processed"] == 34
+    c = rig.counters_add_up()
+    assert c["outside_episode"] == 10 + 8 and c["episodes"] == 1
+
+
+def test_max_episode_frames_ends_it(model) -> None:
+    rig = Rig(model, stride=2, max_episode_frames=10)
+    rig.inbox.offer("start", "long")
+    rig.push(ellipse_sequence("widen", 25, seed=7))
+    rig.run()
+    (final,) = rig.sink.finals()
+    assert final["reason"] == "max_length" and final["frame"] == 8 and final["n_processed"] == 5
+    c = rig.counters_add_up()
+    assert c["outside_episode"] == 15 and c["decimated"] == 5
+    rig.inbox.offer("end", "long")  # its end comes later: no episode by that name is open
+    rig.run()
+    assert rig.pipe.counter_snapshot()["control_rejected"] == 1
+
+
+def test_drain_scores_what_waits_and_closes_the_episode(model) -> None:
+    rig = Rig(model)
+    rig.inbox.offer("start", "cut", "heighten")
+    rig.push(ellipse_sequence("heighten", 20, seed=8))
+    rig.pipe.drain(5.0)   # SIGTERM path: nothing ran yet
+    (final,) = rig.sink.finals()
+    assert final["reason"] == "shutdown" and final["n_processed"] == 10 and final["label"] == "heighten"
+    c = rig.counters_add_up()
+    assert c["pending"] == 0 and c["dropped"] == 0
+
+
+def test_drain_past_its_deadline_counts_the_rest_as_dropped(model) -> None:
+    rig = Rig(model)
+    rig.inbox.offer("start", "cut")
+    rig.push(ellipse_sequence("heighten", 20, seed=8))
+    rig.pipe.drain(0.0)
+    c = rig.counters_add_up()
+    assert c["dropped"] == 20 and c["processed"] == 0
+    (final,) = rig.sink.finals()
+    assert final["action"] is None and final["n_processed"] == 0

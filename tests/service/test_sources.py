@@ -1,0 +1,189 @@
+"""Sources and the ring's producer side: validation, pacing, retry with back-off.
+
+The camera is hardware, so ``FakeCapture`` stands in for ``cv2.VideoCapture``: it plays a
+real video file the test writes, and can refuse to open or "unplug" on a script.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+from synthetic import SHAPE, ellipse_sequence, write_video
+
+from flexstate_clients import wire
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import (
+    Backoff,
+    CameraSource,
+    ControlInbox,
+    FileSource,
+    Ingest,
+    IngestCounters,
+)
+
+
+def make(capacity: int = 256, shape: tuple[int, int] = SHAPE):
+    ring = FrameRing(capacity, shape)
+    counters = IngestCounters()
+    return ring, counters, Ingest(ring, counters), ControlInbox(ring, counters)
+
+
+def drain(ring: FrameRing) -> tuple[np.ndarray, np.ndarray]:
+    out = np.zeros((ring.pending(), *ring.shape), np.uint8)
+    seqs = np.zeros(len(out), np.int64)
+    ring.pop_into(out, seqs)
+    return out, seqs
+
+
+def test_ingest_wire_validation() -> None:
+    ring, counters, ingest, _ = make(capacity=2)
+    H, W = SHAPE
+    img = ellipse_sequence("widen", 1)[0]
+    assert ingest.offer_wire(img.tobytes(), wire.frame_meta(5, 123, H, W))
+    assert not ingest.offer_wire(b"", wire.frame_meta(6, 0, H, W))
+    assert not ingest.offer_wire(img.tobytes(), None)
+    assert not ingest.offer_wire(img.tobytes(), b"\x93garbage")
+    assert not ingest.offer_wire(img[:32].tobytes(), wire.frame_meta(7, 0, H // 2, W))  # another shape
+    assert not ingest.offer_wire(img.tobytes()[:-1], wire.frame_meta(8, 0, H, W))       # size mismatch
+    assert ingest.offer_wire(img.tobytes(), wire.frame_meta(9, 0, H, W))
+    assert not ingest.offer_wire(img.tobytes(), wire.frame_meta(10, 0, H, W))  # ring full: dropped
+    assert counters.received == 8
+    assert counters.bad == {"empty": 1, "wire": 3, "shape": 1}
+    assert ring.dropped == 1
+    frames, seqs = drain(ring)
+    assert seqs.tolist() == [5, 9] and np.array_equal(frames[0], img)
+    assert ring.t_capture_ns[0] == 123
+
+
+def test_ingest_frame_checks_dtype_and_shape() -> None:
+    ring, counters, ingest, _ = make()
+    assert not ingest.offer_frame(np.zeros(SHAPE, np.float32), 0, 0)
+    assert not ingest.offer_frame(np.zeros((10, 10), np.uint8), 1, 0)
+    assert ingest.offer_frame(np.zeros(SHAPE, np.uint8), 2, 0)
+    assert counters.bad == {"dtype": 1, "shape": 1} and ring.pending() == 1
+
+
+def test_file_source_passes_seq_and_episodes(tmp_path) -> None:
+    frames = ellipse_sequence("widen", 12, seed=2)
+    clip = write_video(tmp_path / "c.avi", frames, fps=50)
+    ring, counters, ingest, inbox = make(capacity=4)   # smaller than the file: pace=max must wait
+    stop = threading.Event()
+    src = FileSource(clip, ingest, inbox, stop, pace="max", loop=2, episode_per_pass=True)
+    got: list[int] = []
+    imgs: list[np.ndarray] = []
+    src.start()
+    out = np.zeros((4, *SHAPE), np.uint8)
+    seqs = np.zeros(4, np.int64)
+    while not (src.finished.is_set() and ring.pending() == 0):
+        n = ring.pop_into(out, seqs)
+        got += seqs[:n].tolist()
+        imgs += [o.copy() for o in out[:n]]
+        time.sleep(0.001)
+    src.join(1)
+    assert got == list(range(24)) and ring.dropped == 0
+    assert np.array_equal(np.stack(imgs[:12]), frames)  # lossless file, same pixels
+    ev = [(e.kind, e.episode, e.position) for e in inbox.events]
+    assert ev == [("start", "c#0", 0), ("end", "c#0", 12), ("start", "c#1", 12), ("end", "c#1", 24)]
+    assert src.status.state == "done" and src.status.frames == 24 and counters.received == 24
+
+
+def test_file_source_frame_folder_at_its_rate(tmp_path) -> None:
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    frames = ellipse_sequence("heighten", 10, seed=3)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), f)
+    ring, _, ingest, inbox = make()
+    stop = threading.Event()
+    src = FileSource(folder, ingest, inbox, stop, pace="native", fps=100.0)
+    t0 = time.perf_counter()
+    src.start()
+    src.finished.wait(5)
+    elapsed = time.perf_counter() - t0
+    assert elapsed >= 9 / 100  # frame i is not emitted before i / fps
+    out, seqs = drain(ring)
+    assert seqs.tolist() == list(range(10)) and np.array_equal(out, frames)
+
+
+def test_missing_file_is_retried_with_backoff_not_fatal(tmp_path) -> None:
+    ring, _, ingest, inbox = make()
+    stop = threading.Event()
+    path = tmp_path / "later.avi"
+    src = FileSource(path, ingest, inbox, stop, pace="max", retry_initial_s=0.02, retry_max_s=0.05)
+    src.start()
+    t_end = time.monotonic() + 5
+    while src.status.retries < 3 and time.monotonic() < t_end:
+        time.sleep(0.01)
+    assert src.status.state == "retrying" and src.status.retries >= 3
+    assert "no such video file" in src.status.last_error
+    write_video(path, ellipse_sequence("widen", 5), fps=50)   # the file appears: it recovers
+    assert src.finished.wait(5)
+    assert src.status.state == "done" and ring.pending() == 5
+
+
+def test_backoff_doubles_to_the_cap() -> None:
+    b = Backoff(0.5, 3.0)
+    assert [b.next() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    b.reset()
+    assert b.next() == 0.5
+
+
+class FakeCapture:
+    """Stands in for cv2.VideoCapture: plays a real video file (as BGR, like a camera),
+    refuses to open ``fail_opens`` times, and "unplugs" after ``unplug_after`` frames of the
+    first successful opening."""
+
+    opens = 0
+
+    def __init__(self, path: str, *, fail_opens: int = 0, unplug_after: int | None = None) -> None:
+        type(self).opens += 1
+        self._ok = type(self).opens > fail_opens
+        self._cap = cv2.VideoCapture(path) if self._ok else None
+        self._left = unplug_after if type(self).opens == fail_opens + 1 else None
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+        return self._ok and self._cap.isOpened()
+
+    def read(self):
+        if self._left is not None:
+            if self._left <= 0:
+                return False, None
+            self._left -= 1
+        ok, img = self._cap.read()
+        if not ok:  # loop the file like a camera that never ends
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, img = self._cap.read()
+        return ok, img
+
+    def release(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+
+
+def test_camera_reconnects_after_failures(tmp_path) -> None:
+    frames = ellipse_sequence("widen", 8, seed=4)
+    clip = str(write_video(tmp_path / "cam.avi", frames, fps=100))
+    FakeCapture.opens = 0
+    ring, counters, ingest, inbox = make(capacity=64)
+    stop = threading.Event()
+    src = CameraSource(0, ingest, inbox, stop, episode_per_stream=True, max_read_failures=3,
+                       retry_initial_s=0.01, retry_max_s=0.02,
+                       capture_factory=lambda target: FakeCapture(clip, fail_opens=2, unplug_after=5))
+    src.start()
+    t_end = time.monotonic() + 5
+    while ring.pending() < 20 and time.monotonic() < t_end:
+        time.sleep(0.005)
+    stop.set()
+    src.join(2)
+    # Two failed opens, one unplug, each retried; frames kept coming after the reconnect.
+    assert FakeCapture.opens >= 4 and src.status.retries == 3
+    out, seqs = drain(ring)
+    assert len(seqs) >= 20 and seqs.tolist() == list(range(len(seqs)))  # seq counts across reconnects
+    assert np.array_equal(out[:5], frames[:5])  # BGR camera frames arrive grey
+    assert np.array_equal(out[5:13], frames)    # after the reconnect, from the top
+    assert [(e.kind, e.origin) for e in inbox.events] == [("start", "source")]
+    assert counters.bad == {}
+    assert src.status.state == "stopped"
