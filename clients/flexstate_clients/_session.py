@@ -22,6 +22,7 @@ __all__ = [
     "keys_from_args",
     "key_for",
     "client_config",
+    "open_session",
     "describe_endpoints",
     "encoding",
     "decode",
@@ -77,6 +78,26 @@ def client_config(args: argparse.Namespace):
         return zenoh_config(args, role="client")
     except ValueError as exc:
         raise FlexstateError(str(exc)) from None
+
+
+def open_session(args: argparse.Namespace, timeout: float = 0.0):
+    """``zenoh.open`` with the client's configuration (use it in a ``with``).
+
+    In client mode Zenoh fails at once when no router answers; this retries for ``timeout``
+    seconds (a router or daemon that is still starting), then raises NoAnswerError."""
+    import zenoh
+
+    conf = client_config(args)
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's source location
+                raise NoAnswerError(f"cannot open a Zenoh session towards "
+                                    f"{describe_endpoints(args)}: {reason}") from None
+            time.sleep(0.5)
 
 
 def describe_endpoints(args: argparse.Namespace) -> str:

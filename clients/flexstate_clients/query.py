@@ -16,9 +16,9 @@ from . import wire
 from ._session import (
     NoAnswerError,
     add_client_arguments,
-    client_config,
     describe_endpoints,
     key_for,
+    open_session,
     query_all,
     query_one,
 )
@@ -46,14 +46,17 @@ def _dump(msg: dict[str, Any], compact: bool) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
     if args.timeout <= 0:
         print("flexstate query: error: --timeout must be positive", file=sys.stderr)
         return 2
     key = key_for(args, args.what)
     schema = _SCHEMAS[args.what]
-    with zenoh.open(client_config(args)) as session:
+    try:
+        session = open_session(args)
+    except NoAnswerError as exc:
+        print(f"flexstate query: error: {exc}", file=sys.stderr)
+        return EXIT_NO_ANSWER
+    with session:
         try:
             if args.cam == "*":
                 # One round to collect every camera (after waiting for at least one).

@@ -50,10 +50,10 @@ from . import wire
 from ._session import (
     NoAnswerError,
     add_client_arguments,
-    client_config,
     describe_endpoints,
     encoding,
     keys_from_args,
+    open_session,
     query_one,
     wait_matching,
 )
@@ -568,7 +568,6 @@ def check_report(report: dict[str, Any]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
 
     from flexstate.data import read_frames  # OpenCV comes in here, never at import
 
@@ -587,13 +586,13 @@ def run(args: argparse.Namespace) -> int:
     def log(text: str) -> None:
         print(f"flexstate replay: {text}", file=sys.stderr, flush=True)
 
-    with zenoh.open(client_config(args)) as session:
-        try:
+    try:
+        with open_session(args, timeout=opts.connect_timeout) as session:
             report = replay(session, keys, sequences, opts, load=read_frames,
                             on_decision=on_decision, log=log)
-        except NoAnswerError as exc:
-            print(f"flexstate replay: error: {exc}", file=sys.stderr)
-            return EXIT_NO_DAEMON
+    except NoAnswerError as exc:
+        print(f"flexstate replay: error: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2) if args.json else report_table(report))

@@ -19,7 +19,7 @@ import time
 from typing import Any, TextIO
 
 from . import wire
-from ._session import add_client_arguments, client_config, decode, key_for
+from ._session import NoAnswerError, add_client_arguments, decode, key_for, open_session
 from ._view import Style, format_belief, format_decision
 
 __all__ = ["HELP", "add_arguments", "run", "View"]
@@ -102,7 +102,6 @@ class View:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
     from zenoh import ext
 
     max_rate = args.max_rate if args.max_rate is not None else (0.0 if args.json else 20.0)
@@ -126,7 +125,12 @@ def run(args: argparse.Namespace) -> int:
 
     deadline = time.monotonic() + args.duration if args.duration else None
     bad = 0
-    with zenoh.open(client_config(args)) as session:
+    try:
+        session = open_session(args)
+    except NoAnswerError as exc:
+        print(f"flexstate sub: error: {exc}", file=sys.stderr)
+        return 3
+    with session:
         history = None if args.no_history else ext.HistoryConfig(detect_late_publishers=True)
         subs = [ext.declare_advanced_subscriber(session, key_for(args, "decision"),
                                                 handover("decision"), history=history)]

@@ -1,17 +1,13 @@
-"""Fixtures for the client tests: a free loopback endpoint and the stand-in daemon on it."""
+"""Fixtures for the client tests: a free loopback endpoint and the stand-in daemon on it.
+
+Helpers live in ``standin_daemon`` (import them from there, not from ``conftest``: with
+several conftest.py files in the suite, ``import conftest`` may find another one).
+"""
 
 from __future__ import annotations
 
-import socket
-
 import pytest
-from standin_daemon import StandInDaemon
-
-
-def free_endpoint() -> str:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+from standin_daemon import StandInDaemon, free_endpoint
 
 
 @pytest.fixture

@@ -8,8 +8,7 @@ import sys
 
 import numpy as np
 import zenoh
-from conftest import free_endpoint
-from standin_daemon import StandInDaemon, peer_config, send_episode, wait_until
+from standin_daemon import StandInDaemon, free_endpoint, peer_config, send_episode, wait_until
 
 from flexstate_service.cli import main
 

@@ -9,8 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_endpoint
-from standin_daemon import StandInDaemon
+from standin_daemon import StandInDaemon, free_endpoint
 
 from flexstate.data import find_dataset, read_frames
 from flexstate.errors import FlexstateError

@@ -10,10 +10,16 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ellipse_sequence, free_port
-from synthetic import write_video
+from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate_service.cli import COMMANDS
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
 
 N_FRAMES = 40
 PLAN = [("heighten", 701), ("widen", 702), ("widen", 703)]

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ACTIONS, ellipse_sequence
-from synthetic import write_video
+from synthetic import ACTIONS, ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate.data import read_frames
 from flexstate.persist import load_model
