@@ -5,8 +5,8 @@
    dataset;
 3. starts ``flexstate serve`` as a subprocess on the embedded loopback endpoint
    (``tcp/127.0.0.1:7447``; a free port if that one is taken), waits until it answers;
-4. replays the sequences to it at 1000 frames/s (``--rate``/``--speed``), printing each
-   decision as it comes;
+4. replays the sequences to it at 1000 frames/s (``--rate``/``--speed``), printing a few
+   belief lines a second (per-action posteriors as bars) and each decision as it comes;
 5. prints a summary table (decision against label for every sequence, accuracy, rate,
    latency), stops the daemon (or keeps it serving with ``--keep-running``) and exits 0.
 
@@ -23,6 +23,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,8 +31,8 @@ from typing import Any
 from flexstate.errors import FlexstateError
 
 from . import wire
-from ._session import NoAnswerError, query_one
-from ._view import Style, format_decision, format_table
+from ._session import NoAnswerError, decode, query_one
+from ._view import Style, format_belief, format_decision, format_table
 from .zenoh_args import DEFAULT_ENDPOINT
 
 __all__ = ["HELP", "add_arguments", "run", "DaemonProcess", "pick_endpoint", "summary_table"]
@@ -64,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cam", default=wire.DEFAULT_CAM, help="camera id")
     parser.add_argument("--report", default=None, metavar="FILE",
                         help="write the replay report as JSON to FILE")
+    parser.add_argument("--belief-rate", type=float, default=10.0, metavar="HZ",
+                        help="belief lines a second while replaying (default: 10; 0 = none)")
     parser.add_argument("--keep-running", action="store_true",
                         help="leave the daemon serving after the replay, until Ctrl-C")
 
@@ -200,8 +203,25 @@ def run(args: argparse.Namespace) -> int:
     out = sys.stdout
     style = Style.for_stream(out)
 
+    printing = threading.Lock()  # belief lines come from Zenoh's thread, the rest from here
+
     def say(text: str) -> None:
-        print(text, file=out, flush=True)
+        with printing:
+            print(text, file=out, flush=True)
+
+    last_belief = [0.0]
+
+    def on_belief(sample: Any) -> None:
+        # Throttle before decoding: at 1 kHz most beliefs are not shown.
+        now = time.monotonic()
+        if now - last_belief[0] < 1.0 / args.belief_rate:
+            return
+        try:
+            msg = decode(sample.payload.to_bytes(), wire.SCHEMA_BELIEF)
+        except wire.WireError:
+            return  # the replay's report counts undecodable messages
+        last_belief[0] = now
+        say(format_belief(msg, style))
 
     with tempfile.TemporaryDirectory(prefix="flexstate-demo-") as tmp:
         tmpdir = Path(tmp)
@@ -229,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
                     "watch the beliefs with `flexstate sub`"
                     + (f" -e {endpoint}" if endpoint != DEFAULT_ENDPOINT else ""))
                 opts = ReplayOptions(rate=args.rate, speed=args.speed, where=endpoint)
+                if args.belief_rate > 0:
+                    session.declare_subscriber(keys.belief, on_belief)
                 try:
                     report = replay(session, keys, sequences, opts, load=read_frames,
                                     on_decision=lambda m: say(format_decision(m, style)),

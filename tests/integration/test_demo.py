@@ -55,7 +55,8 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     used = int(re.search(r"daemon up on tcp/127\.0\.0\.1:(\d+)", out).group(1))
     assert used != taken
 
-    # Live decisions, then one summary row per sequence.
+    # Live beliefs (bars per action) and decisions, then one summary row per sequence.
+    assert re.search(r"^cam0 replay-\S+ f\s*\d+ .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out
     assert out.count("EARLY decision") == len(PLAN) and out.count("FINAL decision") == len(PLAN)
     assert out.index("FINAL decision") < out.index("every frame accounted for")
     for i, (action, _) in enumerate(PLAN):
