@@ -83,7 +83,7 @@ def test_replay_report_matches_the_daemon_and_the_model(daemon, dataset: Path, t
     assert "accounted        yes" in proc.stdout
 
 
-def test_query_answers_after_a_replay(daemon, dataset: Path, tmp_path: Path) -> None:
+def test_query_and_a_late_sub_answer_after_a_replay(daemon, dataset: Path, tmp_path: Path) -> None:
     report_path = tmp_path / "report.json"
     seq = dataset / "widen" / "seq1.avi"
     proc = _cli("replay", str(seq), "--label", "widen", *_target(daemon), "--report", str(report_path),
@@ -104,3 +104,14 @@ def test_query_answers_after_a_replay(daemon, dataset: Path, tmp_path: Path) -> 
     assert b["episode"] == report["sequences"][0]["episode"]
     assert b["frame"] == N_FRAMES - 1 - (N_FRAMES - 1) % load_model(daemon.model_path).config.stride
     assert b["actions"] == list(ACTIONS)
+
+    # A live view started after the replay still gets that episode's decisions (the
+    # daemon's decision cache), early first.
+    late = _cli("sub", "--decisions-only", "--json", "--count", "2", "--duration", "15",
+                *_target(daemon))
+    assert late.returncode == 0, late.stderr
+    got = [json.loads(x) for x in late.stdout.splitlines()]
+    ep = report["sequences"][0]["episode"]
+    assert [(d["topic"], d["episode"], d["kind"]) for d in got] == [
+        ("decision", ep, "early"), ("decision", ep, "final")]
+    assert got[1]["action"] == report["sequences"][0]["final_decision"]
