@@ -1,0 +1,68 @@
+"""Writing simulated sequences: lossless grey video files and a contact sheet.
+
+Videos are AVI with the FFV1 codec (lossless): the frames read back through OpenCV are
+bit-identical to the frames written, which is checked by the tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flexstate.errors import DatasetError
+
+__all__ = ["VIDEO_SUFFIX", "write_video", "pick_frames", "contact_sheet", "write_contact_sheet"]
+
+VIDEO_SUFFIX = ".avi"
+_FOURCC = "FFV1"
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: float) -> None:
+    """Write ``(T, H, W)`` uint8 grey frames to ``path`` as lossless FFV1 AVI at ``fps``."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise DatasetError(f"{path}: need (T, H, W) uint8 frames, got {frames.shape} {frames.dtype}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames.shape[1:]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps), (w, h), isColor=False)
+    if not writer.isOpened():
+        raise DatasetError(f"{path}: OpenCV cannot open an {_FOURCC} video writer here")
+    try:
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame))
+    finally:
+        writer.release()
+
+
+def pick_frames(n_frames: int, n_columns: int = 8) -> np.ndarray:
+    """Indices of ``n_columns`` frames evenly spaced over a sequence, first and last included."""
+    return np.linspace(0, n_frames - 1, n_columns).round().astype(int)
+
+
+def contact_sheet(rows: Sequence[tuple[str, np.ndarray, np.ndarray]], tile: int = 128) -> np.ndarray:
+    """A grey image with one row per ``(caption, frames (K, H, W), frame_numbers (K,))``,
+    each frame scaled to ``tile`` pixels with its frame number on it."""
+    pad = 18
+    n_columns = max(len(r[1]) for r in rows)
+    sheet = np.full((len(rows) * (tile + pad), n_columns * tile), 255, dtype=np.uint8)
+    for r, (caption, frames, numbers) in enumerate(rows):
+        y0 = r * (tile + pad)
+        cv2.putText(sheet, caption, (4, y0 + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1, cv2.LINE_AA)
+        for c, (frame, k) in enumerate(zip(frames, numbers, strict=True)):
+            img = cv2.resize(frame, (tile, tile), interpolation=cv2.INTER_AREA)
+            cv2.putText(img, str(int(k)), (3, tile - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, 255, 1, cv2.LINE_AA)
+            sheet[y0 + pad:y0 + pad + tile, c * tile:(c + 1) * tile] = img
+    return sheet
+
+
+def write_contact_sheet(path: str | Path, rows: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> None:
+    """Write :func:`contact_sheet` of ``rows`` as a PNG."""
+    items = list(rows)
+    if not items:
+        raise DatasetError(f"{path}: nothing to put on the contact sheet")
+    if not cv2.imwrite(str(path), contact_sheet(items)):
+        raise DatasetError(f"{path}: could not write the contact sheet")
