@@ -1,0 +1,452 @@
+"""flexstate's benchmark suite: one command, every number side by side with its alternative.
+
+    python bench/run.py [--quick] [--out bench/results/latest.json] [--only features,gmm,...]
+
+Sections (``--only`` takes a comma-separated subset):
+
+- ``features``: ``FlexModel.frame_log_emissions`` (edges -> key points -> shape contexts ->
+  shapeme histogram -> PCA -> emission log-likelihoods), batched, at 256x256 and 512x512,
+  against the plain per-frame numpy version (``bench/plain.py``), plus a per-stage profile.
+- ``gmm``: the emission log-likelihoods of one frame vs scikit-learn's
+  ``GaussianMixture.predict_proba`` per frame (and both batched).
+- ``filter``: one ``ForwardFilter.step`` for all actions (with the read-out).
+- ``score``: whole-sequence scoring (``ForwardFilter.score``) of 43- and 1000-frame sequences,
+  with the emissions given and with their computation, vs hmmlearn's ``GaussianHMM.score``
+  on the same model (one hmmlearn HMM per action); the results must agree.
+- ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
+  128 processed frames x 128 key points, about 200k shape contexts).
+- ``daemon``: the end-to-end run over Zenoh (see ``bench_daemon``).
+
+Everything runs on one core: BLAS/OpenMP threads are set to 1 before numpy is imported and
+``cv2.setNumThreads(1)`` (training is timed as the CLI runs, with its default threads). The
+alternatives are measured in the same run, round-robin, so their ratios hold on a busy
+machine; wall-clock times are per frame (per call for the filter step), and each row also
+reports the CPU time per frame of this thread, which other processes on the machine do not
+inflate. Prints a table and writes JSON (machine, versions, every row).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+cv2.setNumThreads(1)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from frames import ACTIONS, cloth_frames, cloth_sequence, write_dataset  # noqa: E402
+from plain import plain_frame_log_emission  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SECTIONS = ("features", "gmm", "filter", "score", "train", "daemon")
+
+
+# -- timing ------------------------------------------------------------------------------------
+def compare(fns: dict[str, Callable[[], object]], rounds: int, items: int = 1,
+            warmup: int = 1) -> dict[str, dict]:
+    """Call every function once per round, round-robin; per-item wall and thread-CPU stats."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            c0, t0 = time.thread_time(), time.perf_counter()
+            fn()
+            t1, c1 = time.perf_counter(), time.thread_time()
+            wall[k].append((t1 - t0) / items)
+            cpu[k].append((c1 - c0) / items)
+    return {k: _stats(wall[k], cpu[k]) for k in fns}
+
+
+def _stats(wall: list[float], cpu: list[float]) -> dict:
+    w = np.asarray(wall)
+    med = float(np.median(w))
+    return {"median_us": med * 1e6, "p99_us": float(np.percentile(w, 99)) * 1e6,
+            "min_us": float(w.min()) * 1e6, "per_s": 1.0 / med if med > 0 else float("inf"),
+            "cpu_median_us": float(np.median(cpu)) * 1e6, "n": len(w)}
+
+
+class Report:
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+        self.notes: dict[str, object] = {}
+
+    def add(self, section: str, name: str, stats: dict, unit: str, *,
+            vs: dict[str, dict] | None = None, target: str | None = None, **extra) -> dict:
+        row = {"section": section, "name": name, "unit": unit, **stats, **extra}
+        if vs:
+            row["ratio"] = {k: v["median_us"] / stats["median_us"] for k, v in vs.items()}
+        if target:
+            row["target"] = target
+        self.rows.append(row)
+        return row
+
+    def table(self) -> str:
+        head = f"{'benchmark':<46} {'median':>10} {'p99':>10} {'cpu/item':>10} {'items/s':>10}  ratio (alternative / this)"
+        lines = [head, "-" * len(head)]
+        for r in self.rows:
+            ratio = ", ".join(f"{v:.1f}x vs {k}" for k, v in r.get("ratio", {}).items())
+            tgt = f"  [target {r['target']}]" if "target" in r else ""
+            lines.append(f"{r['section'] + ': ' + r['name']:<46} {_fmt(r['median_us']):>10} "
+                         f"{_fmt(r['p99_us']):>10} {_fmt(r['cpu_median_us']):>10} "
+                         f"{r['per_s']:>10.0f}  {ratio}{tgt}")
+        return "\n".join(lines)
+
+
+def _fmt(us: float) -> str:
+    if us >= 1e6:
+        return f"{us / 1e6:.2f} s"
+    if us >= 1e3:
+        return f"{us / 1e3:.2f} ms"
+    return f"{us:.1f} us"
+
+
+# -- machine -----------------------------------------------------------------------------------
+def machine_info() -> dict:
+    info: dict[str, object] = {"python": platform.python_version(), "numpy": np.__version__,
+                               "opencv": cv2.__version__, "platform": platform.platform()}
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+        info["cpu"] = fields.get("Model name", "?").strip()
+        info["cores"] = int(fields.get("CPU(s)", "0").strip() or 0)
+        info["l2_cache"] = fields.get("L2 cache", "?").strip()
+    except (OSError, subprocess.CalledProcessError):
+        info["cpu"] = platform.processor() or "?"
+        info["cores"] = os.cpu_count()
+    for mod in ("sklearn", "hmmlearn", "numba", "scipy"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except ImportError:
+            info[mod] = None
+    try:
+        from threadpoolctl import threadpool_info
+
+        info["blas"] = [{k: p.get(k) for k in ("internal_api", "version", "architecture", "num_threads")}
+                        for p in threadpool_info()]
+    except ImportError:
+        pass
+    info["backend"] = _backend()
+    info["load_average_start"] = list(os.getloadavg())
+    return info
+
+
+def _backend() -> str:
+    try:
+        from flexstate import accel
+    except ImportError:
+        return "numpy (no flexstate.accel)"
+    return accel.backend()
+
+
+# -- the model the benchmarks run ---------------------------------------------------------------
+def bench_model(quick: bool):
+    """A FlexModel of the benchmark's size (M=128, 6x10 bins, K=32, R=13, Q=5, two actions),
+    trained on cloth-like sequences."""
+    from flexstate.classify import fit_model
+    from flexstate.config import preset
+
+    n_seq, n_frames = (3, 40) if quick else (6, 96)
+    seqs, labels = [], []
+    for ai, action in enumerate(ACTIONS):
+        for i in range(n_seq):
+            seqs.append(cloth_sequence(action, n_frames, 256, seed=100 * ai + i))
+            labels.append(action)
+    return fit_model(seqs, labels, preset("dynamic"))
+
+
+# -- sections -----------------------------------------------------------------------------------
+def bench_features(rep: Report, model, quick: bool) -> None:
+    from flexstate.features import edge_map
+
+    batch = 64
+    rounds = 3 if quick else 8
+    for size, n in ((256, 128 if quick else 256), (512, 32 if quick else 64)):
+        frames = cloth_frames(n, size, seed=7)
+        n_edges = [int(np.count_nonzero(edge_map(f, model.config.features))) for f in frames[:32]]
+        batches = [frames[i:i + batch] for i in range(0, n, batch)]
+        n_plain = min(n, 32)
+
+        def ours(batches=batches):
+            rng = np.random.default_rng(0)
+            for b in batches:
+                model.frame_log_emissions(b, rng)
+
+        def plain(frames=frames[:n_plain]):
+            rng = np.random.default_rng(0)
+            for f in frames:
+                plain_frame_log_emission(f, model, rng)
+
+        res = compare({"ours": ours, "plain": plain}, rounds=rounds, items=1)
+        for k, items in (("ours", n), ("plain", n_plain)):
+            for key in ("median_us", "p99_us", "min_us", "cpu_median_us"):
+                res[k][key] /= items
+            res[k]["per_s"] = 1e6 / res[k]["median_us"]
+        # Same seed, same numbers: the batched fast path against the plain one, frame by frame.
+        le, miss = model.frame_log_emissions(frames[:n_plain], np.random.default_rng(0))
+        rng = np.random.default_rng(0)
+        diffs = []
+        for b in range(n_plain):
+            p = plain_frame_log_emission(frames[b], model, rng)
+            if p is None:
+                assert miss[b]
+            else:
+                diffs.append(float(np.max(np.abs(le[b] - p))))
+        rep.add("features", f"frame_log_emissions {size}x{size} B={batch}", res["ours"],
+                "frame", vs={"plain per-frame numpy": res["plain"]},
+                target=">= 2000 frames/s" if size == 256 else None,
+                edge_pixels_mean=float(np.mean(n_edges)),
+                max_abs_diff_vs_plain=max(diffs) if diffs else None)
+        rep.add("features", f"  plain per-frame numpy {size}x{size}", res["plain"], "frame")
+
+        _stage_profile(rep, model, frames, size, batch, rounds)
+
+
+def _stage_profile(rep: Report, model, frames: np.ndarray, size: int, batch: int,
+                   rounds: int) -> None:
+    """Where the time goes, stage by stage, on the same frames."""
+    from flexstate.features import edge_map, frame_features, shape_contexts
+    from flexstate.shapemes import shapeme_histograms
+
+    cfg = model.config.features
+    frames = frames[:batch]
+    kp = _key_points(frames, cfg)
+    nb = len(frames)
+    desc, _ = frame_features(frames, cfg, np.random.default_rng(0))
+    sh = shapeme_histograms(desc, model.shapemes)
+    stages = {
+        "edges (blur+Canny)": lambda: [edge_map(f, cfg) for f in frames],
+        "frame_features (edges..SC)": lambda: frame_features(frames, cfg, np.random.default_rng(0)),
+        f"shape_contexts (B={len(kp)})": lambda: _sc(kp, cfg),
+        "shapeme_histograms": lambda: shapeme_histograms(desc, model.shapemes),
+        "log_emissions (PCA+GMM)": lambda: model.log_emissions_from_sh(sh),
+        "plain shape context, per frame": lambda: [shape_contexts(p, cfg) for p in kp],
+    }
+    st = compare(stages, rounds=rounds, items=nb)
+    for k, v in st.items():
+        if "shape" in k and "histograms" not in k:     # per key-point set, not per frame
+            v = _rescale(v, nb / len(kp))
+        rep.add("features", f"  stage {size}: {k}", v, "frame")
+
+
+def _rescale(st: dict, factor: float) -> dict:
+    out = dict(st)
+    for key in ("median_us", "p99_us", "min_us", "cpu_median_us"):
+        out[key] = st[key] * factor
+    out["per_s"] = 1e6 / out["median_us"]
+    return out
+
+
+def _sc(kp, cfg):
+    from flexstate import features
+
+    fast = getattr(features, "shape_contexts_fast", None)
+    return fast(kp, cfg) if fast is not None else features.shape_contexts(kp, cfg)
+
+
+def _key_points(frames, cfg):
+    from flexstate.features import frame_key_points
+
+    rng = np.random.default_rng(0)
+    out = []
+    for f in frames:
+        p = frame_key_points(f, cfg, rng)
+        if p is not None:
+            out.append(p)
+    return np.stack(out)
+
+
+def bench_gmm(rep: Report, model, quick: bool) -> None:
+    from scipy.special import softmax
+    from sklearn.decomposition import PCA
+    from sklearn.mixture import GaussianMixture
+
+    ss = model.state_space
+    gmm = GaussianMixture(n_components=ss.n_states, covariance_type="full")
+    gmm.weights_, gmm.means_, gmm.covariances_ = ss.weights_, ss.means_, ss.covariances_
+    gmm.precisions_cholesky_ = np.linalg.inv(np.linalg.cholesky(ss.covariances_)).transpose(0, 2, 1)
+    pca = PCA(n_components=ss.n_components)
+    pca.mean_, pca.components_ = ss.pca_mean_, ss.pca_components_
+    pca.n_features_in_ = len(ss.pca_mean_)
+    frames = cloth_frames(256, 256, seed=11)
+    sh, missing = model.shapeme_histograms(frames, np.random.default_rng(0))
+    sh = sh[~missing]
+    n = 64 if quick else 256
+    sh = np.resize(sh, (n, sh.shape[1]))
+    ours_post = softmax(model.log_emissions_from_sh(sh), axis=1)
+    sk_post = gmm.predict_proba(pca.transform(sh))
+    agree = float(np.max(np.abs(ours_post - sk_post)))
+
+    def ours_one():
+        for i in range(n):
+            model.log_emissions_from_sh(sh[i:i + 1])
+
+    def sk_one():
+        for i in range(n):
+            gmm.predict_proba(pca.transform(sh[i:i + 1]))
+
+    res = compare({"ours": ours_one, "sklearn": sk_one}, rounds=5 if quick else 15, items=n)
+    rep.add("gmm", "log emissions, one frame per call", res["ours"], "frame",
+            vs={"sklearn predict_proba per frame": res["sklearn"]}, max_abs_diff_posterior=agree)
+    rep.add("gmm", "  sklearn PCA.transform+predict_proba per frame", res["sklearn"], "frame")
+    res = compare({"ours": lambda: model.log_emissions_from_sh(sh),
+                   "sklearn": lambda: gmm.predict_proba(pca.transform(sh))},
+                  rounds=10 if quick else 40, items=n)
+    rep.add("gmm", f"log emissions, batch of {n}", res["ours"], "frame",
+            vs={"sklearn predict_proba batched": res["sklearn"]})
+
+
+def bench_filter(rep: Report, model, quick: bool) -> None:
+    T = 1000
+    _, X = model.sample(ACTIONS[0], T, np.random.default_rng(3))
+    le = model.state_space.log_emission_pca(X)
+    f = model.new_filter()
+    n_rep = 3 if quick else 20
+    wall, cpu = [], []
+    for _ in range(n_rep):
+        f.reset()
+        for t in range(T):
+            c0, t0 = time.thread_time(), time.perf_counter()
+            f.step(le[t])
+            t1, c1 = time.perf_counter(), time.thread_time()
+            wall.append(t1 - t0)
+            cpu.append(c1 - c0)
+    rep.add("filter", "ForwardFilter.step (2 actions, R=13, read-out)", _stats(wall, cpu), "step",
+            target="<= 20 us")
+
+
+def bench_score(rep: Report, model, quick: bool) -> None:
+    from hmmlearn.hmm import GaussianHMM
+
+    ss = model.state_space
+    hmms = []
+    for a in range(len(model.actions)):
+        h = GaussianHMM(n_components=ss.n_states, covariance_type="full", init_params="", params="")
+        h.startprob_, h.transmat_ = model.startprob[a], model.transmat[a]
+        h.means_, h.covars_ = ss.means_, ss.covariances_
+        hmms.append(h)
+    f = model.new_filter()
+    for T in (43, 1000):
+        _, X = model.sample(ACTIONS[1], T, np.random.default_rng(T))
+        # hmmlearn's GaussianHMM has no mixture weights in its emissions: compare the same model.
+        le = ss.log_emission_pca(X, include_weights=False)
+        ref = np.array([h.score(X) for h in hmms])
+        ours = f.score(le)
+        rel = float(np.max(np.abs(ours - ref) / np.abs(ref)))
+        assert rel < 1e-9, f"score disagrees with hmmlearn: {ours} vs {ref}"
+        rounds = (5 if quick else 30) if T > 100 else (20 if quick else 200)
+        res = compare({
+            "ours": lambda le=le: f.score(le),
+            "ours+em": lambda X=X: f.score(ss.log_emission_pca(X, include_weights=False)),
+            "hmmlearn": lambda X=X: [h.score(X) for h in hmms],
+        }, rounds=rounds, items=1)
+        hm = {"hmmlearn GaussianHMM.score x2": res["hmmlearn"]}
+        rep.add("score", f"ForwardFilter.score, T={T}, emissions given", res["ours"], "sequence",
+                vs=hm, target=">= 20x vs hmmlearn", max_rel_diff_vs_hmmlearn=rel)
+        rep.add("score", f"emissions + ForwardFilter.score, T={T}", res["ours+em"], "sequence",
+                vs=hm, target=">= 20x vs hmmlearn")
+        rep.add("score", f"  hmmlearn score x{len(hmms)}, T={T}", res["hmmlearn"], "sequence")
+
+
+def bench_train(rep: Report, quick: bool) -> None:
+    n_seq, n_proc = (2, 48) if quick else (6, 128)
+    stride = 3
+    with tempfile.TemporaryDirectory(prefix="flexstate-bench-") as tmp:
+        data = write_dataset(Path(tmp) / "data", n_seq, n_proc * stride, 256, seed=500)
+        cmd = [str(Path(sys.executable).with_name("flexstate")), "train", str(data),
+               "-o", str(Path(tmp) / "m.flexmodel"), "--json"]
+        if not Path(cmd[0]).exists():
+            cmd = [sys.executable, "-m", "flexstate_service.cli", *cmd[1:]]
+        env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+        t0, c0 = time.perf_counter(), os.times()
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+        wall, c1 = time.perf_counter() - t0, os.times()
+        if out.returncode != 0:
+            raise RuntimeError(f"flexstate train failed: {out.stderr.strip()}")
+        summary = json.loads(out.stdout.strip().splitlines()[-1])
+    cpu = (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system)
+    st = {"median_us": wall * 1e6, "p99_us": wall * 1e6, "min_us": wall * 1e6,
+          "per_s": summary["frames"] / wall, "cpu_median_us": cpu * 1e6, "n": 1}
+    rep.add("train", f"flexstate train, {2 * n_seq} videos x {n_proc} frames (end to end)", st,
+            "run", target="<= 20 s" if not quick else None,
+            shape_contexts=summary["shape_contexts"], train_accuracy=summary["train_accuracy"],
+            internal_seconds=summary["seconds"])
+
+
+def bench_daemon(rep: Report, quick: bool) -> None:
+    """END-TO-END DAEMON RUN — not in this suite yet.
+
+    Issue 5's daemon targets (1000 Hz replay over Zenoh, no decimation, 60 s: zero ring
+    drops, capture->belief p99 <= 5 ms; decimation 3 under one core; flat RSS over 10 min)
+    belong here once ``flexstate_service.serve`` is finished: start the daemon as a
+    subprocess, replay a recorded sequence at 1000 Hz with the replay client, read the
+    daemon's status (drops, latency histogram) and both processes' CPU use.
+    """
+    rep.notes["daemon"] = "not run: the daemon end-to-end benchmark is not part of the suite yet"
+
+
+# -- main ---------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "latest.json")
+    p.add_argument("--only", default=",".join(SECTIONS),
+                   help=f"comma-separated sections to run: {','.join(SECTIONS)}")
+    args = p.parse_args(argv)
+    only = [s.strip() for s in args.only.split(",") if s.strip()]
+    bad = sorted(set(only) - set(SECTIONS))
+    if bad:
+        p.error(f"unknown section(s): {', '.join(bad)}")
+    rep = Report()
+    info = machine_info()
+    print(f"# {info['cpu']}, {info['cores']} cores; python {info['python']}, numpy {info['numpy']}, "
+          f"opencv {info['opencv']}; backend {info['backend']}", flush=True)
+    t0 = time.perf_counter()
+    model = bench_model(args.quick) if set(only) & {"features", "gmm", "filter", "score"} else None
+    for section in only:
+        if section == "train":
+            bench_train(rep, args.quick)
+        elif section == "daemon":
+            bench_daemon(rep, args.quick)
+        else:
+            globals()[f"bench_{section}"](rep, model, args.quick)
+        print(f"# {section} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    info["load_average_end"] = list(os.getloadavg())
+    print(rep.table())
+    for k, v in rep.notes.items():
+        print(f"# {k}: {v}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"machine": info, "quick": args.quick, "sections": only,
+              "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "commit": _commit(),
+              "rows": rep.rows, "notes": rep.notes}
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"# wrote {args.out}")
+    return 0
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

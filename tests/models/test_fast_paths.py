@@ -1,0 +1,147 @@
+"""Every fast path against the plain reference next to it: bit for bit where the fast path
+promises it, within the stated tolerance where it reorders floating-point arithmetic.
+
+Each test runs on the numpy backend and, when numba is installed (``flexstate[fast]``), on
+the compiled kernels too. No timing here: speed lives in ``bench/run.py``.
+"""
+
+import cv2
+import numpy as np
+import pytest
+
+from flexstate import accel
+from flexstate.config import FeatureConfig
+from flexstate.features import (
+    _angle_bins,
+    _mean_distance,
+    _tables,
+    frame_features,
+    frame_features_reference,
+    radial_edges,
+    ring_thresholds,
+    shape_contexts,
+    shape_contexts_fast,
+)
+
+CFG = FeatureConfig()
+
+
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request):
+    if request.param == "numba" and not accel.numba_available():
+        pytest.skip("numba not installed (the optional 'fast' extra)")
+    previous = accel.set_backend(request.param)
+    yield request.param
+    accel.set_backend(previous)
+
+
+def _cloth_frames(n, size, seed):
+    """Filled smooth blobs with fold lines and noise: ~500-1500 edge pixels at 256."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, size, size), np.uint8)
+    ang = np.linspace(0, 2 * np.pi, 128, endpoint=False)
+    for t in range(n):
+        img = np.full((size, size), 40.0, np.float32)
+        k = np.arange(1, 5)[:, None]
+        r = 0.3 * size * (1 + (rng.normal(0, 0.1, (4, 1)) / k * np.cos(k * ang + rng.uniform(0, 6, (4, 1)))).sum(0))
+        c = size / 2 + rng.normal(0, 0.02 * size, 2)
+        poly = np.stack([c[0] + r * np.cos(ang), c[1] + 0.8 * r * np.sin(ang)], 1)
+        cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], 170.0, cv2.LINE_AA, shift=4)
+        p0, p1 = (c + rng.normal(0, 0.1 * size, (2, 2))).astype(int)
+        cv2.line(img, tuple(map(int, p0)), tuple(map(int, p1)), 110.0, 3, cv2.LINE_AA)
+        img += rng.normal(0, 3, img.shape).astype(np.float32)
+        out[t] = np.clip(img, 0, 255).astype(np.uint8)
+    return out
+
+
+# -- shape contexts --------------------------------------------------------------------------
+@pytest.mark.parametrize("extent", [2, 9, 64, 256, 1000])
+def test_shape_contexts_fast_equals_reference_on_pixel_grid(backend, extent):
+    rng = np.random.default_rng(extent)
+    for M in (2, 3, 17, 128):
+        pts = rng.integers(0, extent, size=(4, M, 2)).astype(np.float32)
+        ref = shape_contexts(pts, CFG)
+        assert np.array_equal(shape_contexts_fast(pts, CFG), ref)
+        assert np.array_equal(shape_contexts_fast(pts[1], CFG), ref[1])    # unbatched
+
+
+def test_shape_contexts_fast_degenerate_sets(backend):
+    same = np.full((1, 10, 2), 7.0, np.float32)                 # all points equal: mean 1, r = 0
+    assert np.array_equal(shape_contexts_fast(same, CFG), shape_contexts(same, CFG))
+    assert shape_contexts(same, CFG)[0, 0].sum() == 9          # every other point in ring 0
+    dup = np.array([[[0, 0], [0, 0], [5, 0], [0, 200]]], np.float32)  # duplicates, far outlier
+    assert np.array_equal(shape_contexts_fast(dup, CFG), shape_contexts(dup, CFG))
+
+
+@pytest.mark.parametrize("cfg", [FeatureConfig(n_r=5, n_theta=12), FeatureConfig(n_r=12, n_theta=24),
+                                 FeatureConfig(n_theta=1, r_inner=0.01, r_outer=8.0)])
+def test_shape_contexts_fast_other_bin_layouts(backend, cfg):
+    pts = np.random.default_rng(3).integers(0, 300, size=(3, 50, 2)).astype(np.float32)
+    assert np.array_equal(shape_contexts_fast(pts, cfg), shape_contexts(pts, cfg))
+
+
+def test_off_grid_points_fall_back_to_the_reference(backend):
+    pts = np.random.default_rng(4).random((2, 30, 2)).astype(np.float32) * 100   # not integers
+    assert np.array_equal(shape_contexts_fast(pts, CFG), shape_contexts(pts, CFG))
+    big = np.random.default_rng(5).integers(0, 3000, size=(1, 30, 2)).astype(np.float32)
+    assert np.array_equal(shape_contexts_fast(big, CFG), shape_contexts(big, CFG))
+
+
+def test_angle_table_is_the_reference_arithmetic_on_every_vector():
+    # Exhaustive over |dx|, |dy| < 256, evaluated in a shuffled layout (a different array
+    # shape and order than the table was built in).
+    tab = _tables(256, CFG.n_theta)
+    r = np.arange(-255, 256, dtype=np.float32)
+    dy, dx = (a.ravel() for a in np.meshgrid(r, r, indexing="ij"))
+    perm = np.random.default_rng(0).permutation(len(dx))
+    direct = np.empty(len(dx), np.int64)
+    direct[perm] = _angle_bins(dx[perm], dy[perm], CFG.n_theta)
+    assert np.array_equal(tab.theta_bin, direct)
+    assert np.array_equal(tab.dist, np.sqrt(dx * dx + dy * dy))
+    # Reading backwards gives the opposite vector's bin (as p_i - p_j: zeros are +0, not -0).
+    zero = np.float32(0.0)
+    assert np.array_equal(tab.theta_bin_rev, _angle_bins(zero - dx, zero - dy, CFG.n_theta))
+
+
+def test_ring_thresholds_split_distances_exactly_like_the_division():
+    edges = radial_edges(CFG).astype(np.float32)
+    rng = np.random.default_rng(6)
+    means = np.concatenate([rng.uniform(1, 400, 200), [1.0, 3.0, 0.1]]).astype(np.float32)
+    thr = ring_thresholds(means, CFG)
+    for b, m in enumerate(means):
+        for k, e in enumerate(edges):
+            t = thr[b, k]
+            # every float32 within 64 ulps of the threshold, on both sides
+            bits = np.arange(-64, 65, dtype=np.int32) + t.view(np.int32)
+            d = bits.view(np.float32)
+            assert np.array_equal(d / m >= e, d >= t)
+
+
+def test_mean_distance_does_not_depend_on_summation_order():
+    rng = np.random.default_rng(7)
+    pts = rng.integers(0, 512, size=(128, 2)).astype(np.float32)
+    dv = pts[None] - pts[:, None]
+    dist = np.sqrt((dv * dv).sum(-1))
+    exact = np.float32(sum(sorted(map(float, dist.ravel()))) / (128 * 127))
+    assert _mean_distance(dist[None])[0] == exact
+    assert _mean_distance(dist[rng.permutation(128)][None])[0] == exact
+
+
+# -- frame features -------------------------------------------------------------------------
+@pytest.mark.parametrize("size", [96, 256, 512])
+def test_frame_features_equal_reference_and_draw_the_same_numbers(backend, size):
+    frames = _cloth_frames(6, size, seed=size)
+    frames[2] = 0                                    # a missing frame in the middle
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    desc, missing = frame_features(frames, CFG, rng_a)
+    ref_desc, ref_missing = frame_features_reference(frames, CFG, rng_b)
+    assert missing.tolist() == ref_missing.tolist() and missing[2] and missing.sum() == 1
+    assert np.array_equal(desc, ref_desc)
+    assert rng_a.integers(1 << 30) == rng_b.integers(1 << 30)
+
+
+def test_frame_features_non_square_frames(backend):
+    frames = _cloth_frames(3, 256, seed=9)[:, 40:200, :]
+    a = frame_features(frames, CFG, np.random.default_rng(2))
+    b = frame_features_reference(frames, CFG, np.random.default_rng(2))
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
