@@ -33,6 +33,7 @@ OpenCV (to read videos) is imported only inside :func:`run`, through ``flexstate
 from __future__ import annotations
 
 import argparse
+import array
 import collections
 import json
 import os
@@ -187,27 +188,48 @@ def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> li
 class _Inbox:
     """What arrives from the daemon while replaying; filled from Zenoh's threads.
 
-    Beliefs are stamped on arrival and kept raw (decoded after the run, to keep the callback
-    short); decisions are decoded at once, they are few and shown live.
+    Beliefs are checked and reduced on arrival to what the report needs (a count per episode
+    and two latencies, 16 bytes a belief), so a long run does not hold every message;
+    decisions are kept whole, they are few and shown live.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, run_id: str) -> None:
+        self.run_id = run_id
         self.lock = threading.Lock()
-        self.beliefs: collections.deque[tuple[int, bytes]] = collections.deque()
+        self.beliefs_per_episode: collections.Counter[str] = collections.Counter()
+        self.n_beliefs = 0            # ours, i.e. of this run's episodes
+        self.other_beliefs = 0        # of other episodes (another client, an earlier run)
+        self.e2e_ms = array.array("d")        # capture -> belief received here
+        self.at_daemon_ms = array.array("d")  # capture -> belief published by the daemon
         self.decisions: list[dict[str, Any]] = []
         self.new_decisions: collections.deque[dict[str, Any]] = collections.deque()
-        self.bad_decisions = 0
+        self.undecodable = 0
         self.changed = threading.Condition(self.lock)
 
     def on_belief(self, sample: Any) -> None:
-        self.beliefs.append((time.time_ns(), sample.payload.to_bytes()))
+        t_recv = time.time_ns()
+        try:
+            msg = wire.check_belief(sample.payload.to_bytes())
+        except wire.WireError:
+            with self.lock:
+                self.undecodable += 1
+            return
+        ep = msg["episode"]
+        with self.lock:
+            if not ep.startswith(self.run_id):
+                self.other_beliefs += 1
+                return
+            self.beliefs_per_episode[ep] += 1
+            self.n_beliefs += 1
+            self.e2e_ms.append((t_recv - msg["t_capture_ns"]) / 1e6)
+            self.at_daemon_ms.append((msg["t_publish_ns"] - msg["t_capture_ns"]) / 1e6)
 
     def on_decision(self, sample: Any) -> None:
         try:
             msg = wire.check_decision(sample.payload.to_bytes())
         except wire.WireError:
             with self.lock:
-                self.bad_decisions += 1
+                self.undecodable += 1
             return
         with self.changed:
             self.decisions.append(msg)
@@ -267,8 +289,8 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     import zenoh
 
     log = log or (lambda _msg: None)
-    inbox = _Inbox()
     run_id = f"replay-{os.getpid():x}{os.urandom(3).hex()}"
+    inbox = _Inbox(run_id)
     subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
             session.declare_subscriber(keys.decision, inbox.on_decision)]
     # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
@@ -380,7 +402,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                             opts.settle, "the daemon's counters for every frame sent")
         # Beliefs of the last frames may still be on the way.
         deadline = time.monotonic() + 1.0
-        while len(inbox.beliefs) < delta.get("processed", 0) and time.monotonic() < deadline:
+        while inbox.n_beliefs < delta.get("processed", 0) and time.monotonic() < deadline:
             time.sleep(0.01)
         show()
     finally:
@@ -397,29 +419,14 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
                   opts: ReplayOptions) -> dict[str, Any]:
     import numpy as np
 
-    by_episode: dict[str, list[dict[str, Any]]] = collections.defaultdict(list)
-    e2e: list[float] = []
-    at_daemon: list[float] = []
-    other = bad_beliefs = 0
-    for t_recv, payload in list(inbox.beliefs):
-        try:
-            msg = wire.check_belief(payload)
-        except wire.WireError:
-            bad_beliefs += 1
-            continue
-        ep = str(msg.get("episode", ""))
-        if not ep.startswith(run_id):
-            other += 1
-            continue
-        by_episode[ep].append(msg)
-        t_cap = msg.get("t_capture_ns")
-        if isinstance(t_cap, int):
-            e2e.append((t_recv - t_cap) / 1e6)
-            if isinstance(msg.get("t_publish_ns"), int):
-                at_daemon.append((msg["t_publish_ns"] - t_cap) / 1e6)
+    with inbox.lock:
+        per_episode = dict(inbox.beliefs_per_episode)
+        e2e, at_daemon = inbox.e2e_ms.tolist(), inbox.at_daemon_ms.tolist()
+        n_beliefs, other, undecodable = inbox.n_beliefs, inbox.other_beliefs, inbox.undecodable
+        received_decisions = list(inbox.decisions)
 
     decisions: dict[tuple[str, str], dict[str, Any]] = {}
-    for d in inbox.decisions:
+    for d in received_decisions:
         decisions.setdefault((str(d.get("episode")), str(d.get("kind"))), d)
 
     seqs = []
@@ -435,7 +442,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
             "frames": rec.frames,
             "first_seq": rec.first_seq,
             "shape": list(rec.shape),
-            "beliefs": len(by_episode.get(rec.episode, [])),
+            "beliefs": per_episode.get(rec.episode, 0),
             "decision": first.get("action") if first else None,
             "decision_kind": first.get("kind") if first else None,
             "decision_frame": _frame_in_sequence(first),
@@ -461,7 +468,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
 
     return {
         "sent": sent,
-        "beliefs_received": sum(len(v) for v in by_episode.values()),
+        "beliefs_received": n_beliefs,
         "processed": processed,
         "decimated": decimated,
         "dropped": dropped,
@@ -478,13 +485,13 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
             "send_s": round(send_s, 3),
         },
         "sequences": seqs,
-        "decisions_received": len([d for d in inbox.decisions
+        "decisions_received": len([d for d in received_decisions
                                    if str(d.get("episode", "")).startswith(run_id)]),
         "accuracy": acc("decision"),
         "final_accuracy": acc("final_decision"),
         "counters_delta": dict(sorted(delta.items())),
         "beliefs_other": other,
-        "undecodable": bad_beliefs + inbox.bad_decisions,
+        "undecodable": undecodable,
         "seq": "global: 0.. over the whole run, across episodes and loops",
         "run_id": run_id,
         "daemon": {k: status.get(k) for k in ("cam", "model_id", "actions", "source")},

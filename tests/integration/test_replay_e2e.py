@@ -40,19 +40,22 @@ def dataset(tmp_path: Path) -> Path:
 
 def test_replay_report_matches_the_daemon_and_the_model(daemon, dataset: Path, tmp_path: Path) -> None:
     report_path = tmp_path / "report.json"
+    # Generous waits: the machine may be busy; nothing here measures speed.
     proc = _cli("replay", str(dataset), *_target(daemon), "--report", str(report_path), "--check",
-                "--connect-timeout", "20")
-    assert proc.returncode == 0, proc.stderr + daemon.log()[-3000:]
+                "--connect-timeout", "20", "--settle", "10")
+    assert proc.returncode == 0, proc.stdout + proc.stderr + daemon.log()[-3000:]
     report = json.loads(report_path.read_text())
+    summary = {k: report[k] for k in ("sent", "received", "processed", "decimated", "dropped",
+                                      "rejected", "beliefs_received", "counters_delta")}
     model = load_model(daemon.model_path)
     stride = model.config.stride
     n_proc = len(range(0, N_FRAMES, stride))
 
     # Every frame accounted for, one belief per processed frame.
-    assert report["sent"] == len(PLAN) * N_FRAMES == report["received"]
-    assert report["processed"] == report["beliefs_received"] == len(PLAN) * n_proc
-    assert report["decimated"] == report["sent"] - report["processed"]
-    assert report["dropped"] == 0 and report["rejected"] == 0
+    assert report["sent"] == len(PLAN) * N_FRAMES == report["received"], summary
+    assert report["processed"] == report["beliefs_received"] == len(PLAN) * n_proc, summary
+    assert report["decimated"] == report["sent"] - report["processed"], summary
+    assert report["dropped"] == 0 and report["rejected"] == 0, summary
     assert report["sent"] == (report["processed"] + report["decimated"] + report["dropped"]
                               + report["rejected"])
     assert report["accounted"] is True and report["lost_in_transit"] == 0
@@ -70,11 +73,11 @@ def test_replay_report_matches_the_daemon_and_the_model(daemon, dataset: Path, t
         action = PLAN[int(Path(s["path"]).stem[3:])][0]
         frames = read_frames(s["path"])
         want = model.classify_frames(frames[::stride], rng=np.random.default_rng(model.config.seed))
-        assert s["label"] == action and s["frames"] == N_FRAMES and s["beliefs"] == n_proc
-        assert s["final_decision"] == want.action
+        assert s["label"] == action and s["frames"] == N_FRAMES and s["beliefs"] == n_proc, s
+        assert s["final_decision"] == want.action, s
         assert want.decision is not None
         assert (s["decision"], s["decision_kind"], s["decision_frame"]) == (
-            want.decision.action, "early", want.decision.frame)
+            want.decision.action, "early", want.decision.frame), s
         assert s["correct"] is (want.decision.action == action)
     assert report["daemon"]["model_id"] == model.model_id
 
@@ -87,7 +90,7 @@ def test_query_and_a_late_sub_answer_after_a_replay(daemon, dataset: Path, tmp_p
     report_path = tmp_path / "report.json"
     seq = dataset / "widen" / "seq1.avi"
     proc = _cli("replay", str(seq), "--label", "widen", *_target(daemon), "--report", str(report_path),
-                "--quiet", "--connect-timeout", "20")
+                "--quiet", "--connect-timeout", "20", "--settle", "10")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(report_path.read_text())
 
