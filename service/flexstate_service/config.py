@@ -94,7 +94,7 @@ class ServiceConfig:
     cam: str = DEFAULT_CAM
     prefix: str = DEFAULT_PREFIX
     stride: int | None = None           # None: the model's training stride
-    batch: int = 32                     # B: most frames per feature-extraction call
+    batch: int = 8                      # B: most frames per feature-extraction call (see README)
     ring_capacity: int = 512            # frame slots (0.5 s at 1 kHz)
     frame_shape: tuple[int, int] | None = None  # None: the model's meta["frame_shape"], else 256x256
     pace: str | float = "native"        # file source: "native", "max" or a multiple

@@ -149,6 +149,7 @@ class Daemon:
             episode=None if ep is None else ep.summary(), counters=counters,
             ring={"capacity": self.ring.capacity, "pending": self.ring.pending()},
             publish_errors=0 if self.sink is None else self.sink.publish_errors,
+            processed_per_s=self.pipeline.processed_per_s(),
             advanced_decisions=bool(self.sink and self.sink.advanced))
 
     # -- the run --------------------------------------------------------------------------
@@ -221,8 +222,9 @@ class Daemon:
                     self.stop.set()
                     self.source.join(timeout=0.5)
                 pipe.drain(DRAIN_S)
-                event(logging.INFO, "stopped", **{k: v for k, v in pipe.counter_snapshot().items()
-                                                  if not isinstance(v, dict)})
+                rate = pipe.processed_per_s()
+                event(logging.INFO, "stopped", processed_per_s=None if rate is None else round(rate, 1),
+                      **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
                 token.undeclare()
                 for e in entities:
                     e.undeclare()

@@ -106,7 +106,7 @@ class Pipeline:
     """
 
     def __init__(self, model: Any, ring: FrameRing, inbox: ControlInbox, ingest_counters: IngestCounters,
-                 sink: Sink, *, cam: str, stride: int, batch: int = 32, seed: int = 0,
+                 sink: Sink, *, cam: str, stride: int, batch: int = 8, seed: int = 0,
                  episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
                  still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
                  control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns) -> None:
@@ -127,6 +127,7 @@ class Pipeline:
         self.control_grace_s = control_grace_s
         self.control_max_wait_s = control_max_wait_s
         self._hold_ns = int(control_grace_s * 1e9) if episode_mode == "control" else 0
+        self._max_wait_ns = int(control_max_wait_s * 1e9)
         self.clock = clock
         self.actions = list(model.actions)
         self.counters = PipelineCounters()
@@ -140,6 +141,14 @@ class Pipeline:
         self._btc = np.empty(self.batch_size, dtype=np.int64)
         self._btr = np.empty(self.batch_size, dtype=np.int64)
         self._bn = 0
+        self._t_first: float | None = None   # first and last batch, for the processed rate
+        self._t_last: float | None = None
+
+    def processed_per_s(self) -> float | None:
+        """Processed frames per second between the first batch and the end of the last one."""
+        if self._t_first is None or self._t_last is None or self._t_last <= self._t_first:
+            return None
+        return self.counters.processed / (self._t_last - self._t_first)
 
     # -- the loop body --------------------------------------------------------------------
     def run_once(self) -> int:
@@ -154,7 +163,7 @@ class Pipeline:
             idx = r0 + consumed
             s = ring.slot(idx)
             tc = int(ring.t_capture_ns[s])
-            while events and self._due(events[0], idx, tc, now):
+            while events and self._due(events[0], idx, tc, int(ring.t_receive_ns[s])):
                 ring.release(consumed - released)
                 released = consumed
                 self._flush()
@@ -192,13 +201,14 @@ class Pipeline:
                 self._apply(events.popleft())
         return consumed
 
-    def _due(self, ev: ControlEvent, idx: int, t_capture_ns: int, now: float) -> bool:
+    def _due(self, ev: ControlEvent, idx: int, t_capture_ns: int, t_receive_ns: int) -> bool:
         """Does ``ev`` apply before the frame at ring index ``idx``?"""
         if ev.t_ns is None:
             return ev.position <= idx
-        # A frame captured at/after the event's time comes after it; an event that waited
-        # too long (clocks that disagree) applies where the stream is now.
-        return t_capture_ns >= ev.t_ns or now - ev.arrival_s >= self.control_max_wait_s
+        # A frame captured at/after the event's time comes after it. A frame that reached us
+        # long after the event did (clocks that disagree) comes after it too. Frames that
+        # wait in a backlog are judged by their capture time alone, however late we are.
+        return t_capture_ns >= ev.t_ns or t_receive_ns - ev.arrival_ns >= self._max_wait_ns
 
     def _take(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_receive_ns: int) -> None:
         c = self.counters
@@ -229,6 +239,8 @@ class Pipeline:
         self._bn = 0
         ep = self.episode
         assert ep is not None  # a batch never outlives its episode: every change flushes first
+        if self._t_first is None:
+            self._t_first = time.monotonic()
         log_em, missing = self.model.frame_log_emissions(self._batch[:n], ep.rng)
         c = self.counters
         for j in range(n):
@@ -253,6 +265,7 @@ class Pipeline:
             if fired is not None:
                 self._decide(ep, "early", "early", step.posterior, fired.action, fired.probability,
                              fired.frame, int(self._btc[j]))
+        self._t_last = time.monotonic()
 
     # -- episodes -------------------------------------------------------------------------
     def _apply(self, ev: ControlEvent) -> None:

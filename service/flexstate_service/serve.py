@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--stride", type=int, default=None, metavar="N",
       help="process every N-th frame of an episode (default: the model's training stride)")
     a("--config", default=None, metavar="FILE.toml", help="TOML configuration; flags override it")
-    a("--batch", type=int, default=None, metavar="B", help="most frames per feature batch (default 32)")
+    a("--batch", type=int, default=None, metavar="B", help="most frames per feature batch (default 8)")
     a("--ring", dest="ring_capacity", type=int, default=None, metavar="SLOTS",
       help="frame ring capacity (default 512)")
     a("--frame-shape", default=None, metavar="HxW",

@@ -119,7 +119,8 @@ class ControlEvent:
     label: str | None = None
     origin: str = "control"  # "control" (a message), "source" (a file pass / camera stream)
     t_ns: int | None = None
-    arrival_s: float = 0.0   # time.monotonic() on arrival
+    arrival_s: float = 0.0   # time.monotonic() on arrival (for waits)
+    arrival_ns: int = 0      # time.time_ns() on arrival (compared with frames' receive times)
 
 
 class ControlInbox:
@@ -147,7 +148,7 @@ class ControlInbox:
         if len(self.events) >= self.capacity:
             return self.reject("inbox_full", episode=episode)
         self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin, t_ns,
-                                        time.monotonic()))
+                                        time.monotonic(), time.time_ns()))
         return True
 
     def reject(self, reason: str, **fields: Any) -> bool:

@@ -3,6 +3,7 @@ sink. Episodes, ordering by sender time, decimation, batching, motion, max lengt
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -165,3 +166,25 @@ def test_drain_past_its_deadline_counts_the_rest_as_dropped(model) -> None:
     assert c["dropped"] == 20 and c["processed"] == 0
     (final,) = rig.sink.finals()
     assert final["action"] is None and final["n_processed"] == 0
+
+
+def test_event_from_a_disagreeing_clock_still_applies(model) -> None:
+    """A controller whose clock runs far ahead of the camera's: its end (stamped in the
+    'future') applies at the first frame that reached the daemon 0.5 s after the end did."""
+    frames = ellipse_sequence("widen", 12, seed=9)
+    rig = Rig(model, stride=1)
+    rig.inbox.offer("start", "e")
+    rig.push(frames[:6])
+    rig.inbox.offer("end", "e", t_ns=10**19)
+    # The end arrived 1 s ago; frames 6..8 reached us 0.1 s after it, frames 9.. 0.6 s after.
+    ev = rig.inbox.events.pop()
+    arrived = ev.arrival_ns - 10**9
+    rig.inbox.events.append(dataclasses.replace(ev, arrival_ns=arrived))
+    for i, f in enumerate(frames[6:], start=6):
+        rig.counters.received += 1
+        rig.ring.try_push(f, i, 1000 + i, arrived + (100 if i < 9 else 600) * 1_000_000)
+    rig.run()
+    assert [b["frame"] for b in rig.sink.beliefs] == list(range(9))
+    (final,) = rig.sink.finals()
+    assert final["reason"] == "end" and final["frame"] == 8
+    assert rig.counters_add_up()["outside_episode"] == 3
