@@ -12,6 +12,8 @@ import json
 import sys
 from typing import Any
 
+from flexstate.errors import FlexstateError
+
 from . import wire
 from ._session import (
     NoAnswerError,
@@ -45,6 +47,20 @@ def _dump(msg: dict[str, Any], compact: bool) -> str:
     return json.dumps(msg, indent=None if compact else 2, sort_keys=False, default=str)
 
 
+def _why_no_belief(session: Any, args: argparse.Namespace) -> str | None:
+    """A daemon that is up but has processed no frame has no belief to give: say so,
+    rather than "no daemon answered"."""
+    if args.what != "belief":
+        return None
+    try:
+        status = query_one(session, key_for(args, "status"), 1.0, wire.SCHEMA_STATUS)
+    except (NoAnswerError, FlexstateError):
+        return None
+    processed = status.get("counters", {}).get("processed")
+    return (f"the daemon for {status.get('cam')} is up (model {status.get('model_id')}) but has "
+            f"no belief to give yet ({processed} frames processed); send it frames first")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.timeout <= 0:
         print("flexstate query: error: --timeout must be positive", file=sys.stderr)
@@ -68,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
                 return 0
             msg = query_one(session, key, args.timeout, schema, describe_endpoints(args))
         except NoAnswerError as exc:
-            print(f"flexstate query: error: {exc}", file=sys.stderr)
+            print(f"flexstate query: error: {_why_no_belief(session, args) or exc}",
+                  file=sys.stderr)
             return EXIT_NO_ANSWER
     print(_dump(msg, args.compact))
     return 0

@@ -118,3 +118,9 @@ def test_query_and_a_late_sub_answer_after_a_replay(daemon, dataset: Path, tmp_p
     assert [(d["topic"], d["episode"], d["kind"]) for d in got] == [
         ("decision", ep, "early"), ("decision", ep, "final")]
     assert got[1]["action"] == report["sequences"][0]["final_decision"]
+
+
+def test_query_belief_before_any_frame_says_why(daemon) -> None:
+    proc = _cli("query", "belief", *_target(daemon), "--timeout", "1")
+    assert proc.returncode == 3
+    assert "is up" in proc.stderr and "no belief to give yet (0 frames processed)" in proc.stderr
