@@ -89,6 +89,8 @@ def format_decision(msg: dict[str, Any], style: Style = Style()) -> str:
     """A highlighted line for an early or final decision, checked against its label if any."""
     kind = str(msg.get("kind", "?")).upper()
     action = msg.get("action", "?")
+    if action is None:  # a final decision of an episode in which no frame was scored
+        action = "none (no frame scored)"
     prob = msg.get("probability")
     prob_s = f"p={prob:.3f}" if isinstance(prob, int | float) else "p=?"
     lat = msg.get("latency_ms")

@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sequences to simulate (default: 4)")
     parser.add_argument("--seed", type=int, default=None,
                         help="simulation seed (default: a fresh one each run)")
+    parser.add_argument("--frames", type=int, default=None, metavar="T",
+                        help="frames per simulated sequence (default: the simulator's)")
     parser.add_argument("--keep-data", default=None, metavar="DIR",
                         help="write the simulated dataset here and keep it (default: a temporary folder)")
     parser.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
@@ -151,17 +153,35 @@ def _model_path(arg: str | None) -> Path:
     return default_model_path("dynamic")
 
 
-def _simulate(n: int, out: Path, seed: int) -> None:
-    """``flexstate simulate dynamic`` in a child process (the simulator's own CLI contract)."""
+def _simulate(n: int, out: Path, seed: int, frames: int | None = None) -> None:
+    """``flexstate simulate dynamic`` in a child process (the simulator's own CLI contract),
+    as balanced between the outcomes as ``n`` allows; its progress bar shows on stderr."""
+    from flexstate.sim.dynamic import ACTIONS
+
     if n < 1:
         raise FlexstateError(f"--sequences={n}: must be at least 1")
-    cmd = [sys.executable, "-m", "flexstate_service.cli", "simulate", "dynamic", "-n", str(n),
-           "-o", str(out), "--seed", str(seed)]
-    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    counts = {a: n // len(ACTIONS) + (i < n % len(ACTIONS)) for i, a in enumerate(ACTIONS)}
+    per_class = ",".join(f"{a}={k}" for a, k in counts.items() if k)
+    cmd = [sys.executable, "-m", "flexstate_service.cli", "simulate", "dynamic",
+           "--per-class", per_class, "-o", str(out), "--seed", str(seed)]
+    if frames is not None:
+        cmd += ["--frames", str(frames)]
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL)
     if proc.returncode != 0:
-        tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
-        raise FlexstateError(f"simulating {n} sequences failed (exit {proc.returncode}); pass "
-                             f"--data DIR to replay an existing dataset:\n{tail}")
+        raise FlexstateError(f"simulating {n} sequences failed (exit {proc.returncode}, see "
+                             "above); pass --data DIR to replay an existing dataset")
+
+
+def _nothing_processed(status: dict[str, Any], model: Path) -> str:
+    """Why a demo scored nothing, in the daemon's words (its rejection reasons)."""
+    reasons = status.get("counters", {}).get("bad_reasons") or {}
+    shape = status.get("config", {}).get("frame_shape")
+    text = "the daemon scored none of the frames"
+    if reasons:
+        text += " (rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) + ")"
+    if shape:
+        text += f"; {model.name} takes {shape[0]}x{shape[1]} frames"
+    return text + "; use a model trained on data like this (--model) or other data (--data)"
 
 
 def summary_table(report: dict[str, Any]) -> str:
@@ -231,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
             data = Path(args.keep_data) if args.keep_data else tmpdir / "data"
             seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(3), "little")
             say(f"simulating {args.sequences} sequences (seed {seed}) into {data} ...")
-            _simulate(args.sequences, data, seed)
+            _simulate(args.sequences, data, seed, args.frames)
         sequences = find_sequences(data)
         if not sequences:
             raise FlexstateError(f"{data}: no sequences to replay")
@@ -259,6 +279,9 @@ def run(args: argparse.Namespace) -> int:
                     raise FlexstateError(f"{exc}\nthe daemon's log:\n{daemon.log_tail()}") from None
                 say("")
                 say(summary_table(report))
+                if report["sent"] and not report["processed"]:
+                    raise FlexstateError(_nothing_processed(
+                        query_one(session, keys.status, 3.0, wire.SCHEMA_STATUS, endpoint), model))
                 if args.report:
                     Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
                 if args.keep_running:

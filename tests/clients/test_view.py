@@ -47,6 +47,8 @@ def test_decision_line_checks_the_label() -> None:
     assert "label" not in format_decision(msg, PLAIN)
     # A daemon numbering frames by seq says where the episode began: show both.
     assert "at frame 7 (seq 87)" in format_decision({**msg, "first_frame": 80}, PLAIN)
+    empty = {**msg, "kind": "final", "action": None, "probability": None, "frame": None}
+    assert "FINAL decision cam0 e: none (no frame scored) p=? at frame ?" in format_decision(empty, PLAIN)
 
 
 def test_style_colours_only_terminals() -> None:

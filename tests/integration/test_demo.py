@@ -89,6 +89,20 @@ def test_demo_missing_model_file_is_one_clear_line(tmp_path: Path) -> None:
     assert proc.stderr.strip() == f"flexstate demo: error: --model {tmp_path / 'nope.flexmodel'}: no such file"
 
 
+def test_demo_simulates_and_says_when_the_model_does_not_fit(tiny_model_path: Path) -> None:
+    # The simulator writes 256x256 frames, the tiny model takes 64x64: the daemon rejects
+    # every frame (counted), and the demo says why instead of showing empty decisions.
+    proc = _demo("--model", str(tiny_model_path), "-n", "2", "--frames", "40", "--seed", "2",
+                 "--endpoint", f"tcp/127.0.0.1:{free_port()}", timeout=180)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "simulating 2 sequences (seed 2)" in proc.stdout
+    labels = re.findall(r"^(success|failure)/\S+\s+(success|failure)\s", proc.stdout, re.M)
+    assert len(labels) == 2 and all(folder == label for folder, label in labels)
+    assert "rejected 80)" in proc.stdout
+    assert ("flexstate demo: error: the daemon scored none of the frames (rejected: shape 80); "
+            f"{tiny_model_path.name} takes 64x64 frames") in proc.stderr
+
+
 def _default_demo_possible() -> str | None:
     from flexstate.zoo import available
 
