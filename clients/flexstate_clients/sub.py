@@ -29,6 +29,9 @@ HELP = "watch the daemon's beliefs and decisions live (text or --json lines)"
 # Bounded hand-over from Zenoh's threads to the printing loop; when it is full, beliefs are
 # skipped (and counted) rather than stalling Zenoh.
 QUEUE_CAPACITY = 4096
+DECISION_SLOTS = 256
+# Undecodable messages shown on stderr before they are only counted.
+SHOW_BAD = 5
 # After the --count-th decision, keep showing what arrives for this long.
 GRACE_S = 0.2
 
@@ -116,7 +119,13 @@ def run(args: argparse.Namespace) -> int:
     skipped = {"belief": 0, "decision": 0}
 
     def handover(topic: str):
+        # Beliefs leave the last slots free, so a flood of them never crowds out a decision.
+        limit = QUEUE_CAPACITY - DECISION_SLOTS if topic == "belief" else QUEUE_CAPACITY
+
         def callback(sample: Any) -> None:
+            if inbox.qsize() >= limit:
+                skipped[topic] += 1
+                return
             try:
                 inbox.put_nowait((topic, sample.payload.to_bytes()))
             except queue.Full:
@@ -148,7 +157,9 @@ def run(args: argparse.Namespace) -> int:
                     msg = decode(payload, schema)
                 except wire.WireError as exc:
                     bad += 1
-                    print(f"flexstate sub: skipped a message: {exc}", file=sys.stderr)
+                    if bad <= SHOW_BAD:
+                        more = "; further ones are only counted" if bad == SHOW_BAD else ""
+                        print(f"flexstate sub: skipped a message: {exc}{more}", file=sys.stderr)
                     continue
                 if topic == "belief":
                     view.belief(msg, time.monotonic())
@@ -162,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
             for s in subs:
                 s.undeclare()
     if not args.json:
-        extra = f", {skipped['belief']} skipped (queue full)" if skipped["belief"] else ""
+        n_skipped = skipped["belief"] + skipped["decision"]
+        extra = f", {n_skipped} skipped (the view fell behind)" if n_skipped else ""
         extra += f", {bad} undecodable" if bad else ""
         print(f"flexstate sub: {view.beliefs} beliefs, {view.decisions} decisions{extra}",
               file=sys.stderr)
