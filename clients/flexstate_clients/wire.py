@@ -68,10 +68,14 @@ Late joiners (a subscriber that starts after a decision was published) get the r
 decisions in either of two ways; both are served by the daemon at all times:
 
 1. ``zenoh.ext.declare_advanced_subscriber(session, keys.decision, handler,
-   history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=N))``: the
-   daemon's decision publisher is a ``zenoh.ext`` AdvancedPublisher with a cache (the last
-   ``decision_history`` decisions, default 64) and publisher detection, so the history
-   arrives through the same handler as live decisions, oldest first.
+   history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=N),
+   recovery=zenoh.ext.RecoveryConfig(heartbeat=True))``: the daemon's decision publisher is
+   a ``zenoh.ext`` AdvancedPublisher with a cache (the last ``decision_history`` decisions,
+   default 64), publisher detection and sample-miss detection (sporadic heartbeat, 0.5 s), so
+   the history arrives through the same handler as live decisions, oldest first, and a
+   decision lost on a congested link is fetched again. (Decisions and beliefs are published
+   with congestion control DROP, decisions at priority INTERACTIVE_HIGH: a subscriber too
+   slow to keep up loses samples on the wire rather than stalling the daemon for everyone.)
 2. A plain subscriber on ``keys.decision`` plus ``session.get(keys.decision,
    consolidation=zenoh.ConsolidationMode.NONE)``: the daemon's queryable on the decision key
    answers with one reply per recent decision (oldest first). Without ``NONE`` Zenoh's

@@ -12,10 +12,11 @@ Zenoh entities (``Keys(prefix, cam)``):
 - subscriber ``frames`` (Zenoh source only) -> Ingest.offer_wire
 - subscriber ``episode`` (always) -> ControlInbox.offer_wire
 - publisher ``belief``: congestion control DROP, so a slow subscriber never stalls us
-- publisher ``decision``: a zenoh.ext AdvancedPublisher, reliable, BLOCK, with a cache of
-  the last ``decision_history`` decisions and publisher detection (late joiners with an
-  AdvancedSubscriber + history get them); it needs ``timestamping/enabled`` in the config,
-  which the daemon sets
+- publisher ``decision``: a zenoh.ext AdvancedPublisher, reliable, DROP at priority
+  INTERACTIVE_HIGH, with a cache of the last ``decision_history`` decisions, sample-miss
+  detection (sporadic heartbeat) and publisher detection: late joiners (history) and
+  subscribers that fell behind (recovery) get them from the cache; it needs
+  ``timestamping/enabled`` in the config, which the daemon sets
 - queryables ``belief`` (latest belief), ``status``, ``decision`` (recent decisions, one
   reply each, oldest first)
 - liveliness token ``alive``
@@ -68,18 +69,23 @@ class ZenohSink:
         self.belief_pub = session.declare_publisher(
             keys.belief, encoding=self.belief_encoding,
             congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
+        # Decisions: DROP too, or one stuck subscriber (a suspended terminal) would hold up
+        # the decision for everyone, the robot controller included (measured: with BLOCK the
+        # pipeline stalled and dropped 688 frames). A higher priority than the beliefs keeps
+        # them out of the beliefs' queue on links that keep up; a subscriber that was too
+        # slow gets them back from the cache (history, or recovery on sporadic heartbeats).
+        qos = dict(encoding=self.decision_encoding, congestion_control=zenoh.CongestionControl.DROP,
+                   priority=zenoh.Priority.INTERACTIVE_HIGH, reliability=zenoh.Reliability.RELIABLE)
         try:
             self.decision_pub = ext.declare_advanced_publisher(
-                session, keys.decision, encoding=self.decision_encoding,
-                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
-                cache=ext.CacheConfig(max_samples=decision_history), publisher_detection=True)
+                session, keys.decision, cache=ext.CacheConfig(max_samples=decision_history),
+                sample_miss_detection=ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5),
+                publisher_detection=True, **qos)
             self.advanced = True
         except zenoh.ZError as exc:
             # Still serve late joiners through the decision queryable.
             event(logging.WARNING, "advanced_publisher_unavailable", error=str(exc))
-            self.decision_pub = session.declare_publisher(
-                keys.decision, encoding=self.decision_encoding,
-                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            self.decision_pub = session.declare_publisher(keys.decision, **qos)
             self.advanced = False
         self.latest_belief: bytes | None = None
         self.recent: deque[bytes] = deque(maxlen=decision_history)  # the history window, by design
