@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -68,6 +69,35 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     assert f"accuracy: {right}/{len(PLAN)} first decisions right" in out
     # The daemon was stopped: nobody listens on its port any more.
     assert _nobody_listens(used)
+
+
+def test_keep_running_serves_until_ctrl_c(tiny_model_path: Path, tmp_path: Path) -> None:
+    data = tmp_path / "data" / "widen"
+    data.mkdir(parents=True)
+    write_video(data / "s.avi", ellipse_sequence("widen", N_FRAMES, seed=9))
+    port = free_port()
+    demo = subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", "demo", "--model",
+                             str(tiny_model_path), "--data", str(data.parent), "--endpoint",
+                             f"tcp/127.0.0.1:{port}", "--keep-running", "--belief-rate", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        for line in demo.stdout:  # until the demo says the daemon keeps serving
+            lines.append(line)
+            if "keeps serving" in line:
+                break
+        assert "keeps serving" in lines[-1], "".join(lines) + demo.stderr.read()
+        status = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "query", "status",
+                                 "-e", f"tcp/127.0.0.1:{port}", "--compact"],
+                                capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0 and json.loads(status.stdout)["counters"]["received"] == N_FRAMES
+        demo.send_signal(signal.SIGINT)  # Ctrl-C: the demo stops its daemon and exits 0
+        assert demo.wait(30) == 0
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait(10)
+    assert _nobody_listens(port)
 
 
 def test_demo_says_why_when_the_daemon_cannot_start(tmp_path: Path) -> None:
