@@ -53,6 +53,7 @@ class PipelineCounters:
     episodes: int = 0
     decisions: int = 0
     bad_seq: int = 0
+    bad_model: int = 0           # frames the feature code raised on (a bug, counted as bad)
     dropped_at_shutdown: int = 0
     missing: int = 0
     control_rejected: int = 0
@@ -241,8 +242,14 @@ class Pipeline:
         assert ep is not None  # a batch never outlives its episode: every change flushes first
         if self._t_first is None:
             self._t_first = time.monotonic()
-        log_em, missing = self.model.frame_log_emissions(self._batch[:n], ep.rng)
         c = self.counters
+        try:
+            log_em, missing = self.model.frame_log_emissions(self._batch[:n], ep.rng)
+        except Exception as exc:  # noqa: BLE001 - a frame the core cannot take must not end the service
+            c.bad_model += n
+            _rl(logging.ERROR, "features_failed", "model_error", episode=ep.id, frames=n,
+                first_seq=int(self._bseq[0]), error=f"{type(exc).__name__}: {exc}")
+            return
         for j in range(n):
             miss = bool(missing[j])
             step = ep.filter.step(None if miss else log_em[j])
@@ -368,10 +375,12 @@ class Pipeline:
             "outside_episode": c.outside_episode, "episodes": c.episodes, "decisions": c.decisions,
             "missing": c.missing,
         }
-        bad_seq, dropped_late = c.bad_seq, c.dropped_at_shutdown
+        bad_seq, bad_model, dropped_late = c.bad_seq, c.bad_model, c.dropped_at_shutdown
         bad_reasons = dict(ic.bad)
         if bad_seq:
             bad_reasons["seq"] = bad_seq
+        if bad_model:
+            bad_reasons["model_error"] = bad_model
         dropped = self.ring.dropped + dropped_late
         control_rejected = ic.control_rejected + c.control_rejected
         received = ic.received

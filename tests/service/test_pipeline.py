@@ -188,3 +188,34 @@ def test_event_from_a_disagreeing_clock_still_applies(model) -> None:
     (final,) = rig.sink.finals()
     assert final["reason"] == "end" and final["frame"] == 8
     assert rig.counters_add_up()["outside_episode"] == 3
+
+
+class _Flaky:
+    """The real model, except that it raises on frames marked with pixel (0, 0) == 1: stands
+    in for a bug in the feature code, which must cost those frames, not the service."""
+
+    def __init__(self, model) -> None:
+        self._m = model
+
+    def __getattr__(self, name: str):
+        return getattr(self._m, name)
+
+    def frame_log_emissions(self, frames, rng):
+        if (frames[:, 0, 0] == 1).any():
+            raise FloatingPointError("synthetic failure")
+        return self._m.frame_log_emissions(frames, rng)
+
+
+def test_a_failing_feature_batch_is_counted_and_the_episode_goes_on(model) -> None:
+    frames = ellipse_sequence("widen", 20, seed=13)
+    marked = frames.copy()
+    marked[4:6, 0, 0] = 1
+    rig = Rig(_Flaky(model), stride=1, batch=2)
+    rig.inbox.offer("start", "e")
+    rig.push(marked)
+    rig.inbox.offer("end", "e")
+    rig.run()
+    assert [b["frame"] for b in rig.sink.beliefs] == [0, 1, 2, 3] + list(range(6, 20))
+    c = rig.counters_add_up()
+    assert c["bad_reasons"] == {"model_error": 2} and c["processed"] == 18
+    assert rig.sink.finals()[0]["n_processed"] == 18
