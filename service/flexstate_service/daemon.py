@@ -1,12 +1,16 @@
 """The daemon: one Zenoh session, the source, the ring, the pipeline, and the Zenoh I/O.
 
-Threads, not processes (measured, see docs in the README/bench): the pipeline runs in the
-main thread; Zenoh's own threads run the frames/episode callbacks (producer side) and the
-queryables; a file or camera source has one reader thread. The feature code spends most of
-its time in OpenCV/NumPy calls that release the GIL, and the producer's work per frame is a
-validation and one copy, so the two cores are used without a second process and without
-shared memory between processes (DESIGN.md: ``fork`` after a session is open breaks the
-child, so a worker process would need spawn and a shared-memory ring).
+Threads, not processes. The pipeline runs in the main thread; Zenoh's own threads run the
+frames/episode callbacks (the producer: a validation and one copy per frame) and the
+queryables; a file or camera source has one reader thread. Measured on this 2-core machine
+(256x256 frames, the dynamic preset, M=128): the features take ~1 ms a frame on one core,
+and two threads extracting features at once run 1.5-2.1x faster than one, so the feature
+code releases the GIL most of the time and the producer thread is not starved by it. A
+worker process would need ``spawn`` (``fork`` after a session is open breaks the child,
+DESIGN.md) and a shared-memory ring, for little gain while the producer and Zenoh already
+use the second core. Replaying at 1000 Hz over Zenoh: at stride 3 every frame is scored
+(no drops, capture->publish p50 ~2 ms); at stride 1 the pipeline tops out at ~550-750
+frames/s here and the ring drops the rest (counted).
 
 Zenoh entities (``Keys(prefix, cam)``):
 - subscriber ``frames`` (Zenoh source only) -> Ingest.offer_wire

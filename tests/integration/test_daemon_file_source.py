@@ -15,7 +15,10 @@ N = 40
 
 def test_file_source_loops_with_one_episode_per_pass(daemon_factory, tmp_path) -> None:
     clip = write_video(tmp_path / "widen.avi", ellipse_sequence("widen", N, seed=8), fps=200)
-    d = daemon_factory("--source", f"file:{clip}", "--loop", "0", "--pace", "2")
+    # Settings from a TOML file; a flag overrides one of them (stride 5 -> 2).
+    toml = tmp_path / "serve.toml"
+    toml.write_text(f'source = "file:{clip}"\nloop = 0\npace = 2\nstride = 5\nlog_format = "json"\n')
+    d = daemon_factory("--config", str(toml), "--stride", "2")
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
@@ -42,7 +45,8 @@ def test_file_source_loops_with_one_episode_per_pass(daemon_factory, tmp_path) -
     for f in watched:
         assert [b["frame"] for b in col.beliefs_of(f["episode"])] == list(range(f["first_frame"], f["first_frame"] + N, 2))
     assert st["source"]["state"] == "running" and st["source"]["spec"] == f"file:{clip}"
-    assert st["config"]["episodes"] == "source"
+    assert st["config"]["episodes"] == "source" and st["config"]["stride"] == 2 and st["config"]["loop"] == 0
+    assert '"event": "serving"' in d.log()  # JSON log lines, as the file asked
 
 
 def test_file_source_as_fast_as_possible_exits_when_done(daemon_factory, tmp_path) -> None:
