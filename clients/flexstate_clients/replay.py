@@ -232,6 +232,10 @@ class _Inbox:
                 self.undecodable += 1
             return
         with self.changed:
+            # Recovery and the queryable fallback may bring a decision twice.
+            if any(d.get("episode") == msg["episode"] and d.get("kind") == msg["kind"]
+                   for d in self.decisions):
+                return
             self.decisions.append(msg)
             self.new_decisions.append(msg)
             self.changed.notify_all()
@@ -291,8 +295,14 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     log = log or (lambda _msg: None)
     run_id = f"replay-{os.getpid():x}{os.urandom(3).hex()}"
     inbox = _Inbox(run_id)
+    from zenoh import ext
+
+    # Decisions travel with congestion control DROP: an advanced subscriber with recovery
+    # gets a lost one again from the daemon's cache. Beliefs are only counted: a lost
+    # belief shows as beliefs_received < processed.
     subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
-            session.declare_subscriber(keys.decision, inbox.on_decision)]
+            ext.declare_advanced_subscriber(session, keys.decision, inbox.on_decision,
+                                            recovery=ext.RecoveryConfig(heartbeat=True))]
     # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
     # achieved rate shows it. Frames and episode messages travel on different keys, whose
     # relative order Zenoh does not keep: the daemon orders them by the sender's clock, so
@@ -393,10 +403,18 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
         sent = next_seq
         # The daemon applies an end once it knows no earlier frame is still on the way, so
         # the final decisions come a little after the last frame.
-        for rec in records:
-            if not inbox.wait_decision(rec.episode, "final", opts.settle, show):
-                log(f"no final decision for {rec.episode} ({rec.seq.path}) "
-                    f"within {opts.settle:g} s")
+        missing = [rec for rec in records
+                   if not inbox.wait_decision(rec.episode, "final", opts.settle, show)]
+        if missing:
+            # Last resort: the daemon's decision queryable keeps the recent ones.
+            for reply in session.get(keys.decision, consolidation=zenoh.ConsolidationMode.NONE,
+                                     timeout=opts.settle):
+                if reply.ok is not None:
+                    inbox.on_decision(reply.ok)
+            for rec in missing:
+                if not inbox.wait_decision(rec.episode, "final", 0.0, show):
+                    log(f"no final decision for {rec.episode} ({rec.seq.path}) "
+                        f"within {opts.settle:g} s")
         # Let the daemon finish: its counters must cover every frame sent.
         delta = wait_status(lambda st, d: d.get("received", 0) >= sent and finished(d) >= sent,
                             opts.settle, "the daemon's counters for every frame sent")

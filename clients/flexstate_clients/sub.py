@@ -141,8 +141,11 @@ def run(args: argparse.Namespace) -> int:
         return 3
     with session:
         history = None if args.no_history else ext.HistoryConfig(detect_late_publishers=True)
+        # Decisions travel with congestion control DROP; the recovery fetches a lost one
+        # again from the daemon's cache (it announces its last sample with heartbeats).
         subs = [ext.declare_advanced_subscriber(session, key_for(args, "decision"),
-                                                handover("decision"), history=history)]
+                                                handover("decision"), history=history,
+                                                recovery=ext.RecoveryConfig(heartbeat=True))]
         if not args.decisions_only:
             subs.append(session.declare_subscriber(key_for(args, "belief"), handover("belief")))
         try:

@@ -45,13 +45,16 @@ def peer_config(listen: str | None = None, connect: str | None = None) -> zenoh.
 class StandInDaemon:
     def __init__(self, endpoint: str, *, cam: str = wire.DEFAULT_CAM, prefix: str = wire.DEFAULT_PREFIX,
                  actions: tuple[str, ...] = ("fold_ok", "fold_fail"), stride: int = 1,
-                 decide_at: int = 5, reject_every: int = 0) -> None:
+                 decide_at: int = 5, reject_every: int = 0, finals_by_query_only: bool = False
+                 ) -> None:
         self.endpoint = endpoint
         self.keys = wire.Keys(prefix, cam)
         self.actions = actions
         self.stride = stride
         self.decide_at = decide_at
         self.reject_every = reject_every  # count every n-th frame as bad (0: never)
+        # Play a lossy link: final decisions are not published, only kept for the queryable.
+        self.finals_by_query_only = finals_by_query_only
         self.lock = threading.Lock()
         self.counters = dict.fromkeys(
             ("received", "decimated", "dropped", "bad", "processed", "published",
@@ -83,6 +86,7 @@ class StandInDaemon:
                                                                     indirect=False)),
             s.declare_queryable(k.status, self._on_status),
             s.declare_queryable(k.belief, self._on_belief_query),
+            s.declare_queryable(k.decision, self._on_decision_query),
         ]
         return self
 
@@ -148,7 +152,8 @@ class StandInDaemon:
             msg["label"] = ep["label"]
         self.counters["decisions"] += 1
         self.decisions.append(msg)
-        self.decision_pub.put(wire.pack(msg))
+        if not (kind == "final" and self.finals_by_query_only):
+            self.decision_pub.put(wire.pack(msg))
         return msg
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
@@ -179,6 +184,12 @@ class StandInDaemon:
                    "episode": None if self.episode is None else self.episode["episode"],
                    "counters": dict(self.counters)}
         query.reply(self.keys.status, wire.pack(msg))
+
+    def _on_decision_query(self, query: zenoh.Query) -> None:
+        with self.lock:
+            recent = list(self.decisions[-16:])
+        for msg in recent:
+            query.reply(self.keys.decision, wire.pack(msg))
 
     def _on_belief_query(self, query: zenoh.Query) -> None:
         with self.lock:

@@ -133,6 +133,20 @@ def test_speed_and_loop(tmp_path: Path, capsys) -> None:
     assert report["rate"]["target_hz"] == 400.0
 
 
+def test_lost_final_decisions_are_fetched_from_the_decision_queryable(dataset: Path, capsys) -> None:
+    endpoint = free_endpoint()
+    with StandInDaemon(endpoint, actions=ACTIONS, finals_by_query_only=True) as daemon:
+        rc, out, err = _replay([str(dataset), "-e", endpoint, "--json", "--check", "--settle", "0.5"],
+                               capsys)
+        finals = {d["episode"]: d["action"] for d in daemon.decisions if d["kind"] == "final"}
+    assert rc == 0, err
+    report = json.loads(out)
+    assert len(finals) == len(report["sequences"]) == 4
+    assert {s["episode"]: s["final_decision"] for s in report["sequences"]} == finals
+    assert report["decisions_received"] == 8   # each early and final once, no duplicates
+    assert "no final decision" not in err
+
+
 def test_no_daemon_is_exit_3_not_a_hang(tmp_path: Path, capsys) -> None:
     video = write_video(tmp_path / "one.avi", np.full((5, 16, 16), 90, np.uint8))
     t = time.monotonic()
