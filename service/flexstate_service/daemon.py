@@ -153,6 +153,8 @@ class Daemon:
         counters = self.pipeline.counter_snapshot()
         ep = self.pipeline.episode
         src = self.source.status if self.source is not None else self.source_status
+        if self.source is None:
+            src.frames = self.ingest_counters.received  # Zenoh frames: what the subscriber got
         return wire.status_msg(
             cam=self.cfg.cam, uptime_s=time.monotonic() - self.t_start, model_id=self.model.model_id,
             actions=self.model.actions, config=self.resolved_config(), source=src.to_dict(),

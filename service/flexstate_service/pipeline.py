@@ -1,7 +1,9 @@
 """The consumer side: ring -> episodes, decimation -> batched features -> filters -> messages.
 
 One thread runs ``Pipeline.run_once`` in a loop. It walks the frames waiting in the ring in
-order and, for each: applies the episode events that arrived before it, rejects a seq that
+order and, for each: applies the episode events due before it (control messages by the
+sender's clock, see ``sources.ControlEvent``; frames that arrive while no episode is open wait
+``control_grace_s`` for a start still on its way), rejects a seq that
 does not increase (bad), counts it outside_episode when no episode is open, decimated when
 ``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
 most B frames, never spanning an episode change) goes through ``model.frame_log_emissions``
