@@ -52,10 +52,11 @@ Frames and episodes, as the daemon reads them:
   put after 40 frames can be delivered before some of them). A ``start``/``end`` with
   ``t_ns`` = T applies before the first frame whose ``t_capture_ns`` >= T. So stamp frames
   and episode messages from one clock (the replay client's ``time.time_ns()``, or clocks
-  synchronised to well under a frame period). The daemon waits at most 50 ms for frames to
-  arrive after a message, and 0.5 s for a frame stamped after it (then it applies the
-  message where the stream is), and holds frames that arrive with no episode open for
-  50 ms in case their ``start`` is on its way.
+  synchronised to well under a frame period). With no frame waiting, a message applies 50 ms
+  after it arrived; frames that reach the daemon more than 0.5 s after the message come
+  after it whatever their stamp (clocks that disagree); frames that arrive with no episode
+  open are held 50 ms in case their ``start`` is on its way. An episode that ended by
+  ``max_episode_frames`` makes its later ``end`` a rejected one.
 - ``start`` while another episode is open ends that one (final decision, reason
   ``superseded``); a second ``start`` of the open episode, an ``end`` without a ``start`` or
   with another id are rejected (``control_rejected``).

@@ -101,7 +101,8 @@ def test_late_subscriber_gets_the_early_decision(daemon) -> None:
             got: list[dict] = []
             adv = ext.declare_advanced_subscriber(
                 late, keys.decision, lambda smp: got.append(wire.check_decision(smp.payload.to_bytes())),
-                history=ext.HistoryConfig(detect_late_publishers=True, max_samples=16))
+                history=ext.HistoryConfig(detect_late_publishers=True, max_samples=16),
+                recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True))
             queried = [wire.check_decision(r.ok.payload.to_bytes())
                        for r in late.get(keys.decision, consolidation=zenoh.ConsolidationMode.NONE, timeout=3)
                        if r.ok is not None]
