@@ -9,7 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import SHAPE, Collector, ellipse_sequence, send_sequence
+from daemon_helpers import SHAPE, Collector, ellipse_sequence, send_sequence
 
 from flexstate.persist import load_model
 from flexstate_clients import wire

@@ -7,7 +7,7 @@ import re
 import signal
 import time
 
-from conftest import Collector, ellipse_sequence
+from daemon_helpers import Collector, ellipse_sequence
 from synthetic import write_video
 
 N = 40

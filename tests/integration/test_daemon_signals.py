@@ -8,7 +8,7 @@ import time
 
 import pytest
 import zenoh
-from conftest import Collector, ellipse_sequence, send_sequence
+from daemon_helpers import Collector, ellipse_sequence, send_sequence
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 import zenoh
-from conftest import Collector, ellipse_sequence
+from daemon_helpers import Collector, ellipse_sequence
 
 from flexstate_clients import wire
 

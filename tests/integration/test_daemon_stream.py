@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from conftest import Collector, ellipse_sequence, send_sequence
+from daemon_helpers import Collector, ellipse_sequence, send_sequence
 from zenoh import ext
 
 from flexstate.persist import load_model
