@@ -5,7 +5,11 @@ Two implementations of the same recursion, kept side by side on purpose:
 - ``forward_log`` runs in log space on one HMM: the readable reference (hmmlearn's kernel).
 - ``ForwardFilter`` steps all actions' HMMs at once in linear space with per-step
   renormalisation (scaling): O(A R^2) a step, storage allocated once, no history kept, no
-  underflow on 10,000-frame sequences. ``score`` is the same filter run over a sequence.
+  underflow on 10,000-frame sequences. ``trace`` is the same filter run over a sequence.
+  ``score`` gets the same numbers faster: with numba (``flexstate[fast]``) one compiled loop
+  over the frames; without it, a pairwise (tree) product of the per-frame transfer matrices
+  ``T_a diag(e_t)``, a few dozen numpy calls for any length instead of one Python step per
+  frame. Both agree with ``trace`` to about 1e-13 relative (tested).
 
 A missing frame (too few edge points) has no emission: the filter advances by the
 transition only. A zero-probability path (pure counts, ``pseudo_count=0``) gives a
@@ -14,9 +18,12 @@ log-likelihood of -inf for that action, never NaN.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from flexstate import accel
 
 __all__ = [
     "transition_counts",
@@ -27,6 +34,7 @@ __all__ = [
     "action_posterior",
     "FilterStep",
     "ForwardFilter",
+    "pair_tensor",
     "sample_states",
 ]
 
@@ -153,6 +161,12 @@ class ForwardFilter:
         self._alpha = np.empty((A, R))       # filtered state distribution per action (sums to 1)
         self._pred = np.empty((A, 1, R))
         self._loglik = np.empty(A)
+        # Views made once: a step is a dozen tiny numpy calls, view creation would show.
+        self._alpha_row = self._alpha[:, None, :]
+        self._pred_flat = self._pred[:, 0, :]
+        self._scratch = np.empty(R)
+        self._transmat_t = np.ascontiguousarray(self.transmat.transpose(0, 2, 1))
+        self._pairs: np.ndarray | None = None
         self.reset()
 
     @property
@@ -171,58 +185,193 @@ class ForwardFilter:
 
     def step(self, log_emission: np.ndarray | None) -> FilterStep:
         """Advance by one frame; ``log_emission`` is (R,) log O_i(x_t), None when missing."""
-        self._advance(log_emission)
-        return self._readout()
+        k = accel.kernels()
+        if k is None:
+            self._advance(log_emission)
+            return self._readout()
+        has = log_emission is not None
+        le = np.asarray(log_emission, dtype=np.float64) if has else self._scratch
+        post = np.empty(self.n_actions)
+        sp = np.empty(self.n_states)
+        best = k.filter_step(self._alpha, self._scratch, self.transmat, self._loglik, le, has,
+                             self.n_steps == 0, post, sp)
+        self.n_steps += 1
+        return FilterStep(self._loglik.copy(), post, sp, best)
 
     def _advance(self, log_emission: np.ndarray | None) -> None:
+        k = accel.kernels()
+        if k is not None:
+            has = log_emission is not None
+            le = np.asarray(log_emission, dtype=np.float64) if has else self._scratch
+            k.filter_step(self._alpha, self._scratch, self.transmat, self._loglik, le, has,
+                          self.n_steps == 0, np.empty(self.n_actions), np.empty(self.n_states))
+            self.n_steps += 1
+            return
         alpha = self._alpha
-        if self.n_steps > 0:
-            # predict: alpha_a <- alpha_a T_a, batched as (A,1,R) @ (A,R,R)
-            np.matmul(alpha[:, None, :], self.transmat, out=self._pred)
-            alpha[:] = self._pred[:, 0, :]
+        first = self.n_steps == 0
         self.n_steps += 1
         if log_emission is None:
+            if not first:   # predict only: alpha_a <- alpha_a T_a, batched as (A,1,R) @ (A,R,R)
+                np.matmul(self._alpha_row, self.transmat, out=self._pred)
+                alpha[:] = self._pred_flat
             return
-        m = float(np.max(log_emission))
-        if not np.isfinite(m):
+        le = np.asarray(log_emission, dtype=np.float64)
+        m = le.max()
+        if not math.isfinite(m):
             alpha.fill(0.0)
             self._loglik.fill(-np.inf)
             return
-        alpha *= np.exp(np.asarray(log_emission, dtype=np.float64) - m)
+        e = np.exp(le - m)
+        if first:
+            alpha *= e
+        else:
+            np.matmul(self._alpha_row, self.transmat, out=self._pred)
+            np.multiply(self._pred_flat, e, out=alpha)
         c = alpha.sum(axis=1)
+        if min(c.tolist()) > 0:
+            self._loglik += np.log(c) + m
+            alpha /= c[:, None]
+            return
         with np.errstate(divide="ignore", invalid="ignore"):
             self._loglik += np.log(c) + m
             alpha /= c[:, None]
-        dead = c <= 0
-        if dead.any():  # a zero-probability path: this action is out, for good
-            alpha[dead] = 0.0
+        alpha[c <= 0] = 0.0   # a zero-probability path: this action is out, for good
 
     def _readout(self) -> FilterStep:
         ll = self._loglik.copy()
-        post = action_posterior(ll)
+        mx = max(ll.tolist())
+        if math.isfinite(mx):
+            post = np.exp(ll - mx)
+            post /= post.sum()
+        else:
+            post = np.full(len(ll), 1.0 / len(ll))
         sp = post @ self._alpha
         total = sp.sum()
-        sp = sp / total if total > 0 else np.full(self.n_states, 1.0 / self.n_states)
-        return FilterStep(ll, post, sp, int(np.argmax(sp)))
+        if total > 0:
+            sp /= total
+        else:
+            sp = np.full(self.n_states, 1.0 / self.n_states)
+        return FilterStep(ll, post, sp, int(sp.argmax()))
 
     @property
     def log_likelihood(self) -> np.ndarray:
         return self._loglik.copy()
 
     def score(self, log_emission: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
-        """Whole-sequence log-likelihoods, (T, R) -> (A,); resets first. Same arithmetic as
-        stepping (it is the same code), without building a read-out per frame."""
-        return self.trace(log_emission, missing)[-1]
+        """Whole-sequence log-likelihoods, (T, R) -> (A,); resets first.
+
+        The numbers of ``trace(...)[-1]`` (to ~1e-13 relative), fast: see the module notes.
+        Leaves the filter reset.
+        """
+        le = np.asarray(log_emission, dtype=np.float64)
+        if le.ndim != 2 or le.shape[1] != self.n_states:
+            raise ValueError(f"log_emission must be (T, {self.n_states}), got {le.shape}")
+        if len(le) == 0:
+            raise ValueError("cannot score an empty sequence")
+        miss = (np.zeros(len(le), dtype=bool) if missing is None
+                else np.asarray(missing, dtype=bool))
+        k = accel.kernels()
+        if k is not None:
+            # numpy's vectorised exp for the whole sequence, then one compiled loop.
+            m = np.empty(len(le))
+            k.row_max(le, miss, m)
+            if np.isfinite(m).all():
+                self.reset()
+                E = np.exp(le - m[:, None])
+                k.score_run(self._alpha, self._transmat_t, self._loglik, E, m, miss)
+                out = self._loglik.copy()
+                self.reset()
+                if np.isfinite(out).all():
+                    return out
+            out = self.trace(le, missing)[-1]
+            self.reset()
+            return out
+        out = _score_tree(self.startprob, self.transmat, self._pair_tensor(), le, miss)
+        if not np.isfinite(out).all():
+            # Zero-probability paths: the exact -inf semantics of the step, frame by frame.
+            out = self.trace(le, missing)[-1]
+        self.reset()
+        return out
+
+    def _pair_tensor(self) -> np.ndarray:
+        if self._pairs is None:
+            self._pairs = pair_tensor(self.transmat)
+        return self._pairs
 
     def trace(self, log_emission: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
-        """Per-frame log-likelihoods (T, A): the online read-out over a whole sequence."""
+        """Per-frame log-likelihoods (T, A): the online read-out over a whole sequence
+        (the same arithmetic as stepping, bit for bit)."""
         self.reset()
         T = len(log_emission)
         out = np.empty((T, self.n_actions))
+        k = accel.kernels()
+        if k is not None and T:
+            miss = (np.zeros(T, dtype=bool) if missing is None
+                    else np.asarray(missing, dtype=bool))
+            k.filter_run(self._alpha, self._scratch, self.transmat, self._loglik,
+                         np.ascontiguousarray(log_emission, dtype=np.float64), miss, 0, out)
+            self.n_steps = T
+            return out
         for t in range(T):
             self._advance(None if missing is not None and missing[t] else log_emission[t])
             out[t] = self._loglik
         return out
+
+
+def pair_tensor(transmat: np.ndarray) -> np.ndarray:
+    """``O[a, j, i*R + l] = T[a, i, j] T[a, j, l]``: then ``e @ O[a]`` is ``T_a diag(e) T_a``
+    flattened, for many ``e`` in one matrix product. (A, R, R*R)."""
+    A, R, _ = transmat.shape
+    return np.einsum("aij,ajl->ajil", transmat, transmat).reshape(A, R, R * R)
+
+
+def _score_tree(startprob: np.ndarray, transmat: np.ndarray, pairs: np.ndarray,
+                le: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    """log P(x_1..x_T | lambda_a) for every action by a pairwise product of the transfer
+    matrices G_t = T_a diag(e_t) (t >= 2), with e_t = exp(le_t - max le_t) and a rescale of
+    every product from the second level on (products of stochastic matrices and emissions
+    <= 1 only shrink, so rescaling is only against underflow). Missing frames have e_t = 1."""
+    T, R = le.shape
+    A = len(startprob)
+    le = le.copy()
+    le[missing] = 0.0
+    m = le.max(axis=1)
+    if not np.isfinite(m).all():
+        return np.full(A, -np.inf)
+    E = np.exp(le - m[:, None])
+    logs = np.full(A, m.sum())
+    v = startprob * E[0]
+    n = T - 1
+    P: np.ndarray | None = None
+    if n >= 2:
+        k = n // 2
+        # First level in one GEMM: G_{2p+1} G_{2p+2} = (T diag(e_{2p+1}) T) diag(e_{2p+2}).
+        P = np.matmul(E[1:2 * k:2], pairs)                                   # (A, k, R*R)
+        P *= np.tile(E[2:2 * k + 1:2], (1, R))[None]
+        P = P.reshape(A, k, R, R)
+        if n % 2:
+            P[:, -1] = P[:, -1] @ (transmat * E[-1][None, None, :])
+    elif n == 1:
+        P = (transmat * E[1][None, None, :])[:, None]
+    if P is not None:
+        ones = np.ones(R * R)
+        level = 0
+        while P.shape[1] > 1:
+            k = P.shape[1]
+            if level > 0:       # two frames cannot underflow yet; from four on, rescale
+                flat = P.reshape(A, k, R * R)
+                s = flat @ ones
+                s = np.where(s > 0, s, 1.0)
+                flat *= (1.0 / s)[:, :, None]
+                logs += np.log(s).sum(axis=1)
+            level += 1
+            Q = np.matmul(P[:, 0:k - 1:2], P[:, 1:k:2])
+            if k % 2:
+                Q[:, -1] = Q[:, -1] @ P[:, -1]
+            P = Q
+        v = np.matmul(v[:, None, :], P[:, 0])[:, 0]
+    with np.errstate(divide="ignore"):
+        return np.log(v.sum(axis=1)) + logs
 
 
 def sample_states(startprob: np.ndarray, transmat: np.ndarray, n_steps: int,

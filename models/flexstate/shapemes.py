@@ -8,11 +8,26 @@ from sklearn.cluster import KMeans, MiniBatchKMeans
 
 from flexstate.errors import NotFittedError
 
-__all__ = ["ShapemeCodebook", "nearest_shapeme", "shapeme_histograms"]
+__all__ = ["ShapemeCodebook", "nearest_shapeme", "nearest_shapeme_reference",
+           "shapeme_histograms"]
 
 
 def nearest_shapeme(descriptors: np.ndarray, shapemes: np.ndarray) -> np.ndarray:
-    """Index of the nearest shapeme (squared Euclidean) for each row of ``(N, D)``."""
+    """Index of the nearest shapeme (squared Euclidean) for each row of ``(N, D)``.
+
+    argmax of ``x.c - |c|^2 / 2``: one pass fewer than the reference's ``|c|^2 - 2 x.c``,
+    and bit-for-bit the same answer, ties included: scaling by -2 is exact in floating
+    point, so ``fl(|c|^2 - 2 s) = -2 fl(s - |c|^2 / 2)`` for the same product ``s``.
+    """
+    x = np.asarray(descriptors, dtype=np.float32)
+    c = np.asarray(shapemes, dtype=np.float32)
+    scores = x @ c.T
+    scores -= np.float32(0.5) * (c * c).sum(axis=1)
+    return scores.argmax(axis=1)
+
+
+def nearest_shapeme_reference(descriptors: np.ndarray, shapemes: np.ndarray) -> np.ndarray:
+    """The plain version of ``nearest_shapeme``."""
     x = np.asarray(descriptors, dtype=np.float32)
     c = np.asarray(shapemes, dtype=np.float32)
     # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2; ||x||^2 does not change the argmin.

@@ -2,7 +2,11 @@
 R-component full-covariance GMM over it, and the emission log-likelihoods of the HMMs.
 
 scikit-learn fits; the hot path (``log_emission``) is plain numpy on stored arrays, so it
-runs on a loaded model without scikit-learn's per-call validation.
+runs on a loaded model without scikit-learn's per-call validation. It is two matrix
+products: the PCA projection, then all R densities at once as quadratic forms over
+``(x_p x_q, x_p)`` features, instead of one whitening ``einsum`` per term.
+``gaussian_log_density_reference`` keeps the plain formula; the two agree to ~1e-12
+relative (tested).
 """
 
 from __future__ import annotations
@@ -13,7 +17,8 @@ from sklearn.mixture import GaussianMixture
 
 from flexstate.errors import NotFittedError
 
-__all__ = ["StateSpace", "gaussian_log_density", "precision_cholesky"]
+__all__ = ["StateSpace", "gaussian_log_density", "gaussian_log_density_reference",
+           "precision_cholesky"]
 
 _LOG_2PI = float(np.log(2 * np.pi))
 
@@ -31,6 +36,49 @@ def precision_cholesky(covariances: np.ndarray) -> np.ndarray:
 
 def gaussian_log_density(X: np.ndarray, means: np.ndarray, prec_chol: np.ndarray) -> np.ndarray:
     """log N(x | mu_i, Sigma_i) for (N, Q) points and R components -> (N, R)."""
+    return _QuadraticForms(means, prec_chol)(np.asarray(X, dtype=np.float64))
+
+
+class _QuadraticForms:
+    """All R Gaussian log densities as one matrix product over quadratic features.
+
+    log N_i(x) = c_i + x . l_i - 1/2 x' L_i x with L_i = U_i U_i' = Sigma_i^-1, l_i = L_i mu_i;
+    with phi(x) = (x_p x_q for p <= q, x_p) that is ``phi(x) @ W + c``: one (N, Q(Q+3)/2) x
+    (Q(Q+3)/2, R) product instead of R whitening products. Expanding the square costs a
+    little precision where |mu_i| is large against the spread of component i; in PCA space
+    (centred data) it agrees with the reference to ~1e-12 relative (tested).
+    """
+
+    def __init__(self, means: np.ndarray, prec_chol: np.ndarray) -> None:
+        means = np.asarray(means, dtype=np.float64)
+        U = np.asarray(prec_chol, dtype=np.float64)
+        R, Q = means.shape
+        L = U @ U.transpose(0, 2, 1)
+        iu0, iu1 = np.triu_indices(Q)
+        quad = np.where(iu0 == iu1, -0.5, -1.0)[None, :] * L[:, iu0, iu1]     # (R, P)
+        lin = np.einsum("ipq,iq->ip", L, means)                               # (R, Q)
+        log_det = np.log(np.diagonal(U, axis1=1, axis2=2)).sum(axis=1)
+        self._iu = (iu0, iu1)
+        self.W = np.ascontiguousarray(np.concatenate([quad, lin], axis=1).T)  # (P + Q, R)
+        self.const = log_det - 0.5 * Q * _LOG_2PI - 0.5 * np.einsum("ip,ip->i", means, lin)
+
+    def features(self, X: np.ndarray) -> np.ndarray:
+        iu0, iu1 = self._iu
+        P = len(iu0)
+        phi = np.empty((len(X), len(self.W)))
+        np.multiply(X[:, iu0], X[:, iu1], out=phi[:, :P])
+        phi[:, P:] = X
+        return phi
+
+    def __call__(self, X: np.ndarray, const: np.ndarray | None = None) -> np.ndarray:
+        out = self.features(X) @ self.W
+        out += self.const if const is None else const
+        return out
+
+
+def gaussian_log_density_reference(X: np.ndarray, means: np.ndarray,
+                                   prec_chol: np.ndarray) -> np.ndarray:
+    """The plain formula of ``gaussian_log_density``, one ``einsum`` per term."""
     X = np.asarray(X, dtype=np.float64)
     Q = X.shape[1]
     log_det = np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)  # (R,)
@@ -83,6 +131,10 @@ class StateSpace:
         self._prec_chol = precision_cholesky(self.covariances_)
         with np.errstate(divide="ignore"):
             self._log_weights = np.log(self.weights_)
+        self._quad = _QuadraticForms(self.means_, self._prec_chol)
+        self._const_w = self._quad.const + self._log_weights
+        self._proj = np.ascontiguousarray(self.pca_components_.T)      # (K, Q)
+        self._proj_mean = self.pca_mean_ @ self._proj                   # (Q,)
         return self
 
     def _check(self) -> None:
@@ -96,15 +148,28 @@ class StateSpace:
 
     def log_emission(self, SH: np.ndarray, *, include_weights: bool = True) -> np.ndarray:
         """(N, K) -> (N, R): log O_i(x) = log pi_i + log N(x | mu_i, Sigma_i) (paper), or
-        without log pi_i when ``include_weights`` is False (a plain Gaussian HMM)."""
-        return self.log_emission_pca(self.transform(SH), include_weights=include_weights)
+        without log pi_i when ``include_weights`` is False (a plain Gaussian HMM).
 
-    def log_emission_pca(self, X: np.ndarray, *, include_weights: bool = True) -> np.ndarray:
+        Equals ``log_emission_reference`` to ~1e-12 relative (tested)."""
         self._check()
-        out = gaussian_log_density(X, self.means_, self._prec_chol)
+        X = np.asarray(SH, dtype=np.float64) @ self._proj
+        X -= self._proj_mean
+        return self._quad(X, self._const_w if include_weights else None)
+
+    def log_emission_reference(self, SH: np.ndarray, *, include_weights: bool = True
+                               ) -> np.ndarray:
+        """The plain path of ``log_emission``: PCA, then the reference densities."""
+        self._check()
+        out = gaussian_log_density_reference(self.transform(SH), self.means_, self._prec_chol)
         if include_weights:
             out += self._log_weights
         return out
+
+    def log_emission_pca(self, X: np.ndarray, *, include_weights: bool = True) -> np.ndarray:
+        """(N, Q) PCA coordinates -> (N, R), as ``log_emission``."""
+        self._check()
+        return self._quad(np.asarray(X, dtype=np.float64),
+                          self._const_w if include_weights else None)
 
     def predict(self, SH: np.ndarray) -> np.ndarray:
         """Hard state of each frame: argmax_i pi_i N(x | mu_i, Sigma_i); (N,) int."""

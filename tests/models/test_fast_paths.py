@@ -145,3 +145,161 @@ def test_frame_features_non_square_frames(backend):
     a = frame_features(frames, CFG, np.random.default_rng(2))
     b = frame_features_reference(frames, CFG, np.random.default_rng(2))
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+# -- shapemes --------------------------------------------------------------------------------
+def test_nearest_shapeme_equals_reference_ties_included():
+    from flexstate.shapemes import nearest_shapeme, nearest_shapeme_reference
+
+    rng = np.random.default_rng(10)
+    # Descriptors like the real ones: small integer counts / (M - 1).
+    x = (rng.poisson(0.6, size=(5000, 60)) / np.float32(127)).astype(np.float32)
+    c = (rng.poisson(0.6, size=(32, 60)) / np.float32(127)).astype(np.float32)
+    c[7] = c[3]                       # an exact tie: both must answer the first, 3
+    x[:50] = c[3]
+    got, ref = nearest_shapeme(x, c), nearest_shapeme_reference(x, c)
+    assert np.array_equal(got, ref)
+    assert (got[:50] == 3).all() and (got != 7).all()
+
+
+# -- state space ------------------------------------------------------------------------------
+def test_gaussian_log_density_matches_reference():
+    from flexstate.states import (
+        gaussian_log_density,
+        gaussian_log_density_reference,
+        precision_cholesky,
+    )
+
+    rng = np.random.default_rng(11)
+    for Q, R in ((1, 1), (3, 4), (5, 13), (9, 13)):
+        means = rng.normal(size=(R, Q))
+        Af = rng.normal(size=(R, Q, Q))
+        covs = Af @ Af.transpose(0, 2, 1) * 0.05 + 1e-3 * np.eye(Q)
+        pc = precision_cholesky(covs)
+        X = rng.normal(size=(200, Q))
+        ref = gaussian_log_density_reference(X, means, pc)
+        assert np.allclose(gaussian_log_density(X, means, pc), ref, rtol=1e-10, atol=1e-8)
+
+
+def test_state_space_log_emission_matches_reference():
+    from flexstate.states import StateSpace
+
+    rng = np.random.default_rng(12)
+    x = rng.gamma(1.0, size=(600, 32)) * (1 + np.arange(32))
+    sh = x / x.sum(1, keepdims=True)
+    ss = StateSpace(n_components=5, n_states=13, seed=0).fit(sh)
+    for w in (True, False):
+        ref = ss.log_emission_reference(sh, include_weights=w)
+        assert np.allclose(ss.log_emission(sh, include_weights=w), ref, rtol=1e-10, atol=1e-8)
+        assert np.allclose(ss.log_emission(sh[:1], include_weights=w), ref[:1], rtol=1e-10, atol=1e-8)
+        pca_ref = ss.log_emission_reference(sh, include_weights=w)
+        assert np.allclose(ss.log_emission_pca(ss.transform(sh), include_weights=w), pca_ref,
+                           rtol=1e-10, atol=1e-8)
+    assert np.array_equal(ss.predict(sh), ss.log_emission_reference(sh).argmax(1))
+    # A state with zero weight is impossible under the paper's emissions, never NaN.
+    ss.set_params_from_arrays(ss.pca_mean_, ss.pca_components_,
+                              np.r_[0.0, ss.weights_[1:] / ss.weights_[1:].sum()],
+                              ss.means_, ss.covariances_)
+    le = ss.log_emission(sh)
+    assert (le[:, 0] == -np.inf).all() and np.isfinite(le[:, 1:]).all()
+
+
+# -- forward filter --------------------------------------------------------------------------
+def _model(rng, A, R, pseudo=0.1, zeros=False):
+    counts = rng.poisson(2.0, size=(A, R, R)).astype(float)
+    if zeros:
+        counts[:, :, ::3] = 0.0
+    from flexstate.hmm import transition_matrix
+
+    return np.full((A, R), 1.0 / R), transition_matrix(counts, pseudo)
+
+
+@pytest.mark.parametrize("T", [1, 2, 3, 4, 5, 43, 128, 1000])
+def test_score_equals_trace_and_forward_log(backend, T):
+    from flexstate.hmm import ForwardFilter, forward_log
+
+    rng = np.random.default_rng(T)
+    start, trans = _model(rng, 2, 13)
+    le = rng.normal(-30, 8, size=(T, 13))
+    missing = rng.random(T) < 0.1
+    f = ForwardFilter(start, trans)
+    score = f.score(le, missing)
+    trace = f.trace(le, missing)[-1]
+    ref = np.array([forward_log(start[a], trans[a], np.where(missing[:, None], 0.0, le))[0]
+                    for a in range(2)])
+    assert np.allclose(score, trace, rtol=1e-12, atol=0)
+    assert np.allclose(score, ref, rtol=1e-12, atol=0)
+    assert f.n_steps == T and np.array_equal(f.log_likelihood, trace)   # trace left it stepped
+    f.score(le, missing)
+    assert f.n_steps == 0                                               # score leaves it reset
+
+
+def test_score_long_tiny_emissions_and_zero_probability_paths(backend):
+    from flexstate.hmm import ForwardFilter, forward_log
+
+    rng = np.random.default_rng(20)
+    start, trans = _model(rng, 3, 9, pseudo=0.0, zeros=True)   # pure counts: impossible moves
+    le = rng.normal(-300, 40, size=(10_000, 9))                 # linear space would underflow
+    f = ForwardFilter(start, trans)
+    score = f.score(le)
+    ref = np.array([forward_log(start[a], trans[a], le)[0] for a in range(3)])
+    assert np.allclose(score, ref, rtol=1e-11)
+    assert np.array_equal(np.isneginf(score), np.isneginf(ref))
+    # A frame only state 1 can explain, after one only state 0 can: 0 -> 1 is impossible
+    # wherever trans[a, 0, 1] == 0.
+    le2 = np.full((2, 9), -np.inf)
+    le2[0, 0] = 0.0
+    le2[1, 1] = 0.0
+    s = f.score(le2)
+    assert np.array_equal(np.isneginf(s), trans[:, 0, 1] == 0) and not np.isnan(s).any()
+    assert np.array_equal(s, f.trace(le2)[-1])
+    bad = le[:5].copy()
+    bad[2] = -np.inf                                            # no state explains frame 2
+    assert (f.score(bad) == -np.inf).all()
+
+
+def test_stepping_equals_trace_and_log_space_posteriors(backend):
+    from flexstate.hmm import ForwardFilter, forward_log, logsumexp
+
+    rng = np.random.default_rng(21)
+    start, trans = _model(rng, 2, 13)
+    le = rng.normal(-20, 6, size=(300, 13))
+    missing = rng.random(300) < 0.1
+    f = ForwardFilter(start, trans)
+    steps = [f.step(None if missing[t] else le[t]) for t in range(300)]
+    assert np.array_equal(np.array([s.log_likelihood for s in steps]), f.trace(le, missing))
+    em = np.where(missing[:, None], 0.0, le)
+    ll, la = zip(*(forward_log(start[a], trans[a], em) for a in range(2)), strict=True)
+    la = np.stack(la)                                   # (A, T, R) log alpha
+    lik = logsumexp(la, axis=2)                         # (A, T)
+    post = np.exp(lik - logsumexp(lik, axis=0))         # P(a | x_1..x_t)
+    state = np.einsum("at,atr->tr", post, np.exp(la - lik[..., None]))
+    for t in (0, 1, 150, 299):
+        assert np.allclose(steps[t].log_likelihood, lik[:, t], rtol=1e-12)
+        assert np.allclose(steps[t].posterior, post[:, t], rtol=1e-9, atol=1e-12)
+        assert np.allclose(steps[t].state_posterior, state[t], rtol=1e-9, atol=1e-12)
+        assert steps[t].map_state == int(np.argmax(state[t]))
+
+
+def test_numba_step_agrees_with_numpy_step():
+    if not accel.numba_available():
+        pytest.skip("numba not installed (the optional 'fast' extra)")
+    from flexstate.hmm import ForwardFilter
+
+    rng = np.random.default_rng(22)
+    start, trans = _model(rng, 2, 13)
+    le = rng.normal(-20, 6, size=(200, 13))
+    le[50] = -np.inf                                   # every action dies here
+    runs = {}
+    for name in ("numpy", "numba"):
+        previous = accel.set_backend(name)
+        try:
+            f = ForwardFilter(start, trans)
+            runs[name] = [f.step(le[t] if t % 7 else None) for t in range(200)]
+        finally:
+            accel.set_backend(previous)
+    for a, b in zip(runs["numpy"], runs["numba"], strict=True):
+        assert np.allclose(a.log_likelihood, b.log_likelihood, rtol=1e-12)
+        assert np.allclose(a.posterior, b.posterior, rtol=1e-10, atol=1e-14)
+        assert np.allclose(a.state_posterior, b.state_posterior, rtol=1e-10, atol=1e-14)
+        assert a.map_state == b.map_state

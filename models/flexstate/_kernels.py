@@ -1,0 +1,270 @@
+"""Compiled kernels (numba) for the hot paths; imported only through ``flexstate.accel``.
+
+Each kernel does what its numpy version does, in one pass and without temporaries:
+
+- ``shape_contexts``: the table-driven shape contexts of ``features._sc_counts_numpy``, over
+  the pairs ``i < j`` only (a pair's length is shared, its opposite angle comes from the
+  reversed table). Bit-identical to ``features.shape_contexts``: the same float32 lengths,
+  the same float64 mean, the same float32 ``dist / mean`` compared against the ring edges.
+- ``filter_step`` / ``filter_run``: the scaled forward recursion of ``hmm.ForwardFilter``,
+  one step with its read-out, or a whole sequence. Both call the same ``_advance``, so
+  stepping and whole-sequence runs agree bit for bit on this backend; against the numpy
+  backend they agree to rounding (about 1e-15 relative).
+
+All kernels release the GIL (``nogil``), so a feature thread and a filter thread overlap.
+Compiled on first use and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit
+
+__all__ = ["numba_version", "shape_contexts", "filter_step", "filter_run", "score_run", "row_max", "warm_up"]
+
+numba_version = numba.__version__
+
+
+@njit(nogil=True, cache=True)
+def shape_contexts(codes, dist_table, theta_bin, theta_bin_rev, off, edges, n_theta, divisor,
+                   out):  # pragma: no cover - compiled
+    """codes (B, M) int64 pixel codes; out (B, M, n_r * n_theta) float32 = counts / divisor."""
+    B, M = codes.shape
+    n_r = edges.shape[0]
+    n_bins = n_r * n_theta
+    dist = np.empty((M, M), np.float32)
+    hist = np.zeros((M, n_bins), np.int32)
+    n_pairs = M * (M - 1)
+    for b in range(B):
+        c = codes[b]
+        total = 0.0
+        for i in range(M):
+            base = off - c[i]
+            for j in range(i + 1, M):
+                v = dist_table[c[j] + base]
+                dist[i, j] = v
+                total += v
+        # Both triangles: 2 * total, exact in float64 for pixel coordinates.
+        mean = np.float32(2.0 * total / n_pairs)
+        if not mean > 0:
+            mean = np.float32(1.0)
+        for i in range(M):
+            base = off - c[i]
+            for j in range(i + 1, M):
+                r = dist[i, j] / mean
+                rb = 0
+                for k in range(n_r):
+                    if edges[k] <= r:
+                        rb += 1
+                if rb < n_r:
+                    idx = c[j] + base
+                    hist[i, rb * n_theta + theta_bin[idx]] += 1
+                    hist[j, rb * n_theta + theta_bin_rev[idx]] += 1
+        for i in range(M):
+            for k in range(n_bins):
+                out[b, i, k] = np.float32(hist[i, k]) / divisor
+                hist[i, k] = 0
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _advance(alpha, pred, transmat, loglik, le, has_emission, first):  # pragma: no cover
+    """One scaled forward step for every action, in place (see hmm.ForwardFilter)."""
+    A, R = alpha.shape
+    if not first:
+        for a in range(A):
+            for j in range(R):
+                pred[j] = 0.0
+            for i in range(R):
+                ai = alpha[a, i]
+                if ai != 0.0:
+                    for j in range(R):
+                        pred[j] += ai * transmat[a, i, j]
+            for j in range(R):
+                alpha[a, j] = pred[j]
+    if not has_emission:
+        return
+    m = le[0]
+    for j in range(1, R):
+        if le[j] > m or np.isnan(le[j]):
+            m = le[j]
+    if not np.isfinite(m):
+        for a in range(A):
+            loglik[a] = -np.inf
+            for j in range(R):
+                alpha[a, j] = 0.0
+        return
+    for j in range(R):
+        pred[j] = np.exp(le[j] - m)
+    for a in range(A):
+        c = 0.0
+        for j in range(R):
+            alpha[a, j] *= pred[j]
+            c += alpha[a, j]
+        if c > 0.0:
+            loglik[a] += np.log(c) + m
+            for j in range(R):
+                alpha[a, j] /= c
+        else:                       # a zero-probability path: this action is out, for good
+            loglik[a] = -np.inf
+            for j in range(R):
+                alpha[a, j] = 0.0
+
+
+@njit(nogil=True, cache=True)
+def filter_step(alpha, pred, transmat, loglik, le, has_emission, first, post,
+                state_post):  # pragma: no cover - compiled
+    """``_advance`` then the read-out into ``post`` (A,) and ``state_post`` (R,); returns
+    the MAP state."""
+    _advance(alpha, pred, transmat, loglik, le, has_emission, first)
+    A, R = alpha.shape
+    mx = loglik[0]
+    for a in range(1, A):
+        if loglik[a] > mx:
+            mx = loglik[a]
+    if np.isfinite(mx):
+        s = 0.0
+        for a in range(A):
+            post[a] = np.exp(loglik[a] - mx)
+            s += post[a]
+        for a in range(A):
+            post[a] /= s
+    else:
+        for a in range(A):
+            post[a] = 1.0 / A
+    total = 0.0
+    for j in range(R):
+        v = 0.0
+        for a in range(A):
+            v += post[a] * alpha[a, j]
+        state_post[j] = v
+        total += v
+    best = 0
+    if total > 0.0:
+        for j in range(R):
+            state_post[j] /= total
+            if state_post[j] > state_post[best]:
+                best = j
+    else:
+        for j in range(R):
+            state_post[j] = 1.0 / R
+    return best
+
+
+@njit(nogil=True, cache=True)
+def row_max(le, missing, out):  # pragma: no cover - compiled
+    """out[t] = max(le[t]) (NaN if any NaN), 0 for missing rows: the per-frame shift."""
+    T, R = le.shape
+    for t in range(T):
+        if missing[t]:
+            out[t] = 0.0
+            continue
+        m = le[t, 0]
+        for j in range(1, R):
+            v = le[t, j]
+            if v > m or np.isnan(v):
+                m = v
+        out[t] = m
+
+
+# Contraction to FMA and reassociation of the dot products vectorise the recursion (1.6x);
+# no nnan/ninf: -inf is a real result here.
+_SCORE_MATH = {"contract", "reassoc", "nsz", "arcp"}
+
+
+@njit(nogil=True, cache=True, fastmath=_SCORE_MATH)
+def score_run(alpha, transmat_t, loglik, E, m, missing):  # pragma: no cover - compiled
+    """The scaled forward recursion over a whole sequence with the emissions given as
+    ``E[t] = exp(le[t] - m[t])`` (numpy's vectorised exp beats a scalar one per element).
+
+    The recursion of ``_advance``, arranged for speed: ``transmat_t[a] = T_a.T`` so the
+    prediction is R dot products, it multiplies by 1/c instead of dividing, and it collects
+    the scale factors c in a running product (each c <= 1), one log per ~1e-150 of
+    shrinkage instead of one per frame. Rows must be finite (the caller checks); missing
+    rows are skipped. Agrees with ``filter_run`` to ~1e-15 relative.
+    """
+    A, R = alpha.shape
+    T = E.shape[0]
+    cur = np.empty(R)
+    nxt = np.empty(R)
+    for a in range(A):
+        for j in range(R):
+            cur[j] = alpha[a, j]
+        Ta = transmat_t[a]
+        prod = 1.0
+        acc = 0.0
+        live = True
+        for t in range(T):
+            if t > 0:
+                for j in range(R):
+                    row = Ta[j]
+                    s = 0.0
+                    for i in range(R):
+                        s += cur[i] * row[i]
+                    nxt[j] = s
+            else:
+                for j in range(R):
+                    nxt[j] = cur[j]
+            if missing[t]:
+                for j in range(R):
+                    cur[j] = nxt[j]
+                continue
+            c = 0.0
+            for j in range(R):
+                v = nxt[j] * E[t, j]
+                nxt[j] = v
+                c += v
+            if not c > 0.0:         # a zero-probability path: this action is out, for good
+                live = False
+                break
+            inv = 1.0 / c
+            for j in range(R):
+                cur[j] = nxt[j] * inv
+            acc += m[t]
+            if c < 1e-150:
+                acc += np.log(c)
+            else:
+                if prod < 1e-150:
+                    acc += np.log(prod)
+                    prod = 1.0
+                prod *= c
+        if live:
+            loglik[a] += acc + np.log(prod)
+            for j in range(R):
+                alpha[a, j] = cur[j]
+        else:
+            loglik[a] = -np.inf
+            for j in range(R):
+                alpha[a, j] = 0.0
+
+
+@njit(nogil=True, cache=True)
+def filter_run(alpha, pred, transmat, loglik, le, missing, n_steps, trace):  # pragma: no cover
+    """Run ``_advance`` over (T, R) emissions (``missing`` (T,) bool); writes the
+    log-likelihoods after every frame into ``trace`` (T, A) when it has T rows."""
+    T = le.shape[0]
+    keep = trace.shape[0] == T
+    for t in range(T):
+        _advance(alpha, pred, transmat, loglik, le[t], not missing[t], n_steps + t == 0)
+        if keep:
+            for a in range(loglik.shape[0]):
+                trace[t, a] = loglik[a]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel with the types the library uses."""
+    from flexstate.config import FeatureConfig
+    from flexstate.features import shape_contexts_fast
+
+    pts = np.stack([np.arange(8), np.arange(8)[::-1]], 1).astype(np.float32)
+    shape_contexts_fast(pts[None], FeatureConfig(n_keypoints=8, min_edge_points=8))
+    A, R = 2, 3
+    alpha = np.full((A, R), 1.0 / R)
+    pred = np.empty(R)
+    T = np.full((A, R, R), 1.0 / R)
+    ll = np.zeros(A)
+    le = np.zeros((2, R))
+    filter_step(alpha, pred, T, ll, le[0], True, True, np.empty(A), np.empty(R))
+    filter_run(alpha, pred, T, ll, le, np.zeros(2, np.bool_), 0, np.empty((0, A)))
+    score_run(alpha, T, ll, np.ones((2, R)), np.zeros(2), np.zeros(2, np.bool_))
+    row_max(le, np.zeros(2, np.bool_), np.empty(2))
