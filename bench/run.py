@@ -86,10 +86,14 @@ class Report:
     def __init__(self) -> None:
         self.rows: list[dict] = []
         self.notes: dict[str, object] = {}
+        self.backend: str | None = None
 
     def add(self, section: str, name: str, stats: dict, unit: str, *,
             vs: dict[str, dict] | None = None, target: str | None = None, **extra) -> dict:
-        row = {"section": section, "name": name, "unit": unit, **stats, **extra}
+        if self.backend is not None and not name.startswith("  "):
+            name = f"{name} [{self.backend}]"
+        row = {"section": section, "name": name, "unit": unit, "backend": self.backend,
+               **stats, **extra}
         if vs:
             row["ratio"] = {k: v["median_us"] / stats["median_us"] for k, v in vs.items()}
         if target:
@@ -98,12 +102,12 @@ class Report:
         return row
 
     def table(self) -> str:
-        head = f"{'benchmark':<46} {'median':>10} {'p99':>10} {'cpu/item':>10} {'items/s':>10}  ratio (alternative / this)"
+        head = f"{'benchmark':<58} {'median':>10} {'p99':>10} {'cpu/item':>10} {'items/s':>10}  ratio (alternative / this)"
         lines = [head, "-" * len(head)]
         for r in self.rows:
             ratio = ", ".join(f"{v:.1f}x vs {k}" for k, v in r.get("ratio", {}).items())
             tgt = f"  [target {r['target']}]" if "target" in r else ""
-            lines.append(f"{r['section'] + ': ' + r['name']:<46} {_fmt(r['median_us']):>10} "
+            lines.append(f"{r['section'] + ': ' + r['name']:<58} {_fmt(r['median_us']):>10} "
                          f"{_fmt(r['p99_us']):>10} {_fmt(r['cpu_median_us']):>10} "
                          f"{r['per_s']:>10.0f}  {ratio}{tgt}")
         return "\n".join(lines)
@@ -142,17 +146,23 @@ def machine_info() -> dict:
                         for p in threadpool_info()]
     except ImportError:
         pass
-    info["backend"] = _backend()
+    info["backend_default"] = _backend()
+    info["backends_measured"] = backends()
     info["load_average_start"] = list(os.getloadavg())
     return info
 
 
 def _backend() -> str:
-    try:
-        from flexstate import accel
-    except ImportError:
-        return "numpy (no flexstate.accel)"
+    from flexstate import accel
+
     return accel.backend()
+
+
+def backends() -> list[str]:
+    """numpy always; numba too when it is installed (the optional ``fast`` extra)."""
+    from flexstate import accel
+
+    return ["numpy", "numba"] if accel.numba_available() else ["numpy"]
 
 
 # -- the model the benchmarks run ---------------------------------------------------------------
@@ -177,8 +187,12 @@ def bench_features(rep: Report, model, quick: bool) -> None:
 
     batch = 64
     rounds = 3 if quick else 8
-    for size, n in ((256, 128 if quick else 256), (512, 32 if quick else 64)):
-        frames = cloth_frames(n, size, seed=7)
+    sources = [(f"{s}x{s}", s, n) for s, n in ((256, 128 if quick else 256), (512, 32 if quick else 64))]
+    sim = _sim_frames(64 if quick else 128)
+    if sim is not None:
+        sources.append(("256x256 flexstate.sim", 256, len(sim)))
+    for label, size, n in sources:
+        frames = sim if "sim" in label else cloth_frames(n, size, seed=7)
         n_edges = [int(np.count_nonzero(edge_map(f, model.config.features))) for f in frames[:32]]
         batches = [frames[i:i + batch] for i in range(0, n, batch)]
         n_plain = min(n, 32)
@@ -208,14 +222,36 @@ def bench_features(rep: Report, model, quick: bool) -> None:
                 assert miss[b]
             else:
                 diffs.append(float(np.max(np.abs(le[b] - p))))
-        rep.add("features", f"frame_log_emissions {size}x{size} B={batch}", res["ours"],
+        rep.add("features", f"frame_log_emissions {label} B={batch}", res["ours"],
                 "frame", vs={"plain per-frame numpy": res["plain"]},
-                target=">= 2000 frames/s" if size == 256 else None,
+                target=">= 2000 frames/s" if label == "256x256" else None,
                 edge_pixels_mean=float(np.mean(n_edges)),
                 max_abs_diff_vs_plain=max(diffs) if diffs else None)
-        rep.add("features", f"  plain per-frame numpy {size}x{size}", res["plain"], "frame")
+        rep.add("features", f"  plain per-frame numpy {label}", res["plain"], "frame")
+        if "sim" not in label:
+            _stage_profile(rep, model, frames, size, batch, rounds)
 
-        _stage_profile(rep, model, frames, size, batch, rounds)
+
+_SIM_CACHE: dict[int, np.ndarray | None] = {}
+
+
+def _sim_frames(n: int) -> np.ndarray | None:
+    """Frames of the cloth simulator (``flexstate.sim``), when it is there: a success and a
+    failure sequence of n/2 frames each. None without it."""
+    if n in _SIM_CACHE:
+        return _SIM_CACHE[n]
+    try:
+        from flexstate.sim.dynamic import DynamicParams, simulate_sequence
+    except ImportError:
+        _SIM_CACHE[n] = None
+        return None
+    seqs = []
+    for k in range(2):
+        p = DynamicParams.sample(np.random.default_rng([5, k]))
+        frames, _ = simulate_sequence(p, np.random.default_rng([6, k]), n // 2)
+        seqs.append(frames)
+    _SIM_CACHE[n] = np.concatenate(seqs)
+    return _SIM_CACHE[n]
 
 
 def _stage_profile(rep: Report, model, frames: np.ndarray, size: int, batch: int,
@@ -364,7 +400,7 @@ def bench_score(rep: Report, model, quick: bool) -> None:
         rep.add("score", f"  hmmlearn score x{len(hmms)}, T={T}", res["hmmlearn"], "sequence")
 
 
-def bench_train(rep: Report, quick: bool) -> None:
+def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
     n_seq, n_proc = (2, 48) if quick else (6, 128)
     stride = 3
     with tempfile.TemporaryDirectory(prefix="flexstate-bench-") as tmp:
@@ -373,7 +409,10 @@ def bench_train(rep: Report, quick: bool) -> None:
                "-o", str(Path(tmp) / "m.flexmodel"), "--json"]
         if not Path(cmd[0]).exists():
             cmd = [sys.executable, "-m", "flexstate_service.cli", *cmd[1:]]
+        # As a user runs it: default threads; the backend under test.
         env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+        if backend is not None:
+            env["FLEXSTATE_BACKEND"] = backend
         t0, c0 = time.perf_counter(), os.times()
         out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
         wall, c1 = time.perf_counter() - t0, os.times()
@@ -416,17 +455,27 @@ def main(argv: list[str] | None = None) -> int:
     rep = Report()
     info = machine_info()
     print(f"# {info['cpu']}, {info['cores']} cores; python {info['python']}, numpy {info['numpy']}, "
-          f"opencv {info['opencv']}; backend {info['backend']}", flush=True)
+          f"opencv {info['opencv']}; backends {', '.join(info['backends_measured'])}", flush=True)
+    from flexstate import accel
+
     t0 = time.perf_counter()
     model = bench_model(args.quick) if set(only) & {"features", "gmm", "filter", "score"} else None
     for section in only:
-        if section == "train":
-            bench_train(rep, args.quick)
-        elif section == "daemon":
-            bench_daemon(rep, args.quick)
-        else:
-            globals()[f"bench_{section}"](rep, model, args.quick)
-        print(f"# {section} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        # The hot paths run on each backend in turn; the alternatives are measured alongside.
+        for be in (backends() if section in ("features", "filter", "score", "train") else [None]):
+            if be is not None:
+                accel.set_backend(be)
+                accel.warm_up()
+            rep.backend = be
+            if section == "train":
+                bench_train(rep, args.quick, be)
+            elif section == "daemon":
+                bench_daemon(rep, args.quick)
+            else:
+                globals()[f"bench_{section}"](rep, model, args.quick)
+            print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr, flush=True)
+        accel.set_backend("auto")
     info["load_average_end"] = list(os.getloadavg())
     print(rep.table())
     for k, v in rep.notes.items():

@@ -27,40 +27,72 @@ numba_version = numba.__version__
 
 
 @njit(nogil=True, cache=True)
+def _ring_thresholds(mean, edges, thr):  # pragma: no cover - compiled
+    """features.ring_thresholds for one frame: the smallest float32 t with fl(t / mean) >= e,
+    so that fl(d / mean) >= e iff d >= t (division by a positive number is monotone)."""
+    zero = np.float32(0.0)
+    inf = np.float32(np.inf)
+    for k in range(edges.shape[0]):
+        e = edges[k]
+        t = np.float32(np.float64(e) * np.float64(mean))
+        while t / mean < e:
+            t = np.nextafter(t, inf)
+        while True:
+            below = np.nextafter(t, zero)
+            if below < t and below / mean >= e:
+                t = below
+            else:
+                break
+        thr[k] = t
+
+
+@njit(nogil=True, cache=True)
 def shape_contexts(codes, dist_table, theta_bin, theta_bin_rev, off, edges, n_theta, divisor,
                    out):  # pragma: no cover - compiled
     """codes (B, M) int64 pixel codes; out (B, M, n_r * n_theta) float32 = counts / divisor."""
     B, M = codes.shape
     n_r = edges.shape[0]
     n_bins = n_r * n_theta
-    dist = np.empty((M, M), np.float32)
     hist = np.zeros((M, n_bins), np.int32)
+    thr = np.empty(n_r, np.float32)
     n_pairs = M * (M - 1)
     for b in range(B):
         c = codes[b]
-        total = 0.0
+        # Four partial sums: the float64 sum of pixel-grid lengths is exact in any order.
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
         for i in range(M):
             base = off - c[i]
-            for j in range(i + 1, M):
-                v = dist_table[c[j] + base]
-                dist[i, j] = v
-                total += v
-        # Both triangles: 2 * total, exact in float64 for pixel coordinates.
-        mean = np.float32(2.0 * total / n_pairs)
+            j = i + 1
+            while j + 3 < M:
+                s0 += dist_table[c[j] + base]
+                s1 += dist_table[c[j + 1] + base]
+                s2 += dist_table[c[j + 2] + base]
+                s3 += dist_table[c[j + 3] + base]
+                j += 4
+            while j < M:
+                s0 += dist_table[c[j] + base]
+                j += 1
+        # Both triangles: 2 * total.
+        mean = np.float32(2.0 * ((s0 + s1) + (s2 + s3)) / n_pairs)
         if not mean > 0:
             mean = np.float32(1.0)
+        _ring_thresholds(mean, edges, thr)
+        t_out = thr[n_r - 1]
         for i in range(M):
             base = off - c[i]
             for j in range(i + 1, M):
-                r = dist[i, j] / mean
+                idx = c[j] + base
+                d = dist_table[idx]
+                if d >= t_out:
+                    continue
                 rb = 0
-                for k in range(n_r):
-                    if edges[k] <= r:
-                        rb += 1
-                if rb < n_r:
-                    idx = c[j] + base
-                    hist[i, rb * n_theta + theta_bin[idx]] += 1
-                    hist[j, rb * n_theta + theta_bin_rev[idx]] += 1
+                for k in range(n_r - 1):
+                    rb += d >= thr[k]
+                hist[i, rb * n_theta + theta_bin[idx]] += 1
+                hist[j, rb * n_theta + theta_bin_rev[idx]] += 1
         for i in range(M):
             for k in range(n_bins):
                 out[b, i, k] = np.float32(hist[i, k]) / divisor
@@ -173,15 +205,17 @@ _SCORE_MATH = {"contract", "reassoc", "nsz", "arcp"}
 
 
 @njit(nogil=True, cache=True, fastmath=_SCORE_MATH)
-def score_run(alpha, transmat_t, loglik, E, m, missing):  # pragma: no cover - compiled
+def score_run(alpha, transmat_t, loglik, E, m, missing, flush):  # pragma: no cover - compiled
     """The scaled forward recursion over a whole sequence with the emissions given as
     ``E[t] = exp(le[t] - m[t])`` (numpy's vectorised exp beats a scalar one per element).
 
     The recursion of ``_advance``, arranged for speed: ``transmat_t[a] = T_a.T`` so the
     prediction is R dot products, it multiplies by 1/c instead of dividing, and it collects
     the scale factors c in a running product (each c <= 1), one log per ~1e-150 of
-    shrinkage instead of one per frame. Rows must be finite (the caller checks); missing
-    rows are skipped. Agrees with ``filter_run`` to ~1e-15 relative.
+    shrinkage instead of one per frame, and it flushes filtered probabilities below
+    ``flush`` to zero (subnormal arithmetic is ~100x slower; see ``hmm._flush_level`` for
+    when that is safe, else ``flush`` is 0). Rows must be finite (the caller checks);
+    missing rows are skipped. Agrees with ``filter_run`` to ~1e-15 relative.
     """
     A, R = alpha.shape
     T = E.shape[0]
@@ -219,7 +253,9 @@ def score_run(alpha, transmat_t, loglik, E, m, missing):  # pragma: no cover - c
                 break
             inv = 1.0 / c
             for j in range(R):
-                cur[j] = nxt[j] * inv
+                v = nxt[j] * inv
+                # Flush what cannot matter (max(cur) >= 1/R): subnormals cost ~100x a multiply.
+                cur[j] = v if v >= flush else 0.0
             acc += m[t]
             if c < 1e-150:
                 acc += np.log(c)
@@ -266,5 +302,5 @@ def warm_up() -> None:
     le = np.zeros((2, R))
     filter_step(alpha, pred, T, ll, le[0], True, True, np.empty(A), np.empty(R))
     filter_run(alpha, pred, T, ll, le, np.zeros(2, np.bool_), 0, np.empty((0, A)))
-    score_run(alpha, T, ll, np.ones((2, R)), np.zeros(2), np.zeros(2, np.bool_))
+    score_run(alpha, T, ll, np.ones((2, R)), np.zeros(2), np.zeros(2, np.bool_), 0.0)
     row_max(le, np.zeros(2, np.bool_), np.empty(2))

@@ -166,6 +166,7 @@ class ForwardFilter:
         self._pred_flat = self._pred[:, 0, :]
         self._scratch = np.empty(R)
         self._transmat_t = np.ascontiguousarray(self.transmat.transpose(0, 2, 1))
+        self._flush = _flush_level(self.transmat)
         self._pairs: np.ndarray | None = None
         self.reset()
 
@@ -277,8 +278,8 @@ class ForwardFilter:
             k.row_max(le, miss, m)
             if np.isfinite(m).all():
                 self.reset()
-                E = np.exp(le - m[:, None])
-                k.score_run(self._alpha, self._transmat_t, self._loglik, E, m, miss)
+                E = _scaled_emissions(le, m, math.sqrt(self._flush))
+                k.score_run(self._alpha, self._transmat_t, self._loglik, E, m, miss, self._flush)
                 out = self._loglik.copy()
                 self.reset()
                 if np.isfinite(out).all():
@@ -286,7 +287,8 @@ class ForwardFilter:
             out = self.trace(le, missing)[-1]
             self.reset()
             return out
-        out = _score_tree(self.startprob, self.transmat, self._pair_tensor(), le, miss)
+        out = _score_tree(self.startprob, self.transmat, self._pair_tensor(), le, miss,
+                          self._flush)
         if not np.isfinite(out).all():
             # Zero-probability paths: the exact -inf semantics of the step, frame by frame.
             out = self.trace(le, missing)[-1]
@@ -325,12 +327,41 @@ def pair_tensor(transmat: np.ndarray) -> np.ndarray:
     return np.einsum("aij,ajl->ajil", transmat, transmat).reshape(A, R, R * R)
 
 
+def _flush_level(transmat: np.ndarray) -> float:
+    """Below what value ``score`` may flush (relative) probabilities to zero: 1e-100 when
+    every transition has probability t >= 1e-60 (any pseudo-count), else 0 (never).
+
+    With all T_ij >= t > 0, every state's predicted probability is >= t * max(alpha) >= t/R
+    and the rows of any product of transfer matrices are within a factor 1/t of each other,
+    so a dropped value below f (relative to a maximum of 1) changes a result by less than
+    f * R^2 / t relative: below 1e-30 here (emissions are flushed at sqrt(f) = 1e-50:
+    still below 1e-40), nothing a float64 can show. With zero
+    transitions a tiny path can be the only possible one, so nothing is flushed.
+    Flushing keeps subnormals (~100x slower arithmetic) out of the products.
+    """
+    return 1e-100 if float(np.min(transmat)) >= 1e-60 else 0.0
+
+
+def _scaled_emissions(le: np.ndarray, m: np.ndarray, flush: float) -> np.ndarray:
+    """exp(le - m) per row, with values below ``flush`` set to 0 (see ``_flush_level``).
+
+    The exponent is clipped first: exp of a very negative argument takes a slow underflow
+    path (14x here) and the result would be flushed (or be 0) anyway."""
+    d = le - m[:, None]
+    # <= 0 too: a missing row's shift is 0 and its values are never read.
+    np.clip(d, np.log(flush) - 1.0 if flush else -746.0, 0.0, out=d)   # exp(-746) == 0.0
+    E = np.exp(d)
+    if flush:
+        E *= E >= flush
+    return E
+
+
 def _score_tree(startprob: np.ndarray, transmat: np.ndarray, pairs: np.ndarray,
-                le: np.ndarray, missing: np.ndarray) -> np.ndarray:
+                le: np.ndarray, missing: np.ndarray, flush: float = 0.0) -> np.ndarray:
     """log P(x_1..x_T | lambda_a) for every action by a pairwise product of the transfer
     matrices G_t = T_a diag(e_t) (t >= 2), with e_t = exp(le_t - max le_t) and a rescale of
-    every product from the second level on (products of stochastic matrices and emissions
-    <= 1 only shrink, so rescaling is only against underflow). Missing frames have e_t = 1."""
+    the products (products of stochastic matrices and emissions <= 1 only shrink, so
+    rescaling is only against underflow). Missing frames have e_t = 1."""
     T, R = le.shape
     A = len(startprob)
     le = le.copy()
@@ -338,7 +369,9 @@ def _score_tree(startprob: np.ndarray, transmat: np.ndarray, pairs: np.ndarray,
     m = le.max(axis=1)
     if not np.isfinite(m).all():
         return np.full(A, -np.inf)
-    E = np.exp(le - m[:, None])
+    # Emissions flushed at sqrt(flush): first-level products (two frames) stay >= ~flush,
+    # so they need no rescale and meet no subnormal.
+    E = _scaled_emissions(le, m, math.sqrt(flush))
     logs = np.full(A, m.sum())
     v = startprob * E[0]
     n = T - 1
@@ -355,16 +388,20 @@ def _score_tree(startprob: np.ndarray, transmat: np.ndarray, pairs: np.ndarray,
         P = (transmat * E[1][None, None, :])[:, None]
     if P is not None:
         ones = np.ones(R * R)
-        level = 0
+        first = True
         while P.shape[1] > 1:
             k = P.shape[1]
-            if level > 0:       # two frames cannot underflow yet; from four on, rescale
+            if not first or not flush:
+                # Rescale to sum 1 (products only shrink: this is against underflow) and
+                # flush what cannot show, so no product meets a subnormal.
                 flat = P.reshape(A, k, R * R)
                 s = flat @ ones
                 s = np.where(s > 0, s, 1.0)
                 flat *= (1.0 / s)[:, :, None]
+                if flush:
+                    flat *= flat >= flush
                 logs += np.log(s).sum(axis=1)
-            level += 1
+            first = False
             Q = np.matmul(P[:, 0:k - 1:2], P[:, 1:k:2])
             if k % 2:
                 Q[:, -1] = Q[:, -1] @ P[:, -1]

@@ -214,13 +214,16 @@ def _model(rng, A, R, pseudo=0.1, zeros=False):
     return np.full((A, R), 1.0 / R), transition_matrix(counts, pseudo)
 
 
+@pytest.mark.parametrize("spread", [8.0, 3000.0])
 @pytest.mark.parametrize("T", [1, 2, 3, 4, 5, 43, 128, 1000])
-def test_score_equals_trace_and_forward_log(backend, T):
+def test_score_equals_trace_and_forward_log(backend, T, spread):
+    # spread 3000: per-frame log emissions thousands of nats apart, like a fitted GMM's;
+    # score flushes the hopeless states to zero there (hmm._flush_level), trace never does.
     from flexstate.hmm import ForwardFilter, forward_log
 
     rng = np.random.default_rng(T)
     start, trans = _model(rng, 2, 13)
-    le = rng.normal(-30, 8, size=(T, 13))
+    le = rng.normal(-30, spread, size=(T, 13))
     missing = rng.random(T) < 0.1
     f = ForwardFilter(start, trans)
     score = f.score(le, missing)
