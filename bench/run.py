@@ -15,7 +15,8 @@ Sections (``--only`` takes a comma-separated subset):
   on the same model (one hmmlearn HMM per action); the results must agree.
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
-- ``daemon``: the end-to-end run over Zenoh (see ``bench_daemon``).
+- ``daemon``: ``flexstate serve`` fed at 1000 Hz over Zenoh by ``flexstate replay``, 60 s,
+  without and with decimation: drops, latency, CPU per process, resident set.
 
 Everything runs on one core: BLAS/OpenMP threads are set to 1 before numpy is imported and
 ``cv2.setNumThreads(1)`` (training is timed as the CLI runs, with its default threads). The
@@ -102,11 +103,17 @@ class Report:
         return row
 
     def table(self) -> str:
+        """One line a row; daemon rows: median/p99 = capture->belief latency, cpu = daemon CPU
+        per processed frame, then drops and CPU cores of each process."""
         head = f"{'benchmark':<58} {'median':>10} {'p99':>10} {'cpu/item':>10} {'items/s':>10}  ratio (alternative / this)"
         lines = [head, "-" * len(head)]
         for r in self.rows:
             ratio = ", ".join(f"{v:.1f}x vs {k}" for k, v in r.get("ratio", {}).items())
             tgt = f"  [target {r['target']}]" if "target" in r else ""
+            if r["section"] == "daemon":
+                ratio = (f"dropped {r['dropped']}, rejected {r['rejected']}; CPU cores: daemon "
+                         f"{r['daemon_cpu_cores']:.2f}, replay {r['replay_cpu_cores']:.2f}; RSS "
+                         f"{r['daemon_rss_mb_start']:.0f} -> {r['daemon_rss_mb_end']:.0f} MB")
             lines.append(f"{r['section'] + ': ' + r['name']:<58} {_fmt(r['median_us']):>10} "
                          f"{_fmt(r['p99_us']):>10} {_fmt(r['cpu_median_us']):>10} "
                          f"{r['per_s']:>10.0f}  {ratio}{tgt}")
@@ -428,16 +435,106 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
             internal_seconds=summary["seconds"])
 
 
-def bench_daemon(rep: Report, quick: bool) -> None:
-    """END-TO-END DAEMON RUN — not in this suite yet.
+def bench_daemon(rep: Report, quick: bool, model) -> None:
+    """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
+    client (``flexstate replay``), both subprocesses on this machine, loopback TCP.
 
-    Issue 5's daemon targets (1000 Hz replay over Zenoh, no decimation, 60 s: zero ring
-    drops, capture->belief p99 <= 5 ms; decimation 3 under one core; flat RSS over 10 min)
-    belong here once ``flexstate_service.serve`` is finished: start the daemon as a
-    subprocess, replay a recorded sequence at 1000 Hz with the replay client, read the
-    daemon's status (drops, latency histogram) and both processes' CPU use.
+    Two runs: no decimation (every frame processed) and decimation 3. Reported per run:
+    ring drops and rejections, capture -> belief latency (p50/p99/max, from the replay
+    client's report: received by the client, and published by the daemon), the achieved
+    rate, CPU use of each process (from /proc and rusage), and the daemon's resident set at
+    the start and end (growth would mean a leak per episode). The replay client reports
+    percentiles, not a histogram; a histogram needs the raw latencies from it.
     """
-    rep.notes["daemon"] = "not run: the daemon end-to-end benchmark is not part of the suite yet"
+    import resource
+    import signal
+    import socket
+    import uuid
+
+    from flexstate.persist import save_model
+
+    seconds = 10 if quick else 60
+    n_frames = 500                          # per sequence; two sequences = 1 s at 1000 Hz
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def proc_cpu(pid: int) -> float:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / tick        # utime + stime
+
+    def proc_rss_mb(pid: int) -> float:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return float("nan")
+
+    with tempfile.TemporaryDirectory(prefix="flexstate-bench-daemon-") as tmp:
+        tmp_path = Path(tmp)
+        model_path = tmp_path / "bench.flexmodel"
+        save_model(model, model_path)
+        data = write_dataset(tmp_path / "data", 1, n_frames, 256, seed=900)
+        for stride in (1, 3):
+            with socket.socket() as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = sock.getsockname()[1]
+            endpoint = f"tcp/127.0.0.1:{port}"
+            prefix = f"bench{uuid.uuid4().hex[:6]}"
+            log = open(tmp_path / f"daemon-{stride}.log", "wb")
+            daemon = subprocess.Popen(
+                [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
+                 "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
+                 "--stride", str(stride), "--log-level", "warning"],
+                stdout=log, stderr=subprocess.STDOUT)
+            report_path = tmp_path / f"report-{stride}.json"
+            try:
+                time.sleep(2.0)                       # imports and model load; replay waits too
+                rss0, cpu0, t0 = proc_rss_mb(daemon.pid), proc_cpu(daemon.pid), time.perf_counter()
+                ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                replay = subprocess.Popen(
+                    [sys.executable, "-m", "flexstate_service.cli", "replay", str(data),
+                     "-e", endpoint, "--prefix", prefix, "--cam", "cam0", "--rate", "1000",
+                     "--loop", str(seconds), "--report", str(report_path), "--quiet",
+                     "--connect-timeout", "30", "--settle", "5"],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                rss = [rss0]
+                while replay.poll() is None:
+                    time.sleep(1.0)
+                    if daemon.poll() is None:
+                        rss.append(proc_rss_mb(daemon.pid))
+                out, err = replay.communicate()
+                wall = time.perf_counter() - t0
+                cpu_daemon = proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+                ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu_replay = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+                if replay.returncode != 0 or not report_path.exists():
+                    raise RuntimeError(f"replay failed ({replay.returncode}): {err.strip()[-2000:]}")
+            finally:
+                if daemon.poll() is None:
+                    daemon.send_signal(signal.SIGTERM)
+                    try:
+                        daemon.wait(15)
+                    except subprocess.TimeoutExpired:
+                        daemon.kill()
+                        daemon.wait(5)
+                log.close()
+            r = json.loads(report_path.read_text())
+            lat, dlat = r["latency_ms"], r["daemon_latency_ms"]
+            # CPU per second of sending (the daemon idles while the replay settles).
+            active = (r.get("rate") or {}).get("send_s") or wall
+            st = {"median_us": (lat["p50"] or float("nan")) * 1e3,
+                  "p99_us": (lat["p99"] or float("nan")) * 1e3,
+                  "min_us": float("nan"), "per_s": r["processed"] / active,
+                  "cpu_median_us": cpu_daemon / max(r["processed"], 1) * 1e6, "n": lat["n"]}
+            label = "no decimation" if stride == 1 else f"decimation {stride}"
+            rep.add("daemon", f"serve <- replay 1000 Hz, {seconds} s, {label}", st, "frame",
+                    target=("0 drops, p99 <= 5 ms" if stride == 1 else "daemon < 1 core"),
+                    sent=r["sent"], processed=r["processed"], decimated=r["decimated"],
+                    dropped=r["dropped"], rejected=r["rejected"],
+                    lost_in_transit=r.get("lost_in_transit"),
+                    latency_ms=lat, daemon_latency_ms=dlat, rate=r.get("rate"),
+                    daemon_cpu_s=cpu_daemon, replay_cpu_s=cpu_replay, send_s=active,
+                    daemon_cpu_cores=cpu_daemon / active, replay_cpu_cores=cpu_replay / active,
+                    daemon_rss_mb_start=rss[0], daemon_rss_mb_end=rss[-1],
+                    daemon_rss_mb_max=max(rss), wall_s=wall)
 
 
 # -- main ---------------------------------------------------------------------------------------
@@ -459,7 +556,8 @@ def main(argv: list[str] | None = None) -> int:
     from flexstate import accel
 
     t0 = time.perf_counter()
-    model = bench_model(args.quick) if set(only) & {"features", "gmm", "filter", "score"} else None
+    model = (bench_model(args.quick)
+             if set(only) & {"features", "gmm", "filter", "score", "daemon"} else None)
     for section in only:
         # The hot paths run on each backend in turn; the alternatives are measured alongside.
         for be in (backends() if section in ("features", "filter", "score", "train") else [None]):
@@ -470,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
             if section == "train":
                 bench_train(rep, args.quick, be)
             elif section == "daemon":
-                bench_daemon(rep, args.quick)
+                bench_daemon(rep, args.quick, model)
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
