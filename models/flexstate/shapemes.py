@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 from sklearn.cluster import KMeans, MiniBatchKMeans
+from threadpoolctl import threadpool_limits
 
 from flexstate.errors import NotFittedError
 
@@ -95,7 +96,10 @@ class ShapemeCodebook:
                                  batch_size=4096, max_iter=100)
         else:
             km = KMeans(n_clusters=self.n_shapemes, random_state=self.seed, n_init=1)
-        km.fit(X)
+        # One thread: the same centres (checked), and on a busy 2-core machine OpenMP/BLAS
+        # workers spinning against other processes made this fit 8x slower (5 s vs 0.6 s).
+        with threadpool_limits(1):
+            km.fit(X)
         self.shapemes_ = km.cluster_centers_.astype(np.float32)
         return self
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.decomposition import PCA
 from sklearn.mixture import GaussianMixture
+from threadpoolctl import threadpool_limits
 
 from flexstate.errors import NotFittedError
 
@@ -113,10 +114,13 @@ class StateSpace:
         if len(SH) < max(self.n_states, self.n_components + 1):
             raise ValueError(f"need more training frames than n_states={self.n_states} "
                              f"and n_components={self.n_components}, got {len(SH)}")
-        pca = PCA(n_components=self.n_components, random_state=self.seed).fit(SH)
-        gmm = GaussianMixture(n_components=self.n_states, covariance_type="full",
-                              reg_covar=self.reg_covar, n_init=self.n_init,
-                              random_state=self.seed).fit(pca.transform(SH))
+        # One thread: these are 5x5 solves, and a multi-threaded BLAS waking workers for each
+        # took 8 ms a call on a busy 2-core machine (GMM fit 3.7 s vs 0.08 s; same result).
+        with threadpool_limits(1):
+            pca = PCA(n_components=self.n_components, random_state=self.seed).fit(SH)
+            gmm = GaussianMixture(n_components=self.n_states, covariance_type="full",
+                                  reg_covar=self.reg_covar, n_init=self.n_init,
+                                  random_state=self.seed).fit(pca.transform(SH))
         return self.set_params_from_arrays(pca.mean_, pca.components_, gmm.weights_,
                                            gmm.means_, gmm.covariances_)
 
