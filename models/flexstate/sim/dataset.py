@@ -163,7 +163,7 @@ def simulate_dataset(
                     label = next(a for a in sc.actions if counts[a] < want[a])
                 else:
                     label = sc.actions[index % 2]
-                params = static.StaticParams.sample(rng, label)
+                params = static.StaticParams.sample(rng, label, scene_seed=seed)
                 if n_frames is not None:
                     params = static.StaticParams.from_dict({**params.to_dict(), "n_frames": n_frames,
                                                             "durations": _rescale(params, n_frames)})
@@ -178,7 +178,7 @@ def simulate_dataset(
                 "frames": int(len(frames)), "fps": sc.fps, "frame_shape": list(frames.shape[1:]),
                 "params": _jsonable(param_dict), "outcome": _jsonable(outcome),
             })
-            if preview and sum(1 for c, _ in sheet_rows if c.startswith(label + " ")) < 3:
+            if preview and sum(1 for row in sheet_rows if row[0].startswith(label + " ")) < 3:
                 picks = pick_frames(len(frames))
                 caption = f"{label} {name}"
                 if scenario == "dynamic":

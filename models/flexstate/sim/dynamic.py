@@ -3,9 +3,12 @@
 A rectangular cloth hangs from a gripper that holds its upper rim. The gripper accelerates
 upwards, reverses sharply and moves down and back; the lower half of the cloth keeps its
 upward momentum, folds over in front of the upper half, and its rim flies towards the
-gripper. At a fixed moment of the robot's program the gripper closes: the fold succeeds
-iff the lower rim is then within grasp reach of the gripper's jaw (``rim_distance <=
-reach``). Nothing assigns the label; it is read off the simulated cloth.
+gripper. At a fixed moment of the robot's program (when it has come to rest) the gripper's jaw closes, which
+takes 8 ms: the fold succeeds iff the lower rim stays within the jaw's reach the whole time
+it closes (``rim_distance <= reach``, ``rim_distance`` the largest mean distance of the
+rim to the jaw line during the closing). A rim that arrives too late, too early, or in
+the right place but too fast is not caught. Nothing assigns the label; it is read off the
+simulated cloth.
 
 Coordinates: x to the right (along the rim), y towards the camera, z up; metres, seconds.
 The camera looks at the cloth from the front (from +y) and records 1000 frames/s.
@@ -30,6 +33,7 @@ from flexstate.sim.render import (
     fill_triangles,
     finish,
     grid_triangles,
+    triangle_adjacency,
     triangle_shades,
     value_noise,
 )
@@ -88,7 +92,8 @@ class DynamicParams:
     drop: float = 2.6                   # peak downward speed after the reversal, m/s
     back: float = 0.8                   # backward speed while moving down, m/s
     start_ms: float = 40.0              # recording starts this long before the motion
-    reach: float = 0.045                # grasp reach of the jaw, m (the success threshold)
+    post_ms: float = 20.0               # (sample) the recording ends this long after the jaw shut
+    reach: float = 0.05                 # grasp reach of the jaw, m (the success threshold)
     # camera, light and sensor (nuisance)
     cam_x: float = 0.0
     cam_z: float = 0.05
@@ -97,7 +102,8 @@ class DynamicParams:
     focal: float = 540.0
     light_x: float = 0.4
     light_z: float = 0.8
-    albedo: float = 200.0
+    albedo: float = 200.0               # the side facing the camera at rest
+    back_ratio: float = 0.75            # the other side's albedo / albedo (a two-tone cloth)
     ambient: float = 0.35
     blur_sigma: float = 0.9
     noise_sigma: float = 3.0
@@ -105,12 +111,40 @@ class DynamicParams:
     scene_seed: int = 0                 # the lab background; one per dataset
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, scene_seed: int = 0) -> DynamicParams:
-        """Draw one sequence's parameters. The ranges give roughly 30-45 % successes."""
-        return cls(
-            width=_u(rng, 0.27, 0.33),
-            height=_u(rng, 0.33, 0.39),
-            mass=_u(rng, 0.009, 0.015),
+    def sample(cls, rng: np.random.Generator, scene_seed: int = 0, n_frames: int = 384) -> DynamicParams:
+        """Draw one sequence's parameters; the ranges give about a third successes.
+
+        As in the paper's lab, one dataset is one setup: the cloth, the camera, the lamps
+        and the room come from ``scene_seed`` alone, and only shake a little between
+        sequences. What varies per sequence is what the paper calls hard to control: how
+        the cloth hangs (sag, tilt, twist, sway, position), how taut the rim is held, its
+        stretch, stiffness, damping and drag, and the swing.
+
+        The camera is triggered by the robot's controller so that a recording of
+        ``n_frames`` frames ends ``post_ms`` after the jaw has shut: the motion starts
+        ``start_ms`` into the recording, which therefore varies with the swing speed.
+        """
+        scene = np.random.default_rng([scene_seed, 0x5CE2E])
+        p = cls(
+            # the setup (per dataset)
+            width=_u(scene, 0.27, 0.33),
+            height=_u(scene, 0.33, 0.39),
+            mass=_u(scene, 0.009, 0.015),
+            cam_x=_u(scene, -0.03, 0.03) + _u(rng, -0.002, 0.002),
+            cam_z=_u(scene, 0.0, 0.1) + _u(rng, -0.002, 0.002),
+            cam_dist=_u(scene, 1.5, 1.7),
+            cam_roll=_u(scene, -0.03, 0.03) + _u(rng, -0.002, 0.002),
+            focal=_u(scene, 520.0, 560.0),
+            light_x=_u(scene, 0.1, 0.7),
+            light_z=_u(scene, 0.5, 1.0),
+            albedo=_u(scene, 170.0, 220.0),
+            back_ratio=_u(scene, 0.65, 0.85),
+            ambient=_u(scene, 0.25, 0.45),
+            blur_sigma=_u(scene, 0.6, 1.2),
+            noise_sigma=_u(scene, 2.0, 4.5),
+            gain=_u(rng, 0.96, 1.04),               # lamp flicker between recordings
+            scene_seed=scene_seed,
+            # hard to control (per sequence)
             rim_spread=_u(rng, 0.86, 1.0),
             stretch_compliance=_logu(rng, 1e-8, 1e-6),
             bend_compliance=_logu(rng, 0.15, 1.2),
@@ -123,24 +157,14 @@ class DynamicParams:
             start_x=_u(rng, -0.03, 0.03),
             start_z=_u(rng, -0.03, 0.03),
             speed=_u(rng, 0.88, 1.12),
-            lift=_u(rng, 3.1, 3.7),
+            lift=_u(rng, 3.3, 3.9),
             drop=_u(rng, 2.2, 3.0),
             back=_u(rng, 0.6, 1.0),
-            start_ms=_u(rng, 30.0, 50.0),
-            cam_x=_u(rng, -0.03, 0.03),
-            cam_z=_u(rng, 0.0, 0.1),
-            cam_dist=_u(rng, 1.5, 1.7),
-            cam_roll=_u(rng, -0.03, 0.03),
-            focal=_u(rng, 520.0, 560.0),
-            light_x=_u(rng, 0.1, 0.7),
-            light_z=_u(rng, 0.5, 1.0),
-            albedo=_u(rng, 170.0, 220.0),
-            ambient=_u(rng, 0.25, 0.45),
-            blur_sigma=_u(rng, 0.6, 1.2),
-            noise_sigma=_u(rng, 2.0, 4.5),
-            gain=_u(rng, 0.9, 1.1),
-            scene_seed=scene_seed,
+            post_ms=_u(rng, 10.0, 30.0),
         )
+        motion_ms = 1000.0 * float(_keyframes(p.lift, p.drop, p.back)[-1, 0]) / p.speed
+        start = n_frames - p.post_ms - CLOSE_FRAMES - motion_ms
+        return dataclasses.replace(p, start_ms=float(max(start, 5.0)))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -216,12 +240,15 @@ class DynamicOutcome:
     """What the physics decided at the grasp moment."""
 
     success: bool
-    rim_distance: float          # mean distance of the lower rim to the jaw line, m
+    rim_distance: float          # largest mean distance of the lower rim to the jaw line
+                                 # while the jaw closes (grasp_frame..closed_frame), m
     reach: float                 # success iff rim_distance <= reach
-    grasp_frame: int             # the frame at which the gripper closes
-    rim_offset_y: float          # mean lower rim minus jaw, m (towards the camera +)
+    grasp_frame: int             # the jaw starts to close (the gripper has stopped)
+    closed_frame: int            # the jaw is shut
+    rim_distance_at_grasp: float  # mean rim distance when the jaw starts to close, m
+    rim_offset_y: float          # mean lower rim minus jaw at grasp_frame, m (towards the camera +)
     rim_offset_z: float          # (up +)
-    rim_speed: float             # mean speed of the lower rim at the grasp, m/s
+    rim_speed: float             # mean speed of the lower rim at grasp_frame, m/s
     max_stretch: float           # largest relative stretch of any stretch constraint
     grasped_particles: int       # lower-rim particles held after a successful grasp
 
@@ -246,7 +273,9 @@ class PhysicsResult:
 
 # The jaw sits in front of the gripper bar, where the folded-over layer arrives.
 JAW_OFFSET = np.array([0.0, 0.03, -0.01])
-CLOSE_FRAMES = 8
+CLOSE_FRAMES = 8        # the jaw takes 8 ms to shut
+PULL_FRAMES = 6         # a caught rim is drawn into the shut jaw over 6 ms
+OCCLUSION_STEP = 0.008  # m: a layer this far in front of another shades it (contact shadow)
 
 
 def simulate_physics(
@@ -288,16 +317,19 @@ def simulate_physics(
         cloth.step(dt, rim_offsets + gripper)
 
     grasp_frame = int(round(program.t_grasp * FPS))
-    total = max(n_frames, grasp_frame + 1)
+    closed_frame = grasp_frame + CLOSE_FRAMES
+    total = max(n_frames, closed_frame + 1)
     positions = np.empty((n_frames, nx * ny, 3), dtype=np.float32)
     grip_track = np.empty((n_frames, 3))
     lower = np.arange((ny - 1) * nx, ny * nx)
-    outcome: DynamicOutcome | None = None
     max_stretch = 0.0
+    window: list[float] = []          # mean rim-to-jaw distance while the jaw closes
+    first: tuple[np.ndarray, float] | None = None
+    outcome: DynamicOutcome | None = None
     held_from = held_to = np.zeros((0, 3))
     for f in range(total):
-        # The closing jaw pulls the caught rim in over CLOSE_FRAMES frames.
-        a = min(max(f - grasp_frame, 0) / CLOSE_FRAMES, 1.0)
+        # A caught rim is drawn into the closed jaw over PULL_FRAMES frames.
+        a = min(max(f - closed_frame, 0) / PULL_FRAMES, 1.0)
         offsets = np.concatenate([rim_offsets, held_from + a * (held_to - held_from)])
         accel = cloth.external_acceleration()    # drag changes slowly within a frame
         for k in range(substeps):
@@ -305,29 +337,32 @@ def simulate_physics(
             gripper = gripper + program.velocity(t) * dt
             cloth.step(dt, offsets + gripper, accel)
         max_stretch = max(max_stretch, float(cloth.strain("stretch").max()))
-        if f == grasp_frame:
-            jaw = gripper + JAW_OFFSET
-            rel = cloth.x[lower] - jaw
+        if grasp_frame <= f <= closed_frame:
+            rel = cloth.x[lower] - (gripper + JAW_OFFSET)
             dist = np.sqrt(rel[:, 1] ** 2 + rel[:, 2] ** 2)     # to the jaw line (along x)
-            rim_speed = float(np.linalg.norm(cloth.v[lower], axis=1).mean())
-            rim_distance = float(dist.mean())
+            window.append(float(dist.mean()))
+            if first is None:
+                first = (rel.mean(axis=0), float(np.linalg.norm(cloth.v[lower], axis=1).mean()))
+        if f == closed_frame:
+            # Caught iff the rim stayed inside the jaw's reach the whole time it closed: a
+            # rim that is there but too fast leaves the jaw before it shuts.
+            rim_distance = max(window)
             success = rim_distance <= p.reach
             grasped = 0
             if success:
-                # The jaw closes on the rim particles inside it and pulls them in; from now
-                # on they move with the gripper like the upper rim.
                 held = lower[dist <= 1.5 * p.reach]
                 grasped = int(len(held))
                 held_from = cloth.x[held] - gripper
                 held_to = held_from.copy()
                 held_to[:, 1:] = JAW_OFFSET[1:] + 0.3 * (held_from[:, 1:] - JAW_OFFSET[1:])
                 cloth.pin(held)     # sorted indices: the held ones come after the upper rim
+            assert first is not None
             outcome = DynamicOutcome(
                 success=bool(success), rim_distance=rim_distance, reach=p.reach,
-                grasp_frame=grasp_frame, rim_offset_y=float(rel[:, 1].mean()),
-                rim_offset_z=float(rel[:, 2].mean()),
-                rim_speed=rim_speed,
-                max_stretch=max_stretch, grasped_particles=grasped,
+                grasp_frame=grasp_frame, closed_frame=closed_frame,
+                rim_distance_at_grasp=window[0],
+                rim_offset_y=float(first[0][1]), rim_offset_z=float(first[0][2]),
+                rim_speed=first[1], max_stretch=max_stretch, grasped_particles=grasped,
             )
         if f < n_frames:
             positions[f] = cloth.x
@@ -345,35 +380,36 @@ def camera_of(p: DynamicParams) -> Camera:
                   target=np.array([0.0, 0.0, -0.04]), focal=p.focal, size=SIZE, roll=p.cam_roll)
 
 
-def lab_background(scene_seed: int, rng: np.random.Generator) -> np.ndarray:
+def lab_background(scene_seed: int) -> np.ndarray:
     """The lab behind the robot, as seen (defocused) by the camera: a wall with panels,
     a shelf line, cables and a table edge, all with their own texture and edges.
 
-    The layout comes from ``scene_seed`` (one lab per dataset); ``rng`` adds a small
-    per-sequence shift and illumination change.
+    The layout comes from ``scene_seed`` (one lab per dataset); the camera's small shake
+    between sequences is in the camera pose, the lamp flicker in the gain.
     """
     import cv2
 
     srng = np.random.default_rng([scene_seed, 0xB4C6])
     big = SIZE + 32
-    img = 95.0 + 40.0 * value_noise(srng, big, 6) + 14.0 * value_noise(srng, big, 40)
+    # The lab is dimmer than the lit cloth: the high-speed camera's lamps light the scene.
+    img = 55.0 + 30.0 * value_noise(srng, big, 6) + 12.0 * value_noise(srng, big, 40)
     img = img.astype(np.float32)
     for _ in range(int(srng.integers(4, 7))):          # wall panels and cabinets
         x0, y0 = srng.integers(0, big - 40, 2)
         w, h = srng.integers(30, 110, 2)
-        tone = float(srng.uniform(-45, 45))
-        cv2.rectangle(img, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)),
-                      float(np.clip(img[y0, x0] + tone, 20, 235)), -1)
-        cv2.rectangle(img, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), float(srng.uniform(30, 70)), 1)
+        step = srng.uniform(40, 70) * (1.0 if srng.random() < 0.6 else -1.0)
+        tone = float(np.clip(img[y0, x0] + step, 10, 150))
+        cv2.rectangle(img, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), tone, -1)
+        cv2.rectangle(img, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), tone * 0.6, 1)
     for _ in range(int(srng.integers(2, 4))):          # cables
         pts = np.cumsum(srng.normal(0, 9, (8, 2)), axis=0) + srng.uniform(0, big, 2)
-        cv2.polylines(img, [pts.astype(np.int32)], False, float(srng.uniform(25, 60)), 2)
-    table = int(srng.integers(int(0.78 * big), int(0.9 * big)))  # the table edge at the bottom
-    img[table:] = img[table:] * 0.55 + 20.0
-    img[table:table + 2] = 40.0
+        cv2.polylines(img, [pts.astype(np.int32)], False, float(srng.uniform(15, 35)), 2)
+    table = int(srng.integers(int(0.8 * big), int(0.92 * big)))  # the table edge at the bottom
+    img[table:] = img[table:] * 0.6 + 45.0
+    img[table:table + 2] = 25.0
     img = cv2.GaussianBlur(img, (0, 0), 1.3)           # out of focus behind the cloth
-    dx, dy = rng.integers(0, 32, 2)
-    return img[dy:dy + SIZE, dx:dx + SIZE] * float(rng.uniform(0.92, 1.08))
+    dx, dy = srng.integers(0, 32, 2)
+    return img[dy:dy + SIZE, dx:dx + SIZE]
 
 
 def _gripper_mesh(centre: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -382,8 +418,8 @@ def _gripper_mesh(centre: np.ndarray, width: float) -> tuple[np.ndarray, np.ndar
     Returns vertices ``(V, 3)``, triangles ``(T, 3)`` and flat grey values ``(T,)``.
     """
     boxes = [  # (centre offset, half sizes, grey)
-        (np.array([0.0, 0.012, 0.004]), np.array([width / 2 + 0.02, 0.018, 0.014]), 55.0),
-        (np.array([0.0, -0.01, 0.11]), np.array([0.025, 0.025, 0.10]), 75.0),
+        (np.array([0.0, 0.012, 0.004]), np.array([width / 2 + 0.02, 0.018, 0.014]), 135.0),
+        (np.array([0.0, -0.01, 0.11]), np.array([0.025, 0.025, 0.10]), 105.0),
     ]
     verts, tris, vals = [], [], []
     faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
@@ -403,26 +439,25 @@ def render_frames(p: DynamicParams, physics: PhysicsResult, rng: np.random.Gener
     eye = cam.position
     light = np.array([p.light_x, 1.0, p.light_z])
     tris = grid_triangles(physics.nx, physics.ny)
-    # A hem: the border of the cloth is a little darker.
-    ii, jj = np.divmod(tris, physics.nx)
-    ci, cj = ii.mean(axis=1), jj.mean(axis=1)
-    hem = (ci > physics.ny - 1.7) | (cj < 0.7) | (cj > physics.nx - 1.7)
-    albedo = np.where(hem, 0.82 * p.albedo, p.albedo)
-    background = lab_background(p.scene_seed, rng)
+    albedo = p.albedo
+    background = lab_background(p.scene_seed)
     yy, xx = np.mgrid[0:SIZE, 0:SIZE]
     r2 = ((xx - SIZE / 2) ** 2 + (yy - SIZE / 2) ** 2) / (SIZE / 2) ** 2
     vignette = (1.0 - 0.22 * r2).astype(np.float32)
     frames = np.empty((len(physics.positions), SIZE, SIZE), dtype=np.uint8)
     nv = physics.nx * physics.ny
+    all_tris = np.concatenate([tris, _gripper_mesh(physics.gripper[0], 0.3)[1] + nv])
+    adjacency = triangle_adjacency(all_tris)
     for f, x in enumerate(physics.positions):
         gv, gt, gval = _gripper_mesh(physics.gripper[f], p.width * p.rim_spread)
         verts = np.concatenate([x.astype(np.float64), gv])
         normals = grid_normals(x.reshape(physics.ny, physics.nx, 3)).reshape(-1, 3)
         shades = triangle_shades(x, tris, eye, light, albedo, p.ambient, translucency=0.25,
-                                 vertex_normals=normals)
+                                 vertex_normals=normals, albedo_back=albedo * p.back_ratio)
         uv, depth = cam.project(verts)
         img = background.copy()
-        fill_triangles(img, uv, depth, np.concatenate([tris, gt + nv]), np.concatenate([shades, gval]))
+        fill_triangles(img, uv, depth, all_tris, np.concatenate([shades, gval]),
+                       occlusion_step=OCCLUSION_STEP, adjacency=adjacency)
         frames[f] = finish(img, rng, blur_sigma=p.blur_sigma, noise_sigma=p.noise_sigma,
                            gain=p.gain, vignette=vignette)
     return frames

@@ -18,6 +18,7 @@ __all__ = [
     "Camera",
     "grid_triangles",
     "triangle_shades",
+    "triangle_adjacency",
     "fill_triangles",
     "value_noise",
     "finish",
@@ -81,14 +82,15 @@ def grid_triangles(nx: int, ny: int, offset: int = 0) -> np.ndarray:
 def triangle_shades(
     vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray, light: np.ndarray,
     albedo: np.ndarray | float, ambient: float, translucency: float = 0.0,
-    vertex_normals: np.ndarray | None = None,
+    vertex_normals: np.ndarray | None = None, albedo_back: np.ndarray | float | None = None,
 ) -> np.ndarray:
     """Lambert shade (grey level: ``albedo`` times 0..1) of each triangle, seen from ``eye``.
 
     The visible side's normal faces the eye; that side is lit directly if the light is on
     the same side, otherwise only by ``ambient`` plus the light that passes through a thin
     cloth (``translucency``). With ``vertex_normals`` a triangle uses the mean of its
-    vertices' normals (smooth shading) instead of its face normal.
+    vertices' normals (smooth shading) instead of its face normal. ``albedo_back`` is the
+    albedo of the side opposite the normal (a cloth with a right and a wrong side).
     """
     p0, p1, p2 = (vertices[triangles[:, k]] for k in range(3))
     if vertex_normals is None:
@@ -101,18 +103,59 @@ def triangle_shades(
     facing[facing == 0] = 1.0
     ndl = (n * facing[:, None]) @ (light / np.linalg.norm(light))
     lit = ambient + (1.0 - ambient) * np.clip(ndl, 0.0, None) + translucency * np.clip(-ndl, 0.0, None)
-    return np.asarray(albedo) * lit
+    if albedo_back is None:
+        return np.asarray(albedo) * lit
+    return np.where(facing > 0, albedo, albedo_back) * lit
+
+
+def triangle_adjacency(triangles: np.ndarray) -> np.ndarray:
+    """``(T, T)`` bool: triangles that share a vertex (a triangle is adjacent to itself)."""
+    n_vertices = int(triangles.max()) + 1
+    incidence = np.zeros((len(triangles), n_vertices), dtype=np.float32)
+    np.put_along_axis(incidence, triangles, 1.0, axis=1)
+    return (incidence @ incidence.T) > 0
 
 
 def fill_triangles(
     image: np.ndarray, uv: np.ndarray, depth: np.ndarray, triangles: np.ndarray, values: np.ndarray,
+    *, occlusion_step: float | None = None, adjacency: np.ndarray | None = None,
+    occlusion_dim: float = 0.5, occlusion_width: int = 2,
 ) -> None:
-    """Fill triangles into ``image`` (float32, in place), far ones first."""
-    order = np.argsort(-depth[triangles].mean(axis=1), kind="stable")
+    """Fill triangles into ``image`` (float32, in place), far ones first.
+
+    With ``occlusion_step`` (a depth jump, in the units of ``depth``) and ``adjacency``
+    (:func:`triangle_adjacency`), a pixel whose neighbour (up to ``occlusion_width``
+    pixels away along a row or column) shows a nearer surface, more than the step nearer
+    and not a neighbouring triangle of the same sheet, is darkened by ``occlusion_dim``:
+    the contact shadow where one layer of cloth lies over or passes in front of another.
+    Without it such an edge would be invisible whenever both layers happen to be lit alike.
+    """
+    tri_depth = depth[triangles].mean(axis=1)
+    order = np.argsort(-tri_depth, kind="stable")
     pts = np.round(uv[triangles[order]] * _SCALE).astype(np.int32)     # (T, 3, 2)
-    vals = values[order].astype(float).tolist()
-    for poly, val in zip(pts, vals, strict=True):
-        cv2.fillConvexPoly(image, poly, val, lineType=cv2.LINE_8, shift=_SHIFT)
+    ids = np.zeros(image.shape, dtype=np.int32)                          # 0: nothing drawn
+    for k, poly in enumerate(pts, start=1):
+        cv2.fillConvexPoly(ids, poly, k, lineType=cv2.LINE_8, shift=_SHIFT)
+    drawn = ids > 0
+    vals = np.concatenate([[0.0], values[order].astype(np.float32)])
+    image[drawn] = vals[ids[drawn]]
+    if occlusion_step is None:
+        return
+    if adjacency is None:
+        raise ValueError("occlusion shading needs the triangle adjacency")
+    dbuf = np.concatenate([[1e9], tri_depth[order]])[ids]     # background: infinitely far
+    tri = np.concatenate([[0], order])[ids]                  # triangle index per pixel
+    shadowed = np.zeros(image.shape, dtype=bool)
+    for axis in (0, 1):
+        for shift in range(1, occlusion_width + 1):
+            for sign in (1, -1):
+                nb_d = np.roll(dbuf, sign * shift, axis=axis)
+                cand = drawn & (dbuf - nb_d > occlusion_step)
+                if cand.any():
+                    nb_t = np.roll(tri, sign * shift, axis=axis)
+                    cand[cand] = ~adjacency[tri[cand], nb_t[cand]]
+                    shadowed |= cand
+    image[shadowed] *= 1.0 - occlusion_dim
 
 
 def value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:

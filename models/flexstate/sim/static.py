@@ -9,9 +9,9 @@ image, take the flap's far edge, carry it over and withdraw.
 A correct fold (the paper's "correct fold"): each sleeve folded in along the body's side,
 each side folded in by about a quarter of the width, then the top folded down at about half
 the length. A bad fold is the same routine done sloppily, with one or two of: a side fold
-line off (``offset``), a fold line skewed (``skew``), the top fold covering too little
-(``incomplete``), the top fold done first (``order``), a sleeve not folded in
-(``sleeve_out``). What varies for both classes and carries no label: the shirt's pose,
+line off (``offset``), a fold line skewed (``skew``), the top fold left loose instead of
+laid flat (``incomplete``), the top fold done first (``order``), a sleeve not folded in
+(``sleeve_out``), a fold started, dropped back and done again (``redo``). What varies for both classes and carries no label: the shirt's pose,
 size, proportions, colour and stripes, which side the person starts with, the person's
 speed and pauses, the table texture, light, camera height and sensor.
 
@@ -33,6 +33,7 @@ from flexstate.sim.render import (
     fill_triangles,
     finish,
     grid_triangles,
+    triangle_adjacency,
     triangle_shades,
     value_noise,
 )
@@ -52,7 +53,7 @@ __all__ = [
 
 FPS = 30.0
 ACTIONS = ("good_fold", "bad_fold")
-BAD_MODES = ("offset", "skew", "incomplete", "order", "sleeve_out")
+BAD_MODES = ("offset", "skew", "incomplete", "order", "sleeve_out", "redo")
 SIZE = 256
 LAYER = 0.004          # cloth thickness, m: a folded flap lies this much above the stack
 
@@ -80,6 +81,7 @@ class Fold:
     release: int                       # frames for the hands to withdraw
     pause: int                         # frames of rest after the fold
     end_angle: float = np.pi           # how far the flap is turned (pi: laid flat on top)
+    false_start: float = 0.0           # > 0: first lifted to this angle and dropped back
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,8 +110,10 @@ class StaticParams:
     sleeve_inset: tuple[float, float] = (0.01, 0.01)  # m inside the body edge
     top_at: float = 0.5                # fraction of the body length from the top
     top_skew: float = 0.0
+    top_end_angle: float = np.pi       # < pi: the top flap is left loose, not laid flat
     right_first: bool = False
     order: tuple[str, ...] = ("left_sleeve", "left_side", "right_sleeve", "right_side", "top")
+    false_start: tuple[tuple[str, float], ...] = ()   # (fold, angle): lifted that far, dropped, redone
     # the person
     durations: tuple[int, ...] = ()    # per fold in ``order``: (reach, fold, release, pause) flattened
     start_idle: int = 20
@@ -135,52 +139,62 @@ class StaticParams:
         for k in ("modes", "side_inset", "side_skew", "sleeve_inset", "order", "durations"):
             if k in d:
                 d[k] = tuple(d[k])
+        if "false_start" in d:
+            d["false_start"] = tuple((str(name), float(a)) for name, a in d["false_start"])
         return cls(**d)
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, label: str) -> StaticParams:
-        """Draw one sequence: the nuisance first (same distribution for both labels), then
-        the deviations of a bad fold."""
+    def sample(cls, rng: np.random.Generator, label: str, scene_seed: int = 0) -> StaticParams:
+        """Draw one sequence: the nuisance first (the same draws whatever the label), then
+        the deviations of a bad fold.
+
+        As in the paper's recordings, one dataset is one setup: the T-shirt, the table, the
+        camera and the light come from ``scene_seed``. Per sequence: the shirt's pose, the
+        person's fold lines within a correct fold's tolerance (so the folded size varies),
+        the order of the sides, the speed and pauses, the lighting's flicker.
+        """
         if label not in ACTIONS:
             raise ValueError(f"label={label!r}: choose one of {ACTIONS}")
-        scale = _u(rng, 0.85, 1.15)
-        inset = _u(rng, 0.22, 0.29)
+        scene = np.random.default_rng([scene_seed, 0x7541])
+        scale = _u(scene, 0.85, 1.15)
         p: dict[str, Any] = dict(
             label=label,
+            body_width=0.50 * scale * _u(scene, 0.94, 1.06),
+            body_length=0.68 * scale * _u(scene, 0.94, 1.06),
+            sleeve_length=0.20 * scale * _u(scene, 0.85, 1.15),
+            sleeve_width=0.17 * scale * _u(scene, 0.9, 1.1),
+            sleeve_angle=_u(scene, 0.35, 0.75),
+            tone=_u(scene, 120.0, 215.0),
+            stripes=int(scene.choice([0, 0, 2, 3])),
+            stripe_contrast=_u(scene, 0.12, 0.3),
+            skin=_u(scene, 120.0, 200.0),
+            table_kind=int(scene.integers(0, 3)),
+            table_seed=int(scene.integers(0, 2**31)),
+            light_x=_u(scene, -0.5, 0.5),
+            light_y=_u(scene, -0.5, 0.5),
+            cam_height=_u(scene, 1.4, 1.6),
+            focal=_u(scene, 285.0, 315.0),
+            blur_sigma=_u(scene, 0.6, 1.1),
+            noise_sigma=_u(scene, 1.5, 4.0),
+        )
+        # The table differs from the shirt by 35-90 grey levels, darker or lighter.
+        tt = p["tone"] + (1.0 if scene.random() < 0.5 else -1.0) * _u(scene, 35.0, 90.0)
+        p["table_tone"] = float(tt if 50.0 <= tt <= 225.0 else 2 * p["tone"] - tt)
+        inset = _u(rng, 0.2, 0.3)
+        p.update(
             n_frames=int(rng.integers(400, 601)),
-            body_width=0.50 * scale * _u(rng, 0.94, 1.06),
-            body_length=0.68 * scale * _u(rng, 0.94, 1.06),
-            sleeve_length=0.20 * scale * _u(rng, 0.85, 1.15),
-            sleeve_width=0.17 * scale * _u(rng, 0.9, 1.1),
-            sleeve_angle=_u(rng, 0.35, 0.75),
-            tone=_u(rng, 120.0, 215.0),
-            stripes=int(rng.choice([0, 0, 2, 3])),
-            stripe_contrast=_u(rng, 0.12, 0.3),
             pose_x=_u(rng, -0.05, 0.05),
             pose_y=_u(rng, -0.04, 0.04),
             pose_angle=_u(rng, -0.35, 0.35),
-            side_inset=(inset + _u(rng, -0.015, 0.015), inset + _u(rng, -0.015, 0.015)),
-            side_skew=(_u(rng, -0.04, 0.04), _u(rng, -0.04, 0.04)),
+            side_inset=(inset + _u(rng, -0.02, 0.02), inset + _u(rng, -0.02, 0.02)),
+            side_skew=(_u(rng, -0.05, 0.05), _u(rng, -0.05, 0.05)),
             sleeve_inset=(_u(rng, 0.0, 0.03), _u(rng, 0.0, 0.03)),
-            top_at=_u(rng, 0.45, 0.55),
-            top_skew=_u(rng, -0.04, 0.04),
+            top_at=_u(rng, 0.42, 0.58),
+            top_skew=_u(rng, -0.05, 0.05),
             right_first=bool(rng.random() < 0.5),
             start_idle=int(rng.integers(10, 40)),
-            skin=_u(rng, 120.0, 200.0),
-            table_tone=0.0,      # set below, away from the shirt's tone
-            table_kind=int(rng.integers(0, 3)),
-            table_seed=int(rng.integers(0, 2**31)),
-            light_x=_u(rng, -0.5, 0.5),
-            light_y=_u(rng, -0.5, 0.5),
-            cam_height=_u(rng, 1.4, 1.6),
-            focal=_u(rng, 285.0, 315.0),
-            blur_sigma=_u(rng, 0.6, 1.1),
-            noise_sigma=_u(rng, 1.5, 4.0),
-            gain=_u(rng, 0.9, 1.1),
+            gain=_u(rng, 0.96, 1.04),
         )
-        # The table differs from the shirt by 35-90 grey levels, darker or lighter.
-        tt = p["tone"] + (1.0 if rng.random() < 0.5 else -1.0) * _u(rng, 35.0, 90.0)
-        p["table_tone"] = float(tt if 50.0 <= tt <= 225.0 else 2 * p["tone"] - tt)
         # Drawn for both labels so the nuisance is the same whatever the label.
         first, second = ("right", "left") if p["right_first"] else ("left", "right")
         order = [f"{first}_sleeve", f"{first}_side", f"{second}_sleeve", f"{second}_side", "top"]
@@ -188,25 +202,31 @@ class StaticParams:
         which = int(rng.integers(0, 2))                # which side a deviation hits
         sign = 1.0 if rng.random() < 0.5 else -1.0
         dev = rng.random(4)
+        redo_fold = int(rng.integers(0, 4))
+        redo_angle = _u(rng, 0.3, 0.6) * np.pi
         modes: tuple[str, ...] = ()
+        false_start: dict[str, float] = {}
         if label == "bad_fold":
             modes = tuple(sorted(BAD_MODES[k] for k in mode_draw))
             insets = list(p["side_inset"])
             skews = list(p["side_skew"])
-            if "offset" in modes:                     # one side folded far too little or too much
-                insets[which] = 0.09 + 0.05 * dev[0] if sign < 0 else 0.37 + 0.07 * dev[0]
-            if "skew" in modes:                       # one fold line visibly slanted
+            if "offset" in modes:       # one side folded in clearly more or less than the other
+                insets[which] = float(np.clip(inset + sign * (0.08 + 0.05 * dev[0]), 0.08, 0.42))
+            if "skew" in modes:         # one fold line visibly slanted
                 if dev[1] < 0.5:
-                    skews[which] = sign * (0.14 + 0.2 * dev[2])
+                    skews[which] = sign * (0.1 + 0.08 * dev[2])
                 else:
-                    p["top_skew"] = sign * (0.14 + 0.2 * dev[2])
-            if "incomplete" in modes:                 # the top fold covers too little
-                p["top_at"] = 0.22 + 0.1 * dev[3]
-            if "order" in modes:                      # the top fold first
+                    p["top_skew"] = sign * (0.1 + 0.08 * dev[2])
+            if "incomplete" in modes:   # the top fold left loose: the flap not laid down flat
+                p["top_end_angle"] = (0.78 + 0.12 * dev[3]) * np.pi
+            if "order" in modes:        # the top fold first
                 order = ["top"] + order[:4]
-            if "sleeve_out" in modes:                 # one sleeve is never folded in
+            if "sleeve_out" in modes:   # one sleeve is never folded in
                 order.remove(f"{('left', 'right')[which]}_sleeve")
+            if "redo" in modes:         # a fold started, dropped back, and done again
+                false_start[order[min(redo_fold, len(order) - 1)]] = redo_angle
             p["side_inset"], p["side_skew"] = tuple(insets), tuple(skews)
+        p["false_start"] = tuple(sorted(false_start.items()))
         p["modes"] = modes
         p["order"] = tuple(order)
         # The person's timing: reach, fold, release, pause for each fold (frames at 30 fps),
@@ -319,7 +339,9 @@ def fold_program(p: StaticParams) -> list[Fold]:
             direction, flap = (np.cos(a), np.sin(a)), (-np.sin(a), np.cos(a))
         folds.append(Fold(name=name, point=point, direction=tuple(map(float, direction)),
                           flap_dir=tuple(map(float, flap)), duration=duration, reach=reach,
-                          release=release, pause=pause))
+                          release=release, pause=pause,
+                          end_angle=p.top_end_angle if name == "top" else np.pi,
+                          false_start=dict(p.false_start).get(name, 0.0)))
     return folds
 
 
@@ -327,6 +349,20 @@ def _ease(t: np.ndarray | float) -> np.ndarray | float:
     """Smooth 0 -> 1 (a person's hand accelerates and slows down)."""
     t = np.clip(t, 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+def _fold_angles(fold: Fold) -> np.ndarray:
+    """The flap's angle in each frame of a fold. A false start spends the first 35 % of the
+    frames lifting the flap to ``false_start`` and 10 % letting it fall back flat."""
+    n = fold.duration
+    if fold.false_start <= 0:
+        return fold.end_angle * _ease(np.arange(1, n + 1) / n)
+    n_up, n_down = max(int(0.35 * n), 1), max(int(0.10 * n), 1)
+    n_fold = max(n - n_up - n_down, 1)
+    up = fold.false_start * _ease(np.arange(1, n_up + 1) / n_up)
+    down = fold.false_start * (1.0 - np.arange(1, n_down + 1) / n_down) ** 2   # falls, accelerating
+    again = fold.end_angle * _ease(np.arange(1, n_fold + 1) / n_fold)
+    return np.concatenate([up, down, again])
 
 
 @dataclass
@@ -389,10 +425,9 @@ class FoldTimeline:
                 a = _ease((k + 1) / fold.reach)
                 count += 1
                 yield x0, rest + a * (start - rest)
-            for k in range(fold.duration):
+            for theta in _fold_angles(fold):
                 if count == p.n_frames:
                     return
-                theta = fold.end_angle * float(_ease((k + 1) / fold.duration))
                 x = turned(theta)
                 count += 1
                 yield x, x[grips] + lift
@@ -462,9 +497,9 @@ def _hand_polys(hands: np.ndarray, person: np.ndarray) -> tuple[list[np.ndarray]
     return arms, palms
 
 
-def render_frames(p: StaticParams) -> tuple[np.ndarray, Camera]:
-    """Frames ``(n_frames, 256, 256)`` uint8 of the whole fold, and the camera."""
-    rng = np.random.default_rng([p.table_seed, 0x57A7])
+def render_frames(p: StaticParams, rng: np.random.Generator) -> tuple[np.ndarray, Camera]:
+    """Frames ``(n_frames, 256, 256)`` uint8 of the whole fold, and the camera; ``rng``
+    draws the sensor noise."""
     shirt = make_shirt(p)
     timeline = FoldTimeline(p, shirt, fold_program(p))
     centre = np.array([p.pose_x * 0.5, p.pose_y * 0.5 - 0.03, 0.0])
@@ -475,6 +510,7 @@ def render_frames(p: StaticParams) -> tuple[np.ndarray, Camera]:
     shadow_dir = -light[:2] / light[2]
     person = _person(p)
     tris = shirt.triangles
+    adjacency = triangle_adjacency(tris)
     frames = np.empty((p.n_frames, SIZE, SIZE), dtype=np.uint8)
     shadow = np.zeros((SIZE, SIZE), dtype=np.float32)
     scale = 16.0
@@ -500,7 +536,7 @@ def render_frames(p: StaticParams) -> tuple[np.ndarray, Camera]:
         img = table * (1.0 - 0.35 * shadow)
         uv, depth = cam.project(x)
         shades = triangle_shades(x, tris, cam.position, light, shirt.albedo, ambient=0.55)
-        fill_triangles(img, uv, depth, tris, shades)
+        fill_triangles(img, uv, depth, tris, shades, occlusion_step=0.5 * LAYER, adjacency=adjacency)
         for arm, palm in zip(arms, palms, strict=True):
             cv2.fillConvexPoly(img, np.round(cam.project(arm)[0] * scale).astype(np.int32),
                                float(p.skin * 0.85), lineType=cv2.LINE_8, shift=4)
@@ -510,10 +546,9 @@ def render_frames(p: StaticParams) -> tuple[np.ndarray, Camera]:
     return frames, cam
 
 
-def simulate_sequence(p: StaticParams, rng: np.random.Generator | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def simulate_sequence(p: StaticParams, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, Any]]:
     """Frames ``(n_frames, 256, 256)`` uint8 and the sequence's facts (label, modes, the
     order of folds). The label is the person's: a bad fold is one done with deviations.
-    ``rng`` is unused (the sensor noise is seeded from the parameters) and accepted for a
-    uniform signature with the dynamic scenario."""
-    frames, _ = render_frames(p)
+    ``rng`` draws the sensor noise; everything else is in ``p``."""
+    frames, _ = render_frames(p, rng)
     return frames, {"label": p.label, "modes": list(p.modes), "order": list(p.order)}

@@ -1,0 +1,278 @@
+"""The cloth simulators: physics, determinism, the written datasets, physics-decided labels.
+
+Kept fast: small cloth grids and few frames wherever the property allows it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from flexstate.data import find_dataset, read_frames, source_fps
+from flexstate.errors import ConfigError, DatasetError
+from flexstate.sim import parse_per_class, simulate_dataset
+from flexstate.sim.cloth import Cloth, ClothMaterial
+from flexstate.sim.dynamic import (
+    PULL_FRAMES,
+    DynamicParams,
+    GripperProgram,
+    simulate_physics,
+    simulate_sequence,
+)
+from flexstate.sim.static import StaticParams, fold_program, make_shirt
+from flexstate.sim.static import simulate_sequence as static_sequence
+from flexstate.sim.writer import write_video
+
+SMALL = dict(nx=9, ny=11)
+
+
+def _hanging(nx: int = 9, ny: int = 11, **material) -> Cloth:
+    c = Cloth.hanging(nx=nx, ny=ny, width=0.3, height=0.36, material=ClothMaterial(**material))
+    c.pin(np.arange(nx))
+    c.add_tethers()
+    return c
+
+
+# -- the cloth model -------------------------------------------------------------------------
+
+def test_passive_cloth_loses_energy_and_settles():
+    # Released at 0.5 rad from the vertical without air drag, the cloth swings as a
+    # pendulum: PBD may only lose energy, never gain it, and damping brings it to rest.
+    c = _hanging(drag_normal=0.0, drag_tangent=0.0, damping=5.0)
+    g = c.grid()
+    depth = -g[:, :, 2].copy()
+    g[:, :, 1] = depth * np.sin(0.5)
+    g[:, :, 2] = -depth * np.cos(0.5)
+    e0 = c.kinetic_energy() + c.potential_energy()
+    dt = 1.0 / 4000
+    energies = []
+    for _frame in range(900):
+        for _ in range(4):
+            c.step(dt)
+        energies.append(c.kinetic_energy() + c.potential_energy())
+    energies = np.array(energies)
+    assert np.all(np.isfinite(c.x))
+    assert energies.max() <= e0 + 1e-6, "the integrator created energy"
+    assert c.kinetic_energy() < 0.03 * (e0 - energies.min())
+    # At rest it hangs straight down below the rim, stretched by at most the tether slack.
+    assert np.abs(c.grid()[:, :, 1]).max() < 0.02
+    assert np.abs(c.strain("stretch")).max() < 0.011
+
+
+def test_stretch_constraints_hold_through_the_swing():
+    p = DynamicParams()
+    res = simulate_physics(p, 60, **SMALL)
+    assert 0.0 < res.outcome.max_stretch < 0.05
+    assert np.all(np.isfinite(res.positions))
+
+
+def test_driven_cloth_energy_stays_bounded():
+    # Whatever the swing does, no particle may end up much faster than the gripper can make
+    # it (a whip can at most double the driving speed or so); a blow-up would be far beyond.
+    p = DynamicParams(lift=3.9, drop=3.0, speed=1.12)
+    res = simulate_physics(p, 384, **SMALL)
+    v = np.diff(res.positions, axis=0) * 1000.0
+    v_grip = np.linalg.norm(np.diff(res.gripper, axis=0) * 1000.0, axis=1).max()
+    assert np.linalg.norm(v, axis=2).max() < 4.0 * v_grip
+
+
+def test_pinned_rim_follows_the_gripper():
+    p = DynamicParams(start_x=0.02, start_z=-0.01)
+    res = simulate_physics(p, 384, **SMALL)
+    nx = res.nx
+    rim = res.positions[:, :nx].astype(np.float64)
+    offsets = rim - res.gripper[:, None, :]
+    # The held rim keeps its place on the gripper (float32 storage: ~1e-7 m).
+    assert np.abs(offsets - offsets[0]).max() < 1e-5
+    assert np.ptp(res.gripper[:, 2]) > 0.1, "the gripper did not swing"
+    # ...and the cloth below stays attached: row 1 within a rest length (plus slack) of row 0.
+    row1 = res.positions[:, nx:2 * nx].astype(np.float64)
+    rest = p.height / (res.ny - 1)
+    assert np.linalg.norm(row1 - rim, axis=2).max() < 1.02 * rest
+
+
+def test_gripper_program_reaches_rest_at_the_grasp():
+    prog = GripperProgram.of(DynamicParams(speed=1.1))
+    ts = np.arange(0.0, prog.t_grasp + 0.02, 1e-4)
+    v = np.array([prog.velocity(t) for t in ts])
+    assert np.abs(v[ts >= prog.t_grasp]).max() == 0.0
+    assert v[:, 2].max() == pytest.approx(3.4 * 1.1, rel=0.01)
+
+
+# -- the label is decided by the physics -----------------------------------------------------
+
+def test_outcome_is_the_rim_distance_against_the_reach():
+    p = DynamicParams.sample(np.random.default_rng([5, 3]))
+    base = simulate_physics(p, 50, **SMALL).outcome
+    d = base.rim_distance
+    near = simulate_physics(dataclasses.replace(p, reach=d + 0.005), 50, **SMALL).outcome
+    far = simulate_physics(dataclasses.replace(p, reach=d - 0.005), 50, **SMALL).outcome
+    # Same motion, same distance; only the reach threshold moves the label.
+    assert near.rim_distance == far.rim_distance == d
+    assert near.success and not far.success
+    assert near.grasped_particles > 0 and far.grasped_particles == 0
+
+
+def test_no_swing_no_fold():
+    p = DynamicParams(lift=0.0, drop=0.0, back=0.0)
+    out = simulate_physics(p, 10, **SMALL).outcome
+    assert not out.success
+    assert out.rim_offset_z < -0.3          # the lower rim still hangs a cloth length below
+
+
+def test_a_successful_grasp_holds_the_rim():
+    # Widen the jaw until this swing is caught, then check that the caught rim moves with
+    # the gripper afterwards while the same swing with a narrow jaw leaves it free.
+    p = DynamicParams.sample(np.random.default_rng([11, 0]), n_frames=384)
+    d = simulate_physics(p, 10, **SMALL).outcome.rim_distance
+    caught = simulate_physics(dataclasses.replace(p, reach=d + 0.01), 384, **SMALL)
+    missed = simulate_physics(dataclasses.replace(p, reach=d - 0.01), 384, **SMALL)
+    assert caught.outcome.success and not missed.outcome.success
+    held = caught.outcome.closed_frame + PULL_FRAMES
+    assert held < 380
+    nx, ny = caught.nx, caught.ny
+
+    def rim_motion(res):
+        lower = res.positions[held:, (ny - 1) * nx:].astype(np.float64)
+        rel = lower - res.gripper[held:, None, :]
+        return np.abs(rel - rel[0]).max(axis=(0, 2))     # per rim particle
+
+    assert rim_motion(caught).min() < 1e-5              # held particles do not move on the gripper
+    assert rim_motion(missed).min() > 1e-3              # a free rim keeps moving
+
+
+# -- rendering and determinism ---------------------------------------------------------------
+
+def test_dynamic_sequence_is_deterministic_and_looks_like_a_camera_image():
+    p = DynamicParams.sample(np.random.default_rng([2, 0]))
+    a, out_a = simulate_sequence(p, np.random.default_rng(9), n_frames=12, **SMALL)
+    b, out_b = simulate_sequence(p, np.random.default_rng(9), n_frames=12, **SMALL)
+    c, _ = simulate_sequence(p, np.random.default_rng(10), n_frames=12, **SMALL)
+    assert a.shape == (12, 256, 256) and a.dtype == np.uint8
+    assert np.array_equal(a, b) and out_a == out_b
+    assert not np.array_equal(a, c)                     # the sensor noise differs
+    # Not a flat image: a textured lab, dimmer than the lit cloth that covers ~10 % of it.
+    assert a[0].std() > 15 and np.median(a[0]) < 110 and np.percentile(a[0], 96) > 130
+
+
+def test_static_sequence_is_deterministic_and_bad_folds_deviate():
+    good = StaticParams.sample(np.random.default_rng([4, 0]), "good_fold")
+    bad = StaticParams.sample(np.random.default_rng([4, 0]), "bad_fold")
+    assert good.modes == () and len(bad.modes) >= 1
+    # The nuisance is drawn the same way for both labels: same pose, size, table.
+    assert (good.pose_angle, good.body_width, good.table_seed) == (bad.pose_angle, bad.body_width, bad.table_seed)
+    short = StaticParams.from_dict({**good.to_dict(), "n_frames": 30})
+    f1, _ = static_sequence(short, np.random.default_rng(1))
+    f2, _ = static_sequence(short, np.random.default_rng(1))
+    f3, _ = static_sequence(short, np.random.default_rng(2))
+    assert f1.shape == (30, 256, 256) and np.array_equal(f1, f2) and not np.array_equal(f1, f3)
+
+
+def test_correct_fold_ends_as_the_folded_rectangle():
+    p = StaticParams.sample(np.random.default_rng([6, 1]), "good_fold")
+    p = StaticParams.from_dict({**p.to_dict(), "pose_angle": 0.0, "pose_x": 0.0, "pose_y": 0.0})
+    from flexstate.sim.static import FoldTimeline
+
+    shirt = make_shirt(p)
+    frames = list(FoldTimeline(p, shirt, fold_program(p)).frames())
+    assert len(frames) == p.n_frames
+    x = frames[-1][0]
+    width = x[:, 0].max() - x[:, 0].min()
+    length = x[:, 1].max() - x[:, 1].min()
+    expect_w = p.body_width * (1.0 - p.side_inset[0] - p.side_inset[1])
+    assert width == pytest.approx(expect_w, rel=0.12)
+    assert length == pytest.approx(p.body_length * max(p.top_at, 1 - p.top_at), rel=0.12)
+    # Rigid folds: the mesh edges inside each flap keep their length.
+    tri = shirt.triangles
+    e0 = np.linalg.norm(shirt.vertices[tri[:, 0]] - shirt.vertices[tri[:, 1]], axis=1)
+    e1 = np.linalg.norm(x[tri[:, 0]] - x[tri[:, 1]], axis=1)
+    assert np.median(np.abs(e1 - e0)) < 1e-9
+    assert x[:, 2].min() >= -1e-9 and frames[-1][1] is None
+
+
+# -- datasets on disk ------------------------------------------------------------------------
+
+def test_dynamic_dataset_loads_through_the_core_loader(tmp_path):
+    man = simulate_dataset("dynamic", tmp_path / "d", n=2, seed=3, n_frames=24)
+    ds = find_dataset(tmp_path / "d", min_actions=1)
+    assert ds.manifest == man
+    assert len(ds.sequences) == 2
+    by_path = {s["path"]: s for s in man["sequences"]}
+    for ref in ds.sequences:
+        entry = by_path[f"{ref.action}/{ref.path.name}"]
+        frames = read_frames(ref.path)
+        assert frames.shape == (24, 256, 256) and entry["frames"] == 24
+        assert source_fps(ref.path) == pytest.approx(1000.0)
+        # The label on disk is the physics' verdict, by the documented rule.
+        out = entry["outcome"]
+        assert ref.action == ("success" if out["rim_distance"] <= out["reach"] else "failure")
+        # Lossless and deterministic: the file holds exactly the frames the simulator makes.
+        p = DynamicParams.from_dict(entry["params"])
+        again, _ = simulate_sequence(p, np.random.default_rng([3, entry["index"], 1]), n_frames=24)
+        assert np.array_equal(frames, again)
+
+
+def test_static_dataset_per_class_and_same_seed_same_files(tmp_path):
+    a = simulate_dataset("static", tmp_path / "a", per_class={"good_fold": 1, "bad_fold": 1},
+                         seed=2, n_frames=20, preview=True)
+    b = simulate_dataset("static", tmp_path / "b", per_class={"good_fold": 1, "bad_fold": 1},
+                         seed=2, n_frames=20)
+    assert a["counts"] == {"good_fold": 1, "bad_fold": 1}
+    assert [s["params"] for s in a["sequences"]] == [s["params"] for s in b["sequences"]]
+    ds = find_dataset(tmp_path / "a")
+    assert ds.actions == ("bad_fold", "good_fold") and ds.counts() == {"bad_fold": 1, "good_fold": 1}
+    for ref in ds.sequences:
+        fa = read_frames(ref.path)
+        fb = read_frames(tmp_path / "b" / ref.action / ref.path.name)
+        assert fa.shape == (20, 256, 256) and np.array_equal(fa, fb)
+        assert source_fps(ref.path) == pytest.approx(30.0)
+    assert (tmp_path / "a" / "preview.png").stat().st_size > 1000
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["generator"] == "flexstate.sim.static" and manifest["seed"] == 2
+    bad = [s for s in manifest["sequences"] if s["label"] == "bad_fold"][0]
+    assert bad["outcome"]["modes"] and bad["params"]["modes"] == bad["outcome"]["modes"]
+
+
+def test_per_class_gives_up_after_max_tries(tmp_path):
+    # A class the physics cannot produce in two tries: a clear error, not an endless loop.
+    with pytest.raises(DatasetError, match="after 2 simulated sequences"):
+        simulate_dataset("dynamic", tmp_path / "x", per_class={"success": 5}, n_frames=2, max_tries=2)
+
+
+def test_bad_requests_are_clear_errors(tmp_path):
+    with pytest.raises(ConfigError):
+        simulate_dataset("windy", tmp_path / "a", n=1)
+    with pytest.raises(ConfigError):
+        simulate_dataset("dynamic", tmp_path / "a")
+    with pytest.raises(ConfigError):
+        simulate_dataset("dynamic", tmp_path / "a", per_class={"succes": 1})
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x.txt").write_text("keep me")
+    with pytest.raises(DatasetError, match="not empty"):
+        simulate_dataset("static", tmp_path / "full", n=1)
+    assert parse_per_class("success=9, failure=18", ("success", "failure")) == {"success": 9, "failure": 18}
+    for text in ("success", "success=x", "win=3", "success=-1", "success=0"):
+        with pytest.raises(ConfigError):
+            parse_per_class(text, ("success", "failure"))
+
+
+def test_ffv1_round_trip_is_exact(tmp_path):
+    frames = np.random.default_rng(0).integers(0, 256, (5, 64, 80), dtype=np.uint8)
+    write_video(tmp_path / "v.avi", frames, 1000.0)
+    assert np.array_equal(read_frames(tmp_path / "v.avi"), frames)
+    with pytest.raises(DatasetError):
+        write_video(tmp_path / "w.avi", frames.astype(np.float32), 30.0)
+
+
+def test_cli_simulate(tmp_path, capsys):
+    from flexstate_service.cli import main
+
+    rc = main(["simulate", "static", "-n", "2", "-o", str(tmp_path / "s"), "--frames", "15", "--quiet"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "wrote 2 sequences" in out and "frames/s" in out
+    assert find_dataset(tmp_path / "s").counts() == {"bad_fold": 1, "good_fold": 1}
+    assert main(["simulate", "dynamic", "--per-class", "win=2", "-o", str(tmp_path / "t")]) == 2
