@@ -214,8 +214,20 @@ def bench_features(rep: Report, model, quick: bool) -> None:
             for f in frames:
                 plain_frame_log_emission(f, model, rng)
 
-        res = compare({"ours": ours, "plain": plain}, rounds=rounds, items=1)
-        for k, items in (("ours", n), ("plain", n_plain)):
+        small = [frames[i:i + 8] for i in range(0, n, 8)]     # the daemon's default batch
+
+        def ours8(small=small):
+            rng = np.random.default_rng(0)
+            for b in small:
+                model.frame_log_emissions(b, rng)
+
+        fns = {"ours": ours, "plain": plain}
+        if label == "256x256":
+            fns["ours8"] = ours8
+        res = compare(fns, rounds=rounds, items=1)
+        for k, items in (("ours", n), ("plain", n_plain), ("ours8", n)):
+            if k not in res:
+                continue
             for key in ("median_us", "p99_us", "min_us", "cpu_median_us"):
                 res[k][key] /= items
             res[k]["per_s"] = 1e6 / res[k]["median_us"]
@@ -235,6 +247,9 @@ def bench_features(rep: Report, model, quick: bool) -> None:
                 edge_pixels_mean=float(np.mean(n_edges)),
                 max_abs_diff_vs_plain=max(diffs) if diffs else None)
         rep.add("features", f"  plain per-frame numpy {label}", res["plain"], "frame")
+        if "ours8" in res:
+            rep.add("features", f"frame_log_emissions {label} B=8", res["ours8"], "frame",
+                    vs={"plain per-frame numpy": res["plain"]})
         if "sim" not in label:
             _stage_profile(rep, model, frames, size, batch, rounds)
 

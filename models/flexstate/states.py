@@ -64,15 +64,18 @@ class _QuadraticForms:
         self.const = log_det - 0.5 * Q * _LOG_2PI - 0.5 * np.einsum("ip,ip->i", means, lin)
 
     def features(self, X: np.ndarray) -> np.ndarray:
+        """phi(x) as (P + Q, N): built by rows, which are long and contiguous (by columns,
+        each numpy call would loop over N short rows)."""
         iu0, iu1 = self._iu
         P = len(iu0)
-        phi = np.empty((len(X), len(self.W)))
-        np.multiply(X[:, iu0], X[:, iu1], out=phi[:, :P])
-        phi[:, P:] = X
+        XT = np.ascontiguousarray(X.T)
+        phi = np.empty((len(self.W), len(X)))
+        np.multiply(XT[iu0], XT[iu1], out=phi[:P])
+        phi[P:] = XT
         return phi
 
     def __call__(self, X: np.ndarray, const: np.ndarray | None = None) -> np.ndarray:
-        out = self.features(X) @ self.W
+        out = self.features(X).T @ self.W
         out += self.const if const is None else const
         return out
 
