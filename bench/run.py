@@ -450,7 +450,7 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
             internal_seconds=summary["seconds"])
 
 
-def bench_daemon(rep: Report, quick: bool, model) -> None:
+def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
     client (``flexstate replay``), both subprocesses on this machine, loopback TCP.
 
@@ -468,7 +468,7 @@ def bench_daemon(rep: Report, quick: bool, model) -> None:
 
     from flexstate.persist import save_model
 
-    seconds = 10 if quick else 60
+    seconds = int(seconds or (10 if quick else 60))
     n_frames = 500                          # per sequence; two sequences = 1 s at 1000 Hz
     tick = os.sysconf("SC_CLK_TCK")
 
@@ -549,7 +549,8 @@ def bench_daemon(rep: Report, quick: bool, model) -> None:
                     daemon_cpu_s=cpu_daemon, replay_cpu_s=cpu_replay, send_s=active,
                     daemon_cpu_cores=cpu_daemon / active, replay_cpu_cores=cpu_replay / active,
                     daemon_rss_mb_start=rss[0], daemon_rss_mb_end=rss[-1],
-                    daemon_rss_mb_max=max(rss), wall_s=wall)
+                    daemon_rss_mb_max=max(rss), daemon_rss_mb_per_s=[round(x, 1) for x in rss],
+                    wall_s=wall)
 
 
 # -- main ---------------------------------------------------------------------------------------
@@ -557,6 +558,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "latest.json")
+    p.add_argument("--daemon-seconds", type=float, default=None, metavar="S",
+                   help="length of each daemon run (default 60, --quick 10; 600 for the RSS check)")
     p.add_argument("--only", default=",".join(SECTIONS),
                    help=f"comma-separated sections to run: {','.join(SECTIONS)}")
     args = p.parse_args(argv)
@@ -583,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
             if section == "train":
                 bench_train(rep, args.quick, be)
             elif section == "daemon":
-                bench_daemon(rep, args.quick, model)
+                bench_daemon(rep, args.quick, model, args.daemon_seconds)
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
