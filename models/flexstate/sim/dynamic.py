@@ -103,7 +103,7 @@ class DynamicParams:
     light_x: float = 0.4
     light_z: float = 0.8
     albedo: float = 200.0               # the side facing the camera at rest
-    back_ratio: float = 0.75            # the other side's albedo / albedo (a two-tone cloth)
+    back_ratio: float = 0.95            # the other side's albedo / albedo (woven cloth: about the same)
     ambient: float = 0.35
     blur_sigma: float = 0.9
     noise_sigma: float = 3.0
@@ -138,7 +138,7 @@ class DynamicParams:
             light_x=_u(scene, 0.1, 0.7),
             light_z=_u(scene, 0.5, 1.0),
             albedo=_u(scene, 170.0, 220.0),
-            back_ratio=_u(scene, 0.65, 0.85),
+            back_ratio=_u(scene, 0.88, 1.0),
             ambient=_u(scene, 0.25, 0.45),
             blur_sigma=_u(scene, 0.6, 1.2),
             noise_sigma=_u(scene, 2.0, 4.5),

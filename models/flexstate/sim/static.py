@@ -9,9 +9,10 @@ image, take the flap's far edge, carry it over and withdraw.
 A correct fold (the paper's "correct fold"): each sleeve folded in along the body's side,
 each side folded in by about a quarter of the width, then the top folded down at about half
 the length. A bad fold is the same routine done sloppily, with one or two of: a side fold
-line off (``offset``), a fold line skewed (``skew``), the top fold left loose instead of
-laid flat (``incomplete``), the top fold done first (``order``), a sleeve not folded in
-(``sleeve_out``), a fold started, dropped back and done again (``redo``). What varies for both classes and carries no label: the shirt's pose,
+line off (``offset``), a side's fold line skewed (``skew``), a side's flap left raised and
+pressed flat only when the next fold begins (``incomplete``), the top fold before the second
+side (``order``), a sleeve not folded in (``sleeve_out``), a fold started, dropped back and
+done again (``redo``). What varies for both classes and carries no label: the shirt's pose,
 size, proportions, colour and stripes, which side the person starts with, the person's
 speed and pauses, the table texture, light, camera height and sensor.
 
@@ -80,7 +81,8 @@ class Fold:
     reach: int                         # frames for the hands to reach the flap
     release: int                       # frames for the hands to withdraw
     pause: int                         # frames of rest after the fold
-    end_angle: float = np.pi           # how far the flap is turned (pi: laid flat on top)
+    end_angle: float = np.pi           # how far the flap is turned (pi: laid flat on top);
+                                       # a raised flap is laid flat when the next fold begins
     false_start: float = 0.0           # > 0: first lifted to this angle and dropped back
 
 
@@ -110,7 +112,7 @@ class StaticParams:
     sleeve_inset: tuple[float, float] = (0.01, 0.01)  # m inside the body edge
     top_at: float = 0.5                # fraction of the body length from the top
     top_skew: float = 0.0
-    top_end_angle: float = np.pi       # < pi: the top flap is left loose, not laid flat
+    side_end_angle: tuple[float, float] = (np.pi, np.pi)  # < pi: that side's flap left raised
     right_first: bool = False
     order: tuple[str, ...] = ("left_sleeve", "left_side", "right_sleeve", "right_side", "top")
     false_start: tuple[tuple[str, float], ...] = ()   # (fold, angle): lifted that far, dropped, redone
@@ -136,7 +138,7 @@ class StaticParams:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> StaticParams:
         d = dict(d)
-        for k in ("modes", "side_inset", "side_skew", "sleeve_inset", "order", "durations"):
+        for k in ("modes", "side_inset", "side_skew", "sleeve_inset", "order", "durations", "side_end_angle"):
             if k in d:
                 d[k] = tuple(d[k])
         if "false_start" in d:
@@ -206,27 +208,26 @@ class StaticParams:
         redo_angle = _u(rng, 0.3, 0.6) * np.pi
         modes: tuple[str, ...] = ()
         false_start: dict[str, float] = {}
+        loose_side: dict[str, float] = {}
         if label == "bad_fold":
             modes = tuple(sorted(BAD_MODES[k] for k in mode_draw))
             insets = list(p["side_inset"])
             skews = list(p["side_skew"])
             if "offset" in modes:       # one side folded in clearly more or less than the other
                 insets[which] = float(np.clip(inset + sign * (0.08 + 0.05 * dev[0]), 0.08, 0.42))
-            if "skew" in modes:         # one fold line visibly slanted
-                if dev[1] < 0.5:
-                    skews[which] = sign * (0.1 + 0.08 * dev[2])
-                else:
-                    p["top_skew"] = sign * (0.1 + 0.08 * dev[2])
-            if "incomplete" in modes:   # the top fold left loose: the flap not laid down flat
-                p["top_end_angle"] = (0.78 + 0.12 * dev[3]) * np.pi
-            if "order" in modes:        # the top fold first
-                order = ["top"] + order[:4]
+            if "skew" in modes:         # one side's fold line visibly slanted
+                skews[which] = sign * (0.1 + 0.08 * dev[2])
+            if "incomplete" in modes:   # one side's flap left raised, pressed flat only later
+                loose_side[("left", "right")[which]] = (0.72 + 0.16 * dev[3]) * np.pi
+            if "order" in modes:        # the top fold before the second side
+                order = order[:2] + ["top"] + order[2:4]
             if "sleeve_out" in modes:   # one sleeve is never folded in
                 order.remove(f"{('left', 'right')[which]}_sleeve")
             if "redo" in modes:         # a fold started, dropped back, and done again
                 false_start[order[min(redo_fold, len(order) - 1)]] = redo_angle
             p["side_inset"], p["side_skew"] = tuple(insets), tuple(skews)
         p["false_start"] = tuple(sorted(false_start.items()))
+        p["side_end_angle"] = (loose_side.get("left", np.pi), loose_side.get("right", np.pi))
         p["modes"] = modes
         p["order"] = tuple(order)
         # The person's timing: reach, fold, release, pause for each fold (frames at 30 fps),
@@ -340,7 +341,8 @@ def fold_program(p: StaticParams) -> list[Fold]:
         folds.append(Fold(name=name, point=point, direction=tuple(map(float, direction)),
                           flap_dir=tuple(map(float, flap)), duration=duration, reach=reach,
                           release=release, pause=pause,
-                          end_angle=p.top_end_angle if name == "top" else np.pi,
+                          end_angle=(p.side_end_angle[0 if name.startswith("left") else 1]
+                                     if name.endswith("side") else np.pi),
                           false_start=dict(p.false_start).get(name, 0.0)))
     return folds
 
@@ -387,7 +389,19 @@ class FoldTimeline:
                 return
             count += 1
             yield x, None
+        loose = None          # (turned, angle) of a flap left raised, laid flat next
         for fold in self.folds:
+            if loose is not None:
+                # The person presses the loose flap down before reaching for the next fold.
+                settle, angle = loose
+                n = max(fold.reach // 2, 3)
+                for k in range(n):
+                    if count == p.n_frames:
+                        return
+                    x = settle(angle + (np.pi - angle) * float(_ease((k + 1) / n)))
+                    count += 1
+                    yield x, None
+                loose = None
             q = shift + rot @ np.array(fold.point)
             u = rot @ np.array(fold.direction)
             nrm = rot @ np.array(fold.flap_dir)
@@ -431,6 +445,8 @@ class FoldTimeline:
                 x = turned(theta)
                 count += 1
                 yield x, x[grips] + lift
+            if fold.end_angle < np.pi:
+                loose = (turned, fold.end_angle)
             end = x[grips] + lift
             for k in range(fold.release):
                 if count == p.n_frames:
