@@ -37,6 +37,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import numpy as np
+
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
@@ -179,10 +181,30 @@ class Daemon:
         conf.insert_json5("timestamping/enabled", "true")  # the AdvancedPublisher's cache needs it
         return conf
 
+    def warm_up(self) -> float:
+        """Run the whole per-frame path once on a synthetic frame before serving.
+
+        The first call of each stage pays one-off costs (allocator growth, lazy imports, JIT
+        compilation when numba is installed): measured up to 78 ms, which a 1 kHz sender
+        would otherwise see as a stall on its first frames. Returns the seconds it took."""
+        import cv2
+
+        t0 = time.perf_counter()
+        h, w = self.frame_shape
+        frame = np.full((h, w), 40, np.uint8)
+        cv2.ellipse(frame, (w // 2, h // 2), (max(w // 4, 2), max(h // 3, 2)), 15, 0, 360, 200, -1)
+        frames = np.repeat(frame[None], max(self.cfg.batch, 1), axis=0)
+        log_em, missing = self.model.frame_log_emissions(frames, np.random.default_rng(0))
+        filt = self.model.new_filter()
+        for e, m in zip(log_em, missing, strict=True):
+            filt.step(None if m else e)
+        return time.perf_counter() - t0
+
     def run(self, args: Any = None) -> int:
         import zenoh
 
         cfg, keys = self.cfg, self.keys
+        event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3))
         conf = self._zenoh_conf(args)
         with zenoh.open(conf) as session:
             self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
