@@ -189,7 +189,10 @@ class Daemon:
         would otherwise see as a stall on its first frames. Returns the seconds it took."""
         import cv2
 
+        from flexstate import accel
+
         t0 = time.perf_counter()
+        accel.warm_up()   # compiles the numba kernels, when installed
         h, w = self.frame_shape
         frame = np.full((h, w), 40, np.uint8)
         cv2.ellipse(frame, (w // 2, h // 2), (max(w // 4, 2), max(h // 3, 2)), 15, 0, 360, 200, -1)
@@ -204,7 +207,9 @@ class Daemon:
         import zenoh
 
         cfg, keys = self.cfg, self.keys
-        event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3))
+        from flexstate import accel
+
+        event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
         conf = self._zenoh_conf(args)
         with zenoh.open(conf) as session:
             self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
