@@ -27,7 +27,7 @@ def test_every_command_is_documented_and_exists():
 
 
 def test_the_two_commands_are_there():
-    assert "pip install -e '.[dev]' && .venv/bin/flexstate demo" in README
+    assert "pip install -e '.[dev,fast]' && .venv/bin/flexstate demo" in README
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
     test_cmd = ".venv/bin/python -m pytest -q"
     assert test_cmd in README and test_cmd in ci
