@@ -128,11 +128,12 @@ def test_a_successful_grasp_holds_the_rim():
     # the gripper afterwards while the same swing with a narrow jaw leaves it free.
     p = DynamicParams.sample(np.random.default_rng([11, 0]), n_frames=384)
     d = simulate_physics(p, 10, **SMALL).outcome.rim_distance
-    caught = simulate_physics(dataclasses.replace(p, reach=d + 0.01), 384, **SMALL)
-    missed = simulate_physics(dataclasses.replace(p, reach=d - 0.01), 384, **SMALL)
+    # Record past the default end so there are frames after the caught rim settles.
+    caught = simulate_physics(dataclasses.replace(p, reach=d + 0.01), 430, **SMALL)
+    missed = simulate_physics(dataclasses.replace(p, reach=d - 0.01), 430, **SMALL)
     assert caught.outcome.success and not missed.outcome.success
     held = caught.outcome.closed_frame + PULL_FRAMES
-    assert held < 380
+    assert held < 410
     nx, ny = caught.nx, caught.ny
 
     def rim_motion(res):

@@ -160,7 +160,7 @@ class DynamicParams:
             lift=_u(rng, 3.3, 3.9),
             drop=_u(rng, 2.2, 3.0),
             back=_u(rng, 0.6, 1.0),
-            post_ms=_u(rng, 10.0, 30.0),
+            post_ms=_u(rng, 2.0, 12.0),
         )
         motion_ms = 1000.0 * float(_keyframes(p.lift, p.drop, p.back)[-1, 0]) / p.speed
         start = n_frames - p.post_ms - CLOSE_FRAMES - motion_ms
@@ -274,7 +274,7 @@ class PhysicsResult:
 # The jaw sits in front of the gripper bar, where the folded-over layer arrives.
 JAW_OFFSET = np.array([0.0, 0.03, -0.01])
 CLOSE_FRAMES = 8        # the jaw takes 8 ms to shut
-PULL_FRAMES = 6         # a caught rim is drawn into the shut jaw over 6 ms
+PULL_FRAMES = 6         # a caught rim is drawn a little into the shut jaw over 6 ms
 OCCLUSION_STEP = 0.008  # m: a layer this far in front of another shades it (contact shadow)
 
 
@@ -353,8 +353,9 @@ def simulate_physics(
                 held = lower[dist <= 1.5 * p.reach]
                 grasped = int(len(held))
                 held_from = cloth.x[held] - gripper
+                # The shut jaw draws the caught rim a little towards its line.
                 held_to = held_from.copy()
-                held_to[:, 1:] = JAW_OFFSET[1:] + 0.3 * (held_from[:, 1:] - JAW_OFFSET[1:])
+                held_to[:, 1:] = JAW_OFFSET[1:] + 0.8 * (held_from[:, 1:] - JAW_OFFSET[1:])
                 cloth.pin(held)     # sorted indices: the held ones come after the upper rim
             assert first is not None
             outcome = DynamicOutcome(
