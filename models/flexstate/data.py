@@ -95,14 +95,17 @@ def _to_grey(img: np.ndarray, where: str) -> np.ndarray:
     return img
 
 
-def iter_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
-    """Every frame of a video file or image folder, grey uint8 (H, W)."""
+def iter_frames(path: str | os.PathLike, stride: int = 1) -> Iterator[np.ndarray]:
+    """Source frames 0, stride, 2*stride, ... of a video file or image folder, grey uint8
+    (H, W). Skipped video frames are only grabbed, not decoded into images."""
+    if stride < 1:
+        raise DatasetError(f"stride={stride}: must be >= 1")
     path = Path(path)
     if path.is_dir():
         files = _image_files(path)
         if not files:
             raise DatasetError(f"{path}: folder holds no {', '.join(IMAGE_EXTS)} images")
-        for f in files:
+        for f in files[::stride]:
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise DatasetError(f"{f}: unreadable image")
@@ -115,12 +118,18 @@ def iter_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
         raise DatasetError(f"{path}: OpenCV cannot open this video (unsupported codec or not a video)")
     n = 0
     try:
+        i = 0
         while True:
-            ok, img = cap.read()
-            if not ok:
-                break
-            n += 1
-            yield _to_grey(img, str(path))
+            if i % stride:
+                if not cap.grab():
+                    break
+            else:
+                ok, img = cap.read()
+                if not ok:
+                    break
+                n += 1
+                yield _to_grey(img, str(path))
+            i += 1
     finally:
         cap.release()
     if n == 0:
@@ -129,17 +138,11 @@ def iter_frames(path: str | os.PathLike) -> Iterator[np.ndarray]:
 
 def read_frames(path: str | os.PathLike, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
     """Source frames 0, stride, 2*stride, ... as (T, H, W) uint8."""
-    if stride < 1:
-        raise DatasetError(f"stride={stride}: must be >= 1")
-    frames = []
-    shape = None
-    for i, img in enumerate(iter_frames(path)):
-        if i % stride:
-            continue
-        if shape is None:
-            shape = img.shape
-        elif img.shape != shape:
-            raise DatasetError(f"{path}: frame {i} has shape {img.shape}, earlier frames {shape}")
+    frames: list[np.ndarray] = []
+    for img in iter_frames(path, stride):
+        if frames and img.shape != frames[0].shape:
+            raise DatasetError(f"{path}: frame {len(frames) * stride} has shape {img.shape}, "
+                               f"earlier frames {frames[0].shape}")
         frames.append(img)
         if max_frames is not None and len(frames) >= max_frames:
             break

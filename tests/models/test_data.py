@@ -21,7 +21,7 @@ def test_video_and_image_folder_sequences(tmp_path):
     assert ds.actions == ("a", "b") and ds.labels() == ["a", "b"]
     assert np.array_equal(read_frames(ds.sequences[0].path), frames)   # FFV1 is lossless
     assert np.array_equal(read_frames(ds.sequences[1].path, stride=3), frames[::3])
-    assert read_frames(ds.sequences[0].path, stride=4).shape == (5, 96, 96)
+    assert np.array_equal(read_frames(ds.sequences[0].path, stride=4), frames[::4])   # grabbed, not decoded
     assert source_fps(ds.sequences[0].path) == pytest.approx(250)
     assert source_fps(folder) is None
 
