@@ -157,7 +157,7 @@ class DynamicParams:
             start_x=_u(rng, -0.03, 0.03),
             start_z=_u(rng, -0.03, 0.03),
             speed=_u(rng, 0.88, 1.12),
-            lift=_u(rng, 3.3, 3.9),
+            lift=_u(rng, 3.4, 4.0),
             drop=_u(rng, 2.2, 3.0),
             back=_u(rng, 0.6, 1.0),
             post_ms=_u(rng, 2.0, 12.0),
