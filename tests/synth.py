@@ -12,6 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flexstate.data import write_video
+
 ACTIONS = ("square_to_tri", "tri_to_square")
 
 
@@ -37,21 +39,10 @@ def make_sequence(action: str, rng: np.random.Generator, n_frames: int = 60, siz
     return out
 
 
-def write_video(path: Path, frames: np.ndarray, fps: float = 30.0) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames.shape[1:]
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (w, h), isColor=False)
-    assert vw.isOpened(), "OpenCV cannot write FFV1 video here"
-    for f in frames:
-        vw.write(f)
-    vw.release()
-    return path
-
-
 def write_dataset(root: Path, n_per_action: int = 4, n_frames: int = 60, size: int = 96,
                   seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
     for action in ACTIONS:
         for i in range(n_per_action):
-            write_video(root / action / f"seq{i:02d}.avi", make_sequence(action, rng, n_frames, size))
+            write_video(root / action / f"seq{i:02d}.avi", make_sequence(action, rng, n_frames, size), 30.0)
     return root

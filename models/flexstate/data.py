@@ -16,10 +16,11 @@ import numpy as np
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
-           "read_frames", "source_fps", "is_sequence"]
+           "read_frames", "source_fps", "is_sequence", "write_video"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+_FOURCC = "FFV1"   # lossless: what is written is what read_frames returns
 
 
 @dataclass(frozen=True)
@@ -160,3 +161,23 @@ def source_fps(path: str | os.PathLike) -> float | None:
     finally:
         cap.release()
     return float(fps) if fps and fps > 0 else None
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
+    """Write ``(T, H, W)`` uint8 grey frames to ``path`` as lossless FFV1 AVI at ``fps``
+    (read back bit-identical by ``read_frames``); returns the path."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise DatasetError(f"{path}: need (T, H, W) uint8 frames, got {frames.shape} {frames.dtype}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames.shape[1:]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps), (w, h), isColor=False)
+    if not writer.isOpened():
+        raise DatasetError(f"{path}: OpenCV cannot open an {_FOURCC} video writer here")
+    try:
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame))
+    finally:
+        writer.release()
+    return path

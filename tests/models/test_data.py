@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from flexstate.data import find_dataset, iter_frames, read_frames, source_fps
+from flexstate.data import find_dataset, iter_frames, read_frames, source_fps, write_video
 from flexstate.errors import DatasetError
-from synth import make_sequence, write_video
+from synth import make_sequence
 
 
 def test_video_and_image_folder_sequences(tmp_path):
@@ -34,7 +34,7 @@ def test_errors_name_the_path(tmp_path):
     (tmp_path / "only").mkdir()
     with pytest.raises(DatasetError, match="only"):
         find_dataset(tmp_path)
-    write_video(tmp_path / "only" / "v.avi", make_sequence("tri_to_square", np.random.default_rng(0), 5))
+    write_video(tmp_path / "only" / "v.avi", make_sequence("tri_to_square", np.random.default_rng(0), 5), 30.0)
     with pytest.raises(DatasetError, match="only one action"):
         find_dataset(tmp_path)
     (tmp_path / "empty").mkdir()

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from flexstate.data import find_dataset, read_frames, source_fps
+from flexstate.data import find_dataset, read_frames, source_fps, write_video
 from flexstate.errors import ConfigError, DatasetError
 from flexstate.sim import parse_per_class, simulate_dataset
 from flexstate.sim.cloth import Cloth, ClothMaterial
@@ -24,7 +24,6 @@ from flexstate.sim.dynamic import (
 )
 from flexstate.sim.static import StaticParams, fold_program, make_shirt
 from flexstate.sim.static import simulate_sequence as static_sequence
-from flexstate.sim.writer import write_video
 
 SMALL = dict(nx=9, ny=11)
 

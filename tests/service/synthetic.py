@@ -15,6 +15,7 @@ import numpy as np
 
 from flexstate.classify import FlexModel, fit_model
 from flexstate.config import DecisionConfig, FeatureConfig, ModelConfig
+from flexstate.data import write_video as _write_video
 from flexstate.persist import save_model
 
 __all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence", "write_video", "train_tiny_model"]
@@ -51,17 +52,8 @@ def ellipse_sequence(action: str, n_frames: int = 40, seed: int = 0,
 
 
 def write_video(path: str | Path, frames: np.ndarray, fps: float = 100.0) -> Path:
-    """Write grey frames losslessly (FFV1 in .avi, else MJPG) and return the path."""
-    path = Path(path)
-    H, W = frames.shape[1:]
-    for fourcc in ("FFV1", "MJPG"):
-        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (W, H), isColor=False)
-        if vw.isOpened():
-            for f in frames:
-                vw.write(f)
-            vw.release()
-            return path
-    raise RuntimeError(f"OpenCV cannot write {path}")
+    """Lossless FFV1 video (the core's writer), at 100 fps unless told otherwise."""
+    return _write_video(path, frames, fps)
 
 
 def train_sequences(n_per_action: int = 4, n_frames: int = 40, seed: int = 100

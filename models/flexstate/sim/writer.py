@@ -12,30 +12,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flexstate.data import write_video  # the dataset format lives in one place
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_SUFFIX", "write_video", "pick_frames", "contact_sheet", "write_contact_sheet"]
 
+
 VIDEO_SUFFIX = ".avi"
-_FOURCC = "FFV1"
-
-
-def write_video(path: str | Path, frames: np.ndarray, fps: float) -> None:
-    """Write ``(T, H, W)`` uint8 grey frames to ``path`` as lossless FFV1 AVI at ``fps``."""
-    frames = np.asarray(frames)
-    if frames.ndim != 3 or frames.dtype != np.uint8 or len(frames) == 0:
-        raise DatasetError(f"{path}: need (T, H, W) uint8 frames, got {frames.shape} {frames.dtype}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames.shape[1:]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps), (w, h), isColor=False)
-    if not writer.isOpened():
-        raise DatasetError(f"{path}: OpenCV cannot open an {_FOURCC} video writer here")
-    try:
-        for frame in frames:
-            writer.write(np.ascontiguousarray(frame))
-    finally:
-        writer.release()
 
 
 def pick_frames(n_frames: int, n_columns: int = 8) -> np.ndarray:
