@@ -13,8 +13,6 @@ from pathlib import Path
 import pytest
 from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
-from flexstate_service.cli import COMMANDS
-
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -133,24 +131,7 @@ def test_demo_simulates_and_says_when_the_model_does_not_fit(tiny_model_path: Pa
             f"{tiny_model_path.name} takes 64x64 frames") in proc.stderr
 
 
-def _default_demo_possible() -> str | None:
-    from flexstate.zoo import available
-
-    if "dynamic" not in available():
-        return "no shipped 'dynamic' model yet"
-    if "simulate" not in COMMANDS:
-        return "no simulate command"
-    try:
-        import importlib
-
-        importlib.import_module(COMMANDS["simulate"])
-    except ModuleNotFoundError:
-        return "the simulate command is not built yet"
-    return None
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(_default_demo_possible() is not None, reason=str(_default_demo_possible()))
 def test_demo_default_simulates_and_uses_the_shipped_model(tmp_path: Path) -> None:
     proc = _demo("-n", "2", "--seed", "5", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
                  "--report", str(tmp_path / "r.json"), timeout=300)
