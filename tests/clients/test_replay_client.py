@@ -105,7 +105,7 @@ def test_the_table_and_live_decisions(dataset: Path, capsys) -> None:
 
 
 def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, capsys) -> None:
-    video = write_video(tmp_path / "one.avi", np.full((60, 16, 16), 90, np.uint8))
+    video = write_video(tmp_path / "one.avi", np.full((60, 16, 16), 90, np.uint8), 30.0)
     endpoint = free_endpoint()
     with StandInDaemon(endpoint) as daemon:
         rc, out, _ = _replay([str(video), "--label", "fold_ok", "--rate", "400", "-e", endpoint,
@@ -120,7 +120,7 @@ def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, capsys) -> None:
 
 
 def test_speed_and_loop(tmp_path: Path, capsys) -> None:
-    video = write_video(tmp_path / "one.avi", np.full((10, 16, 16), 90, np.uint8))
+    video = write_video(tmp_path / "one.avi", np.full((10, 16, 16), 90, np.uint8), 30.0)
     endpoint = free_endpoint()
     with StandInDaemon(endpoint) as daemon:
         rc, out, _ = _replay([str(video), "--rate", "100", "--speed", "4", "--loop", "3",
@@ -148,7 +148,7 @@ def test_lost_final_decisions_are_fetched_from_the_decision_queryable(dataset: P
 
 
 def test_no_daemon_is_exit_3_not_a_hang(tmp_path: Path, capsys) -> None:
-    video = write_video(tmp_path / "one.avi", np.full((5, 16, 16), 90, np.uint8))
+    video = write_video(tmp_path / "one.avi", np.full((5, 16, 16), 90, np.uint8), 30.0)
     t = time.monotonic()
     rc, _, err = _replay([str(video), "-e", free_endpoint(), "--connect-timeout", "0.5"], capsys)
     assert rc == 3 and "nobody subscribes to flexstate/cam0/frames" in err
