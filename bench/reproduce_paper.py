@@ -82,7 +82,7 @@ def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Pa
              f"## Dynamic fold (Table I): {d['counts'].get('success')} success + "
              f"{d['counts'].get('failure')} failure sequences, stride {d['stride']}", "",
              f"Data: `flexstate simulate dynamic --per-class success=9,failure=18` "
-             f"(generator {dm.get('generator', '?')} {dm.get('generator_version', '')}).", "",
+             f"(generator {dm.get('generator', '?')} {dm.get('version', '')}).", "",
              head, "|" + "---|" * 10]
     for g in d["grid"]:
         p = PAPER_TABLE_I.get((g["n_states"], g["n_components"]))

@@ -51,8 +51,9 @@ class GridResult:
     bos_svm_balanced_accuracy: float
     last_frame_svm_recall: dict[str, float]
     last_frame_svm_balanced_accuracy: float
-    rate_over_time: list[float]               # HMM correct-rate at processed frame t (argmax posterior)
-    bos_rate_over_time: list[float]           # bag-of-states SVM on frames 1..t
+    rate_over_time: list[float]               # HMM balanced rate at processed frame t (argmax posterior)
+    bos_rate_over_time: list[float]           # bag-of-states SVM on frames 1..t, balanced
+    pooled_rate_over_time: list[float]        # HMM, plain fraction correct (follows the class mix)
     early_fired: float                        # fraction of test sequences with an early decision
     early_accuracy: float | None              # accuracy of the early decisions that fired
     early_frame_mean: float | None            # mean source frame of the early decision
@@ -101,8 +102,10 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
     by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
     T_max = max(len(f.missing) for f in features)
     acc: dict[tuple[int, int], dict[str, Any]] = {
-        g: {"pred": [], "truth": [], "bos": [], "last": [], "hit_t": np.zeros(T_max),
-            "bos_hit_t": np.zeros(T_max), "n_t": np.zeros(T_max), "early": []} for g in grid}
+        g: {"pred": [], "truth": [], "bos": [], "last": [], "early": [],
+            # per action and processed frame t: hits of the HMM / the SVM, and how many sequences
+            "hit_t": np.zeros((len(actions), T_max)), "bos_hit_t": np.zeros((len(actions), T_max)),
+            "n_t": np.zeros((len(actions), T_max))} for g in grid}
     for rep in range(repeats):
         train, test = [], []
         for a in actions:
@@ -133,10 +136,11 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
                 a_["last"].append(str(last_pred[j]))
                 T = len(f.missing)
                 correct_t = np.asarray(actions)[res.trace.argmax(axis=1)] == truth
-                a_["hit_t"][:T] += correct_t
-                a_["n_t"][:T] += 1
+                k = actions.index(truth)
+                a_["hit_t"][k, :T] += correct_t
+                a_["n_t"][k, :T] += 1
                 bos_t = [bos.predict([st[i]], t)[0] for t in range(1, T + 1)]
-                a_["bos_hit_t"][:T] += np.asarray(bos_t) == truth
+                a_["bos_hit_t"][k, :T] += np.asarray(bos_t) == truth
                 a_["bos"].append(bos_t[-1])
                 d = res.decision
                 n_src = int(f.frame_numbers[-1]) + 1
@@ -150,11 +154,15 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
         last_rec = _recalls(a_["last"], a_["truth"], actions)
         fired = [e for e in a_["early"] if e is not None]
         n_t = np.maximum(a_["n_t"], 1)
+        balanced_t = (a_["hit_t"] / n_t).mean(axis=0)
+        bos_balanced_t = (a_["bos_hit_t"] / n_t).mean(axis=0)
+        pooled_t = a_["hit_t"].sum(axis=0) / np.maximum(a_["n_t"].sum(axis=0), 1)
         results.append(GridResult(
             n_states=R, n_components=Q, recall=rec, balanced_accuracy=_balanced(rec),
             bos_svm_recall=bos_rec, bos_svm_balanced_accuracy=_balanced(bos_rec),
             last_frame_svm_recall=last_rec, last_frame_svm_balanced_accuracy=_balanced(last_rec),
-            rate_over_time=(a_["hit_t"] / n_t).tolist(), bos_rate_over_time=(a_["bos_hit_t"] / n_t).tolist(),
+            rate_over_time=balanced_t.tolist(), bos_rate_over_time=bos_balanced_t.tolist(),
+            pooled_rate_over_time=pooled_t.tolist(),
             early_fired=len(fired) / max(len(a_["early"]), 1),
             early_accuracy=float(np.mean([e[0] for e in fired])) if fired else None,
             early_frame_mean=float(np.mean([e[1] for e in fired])) if fired else None,
@@ -193,7 +201,8 @@ def markdown_table(ev: Evaluation, paper: dict[tuple[int, int], tuple[float, flo
 
 
 def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path:
-    """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM."""
+    """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM. Balanced
+    (the mean of the per-action rates), so an unequal class mix does not pass for skill."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -206,7 +215,7 @@ def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path
     ax.plot(t, g.bos_rate_over_time, label="bag-of-states SVM", lw=1.5, ls="--")
     ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
     ax.set_xlabel("source frame")
-    ax.set_ylabel("classification rate")
+    ax.set_ylabel("balanced classification rate")
     ax.set_ylim(0, 1.02)
     ax.set_title(f"Classification rate over time ({ev.repeats} random splits)")
     ax.legend(loc="lower right", fontsize=8)
