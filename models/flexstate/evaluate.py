@@ -200,13 +200,20 @@ def markdown_table(ev: Evaluation, paper: dict[tuple[int, int], tuple[float, flo
     return "\n".join(lines)
 
 
-def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path:
-    """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM. Balanced
-    (the mean of the per-action rates), so an unequal class mix does not pass for skill."""
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path:
+    """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM. Balanced
+    (the mean of the per-action rates), so an unequal class mix does not pass for skill."""
+    plt = _pyplot()
 
     g = ev.grid[grid_index]
     t = np.arange(1, len(g.rate_over_time) + 1) * ev.stride
@@ -228,10 +235,7 @@ def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path
 def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeatures],
                             labels: Sequence[str], path: Path) -> Path:
     """Paper Fig. 7: how often each state is visited, per action (nearly the same)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     R = model.n_states
     fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
@@ -256,10 +260,7 @@ def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeature
 def plot_pca_trajectories(model: FlexModel, features: Sequence[SequenceFeatures],
                           labels: Sequence[str], path: Path) -> Path:
     """Paper Fig. 4: the first three PCA components of SH over time, per action."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     n = min(3, model.state_space.n_components)
     fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.9 * n + 0.6), dpi=110, sharex=True, squeeze=False)
