@@ -73,6 +73,7 @@ __all__ = [
     "report_table",
     "check_report",
     "percentiles",
+    "latency_histogram",
 ]
 
 HELP = "replay a dataset's frames to a daemon over Zenoh and report rate, latency and decisions"
@@ -166,6 +167,20 @@ def percentiles(values_ms: Sequence[float]) -> dict[str, float | int | None]:
     p50, p99 = np.percentile(a, [50, 99])
     return {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
             "max": round(float(a.max()), 4), "mean": round(float(a.mean()), 4), "n": int(a.size)}
+
+
+# Latency histogram buckets (ms, upper edges; the last bucket is everything above 1000 ms).
+HISTOGRAM_EDGES_MS = (0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+
+def latency_histogram(values_ms: Sequence[float]) -> dict[str, list[float] | list[int]]:
+    """Counts per bucket: ``counts[i]`` = values in (edges[i-1], edges[i]], the last one > 1 s."""
+    import numpy as np
+
+    a = np.asarray(values_ms, dtype=np.float64)
+    idx = np.searchsorted(np.asarray(HISTOGRAM_EDGES_MS), a, side="left")
+    counts = np.bincount(idx, minlength=len(HISTOGRAM_EDGES_MS) + 1)
+    return {"edges_ms": list(HISTOGRAM_EDGES_MS), "counts": [int(c) for c in counts]}
 
 
 def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> list[ReplaySequence]:
@@ -495,6 +510,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
         "lost_in_transit": sent - delta.get("received", 0),
         "accounted": sent == processed + decimated + dropped + rejected,
         "latency_ms": percentiles(e2e),
+        "latency_histogram": latency_histogram(e2e),
         "daemon_latency_ms": percentiles(at_daemon),
         "rate": {
             "target_hz": opts.effective_rate or None,
@@ -519,6 +535,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
 def report_table(report: dict[str, Any]) -> str:
     """The report as text: a summary block and one row per sequence."""
     lat, dlat, rate = report["latency_ms"], report["daemon_latency_ms"], report["rate"]
+    hist = report["latency_histogram"]
 
     def ms(v: Any) -> str:
         return "-" if v is None else f"{v:.3f}"
@@ -538,6 +555,9 @@ def report_table(report: dict[str, Any]) -> str:
         f"max {ms(lat['max'])} ms",
         f"latency capture->belief published  p50 {ms(dlat['p50'])}  p99 {ms(dlat['p99'])}  "
         f"max {ms(dlat['max'])} ms",
+        "latency histogram  " + "  ".join(
+            f"{'<=' if i < len(hist['edges_ms']) else '>'}{hist['edges_ms'][min(i, len(hist['edges_ms']) - 1)]:g}ms:{c}"
+            for i, c in enumerate(hist["counts"]) if c),
         "",
     ]
     rows = [[s["name"], s["label"], s["frames"], s["beliefs"], s["decision"], s["decision_kind"],

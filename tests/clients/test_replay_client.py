@@ -183,3 +183,13 @@ def test_pacer_holds_the_schedule() -> None:
     assert stamps[-1] - t0 >= 199 * 500_000   # frame i is never released before t0 + i/rate
     assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False))
     assert len(pacer.late_ns) == 200 and min(pacer.late_ns) >= 0
+
+
+def test_latency_histogram_buckets_by_hand():
+    from flexstate_clients.replay import latency_histogram
+
+    h = latency_histogram([0.1, 0.5, 0.6, 1.0, 3.0, 999.0, 2000.0])
+    # (.., 0.5] gets 0.1 and 0.5; (0.5, 1] gets 0.6 and 1.0; (2, 5] gets 3; (500, 1000] 999; > 1 s 2000
+    assert h["counts"] == [2, 2, 0, 1, 0, 0, 0, 0, 0, 0, 1, 1]
+    assert len(h["counts"]) == len(h["edges_ms"]) + 1
+    assert sum(latency_histogram([])["counts"]) == 0

@@ -62,6 +62,7 @@ def test_replay_report_matches_the_daemon_and_the_model(daemon, dataset: Path, t
     for key in ("p50", "p99", "max"):
         assert report["latency_ms"][key] > 0
     assert report["latency_ms"]["n"] == report["beliefs_received"]
+    assert sum(report["latency_histogram"]["counts"]) == report["beliefs_received"]
     assert report["rate"]["achieved_hz"] > 0
 
     # Each sequence: its own episode, a belief per processed frame, and the decisions the
