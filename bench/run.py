@@ -450,7 +450,8 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
             internal_seconds=summary["seconds"])
 
 
-def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None) -> None:
+def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
+                 strides: tuple[int, ...] = (1, 3)) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
     client (``flexstate replay``), both subprocesses on this machine, loopback TCP.
 
@@ -458,8 +459,8 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None) 
     ring drops and rejections, capture -> belief latency (p50/p99/max, from the replay
     client's report: received by the client, and published by the daemon), the achieved
     rate, CPU use of each process (from /proc and rusage), and the daemon's resident set at
-    the start and end (growth would mean a leak per episode). The replay client reports
-    percentiles, not a histogram; a histogram needs the raw latencies from it.
+    the start and end and every second (growth would mean a leak per episode), and the replay
+    client's latency histogram.
     """
     import resource
     import signal
@@ -487,7 +488,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None) 
         model_path = tmp_path / "bench.flexmodel"
         save_model(model, model_path)
         data = write_dataset(tmp_path / "data", 1, n_frames, 256, seed=900)
-        for stride in (1, 3):
+        for stride in strides:
             with socket.socket() as sock:
                 sock.bind(("127.0.0.1", 0))
                 port = sock.getsockname()[1]
@@ -546,6 +547,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None) 
                     dropped=r["dropped"], rejected=r["rejected"],
                     lost_in_transit=r.get("lost_in_transit"),
                     latency_ms=lat, daemon_latency_ms=dlat, rate=r.get("rate"),
+                    latency_histogram=r.get("latency_histogram"),
                     daemon_cpu_s=cpu_daemon, replay_cpu_s=cpu_replay, send_s=active,
                     daemon_cpu_cores=cpu_daemon / active, replay_cpu_cores=cpu_replay / active,
                     daemon_rss_mb_start=rss[0], daemon_rss_mb_end=rss[-1],
@@ -558,6 +560,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "latest.json")
+    p.add_argument("--daemon-strides", default="1,3", metavar="N,N",
+                   help="decimations of the daemon runs (default 1,3)")
     p.add_argument("--daemon-seconds", type=float, default=None, metavar="S",
                    help="length of each daemon run (default 60, --quick 10; 600 for the RSS check)")
     p.add_argument("--only", default=",".join(SECTIONS),
@@ -586,7 +590,8 @@ def main(argv: list[str] | None = None) -> int:
             if section == "train":
                 bench_train(rep, args.quick, be)
             elif section == "daemon":
-                bench_daemon(rep, args.quick, model, args.daemon_seconds)
+                bench_daemon(rep, args.quick, model, args.daemon_seconds,
+                             tuple(int(x) for x in args.daemon_strides.split(",")))
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
