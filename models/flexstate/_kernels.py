@@ -6,6 +6,11 @@ Each kernel does what its numpy version does, in one pass and without temporarie
   the pairs ``i < j`` only (a pair's length is shared, its opposite angle comes from the
   reversed table). Bit-identical to ``features.shape_contexts``: the same float32 lengths,
   the same float64 mean, the same float32 ``dist / mean`` compared against the ring edges.
+- ``canny_indices``: the rest of Canny without hysteresis (L2 gradient) after OpenCV's own
+  Sobel derivatives, and the raster-order list of edge pixels, in one pass. Bit-identical to
+  ``np.flatnonzero(cv2.Canny(img, t, t, L2gradient=True))``: with both thresholds equal,
+  Canny keeps exactly the non-maximum-suppressed pixels whose squared gradient exceeds
+  ``floor(t * t)`` (the weak ones it would trace all touch a strong one).
 - ``filter_step`` / ``filter_run``: the scaled forward recursion of ``hmm.ForwardFilter``,
   one step with its read-out, or a whole sequence. Both call the same ``_advance``, so
   stepping and whole-sequence runs agree bit for bit on this backend; against the numpy
@@ -21,9 +26,58 @@ import numba
 import numpy as np
 from numba import njit
 
-__all__ = ["numba_version", "shape_contexts", "filter_step", "filter_run", "score_run", "row_max", "warm_up"]
+__all__ = ["numba_version", "canny_indices", "shape_contexts", "filter_step", "filter_run", "score_run", "row_max", "warm_up"]
 
 numba_version = numba.__version__
+
+
+@njit(nogil=True, cache=True)
+def canny_indices(dx, dy, low, out):  # pragma: no cover - compiled
+    """dx, dy (H, W) int16: the 3x3 Sobel derivatives (BORDER_REPLICATE), as cv2.Canny
+    computes them; low = floor(t*t). Writes the flat indices y*W+x of the pixels that
+    ``cv2.Canny(img, t, t, L2gradient=True)`` marks, in raster order, to out (H*W,) and
+    returns how many there are."""
+    H, W = dx.shape
+    # Squared magnitudes, zero outside the image (as OpenCV's ring buffer of rows).
+    mag = np.zeros((H + 2, W + 2), np.int32)
+    for y in range(H):
+        gxr = dx[y]
+        gyr = dy[y]
+        mr = mag[y + 1]
+        for x in range(W):
+            gx = np.int32(gxr[x])
+            gy = np.int32(gyr[x])
+            mr[x + 1] = gx * gx + gy * gy
+    # Non-maximum suppression with OpenCV's sectors and tie rules (CANNY_SHIFT 15,
+    # TG22 = round(tan(22.5 deg) * 2**15)); only the few pixels above the threshold get here.
+    tg22 = 13573
+    n = 0
+    for y in range(H):
+        above = mag[y]
+        row = mag[y + 1]
+        below = mag[y + 2]
+        for x in range(W):
+            m = row[x + 1]
+            if m <= low:
+                continue
+            xs = np.int64(dx[y, x])
+            ys = np.int64(dy[y, x])
+            ax = xs if xs >= 0 else -xs
+            ay = (ys if ys >= 0 else -ys) << 15
+            tg22x = ax * tg22
+            if ay < tg22x:
+                keep = m > row[x] and m >= row[x + 2]
+            else:
+                tg67x = tg22x + (ax << 16)
+                if ay > tg67x:
+                    keep = m > above[x + 1] and m >= below[x + 1]
+                else:
+                    s = -1 if (xs ^ ys) < 0 else 1
+                    keep = m > above[x + 1 - s] and m > below[x + 1 + s]
+            if keep:
+                out[n] = y * W + x
+                n += 1
+    return n
 
 
 @njit(nogil=True, cache=True)
@@ -294,6 +348,8 @@ def warm_up() -> None:
 
     pts = np.stack([np.arange(8), np.arange(8)[::-1]], 1).astype(np.float32)
     shape_contexts_fast(pts[None], FeatureConfig(n_keypoints=8, min_edge_points=8))
+    d = np.zeros((8, 8), np.int16)
+    canny_indices(d, d, 100, np.empty(64, np.int64))
     A, R = 2, 3
     alpha = np.full((A, R), 1.0 / R)
     pred = np.empty(R)

@@ -35,6 +35,8 @@ __all__ = [
     "key_point_indices",
     "key_points",
     "radial_edges",
+    "frame_edge_indices",
+    "canny_threshold",
     "shape_contexts",
     "shape_contexts_fast",
     "ring_thresholds",
@@ -61,6 +63,31 @@ def edge_map(frame: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
         img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0)
     low = cfg.canny_low if cfg.hysteresis else cfg.canny_high
     return cv2.Canny(img, low, cfg.canny_high, L2gradient=True)
+
+
+def canny_threshold(cfg: FeatureConfig) -> int:
+    """The integer that cv2.Canny (L2 gradient) compares squared magnitudes against."""
+    t = min(32767.0, float(cfg.canny_high))
+    return int(np.floor(t * t)) if t > 0 else int(np.floor(t))
+
+
+def frame_edge_indices(frame: np.ndarray, cfg: FeatureConfig,
+                       out: np.ndarray | None = None) -> np.ndarray:
+    """``edge_indices(edge_map(frame, cfg))``, bit for bit. On the numba backend, without
+    hysteresis: OpenCV's blur and Sobel, then one compiled pass for the suppression, the
+    threshold and the list (no edge mask, no ``flatnonzero``); ``out`` (``H * W`` int64) is
+    scratch space for it."""
+    k = accel.kernels()
+    if k is None or cfg.hysteresis:
+        return edge_indices(edge_map(frame, cfg))
+    img = frame
+    if cfg.blur_ksize:
+        img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0)
+    dx = cv2.Sobel(img, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.Sobel(img, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    if out is None:
+        out = np.empty(frame.size, dtype=np.int64)
+    return out[:k.canny_indices(dx, dy, canny_threshold(cfg), out)]
 
 
 def edge_points(edges: np.ndarray) -> np.ndarray:
@@ -91,8 +118,16 @@ def key_points(points: np.ndarray, n_keypoints: int, rng: np.random.Generator) -
 
 def radial_edges(cfg: FeatureConfig) -> np.ndarray:
     """The ``n_r`` log-spaced ring radii (normalised units): bin 0 is ``[0, r_inner)``,
-    bin k is ``[edges[k-1], edges[k])``, and ``r >= r_outer`` falls outside."""
-    return np.logspace(np.log10(cfg.r_inner), np.log10(cfg.r_outer), cfg.n_r)
+    bin k is ``[edges[k-1], edges[k])``, and ``r >= r_outer`` falls outside. Read-only and
+    cached: ``logspace`` costs ~6 us, which the daemon would pay on every batch."""
+    return _radial_edges(float(cfg.r_inner), float(cfg.r_outer), int(cfg.n_r))
+
+
+@functools.lru_cache(maxsize=16)
+def _radial_edges(r_inner: float, r_outer: float, n_r: int) -> np.ndarray:
+    edges = np.logspace(np.log10(r_inner), np.log10(r_outer), n_r)
+    edges.flags.writeable = False
+    return edges
 
 
 def shape_contexts(points: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
@@ -333,8 +368,9 @@ def frame_features(frames: np.ndarray, cfg: FeatureConfig,
     missing = np.zeros(B, dtype=bool)
     min_points = max(cfg.min_edge_points, 2)
     steps = np.arange(M, dtype=np.int64)
+    scratch = np.empty(H * W, dtype=np.int64)
     for b in range(B):
-        flat = edge_indices(edge_map(frames[b], cfg))
+        flat = frame_edge_indices(frames[b], cfg, scratch)
         n = len(flat)
         if n < min_points:
             missing[b] = True

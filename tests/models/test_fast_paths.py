@@ -15,6 +15,10 @@ from flexstate.features import (
     _angle_bins,
     _mean_distance,
     _tables,
+    canny_threshold,
+    edge_indices,
+    edge_map,
+    frame_edge_indices,
     frame_features,
     frame_features_reference,
     radial_edges,
@@ -52,6 +56,41 @@ def _cloth_frames(n, size, seed):
         img += rng.normal(0, 3, img.shape).astype(np.float32)
         out[t] = np.clip(img, 0, 255).astype(np.uint8)
     return out
+
+
+# -- edges ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("blur", [0, 3, 5, 7])
+@pytest.mark.parametrize("high", [10.0, 100.0, 100.5, 300.0])
+def test_frame_edge_indices_equals_opencv_canny(backend, blur, high):
+    """The compiled suppression + list against cv2.Canny + flatnonzero, on cloth-like frames,
+    noise (every gradient direction, ties) and tiny frames (borders everywhere)."""
+    rng = np.random.default_rng(int(high) + blur)
+    frames = list(_cloth_frames(6, 96, seed=blur)) + [
+        rng.integers(0, 256, (int(rng.integers(1, 40)), int(rng.integers(1, 50)))).astype(np.uint8)
+        for _ in range(40)]
+    frames += [np.zeros((16, 16), np.uint8), np.tile(np.arange(0, 256, 8, dtype=np.uint8), (8, 1))]
+    frames += [np.kron(rng.integers(0, 2, (8, 9)), np.ones((5, 5), np.int64)).astype(np.uint8) * 255
+               for _ in range(4)]                      # steps strong enough for any threshold
+    cfg = FeatureConfig(blur_ksize=blur, canny_high=high, canny_low=high / 2)
+    n_edges = 0
+    for f in frames:
+        ref = edge_indices(edge_map(f, cfg))
+        got = frame_edge_indices(f, cfg, np.empty(f.size, np.int64))
+        np.testing.assert_array_equal(got, ref)
+        n_edges += len(ref)
+    assert n_edges > 100  # the frames do have edges to get wrong
+
+
+def test_canny_threshold_is_what_opencv_compares():
+    """A vertical step of height h gives Sobel dx = 4h; squared, 16 h^2: just above and just
+    below the threshold decide edge / no edge, in cv2.Canny and in canny_threshold alike."""
+    img = np.zeros((9, 9), np.uint8)
+    img[:, 5:] = 25                      # |dx| = 100 at the step, |dy| = 0
+    for t in (99.9, 100.0, 100.01):
+        cfg = FeatureConfig(blur_ksize=0, canny_high=t, canny_low=t)
+        opencv_has_edges = bool(edge_map(img, cfg).any())
+        assert opencv_has_edges == (100 * 100 > canny_threshold(cfg))
+    assert canny_threshold(FeatureConfig(canny_high=100.5)) == 10100
 
 
 # -- shape contexts --------------------------------------------------------------------------
