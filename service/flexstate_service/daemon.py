@@ -28,6 +28,7 @@ Zenoh entities (``Keys(prefix, cam)``):
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import threading
@@ -54,7 +55,7 @@ from flexstate_service.sources import (
     SourceStatus,
 )
 
-__all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers"]
+__all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
@@ -209,7 +210,13 @@ class Daemon:
         cfg, keys = self.cfg, self.keys
         from flexstate import accel
 
+        single_thread_pools()
         event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
+        # Everything made so far (modules, the model, tables) lives as long as the process:
+        # out of the collector's way, a full collection no longer walks it (measured: up to
+        # 54 ms per full collection before, which every frame in flight waited out).
+        gc.collect()
+        gc.freeze()
         conf = self._zenoh_conf(args)
         with zenoh.open(conf) as session:
             self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
@@ -299,6 +306,20 @@ class Daemon:
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
             idle = min(idle + 1, 20)
             time.sleep(0.00005 * idle)
+
+
+def single_thread_pools() -> None:
+    """BLAS (the shapeme distances) and OpenCV (blur, Canny) to one thread each.
+
+    The pipeline is one thread by design. Idle pool workers spin-wait after each call, and
+    here they took the second core from Zenoh's threads and the sender: measured at 1000 Hz,
+    stride 1, the daemon used 1.3-1.6 cores with the pools and 0.95 without, and the
+    capture->belief p99 fell from 30-110 ms to ~10 ms."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    cv2.setNumThreads(1)
 
 
 def install_signal_handlers(stop: threading.Event) -> None:
