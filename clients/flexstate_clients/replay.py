@@ -20,8 +20,11 @@ out-of-order numbers sees none. ``t_capture_ns`` is ``time.time_ns()`` when the 
 sent: the replay plays the camera.
 
 Pacing: an absolute schedule (frame i is due at t0 + i/rate, so errors do not accumulate);
-the client sleeps until ~0.25 ms before a deadline and spins on the clock for the rest. The
-achieved rate and the lateness of the frames are measured and reported.
+the client sleeps until the deadline (``time.sleep`` overshoots by ~0.1 ms on this machine;
+the schedule is absolute, so that costs no rate) and, with ``--spin-us``, sleeps only until
+that long before it and spins on the clock for the rest: tighter timing for a core's worth of
+spinning (0.25 ms of spin per 1 ms frame took a quarter of a core from the daemon on a
+2-core machine). The achieved rate and the lateness of the frames are measured and reported.
 
 Latency: ``latency_ms`` is capture -> belief received by this client (end to end, same
 host clock); ``daemon_latency_ms`` is capture -> belief published, from the belief's own
@@ -100,6 +103,7 @@ class ReplayOptions:
     speed: float = 1.0            # multiplies rate
     loop: int = 1                 # passes over the dataset
     settle: float = 3.0           # seconds to wait for a final decision / the counters
+    spin_us: float = 0.0          # spin this long before each deadline instead of sleeping
     connect_timeout: float = 10.0  # seconds to wait for the daemon at the start
     where: str = ""               # endpoints, for error messages
 
@@ -110,6 +114,8 @@ class ReplayOptions:
             raise FlexstateError(f"--speed={self.speed}: must be > 0")
         if self.loop < 1:
             raise FlexstateError(f"--loop={self.loop}: must be >= 1")
+        if not self.spin_us >= 0:
+            raise FlexstateError(f"--spin-us={self.spin_us}: must be >= 0")
         if not self.settle > 0 or not self.connect_timeout > 0:
             raise FlexstateError("--settle and --connect-timeout must be > 0")
 
@@ -126,7 +132,7 @@ class Pacer:
     more than ``max_behind`` periods late re-anchors the schedule instead of bursting.
     """
 
-    def __init__(self, rate: float, spin_ns: int = 250_000, max_behind: int = 20) -> None:
+    def __init__(self, rate: float, spin_ns: int = 0, max_behind: int = 20) -> None:
         self.period_ns = int(round(1e9 / rate)) if rate > 0 else 0
         self.spin_ns = spin_ns
         self.max_behind = max_behind
@@ -390,10 +396,10 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                 records.append(rec)
                 episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
                                                  sequence.label))
-                pacer = Pacer(opts.effective_rate)
+                pacer = Pacer(opts.effective_rate, spin_ns=int(opts.spin_us * 1000))
                 first = last = 0
                 # A short switch interval lets the belief callbacks take the GIL from the
-                # spinning pacer within 0.2 ms, so their arrival stamps stay honest.
+                # pacer (when it spins) within 0.2 ms, so their arrival stamps stay honest.
                 sys.setswitchinterval(2e-4)
                 try:
                     pacer.start()
@@ -587,6 +593,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the report as JSON to FILE")
     parser.add_argument("--json", action="store_true",
                         help="print the report as JSON instead of the table")
+    parser.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                        help="spin on the clock this long before each frame's deadline instead of "
+                             "sleeping: tighter timing for CPU (default 0: sleep; time.sleep "
+                             "overshoots ~0.1 ms)")
     parser.add_argument("--settle", type=float, default=3.0, metavar="S",
                         help="seconds to wait for each final decision and the counters (default: 3)")
     parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
@@ -617,6 +627,7 @@ def run(args: argparse.Namespace) -> int:
     from flexstate.data import read_frames  # OpenCV comes in here, never at import
 
     opts = ReplayOptions(rate=args.rate, speed=args.speed, loop=args.loop, settle=args.settle,
+                         spin_us=args.spin_us,
                          connect_timeout=args.connect_timeout, where=describe_endpoints(args))
     keys = keys_from_args(args)
     sequences = find_sequences(args.data, args.label)

@@ -1,19 +1,19 @@
 """The daemon: one Zenoh session, the source, the ring, the pipeline, and the Zenoh I/O.
 
-Threads, not processes. The pipeline runs in the main thread; Zenoh's own threads run the
-frames/episode callbacks (the producer: a validation and one copy per frame) and the
-queryables; a file or camera source has one reader thread. Measured on this 2-core machine
-(256x256 frames, the dynamic preset, M=128): the features take ~1 ms a frame on one core,
-and two threads extracting features at once run 1.5-2.1x faster than one, so the feature
-code releases the GIL most of the time and the producer thread is not starved by it. A
-worker process would need ``spawn`` (``fork`` after a session is open breaks the child,
-DESIGN.md) and a shared-memory ring, for little gain while the producer and Zenoh already
-use the second core. Replaying at 1000 Hz over Zenoh: at stride 3 every frame is scored
-(no drops, capture->publish p50 ~2 ms); at stride 1 the pipeline tops out at ~550-750
-frames/s here and the ring drops the rest (counted).
+Threads, not processes. The pipeline runs in the main thread and also pulls the Zenoh
+frames: Zenoh's own thread queues each sample in a bounded channel without the GIL, and the
+pipeline moves them into the ring (validated, counted) between batches, so no thread has to
+take the GIL from the pipeline once a frame. Zenoh's threads run the episode callback and
+the queryables (rare); a file or camera source has one reader thread feeding the ring.
+Measured on this 2-core machine (256x256 frames, the dynamic preset, M=128, numba): a frame
+costs the pipeline ~0.5-0.7 ms of CPU at 1000 Hz, features ~0.25-0.4 ms of it; BLAS and
+OpenCV run one thread each (``single_thread_pools``). A worker process would need ``spawn``
+(``fork`` after a session is open breaks the child, DESIGN.md) and a shared-memory ring, for
+little gain while Zenoh and the sender already use the second core. Numbers:
+docs/performance.md.
 
 Zenoh entities (``Keys(prefix, cam)``):
-- subscriber ``frames`` (Zenoh source only) -> Ingest.offer_wire
+- subscriber ``frames`` (Zenoh source only), a RingChannel pulled by the pipeline -> Ingest.offer_wire
 - subscriber ``episode`` (always) -> ControlInbox.offer_wire
 - publisher ``belief``: congestion control DROP, so a slow subscriber never stalls us
 - publisher ``decision``: a zenoh.ext AdvancedPublisher, reliable, DROP at priority
@@ -247,11 +247,13 @@ class Daemon:
             ]
             frames_sub = None
             if self.source_spec.kind == "zenoh":
-                def on_frame(s: Any) -> None:
-                    att = s.attachment
-                    self.ingest.offer_wire(s.payload.to_bytes(), None if att is None else att.to_bytes())
-
-                frames_sub = session.declare_subscriber(keys.frames, on_frame)
+                # Pulled by the pipeline thread (``_pull_frames``), not pushed by a callback:
+                # a callback runs on a Zenoh thread that must take the GIL from the pipeline
+                # for every frame, and those hand-overs cost more than the frames' own Python
+                # work (measured at 1000 Hz: the pipeline's CPU per frame and the latency
+                # tail both fell with pulling). Zenoh's thread only queues the sample.
+                frames_sub = session.declare_subscriber(
+                    keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
             token = session.liveliness().declare_token(keys.alive)
             self._start_source()
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
@@ -259,10 +261,11 @@ class Daemon:
                   frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,
                   advanced_decisions=sink.advanced)
             try:
-                self._loop(pipe)
+                self._loop(pipe, frames_sub)
             finally:
                 # Stop intake first, then score what is waiting, then say the final word.
                 if frames_sub is not None:
+                    self._pull_frames(frames_sub)   # what Zenoh queued is scored in the drain
                     frames_sub.undeclare()
                 if self.source is not None:
                     self.stop.set()
@@ -291,9 +294,24 @@ class Daemon:
         if self.source is not None:
             self.source.start()
 
-    def _loop(self, pipe: Pipeline) -> None:
+    def _pull_frames(self, frames_sub: Any) -> int:
+        """Move the frames Zenoh has queued into the ring (validated and counted by Ingest;
+        a full ring drops the newest, counted). The channel holds ``ring_capacity`` samples
+        and drops its oldest beyond that, uncounted; it only fills when this thread stalls
+        for that long, and the sender's accounting then shows the loss as lost in transit."""
+        offer = self.ingest.offer_wire
+        n = 0
+        while (sample := frames_sub.try_recv()) is not None:
+            att = sample.attachment
+            offer(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            n += 1
+        return n
+
+    def _loop(self, pipe: Pipeline, frames_sub: Any = None) -> None:
         idle = 0
         while not self.stop.is_set():
+            if frames_sub is not None:
+                self._pull_frames(frames_sub)
             if pipe.run_once():
                 idle = 0
                 continue

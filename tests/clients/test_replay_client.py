@@ -175,8 +175,9 @@ def test_check_names_what_is_missing() -> None:
     assert len(problems) == 3 and "a/s0" in problems[2] and "4 beliefs" in problems[1]
 
 
-def test_pacer_holds_the_schedule() -> None:
-    pacer = Pacer(2000.0)
+@pytest.mark.parametrize("spin_ns", [0, 250_000])
+def test_pacer_holds_the_schedule(spin_ns: int) -> None:
+    pacer = Pacer(2000.0, spin_ns=spin_ns)
     pacer.start()
     t0 = pacer.t0
     stamps = [pacer.wait() for _ in range(200)]
