@@ -221,11 +221,17 @@ def bench_features(rep: Report, model, quick: bool) -> None:
             for b in small:
                 model.frame_log_emissions(b, rng)
 
+        def ours1(frames=frames):                              # the daemon keeping up at 1 kHz
+            rng = np.random.default_rng(0)
+            for i in range(len(frames)):
+                model.frame_log_emissions(frames[i:i + 1], rng)
+
         fns = {"ours": ours, "plain": plain}
         if label == "256x256":
             fns["ours8"] = ours8
+            fns["ours1"] = ours1
         res = compare(fns, rounds=rounds, items=1)
-        for k, items in (("ours", n), ("plain", n_plain), ("ours8", n)):
+        for k, items in (("ours", n), ("plain", n_plain), ("ours8", n), ("ours1", n)):
             if k not in res:
                 continue
             for key in ("median_us", "p99_us", "min_us", "cpu_median_us"):
@@ -247,9 +253,10 @@ def bench_features(rep: Report, model, quick: bool) -> None:
                 edge_pixels_mean=float(np.mean(n_edges)),
                 max_abs_diff_vs_plain=max(diffs) if diffs else None)
         rep.add("features", f"  plain per-frame numpy {label}", res["plain"], "frame")
-        if "ours8" in res:
-            rep.add("features", f"frame_log_emissions {label} B=8", res["ours8"], "frame",
-                    vs={"plain per-frame numpy": res["plain"]})
+        for k, b in (("ours8", 8), ("ours1", 1)):
+            if k in res:
+                rep.add("features", f"frame_log_emissions {label} B={b}", res[k], "frame",
+                        vs={"plain per-frame numpy": res["plain"]})
         if "sim" not in label:
             _stage_profile(rep, model, frames, size, batch, rounds)
 
@@ -279,7 +286,7 @@ def _sim_frames(n: int) -> np.ndarray | None:
 def _stage_profile(rep: Report, model, frames: np.ndarray, size: int, batch: int,
                    rounds: int) -> None:
     """Where the time goes, stage by stage, on the same frames."""
-    from flexstate.features import edge_map, frame_features, shape_contexts
+    from flexstate.features import edge_map, frame_edge_indices, frame_features, shape_contexts
     from flexstate.shapemes import shapeme_histograms
 
     cfg = model.config.features
@@ -289,7 +296,8 @@ def _stage_profile(rep: Report, model, frames: np.ndarray, size: int, batch: int
     desc, _ = frame_features(frames, cfg, np.random.default_rng(0))
     sh = shapeme_histograms(desc, model.shapemes)
     stages = {
-        "edges (blur+Canny)": lambda: [edge_map(f, cfg) for f in frames],
+        "edges (blur+Canny), OpenCV": lambda: [edge_map(f, cfg) for f in frames],
+        "edge list (frame_edge_indices)": lambda: [frame_edge_indices(f, cfg) for f in frames],
         "frame_features (edges..SC)": lambda: frame_features(frames, cfg, np.random.default_rng(0)),
         f"shape_contexts (B={len(kp)})": lambda: _sc(kp, cfg),
         "shapeme_histograms": lambda: shapeme_histograms(desc, model.shapemes),

@@ -32,14 +32,13 @@ numba_version = numba.__version__
 
 
 @njit(nogil=True, cache=True)
-def canny_indices(dx, dy, low, out):  # pragma: no cover - compiled
+def canny_indices(dx, dy, low, mag, out):  # pragma: no cover - compiled
     """dx, dy (H, W) int16: the 3x3 Sobel derivatives (BORDER_REPLICATE), as cv2.Canny
-    computes them; low = floor(t*t). Writes the flat indices y*W+x of the pixels that
-    ``cv2.Canny(img, t, t, L2gradient=True)`` marks, in raster order, to out (H*W,) and
-    returns how many there are."""
+    computes them; low = floor(t*t); mag (H+2, W+2) int32 scratch whose border is zero.
+    Writes the flat indices y*W+x of the pixels that ``cv2.Canny(img, t, t, L2gradient=True)``
+    marks, in raster order, to out (H*W,) and returns how many there are."""
     H, W = dx.shape
     # Squared magnitudes, zero outside the image (as OpenCV's ring buffer of rows).
-    mag = np.zeros((H + 2, W + 2), np.int32)
     for y in range(H):
         gxr = dx[y]
         gyr = dy[y]
@@ -349,7 +348,7 @@ def warm_up() -> None:
     pts = np.stack([np.arange(8), np.arange(8)[::-1]], 1).astype(np.float32)
     shape_contexts_fast(pts[None], FeatureConfig(n_keypoints=8, min_edge_points=8))
     d = np.zeros((8, 8), np.int16)
-    canny_indices(d, d, 100, np.empty(64, np.int64))
+    canny_indices(d, d, 100, np.zeros((10, 10), np.int32), np.empty(64, np.int64))
     A, R = 2, 3
     alpha = np.full((A, R), 1.0 / R)
     pred = np.empty(R)

@@ -20,6 +20,7 @@ Everything after the edge detector is batched over frames.
 from __future__ import annotations
 
 import functools
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -71,23 +72,46 @@ def canny_threshold(cfg: FeatureConfig) -> int:
     return int(np.floor(t * t)) if t > 0 else int(np.floor(t))
 
 
-def frame_edge_indices(frame: np.ndarray, cfg: FeatureConfig,
-                       out: np.ndarray | None = None) -> np.ndarray:
+class _EdgeBuffers:
+    """Per-thread scratch arrays of the compiled edge path for one frame shape: reused, so a
+    frame does not pay fresh pages for ~0.7 MB of temporaries (measured ~40 us a call)."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        H, W = shape
+        self.shape = shape
+        self.blur = np.empty((H, W), np.uint8)
+        self.dx = np.empty((H, W), np.int16)
+        self.dy = np.empty((H, W), np.int16)
+        self.mag = np.zeros((H + 2, W + 2), np.int32)   # the kernel keeps the border at zero
+        self.idx = np.empty(H * W, np.int64)
+
+
+_local = threading.local()
+
+
+def _edge_buffers(shape: tuple[int, int]) -> _EdgeBuffers:
+    buf = getattr(_local, "edges", None)
+    if buf is None or buf.shape != shape:
+        buf = _local.edges = _EdgeBuffers(shape)
+    return buf
+
+
+def frame_edge_indices(frame: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     """``edge_indices(edge_map(frame, cfg))``, bit for bit. On the numba backend, without
     hysteresis: OpenCV's blur and Sobel, then one compiled pass for the suppression, the
-    threshold and the list (no edge mask, no ``flatnonzero``); ``out`` (``H * W`` int64) is
-    scratch space for it."""
+    threshold and the list (no edge mask, no ``flatnonzero``). The result is a view of a
+    per-thread buffer, valid until this thread's next call: copy it to keep it."""
     k = accel.kernels()
-    if k is None or cfg.hysteresis:
+    if k is None or cfg.hysteresis or frame.ndim != 2:
         return edge_indices(edge_map(frame, cfg))
+    frame = np.ascontiguousarray(frame, dtype=np.uint8)
+    b = _edge_buffers(frame.shape)
     img = frame
     if cfg.blur_ksize:
-        img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0)
-    dx = cv2.Sobel(img, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    dy = cv2.Sobel(img, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    if out is None:
-        out = np.empty(frame.size, dtype=np.int64)
-    return out[:k.canny_indices(dx, dy, canny_threshold(cfg), out)]
+        img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0, dst=b.blur)
+    cv2.Sobel(img, cv2.CV_16S, 1, 0, dst=b.dx, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    cv2.Sobel(img, cv2.CV_16S, 0, 1, dst=b.dy, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    return b.idx[:k.canny_indices(b.dx, b.dy, canny_threshold(cfg), b.mag, b.idx)]
 
 
 def edge_points(edges: np.ndarray) -> np.ndarray:
@@ -368,9 +392,8 @@ def frame_features(frames: np.ndarray, cfg: FeatureConfig,
     missing = np.zeros(B, dtype=bool)
     min_points = max(cfg.min_edge_points, 2)
     steps = np.arange(M, dtype=np.int64)
-    scratch = np.empty(H * W, dtype=np.int64)
     for b in range(B):
-        flat = frame_edge_indices(frames[b], cfg, scratch)
+        flat = frame_edge_indices(frames[b], cfg)
         n = len(flat)
         if n < min_points:
             missing[b] = True

@@ -75,7 +75,7 @@ def test_frame_edge_indices_equals_opencv_canny(backend, blur, high):
     n_edges = 0
     for f in frames:
         ref = edge_indices(edge_map(f, cfg))
-        got = frame_edge_indices(f, cfg, np.empty(f.size, np.int64))
+        got = frame_edge_indices(f, cfg)
         np.testing.assert_array_equal(got, ref)
         n_edges += len(ref)
     assert n_edges > 100  # the frames do have edges to get wrong
