@@ -73,8 +73,9 @@ class ZenohSink:
         self.keys = keys
         self.belief_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_BELIEF))
         self.decision_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_DECISION))
+        # express: each belief leaves at once instead of waiting to be batched with the next.
         self.belief_pub = session.declare_publisher(
-            keys.belief, encoding=self.belief_encoding,
+            keys.belief, encoding=self.belief_encoding, express=True,
             congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
         # Decisions: DROP too, or one stuck subscriber (a suspended terminal) would hold up
         # the decision for everyone, the robot controller included (measured: with BLOCK the
