@@ -17,6 +17,7 @@ from flexstate.sim import parse_per_class, simulate_dataset
 from flexstate.sim.cloth import Cloth, ClothMaterial
 from flexstate.sim.dynamic import (
     PULL_FRAMES,
+    TIMEOUT_FRAMES,
     DynamicParams,
     GripperProgram,
     simulate_physics,
@@ -103,36 +104,66 @@ def test_gripper_program_reaches_rest_at_the_grasp():
 
 # -- the label is decided by the physics -----------------------------------------------------
 
-def test_outcome_is_the_rim_distance_against_the_reach():
-    p = DynamicParams.sample(np.random.default_rng([5, 3]))
+def _arriving_swing(seed: int) -> DynamicParams:
+    """A sampled swing whose lower rim reaches the jaw (most do)."""
+    for k in range(20):
+        p = DynamicParams.sample(np.random.default_rng([seed, k]))
+        if simulate_physics(p, 10, **SMALL).outcome.arrived:
+            return p
+    raise AssertionError("no arriving swing in 20 draws")
+
+
+def test_outcome_is_the_arrival_speed_against_what_the_jaw_holds():
+    p = _arriving_swing(5)
     base = simulate_physics(p, 50, **SMALL).outcome
-    d = base.rim_distance
-    near = simulate_physics(dataclasses.replace(p, reach=d + 0.005), 50, **SMALL).outcome
-    far = simulate_physics(dataclasses.replace(p, reach=d - 0.005), 50, **SMALL).outcome
-    # Same motion, same distance; only the reach threshold moves the label.
-    assert near.rim_distance == far.rim_distance == d
-    assert near.success and not far.success
-    assert near.grasped_particles > 0 and far.grasped_particles == 0
+    v = base.rim_speed
+    # The jaw was triggered by the rim: it is within reach of the jaw line.
+    assert base.arrived and base.rim_distance <= p.reach
+    assert base.grasp_frame <= base.rest_frame + TIMEOUT_FRAMES
+    slow = simulate_physics(dataclasses.replace(p, hold_speed=v + 0.2), 50, **SMALL).outcome
+    fast = simulate_physics(dataclasses.replace(p, hold_speed=v - 0.2), 50, **SMALL).outcome
+    # Same motion, same arrival; only what the jaw can hold moves the label.
+    assert slow.rim_speed == fast.rim_speed == v and slow.grasp_frame == fast.grasp_frame
+    assert slow.success and not fast.success
+    assert slow.grasped_particles > 0 and fast.grasped_particles == 0
+
+
+def test_the_recording_ends_as_the_jaw_starts_to_close():
+    # (Whether the jaw was triggered by the rim or closed at the timeout.)
+    p = dataclasses.replace(DynamicParams.sample(np.random.default_rng([6, 0])), post_ms=1.0)
+    res = simulate_physics(p, 40, **SMALL)
+    o = res.outcome
+    assert len(res.positions) == 40
+    assert o.first_frame + 40 - 1 == o.grasp_frame + 1      # the last frame: 1 ms after the trigger
+    # ...so the camera never sees whether the jaw holds the rim.
+    assert o.closed_frame > o.first_frame + 40 - 1
+    # The same physics recorded from the start agrees frame by frame.
+    full = simulate_physics(p, o.grasp_frame + 2, window="start", **SMALL)
+    np.testing.assert_array_equal(full.positions[o.first_frame:], res.positions)
 
 
 def test_no_swing_no_fold():
     p = DynamicParams(lift=0.0, drop=0.0, back=0.0)
     out = simulate_physics(p, 10, **SMALL).outcome
-    assert not out.success
+    assert not out.success and not out.arrived
+    assert out.grasp_frame == out.rest_frame + TIMEOUT_FRAMES    # the jaw closed on nothing
     assert out.rim_offset_z < -0.3          # the lower rim still hangs a cloth length below
 
 
 def test_a_successful_grasp_holds_the_rim():
-    # Widen the jaw until this swing is caught, then check that the caught rim moves with
-    # the gripper afterwards while the same swing with a narrow jaw leaves it free.
-    p = DynamicParams.sample(np.random.default_rng([11, 0]), n_frames=384)
-    d = simulate_physics(p, 10, **SMALL).outcome.rim_distance
-    # Record past the default end so there are frames after the caught rim settles.
-    caught = simulate_physics(dataclasses.replace(p, reach=d + 0.01), 430, **SMALL)
-    missed = simulate_physics(dataclasses.replace(p, reach=d - 0.01), 430, **SMALL)
+    # Raise what the jaw holds until this swing is caught, then check that the caught rim
+    # moves with the gripper afterwards while the same swing with a weak jaw leaves it free.
+    p = _arriving_swing(11)
+    out = simulate_physics(p, 10, **SMALL).outcome
+    # Record from the start, past the grasp, so there are frames after the caught rim settles.
+    n = out.closed_frame + PULL_FRAMES + 25
+    caught = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed + 0.5), n,
+                              window="start", **SMALL)
+    missed = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed - 0.5), n,
+                              window="start", **SMALL)
     assert caught.outcome.success and not missed.outcome.success
     held = caught.outcome.closed_frame + PULL_FRAMES
-    assert held < 410
+    assert len(caught.positions) == n > held + 20
     nx, ny = caught.nx, caught.ny
 
     def rim_motion(res):
@@ -208,7 +239,8 @@ def test_dynamic_dataset_loads_through_the_core_loader(tmp_path):
         assert source_fps(ref.path) == pytest.approx(1000.0)
         # The label on disk is the physics' verdict, by the documented rule.
         out = entry["outcome"]
-        assert ref.action == ("success" if out["rim_distance"] <= out["reach"] else "failure")
+        caught = out["arrived"] and out["rim_speed"] <= out["hold_speed"]
+        assert ref.action == ("success" if caught else "failure")
         # Lossless and deterministic: the file holds exactly the frames the simulator makes.
         p = DynamicParams.from_dict(entry["params"])
         again, _ = simulate_sequence(p, np.random.default_rng([3, entry["index"], 1]), n_frames=24)

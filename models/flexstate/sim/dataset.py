@@ -38,10 +38,12 @@ class Scenario:
 
 SCENARIOS: dict[str, Scenario] = {
     "dynamic": Scenario(
-        name="dynamic", generator="flexstate.sim.dynamic", version="1", actions=dynamic.ACTIONS,
+        name="dynamic", generator="flexstate.sim.dynamic", version="2", actions=dynamic.ACTIONS,
         fps=dynamic.FPS, default_frames=384,
-        label_rule="success iff outcome.rim_distance <= outcome.reach at outcome.grasp_frame "
-                   "(mean distance of the lower rim to the gripper's jaw line; decided by the physics)",
+        label_rule="success iff outcome.arrived and outcome.rim_speed <= outcome.hold_speed: the jaw "
+                   "closes when the lower rim comes within outcome.reach of its line and holds it only "
+                   "if it arrives slowly enough (decided by the physics; the recording ends as the jaw "
+                   "starts to close)",
     ),
     "static": Scenario(
         name="static", generator="flexstate.sim.static", version="1", actions=static.ACTIONS,
@@ -182,7 +184,8 @@ def simulate_dataset(
                 picks = pick_frames(len(frames))
                 caption = f"{label} {name}"
                 if scenario == "dynamic":
-                    caption += f"  rim {outcome['rim_distance'] * 100:.1f} cm (reach {outcome['reach'] * 100:.1f})"
+                    caption += (f"  rim {outcome['rim_speed']:.1f} m/s (holds {outcome['hold_speed']:.1f})"
+                                if outcome["arrived"] else "  rim did not arrive")
                 else:
                     caption += f"  {', '.join(outcome['modes']) or 'no deviation'}"
                 sheet_rows.append((caption, frames[picks], picks))

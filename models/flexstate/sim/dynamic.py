@@ -3,12 +3,16 @@
 A rectangular cloth hangs from a gripper that holds its upper rim. The gripper accelerates
 upwards, reverses sharply and moves down and back; the lower half of the cloth keeps its
 upward momentum, folds over in front of the upper half, and its rim flies towards the
-gripper. At a fixed moment of the robot's program (when it has come to rest) the gripper's jaw closes, which
-takes 8 ms: the fold succeeds iff the lower rim stays within the jaw's reach the whole time
-it closes (``rim_distance <= reach``, ``rim_distance`` the largest mean distance of the
-rim to the jaw line during the closing). A rim that arrives too late, too early, or in
-the right place but too fast is not caught. Nothing assigns the label; it is read off the
-simulated cloth.
+gripper's jaw. The robot's controller watches the rim (as the high-speed vision of the
+paper's lab does) and starts to close the jaw, which takes 8 ms, the moment the rim comes
+within ``reach`` of the jaw line; if it never does, the jaw closes ``TIMEOUT_FRAMES`` after
+the gripper stopped. The fold succeeds iff the rim arrived and arrived slowly enough for
+the jaw to hold it (``rim_speed <= hold_speed``): a rim that comes too short, or too fast,
+is not caught. Nothing assigns the label; it is read off the simulated cloth.
+
+The recording ends as the jaw starts to close, so every sequence ends with the rim at the
+jaw: whether it is held depends on how it got there (how fast the fold went), not on where
+it is in the last frame.
 
 Coordinates: x to the right (along the rim), y towards the camera, z up; metres, seconds.
 The camera looks at the cloth from the front (from +y) and records 1000 frames/s.
@@ -92,12 +96,15 @@ class DynamicParams:
     drop: float = 2.6                   # peak downward speed after the reversal, m/s
     back: float = 0.8                   # backward speed while moving down, m/s
     start_ms: float = 40.0              # recording starts this long before the motion
-    post_ms: float = 20.0               # (sample) the recording ends this long after the jaw shut
-    reach: float = 0.05                 # grasp reach of the jaw, m (the success threshold)
+    post_ms: float = 2.0                # (sample) the recording ends this long after the jaw starts to close
+    reach: float = 0.05                 # the jaw closes when the rim is this close to its line, m
+    hold_speed: float = 2.2             # the jaw holds a rim that arrives at most this fast, m/s
     # camera, light and sensor (nuisance)
     cam_x: float = 0.0
     cam_z: float = 0.05
     cam_dist: float = 1.6
+    cam_az: float = 0.0                 # camera azimuth from the front, rad (+: from the right)
+    cam_target_z: float = -0.04         # height the camera is aimed at, m
     cam_roll: float = 0.0
     focal: float = 540.0
     light_x: float = 0.4
@@ -120,9 +127,9 @@ class DynamicParams:
         the cloth hangs (sag, tilt, twist, sway, position), how taut the rim is held, its
         stretch, stiffness, damping and drag, and the swing.
 
-        The camera is triggered by the robot's controller so that a recording of
-        ``n_frames`` frames ends ``post_ms`` after the jaw has shut: the motion starts
-        ``start_ms`` into the recording, which therefore varies with the swing speed.
+        The recording (``simulate_physics``) ends ``post_ms`` after the jaw starts to close;
+        ``start_ms`` (the motion's start after the simulation's) is long enough that it
+        begins with the cloth hanging still.
         """
         scene = np.random.default_rng([scene_seed, 0x5CE2E])
         p = cls(
@@ -160,11 +167,13 @@ class DynamicParams:
             lift=_u(rng, 3.4, 4.0),
             drop=_u(rng, 2.2, 3.0),
             back=_u(rng, 0.6, 1.0),
-            post_ms=_u(rng, 2.0, 12.0),
+            post_ms=_u(rng, 0.0, 2.0),
+            start_ms=_u(rng, 0.0, 20.0),
         )
+        # Start the motion early enough that the recording (which ends when the rim arrives,
+        # up to ~60 ms before the gripper stops) begins with the cloth hanging.
         motion_ms = 1000.0 * float(_keyframes(p.lift, p.drop, p.back)[-1, 0]) / p.speed
-        start = n_frames - p.post_ms - CLOSE_FRAMES - motion_ms
-        return dataclasses.replace(p, start_ms=float(max(start, 5.0)))
+        return dataclasses.replace(p, start_ms=float(max(n_frames + 60.0 - motion_ms, 0.0) + p.start_ms))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -237,20 +246,28 @@ class GripperProgram:
 
 @dataclass(frozen=True)
 class DynamicOutcome:
-    """What the physics decided at the grasp moment."""
+    """What the physics decided at the grasp.
+
+    The jaw starts to close when the lower rim first comes within ``reach`` of its line
+    (the controller sees it arrive) or, if it never does, ``TIMEOUT_FRAMES`` after the
+    gripper came to rest. The rim is caught iff it arrived and its speed relative to the
+    jaw was at most ``hold_speed``: a faster rim slips out of the jaw before it shuts.
+    """
 
     success: bool
-    rim_distance: float          # largest mean distance of the lower rim to the jaw line
-                                 # while the jaw closes (grasp_frame..closed_frame), m
-    reach: float                 # success iff rim_distance <= reach
-    grasp_frame: int             # the jaw starts to close (the gripper has stopped)
+    arrived: bool                # the rim came within reach (the jaw was triggered by it)
+    rim_distance: float          # mean distance of the lower rim to the jaw line at grasp_frame, m
+    reach: float                 # the distance at which the jaw is triggered, m
+    rim_speed: float             # mean speed of the lower rim relative to the jaw at grasp_frame, m/s
+    hold_speed: float            # success iff arrived and rim_speed <= hold_speed
+    grasp_frame: int             # the jaw starts to close (simulation frame)
     closed_frame: int            # the jaw is shut
-    rim_distance_at_grasp: float  # mean rim distance when the jaw starts to close, m
+    rest_frame: int              # the gripper came to rest
     rim_offset_y: float          # mean lower rim minus jaw at grasp_frame, m (towards the camera +)
     rim_offset_z: float          # (up +)
-    rim_speed: float             # mean speed of the lower rim at grasp_frame, m/s
     max_stretch: float           # largest relative stretch of any stretch constraint
     grasped_particles: int       # lower-rim particles held after a successful grasp
+    first_frame: int             # simulation frame of the first recorded frame
 
     @property
     def label(self) -> str:
@@ -264,8 +281,8 @@ class DynamicOutcome:
 
 @dataclass
 class PhysicsResult:
-    positions: np.ndarray        # (T, N, 3) float32 cloth particles per frame
-    gripper: np.ndarray          # (T, 3) gripper centre per frame
+    positions: np.ndarray        # (T, N, 3) float32 cloth particles per recorded frame
+    gripper: np.ndarray          # (T, 3) gripper centre per recorded frame
     outcome: DynamicOutcome
     nx: int
     ny: int
@@ -275,18 +292,26 @@ class PhysicsResult:
 JAW_OFFSET = np.array([0.0, 0.03, -0.01])
 CLOSE_FRAMES = 8        # the jaw takes 8 ms to shut
 PULL_FRAMES = 6         # a caught rim is drawn a little into the shut jaw over 6 ms
+TIMEOUT_FRAMES = 20     # the jaw closes anyway this long after the gripper stopped
+WATCH_FROM = 0.21       # program time (s, at speed 1) from which the controller watches the rim
 OCCLUSION_STEP = 0.008  # m: a layer this far in front of another shades it (contact shadow)
 
 
 def simulate_physics(
     p: DynamicParams, n_frames: int, *, nx: int = 15, ny: int = 19, substeps: int = 8,
-    settle_ms: int = 30,
+    settle_ms: int = 30, window: str = "grasp",
 ) -> PhysicsResult:
     """Integrate the cloth at ``FPS * substeps`` Hz and record ``n_frames`` frames.
 
-    The simulation always runs to the grasp moment, so the outcome is defined even when
-    ``n_frames`` ends before it. Positions are recorded at the end of each frame interval.
+    ``window="grasp"`` (the recording): the ``n_frames`` frames that end ``post_ms`` after
+    the jaw starts to close, i.e. the camera sees the rim arrive but not whether the jaw
+    holds it (repeating the first simulated frame if the motion started too soon).
+    ``window="start"``: frames ``0 .. n_frames-1`` of the simulation, which may run past
+    the grasp. The simulation always runs to the shut jaw, so the outcome is defined either
+    way. Positions are recorded at the end of each frame interval.
     """
+    if window not in ("grasp", "start"):
+        raise ValueError(f"window={window!r}: 'grasp' or 'start'")
     cloth = Cloth.hanging(nx=nx, ny=ny, width=p.width, height=p.height, material=p.material(),
                           origin=np.array([p.start_x, 0.0, p.start_z]))
     g = cloth.grid()
@@ -316,20 +341,25 @@ def simulate_physics(
     for _ in range(settle_ms * substeps):
         cloth.step(dt, rim_offsets + gripper)
 
-    grasp_frame = int(round(program.t_grasp * FPS))
-    closed_frame = grasp_frame + CLOSE_FRAMES
-    total = max(n_frames, closed_frame + 1)
-    positions = np.empty((n_frames, nx * ny, 3), dtype=np.float32)
-    grip_track = np.empty((n_frames, 3))
+    rest_frame = int(round(program.t_grasp * FPS))
+    watch_frame = int(np.ceil((program.t_start + WATCH_FROM / program.speed) * FPS))
+    post = int(round(p.post_ms))
     lower = np.arange((ny - 1) * nx, ny * nx)
+    positions: list[np.ndarray] = []
+    grip_track: list[np.ndarray] = []
     max_stretch = 0.0
-    window: list[float] = []          # mean rim-to-jaw distance while the jaw closes
-    first: tuple[np.ndarray, float] | None = None
+    grasp: tuple[int, bool, float, np.ndarray, float] | None = None
     outcome: DynamicOutcome | None = None
     held_from = held_to = np.zeros((0, 3))
-    for f in range(total):
+    f = 0
+    while True:
+        closed_frame = grasp[0] + CLOSE_FRAMES if grasp else None
+        end = (n_frames if window == "start" else
+               (grasp[0] + post + 1 if grasp else None))
+        if closed_frame is not None and f > closed_frame and end is not None and f >= end:
+            break
         # A caught rim is drawn into the closed jaw over PULL_FRAMES frames.
-        a = min(max(f - closed_frame, 0) / PULL_FRAMES, 1.0)
+        a = 0.0 if closed_frame is None else min(max(f - closed_frame, 0) / PULL_FRAMES, 1.0)
         offsets = np.concatenate([rim_offsets, held_from + a * (held_to - held_from)])
         accel = cloth.external_acceleration()    # drag changes slowly within a frame
         for k in range(substeps):
@@ -337,48 +367,63 @@ def simulate_physics(
             gripper = gripper + program.velocity(t) * dt
             cloth.step(dt, offsets + gripper, accel)
         max_stretch = max(max_stretch, float(cloth.strain("stretch").max()))
-        if grasp_frame <= f <= closed_frame:
-            rel = cloth.x[lower] - (gripper + JAW_OFFSET)
-            dist = np.sqrt(rel[:, 1] ** 2 + rel[:, 2] ** 2)     # to the jaw line (along x)
-            window.append(float(dist.mean()))
-            if first is None:
-                first = (rel.mean(axis=0), float(np.linalg.norm(cloth.v[lower], axis=1).mean()))
-        if f == closed_frame:
-            # Caught iff the rim stayed inside the jaw's reach the whole time it closed: a
-            # rim that is there but too fast leaves the jaw before it shuts.
-            rim_distance = max(window)
-            success = rim_distance <= p.reach
+        jaw = gripper + JAW_OFFSET
+        if grasp is None and f >= watch_frame:
+            rel = cloth.x[lower] - jaw
+            dist = float(np.sqrt(rel[:, 1] ** 2 + rel[:, 2] ** 2).mean())   # to the jaw line (along x)
+            arrived = dist <= p.reach
+            if arrived or f >= rest_frame + TIMEOUT_FRAMES:
+                v_jaw = program.velocity((f + 1) / FPS)
+                speed = float(np.linalg.norm(cloth.v[lower] - v_jaw, axis=1).mean())
+                grasp = (f, arrived, dist, rel.mean(axis=0), speed)
+        if grasp is not None and f == grasp[0] + CLOSE_FRAMES:
+            g_frame, arrived, dist, mean_rel, speed = grasp
+            # A rim that arrives faster than the jaw can hold slips out before it shuts.
+            success = arrived and speed <= p.hold_speed
             grasped = 0
             if success:
-                held = lower[dist <= 1.5 * p.reach]
+                rel = cloth.x[lower] - jaw
+                near = np.sqrt(rel[:, 1] ** 2 + rel[:, 2] ** 2) <= 1.5 * p.reach
+                held = lower[near]
                 grasped = int(len(held))
                 held_from = cloth.x[held] - gripper
                 # The shut jaw draws the caught rim a little towards its line.
                 held_to = held_from.copy()
                 held_to[:, 1:] = JAW_OFFSET[1:] + 0.8 * (held_from[:, 1:] - JAW_OFFSET[1:])
                 cloth.pin(held)     # sorted indices: the held ones come after the upper rim
-            assert first is not None
             outcome = DynamicOutcome(
-                success=bool(success), rim_distance=rim_distance, reach=p.reach,
-                grasp_frame=grasp_frame, closed_frame=closed_frame,
-                rim_distance_at_grasp=window[0],
-                rim_offset_y=float(first[0][1]), rim_offset_z=float(first[0][2]),
-                rim_speed=first[1], max_stretch=max_stretch, grasped_particles=grasped,
+                success=bool(success), arrived=bool(arrived), rim_distance=dist, reach=p.reach,
+                rim_speed=speed, hold_speed=p.hold_speed, grasp_frame=g_frame,
+                closed_frame=g_frame + CLOSE_FRAMES, rest_frame=rest_frame,
+                rim_offset_y=float(mean_rel[1]), rim_offset_z=float(mean_rel[2]),
+                max_stretch=max_stretch, grasped_particles=grasped, first_frame=0,
             )
-        if f < n_frames:
-            positions[f] = cloth.x
-            grip_track[f] = gripper
-    assert outcome is not None
-    return PhysicsResult(positions, grip_track, dataclasses.replace(outcome, max_stretch=max_stretch),
-                         nx, ny)
+        positions.append(cloth.x.astype(np.float32))
+        grip_track.append(gripper.copy())
+        f += 1
+    assert outcome is not None and grasp is not None
+    if window == "start":
+        first = 0
+        pos = np.stack(positions[:n_frames])
+        grip = np.stack(grip_track[:n_frames])
+    else:
+        stop = grasp[0] + post + 1
+        first = stop - n_frames
+        idx = np.clip(np.arange(first, stop), 0, None)    # before frame 0: the hanging cloth
+        pos = np.stack([positions[i] for i in idx])
+        grip = np.stack([grip_track[i] for i in idx])
+    outcome = dataclasses.replace(outcome, max_stretch=max_stretch, first_frame=int(first))
+    return PhysicsResult(pos, grip, outcome, nx, ny)
 
 
 # -- rendering -------------------------------------------------------------------------------
 
 def camera_of(p: DynamicParams) -> Camera:
     """The frontal high-speed camera, slightly jittered per sequence."""
-    return Camera(position=np.array([p.cam_x, p.cam_dist, p.cam_z]),
-                  target=np.array([0.0, 0.0, -0.04]), focal=p.focal, size=SIZE, roll=p.cam_roll)
+    target = np.array([0.0, 0.0, p.cam_target_z])
+    offset = np.array([p.cam_dist * np.sin(p.cam_az), p.cam_dist * np.cos(p.cam_az), p.cam_z - p.cam_target_z])
+    position = target + offset + np.array([p.cam_x, 0.0, 0.0])
+    return Camera(position=position, target=target, focal=p.focal, size=SIZE, roll=p.cam_roll)
 
 
 def lab_background(scene_seed: int) -> np.ndarray:

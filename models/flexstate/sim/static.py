@@ -43,6 +43,8 @@ __all__ = [
     "FPS",
     "ACTIONS",
     "BAD_MODES",
+    "COURSE_MODES",
+    "SHAPE_MODES",
     "Fold",
     "StaticParams",
     "Shirt",
@@ -55,6 +57,9 @@ __all__ = [
 FPS = 30.0
 ACTIONS = ("good_fold", "bad_fold")
 BAD_MODES = ("offset", "skew", "incomplete", "order", "sleeve_out", "redo")
+COURSE_MODES = ("incomplete", "order", "redo")     # the course differs, the result hardly
+SHAPE_MODES = ("offset", "skew", "sleeve_out")     # the fold lines or a sleeve are off
+SHAPE_MODE_P = 0.3                                 # a bad fold's chance of a shape mode too
 SIZE = 256
 LAYER = 0.004          # cloth thickness, m: a folded flap lies this much above the stack
 
@@ -200,7 +205,11 @@ class StaticParams:
         # Drawn for both labels so the nuisance is the same whatever the label.
         first, second = ("right", "left") if p["right_first"] else ("left", "right")
         order = [f"{first}_sleeve", f"{first}_side", f"{second}_sleeve", f"{second}_side", "top"]
-        mode_draw = rng.permutation(len(BAD_MODES))[: 1 + int(rng.random() < 0.4)]
+        # A bad fold is always done in a wrong course (one of COURSE_MODES) and sometimes
+        # also sloppily shaped (one of SHAPE_MODES): the course is what the paper's model reads.
+        course_mode = COURSE_MODES[int(rng.integers(0, len(COURSE_MODES)))]
+        shape_mode = SHAPE_MODES[int(rng.integers(0, len(SHAPE_MODES)))]
+        with_shape = bool(rng.random() < SHAPE_MODE_P)
         which = int(rng.integers(0, 2))                # which side a deviation hits
         sign = 1.0 if rng.random() < 0.5 else -1.0
         dev = rng.random(4)
@@ -210,7 +219,7 @@ class StaticParams:
         false_start: dict[str, float] = {}
         loose_side: dict[str, float] = {}
         if label == "bad_fold":
-            modes = tuple(sorted(BAD_MODES[k] for k in mode_draw))
+            modes = tuple(sorted({course_mode, shape_mode} if with_shape else {course_mode}))
             insets = list(p["side_inset"])
             skews = list(p["side_skew"])
             if "offset" in modes:       # one side folded in clearly more or less than the other
