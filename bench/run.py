@@ -509,6 +509,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                  "--stride", str(stride), "--log-level", "warning"],
                 stdout=log, stderr=subprocess.STDOUT)
             report_path = tmp_path / f"report-{stride}.json"
+            replay_out = open(tmp_path / f"replay-{stride}.log", "w")
             try:
                 time.sleep(2.0)                       # imports and model load; replay waits too
                 rss0, cpu0, t0 = proc_rss_mb(daemon.pid), proc_cpu(daemon.pid), time.perf_counter()
@@ -518,19 +519,23 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                      "-e", endpoint, "--prefix", prefix, "--cam", "cam0", "--rate", "1000",
                      "--loop", str(seconds), "--report", str(report_path), "--quiet",
                      "--connect-timeout", "30", "--settle", "5"],
-                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                    # Files, not pipes: nothing reads a pipe until the replay ends, and a long
+                    # run's output filled one and blocked the replay for good (session 1).
+                    stdout=replay_out, stderr=subprocess.STDOUT)
                 rss = [rss0]
                 while replay.poll() is None:
                     time.sleep(1.0)
                     if daemon.poll() is None:
                         rss.append(proc_rss_mb(daemon.pid))
-                out, err = replay.communicate()
+                replay.wait()
                 wall = time.perf_counter() - t0
                 cpu_daemon = proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
                 ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpu_replay = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
                 if replay.returncode != 0 or not report_path.exists():
-                    raise RuntimeError(f"replay failed ({replay.returncode}): {err.strip()[-2000:]}")
+                    replay_out.flush()
+                    tail = (tmp_path / f"replay-{stride}.log").read_text(errors="replace")[-2000:]
+                    raise RuntimeError(f"replay failed ({replay.returncode}): {tail.strip()}")
             finally:
                 if daemon.poll() is None:
                     daemon.send_signal(signal.SIGTERM)
@@ -540,6 +545,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                         daemon.kill()
                         daemon.wait(5)
                 log.close()
+                replay_out.close()
             r = json.loads(report_path.read_text())
             lat, dlat = r["latency_ms"], r["daemon_latency_ms"]
             # CPU per second of sending (the daemon idles while the replay settles).

@@ -538,8 +538,13 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
     }
 
 
-def report_table(report: dict[str, Any]) -> str:
-    """The report as text: a summary block and one row per sequence."""
+# Rows of the per-sequence table in the text report; a long --loop run has thousands.
+TABLE_ROWS = 40
+
+
+def report_table(report: dict[str, Any], max_rows: int = TABLE_ROWS) -> str:
+    """The report as text: a summary block and one row per sequence (the first ``max_rows``;
+    every sequence is in the JSON report)."""
     lat, dlat, rate = report["latency_ms"], report["daemon_latency_ms"], report["rate"]
     hist = report["latency_histogram"]
 
@@ -569,9 +574,12 @@ def report_table(report: dict[str, Any]) -> str:
     rows = [[s["name"], s["label"], s["frames"], s["beliefs"], s["decision"], s["decision_kind"],
              s["decision_frame"], s["final_decision"],
              "-" if s["correct"] is None else ("yes" if s["correct"] else "no")]
-            for s in report["sequences"]]
+            for s in report["sequences"][:max_rows]]
     lines.append(format_table(["sequence", "label", "frames", "beliefs", "decision", "kind",
                                "at frame", "final", "right"], rows))
+    if len(report["sequences"]) > max_rows:
+        lines.append(f"... and {len(report['sequences']) - max_rows} more sequences "
+                     "(all of them in --report FILE / --json)")
     if report["accuracy"] is not None:
         lines.append(f"\naccuracy {report['accuracy']:.3f} (first decision), "
                      f"{report['final_accuracy']:.3f} (final)")

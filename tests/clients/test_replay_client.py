@@ -13,7 +13,7 @@ from standin_daemon import StandInDaemon, free_endpoint
 
 from flexstate.data import find_dataset, read_frames
 from flexstate.errors import FlexstateError
-from flexstate_clients.replay import Pacer, check_report, find_sequences
+from flexstate_clients.replay import Pacer, check_report, find_sequences, report_table
 from flexstate_service.cli import main
 from synth import ACTIONS, write_dataset, write_video
 
@@ -92,16 +92,22 @@ def test_replay_sends_every_frame_in_episodes_and_accounts_for_it(dataset: Path,
     assert report["rate"]["target_hz"] == 1000.0 and report["rate"]["achieved_hz"] > 0
 
 
-def test_the_table_and_live_decisions(dataset: Path, capsys) -> None:
+def test_the_table_and_live_decisions(dataset: Path, tmp_path: Path, capsys) -> None:
     endpoint = free_endpoint()
     with StandInDaemon(endpoint, actions=ACTIONS, decide_at=3):
-        rc, out, err = _replay([str(dataset), "-e", endpoint], capsys)
+        rc, out, err = _replay([str(dataset), "-e", endpoint, "--report", str(tmp_path / "r.json")],
+                               capsys)
     assert rc == 0
     assert f"frames sent        {4 * N_FRAMES}" in out and "accounted        yes" in out
     assert "latency capture->belief received" in out
     rows = [line for line in out.splitlines() if line.startswith(ACTIONS)]
     assert len(rows) == 4 and all(f" {N_FRAMES} " in r for r in rows)
     assert err.count("EARLY decision") == 4 and err.count("FINAL decision") == 4
+    assert "more sequences" not in out
+    # A long --loop run has thousands of sequences: the table shows the first ones only.
+    short = report_table(json.loads((tmp_path / "r.json").read_text()), max_rows=3)
+    assert len([line for line in short.splitlines() if line.startswith(ACTIONS)]) == 3
+    assert "... and 1 more sequences" in short
 
 
 def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, capsys) -> None:
