@@ -73,9 +73,11 @@ class ZenohSink:
         self.keys = keys
         self.belief_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_BELIEF))
         self.decision_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_DECISION))
-        # express: each belief leaves at once instead of waiting to be batched with the next.
+        # Not express: tried, and twice in two full test runs on the busy machine a belief of
+        # a burst was lost to DROP (express messages are not batched, so a burst needs many
+        # more slots of the transmission queue); batched, none was lost.
         self.belief_pub = session.declare_publisher(
-            keys.belief, encoding=self.belief_encoding, express=True,
+            keys.belief, encoding=self.belief_encoding,
             congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
         # Decisions: DROP too, or one stuck subscriber (a suspended terminal) would hold up
         # the decision for everyone, the robot controller included (measured: with BLOCK the
