@@ -459,7 +459,7 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
 
 
 def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
-                 strides: tuple[int, ...] = (1, 3)) -> None:
+                 strides: tuple[int, ...] = (1, 3), busy_poll: bool = False) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
     client (``flexstate replay``), both subprocesses on this machine, loopback TCP.
 
@@ -506,7 +506,8 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
             daemon = subprocess.Popen(
                 [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
                  "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
-                 "--stride", str(stride), "--log-level", "warning"],
+                 "--stride", str(stride), "--log-level", "warning",
+                 *(["--busy-poll"] if busy_poll else [])],
                 stdout=log, stderr=subprocess.STDOUT)
             report_path = tmp_path / f"report-{stride}.json"
             replay_out = open(tmp_path / f"replay-{stride}.log", "w")
@@ -554,7 +555,8 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                   "p99_us": (lat["p99"] or float("nan")) * 1e3,
                   "min_us": float("nan"), "per_s": r["processed"] / active,
                   "cpu_median_us": cpu_daemon / max(r["processed"], 1) * 1e6, "n": lat["n"]}
-            label = "no decimation" if stride == 1 else f"decimation {stride}"
+            label = ("no decimation" if stride == 1 else f"decimation {stride}") + (
+                ", busy poll" if busy_poll else "")
             rep.add("daemon", f"serve <- replay 1000 Hz, {seconds} s, {label}", st, "frame",
                     target=("0 drops, p99 <= 5 ms" if stride == 1 else "daemon < 1 core"),
                     sent=r["sent"], processed=r["processed"], decimated=r["decimated"],
@@ -578,6 +580,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="decimations of the daemon runs (default 1,3)")
     p.add_argument("--daemon-seconds", type=float, default=None, metavar="S",
                    help="length of each daemon run (default 60, --quick 10; 600 for the RSS check)")
+    p.add_argument("--daemon-busy-poll", action="store_true",
+                   help="run the daemon with --busy-poll (spins instead of sleeping between frames)")
     p.add_argument("--only", default=",".join(SECTIONS),
                    help=f"comma-separated sections to run: {','.join(SECTIONS)}")
     args = p.parse_args(argv)
@@ -605,7 +609,8 @@ def main(argv: list[str] | None = None) -> int:
                 bench_train(rep, args.quick, be)
             elif section == "daemon":
                 bench_daemon(rep, args.quick, model, args.daemon_seconds,
-                             tuple(int(x) for x in args.daemon_strides.split(",")))
+                             tuple(int(x) for x in args.daemon_strides.split(",")),
+                             busy_poll=args.daemon_busy_poll)
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",

@@ -96,6 +96,7 @@ class ServiceConfig:
     stride: int | None = None           # None: the model's training stride
     batch: int = 8                      # B: most frames per feature-extraction call (see README)
     ring_capacity: int = 512            # frame slots (0.5 s at 1 kHz)
+    busy_poll: bool = False             # wait for frames spinning, not sleeping: a core for latency
     frame_shape: tuple[int, int] | None = None  # None: the model's meta["frame_shape"], else 256x256
     pace: str | float = "native"        # file source: "native", "max" or a multiple
     fps: float | None = None            # file source: rate of a frame folder (no rate of its own)
@@ -130,6 +131,8 @@ class ServiceConfig:
         check(self.stride is None or (isinstance(self.stride, int) and self.stride >= 1), "stride", "must be >= 1")
         check(1 <= self.batch <= 4096, "batch", "must be in 1..4096")
         check(self.ring_capacity >= 1, "ring_capacity", "must be >= 1")
+        for flag in ("busy_poll", "exit_when_done"):
+            check(isinstance(getattr(self, flag), bool), flag, "must be true or false")
         object.__setattr__(self, "frame_shape", parse_shape(self.frame_shape))
         object.__setattr__(self, "pace", parse_pace(self.pace))
         check(self.fps is None or self.fps > 0, "fps", "must be > 0")

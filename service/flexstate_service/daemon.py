@@ -323,6 +323,12 @@ class Daemon:
                     and self.ring.pending() == 0 and not self.inbox.events):
                 event(logging.INFO, "source_finished_exiting", source=str(self.source_spec))
                 return
+            if self.cfg.busy_poll:
+                # Spin, but let go of the GIL for the episode callback and the queryables.
+                # Sleeping costs more than the wait: the core comes back cold (measured: the
+                # features took 438 us a frame after a 0.7 ms sleep, 336 us after a spin).
+                time.sleep(0)
+                continue
             # Poll with a short, growing sleep: no lock or condition variable on the hot
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
             idle = min(idle + 1, 20)

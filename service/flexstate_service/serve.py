@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--batch", type=int, default=None, metavar="B", help="most frames per feature batch (default 8)")
     a("--ring", dest="ring_capacity", type=int, default=None, metavar="SLOTS",
       help="frame ring capacity (default 512)")
+    a("--busy-poll", action="store_const", const=True, default=None,
+      help="wait for the next frame by polling without sleeping: keeps a core busy (and its "
+           "caches warm) for a shorter capture->belief time; for a core of its own")
     a("--frame-shape", default=None, metavar="HxW",
       help="frame size the daemon accepts (default: the model's training frames, else 256x256)")
     a("--pace", default=None, help="file source: native (default), max, or a multiple such as 2")
@@ -51,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
 
 
-_FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "frame_shape",
+_FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "busy_poll", "frame_shape",
                 "pace", "fps", "loop", "exit_when_done", "episodes", "max_episode_frames",
                 "decision_history", "seed", "log_level", "log_format")
 

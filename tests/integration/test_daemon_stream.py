@@ -23,7 +23,16 @@ def offline(model, frames: np.ndarray):
     return model.classify_frames(frames[:: model.config.stride], rng=np.random.default_rng(model.config.seed))
 
 
-def test_every_sequence_gets_beliefs_and_a_right_final_decision(daemon) -> None:
+@pytest.fixture(params=[(), ("--busy-poll",)], ids=["sleeping", "busy-poll"])
+def polling_daemon(request, daemon_factory):
+    """The daemon waiting for frames either way (the default sleeps between polls)."""
+    d = daemon_factory(*request.param)
+    d.busy_poll = bool(request.param)
+    return d
+
+
+def test_every_sequence_gets_beliefs_and_a_right_final_decision(polling_daemon) -> None:
+    daemon = polling_daemon
     model = load_model(daemon.model_path)
     stride = model.config.stride
     plan = [("ep-a", "widen", 501), ("ep-b", "heighten", 502), ("ep-c", "heighten", 503), ("ep-d", "widen", 504)]
@@ -44,6 +53,7 @@ def test_every_sequence_gets_beliefs_and_a_right_final_decision(daemon) -> None:
             sub.undeclare()
 
     assert not col.errors
+    assert st["config"]["busy_poll"] is daemon.busy_poll
     n_proc = len(range(0, N_FRAMES, stride))
     for ep, action, seed in plan:
         frames = ellipse_sequence(action, N_FRAMES, seed=seed)

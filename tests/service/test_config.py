@@ -38,6 +38,7 @@ def test_serve_table_is_accepted(tmp_path) -> None:
     ("motion_threshold = 1.0\nstill_threshold = 2.0", "motion_threshold"),
     ("[zenoh]\nport = 1", "zenoh.port"),
     ("stride = [", "not valid TOML"),
+    ('busy_poll = "yes"', "busy_poll"),
 ])
 def test_bad_values_are_named(tmp_path, text: str, needle: str) -> None:
     path = tmp_path / "bad.toml"
