@@ -9,7 +9,8 @@
 - ``FileSource`` (video file or frame folder, at its own rate, a multiple of it, or as fast
   as the pipeline takes frames), ``CameraSource`` (OpenCV index or URL). Each runs in its
   own thread; a failure is logged and retried with exponential back-off, never fatal. Zenoh
-  frames need no thread: the subscriber callback calls ``Ingest.offer_wire`` (daemon.py).
+  frames need no thread: the pipeline thread pulls them from the subscriber's channel and
+  calls ``Ingest.offer_wire`` (daemon.py).
 
 Ring overflow: live sources (camera, Zenoh, a file at a real-time pace) drop the newest
 frame when the ring is full (counted in ``dropped``); a file read at ``pace="max"`` waits
@@ -53,10 +54,10 @@ class IngestCounters:
 
 
 class Ingest:
-    """The one door into the ring. Thread-safe for several producers (Zenoh may call the
-    frames callback from more than one thread), through a lock that is uncontended when
-    frames come from one source; the ring itself stays lock-free between producer and
-    consumer."""
+    """The one door into the ring. Thread-safe for several producers (a source thread and
+    the pipeline thread pulling Zenoh frames could both offer), through a lock that is
+    uncontended when frames come from one source; the ring itself stays lock-free between
+    producer and consumer."""
 
     def __init__(self, ring: FrameRing, counters: IngestCounters, clock: Callable[[], int] = time.time_ns) -> None:
         self.ring = ring
