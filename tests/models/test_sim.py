@@ -23,7 +23,7 @@ from flexstate.sim.dynamic import (
     simulate_physics,
     simulate_sequence,
 )
-from flexstate.sim.static import StaticParams, fold_program, make_shirt
+from flexstate.sim.static import COURSE_MODES, SHAPE_MODES, StaticParams, fold_program, make_shirt
 from flexstate.sim.static import simulate_sequence as static_sequence
 
 SMALL = dict(nx=9, ny=11)
@@ -200,6 +200,18 @@ def test_static_sequence_is_deterministic_and_bad_folds_deviate():
     f2, _ = static_sequence(short, np.random.default_rng(1))
     f3, _ = static_sequence(short, np.random.default_rng(2))
     assert f1.shape == (30, 256, 256) and np.array_equal(f1, f2) and not np.array_equal(f1, f3)
+
+
+def test_every_bad_fold_goes_wrong_in_its_course():
+    # A bad fold always has one course deviation (the paper's model reads the course);
+    # a shape deviation comes on top only sometimes, and each kind shows up.
+    bad = [StaticParams.sample(np.random.default_rng([8, k]), "bad_fold") for k in range(60)]
+    course = [set(b.modes) & set(COURSE_MODES) for b in bad]
+    assert all(len(c) == 1 for c in course)
+    assert set().union(*course) == set(COURSE_MODES)
+    with_shape = [b for b in bad if set(b.modes) & set(SHAPE_MODES)]
+    assert 0 < len(with_shape) < len(bad) / 2
+    assert all(set(b.modes) <= set(COURSE_MODES) | set(SHAPE_MODES) for b in bad)
 
 
 def test_correct_fold_ends_as_the_folded_rectangle():
