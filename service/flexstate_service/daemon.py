@@ -31,6 +31,7 @@ from __future__ import annotations
 import gc
 import logging
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -312,6 +313,8 @@ class Daemon:
 
     def _loop(self, pipe: Pipeline, frames_sub: Any = None) -> None:
         idle = 0
+        if self.cfg.busy_poll:
+            sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
         while not self.stop.is_set():
             if frames_sub is not None:
                 self._pull_frames(frames_sub)
@@ -324,10 +327,10 @@ class Daemon:
                 event(logging.INFO, "source_finished_exiting", source=str(self.source_spec))
                 return
             if self.cfg.busy_poll:
-                # Spin, but let go of the GIL for the episode callback and the queryables.
-                # Sleeping costs more than the wait: the core comes back cold (measured: the
-                # features took 438 us a frame after a 0.7 ms sleep, 336 us after a spin).
-                time.sleep(0)
+                # Spin without sleeping: a sleep, even sleep(0), hands the core to whoever
+                # waits and it comes back cold (measured: the features took 438 us a frame
+                # after a 0.7 ms sleep, 336 us after a spin). The episode callback and the
+                # queryables get the GIL through the switch interval (set short in _loop).
                 continue
             # Poll with a short, growing sleep: no lock or condition variable on the hot
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
