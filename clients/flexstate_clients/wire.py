@@ -38,7 +38,9 @@ Additions the daemon makes (version 1, additive; readers ignore fields they do n
 - status also carries ``counters.pending`` (frames taken in, not yet accounted) and
   ``counters.bad_reasons`` ({reason: count}). ``received == processed + decimated + dropped +
   bad + outside_episode + pending`` holds in every status answer; with no frames in flight
-  pending is 0.
+  pending is 0. ``counters.seq_gaps``: Zenoh frames the sender numbered that never reached
+  the daemon (holes in ``seq`` between consecutive readable frames; outside the identity
+  above, since the daemon never received them).
 
 Frames and episodes, as the daemon reads them:
 

@@ -388,7 +388,7 @@ class Pipeline:
         received = ic.received
         bad = sum(bad_reasons.values())
         snap.update(received=received, dropped=dropped, bad=bad, bad_reasons=bad_reasons,
-                    control_rejected=control_rejected)
+                    control_rejected=control_rejected, seq_gaps=ic.seq_gaps)
         snap["pending"] = received - (snap["processed"] + snap["decimated"] + snap["outside_episode"]
                                       + dropped + bad)
         return snap

@@ -45,6 +45,7 @@ class IngestCounters:
     """Producer-side counts (written by the one producer thread at a time)."""
 
     received: int = 0
+    seq_gaps: int = 0      # Zenoh frames: seq numbers skipped between consecutive readable frames
     bad: dict[str, int] = field(default_factory=dict)
     control_rejected: int = 0
     control_received: int = 0
@@ -65,6 +66,7 @@ class Ingest:
         self.shape = ring.shape
         self.clock = clock
         self._lock = threading.Lock()
+        self._last_wire_seq: int | None = None
 
     def _bad(self, reason: str, **fields: Any) -> bool:
         c = self.counters
@@ -98,6 +100,14 @@ class Ingest:
                 meta = check_frame_meta(attachment, len(payload))
             except WireError as exc:
                 return self._bad("wire", error=str(exc))
+            # Frames that never got here (lost by the sender, on the way, or in Zenoh's queue
+            # when the pipeline stalled) show as holes in the sender's numbering. A seq that
+            # does not increase (a restarted sender) is no hole.
+            seq, last = meta["seq"], self._last_wire_seq
+            if last is not None and seq > last + 1:
+                self.counters.seq_gaps += seq - last - 1
+            if last is None or seq > last:
+                self._last_wire_seq = seq
             if tuple(meta["shape"]) != self.shape:
                 return self._bad("shape", seq=meta["seq"], shape=meta["shape"], expected=list(self.shape))
             return self.ring.try_push_bytes(payload, meta["seq"], meta["t_capture_ns"], t_rx)

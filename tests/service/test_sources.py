@@ -58,6 +58,21 @@ def test_ingest_wire_validation() -> None:
     assert ring.t_capture_ns[0] == 123
 
 
+def test_ingest_counts_holes_in_the_senders_numbering() -> None:
+    ring, counters, ingest, _ = make(capacity=16)
+    H, W = SHAPE
+    img = ellipse_sequence("widen", 1)[0].tobytes()
+    for seq in (3, 4, 7, 8):                  # 5 and 6 never arrive
+        assert ingest.offer_wire(img, wire.frame_meta(seq, 0, H, W))
+    assert counters.seq_gaps == 2
+    ingest.offer_wire(img[:-1], wire.frame_meta(9, 0, H, W))     # unreadable: its seq is unknown
+    ingest.offer_wire(img, wire.frame_meta(12, 0, H, W))
+    assert counters.seq_gaps == 2 + 3 and counters.bad == {"wire": 1}
+    ingest.offer_wire(img, wire.frame_meta(0, 0, H, W))          # a restarted sender: no hole
+    ingest.offer_wire(img, wire.frame_meta(13, 0, H, W))
+    assert counters.seq_gaps == 5
+
+
 def test_ingest_frame_checks_dtype_and_shape() -> None:
     ring, counters, ingest, _ = make()
     assert not ingest.offer_frame(np.zeros(SHAPE, np.float32), 0, 0)
