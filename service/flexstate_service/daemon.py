@@ -301,8 +301,8 @@ class Daemon:
     def _pull_frames(self, frames_sub: Any) -> int:
         """Move the frames Zenoh has queued into the ring (validated and counted by Ingest;
         a full ring drops the newest, counted). The channel holds ``ring_capacity`` samples
-        and drops its oldest beyond that, uncounted; it only fills when this thread stalls
-        for that long, and the sender's accounting then shows the loss as lost in transit."""
+        and drops its oldest beyond that; it only fills when this thread stalls for that
+        long, and such frames show as holes in the sender's numbering (``seq_gaps``)."""
         offer = self.ingest.offer_wire
         n = 0
         while (sample := frames_sub.try_recv()) is not None:
