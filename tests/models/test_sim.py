@@ -320,3 +320,26 @@ def test_cli_simulate(tmp_path, capsys):
     assert "wrote 2 sequences" in out and "frames/s" in out
     assert find_dataset(tmp_path / "s").counts() == {"bad_fold": 1, "good_fold": 1}
     assert main(["simulate", "dynamic", "--per-class", "win=2", "-o", str(tmp_path / "t")]) == 2
+
+
+# -- the oracle ------------------------------------------------------------------------------
+
+def test_oracle_tells_a_course_label_from_a_last_frame_label():
+    from flexstate.sim.oracle import RimTracks, oracle_scores
+
+    rng = np.random.default_rng(0)
+    n, T = 40, 200
+    fast = np.arange(n) % 2 == 0
+    t = np.arange(T)[None, :] - (T - 1)                 # ms before the last frame
+    speed = np.where(fast, 3.0, 1.5)[:, None] + rng.normal(0, 0.1, (n, 1))
+    # Every rim ends at the same place; only how fast it came differs (the course).
+    z = speed * t / 1000.0 + rng.normal(0, 1e-3, (n, T))
+    z[:, -1] = rng.normal(0, 1e-3, n)
+    rim = np.stack([np.zeros((n, T)), np.zeros((n, T)), z], axis=2)
+    course = oracle_scores(RimTracks(rim, fast, np.ones(n, bool)))
+    assert course["course"] > 0.9 and course["last"] < 0.75
+    # The same swings, but the rim's last position gives the label away.
+    rim2 = rim.copy()
+    rim2[:, -1, 1] = np.where(fast, 0.02, -0.02)
+    given = oracle_scores(RimTracks(rim2, fast, np.ones(n, bool)))
+    assert given["last"] > 0.9

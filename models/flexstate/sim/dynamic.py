@@ -11,8 +11,8 @@ the jaw to hold it (``rim_speed <= hold_speed``): a rim that comes too short, or
 is not caught. Nothing assigns the label; it is read off the simulated cloth.
 
 The recording ends as the jaw starts to close, so every sequence ends with the rim at the
-jaw: whether it is held depends on how it got there (how fast the fold went), not on where
-it is in the last frame.
+jaw: whether it is held depends mostly on how it got there (how fast the fold went), less
+on where it is in the last frame (``flexstate.sim.oracle`` measures both).
 
 Coordinates: x to the right (along the rim), y towards the camera, z up; metres, seconds.
 The camera looks at the cloth from the front (from +y) and records 1000 frames/s.
