@@ -16,7 +16,8 @@ Sections (``--only`` takes a comma-separated subset):
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
 - ``daemon``: ``flexstate serve`` fed at 1000 Hz over Zenoh by ``flexstate replay``, 60 s,
-  without and with decimation: drops, latency, CPU per process, resident set.
+  without and with decimation (sleeping between frames), and without decimation with
+  ``--busy-poll``: drops, latency and its histogram, CPU per process, resident set.
 
 Everything runs on one core: BLAS/OpenMP threads are set to 1 before numpy is imported and
 ``cv2.setNumThreads(1)`` (training is timed as the CLI runs, with its default threads). The
@@ -459,11 +460,13 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
 
 
 def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
-                 strides: tuple[int, ...] = (1, 3), busy_poll: bool = False) -> None:
+                 runs: tuple[tuple[int, bool], ...] = ((1, False), (3, False), (1, True))) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
     client (``flexstate replay``), both subprocesses on this machine, loopback TCP.
 
-    Two runs: no decimation (every frame processed) and decimation 3. Reported per run:
+    Runs, each (stride, busy poll): by default no decimation (every frame processed) and
+    decimation 3 with the daemon's default idle sleep, and no decimation with ``--busy-poll``
+    (the setting for every frame at 1 kHz). Reported per run:
     ring drops and rejections, capture -> belief latency (p50/p99/max, from the replay
     client's report: received by the client, and published by the daemon), the achieved
     rate, CPU use of each process (from /proc and rusage), and the daemon's resident set at
@@ -496,21 +499,22 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
         model_path = tmp_path / "bench.flexmodel"
         save_model(model, model_path)
         data = write_dataset(tmp_path / "data", 1, n_frames, 256, seed=900)
-        for stride in strides:
+        for stride, busy_poll in runs:
             with socket.socket() as sock:
                 sock.bind(("127.0.0.1", 0))
                 port = sock.getsockname()[1]
             endpoint = f"tcp/127.0.0.1:{port}"
             prefix = f"bench{uuid.uuid4().hex[:6]}"
-            log = open(tmp_path / f"daemon-{stride}.log", "wb")
+            log = open(tmp_path / f"daemon-{stride}-{int(busy_poll)}.log", "wb")
             daemon = subprocess.Popen(
                 [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
                  "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
                  "--stride", str(stride), "--log-level", "warning",
                  *(["--busy-poll"] if busy_poll else [])],
                 stdout=log, stderr=subprocess.STDOUT)
-            report_path = tmp_path / f"report-{stride}.json"
-            replay_out = open(tmp_path / f"replay-{stride}.log", "w")
+            tag = f"{stride}{'-busy' if busy_poll else ''}"
+            report_path = tmp_path / f"report-{tag}.json"
+            replay_out = open(tmp_path / f"replay-{tag}.log", "w")
             try:
                 time.sleep(2.0)                       # imports and model load; replay waits too
                 rss0, cpu0, t0 = proc_rss_mb(daemon.pid), proc_cpu(daemon.pid), time.perf_counter()
@@ -535,7 +539,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                 cpu_replay = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
                 if replay.returncode != 0 or not report_path.exists():
                     replay_out.flush()
-                    tail = (tmp_path / f"replay-{stride}.log").read_text(errors="replace")[-2000:]
+                    tail = (tmp_path / f"replay-{tag}.log").read_text(errors="replace")[-2000:]
                     raise RuntimeError(f"replay failed ({replay.returncode}): {tail.strip()}")
             finally:
                 if daemon.poll() is None:
@@ -580,8 +584,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="decimations of the daemon runs (default 1,3)")
     p.add_argument("--daemon-seconds", type=float, default=None, metavar="S",
                    help="length of each daemon run (default 60, --quick 10; 600 for the RSS check)")
-    p.add_argument("--daemon-busy-poll", action="store_true",
-                   help="run the daemon with --busy-poll (spins instead of sleeping between frames)")
+    p.add_argument("--daemon-busy-poll", default=None, choices=["off", "on", "both"],
+                   help="daemon runs with --busy-poll (spins instead of sleeping between frames): "
+                        "off, on, or both (default: the strides sleeping, plus stride 1 busy "
+                        "polling when 1 is among them)")
     p.add_argument("--only", default=",".join(SECTIONS),
                    help=f"comma-separated sections to run: {','.join(SECTIONS)}")
     args = p.parse_args(argv)
@@ -608,9 +614,12 @@ def main(argv: list[str] | None = None) -> int:
             if section == "train":
                 bench_train(rep, args.quick, be)
             elif section == "daemon":
-                bench_daemon(rep, args.quick, model, args.daemon_seconds,
-                             tuple(int(x) for x in args.daemon_strides.split(",")),
-                             busy_poll=args.daemon_busy_poll)
+                strides = tuple(int(x) for x in args.daemon_strides.split(","))
+                mode = args.daemon_busy_poll
+                runs = ([(st, False) for st in strides] if mode in (None, "off", "both") else [])
+                runs += ([(st, True) for st in strides] if mode in ("on", "both")
+                         else [(1, True)] if mode is None and 1 in strides else [])
+                bench_daemon(rep, args.quick, model, args.daemon_seconds, tuple(runs))
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
