@@ -616,9 +616,13 @@ def main(argv: list[str] | None = None) -> int:
             elif section == "daemon":
                 strides = tuple(int(x) for x in args.daemon_strides.split(","))
                 mode = args.daemon_busy_poll
-                runs = ([(st, False) for st in strides] if mode in (None, "off", "both") else [])
-                runs += ([(st, True) for st in strides] if mode in ("on", "both")
-                         else [(1, True)] if mode is None and 1 in strides else [])
+                runs = []
+                if mode in (None, "off", "both"):
+                    runs += [(st, False) for st in strides]
+                if mode in ("on", "both"):
+                    runs += [(st, True) for st in strides]
+                elif mode is None and 1 in strides:
+                    runs.append((1, True))           # the setting for every frame at 1 kHz
                 bench_daemon(rep, args.quick, model, args.daemon_seconds, tuple(runs))
             else:
                 globals()[f"bench_{section}"](rep, model, args.quick)

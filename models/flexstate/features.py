@@ -59,11 +59,16 @@ def edge_map(frame: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     Without hysteresis (the paper's choice) both thresholds equal ``canny_high``: a pixel is
     an edge iff its non-maximum-suppressed gradient exceeds it, with no weak-edge tracing.
     """
-    img = frame
-    if cfg.blur_ksize:
-        img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0)
     low = cfg.canny_low if cfg.hysteresis else cfg.canny_high
-    return cv2.Canny(img, low, cfg.canny_high, L2gradient=True)
+    return cv2.Canny(_blur(frame, cfg), low, cfg.canny_high, L2gradient=True)
+
+
+def _blur(frame: np.ndarray, cfg: FeatureConfig, dst: np.ndarray | None = None) -> np.ndarray:
+    """The Gaussian blur before the edge detector (none when ``blur_ksize`` is 0); the one
+    place for it, so both edge paths see the same image."""
+    if not cfg.blur_ksize:
+        return frame
+    return cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0, dst=dst)
 
 
 def canny_threshold(cfg: FeatureConfig) -> int:
@@ -106,9 +111,7 @@ def frame_edge_indices(frame: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
         return edge_indices(edge_map(frame, cfg))
     frame = np.ascontiguousarray(frame, dtype=np.uint8)
     b = _edge_buffers(frame.shape)
-    img = frame
-    if cfg.blur_ksize:
-        img = cv2.GaussianBlur(frame, (cfg.blur_ksize, cfg.blur_ksize), 0, dst=b.blur)
+    img = _blur(frame, cfg, dst=b.blur)
     cv2.Sobel(img, cv2.CV_16S, 1, 0, dst=b.dx, ksize=3, borderType=cv2.BORDER_REPLICATE)
     cv2.Sobel(img, cv2.CV_16S, 0, 1, dst=b.dy, ksize=3, borderType=cv2.BORDER_REPLICATE)
     return b.idx[:k.canny_indices(b.dx, b.dy, canny_threshold(cfg), b.mag, b.idx)]

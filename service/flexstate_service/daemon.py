@@ -298,18 +298,15 @@ class Daemon:
         if self.source is not None:
             self.source.start()
 
-    def _pull_frames(self, frames_sub: Any) -> int:
+    def _pull_frames(self, frames_sub: Any) -> None:
         """Move the frames Zenoh has queued into the ring (validated and counted by Ingest;
         a full ring drops the newest, counted). The channel holds ``ring_capacity`` samples
         and drops its oldest beyond that; it only fills when this thread stalls for that
         long, and such frames show as holes in the sender's numbering (``seq_gaps``)."""
         offer = self.ingest.offer_wire
-        n = 0
         while (sample := frames_sub.try_recv()) is not None:
             att = sample.attachment
             offer(sample.payload.to_bytes(), None if att is None else att.to_bytes())
-            n += 1
-        return n
 
     def _loop(self, pipe: Pipeline, frames_sub: Any = None) -> None:
         idle = 0

@@ -109,8 +109,8 @@ class Ingest:
             if last is None or seq > last:
                 self._last_wire_seq = seq
             if tuple(meta["shape"]) != self.shape:
-                return self._bad("shape", seq=meta["seq"], shape=meta["shape"], expected=list(self.shape))
-            return self.ring.try_push_bytes(payload, meta["seq"], meta["t_capture_ns"], t_rx)
+                return self._bad("shape", seq=seq, shape=meta["shape"], expected=list(self.shape))
+            return self.ring.try_push_bytes(payload, seq, meta["t_capture_ns"], t_rx)
 
 
 @dataclass(frozen=True)
