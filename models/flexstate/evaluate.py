@@ -1,7 +1,7 @@
 """The paper's evaluation protocol (Sec. VI) and its tables and figures.
 
 Repeated random splits: ``train_per_class`` sequences of each action train, the rest test;
-everything that learns (shapemes, PCA, GMM, HMMs, the SVM baselines) is refitted on each
+everything that learns (shapemes, PCA, GMM, HMMs, the baselines) is refitted on each
 training split only. The split-independent work (edges, key points, shape contexts) is done
 once by the caller (``extract_features``) and passed in.
 """
@@ -20,6 +20,7 @@ from flexstate.classify import (
     BagOfStatesSVM,
     FlexModel,
     LastFrameSVM,
+    NearestSequenceDTW,
     SequenceFeatures,
     fit_codebook,
     fit_from_features,
@@ -51,6 +52,8 @@ class GridResult:
     bos_svm_balanced_accuracy: float
     last_frame_svm_recall: dict[str, float]
     last_frame_svm_balanced_accuracy: float
+    dtw_1nn_recall: dict[str, float]          # 1-NN under DTW on the shapeme histograms (not in the paper)
+    dtw_1nn_balanced_accuracy: float
     rate_over_time: list[float]               # HMM balanced rate at processed frame t (argmax posterior)
     bos_rate_over_time: list[float]           # bag-of-states SVM on frames 1..t, balanced
     pooled_rate_over_time: list[float]        # HMM, plain fraction correct (follows the class mix)
@@ -102,7 +105,7 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
     by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
     T_max = max(len(f.missing) for f in features)
     acc: dict[tuple[int, int], dict[str, Any]] = {
-        g: {"pred": [], "truth": [], "bos": [], "last": [], "early": [],
+        g: {"pred": [], "truth": [], "bos": [], "last": [], "dtw": [], "early": [],
             # per action and processed frame t: hits of the HMM / the SVM, and how many sequences
             "hit_t": np.zeros((len(actions), T_max)), "bos_hit_t": np.zeros((len(actions), T_max)),
             "n_t": np.zeros((len(actions), T_max))} for g in grid}
@@ -120,6 +123,9 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
         last_svm = LastFrameSVM().fit(np.stack([_last_valid(sh_all[i], features[i].missing) for i in train]),
                                       tr_labels)
         last_pred = last_svm.predict(np.stack([_last_valid(sh_all[i], features[i].missing) for i in test]))
+        # Depends on the shapemes only, like the last-frame SVM: once per split, not per (R, Q).
+        dtw = NearestSequenceDTW().fit([_valid(sh_all[i], features[i].missing) for i in train], tr_labels)
+        dtw_pred = dtw.predict([_valid(sh_all[i], features[i].missing) for i in test])
         for R, Q in grid:
             cfg = cfg_split.replace(n_states=R, n_components=Q)
             model = fit_from_features(tr_feats, tr_labels, cfg, actions=actions, shapemes=shapemes)
@@ -134,6 +140,7 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
                 a_["pred"].append(res.action)
                 a_["truth"].append(truth)
                 a_["last"].append(str(last_pred[j]))
+                a_["dtw"].append(str(dtw_pred[j]))
                 T = len(f.missing)
                 correct_t = np.asarray(actions)[res.trace.argmax(axis=1)] == truth
                 k = actions.index(truth)
@@ -152,6 +159,7 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
         rec = _recalls(a_["pred"], a_["truth"], actions)
         bos_rec = _recalls(a_["bos"], a_["truth"], actions)
         last_rec = _recalls(a_["last"], a_["truth"], actions)
+        dtw_rec = _recalls(a_["dtw"], a_["truth"], actions)
         fired = [e for e in a_["early"] if e is not None]
         n_t = np.maximum(a_["n_t"], 1)
         balanced_t = (a_["hit_t"] / n_t).mean(axis=0)
@@ -161,6 +169,7 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             n_states=R, n_components=Q, recall=rec, balanced_accuracy=_balanced(rec),
             bos_svm_recall=bos_rec, bos_svm_balanced_accuracy=_balanced(bos_rec),
             last_frame_svm_recall=last_rec, last_frame_svm_balanced_accuracy=_balanced(last_rec),
+            dtw_1nn_recall=dtw_rec, dtw_1nn_balanced_accuracy=_balanced(dtw_rec),
             rate_over_time=balanced_t.tolist(), bos_rate_over_time=bos_balanced_t.tolist(),
             pooled_rate_over_time=pooled_t.tolist(),
             early_fired=len(fired) / max(len(a_["early"]), 1),
@@ -169,6 +178,11 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             early_fraction_mean=float(np.mean([e[2] for e in fired])) if fired else None))
     return Evaluation(actions=actions, repeats=repeats, train_per_class=train_per_class,
                       counts=counts, stride=config.stride, grid=results)
+
+
+def _valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    """The frames with evidence (all of them if none has any, so DTW has something)."""
+    return sh[~missing] if (~missing).any() else sh
 
 
 def _last_valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
@@ -182,16 +196,17 @@ def _fmt(x: float | None) -> str:
 
 
 def markdown_table(ev: Evaluation, paper: dict[tuple[int, int], tuple[float, float]] | None = None) -> str:
-    """Table-I-style: one row per (R, Q); per-action recall, balanced accuracy, both baselines."""
+    """Table-I-style: one row per (R, Q); per-action recall, balanced accuracy, the baselines."""
     head = (["(R,Q)"] + [f"recall {a}" for a in ev.actions] + ["balanced acc.", "bag-of-states SVM",
-            "last-frame SVM", "early fired", "early acc.", "early at (fraction)"])
+            "last-frame SVM", "DTW 1-NN", "early fired", "early acc.", "early at (fraction)"])
     if paper:
         head += ["paper TP / TN"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in ev.grid:
         row = [f"({g.n_states},{g.n_components})"] + [_fmt(g.recall[a]) for a in ev.actions]
         row += [f"**{_fmt(g.balanced_accuracy)}**", _fmt(g.bos_svm_balanced_accuracy),
-                _fmt(g.last_frame_svm_balanced_accuracy), _fmt(g.early_fired), _fmt(g.early_accuracy),
+                _fmt(g.last_frame_svm_balanced_accuracy), _fmt(g.dtw_1nn_balanced_accuracy),
+                _fmt(g.early_fired), _fmt(g.early_accuracy),
                 _fmt(g.early_fraction_mean)]
         if paper:
             p = paper.get((g.n_states, g.n_components))
@@ -307,7 +322,8 @@ def write_report(ev: Evaluation, features: Sequence[SequenceFeatures], labels: S
           markdown_table(ev, paper), "",
           f"Best (R,Q) = ({g.n_states},{g.n_components}): balanced accuracy {g.balanced_accuracy:.2f} "
           f"(bag-of-states SVM {g.bos_svm_balanced_accuracy:.2f}, last-frame SVM "
-          f"{g.last_frame_svm_balanced_accuracy:.2f}).", "",
+          f"{g.last_frame_svm_balanced_accuracy:.2f}, DTW 1-NN on the shapeme histograms "
+          f"{g.dtw_1nn_balanced_accuracy:.2f}).", "",
           "![classification rate over time](rate_over_time.png)", "",
           "![state distribution per action](state_distribution.png)", "",
           "![PCA trajectories](pca_trajectories.png)", ""]

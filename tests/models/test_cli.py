@@ -75,7 +75,8 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     assert res["repeats"] == 3 and len(res["grid"]) == 4
     g = res["grid"][0]
     assert {"recall", "balanced_accuracy", "bos_svm_balanced_accuracy",
-            "last_frame_svm_balanced_accuracy", "rate_over_time"} <= set(g)
+            "last_frame_svm_balanced_accuracy", "dtw_1nn_balanced_accuracy", "rate_over_time"} <= set(g)
+    assert 0.0 <= g["dtw_1nn_balanced_accuracy"] <= 1.0
     assert len(g["rate_over_time"]) == 25
     assert "| (3,2) |" in (out_dir / "results.md").read_text()
     assert (out_dir / "rate_over_time.png").read_bytes()[:4] == b"\x89PNG"

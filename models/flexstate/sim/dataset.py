@@ -46,7 +46,7 @@ SCENARIOS: dict[str, Scenario] = {
                    "starts to close)",
     ),
     "static": Scenario(
-        name="static", generator="flexstate.sim.static", version="1", actions=static.ACTIONS,
+        name="static", generator="flexstate.sim.static", version="2", actions=static.ACTIONS,
         fps=static.FPS, default_frames=None,
         label_rule="the person's intent: bad_fold iff the fold routine was done with the "
                    "deviations listed in outcome.modes",
