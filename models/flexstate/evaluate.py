@@ -78,6 +78,11 @@ class Evaluation:
 
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Evaluation:
+        """The inverse of :meth:`to_dict` (a ``results.json`` read back)."""
+        return cls(**{**d, "grid": [GridResult(**g) for g in d["grid"]]})
+
 
 def _recalls(pred: list[str], truth: list[str], actions: Sequence[str]) -> dict[str, float]:
     p, t = np.asarray(pred), np.asarray(truth)

@@ -6,10 +6,10 @@ import pytest
 from flexstate.classify import (
     BagOfStatesSVM,
     EarlyDecision,
-    extract_features,
-    fit_from_features,
     NearestSequenceDTW,
     dtw_distance,
+    extract_features,
+    fit_from_features,
     fit_model,
     state_histograms,
 )
@@ -136,8 +136,10 @@ def test_nearest_sequence_dtw_reads_order_under_different_speeds():
     # bag of frames, so only the order tells them apart. Test sequences are played at other
     # speeds, which DTW absorbs.
     A, B, C = np.eye(3)
+
     def play(shapes, lengths):
-        return np.concatenate([np.repeat(s[None], k, axis=0) for s, k in zip(shapes, lengths)])
+        return np.concatenate([np.repeat(s[None], k, axis=0) for s, k in zip(shapes, lengths, strict=True)])
+
     train = [play([A, B, C], [4, 4, 4]), play([C, B, A], [4, 4, 4])]
     nn = NearestSequenceDTW().fit(train, ["abc", "cba"])
     test = [play([A, B, C], [2, 9, 3]), play([C, B, A], [7, 2, 2]), play([A, B, C], [10, 1, 1])]

@@ -79,6 +79,10 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     assert 0.0 <= g["dtw_1nn_balanced_accuracy"] <= 1.0
     assert len(g["rate_over_time"]) == 25
     assert "| (3,2) |" in (out_dir / "results.md").read_text()
+    # results.json reads back into the same Evaluation: its table is the one in results.md.
+    from flexstate.evaluate import Evaluation, markdown_table
+
+    assert markdown_table(Evaluation.from_dict(res)) in (out_dir / "results.md").read_text()
     assert (out_dir / "rate_over_time.png").read_bytes()[:4] == b"\x89PNG"
 
 
