@@ -30,6 +30,7 @@ from flexstate.config import ModelConfig
 from flexstate.shapemes import shapeme_histograms
 
 __all__ = ["GridResult", "Evaluation", "evaluate", "write_report", "plot_rate_over_time",
+           "plot_single_frame_probe", "probe_summary",
            "plot_state_distribution", "plot_pca_trajectories", "PAPER_TABLE_I"]
 
 # METHOD.md: paper Table I (dynamic), (R, Q) -> (TP = success recall, TN = failure recall).
@@ -72,6 +73,18 @@ class Evaluation:
     stride: int
     grid: list[GridResult]
     meta: dict[str, Any] = field(default_factory=dict)
+    # The single-frame probe: an SVM like the last-frame one, trained and tested on the frame
+    # at each relative position of the sequences (0 = first frame with evidence, 1 = last).
+    # If some single frame already tells the actions apart, the temporal model is not needed.
+    single_frame_positions: list[float] = field(default_factory=list)
+    single_frame_rate: list[float] = field(default_factory=list)    # balanced, per position
+
+    def best_single_frame(self) -> tuple[float, float] | None:
+        """(position, balanced rate) of the most telling single frame, if probed."""
+        if not self.single_frame_rate:
+            return None
+        k = int(np.argmax(self.single_frame_rate))
+        return self.single_frame_positions[k], self.single_frame_rate[k]
 
     def to_dict(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -95,9 +108,10 @@ def _balanced(rec: dict[str, float]) -> float:
 
 def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config: ModelConfig, *,
              grid: Sequence[tuple[int, int]] | None = None, repeats: int = 100,
-             train_per_class: int = 6, seed: int = 0,
+             train_per_class: int = 6, seed: int = 0, probe_positions: int = 21,
              progress: Callable[[int], None] | None = None) -> Evaluation:
-    """Run the repeated-split protocol for every (R, Q) in ``grid`` (default: the config's)."""
+    """Run the repeated-split protocol for every (R, Q) in ``grid`` (default: the config's),
+    and the single-frame probe at ``probe_positions`` evenly spaced relative positions."""
     labels = list(labels)
     actions = sorted(set(labels))
     counts = {a: labels.count(a) for a in actions}
@@ -114,6 +128,9 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             # per action and processed frame t: hits of the HMM / the SVM, and how many sequences
             "hit_t": np.zeros((len(actions), T_max)), "bos_hit_t": np.zeros((len(actions), T_max)),
             "n_t": np.zeros((len(actions), T_max))} for g in grid}
+    positions = np.linspace(0.0, 1.0, probe_positions) if probe_positions > 1 else np.ones(1)
+    probe_pred: list[list[str]] = [[] for _ in positions]
+    probe_truth: list[str] = []
     for rep in range(repeats):
         train, test = [], []
         for a in actions:
@@ -128,6 +145,11 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
         last_svm = LastFrameSVM().fit(np.stack([_last_valid(sh_all[i], features[i].missing) for i in train]),
                                       tr_labels)
         last_pred = last_svm.predict(np.stack([_last_valid(sh_all[i], features[i].missing) for i in test]))
+        probe_truth += [labels[i] for i in test]
+        for k, pos in enumerate(positions):
+            at = {i: _valid_at(sh_all[i], features[i].missing, pos) for i in train + test}
+            svm = LastFrameSVM().fit(np.stack([at[i] for i in train]), tr_labels)
+            probe_pred[k] += [str(p) for p in svm.predict(np.stack([at[i] for i in test]))]
         # Depends on the shapemes only, like the last-frame SVM: once per split, not per (R, Q).
         dtw = NearestSequenceDTW().fit([_valid(sh_all[i], features[i].missing) for i in train], tr_labels)
         dtw_pred = dtw.predict([_valid(sh_all[i], features[i].missing) for i in test])
@@ -182,7 +204,9 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             early_frame_mean=float(np.mean([e[1] for e in fired])) if fired else None,
             early_fraction_mean=float(np.mean([e[2] for e in fired])) if fired else None))
     return Evaluation(actions=actions, repeats=repeats, train_per_class=train_per_class,
-                      counts=counts, stride=config.stride, grid=results)
+                      counts=counts, stride=config.stride, grid=results,
+                      single_frame_positions=[float(p) for p in positions],
+                      single_frame_rate=[_balanced(_recalls(p, probe_truth, actions)) for p in probe_pred])
 
 
 def _valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
@@ -191,8 +215,13 @@ def _valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
 
 
 def _last_valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
+    return _valid_at(sh, missing, 1.0)
+
+
+def _valid_at(sh: np.ndarray, missing: np.ndarray, position: float) -> np.ndarray:
+    """The frame with evidence at relative ``position`` (0 first, 1 last) of the sequence."""
     ok = np.flatnonzero(~missing)
-    return sh[ok[-1]] if len(ok) else np.zeros(sh.shape[1])
+    return sh[ok[round(position * (len(ok) - 1))]] if len(ok) else np.zeros(sh.shape[1])
 
 
 # -- report ---------------------------------------------------------------------------------
@@ -220,6 +249,18 @@ def markdown_table(ev: Evaluation, paper: dict[tuple[int, int], tuple[float, flo
     return "\n".join(lines)
 
 
+def probe_summary(ev: Evaluation) -> str:
+    """One sentence: the most telling single frame against the HMM."""
+    best = ev.best_single_frame()
+    if best is None:
+        return "Single-frame probe: not run."
+    g = max(ev.grid, key=lambda r: r.balanced_accuracy)
+    return (f"Single-frame probe (an SVM on one frame's shapeme histogram, at {len(ev.single_frame_rate)} "
+            f"relative positions): the most telling frame is at position {best[0]:.2f} of the sequence "
+            f"with balanced rate {best[1]:.2f}, the last frame {ev.single_frame_rate[-1]:.2f}; "
+            f"the HMM on the whole sequence {g.balanced_accuracy:.2f}.")
+
+
 def _pyplot():
     """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
@@ -245,6 +286,29 @@ def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path
     ax.set_ylabel("balanced classification rate")
     ax.set_ylim(0, 1.02)
     ax.set_title(f"Classification rate over time ({ev.repeats} random splits)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_single_frame_probe(ev: Evaluation, path: Path) -> Path:
+    """Does any single frame tell the actions apart? The single-frame SVM's balanced rate at
+    each relative position of the sequence, beside the HMM's final rate (best (R, Q))."""
+    plt = _pyplot()
+
+    g = max(ev.grid, key=lambda r: r.balanced_accuracy)
+    fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
+    ax.plot(ev.single_frame_positions, ev.single_frame_rate, marker="o", ms=3, lw=1.5,
+            label="single-frame SVM at that position")
+    ax.axhline(g.balanced_accuracy, color="C3", lw=1.5,
+               label=f"HMM on the whole sequence (R={g.n_states}, Q={g.n_components})")
+    ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
+    ax.set_xlabel("relative position in the sequence (0 = first frame, 1 = last)")
+    ax.set_ylabel("balanced classification rate")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"Single-frame probe ({ev.repeats} random splits)")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
@@ -315,6 +379,7 @@ def write_report(ev: Evaluation, features: Sequence[SequenceFeatures], labels: S
                              actions=ev.actions)
     paths = {
         "rate": plot_rate_over_time(ev, out / "rate_over_time.png", best),
+        "probe": plot_single_frame_probe(ev, out / "single_frame_probe.png"),
         "states": plot_state_distribution(full, features, labels, out / "state_distribution.png"),
         "pca": plot_pca_trajectories(full, features, labels, out / "pca_trajectories.png"),
     }
@@ -330,6 +395,8 @@ def write_report(ev: Evaluation, features: Sequence[SequenceFeatures], labels: S
           f"{g.last_frame_svm_balanced_accuracy:.2f}, DTW 1-NN on the shapeme histograms "
           f"{g.dtw_1nn_balanced_accuracy:.2f}).", "",
           "![classification rate over time](rate_over_time.png)", "",
+          probe_summary(ev), "",
+          "![single-frame probe](single_frame_probe.png)", "",
           "![state distribution per action](state_distribution.png)", "",
           "![PCA trajectories](pca_trajectories.png)", ""]
     (out / "results.md").write_text("\n".join(md))

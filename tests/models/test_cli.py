@@ -69,7 +69,7 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     flexstate("evaluate", dataset, *FLAGS, "--repeats", "3", "--train-per-class", "2",
               "--grid", "R=3,4", "Q=2,3", "--out", out_dir)
     for name in ("results.md", "results.json", "rate_over_time.png", "state_distribution.png",
-                 "pca_trajectories.png"):
+                 "pca_trajectories.png", "single_frame_probe.png"):
         assert (out_dir / name).stat().st_size > 0, name
     res = json.loads((out_dir / "results.json").read_text())
     assert res["repeats"] == 3 and len(res["grid"]) == 4
@@ -79,6 +79,9 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     assert 0.0 <= g["dtw_1nn_balanced_accuracy"] <= 1.0
     assert len(g["rate_over_time"]) == 25
     assert "| (3,2) |" in (out_dir / "results.md").read_text()
+    assert len(res["single_frame_rate"]) == len(res["single_frame_positions"]) == 21
+    assert res["single_frame_rate"][-1] == g["last_frame_svm_balanced_accuracy"]
+    assert "Single-frame probe" in (out_dir / "results.md").read_text()
     # results.json reads back into the same Evaluation: its table is the one in results.md.
     from flexstate.evaluate import Evaluation, markdown_table
 

@@ -41,7 +41,13 @@ def run(args: argparse.Namespace) -> int:
     from flexstate.classify import extract_features
     from flexstate.data import find_dataset
     from flexstate.errors import ConfigError, DatasetError
-    from flexstate.evaluate import PAPER_TABLE_I, evaluate, markdown_table, write_report
+    from flexstate.evaluate import (
+        PAPER_TABLE_I,
+        evaluate,
+        markdown_table,
+        probe_summary,
+        write_report,
+    )
     from flexstate_service.commands._common import progress_bar
 
     cfg = config_from_args(args)
@@ -73,5 +79,6 @@ def run(args: argparse.Namespace) -> int:
     paths = write_report(ev, feats, ds.labels(), cfg, args.out,
                          title=args.title or f"flexstate evaluation of {args.data}", paper=paper)
     print(markdown_table(ev, paper))
+    print(f"\n{probe_summary(ev)}")
     print(f"\nwrote {', '.join(str(p) for p in paths.values())}")
     return 0

@@ -1,0 +1,44 @@
+"""The evaluation protocol's single-frame probe: it must find the one moment that tells."""
+
+import numpy as np
+
+from flexstate.classify import SequenceFeatures
+from flexstate.config import preset
+from flexstate.evaluate import Evaluation, evaluate, probe_summary
+
+CFG = preset("dynamic").replace(stride=1, n_shapemes=6, n_states=3, n_components=2)
+
+
+def _sequence(action: str, rng: np.random.Generator) -> SequenceFeatures:
+    """Shape contexts near one of three centres. Both actions draw them alike, except in the
+    middle fifth of the sequence (relative time 0.4-0.6, whatever its length), where action
+    'b' shows centre 2 only: the one moment a single frame tells the actions apart."""
+    T, M, D = int(rng.integers(24, 40)), 20, 6
+    centres = np.eye(3, D) * 4.0
+    which = rng.integers(0, 3, size=(T, M))
+    lo, hi = round(0.4 * (T - 1)), round(0.6 * (T - 1))
+    if action == "b":
+        which[lo:hi + 1] = 2
+    else:
+        which[lo:hi + 1] = rng.integers(0, 2, size=(hi + 1 - lo, M))
+    desc = centres[which] + rng.normal(0, 0.3, (T, M, D))
+    return SequenceFeatures(desc.astype(np.float32), np.zeros(T, bool), np.arange(T))
+
+
+def test_single_frame_probe_finds_the_telling_moment_and_ends_at_the_last_frame_baseline():
+    rng = np.random.default_rng(0)
+    labels = ["a"] * 9 + ["b"] * 9
+    feats = [_sequence(a, rng) for a in labels]
+    ev = evaluate(feats, labels, CFG, repeats=4, train_per_class=6, probe_positions=21)
+    pos, rate = np.array(ev.single_frame_positions), np.array(ev.single_frame_rate)
+    np.testing.assert_allclose(pos, np.linspace(0, 1, 21))
+    assert rate[pos == 0.5][0] >= 0.9
+    assert rate[(pos <= 0.25) | (pos >= 0.75)].mean() <= 0.7          # chance is 0.5
+    best_pos, best_rate = ev.best_single_frame()
+    assert 0.4 <= best_pos <= 0.6 and best_rate == rate.max()
+    # Position 1 is the last frame with evidence: the same SVM on the same frames as the baseline.
+    assert rate[-1] == ev.grid[0].last_frame_svm_balanced_accuracy
+    assert f"position {best_pos:.2f}" in probe_summary(ev)
+    # It survives the JSON round trip of results.json.
+    back = Evaluation.from_dict(ev.to_dict())
+    assert back.single_frame_rate == ev.single_frame_rate and back.best_single_frame() == (best_pos, best_rate)
