@@ -59,7 +59,7 @@ def main() -> int:
 
 def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Path) -> None:
     sys.path.insert(0, str(ROOT / "models"))
-    from flexstate.evaluate import PAPER_TABLE_I, Evaluation, markdown_table
+    from flexstate.evaluate import PAPER_TABLE_I, Evaluation, markdown_table, probe_summary
 
     d = Evaluation.from_dict(json.loads((out / "dynamic" / "results.json").read_text()))
     s = Evaluation.from_dict(json.loads((out / "static" / "results.json").read_text()))
@@ -73,7 +73,11 @@ def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Pa
              "and the baselines refitted on every training split; shape contexts computed once. "
              "DTW 1-NN (not in the paper) is a model-free check of what the features carry: each "
              "test sequence of shapeme histograms takes the label of its nearest training sequence "
-             "under dynamic time warping. Recall of success = the paper's TP, of failure = its TN.", "",
+             "under dynamic time warping. The single-frame probe (not in the paper either) asks whether "
+             "one frame already tells the actions apart: the last-frame SVM, trained and tested on "
+             "the frame at each of 21 relative positions of the sequences (the best position is "
+             "picked after the fact, so it flatters the probe a little). Recall of success = the "
+             "paper's TP, of failure = its TN.", "",
              f"## Dynamic fold (Table I): {d.counts.get('success')} success + "
              f"{d.counts.get('failure')} failure sequences, stride {d.stride}", "",
              f"Data: `flexstate simulate dynamic --per-class success=9,failure=18` "
@@ -81,14 +85,18 @@ def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Pa
              markdown_table(d, PAPER_TABLE_I), "",
              f"Best: (R,Q) = ({best.n_states},{best.n_components}), balanced accuracy "
              f"{best.balanced_accuracy:.2f}; paper's best (11,5): TP 0.77 / TN 0.68, (13,5): 0.72 / 0.72.", "",
+             probe_summary(d), "",
              "![dynamic: rate over time](results/dynamic/rate_over_time.png)",
+             "![dynamic: single-frame probe](results/dynamic/single_frame_probe.png)",
              "![dynamic: state distribution](results/dynamic/state_distribution.png)",
              "![dynamic: PCA trajectories](results/dynamic/pca_trajectories.png)", "",
              f"## Static T-shirt fold: {' + '.join(f'{s.counts[a]} {a}' for a in s.actions)}, "
              f"stride {s.stride}, R = {g.n_states}, Q = {g.n_components}", "",
              markdown_table(s), "",
              f"Balanced accuracy {g.balanced_accuracy:.2f}; the paper: 0.81 average classification.", "",
+             probe_summary(s), "",
              "![static: rate over time](results/static/rate_over_time.png)",
+             "![static: single-frame probe](results/static/single_frame_probe.png)",
              "![static: state distribution](results/static/state_distribution.png)",
              "![static: PCA trajectories](results/static/pca_trajectories.png)", ""]
     notes = DOCS / "results_notes.md"
