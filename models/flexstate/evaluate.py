@@ -128,6 +128,8 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             # per action and processed frame t: hits of the HMM / the SVM, and how many sequences
             "hit_t": np.zeros((len(actions), T_max)), "bos_hit_t": np.zeros((len(actions), T_max)),
             "n_t": np.zeros((len(actions), T_max))} for g in grid}
+    if probe_positions < 1:
+        raise ValueError(f"probe_positions={probe_positions}: need at least 1 (the last frame)")
     positions = np.linspace(0.0, 1.0, probe_positions) if probe_positions > 1 else np.ones(1)
     probe_pred: list[list[str]] = [[] for _ in positions]
     probe_truth: list[str] = []
@@ -142,14 +144,13 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
         tr_labels = [labels[i] for i in train]
         shapemes = fit_codebook(tr_feats, cfg_split)
         sh_all = {i: shapeme_histograms(features[i].descriptors, shapemes) for i in train + test}
-        last_svm = LastFrameSVM().fit(np.stack([_last_valid(sh_all[i], features[i].missing) for i in train]),
-                                      tr_labels)
-        last_pred = last_svm.predict(np.stack([_last_valid(sh_all[i], features[i].missing) for i in test]))
         probe_truth += [labels[i] for i in test]
         for k, pos in enumerate(positions):
             at = {i: _valid_at(sh_all[i], features[i].missing, pos) for i in train + test}
             svm = LastFrameSVM().fit(np.stack([at[i] for i in train]), tr_labels)
-            probe_pred[k] += [str(p) for p in svm.predict(np.stack([at[i] for i in test]))]
+            pred = svm.predict(np.stack([at[i] for i in test]))
+            probe_pred[k] += [str(p) for p in pred]
+        last_pred = pred    # the positions end at 1: the last frame with evidence, the paper's baseline
         # Depends on the shapemes only, like the last-frame SVM: once per split, not per (R, Q).
         dtw = NearestSequenceDTW().fit([_valid(sh_all[i], features[i].missing) for i in train], tr_labels)
         dtw_pred = dtw.predict([_valid(sh_all[i], features[i].missing) for i in test])
@@ -212,10 +213,6 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
 def _valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
     """The frames with evidence (all of them if none has any, so DTW has something)."""
     return sh[~missing] if (~missing).any() else sh
-
-
-def _last_valid(sh: np.ndarray, missing: np.ndarray) -> np.ndarray:
-    return _valid_at(sh, missing, 1.0)
 
 
 def _valid_at(sh: np.ndarray, missing: np.ndarray, position: float) -> np.ndarray:
