@@ -79,6 +79,10 @@ class Evaluation:
     single_frame_positions: list[float] = field(default_factory=list)
     single_frame_rate: list[float] = field(default_factory=list)    # balanced, per position
 
+    def best(self) -> int:
+        """Index in ``grid`` of the (R, Q) with the highest HMM balanced accuracy."""
+        return int(np.argmax([g.balanced_accuracy for g in self.grid]))
+
     def best_single_frame(self) -> tuple[float, float] | None:
         """(position, balanced rate) of the most telling single frame, if probed."""
         if not self.single_frame_rate:
@@ -251,7 +255,7 @@ def probe_summary(ev: Evaluation) -> str:
     best = ev.best_single_frame()
     if best is None:
         return "Single-frame probe: not run."
-    g = max(ev.grid, key=lambda r: r.balanced_accuracy)
+    g = ev.grid[ev.best()]
     return (f"Single-frame probe (an SVM on one frame's shapeme histogram, at {len(ev.single_frame_rate)} "
             f"relative positions): the most telling frame is at position {best[0]:.2f} of the sequence "
             f"with balanced rate {best[1]:.2f}, the last frame {ev.single_frame_rate[-1]:.2f}; "
@@ -268,6 +272,21 @@ def _pyplot():
     return plt
 
 
+def _save_rate_plot(plt: Any, fig: Any, ax: Any, ev: Evaluation, path: Path, *, xlabel: str,
+                    title: str) -> Path:
+    """The common part of the balanced-rate plots: chance line, axes, legend, file."""
+    ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("balanced classification rate")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{title} ({ev.repeats} random splits)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path:
     """Paper Fig. 9: classification rate over time, HMM vs the bag-of-states SVM. Balanced
     (the mean of the per-action rates), so an unequal class mix does not pass for skill."""
@@ -278,16 +297,8 @@ def plot_rate_over_time(ev: Evaluation, path: Path, grid_index: int = 0) -> Path
     fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
     ax.plot(t, g.rate_over_time, label=f"HMM (R={g.n_states}, Q={g.n_components})", lw=2)
     ax.plot(t, g.bos_rate_over_time, label="bag-of-states SVM", lw=1.5, ls="--")
-    ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
-    ax.set_xlabel("source frame")
-    ax.set_ylabel("balanced classification rate")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"Classification rate over time ({ev.repeats} random splits)")
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_rate_plot(plt, fig, ax, ev, path, xlabel="source frame",
+                           title="Classification rate over time")
 
 
 def plot_single_frame_probe(ev: Evaluation, path: Path) -> Path:
@@ -295,22 +306,15 @@ def plot_single_frame_probe(ev: Evaluation, path: Path) -> Path:
     each relative position of the sequence, beside the HMM's final rate (best (R, Q))."""
     plt = _pyplot()
 
-    g = max(ev.grid, key=lambda r: r.balanced_accuracy)
+    g = ev.grid[ev.best()]
     fig, ax = plt.subplots(figsize=(6.4, 3.4), dpi=110)
     ax.plot(ev.single_frame_positions, ev.single_frame_rate, marker="o", ms=3, lw=1.5,
             label="single-frame SVM at that position")
     ax.axhline(g.balanced_accuracy, color="C3", lw=1.5,
                label=f"HMM on the whole sequence (R={g.n_states}, Q={g.n_components})")
-    ax.axhline(1 / len(ev.actions), color="grey", lw=1, ls=":", label="chance")
-    ax.set_xlabel("relative position in the sequence (0 = first frame, 1 = last)")
-    ax.set_ylabel("balanced classification rate")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"Single-frame probe ({ev.repeats} random splits)")
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_rate_plot(plt, fig, ax, ev, path,
+                           xlabel="relative position in the sequence (0 = first frame, 1 = last)",
+                           title="Single-frame probe")
 
 
 def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeatures],
@@ -370,7 +374,7 @@ def write_report(ev: Evaluation, features: Sequence[SequenceFeatures], labels: S
     """Write results.md, results.json and the three PNG figures into ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    best = int(np.argmax([g.balanced_accuracy for g in ev.grid]))
+    best = ev.best()
     g = ev.grid[best]
     full = fit_from_features(features, labels, config.replace(n_states=g.n_states, n_components=g.n_components),
                              actions=ev.actions)

@@ -80,7 +80,6 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     assert len(g["rate_over_time"]) == 25
     assert "| (3,2) |" in (out_dir / "results.md").read_text()
     assert len(res["single_frame_rate"]) == len(res["single_frame_positions"]) == 21
-    assert res["single_frame_rate"][-1] == g["last_frame_svm_balanced_accuracy"]
     assert "Single-frame probe" in (out_dir / "results.md").read_text()
     # results.json reads back into the same Evaluation: its table is the one in results.md.
     from flexstate.evaluate import Evaluation, markdown_table

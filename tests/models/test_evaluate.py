@@ -21,8 +21,13 @@ def _sequence(action: str, rng: np.random.Generator) -> SequenceFeatures:
         which[lo:hi + 1] = 2
     else:
         which[lo:hi + 1] = rng.integers(0, 2, size=(hi + 1 - lo, M))
-    desc = centres[which] + rng.normal(0, 0.3, (T, M, D))
-    return SequenceFeatures(desc.astype(np.float32), np.zeros(T, bool), np.arange(T))
+    # Two frames without evidence at the end (too few edge points in the pipeline). Their
+    # contents would give the action away; the probe must skip them, as the filter does.
+    which = np.concatenate([which, np.full((2, M), 2 if action == "b" else 0)])
+    desc = centres[which] + rng.normal(0, 0.3, (T + 2, M, D))
+    missing = np.zeros(T + 2, bool)
+    missing[-2:] = True
+    return SequenceFeatures(desc.astype(np.float32), missing, np.arange(T + 2))
 
 
 def test_single_frame_probe_finds_the_telling_moment_and_ends_at_the_last_frame_baseline():
@@ -36,8 +41,8 @@ def test_single_frame_probe_finds_the_telling_moment_and_ends_at_the_last_frame_
     assert rate[(pos <= 0.25) | (pos >= 0.75)].mean() <= 0.7          # chance is 0.5
     best_pos, best_rate = ev.best_single_frame()
     assert 0.4 <= best_pos <= 0.6 and best_rate == rate.max()
-    # Position 1 is the last frame with evidence: the same SVM on the same frames as the baseline.
-    assert rate[-1] == ev.grid[0].last_frame_svm_balanced_accuracy
+    # Position 1 is the last frame *with evidence*, not the telling missing ones after it.
+    assert rate[-1] <= 0.8 and ev.grid[0].last_frame_svm_balanced_accuracy == rate[-1]
     assert f"position {best_pos:.2f}" in probe_summary(ev)
     # It survives the JSON round trip of results.json.
     back = Evaluation.from_dict(ev.to_dict())
