@@ -33,7 +33,7 @@ from flexstate.errors import FlexstateError
 from . import wire
 from ._session import NoAnswerError, decode, query_one
 from ._view import Style, format_belief, format_decision, format_table
-from .zenoh_args import DEFAULT_ENDPOINT
+from .zenoh_args import DEFAULT_ENDPOINT, free_port
 
 __all__ = ["HELP", "add_arguments", "run", "DaemonProcess", "pick_endpoint", "summary_table"]
 
@@ -92,9 +92,7 @@ def pick_endpoint(endpoint: str) -> tuple[str, bool]:
         return endpoint, False
     if _port_free(host, int(port)):
         return endpoint, False
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}", True
+    return f"tcp/{host}:{free_port(host)}", True
 
 
 class DaemonProcess:

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
+import socket
+from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "zenoh_config"]
+__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "free_port", "zenoh_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -71,3 +74,32 @@ def zenoh_config(args: argparse.Namespace | None = None, *, role: str = "client"
             raise ValueError(f"--cfg {entry!r}: expected KEY:VALUE")
         conf.insert_json5(key, value)
     return conf
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default; other kernels use 49152-65535, also inside
+
+
+def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
+    """A TCP port on ``host`` that nobody holds now, chosen outside the kernel's ephemeral range.
+
+    Why not bind port 0: the kernel then hands out an ephemeral port, the same pool it draws
+    the local ports of outgoing connections from. Between choosing the port and the daemon
+    binding it, any connection on the machine may take it -- even the client that is
+    retrying to reach the not-yet-listening daemon (a TCP self-connect on loopback). Ports
+    below the ephemeral range are only ever taken by an explicit bind.
+    """
+    lo, _ = _ephemeral_range()
+    candidates = range(10000, lo) if lo > 11000 else range(61000, 65536)
+    for port in random.sample(candidates, min(tries, len(candidates))):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        return port
+    raise OSError(f"no free TCP port on {host} among {tries} tried")

@@ -11,7 +11,6 @@ early decision fires at the ``decide_at``-th processed frame for the more probab
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 import zlib
@@ -22,13 +21,12 @@ import zenoh
 from zenoh import ext
 
 from flexstate_clients import wire
+from flexstate_clients.zenoh_args import free_port
 
 
 def free_endpoint() -> str:
     """A loopback TCP endpoint on a port nobody listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def peer_config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:

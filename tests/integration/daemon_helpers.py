@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -36,17 +35,12 @@ from synthetic import ACTIONS, SHAPE, TINY_CONFIG, ellipse_sequence, train_tiny_
 
 from flexstate_clients import wire  # noqa: E402
 from flexstate_clients.wire import Keys  # noqa: E402
+from flexstate_clients.zenoh_args import free_port  # noqa: E402
 
 __all__ = ["free_port", "client_conf", "DaemonProc", "start_daemon", "send_sequence", "Collector",
            "ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence", "train_tiny_model"]
 
 STARTUP_TIMEOUT_S = 30.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def client_conf(endpoint: str) -> Any:

@@ -13,12 +13,7 @@ from pathlib import Path
 import pytest
 from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
+from flexstate_clients.zenoh_args import free_port
 
 N_FRAMES = 40
 PLAN = [("heighten", 701), ("widen", 702), ("widen", 703)]
@@ -53,6 +48,9 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     assert f"tcp/127.0.0.1:{taken} is taken" in out
     used = int(re.search(r"daemon up on tcp/127\.0\.0\.1:(\d+)", out).group(1))
     assert used != taken
+    # The replacement comes from below the ephemeral range: no outgoing connection can take it
+    # between the demo choosing it and the daemon binding it.
+    assert used < int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
 
     # Live beliefs (bars per action) and decisions, then one summary row per sequence.
     assert re.search(r"^cam0 replay-\S+ f\s*\d+ .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out

@@ -4,7 +4,6 @@ daemon (peer, subprocess) <- router (a router-mode session) <- replay/query (cli
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -12,12 +11,7 @@ from pathlib import Path
 import zenoh
 from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
+from flexstate_clients.zenoh_args import free_port
 
 N_FRAMES = 30
 
