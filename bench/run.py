@@ -475,10 +475,10 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
     """
     import resource
     import signal
-    import socket
     import uuid
 
     from flexstate.persist import save_model
+    from flexstate_clients.zenoh_args import free_port
 
     seconds = int(seconds or (10 if quick else 60))
     n_frames = 500                          # per sequence; two sequences = 1 s at 1000 Hz
@@ -500,10 +500,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
         save_model(model, model_path)
         data = write_dataset(tmp_path / "data", 1, n_frames, 256, seed=900)
         for stride, busy_poll in runs:
-            with socket.socket() as sock:
-                sock.bind(("127.0.0.1", 0))
-                port = sock.getsockname()[1]
-            endpoint = f"tcp/127.0.0.1:{port}"
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
             prefix = f"bench{uuid.uuid4().hex[:6]}"
             log = open(tmp_path / f"daemon-{stride}-{int(busy_poll)}.log", "wb")
             daemon = subprocess.Popen(
