@@ -31,7 +31,10 @@ def test_signal_mid_episode_publishes_final_decision_and_exits_0(daemon, sig: in
         rc = daemon.proc.wait(timeout=10)
         elapsed = time.monotonic() - t0
         final = col.wait_final("cut-short", timeout=2)
-        time.sleep(0.2)  # the token's deletion travels after the exit
+        # The token's deletion travels after the exit: wait for it rather than a fixed time.
+        t_end = time.monotonic() + 5
+        while alive_events[-1:] != [zenoh.SampleKind.DELETE] and time.monotonic() < t_end:
+            time.sleep(0.01)
 
     assert rc == 0, daemon.log()[-2000:]
     assert elapsed < 2.0
