@@ -160,6 +160,7 @@ class Keys:
         self.decision = f"{base}/decision"
         self.status = f"{base}/status"
         self.alive = f"{base}/alive"
+        self.recorder = f"{base}/recorder"     # liveliness: a ``flexstate record`` is listening
 
     @staticmethod
     def any_cam(prefix: str, what: str) -> str:

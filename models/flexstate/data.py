@@ -16,7 +16,7 @@ import numpy as np
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
-           "read_frames", "source_fps", "is_sequence", "write_video"]
+           "read_frames", "source_fps", "is_sequence", "VideoWriter", "write_video"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -163,21 +163,46 @@ def source_fps(path: str | os.PathLike) -> float | None:
     return float(fps) if fps and fps > 0 else None
 
 
+class VideoWriter:
+    """Grey uint8 frames of one shape, one at a time, to a lossless FFV1 AVI at ``fps`` (read
+    back bit-identical by ``read_frames``). OpenCV drops a frame of another size without an
+    error, so the shape is checked here."""
+
+    def __init__(self, path: str | Path, fps: float, shape: tuple[int, int]) -> None:
+        self.path = Path(path)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.n_frames = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        h, w = self.shape
+        self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps),
+                                       (w, h), isColor=False)
+        if not self._writer.isOpened():
+            raise DatasetError(f"{self.path}: OpenCV cannot open an {_FOURCC} video writer here")
+
+    def write(self, frame: np.ndarray) -> None:
+        if frame.shape != self.shape or frame.dtype != np.uint8:
+            raise DatasetError(f"{self.path}: frame {frame.shape} {frame.dtype}, this video holds "
+                               f"{self.shape} uint8")
+        self._writer.write(np.ascontiguousarray(frame))
+        self.n_frames += 1
+
+    def close(self) -> None:
+        self._writer.release()
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     """Write ``(T, H, W)`` uint8 grey frames to ``path`` as lossless FFV1 AVI at ``fps``
     (read back bit-identical by ``read_frames``); returns the path."""
     frames = np.asarray(frames)
     if frames.ndim != 3 or frames.dtype != np.uint8 or len(frames) == 0:
         raise DatasetError(f"{path}: need (T, H, W) uint8 frames, got {frames.shape} {frames.dtype}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames.shape[1:]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps), (w, h), isColor=False)
-    if not writer.isOpened():
-        raise DatasetError(f"{path}: OpenCV cannot open an {_FOURCC} video writer here")
-    try:
+    with VideoWriter(path, fps, frames.shape[1:]) as writer:
         for frame in frames:
-            writer.write(np.ascontiguousarray(frame))
-    finally:
-        writer.release()
-    return path
+            writer.write(frame)
+    return writer.path

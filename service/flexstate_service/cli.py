@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "sub": "flexstate_clients.sub",
     "query": "flexstate_clients.query",
     "replay": "flexstate_clients.replay",
+    "record": "flexstate_clients.record",
 }
 
 

@@ -9,7 +9,7 @@ import pytest
 
 MODULES = ["flexstate_clients.sub", "flexstate_clients.query", "flexstate_clients.replay",
            "flexstate_clients.demo", "flexstate_clients._session", "flexstate_clients._view",
-           "flexstate_clients.wire", "flexstate_clients.zenoh_args"]
+           "flexstate_clients.wire", "flexstate_clients.zenoh_args", "flexstate_clients.record"]
 
 # Poisoning sys.modules makes any `import cv2` / `import sklearn` raise ImportError.
 POISON = """

@@ -1,0 +1,209 @@
+"""The recorder's logic (``Recorder``) fed by hand: which frame lands in which video, and
+what is refused. The whole command over real Zenoh is in tests/integration/test_record_e2e.py."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexstate.data import find_dataset, read_frames
+from flexstate_clients import wire
+from flexstate_clients.record import Recorder
+
+H, W = 24, 32
+MS = 1_000_000  # ns
+
+
+def frame(i: int, shape: tuple[int, int] = (H, W)) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    return rng.integers(0, 256, size=shape, dtype=np.uint8)
+
+
+class Feed:
+    """Drives a Recorder on a fake arrival clock (seconds) and a sender clock (ns)."""
+
+    def __init__(self, root: Path, **kw) -> None:
+        self.rec = Recorder(root, grace_s=0.5, **kw)
+        self.now = 0.0
+
+    def ep(self, kind: str, episode: str, t_ns: int | None, label: str | None = None) -> bool:
+        msg = {"v": wire.VERSION, "kind": kind, "episode": episode}
+        if t_ns is not None:
+            msg["t_ns"] = t_ns
+        if label is not None:
+            msg["label"] = label
+        return self.rec.on_episode(wire.pack(msg), self.now)
+
+    def fr(self, seq: int, t_ns: int, pixels: np.ndarray | None = None) -> bool:
+        px = frame(seq) if pixels is None else pixels
+        return self.rec.on_frame(px.tobytes(), wire.frame_meta(seq, t_ns, *px.shape), self.now)
+
+    def wait(self, s: float) -> list[dict]:
+        self.now += s
+        return self.rec.poll(self.now)
+
+
+def test_frames_land_in_their_episode_by_capture_time_whatever_the_arrival_order(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    # Frames 0-4 are captured before the start (t=10 ms) and 5-14 inside; 15-19 after the end
+    # (t=25 ms). The start arrives after frames 5-7, the end before frames 13-19: the
+    # capture clock decides, not the arrival order.
+    for seq in range(8):
+        f.fr(seq, (5 + seq) * MS)
+    assert f.ep("start", "ep-1", 10 * MS, label="fold")
+    for seq in range(8, 13):
+        f.fr(seq, (5 + seq) * MS)
+    assert f.ep("end", "ep-1", 20 * MS)
+    for seq in range(13, 20):
+        f.fr(seq, (5 + seq) * MS)
+    assert f.wait(0.6) == []               # frames placed; the end has not waited 2 x grace yet
+    done = f.wait(0.5)
+    assert [d["path"] for d in done] == ["fold/ep-1.avi"]
+    video = read_frames(tmp_path / "fold" / "ep-1.avi")
+    assert np.array_equal(video, np.stack([frame(s) for s in range(5, 15)]))  # bit-identical
+    entry = done[0]
+    assert (entry["frames"], entry["first_seq"], entry["last_seq"], entry["seq_gaps"]) == (10, 5, 14, 0)
+    assert entry["fps"] == pytest.approx(1000.0)   # 1 ms between captures
+    c = f.rec.counters
+    assert (c["received"], c["recorded"], c["outside_episode"], c["bad"]) == (20, 10, 10, 0)
+
+
+def test_the_folder_is_a_dataset_with_the_labels_as_actions(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    t = 0
+    for i, label in enumerate(["widen", "heighten", "widen", None]):
+        t += 10 * MS
+        f.ep("start", f"run {i}/x", t, label=label)   # ids with a space and a slash
+        for k in range(40):                             # more than the rate probe
+            t += 2 * MS
+            f.fr(i * 100 + k, t)
+        t += MS
+        f.ep("end", f"run {i}/x", t)
+    f.wait(2.0)
+    rec = f.rec.close()
+    assert rec == []
+    ds = find_dataset(tmp_path)
+    assert ds.actions == ("heighten", "unlabelled", "widen")
+    assert sorted(s.path.name for s in ds.sequences) == ["run_0_x.avi", "run_1_x.avi", "run_2_x.avi",
+                                                         "run_3_x.avi"]
+    manifest = json.loads((tmp_path / "recording.json").read_text())
+    assert [s["label"] for s in manifest["sequences"]] == ["widen", "heighten", "widen", None]
+    assert all(s["frames"] == 40 and s["fps"] == pytest.approx(500.0) for s in manifest["sequences"])
+    assert manifest["counters"]["recorded"] == 160
+    for s in manifest["sequences"]:
+        first = s["first_seq"]
+        got = read_frames(tmp_path / s["path"])
+        assert np.array_equal(got, np.stack([frame(first + k) for k in range(40)]))
+
+
+def test_holes_in_the_numbering_are_counted_and_a_seq_going_back_is_refused(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "e", 0, label="a")
+    for seq, t in [(0, 1), (1, 2), (4, 3), (3, 4), (5, 5), (9, 6)]:
+        f.fr(seq, t * MS)
+    f.ep("end", "e", 10 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert done[0]["frames"] == 5 and done[0]["seq_gaps"] == 2 + 0 + 3
+    assert f.rec.counters["bad_reasons"] == {"seq": 1}
+    assert [s for s in range(10) if any(np.array_equal(x, frame(s)) for x in
+                                        read_frames(tmp_path / "a" / "e.avi"))] == [0, 1, 4, 5, 9]
+
+
+def test_bad_frames_and_messages_are_counted_and_lose_nothing(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    assert not f.rec.on_episode(b"\xc1 not msgpack", 0.0)
+    assert not f.ep("end", "nobody", 1 * MS)                       # end without a start
+    assert f.ep("start", "e", 2 * MS, label="a")
+    assert not f.ep("start", "older", 1 * MS)                      # goes back in time
+    assert not f.rec.on_frame(b"\x00" * 10, wire.frame_meta(0, 3 * MS, H, W), 0.0)  # wrong size
+    assert not f.rec.on_frame(frame(0).tobytes(), None, 0.0)       # no metadata
+    assert f.fr(1, 3 * MS) and f.fr(2, 4 * MS, frame(2, (H + 1, W)))  # shape changes mid-episode
+    assert f.fr(3, 5 * MS)
+    f.ep("end", "e", 9 * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    c = f.rec.counters
+    assert c["control_rejected"] == 3 and c["bad"] == 3
+    assert c["bad_reasons"] == {"meta": 2, "shape": 1}
+    assert np.array_equal(read_frames(tmp_path / "a" / "e.avi"), np.stack([frame(1), frame(3)]))
+
+
+def test_an_episode_open_at_the_stop_is_not_kept_unless_asked(tmp_path: Path) -> None:
+    for keep in (False, True):
+        root = tmp_path / str(keep)
+        f = Feed(root, keep_incomplete=keep)
+        f.ep("start", "cut", 0, label="a")
+        for seq in range(50):
+            f.fr(seq, (seq + 1) * MS)
+        f.wait(0.1)
+        f.rec.close()
+        files = sorted(p.name for p in (root / "a").iterdir())
+        manifest = json.loads((root / "recording.json").read_text())
+        if keep:
+            assert files == ["cut.avi"] and len(read_frames(root / "a" / "cut.avi")) == 50
+            assert manifest["sequences"][0]["complete"] is False
+        else:
+            assert files == [] and manifest["sequences"] == []   # no partial file left behind
+            assert manifest["counters"]["discarded"] == 50
+
+
+def test_a_video_being_written_is_hidden_until_its_episode_ends(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "e", 0, label="a")
+    for seq in range(40):
+        f.fr(seq, (seq + 1) * MS)
+    f.wait(0.6)                                       # placed: the writer is open
+    names = [p.name for p in (tmp_path / "a").iterdir()]
+    assert names == [".e.part.avi"]
+    with pytest.raises(Exception, match="no sequence|no action"):
+        find_dataset(tmp_path, min_actions=1)         # nothing a trainer would read yet
+    f.ep("end", "e", 50 * MS)
+    f.wait(1.1)
+    assert [p.name for p in (tmp_path / "a").iterdir()] == ["e.avi"]
+
+
+def test_a_second_recording_into_the_same_folder_does_not_overwrite(tmp_path: Path) -> None:
+    for run in range(2):
+        f = Feed(tmp_path)
+        f.ep("start", "e", 0, label="a")
+        for seq in range(3):
+            f.fr(seq + 10 * run, (seq + 1) * MS)
+        f.ep("end", "e", 10 * MS)
+        f.wait(1.0)
+        f.wait(1.0)
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["e-1.avi", "e.avi"]
+    assert np.array_equal(read_frames(tmp_path / "a" / "e-1.avi")[0], frame(10))
+
+
+def test_episode_messages_without_time_apply_where_they_arrive(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.fr(0, 1 * MS)
+    f.ep("start", "e", None, label="a")   # after frame 0 in the stream
+    f.fr(1, 2 * MS)
+    f.fr(2, 3 * MS)
+    f.ep("end", "e", None)                # after frame 2
+    f.fr(3, 4 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert (done[0]["first_seq"], done[0]["last_seq"]) == (1, 2)
+    assert f.rec.counters["outside_episode"] == 2
+
+
+@pytest.mark.parametrize("flags", [["--episodes", "0"], ["--duration", "-1"], ["--fps", "0"],
+                                   ["--grace", "-0.1"]])
+def test_bad_flags_are_one_clear_error(tmp_path: Path, capsys, flags: list[str]) -> None:
+    from flexstate_service.cli import main
+
+    assert main(["record", "-o", str(tmp_path / "out"), *flags]) == 2
+    assert "--episodes, --duration and --fps must be > 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()        # refused before anything is written
+
+
+def test_an_output_that_is_a_file_is_refused(tmp_path: Path, capsys) -> None:
+    from flexstate_service.cli import main
+
+    (tmp_path / "f").write_text("")
+    assert main(["record", "-o", str(tmp_path / "f")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
