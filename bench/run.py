@@ -15,6 +15,8 @@ Sections (``--only`` takes a comma-separated subset):
   on the same model (one hmmlearn HMM per action); the results must agree.
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
+- ``record``: the recorder per frame beside the FFV1 writer alone, and ``flexstate record``
+  beside the daemon at 1000 Hz (every frame written? CPU of each).
 - ``daemon``: ``flexstate serve`` fed at 1000 Hz over Zenoh by ``flexstate replay``, 60 s,
   without and with decimation (sleeping between frames), and without decimation with
   ``--busy-poll``: drops, latency and its histogram, CPU per process, resident set.
@@ -54,7 +56,7 @@ from frames import ACTIONS, cloth_frames, cloth_sequence, write_dataset  # noqa:
 from plain import plain_frame_log_emission  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SECTIONS = ("features", "gmm", "filter", "score", "train", "daemon")
+SECTIONS = ("features", "gmm", "filter", "score", "train", "daemon", "record")
 
 
 # -- timing ------------------------------------------------------------------------------------
@@ -111,6 +113,10 @@ class Report:
         for r in self.rows:
             ratio = ", ".join(f"{v:.1f}x vs {k}" for k, v in r.get("ratio", {}).items())
             tgt = f"  [target {r['target']}]" if "target" in r else ""
+            if "recorded" in r:
+                ratio = (f"recorded {r['recorded']}/{r['sent']}, seq gaps {r['seq_gaps']}, daemon "
+                         f"dropped {r['dropped']}; CPU cores: recorder {r['recorder_cpu_cores']:.2f}, "
+                         f"daemon {r['daemon_cpu_cores']:.2f}")
             if r["section"] == "daemon":
                 ratio = (f"dropped {r['dropped']}, rejected {r['rejected']}; CPU cores: daemon "
                          f"{r['daemon_cpu_cores']:.2f}, replay {r['replay_cpu_cores']:.2f}; RSS "
@@ -459,6 +465,29 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
             internal_seconds=summary["seconds"])
 
 
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) a process has used, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _proc_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _serve(model_path: Path, endpoint: str, prefix: str, stride: int, busy_poll: bool,
+           log) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
+         "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
+         "--stride", str(stride), "--log-level", "warning",
+         *(["--busy-poll"] if busy_poll else [])],
+        stdout=log, stderr=subprocess.STDOUT)
+
+
 def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                  runs: tuple[tuple[int, bool], ...] = ((1, False), (3, False), (1, True))) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
@@ -482,17 +511,6 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
 
     seconds = int(seconds or (10 if quick else 60))
     n_frames = 500                          # per sequence; two sequences = 1 s at 1000 Hz
-    tick = os.sysconf("SC_CLK_TCK")
-
-    def proc_cpu(pid: int) -> float:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / tick        # utime + stime
-
-    def proc_rss_mb(pid: int) -> float:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-        return float("nan")
 
     with tempfile.TemporaryDirectory(prefix="flexstate-bench-daemon-") as tmp:
         tmp_path = Path(tmp)
@@ -503,18 +521,13 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             prefix = f"bench{uuid.uuid4().hex[:6]}"
             log = open(tmp_path / f"daemon-{stride}-{int(busy_poll)}.log", "wb")
-            daemon = subprocess.Popen(
-                [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
-                 "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
-                 "--stride", str(stride), "--log-level", "warning",
-                 *(["--busy-poll"] if busy_poll else [])],
-                stdout=log, stderr=subprocess.STDOUT)
+            daemon = _serve(model_path, endpoint, prefix, stride, busy_poll, log)
             tag = f"{stride}{'-busy' if busy_poll else ''}"
             report_path = tmp_path / f"report-{tag}.json"
             replay_out = open(tmp_path / f"replay-{tag}.log", "w")
             try:
                 time.sleep(2.0)                       # imports and model load; replay waits too
-                rss0, cpu0, t0 = proc_rss_mb(daemon.pid), proc_cpu(daemon.pid), time.perf_counter()
+                rss0, cpu0, t0 = _proc_rss_mb(daemon.pid), _proc_cpu(daemon.pid), time.perf_counter()
                 ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 replay = subprocess.Popen(
                     [sys.executable, "-m", "flexstate_service.cli", "replay", str(data),
@@ -528,10 +541,10 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                 while replay.poll() is None:
                     time.sleep(1.0)
                     if daemon.poll() is None:
-                        rss.append(proc_rss_mb(daemon.pid))
+                        rss.append(_proc_rss_mb(daemon.pid))
                 replay.wait()
                 wall = time.perf_counter() - t0
-                cpu_daemon = proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+                cpu_daemon = _proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
                 ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpu_replay = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
                 if replay.returncode != 0 or not report_path.exists():
@@ -572,6 +585,110 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                     wall_s=wall)
 
 
+def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) -> None:
+    """``flexstate record``. In process: the recorder's cost per 256x256 frame (validate, order
+    by capture time, lossless write) beside the FFV1 writer alone on the same frames. Live:
+    the recorder beside the daemon (decimation 3), both fed at 1000 Hz by the replay client:
+    did it write every frame, holes in the numbering, CPU of each process."""
+    import shutil
+    import signal
+    import uuid
+
+    import zenoh
+
+    from flexstate.data import VideoWriter
+    from flexstate.persist import save_model
+    from flexstate_clients import wire
+    from flexstate_clients.record import Recorder
+    from flexstate_clients.zenoh_args import free_port, zenoh_config
+
+    n = 200 if quick else 1000
+    frames = cloth_frames(n, 256, seed=5)
+    payloads = [f.tobytes() for f in frames]
+    metas = [wire.frame_meta(i, i * 1_000_000, 256, 256) for i in range(n)]
+    with tempfile.TemporaryDirectory(prefix="flexstate-bench-record-") as tmp:
+        tmp_path = Path(tmp)
+
+        def recorder() -> None:
+            out = tmp_path / "rec"
+            rec = Recorder(out, grace_s=0.0)
+            rec.on_episode(wire.episode_msg("start", "e", 0, "a"), 0.0)
+            for payload, meta in zip(payloads, metas, strict=True):
+                rec.on_frame(payload, meta, 0.0)
+                rec.poll(0.0)
+            rec.on_episode(wire.episode_msg("end", "e", n * 1_000_000), 0.0)
+            rec.close()
+            shutil.rmtree(out)
+
+        def writer_alone() -> None:
+            with VideoWriter(tmp_path / "alone.avi", 1000.0, (256, 256)) as w:
+                for f in frames:
+                    w.write(f)
+            (tmp_path / "alone.avi").unlink()
+
+        st = compare({"record": recorder, "writer": writer_alone}, rounds=2 if quick else 5, items=n)
+        rep.add("record", "Recorder: check, order, write a 256x256 frame", st["record"], "frame",
+                vs={"the FFV1 writer alone": st["writer"]})
+
+        seconds = int(seconds or (5 if quick else 30))
+        model_path = tmp_path / "bench.flexmodel"
+        save_model(model, model_path)
+        data = write_dataset(tmp_path / "data", 1, 500, 256, seed=900)   # 2 x 500 frames = 1 s
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        prefix = f"bench{uuid.uuid4().hex[:6]}"
+        out, report_path = tmp_path / "recorded", tmp_path / "report.json"
+        logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("daemon", "record", "replay")}
+        daemon = _serve(model_path, endpoint, prefix, 3, False, logs["daemon"])
+        rec = subprocess.Popen(
+            [sys.executable, "-m", "flexstate_service.cli", "record", "-o", str(out),
+             "--episodes", str(2 * seconds), "-e", endpoint, "--prefix", prefix, "--cam", "cam0"],
+            stdout=logs["record"], stderr=subprocess.STDOUT)
+        try:
+            keys = wire.Keys(prefix, "cam0")
+            with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as session:
+                t_end = time.monotonic() + 60
+                while not any(r.ok is not None for r in session.liveliness().get(keys.recorder, timeout=0.5)):
+                    if time.monotonic() > t_end or rec.poll() is not None:
+                        raise RuntimeError("the recorder did not come up: "
+                                           + (tmp_path / "record.log").read_text(errors="replace")[-2000:])
+                    time.sleep(0.2)
+            cpu_d0, cpu_r0 = _proc_cpu(daemon.pid), _proc_cpu(rec.pid)
+            replay = subprocess.run(
+                [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "-e", endpoint,
+                 "--prefix", prefix, "--cam", "cam0", "--rate", "1000", "--loop", str(seconds),
+                 "--report", str(report_path), "--quiet", "--connect-timeout", "30", "--settle", "5"],
+                stdout=logs["replay"], stderr=subprocess.STDOUT)
+            cpu_d = _proc_cpu(daemon.pid) - cpu_d0
+            cpu_r = _proc_cpu(rec.pid) - cpu_r0
+            rec.wait(60)
+            if replay.returncode != 0 or rec.returncode != 0:
+                raise RuntimeError(f"replay {replay.returncode}, record {rec.returncode}: "
+                                   + (tmp_path / "record.log").read_text(errors="replace")[-2000:])
+        finally:
+            for proc in (rec, daemon):
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+                    try:
+                        proc.wait(15)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+            for f in logs.values():
+                f.close()
+        r = json.loads(report_path.read_text())
+        m = json.loads((out / "recording.json").read_text())
+        active = (r.get("rate") or {}).get("send_s") or seconds
+        recorded = m["counters"]["recorded"]
+        lat = r["latency_ms"]
+        st = {"median_us": (lat["p50"] or float("nan")) * 1e3, "p99_us": (lat["p99"] or float("nan")) * 1e3,
+              "min_us": float("nan"), "per_s": recorded / active,
+              "cpu_median_us": cpu_r / max(recorded, 1) * 1e6, "n": recorded}
+        rep.add("record", f"record beside serve <- replay 1000 Hz, {seconds} s, decimation 3", st, "frame",
+                target="every frame written", sent=r["sent"], recorded=recorded,
+                seq_gaps=sum(x["seq_gaps"] for x in m["sequences"]), sequences=len(m["sequences"]),
+                dropped=r["dropped"], latency_ms=lat, recorder_cpu_cores=cpu_r / active,
+                daemon_cpu_cores=cpu_d / active, send_s=active)
+
+
 # -- main ---------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -600,7 +717,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     model = (bench_model(args.quick)
-             if set(only) & {"features", "gmm", "filter", "score", "daemon"} else None)
+             if set(only) & {"features", "gmm", "filter", "score", "daemon", "record"} else None)
     for section in only:
         # The hot paths run on each backend in turn; the alternatives are measured alongside.
         for be in (backends() if section in ("features", "filter", "score", "train") else [None]):
