@@ -626,9 +626,20 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
                     w.write(f)
             (tmp_path / "alone.avi").unlink()
 
-        st = compare({"record": recorder, "writer": writer_alone}, rounds=2 if quick else 5, items=n)
+        def png(level: int) -> Callable[[], None]:
+            def write() -> None:   # the other lossless format the datasets take: a frame folder
+                folder = tmp_path / f"png{level}"
+                folder.mkdir()
+                for i, f in enumerate(frames):
+                    cv2.imwrite(str(folder / f"{i:06d}.png"), f, [cv2.IMWRITE_PNG_COMPRESSION, level])
+                shutil.rmtree(folder)
+            return write
+
+        st = compare({"record": recorder, "writer": writer_alone, "png0": png(0), "png1": png(1)},
+                     rounds=2 if quick else 5, items=n)
         rep.add("record", "Recorder: check, order, write a 256x256 frame", st["record"], "frame",
-                vs={"the FFV1 writer alone": st["writer"]})
+                vs={"the FFV1 writer alone": st["writer"], "PNG level 0": st["png0"],
+                    "PNG level 1": st["png1"]})
 
         seconds = int(seconds or (5 if quick else 30))
         model_path = tmp_path / "bench.flexmodel"
