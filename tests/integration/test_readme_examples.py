@@ -1,0 +1,75 @@
+"""The README's Python examples, run as written against the real daemon (only the endpoint,
+the prefix and the camera are the test's own, and ``camera`` is a list of frames)."""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+from daemon_helpers import Collector, ellipse_sequence
+
+README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+
+
+def _python_block(after: str) -> str:
+    """The first ```python block after the text ``after``."""
+    tail = README[README.index(after):]
+    return re.search(r"```python\n(.*?)```", tail, re.S).group(1)
+
+
+def _aimed_at(code: str, daemon) -> str:
+    for old, new in (('"flexstate", "cam0"', f'"{daemon.prefix}", "{daemon.cam}"'),
+                     ("tcp/127.0.0.1:7447", daemon.endpoint)):
+        assert code.count(old) == 1, old      # the example still looks the way this test expects
+        code = code.replace(old, new)
+    return code
+
+
+def test_the_frame_publisher_example_gets_a_final_decision(daemon) -> None:
+    code = _aimed_at(_python_block("Frames from a program of your own"), daemon)
+    frames = ellipse_sequence("widen", 40, seed=21)
+    col = Collector()
+    with daemon.session() as s:
+        col.subscribe(s, daemon.keys)
+        daemon.status(s)
+        exec(compile(code, "README.md", "exec"), {"camera": list(frames)})
+        final = col.wait_final("fold-001", timeout=10)
+        st = daemon.status(s)
+    assert final is not None, daemon.log()[-2000:]
+    assert final["label"] == "success" and final["reason"] == "end"
+    stride = st["config"]["stride"]
+    assert final["n_processed"] == len(range(0, len(frames), stride))
+    assert len(col.beliefs_of("fold-001")) == final["n_processed"]
+    assert st["counters"]["bad"] == 0
+
+
+def test_the_subscriber_example_prints_decisions(daemon) -> None:
+    import subprocess
+    import sys
+    import threading
+
+    from daemon_helpers import send_sequence
+
+    code = _aimed_at(_python_block("A minimal subscriber of your own"), daemon)
+    # The example loops over the subscriber for ever: a process of its own, stopped at the end.
+    proc = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
+    try:
+        with daemon.session() as s:
+            daemon.status(s)
+            t_end = time.monotonic() + 20
+            while time.monotonic() < t_end and not lines and proc.poll() is None:
+                # Episodes until one decision reaches the example (it may still be starting).
+                send_sequence(s, daemon.keys, ellipse_sequence("heighten", 30, seed=22),
+                              f"sub-{time.time_ns()}", label="heighten")
+                time.sleep(0.5)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert lines, proc.stderr.read()
+    episode, kind, action, probability, frame = lines[0].split()
+    assert episode.startswith("sub-") and kind in ("early", "final")
+    assert action in ("heighten", "widen") and 0 <= float(probability) <= 1 and int(frame) >= 0
