@@ -111,8 +111,10 @@ class Recorder:
         if msg["kind"] == "start":
             if t < self.t_finished or any(e.t_start >= t for e in self.episodes):
                 return self._reject_control(f"start of {msg['episode']!r} is not after the last episode")
+            if open_ep is not None and open_ep.id == msg["episode"]:
+                return self._reject_control(f"a second start of {msg['episode']!r}")
             if open_ep is not None:   # a start ends the open episode, as in the daemon
-                open_ep.t_end, open_ep.end_arrival, open_ep.ended_by = t, now, "next_start"
+                open_ep.t_end, open_ep.end_arrival, open_ep.ended_by = t, now, "superseded"
             self.episodes.append(_Episode(msg["episode"], msg.get("label"), t))
             return True
         if open_ep is None or open_ep.id != msg["episode"] or t < open_ep.t_start:
@@ -128,7 +130,7 @@ class Recorder:
             return self._bad("meta", str(exc))
         seq, t = meta["seq"], meta["t_capture_ns"]
         self.t_latest = max(self.t_latest, t)
-        frame = np.frombuffer(payload, dtype=np.uint8).reshape(meta["shape"]).copy()
+        frame = np.frombuffer(payload, dtype=np.uint8).reshape(meta["shape"])  # a view: payload is kept
         self.held.append((now, seq, t, frame))
         return True
 

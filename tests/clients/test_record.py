@@ -207,3 +207,18 @@ def test_an_output_that_is_a_file_is_refused(tmp_path: Path, capsys) -> None:
     (tmp_path / "f").write_text("")
     assert main(["record", "-o", str(tmp_path / "f")]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_a_start_ends_the_open_episode_and_a_repeated_start_is_refused(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "a", 0, label="x")
+    f.fr(0, 1 * MS)
+    assert not f.ep("start", "a", 2 * MS)          # the same episode again: refused, as in the daemon
+    f.fr(1, 3 * MS)
+    assert f.ep("start", "b", 4 * MS, label="x")   # no end for "a": "b" supersedes it
+    f.fr(2, 5 * MS)
+    f.ep("end", "b", 6 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert [(d["episode"], d["frames"], d["ended_by"]) for d in done] == [("a", 2, "superseded"),
+                                                                         ("b", 1, "end")]
+    assert f.rec.counters["control_rejected"] == 1
