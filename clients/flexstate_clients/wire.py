@@ -131,6 +131,7 @@ SCHEMA_DECISION = "flexstate.decision.v1"
 SCHEMA_STATUS = "flexstate.status.v1"
 
 MAX_FRAME_SIDE = 4096
+INT64_LIMIT = 2**63      # msgpack carries integers up to 2**64 - 1; seq and times are int64 here
 MSGPACK_ENCODING = "application/msgpack"
 
 COUNTERS = ("received", "decimated", "dropped", "bad", "processed", "published",
@@ -197,10 +198,11 @@ def check_frame_meta(attachment: bytes | None, payload_len: int) -> dict[str, An
         raise WireError("frame: no attachment (metadata with seq, t_capture_ns, shape)")
     meta = unpack(attachment, SCHEMA_FRAME)
     seq, t, shape, dtype = meta.get("seq"), meta.get("t_capture_ns"), meta.get("shape"), meta.get("dtype")
-    if not isinstance(seq, int) or seq < 0:
-        raise WireError(f"frame: seq={seq!r} must be a non-negative integer")
-    if not isinstance(t, int):
-        raise WireError(f"frame: t_capture_ns={t!r} must be an integer")
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < INT64_LIMIT:
+        raise WireError(f"frame: seq={seq!r} must be an integer in 0..2**63-1")
+    if not isinstance(t, int) or isinstance(t, bool) or not 0 <= t < INT64_LIMIT:
+        raise WireError(f"frame: t_capture_ns={t!r} must be an integer in 0..2**63-1 "
+                        "(nanoseconds since the Unix epoch)")
     if (not isinstance(shape, list) or len(shape) != 2
             or not all(isinstance(s, int) and 0 < s <= MAX_FRAME_SIDE for s in shape)):
         raise WireError(f"frame: shape={shape!r} must be [height, width] with sides in 1..{MAX_FRAME_SIDE}")
@@ -228,8 +230,12 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if not isinstance(ep, str) or not ep or len(ep) > 256:
         raise WireError(f"episode: episode={ep!r} must be a non-empty string of at most 256 characters")
     label = msg.get("label")
-    if label is not None and not isinstance(label, str):
-        raise WireError(f"episode: label={label!r} must be a string")
+    if label is not None and (not isinstance(label, str) or not label or len(label) > 256):
+        raise WireError(f"episode: label={label!r} must be a non-empty string of at most 256 characters")
+    t = msg.get("t_ns")
+    if t is not None and (not isinstance(t, int) or isinstance(t, bool) or not 0 <= t < INT64_LIMIT):
+        raise WireError(f"episode: t_ns={t!r} must be an integer in 0..2**63-1 (nanoseconds since "
+                        "the Unix epoch) or absent")
     return msg
 
 

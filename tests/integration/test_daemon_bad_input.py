@@ -104,3 +104,27 @@ def test_bad_frames_and_control_messages_are_counted_and_survived(daemon) -> Non
     assert final is not None and final["action"] == want.action == "heighten"
     assert final["posterior"] == pytest.approx(want.posterior, rel=1e-9, abs=1e-12)
     assert final["n_processed"] == 20
+
+
+def test_numbers_beyond_64_bits_are_rejected_not_fatal(daemon) -> None:
+    """msgpack carries integers up to 2**64 - 1; the daemon's ring holds int64."""
+    keys = daemon.keys
+    H, W = SHAPE
+    good = ellipse_sequence("widen", 30, seed=12)
+    col = Collector()
+    with daemon.session() as s:
+        col.subscribe(s, keys)
+        daemon.status(s)
+        pub = s.declare_publisher(keys.frames, **BLOCK)
+        s.put(keys.episode, wire.episode_msg("start", "big", time.time_ns(), "widen"), **BLOCK)
+        for seq, t in ((2**63, time.time_ns()), (0, 2**63), (1, 2**64 - 1)):
+            pub.put(good[0].tobytes(), attachment=wire.pack(
+                {"v": 1, "seq": seq, "t_capture_ns": t, "shape": [H, W], "dtype": "uint8"}))
+        for i in range(len(good)):
+            pub.put(good[i].tobytes(), attachment=wire.frame_meta(10 + i, time.time_ns(), H, W))
+        s.put(keys.episode, wire.episode_msg("end", "big", time.time_ns()), **BLOCK)
+        final = col.wait_final("big")
+        st = daemon.status(s)
+    assert daemon.proc.poll() is None, daemon.log()[-3000:]
+    assert final is not None and final["n_processed"] == len(range(0, len(good), st["config"]["stride"]))
+    assert st["counters"]["bad"] == 3, st["counters"]
