@@ -16,7 +16,7 @@ import numpy as np
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
-           "read_frames", "source_fps", "is_sequence", "VideoWriter", "write_video"]
+           "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "VideoWriter", "write_video"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -163,18 +163,28 @@ def source_fps(path: str | os.PathLike) -> float | None:
     return float(fps) if fps and fps > 0 else None
 
 
+MAX_VIDEO_FPS = 1000.0
+
+
 class VideoWriter:
-    """Grey uint8 frames of one shape, one at a time, to a lossless FFV1 AVI at ``fps`` (read
-    back bit-identical by ``read_frames``). OpenCV drops a frame of another size without an
-    error, so the shape is checked here."""
+    """Grey uint8 frames of one shape, one at a time, to a lossless FFV1 AVI (read back
+    bit-identical by ``read_frames``).
+
+    Two ways OpenCV's writer loses frames without an error, guarded here: a frame of another
+    size is dropped (so the shape is checked), and above 1000 fps the AVI muxer drops frames
+    (measured: 1000.01 fps keeps 30 of 50, 2000 fps 17, and the file says 600 fps). Faster
+    sources are written declaring ``MAX_VIDEO_FPS``; ``self.fps`` is what the file declares."""
 
     def __init__(self, path: str | Path, fps: float, shape: tuple[int, int]) -> None:
         self.path = Path(path)
         self.shape = (int(shape[0]), int(shape[1]))
         self.n_frames = 0
+        if not np.isfinite(fps) or fps <= 0:
+            raise DatasetError(f"{self.path}: frame rate {fps!r} must be a positive number")
+        self.fps = min(float(fps), MAX_VIDEO_FPS)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         h, w = self.shape
-        self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*_FOURCC), float(fps),
+        self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*_FOURCC), self.fps,
                                        (w, h), isColor=False)
         if not self._writer.isOpened():
             raise DatasetError(f"{self.path}: OpenCV cannot open an {_FOURCC} video writer here")

@@ -4,7 +4,15 @@ import cv2
 import numpy as np
 import pytest
 
-from flexstate.data import find_dataset, iter_frames, read_frames, source_fps, write_video
+from flexstate.data import (
+    MAX_VIDEO_FPS,
+    VideoWriter,
+    find_dataset,
+    iter_frames,
+    read_frames,
+    source_fps,
+    write_video,
+)
 from flexstate.errors import DatasetError
 from synth import make_sequence
 
@@ -56,3 +64,18 @@ def test_unreadable_and_zero_frame_videos(tmp_path):
         read_frames(bad, stride=0)
     with pytest.raises(DatasetError, match="no such"):
         list(iter_frames(tmp_path / "missing.avi"))
+
+
+@pytest.mark.parametrize("fps", [1000.0, 1000.01, 1234.0, 2000.0])
+def test_fast_sources_keep_every_frame(tmp_path, fps):
+    # OpenCV's AVI muxer drops frames above 1000 fps (30 of 50 kept at 1000.01 fps, unguarded).
+    frames = np.stack([np.full((8, 8), i, np.uint8) for i in range(50)])
+    path = write_video(tmp_path / "v.avi", frames, fps=fps)
+    assert np.array_equal(read_frames(path), frames)
+    assert source_fps(path) == pytest.approx(min(fps, MAX_VIDEO_FPS))
+
+
+@pytest.mark.parametrize("fps", [0.0, -3.0, float("nan"), float("inf")])
+def test_a_rate_that_is_no_rate_is_refused(tmp_path, fps):
+    with pytest.raises(DatasetError, match="frame rate"):
+        VideoWriter(tmp_path / "v.avi", fps, (8, 8))
