@@ -114,7 +114,7 @@ class Report:
             ratio = ", ".join(f"{v:.1f}x vs {k}" for k, v in r.get("ratio", {}).items())
             tgt = f"  [target {r['target']}]" if "target" in r else ""
             if "recorded" in r:
-                ratio = (f"recorded {r['recorded']}/{r['sent']}, seq gaps {r['seq_gaps']}, daemon "
+                ratio = (f"in the files {r['recorded']}/{r['sent']}, seq gaps {r['seq_gaps']}, daemon "
                          f"dropped {r['dropped']}; CPU cores: recorder {r['recorder_cpu_cores']:.2f}, "
                          f"daemon {r['daemon_cpu_cores']:.2f}")
             if r["section"] == "daemon":
@@ -596,7 +596,7 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
 
     import zenoh
 
-    from flexstate.data import VideoWriter
+    from flexstate.data import VideoWriter, read_frames
     from flexstate.persist import save_model
     from flexstate_clients import wire
     from flexstate_clients.record import Recorder
@@ -688,7 +688,8 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
         r = json.loads(report_path.read_text())
         m = json.loads((out / "recording.json").read_text())
         active = (r.get("rate") or {}).get("send_s") or seconds
-        recorded = m["counters"]["recorded"]
+        # What the files hold, read back: the writer can drop frames without a word.
+        recorded = sum(len(read_frames(out / x["path"])) for x in m["sequences"])
         lat = r["latency_ms"]
         st = {"median_us": (lat["p50"] or float("nan")) * 1e3, "p99_us": (lat["p99"] or float("nan")) * 1e3,
               "min_us": float("nan"), "per_s": recorded / active,
@@ -696,6 +697,7 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
         rep.add("record", f"record beside serve <- replay 1000 Hz, {seconds} s, decimation 3", st, "frame",
                 target="every frame written", sent=r["sent"], recorded=recorded,
                 seq_gaps=sum(x["seq_gaps"] for x in m["sequences"]), sequences=len(m["sequences"]),
+                recorder_counters=m["runs"][-1]["counters"], video_fps=sorted({x["video_fps"] for x in m["sequences"]}),
                 dropped=r["dropped"], latency_ms=lat, recorder_cpu_cores=cpu_r / active,
                 daemon_cpu_cores=cpu_d / active, send_s=active)
 

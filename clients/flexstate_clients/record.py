@@ -19,9 +19,12 @@ ever shows whole episodes; an episode still open when the recorder stops is dele
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import math
 import re
 import signal
+import statistics
 import sys
 import time
 from collections import deque
@@ -41,14 +44,22 @@ __all__ = ["HELP", "add_arguments", "run", "Recorder"]
 HELP = "record a Zenoh frame stream into a labelled dataset (one lossless video per episode)"
 
 GRACE_S = 0.5
-FPS_PROBE = 32          # frames buffered to measure an episode's frame rate before writing
-CHANNEL_CAPACITY = 8192  # frames Zenoh holds for the recorder; beyond, the oldest are lost (seq gaps)
+FPS_PROBE = 32             # frames buffered to measure an episode's frame rate before writing
+INBOX_BYTES = 512 * 2**20  # frames waiting for the recorder; beyond, new ones are dropped (counted)
 MANIFEST = "recording.json"
+NAME_BYTES = 80            # of a label or episode id in a file name (the limit is 255)
 
 
-def _safe(name: str) -> str:
-    """A file or folder name: letters, digits, '.', '_', '-'; never hidden, never empty."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).lstrip(".") or "_"
+def _name(text: str) -> str:
+    """A file or folder name for ``text``: word characters, '.', '-'; never hidden, never the
+    manifest's name. When it had to be changed, a hash of the original keeps two different
+    labels apart ("pick up" and "pick_up", two labels in another script)."""
+    safe = re.sub(r"[^\w.-]+", "_", text).lstrip(".") or "_"
+    while len(safe.encode()) > NAME_BYTES:
+        safe = safe[:-1]
+    if safe != text or safe.lower() == MANIFEST:
+        safe = f"{safe}-{hashlib.sha1(text.encode()).hexdigest()[:6]}"
+    return safe
 
 
 @dataclass
@@ -70,15 +81,21 @@ class _Episode:
     fps: float | None = None
     writer: Any = None
     path: Path | None = None
+    failed: str | None = None     # why this episode's video could not be written
 
 
 class Recorder:
     """The recorder's logic without Zenoh: feed it episode messages and frames with their
     arrival time (``now``, monotonic seconds), call ``poll(now)``; videos go under ``root``.
 
-    Counters: ``received`` frames, ``recorded`` (written to a kept video), ``bad`` (with
-    ``bad_reasons``), ``outside_episode`` (in no episode's window, or after their episode was
-    finished), ``control_rejected``, ``discarded`` (frames of episodes not kept)."""
+    ``poll``'s ``now`` is the recorder's horizon: a caller with frames still waiting to be
+    fed passes the arrival time of the oldest of them, so nothing is placed or finished
+    ahead of frames that came in earlier.
+
+    Counters: ``received`` frames, ``recorded`` (in a kept video), ``bad`` (with
+    ``bad_reasons``), ``outside_episode`` (in no episode's window, or later than their
+    episode's end had waited), ``control_rejected``, ``discarded`` (frames of episodes not
+    kept: open at the stop, or whose video could not be written -- ``write_errors``)."""
 
     def __init__(self, root: str | Path, *, grace_s: float = GRACE_S, fps: float | None = None,
                  unlabelled: str = "unlabelled", keep_incomplete: bool = False,
@@ -88,16 +105,30 @@ class Recorder:
         self.fps = fps
         self.unlabelled = unlabelled
         self.keep_incomplete = keep_incomplete
-        self.source = dict(source or {})
         self.say = say or (lambda text: None)
         self.episodes: list[_Episode] = []            # not finished yet, in start order
         self.held: deque[tuple[float, int, int, np.ndarray]] = deque()  # (arrival, seq, t, frame)
         self.kept: list[dict[str, Any]] = []
         self.counters: dict[str, Any] = {"received": 0, "recorded": 0, "bad": 0, "bad_reasons": {},
-                                         "outside_episode": 0, "control_rejected": 0, "discarded": 0}
+                                         "outside_episode": 0, "control_rejected": 0, "discarded": 0,
+                                         "write_errors": 0}
         self.t_latest = 0          # newest capture time seen: the time of an episode message without one
-        self.t_finished = -1       # capture times up to here belong to finished episodes
-        self.t_started = time.time_ns()
+        self.t_floor = 0           # a new start applies no earlier than the last start or end known
+        self.earlier = self._earlier_runs()
+        self.run = {"source": dict(source or {}), "started_ns": time.time_ns(), "counters": self.counters}
+
+    def _earlier_runs(self) -> dict[str, list]:
+        """What a manifest already in ``root`` lists: this run is added to it, not over it."""
+        path = self.root / MANIFEST
+        if not path.exists():
+            return {"sequences": [], "runs": []}
+        try:
+            doc = json.loads(path.read_text())
+            if doc.get("v") != 1 or not isinstance(doc.get("sequences"), list):
+                raise ValueError("not a flexstate recording manifest")
+            return {"sequences": doc["sequences"], "runs": list(doc.get("runs", []))}
+        except (OSError, ValueError, AttributeError) as exc:
+            raise FlexstateError(f"{path}: {exc}; record into another folder") from None
 
     # -- input -------------------------------------------------------------------------
     def on_episode(self, payload: bytes, now: float) -> bool:
@@ -106,20 +137,25 @@ class Recorder:
         except wire.WireError as exc:
             return self._reject_control(str(exc))
         t = msg.get("t_ns")
-        t = t if isinstance(t, int) and not isinstance(t, bool) else self.t_latest + 1
+        t = self.t_latest + 1 if t is None else t
         open_ep = self.episodes[-1] if self.episodes and self.episodes[-1].t_end is None else None
         if msg["kind"] == "start":
-            if t < self.t_finished or any(e.t_start >= t for e in self.episodes):
-                return self._reject_control(f"start of {msg['episode']!r} is not after the last episode")
             if open_ep is not None and open_ep.id == msg["episode"]:
                 return self._reject_control(f"a second start of {msg['episode']!r}")
+            # The daemon applies episode messages in the order they come, each at the first
+            # frame captured at or after its time: a start stamped before the last start or
+            # end known takes effect right after it.
+            t = max(t, self.t_floor)
             if open_ep is not None:   # a start ends the open episode, as in the daemon
                 open_ep.t_end, open_ep.end_arrival, open_ep.ended_by = t, now, "superseded"
             self.episodes.append(_Episode(msg["episode"], msg.get("label"), t))
+            self.t_floor = t
             return True
-        if open_ep is None or open_ep.id != msg["episode"] or t < open_ep.t_start:
+        if open_ep is None or open_ep.id != msg["episode"]:
             return self._reject_control(f"end of {msg['episode']!r} matches no open episode")
+        t = max(t, open_ep.t_start)
         open_ep.t_end, open_ep.end_arrival = t, now
+        self.t_floor = max(self.t_floor, t)
         return True
 
     def on_frame(self, payload: bytes, attachment: bytes | None, now: float) -> bool:
@@ -134,6 +170,22 @@ class Recorder:
         self.held.append((now, seq, t, frame))
         return True
 
+    def step(self, frames: deque, control: deque, now: float, limit: int) -> int:
+        """Take every waiting episode message and up to ``limit`` waiting frames (each
+        ``(arrival, ...)``, oldest first), then poll -- at the arrival time of the oldest frame
+        still waiting, if any: a recorder that fell behind places and finishes nothing ahead
+        of frames that came in before. Returns the number of frames taken."""
+        while control:
+            arrival, message = control.popleft()
+            self.on_episode(message, arrival)
+        n = 0
+        while n < limit and frames:
+            arrival, payload, attachment = frames.popleft()
+            self.on_frame(payload, attachment, arrival)
+            n += 1
+        self.poll(min(now, frames[0][0]) if frames else now)
+        return n
+
     # -- placing frames, finishing episodes ---------------------------------------------
     def poll(self, now: float) -> list[dict[str, Any]]:
         """Place the frames that waited long enough; finish the episodes whose end did.
@@ -143,7 +195,8 @@ class Recorder:
         done = []
         while self.episodes and self.episodes[0].end_arrival is not None \
                 and now - self.episodes[0].end_arrival >= 2 * self.grace_s:
-            done.extend(self._finish(self.episodes.pop(0), complete=True))
+            done.extend(self._finish(self.episodes[0], complete=True))
+            self.episodes.pop(0)
         return done
 
     def close(self) -> list[dict[str, Any]]:
@@ -152,8 +205,9 @@ class Recorder:
             self._place(*self.held.popleft()[1:])
         done = []
         while self.episodes:
-            ep = self.episodes.pop(0)
+            ep = self.episodes[0]
             done.extend(self._finish(ep, complete=ep.t_end is not None))
+            self.episodes.pop(0)
         self.write_manifest()
         return done
 
@@ -161,6 +215,9 @@ class Recorder:
         ep = next((e for e in reversed(self.episodes) if e.t_start <= t), None)
         if ep is None or (ep.t_end is not None and t >= ep.t_end):
             self.counters["outside_episode"] += 1
+            return
+        if ep.failed:                 # its video is lost; its frames are counted as discarded
+            ep.n_frames += 1
             return
         if ep.n_frames and frame.shape != _shape_of(ep):
             self._bad("shape", f"episode {ep.id!r}: frame {frame.shape}, the episode's are {_shape_of(ep)}")
@@ -174,20 +231,23 @@ class Recorder:
         ep.last_seq, ep.n_frames = seq, ep.n_frames + 1
         ep.t_first = t if ep.t_first is None else ep.t_first
         ep.t_last = t
-        if ep.writer is None:
-            ep.frames.append(frame)
-            ep.t_captures.append(t)
-            if len(ep.frames) >= FPS_PROBE:
-                self._open(ep)
-        else:
-            ep.writer.write(frame)
+        try:
+            if ep.writer is None:
+                ep.frames.append(frame)
+                ep.t_captures.append(t)
+                if len(ep.frames) >= FPS_PROBE:
+                    self._open(ep)
+            else:
+                ep.writer.write(frame)
+        except Exception as exc:  # noqa: BLE001 - a disk or codec failure loses one episode, not the recorder
+            self._fail(ep, exc)
 
     def _open(self, ep: _Episode) -> None:
         from flexstate.data import VideoWriter  # OpenCV: only when recording
 
         ep.fps = self.fps or _measured_fps(ep.t_captures)
-        folder = self.root / _safe(ep.label if ep.label is not None else self.unlabelled)
-        name = _safe(ep.id)
+        folder = self.root / _name(ep.label if ep.label is not None else self.unlabelled)
+        name = _name(ep.id)
         path, k = folder / f"{name}.avi", 1
         while path.exists() or (folder / f".{path.stem}.part.avi").exists():
             path, k = folder / f"{name}-{k}.avi", k + 1
@@ -197,29 +257,46 @@ class Recorder:
             ep.writer.write(f)
         ep.frames.clear()
 
+    def _fail(self, ep: _Episode, exc: BaseException) -> None:
+        ep.failed = f"{type(exc).__name__}: {exc}"
+        self.counters["write_errors"] += 1
+        self.say(f"episode {ep.id!r}: cannot write its video ({ep.failed}); its frames are not kept")
+        self._drop_part(ep)
+
+    def _drop_part(self, ep: _Episode) -> None:
+        if ep.writer is not None:
+            try:
+                ep.writer.close()
+            finally:
+                ep.writer.path.unlink(missing_ok=True)
+        ep.frames.clear()
+
     def _finish(self, ep: _Episode, *, complete: bool) -> list[dict[str, Any]]:
-        self.t_finished = max(self.t_finished, ep.t_end if ep.t_end is not None else self.t_latest)
         if ep.n_frames == 0:
             self.say(f"episode {ep.id!r}: no frames, nothing written")
             return []
-        if ep.writer is None:
-            self._open(ep)
-        ep.writer.close()
-        part = ep.writer.path
-        assert ep.path is not None
-        if not complete and not self.keep_incomplete:
-            part.unlink(missing_ok=True)
+        if not ep.failed and (complete or self.keep_incomplete):
+            try:
+                if ep.writer is None:
+                    self._open(ep)
+                ep.writer.close()
+                assert ep.path is not None
+                ep.writer.path.rename(ep.path)
+            except Exception as exc:  # noqa: BLE001 - see _place
+                self._fail(ep, exc)
+        if ep.failed or not (complete or self.keep_incomplete):
+            if not ep.failed:
+                self._drop_part(ep)
+                self.say(f"episode {ep.id!r}: still open at the stop, {ep.n_frames} frames not kept "
+                         "(--keep-incomplete keeps them)")
             self.counters["discarded"] += ep.n_frames
-            self.say(f"episode {ep.id!r}: still open at the stop, {ep.n_frames} frames not kept "
-                     "(--keep-incomplete keeps them)")
             return []
-        part.rename(ep.path)
         self.counters["recorded"] += ep.n_frames
-        entry = {"path": str(ep.path.relative_to(self.root)), "episode": ep.id, "label": ep.label,
-                 "frames": ep.n_frames, "fps": ep.fps, "first_seq": ep.first_seq,
-                 "last_seq": ep.last_seq, "seq_gaps": ep.seq_gaps, "t_first_capture_ns": ep.t_first,
-                 "t_last_capture_ns": ep.t_last, "complete": complete, "ended_by":
-                 ep.ended_by if complete else "stop"}
+        entry = {"path": ep.path.relative_to(self.root).as_posix(), "episode": ep.id, "label": ep.label,
+                 "frames": ep.n_frames, "fps": ep.fps, "video_fps": ep.writer.fps,
+                 "first_seq": ep.first_seq, "last_seq": ep.last_seq, "seq_gaps": ep.seq_gaps,
+                 "t_first_capture_ns": ep.t_first, "t_last_capture_ns": ep.t_last,
+                 "complete": complete, "ended_by": ep.ended_by if complete else "stop"}
         self.kept.append(entry)
         self.write_manifest()
         gaps = f", {ep.seq_gaps} frames missing from the sender's numbering" if ep.seq_gaps else ""
@@ -228,10 +305,10 @@ class Recorder:
 
     def write_manifest(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        doc = {"v": 1, "source": self.source, "started_ns": self.t_started,
-               "sequences": self.kept, "counters": self.counters}
+        doc = {"v": 1, "sequences": self.earlier["sequences"] + self.kept,
+               "runs": self.earlier["runs"] + [self.run]}
         tmp = self.root / f".{MANIFEST}.part"
-        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
         tmp.replace(self.root / MANIFEST)
 
     def _bad(self, reason: str, detail: str) -> bool:
@@ -253,11 +330,14 @@ def _shape_of(ep: _Episode) -> tuple[int, ...]:
 
 
 def _measured_fps(t_captures: list[int]) -> float:
-    """The frame rate from the capture times (median interval); 30 when there is one frame."""
+    """The frame rate from the capture times (median interval); 30 when it cannot be told."""
     if len(t_captures) < 2:
         return 30.0
-    dt = float(np.median(np.diff(np.asarray(t_captures, dtype=np.int64))))
-    return round(1e9 / dt, 2) if dt > 0 else 30.0
+    dt = statistics.median(b - a for a, b in zip(t_captures, t_captures[1:], strict=False))
+    if dt <= 0:
+        return 30.0
+    fps = 1e9 / dt
+    return round(fps, 2) if fps >= 1 else fps     # never rounded to 0 (a slow time-lapse)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -280,11 +360,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import zenoh
-
-    if (args.episodes is not None and args.episodes <= 0) or (
-            args.duration is not None and args.duration <= 0) or (
-            args.fps is not None and args.fps <= 0) or args.grace < 0:
+    if any(v is not None and not (math.isfinite(v) and v > 0)
+           for v in (args.episodes, args.duration, args.fps)) or not (
+            math.isfinite(args.grace) and args.grace >= 0):
         raise FlexstateError("--episodes, --duration and --fps must be > 0, --grace >= 0")
     keys = keys_from_args(args)
     root = Path(args.output)
@@ -297,62 +375,59 @@ def run(args: argparse.Namespace) -> int:
     rec = Recorder(root, grace_s=args.grace, fps=args.fps, unlabelled=args.unlabelled,
                    keep_incomplete=args.keep_incomplete, say=say,
                    source={"frames": keys.frames, "episode": keys.episode})
-    control: deque[tuple[float, bytes]] = deque()   # appended from Zenoh's thread
+    # Filled from Zenoh's threads with each sample's arrival time, so that a recorder that
+    # falls behind still orders by when things came, not by when it got to them.
+    frames: deque[tuple[float, bytes, bytes | None]] = deque()
+    control: deque[tuple[float, bytes]] = deque()
+    overflow = [0]
+    rec.counters["overflow"] = 0      # frames dropped because the recorder fell behind
+
+    def on_frame(sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        if len(frames) * max(len(payload), 1) > INBOX_BYTES:
+            overflow[0] += 1            # counted by this thread only; shows as seq gaps too
+            return
+        att = sample.attachment
+        frames.append((time.monotonic(), payload, None if att is None else att.to_bytes()))
+
     stop = [False]
 
     def on_signal(signum: int, _frame: Any) -> None:
-        stop[0] = True
+        stop[0] = True   # Ctrl-C and SIGTERM alike: the loop ends between two steps
 
     try:
         session = open_session(args)
     except NoAnswerError as exc:
         raise FlexstateError(str(exc)) from None
-    previous = signal.signal(signal.SIGTERM, on_signal)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     deadline = time.monotonic() + args.duration if args.duration else None
     with session:
-        frames_sub = session.declare_subscriber(keys.frames, zenoh.handlers.RingChannel(CHANNEL_CAPACITY))
+        frames_sub = session.declare_subscriber(keys.frames, on_frame)
         ep_sub = session.declare_subscriber(
             keys.episode, lambda s: control.append((time.monotonic(), s.payload.to_bytes())))
         # Announced after the subscribers: whoever sees the token knows they are in place.
         token = session.liveliness().declare_token(keys.recorder)
         say(f"recording {keys.frames} into {root} (Ctrl-C stops)")
         rec.write_manifest()
-
-        def take_frames(limit: int) -> int:
-            n = 0
-            while n < limit and (sample := frames_sub.try_recv()) is not None:
-                att = sample.attachment
-                rec.on_frame(sample.payload.to_bytes(), None if att is None else att.to_bytes(),
-                             time.monotonic())
-                n += 1
-            return n
-
         try:
             while not stop[0] and (deadline is None or time.monotonic() < deadline):
-                while control:
-                    arrival, payload = control.popleft()
-                    rec.on_episode(payload, arrival)
-                n = take_frames(256)
-                rec.poll(time.monotonic())
+                rec.counters["overflow"] = overflow[0]
+                if rec.step(frames, control, time.monotonic(), 256) == 0:
+                    time.sleep(0.002)
                 if args.episodes and len(rec.kept) >= args.episodes:
                     break
-                if n == 0:
-                    time.sleep(0.002)
-        except KeyboardInterrupt:
-            pass
         finally:
-            signal.signal(signal.SIGTERM, previous)
-            # Anything that came in before the stop is placed now.
-            take_frames(CHANNEL_CAPACITY)
-            while control:
-                arrival, payload = control.popleft()
-                rec.on_episode(payload, arrival)
             token.undeclare()
             ep_sub.undeclare()
             frames_sub.undeclare()
+            rec.step(frames, control, time.monotonic(), len(frames))  # what came before the stop
+            rec.counters["overflow"] = overflow[0]
             rec.close()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     c = rec.counters
     say(f"flexstate record: {len(rec.kept)} sequences, {c['recorded']} frames written to {root}; "
         f"{c['received']} received, {c['outside_episode']} outside an episode, {c['bad']} rejected"
-        + (f", {c['discarded']} of an unfinished episode not kept" if c["discarded"] else ""))
+        + (f", {c['discarded']} not kept (unfinished episode or write error)" if c["discarded"] else "")
+        + (f", {c['overflow']} dropped (the recorder fell behind)" if c["overflow"] else ""))
     return 0

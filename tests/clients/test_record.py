@@ -4,6 +4,7 @@ what is refused. The whole command over real Zenoh is in tests/integration/test_
 from __future__ import annotations
 
 import json
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -87,12 +88,14 @@ def test_the_folder_is_a_dataset_with_the_labels_as_actions(tmp_path: Path) -> N
     assert rec == []
     ds = find_dataset(tmp_path)
     assert ds.actions == ("heighten", "unlabelled", "widen")
-    assert sorted(s.path.name for s in ds.sequences) == ["run_0_x.avi", "run_1_x.avi", "run_2_x.avi",
-                                                         "run_3_x.avi"]
+    names = sorted(s.path.name for s in ds.sequences)
+    # Spaces and slashes become '_', and a hash of the id says the name was changed.
+    assert [n[:8] for n in names] == ["run_0_x-", "run_1_x-", "run_2_x-", "run_3_x-"]
+    assert len(set(n[8:] for n in names)) == 4
     manifest = json.loads((tmp_path / "recording.json").read_text())
     assert [s["label"] for s in manifest["sequences"]] == ["widen", "heighten", "widen", None]
     assert all(s["frames"] == 40 and s["fps"] == pytest.approx(500.0) for s in manifest["sequences"])
-    assert manifest["counters"]["recorded"] == 160
+    assert manifest["runs"][-1]["counters"]["recorded"] == 160
     for s in manifest["sequences"]:
         first = s["first_seq"]
         got = read_frames(tmp_path / s["path"])
@@ -117,7 +120,6 @@ def test_bad_frames_and_messages_are_counted_and_lose_nothing(tmp_path: Path) ->
     assert not f.rec.on_episode(b"\xc1 not msgpack", 0.0)
     assert not f.ep("end", "nobody", 1 * MS)                       # end without a start
     assert f.ep("start", "e", 2 * MS, label="a")
-    assert not f.ep("start", "older", 1 * MS)                      # goes back in time
     assert not f.rec.on_frame(b"\x00" * 10, wire.frame_meta(0, 3 * MS, H, W), 0.0)  # wrong size
     assert not f.rec.on_frame(frame(0).tobytes(), None, 0.0)       # no metadata
     assert f.fr(1, 3 * MS) and f.fr(2, 4 * MS, frame(2, (H + 1, W)))  # shape changes mid-episode
@@ -126,7 +128,7 @@ def test_bad_frames_and_messages_are_counted_and_lose_nothing(tmp_path: Path) ->
     f.wait(1.0)
     f.wait(1.0)
     c = f.rec.counters
-    assert c["control_rejected"] == 3 and c["bad"] == 3
+    assert c["control_rejected"] == 2 and c["bad"] == 3
     assert c["bad_reasons"] == {"meta": 2, "shape": 1}
     assert np.array_equal(read_frames(tmp_path / "a" / "e.avi"), np.stack([frame(1), frame(3)]))
 
@@ -147,7 +149,7 @@ def test_an_episode_open_at_the_stop_is_not_kept_unless_asked(tmp_path: Path) ->
             assert manifest["sequences"][0]["complete"] is False
         else:
             assert files == [] and manifest["sequences"] == []   # no partial file left behind
-            assert manifest["counters"]["discarded"] == 50
+            assert manifest["runs"][-1]["counters"]["discarded"] == 50
 
 
 def test_a_video_being_written_is_hidden_until_its_episode_ends(tmp_path: Path) -> None:
@@ -222,3 +224,107 @@ def test_a_start_ends_the_open_episode_and_a_repeated_start_is_refused(tmp_path:
     assert [(d["episode"], d["frames"], d["ended_by"]) for d in done] == [("a", 2, "superseded"),
                                                                          ("b", 1, "end")]
     assert f.rec.counters["control_rejected"] == 1
+
+
+def test_a_recorder_that_fell_behind_loses_nothing(tmp_path: Path) -> None:
+    """Frames and messages wait with the time they arrived; the recorder gets to them 100 s
+    later, a few at a time. Its horizon is the oldest frame still waiting, so the episode is
+    not finished before its last frames are placed."""
+    rec = Recorder(tmp_path, grace_s=0.5)
+    frames, control = deque(), deque()
+    control.append((0.0, wire.episode_msg("start", "late", 1 * MS, "a")))
+    for seq in range(200):
+        px = frame(seq)
+        frames.append((0.001 * seq, px.tobytes(), wire.frame_meta(seq, (2 + seq) * MS, H, W)))
+    control.append((0.2, wire.episode_msg("end", "late", 300 * MS)))
+    now = 100.0
+    while frames:
+        rec.step(frames, control, now, 10)
+        now += 0.01
+    rec.step(frames, control, now + 5, 10)
+    assert [k["frames"] for k in rec.kept] == [200]
+    assert rec.counters["outside_episode"] == 0
+    assert np.array_equal(read_frames(tmp_path / "a" / "late.avi"), np.stack([frame(s) for s in range(200)]))
+
+
+def test_a_start_stamped_before_the_last_end_applies_after_it(tmp_path: Path) -> None:
+    # The daemon takes episode messages in the order they come, each at the first frame
+    # captured at or after its time: the frame at 9 ms belongs to "a", as it does there.
+    f = Feed(tmp_path)
+    f.ep("start", "a", 0, label="x")
+    f.fr(0, 5 * MS)
+    f.ep("end", "a", 10 * MS)
+    f.ep("start", "b", 8 * MS, label="x")
+    f.fr(1, 9 * MS)
+    f.fr(2, 11 * MS)
+    f.ep("end", "b", 20 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert [(d["episode"], d["first_seq"], d["last_seq"]) for d in done] == [("a", 0, 1), ("b", 2, 2)]
+    assert f.rec.counters["outside_episode"] == 0
+
+
+def test_labels_keep_apart_when_their_names_are_changed(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    labels = ["pick up", "pick_up", "抓取", "放下", "recording.json", "x" * 250]
+    for i, label in enumerate(labels):
+        f.ep("start", f"e{i}" * 60, (10 * i + 1) * MS, label=label)   # a 120-160 character id
+        f.fr(i, (10 * i + 2) * MS)
+        f.ep("end", f"e{i}" * 60, (10 * i + 3) * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    folders = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    assert len(folders) == len(labels)                # six labels, six training classes
+    assert "pick_up" in folders and "抓取" in folders
+    assert all(len(name.encode()) <= 100 for name in folders)
+    manifest = json.loads((tmp_path / "recording.json").read_text())
+    assert sorted(s["label"] for s in manifest["sequences"]) == sorted(labels)
+    assert f.rec.counters["recorded"] == len(labels) and f.rec.counters["write_errors"] == 0
+
+
+def test_a_video_that_cannot_be_written_loses_its_episode_only(tmp_path: Path) -> None:
+    (tmp_path / "blocked").write_text("a file where the label's folder would go")
+    f = Feed(tmp_path)
+    f.ep("start", "e1", 1 * MS, label="blocked")
+    for seq in range(40):
+        f.fr(seq, (2 + seq) * MS)
+    f.ep("end", "e1", 50 * MS)
+    f.ep("start", "e2", 60 * MS, label="fine")
+    f.fr(100, 61 * MS)
+    f.ep("end", "e2", 70 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert [d["episode"] for d in done] == ["e2"]
+    c = f.rec.counters
+    assert c["write_errors"] == 1 and c["discarded"] == 40 and c["recorded"] == 1
+
+
+def test_slow_sources_get_their_rate(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "lapse", 0, label="a")
+    f.fr(0, 1 * MS)
+    f.fr(1, 300_000 * MS)            # one frame every 5 minutes
+    f.ep("end", "lapse", 300_001 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert done[0]["fps"] == pytest.approx(1 / 300, rel=1e-3) and done[0]["frames"] == 2
+
+
+def test_a_second_run_adds_to_the_manifest(tmp_path: Path) -> None:
+    for run in range(2):
+        f = Feed(tmp_path)
+        f.ep("start", "e", 0, label="a")
+        f.fr(run, 1 * MS)
+        f.ep("end", "e", 10 * MS)
+        f.wait(1.0)
+        f.wait(1.0)
+        f.rec.close()
+    manifest = json.loads((tmp_path / "recording.json").read_text())
+    assert [s["path"] for s in manifest["sequences"]] == ["a/e.avi", "a/e-1.avi"]
+    assert [r["counters"]["recorded"] for r in manifest["runs"]] == [1, 1]
+
+
+def test_a_folder_with_a_foreign_manifest_is_refused(tmp_path: Path) -> None:
+    from flexstate.errors import FlexstateError
+
+    (tmp_path / "recording.json").write_text("{not json")
+    with pytest.raises(FlexstateError, match="record into another folder"):
+        Recorder(tmp_path)
+    assert (tmp_path / "recording.json").read_text() == "{not json"

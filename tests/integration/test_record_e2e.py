@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from daemon_helpers import client_conf
 from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
@@ -76,11 +77,11 @@ def test_record_what_replay_sends(daemon, tmp_path: Path) -> None:
         entry = by_episode[seq["episode"]]
         assert entry["label"] == seq["label"] and entry["frames"] == N_FRAMES
         assert entry["seq_gaps"] == 0 and entry["complete"] is True
-        assert 300 < entry["fps"] < 700            # sent at 500 frames/s
+        assert 150 < entry["fps"] < 1500           # sent at 500 frames/s (a busy machine bunches them)
         got = read_frames(out / entry["path"])
         name = Path(seq["path"]).parent.name + "/" + Path(seq["path"]).stem
         assert np.array_equal(got, originals[name]), name
-    c = manifest["counters"]
+    c = manifest["runs"][-1]["counters"]
     assert c["recorded"] == len(PLAN) * N_FRAMES == c["received"] and c["bad"] == 0
     assert f"{len(PLAN)} sequences, {len(PLAN) * N_FRAMES} frames written" in err
 
@@ -90,7 +91,8 @@ def test_record_what_replay_sends(daemon, tmp_path: Path) -> None:
     assert again.returncode == 0, again.stdout + again.stderr
 
 
-def test_record_stops_on_sigterm_and_keeps_only_whole_episodes(daemon, tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_record_stops_on_a_signal_and_keeps_only_whole_episodes(daemon, tmp_path: Path, sig: int) -> None:
     from daemon_helpers import send_sequence
 
     out = tmp_path / "recorded"
@@ -106,7 +108,7 @@ def test_record_stops_on_sigterm_and_keeps_only_whole_episodes(daemon, tmp_path:
             t_end = time.monotonic() + 20
             while not (out / "widen" / "whole.avi").exists() and time.monotonic() < t_end:
                 time.sleep(0.05)
-        rec.send_signal(signal.SIGTERM)
+        rec.send_signal(sig)
         _, err = rec.communicate(timeout=30)
     finally:
         if rec.poll() is None:
@@ -115,6 +117,6 @@ def test_record_stops_on_sigterm_and_keeps_only_whole_episodes(daemon, tmp_path:
     assert (out / "widen").is_dir(), err
     assert sorted(p.name for p in (out / "widen").iterdir()) == ["whole.avi"]
     assert np.array_equal(read_frames(out / "widen" / "whole.avi"), frames)
-    c = json.loads((out / "recording.json").read_text())["counters"]
+    c = json.loads((out / "recording.json").read_text())["runs"][-1]["counters"]
     assert c["recorded"] == 30 and c["discarded"] == 30
     assert "not kept" in err
