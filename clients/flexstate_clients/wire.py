@@ -275,6 +275,23 @@ def _need(msg: dict[str, Any], schema: str, **types: Any) -> None:
             raise WireError(f"{schema}: {name}={value!r} has the wrong type")
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _probabilities(values: Any, what: str) -> None:
+    """Numbers in [0, 1] (NaN fails the comparison): what the views draw as bars."""
+    if not all(_is_number(p) and 0.0 <= p <= 1.0 + 1e-9 for p in values):
+        raise WireError(f"{what} must hold probabilities in [0, 1], got {values!r}")
+
+
+def _optional(msg: dict[str, Any], schema: str, **tests: Any) -> None:
+    for name, test in tests.items():
+        value = msg.get(name)
+        if value is not None and not test(value):
+            raise WireError(f"{schema}: {name}={value!r} has the wrong type")
+
+
 def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     msg = unpack(data, SCHEMA_BELIEF)
     _need(msg, "belief", cam=str, episode=str, frame=int, seq=int, t_capture_ns=int, t_publish_ns=int,
@@ -284,8 +301,19 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if len(msg["posterior"]) != a or len(msg["log_likelihood"]) != a:
         raise WireError(f"belief: {a} actions but {len(msg['posterior'])} posteriors and "
                         f"{len(msg['log_likelihood'])} log-likelihoods")
-    if msg["decision"] is not None and not isinstance(msg["decision"], dict):
-        raise WireError(f"belief: decision={msg['decision']!r} must be null or a map")
+    if not all(isinstance(x, str) for x in msg["actions"]):
+        raise WireError(f"belief: actions={msg['actions']!r} must be strings")
+    _probabilities(msg["posterior"], "belief: posterior")
+    _probabilities(msg["state_posterior"], "belief: state_posterior")
+    # A log-likelihood may be -inf (a path the model rules out), never NaN.
+    if not all(_is_number(x) and x == x for x in msg["log_likelihood"]):
+        raise WireError(f"belief: log_likelihood={msg['log_likelihood']!r} must be numbers")
+    decision = msg["decision"]
+    if decision is not None:
+        if not isinstance(decision, dict):
+            raise WireError(f"belief: decision={decision!r} must be null or a map")
+        _optional(decision, "belief: decision", action=lambda x: isinstance(x, str),
+                  probability=_is_number, frame=lambda x: isinstance(x, int) and not isinstance(x, bool))
     return msg
 
 
@@ -320,6 +348,13 @@ def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise WireError(f"decision: kind={msg['kind']!r} must be 'early' or 'final'")
     if msg.get("action") is not None and not isinstance(msg["action"], str):
         raise WireError(f"decision: action={msg['action']!r} must be a string or null")
+    posterior = msg["posterior"]
+    if not all(isinstance(k, str) for k in posterior):
+        raise WireError(f"decision: posterior={posterior!r} must map action names to probabilities")
+    _probabilities(list(posterior.values()), "decision: posterior")
+    is_int = lambda x: isinstance(x, int) and not isinstance(x, bool)  # noqa: E731
+    _optional(msg, "decision", probability=_is_number, latency_ms=_is_number, frame=is_int,
+              first_frame=is_int, t_capture_ns=is_int, label=lambda x: isinstance(x, str))
     return msg
 
 

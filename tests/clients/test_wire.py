@@ -46,3 +46,93 @@ def test_episode_messages_out_of_range_are_refused(fields: dict, words: str) -> 
 
 def test_an_episode_message_without_time_is_accepted() -> None:
     assert wire.check_episode_msg(wire.pack({"v": 1, "kind": "end", "episode": "e"}))["episode"] == "e"
+
+
+def test_the_validators_raise_only_wire_errors() -> None:
+    """The clients catch WireError around every decode: anything else would end them."""
+    import msgpack
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**63), max_value=2**64 - 1),
+                        st.floats(allow_nan=True), st.text(max_size=6), st.binary(max_size=6))
+    values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=3)
+                          | st.dictionaries(st.text(max_size=4), inner, max_size=3), max_leaves=8)
+    fields = ["v", "cam", "episode", "frame", "seq", "kind", "reason", "action", "probability",
+              "posterior", "actions", "log_likelihood", "state_posterior", "decision", "counters",
+              "config", "model_id", "uptime_s", "t_capture_ns", "t_publish_ns", "n_processed"]
+    maps = st.dictionaries(st.sampled_from(fields), st.one_of(st.just(1), values), max_size=len(fields))
+    checks = [wire.check_belief, wire.check_decision, wire.check_status, wire.check_episode_msg]
+
+    @settings(max_examples=400, deadline=None)
+    @given(msg=st.one_of(maps, values), raw=st.binary(max_size=12))
+    def run(msg, raw) -> None:
+        for data in (msgpack.packb(msg, use_bin_type=True), raw):
+            for check in checks:
+                try:
+                    check(data)
+                except wire.WireError:
+                    pass
+
+    run()
+
+
+def test_what_the_validators_pass_the_views_can_show() -> None:
+    """A belief or decision that passes its check is drawn by ``flexstate sub`` and the demo
+    without an exception (a foreign publisher on the key must not end them)."""
+    import msgpack
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from flexstate_clients._view import Style, format_belief, format_decision
+
+    packable = st.integers(min_value=-(2**63), max_value=2**64 - 1)   # what msgpack carries
+    anything = st.one_of(st.none(), st.booleans(), packable, st.floats(allow_nan=True),
+                         st.text(max_size=6), st.lists(packable, max_size=2))
+    num = st.one_of(st.integers(-5, 5), st.floats(allow_nan=True, allow_infinity=True))
+    prob = st.one_of(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), num, anything)
+    good_belief = st.fixed_dictionaries({
+        "v": st.just(1), "cam": st.text(max_size=4), "episode": st.text(max_size=4),
+        "frame": st.integers(0, 10**6), "seq": st.integers(0, 10**6),
+        "t_capture_ns": st.integers(0, 2**62), "t_publish_ns": st.integers(0, 2**62),
+        "missing": st.booleans(), "map_state": st.integers(0, 12),
+        "state_posterior": st.lists(prob, min_size=1, max_size=3),
+        "actions": st.lists(st.one_of(st.text(max_size=4), anything), min_size=2, max_size=2),
+        "log_likelihood": st.lists(num, min_size=2, max_size=2),
+        "posterior": st.lists(prob, min_size=2, max_size=2),
+        "decision": st.one_of(st.none(), anything, st.fixed_dictionaries(
+            {"action": st.one_of(st.text(max_size=4), anything), "probability": st.one_of(num, anything),
+             "frame": st.one_of(packable, anything)}))})
+    good_decision = st.fixed_dictionaries({
+        "v": st.just(1), "cam": st.text(max_size=4), "episode": st.text(max_size=4),
+        "kind": st.sampled_from(["early", "final"]), "n_processed": st.integers(0, 99),
+        "t_publish_ns": st.integers(0, 2**62),
+        "posterior": st.dictionaries(st.one_of(st.text(max_size=3), packable), prob, max_size=2),
+        "action": st.one_of(st.none(), st.text(max_size=4), anything),
+        "probability": st.one_of(num, anything), "latency_ms": st.one_of(num, anything),
+        "frame": st.one_of(packable, anything), "first_frame": st.one_of(packable, anything),
+        "label": st.one_of(st.none(), st.text(max_size=4), anything)})
+
+    def one_field_wrong(good):
+        # Well-formed, or with one field replaced by anything: the checks past the first are reached.
+        return st.one_of(good, good.flatmap(lambda m: st.tuples(st.sampled_from(sorted(m)), anything).map(
+            lambda kv: {**m, kv[0]: kv[1]})))
+
+    shown = [0, 0]
+
+    # Derandomized: the same 500 cases every run, so the reach below is a fixed fact.
+    @settings(max_examples=500, deadline=None, derandomize=True)
+    @given(b=one_field_wrong(good_belief), d=one_field_wrong(good_decision))
+    def run(b, d) -> None:
+        for msg, check, fmt, i in ((b, wire.check_belief, format_belief, 0),
+                                   (d, wire.check_decision, format_decision, 1)):
+            try:
+                checked = check(msgpack.packb(msg, use_bin_type=True))
+            except wire.WireError:
+                continue
+            for style in (Style(), Style(color=True, unicode=True)):
+                assert isinstance(fmt(checked, style), str)
+            shown[i] += 1
+
+    run()
+    assert min(shown) >= 5          # the generator does reach past the checks

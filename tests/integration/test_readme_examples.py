@@ -26,6 +26,15 @@ def _aimed_at(code: str, daemon) -> str:
     return code
 
 
+def _camera(frames, fps: float):
+    """A stand-in for the user's camera: the frames at its rate (the example publishes with
+    Zenoh's default congestion control, which drops under a burst, as a camera would)."""
+    t0 = time.monotonic()
+    for i, f in enumerate(frames):
+        time.sleep(max(0.0, t0 + i / fps - time.monotonic()))
+        yield f
+
+
 def test_the_frame_publisher_example_gets_a_final_decision(daemon) -> None:
     code = _aimed_at(_python_block("Frames from a program of your own"), daemon)
     frames = ellipse_sequence("widen", 40, seed=21)
@@ -33,7 +42,7 @@ def test_the_frame_publisher_example_gets_a_final_decision(daemon) -> None:
     with daemon.session() as s:
         col.subscribe(s, daemon.keys)
         daemon.status(s)
-        exec(compile(code, "README.md", "exec"), {"camera": list(frames)})
+        exec(compile(code, "README.md", "exec"), {"camera": _camera(frames, 1000.0)})
         final = col.wait_final("fold-001", timeout=10)
         st = daemon.status(s)
     assert final is not None, daemon.log()[-2000:]
