@@ -48,6 +48,7 @@ FPS_PROBE = 32             # frames buffered to measure an episode's frame rate 
 INBOX_BYTES = 512 * 2**20  # frames waiting for the recorder; beyond, new ones are dropped (counted)
 MANIFEST = "recording.json"
 NAME_BYTES = 80            # of a label or episode id in a file name (the limit is 255)
+REPORT_S = 10.0            # between progress lines on stderr
 
 
 def _name(text: str) -> str:
@@ -303,6 +304,13 @@ class Recorder:
         self.say(f"recorded {entry['path']}: {ep.n_frames} frames at {ep.fps:g} fps{gaps}")
         return [entry]
 
+    def progress(self) -> str:
+        c = self.counters
+        open_eps = [e for e in self.episodes if e.t_end is None]
+        now = f"; episode {open_eps[-1].id!r} open, {open_eps[-1].n_frames} frames" if open_eps else ""
+        return (f"recording: {c['received']} frames received, {len(self.kept)} sequences written "
+                f"({c['recorded']} frames){now}")
+
     def write_manifest(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
         doc = {"v": 1, "sequences": self.earlier["sequences"] + self.kept,
@@ -409,11 +417,15 @@ def run(args: argparse.Namespace) -> int:
         token = session.liveliness().declare_token(keys.recorder)
         say(f"recording {keys.frames} into {root} (Ctrl-C stops)")
         rec.write_manifest()
+        next_report = time.monotonic() + REPORT_S
         try:
             while not stop[0] and (deadline is None or time.monotonic() < deadline):
                 rec.counters["overflow"] = overflow[0]
                 if rec.step(frames, control, time.monotonic(), 256) == 0:
                     time.sleep(0.002)
+                if time.monotonic() >= next_report:   # a sign of life on a long recording
+                    next_report += REPORT_S
+                    say(rec.progress())
                 if args.episodes and len(rec.kept) >= args.episodes:
                     break
         finally:

@@ -328,3 +328,17 @@ def test_a_folder_with_a_foreign_manifest_is_refused(tmp_path: Path) -> None:
     with pytest.raises(FlexstateError, match="record into another folder"):
         Recorder(tmp_path)
     assert (tmp_path / "recording.json").read_text() == "{not json"
+
+
+def test_progress_says_what_is_going_on(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "done", 0, label="a")
+    f.fr(0, 1 * MS)
+    f.ep("end", "done", 2 * MS)
+    f.ep("start", "going", 3 * MS, label="a")
+    for seq in range(1, 4):
+        f.fr(seq, (3 + seq) * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    assert f.rec.progress() == ("recording: 4 frames received, 1 sequences written (1 frames); "
+                                "episode 'going' open, 3 frames")
