@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flexstate.data import write_video
+
 __all__ = ["ACTIONS", "cloth_frame", "cloth_sequence", "cloth_frames", "write_dataset"]
 
 ACTIONS = ("success", "failure")
@@ -100,11 +102,5 @@ def write_dataset(root: Path, n_per_action: int, n_frames: int, size: int = 256,
         d.mkdir(parents=True, exist_ok=True)
         for i in range(n_per_action):
             frames = cloth_sequence(action, n_frames, size, seed + 1000 * ai + i)
-            vw = cv2.VideoWriter(str(d / f"seq{i:02d}.avi"), cv2.VideoWriter_fourcc(*"FFV1"),
-                                 1000.0, (size, size), isColor=False)
-            if not vw.isOpened():
-                raise RuntimeError("OpenCV cannot write FFV1 video here")
-            for f in frames:
-                vw.write(f)
-            vw.release()
+            write_video(d / f"seq{i:02d}.avi", frames, 1000.0)
     return Path(root)

@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,7 @@ from flexstate.errors import FlexstateError
 from . import wire
 from ._session import NoAnswerError, decode, query_one
 from ._view import Style, format_belief, format_decision, format_table
-from .zenoh_args import DEFAULT_ENDPOINT, free_port
+from .zenoh_args import DEFAULT_ENDPOINT, free_port, port_is_free
 
 __all__ = ["HELP", "add_arguments", "run", "DaemonProcess", "pick_endpoint", "summary_table"]
 
@@ -73,15 +72,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="leave the daemon serving after the replay, until Ctrl-C")
 
 
-def _port_free(host: str, port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
 def pick_endpoint(endpoint: str) -> tuple[str, bool]:
     """``endpoint`` if its TCP port can be bound, else the same host on a free port.
 
@@ -90,7 +80,7 @@ def pick_endpoint(endpoint: str) -> tuple[str, bool]:
     host, _, port = addr.rpartition(":")
     if proto != "tcp" or not port.isdigit():
         return endpoint, False
-    if _port_free(host, int(port)):
+    if port_is_free(host, int(port)):
         return endpoint, False
     return f"tcp/{host}:{free_port(host)}", True
 

@@ -638,6 +638,11 @@ def run(args: argparse.Namespace) -> int:
                          spin_us=args.spin_us,
                          connect_timeout=args.connect_timeout, where=describe_endpoints(args))
     keys = keys_from_args(args)
+    if args.label is not None:
+        try:
+            wire.check_label(args.label)
+        except wire.WireError as exc:
+            raise FlexstateError(f"--label: {exc}") from None
     sequences = find_sequences(args.data, args.label)
     if not sequences:
         raise FlexstateError(f"{args.data}: no sequences to replay")

@@ -108,6 +108,7 @@ __all__ = [
     "check_frame_meta",
     "episode_msg",
     "check_episode_msg",
+    "check_label",
     "MSGPACK_ENCODING",
     "encoding_for",
     "belief_msg",
@@ -222,6 +223,13 @@ def episode_msg(kind: str, episode: str, t_ns: int, label: str | None = None) ->
     return pack(msg)
 
 
+def check_label(label: Any) -> str:
+    """An episode's ground-truth label: a non-empty string of at most 256 characters."""
+    if not isinstance(label, str) or not label or len(label) > 256:
+        raise WireError(f"episode: label={label!r} must be a non-empty string of at most 256 characters")
+    return label
+
+
 def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     msg = unpack(data, SCHEMA_EPISODE)
     if msg.get("kind") not in ("start", "end"):
@@ -230,8 +238,8 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if not isinstance(ep, str) or not ep or len(ep) > 256:
         raise WireError(f"episode: episode={ep!r} must be a non-empty string of at most 256 characters")
     label = msg.get("label")
-    if label is not None and (not isinstance(label, str) or not label or len(label) > 256):
-        raise WireError(f"episode: label={label!r} must be a non-empty string of at most 256 characters")
+    if label is not None:
+        check_label(label)
     t = msg.get("t_ns")
     if t is not None and (not isinstance(t, int) or isinstance(t, bool) or not 0 <= t < INT64_LIMIT):
         raise WireError(f"episode: t_ns={t!r} must be an integer in 0..2**63-1 (nanoseconds since "

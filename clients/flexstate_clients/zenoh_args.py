@@ -15,7 +15,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "free_port", "zenoh_config"]
+__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "free_port", "port_is_free", "zenoh_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -84,6 +84,9 @@ def _ephemeral_range() -> tuple[int, int]:
         return 32768, 60999  # Linux's default; other kernels use 49152-65535, also inside
 
 
+_handed_out: set[int] = set()   # ports this process already gave someone, not bound yet maybe
+
+
 def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
     """A TCP port on ``host`` that nobody holds now, chosen outside the kernel's ephemeral range.
 
@@ -91,15 +94,32 @@ def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
     the local ports of outgoing connections from. Between choosing the port and the daemon
     binding it, any connection on the machine may take it -- even the client that is
     retrying to reach the not-yet-listening daemon (a TCP self-connect on loopback). Ports
-    below the ephemeral range are only ever taken by an explicit bind.
+    outside the ephemeral range are only ever taken by an explicit bind. A port is never
+    handed out twice by one process (two daemons started back to back).
     """
-    lo, _ = _ephemeral_range()
-    candidates = range(10000, lo) if lo > 11000 else range(61000, 65536)
+    lo, hi = _ephemeral_range()
+    candidates = [p for p in (*range(10000, lo), *range(hi + 1, 65536)) if p not in _handed_out]
+    if not candidates:   # a kernel that calls every port ephemeral: nothing better than the kernel's pick
+        candidates = [0]
     for port in random.sample(candidates, min(tries, len(candidates))):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue
-        return port
+        bound = _bind_test(host, port)
+        if bound is not None:
+            _handed_out.add(bound)
+            return bound
     raise OSError(f"no free TCP port on {host} among {tries} tried")
+
+
+def port_is_free(host: str, port: int) -> bool:
+    """Can ``host:port`` be bound now? (``host`` as in an endpoint: ``[::1]`` for IPv6.)"""
+    return _bind_test(host, port) is not None
+
+
+def _bind_test(host: str, port: int) -> int | None:
+    bare = host.strip("[]")
+    family = socket.AF_INET6 if ":" in bare else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((bare, port))
+        except OSError:
+            return None
+        return int(s.getsockname()[1])

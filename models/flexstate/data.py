@@ -16,7 +16,7 @@ import numpy as np
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
-           "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "VideoWriter", "write_video"]
+           "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "MIN_VIDEO_FPS", "VideoWriter", "write_video"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -164,6 +164,7 @@ def source_fps(path: str | os.PathLike) -> float | None:
 
 
 MAX_VIDEO_FPS = 1000.0
+MIN_VIDEO_FPS = 0.01      # OpenCV refuses to open a writer at 0.001 fps
 
 
 class VideoWriter:
@@ -173,7 +174,9 @@ class VideoWriter:
     Two ways OpenCV's writer loses frames without an error, guarded here: a frame of another
     size is dropped (so the shape is checked), and above 1000 fps the AVI muxer drops frames
     (measured: 1000.01 fps keeps 30 of 50, 2000 fps 17, and the file says 600 fps). Faster
-    sources are written declaring ``MAX_VIDEO_FPS``; ``self.fps`` is what the file declares."""
+    sources are written declaring ``MAX_VIDEO_FPS``, slower than ``MIN_VIDEO_FPS`` (a
+    time-lapse; OpenCV will not open a writer at 0.001 fps) declaring that; ``self.fps`` is
+    what the file declares."""
 
     def __init__(self, path: str | Path, fps: float, shape: tuple[int, int]) -> None:
         self.path = Path(path)
@@ -181,7 +184,7 @@ class VideoWriter:
         self.n_frames = 0
         if not np.isfinite(fps) or fps <= 0:
             raise DatasetError(f"{self.path}: frame rate {fps!r} must be a positive number")
-        self.fps = min(float(fps), MAX_VIDEO_FPS)
+        self.fps = min(max(float(fps), MIN_VIDEO_FPS), MAX_VIDEO_FPS)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         h, w = self.shape
         self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*_FOURCC), self.fps,

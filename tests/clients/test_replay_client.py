@@ -161,6 +161,13 @@ def test_no_daemon_is_exit_3_not_a_hang(tmp_path: Path, capsys) -> None:
     assert time.monotonic() - t < 10
 
 
+@pytest.mark.parametrize("label", ["", "x" * 257])
+def test_a_label_the_daemon_would_refuse_is_a_usage_error(tmp_path: Path, capsys, label: str) -> None:
+    video = write_video(tmp_path / "one.avi", np.full((5, 16, 16), 90, np.uint8), 30.0)
+    rc, _, err = _replay([str(video), "--label", label, "-e", free_endpoint()], capsys)
+    assert rc == 2 and "--label" in err and "at most 256 characters" in err
+
+
 def test_bad_data_paths_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(FlexstateError, match="no such file"):
         find_sequences(tmp_path / "missing")

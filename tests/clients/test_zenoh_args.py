@@ -11,15 +11,12 @@ from flexstate_clients import zenoh_args
 from flexstate_clients.zenoh_args import free_port
 
 
-def _ephemeral_low() -> int:
-    return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-
-
-def test_free_port_is_bindable_and_outside_the_ephemeral_range() -> None:
-    low = _ephemeral_low()
-    for _ in range(20):
-        port = free_port()
-        assert 1024 < port < low
+def test_free_port_is_bindable_outside_the_ephemeral_range_and_never_twice() -> None:
+    low, high = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    ports = [free_port() for _ in range(50)]
+    assert len(set(ports)) == len(ports)          # two daemons started back to back never share one
+    for port in ports:
+        assert 1024 < port < low or high < port < 65536
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.bind(("127.0.0.1", port))  # raises if it was not free
 
@@ -31,6 +28,7 @@ def test_free_port_skips_a_port_someone_holds(monkeypatch) -> None:
     taken = held.getsockname()[1]
     other = free_port()
     # The first candidate tried is the held port: it must be passed over for the next one.
+    zenoh_args._handed_out.discard(other)
     monkeypatch.setattr(zenoh_args.random, "sample", lambda pool, k: [taken, other])
     try:
         assert free_port() == other
@@ -48,3 +46,14 @@ def test_free_port_says_when_nothing_is_free(monkeypatch) -> None:
             free_port()
     finally:
         held.close()
+
+
+def test_free_port_on_ipv6_loopback() -> None:
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_STREAM) as s:
+            s.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    port = free_port("[::1]")
+    with socket.socket(socket.AF_INET6, socket.SOCK_STREAM) as s:
+        s.bind(("::1", port))

@@ -48,9 +48,10 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     assert f"tcp/127.0.0.1:{taken} is taken" in out
     used = int(re.search(r"daemon up on tcp/127\.0\.0\.1:(\d+)", out).group(1))
     assert used != taken
-    # The replacement comes from below the ephemeral range: no outgoing connection can take it
+    # The replacement comes from outside the ephemeral range: no outgoing connection can take it
     # between the demo choosing it and the daemon binding it.
-    assert used < int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    low, high = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    assert used < low or used > high
 
     # Live beliefs (bars per action) and decisions, then one summary row per sequence.
     assert re.search(r"^cam0 replay-\S+ f\s*\d+ .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out

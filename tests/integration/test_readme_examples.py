@@ -70,7 +70,8 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
         with daemon.session() as s:
             daemon.status(s)
             t_end = time.monotonic() + 20
-            while time.monotonic() < t_end and not lines and proc.poll() is None:
+            while time.monotonic() < t_end and not any(" None " not in x for x in lines) \
+                    and proc.poll() is None:
                 # Episodes until one decision reaches the example (it may still be starting).
                 send_sequence(s, daemon.keys, ellipse_sequence("heighten", 30, seed=22),
                               f"sub-{time.time_ns()}", label="heighten")
@@ -79,6 +80,10 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
         proc.kill()
         proc.wait(10)
     assert lines, proc.stderr.read()
-    episode, kind, action, probability, frame = lines[0].split()
-    assert episode.startswith("sub-") and kind in ("early", "final")
-    assert action in ("heighten", "widen") and 0 <= float(probability) <= 1 and int(frame) >= 0
+    rows = [line.split() for line in lines]
+    assert all(len(r) == 5 and r[0].startswith("sub-") and r[1] in ("early", "final") for r in rows), rows
+    # A final decision of an episode in which no frame was scored prints None for all three.
+    scored = [r for r in rows if r[2] != "None"]
+    assert scored, rows
+    for _, _, action, probability, frame in scored:
+        assert action in ("heighten", "widen") and 0 <= float(probability) <= 1 and int(frame) >= 0

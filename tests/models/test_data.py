@@ -6,6 +6,7 @@ import pytest
 
 from flexstate.data import (
     MAX_VIDEO_FPS,
+    MIN_VIDEO_FPS,
     VideoWriter,
     find_dataset,
     iter_frames,
@@ -66,13 +67,13 @@ def test_unreadable_and_zero_frame_videos(tmp_path):
         list(iter_frames(tmp_path / "missing.avi"))
 
 
-@pytest.mark.parametrize("fps", [1000.0, 1000.01, 1234.0, 2000.0])
-def test_fast_sources_keep_every_frame(tmp_path, fps):
+@pytest.mark.parametrize("fps", [1000.0, 1000.01, 1234.0, 2000.0, 0.0005, 1e-9])
+def test_fast_and_slow_sources_keep_every_frame(tmp_path, fps):
     # OpenCV's AVI muxer drops frames above 1000 fps (30 of 50 kept at 1000.01 fps, unguarded).
     frames = np.stack([np.full((8, 8), i, np.uint8) for i in range(50)])
     path = write_video(tmp_path / "v.avi", frames, fps=fps)
     assert np.array_equal(read_frames(path), frames)
-    assert source_fps(path) == pytest.approx(min(fps, MAX_VIDEO_FPS))
+    assert source_fps(path) == pytest.approx(min(max(fps, MIN_VIDEO_FPS), MAX_VIDEO_FPS))
 
 
 @pytest.mark.parametrize("fps", [0.0, -3.0, float("nan"), float("inf")])
