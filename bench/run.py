@@ -39,6 +39,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -488,6 +489,17 @@ def _serve(model_path: Path, endpoint: str, prefix: str, stride: int, busy_poll:
         stdout=log, stderr=subprocess.STDOUT)
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM (the daemon's and the recorder's clean stop), then kill after 15 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
 def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                  runs: tuple[tuple[int, bool], ...] = ((1, False), (3, False), (1, True))) -> None:
     """The daemon end to end: ``flexstate serve`` fed at 1000 Hz over Zenoh by the replay
@@ -503,7 +515,6 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
     client's latency histogram.
     """
     import resource
-    import signal
     import uuid
 
     from flexstate.persist import save_model
@@ -552,13 +563,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                     tail = (tmp_path / f"replay-{tag}.log").read_text(errors="replace")[-2000:]
                     raise RuntimeError(f"replay failed ({replay.returncode}): {tail.strip()}")
             finally:
-                if daemon.poll() is None:
-                    daemon.send_signal(signal.SIGTERM)
-                    try:
-                        daemon.wait(15)
-                    except subprocess.TimeoutExpired:
-                        daemon.kill()
-                        daemon.wait(5)
+                _stop(daemon)
                 log.close()
                 replay_out.close()
             r = json.loads(report_path.read_text())
@@ -591,7 +596,6 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
     the recorder beside the daemon (decimation 3), both fed at 1000 Hz by the replay client:
     did it write every frame, holes in the numbering, CPU of each process."""
     import shutil
-    import signal
     import uuid
 
     import zenoh
@@ -676,13 +680,8 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
                 raise RuntimeError(f"replay {replay.returncode}, record {rec.returncode}: "
                                    + (tmp_path / "record.log").read_text(errors="replace")[-2000:])
         finally:
-            for proc in (rec, daemon):
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-                    try:
-                        proc.wait(15)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
+            _stop(rec)
+            _stop(daemon)
             for f in logs.values():
                 f.close()
         r = json.loads(report_path.read_text())

@@ -96,7 +96,8 @@ class Recorder:
     Counters: ``received`` frames, ``recorded`` (in a kept video), ``bad`` (with
     ``bad_reasons``), ``outside_episode`` (in no episode's window, or later than their
     episode's end had waited), ``control_rejected``, ``discarded`` (frames of episodes not
-    kept: open at the stop, or whose video could not be written -- ``write_errors``)."""
+    kept: open at the stop, or whose video could not be written -- ``write_errors``),
+    ``overflow`` (set by the caller: frames it dropped before they got here)."""
 
     def __init__(self, root: str | Path, *, grace_s: float = GRACE_S, fps: float | None = None,
                  unlabelled: str = "unlabelled", keep_incomplete: bool = False,
@@ -112,7 +113,7 @@ class Recorder:
         self.kept: list[dict[str, Any]] = []
         self.counters: dict[str, Any] = {"received": 0, "recorded": 0, "bad": 0, "bad_reasons": {},
                                          "outside_episode": 0, "control_rejected": 0, "discarded": 0,
-                                         "write_errors": 0}
+                                         "write_errors": 0, "overflow": 0}
         self.t_latest = 0          # newest capture time seen: the time of an episode message without one
         self.t_floor = 0           # a new start applies no earlier than the last start or end known
         self.earlier = self._earlier_runs()
@@ -276,7 +277,12 @@ class Recorder:
         if ep.n_frames == 0:
             self.say(f"episode {ep.id!r}: no frames, nothing written")
             return []
-        if not ep.failed and (complete or self.keep_incomplete):
+        keep = complete or self.keep_incomplete
+        if not ep.failed and not keep:
+            self._drop_part(ep)
+            self.say(f"episode {ep.id!r}: still open at the stop, {ep.n_frames} frames not kept "
+                     "(--keep-incomplete keeps them)")
+        elif not ep.failed:
             try:
                 if ep.writer is None:
                     self._open(ep)
@@ -285,11 +291,7 @@ class Recorder:
                 ep.writer.path.rename(ep.path)
             except Exception as exc:  # noqa: BLE001 - see _place
                 self._fail(ep, exc)
-        if ep.failed or not (complete or self.keep_incomplete):
-            if not ep.failed:
-                self._drop_part(ep)
-                self.say(f"episode {ep.id!r}: still open at the stop, {ep.n_frames} frames not kept "
-                         "(--keep-incomplete keeps them)")
+        if ep.failed or not keep:
             self.counters["discarded"] += ep.n_frames
             return []
         self.counters["recorded"] += ep.n_frames
@@ -387,8 +389,7 @@ def run(args: argparse.Namespace) -> int:
     # falls behind still orders by when things came, not by when it got to them.
     frames: deque[tuple[float, bytes, bytes | None]] = deque()
     control: deque[tuple[float, bytes]] = deque()
-    overflow = [0]
-    rec.counters["overflow"] = 0      # frames dropped because the recorder fell behind
+    overflow = [0]                    # frames dropped because the recorder fell behind
 
     def on_frame(sample: Any) -> None:
         payload = sample.payload.to_bytes()

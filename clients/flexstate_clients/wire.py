@@ -133,6 +133,11 @@ SCHEMA_STATUS = "flexstate.status.v1"
 
 MAX_FRAME_SIDE = 4096
 INT64_LIMIT = 2**63      # msgpack carries integers up to 2**64 - 1; seq and times are int64 here
+
+
+def _is_stamp(x: Any) -> bool:
+    """A sequence number or a time in ns: an integer that fits the daemon's int64 arrays."""
+    return isinstance(x, int) and not isinstance(x, bool) and 0 <= x < INT64_LIMIT
 MSGPACK_ENCODING = "application/msgpack"
 
 COUNTERS = ("received", "decimated", "dropped", "bad", "processed", "published",
@@ -199,9 +204,9 @@ def check_frame_meta(attachment: bytes | None, payload_len: int) -> dict[str, An
         raise WireError("frame: no attachment (metadata with seq, t_capture_ns, shape)")
     meta = unpack(attachment, SCHEMA_FRAME)
     seq, t, shape, dtype = meta.get("seq"), meta.get("t_capture_ns"), meta.get("shape"), meta.get("dtype")
-    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < INT64_LIMIT:
+    if not _is_stamp(seq):
         raise WireError(f"frame: seq={seq!r} must be an integer in 0..2**63-1")
-    if not isinstance(t, int) or isinstance(t, bool) or not 0 <= t < INT64_LIMIT:
+    if not _is_stamp(t):
         raise WireError(f"frame: t_capture_ns={t!r} must be an integer in 0..2**63-1 "
                         "(nanoseconds since the Unix epoch)")
     if (not isinstance(shape, list) or len(shape) != 2
@@ -241,7 +246,7 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if label is not None:
         check_label(label)
     t = msg.get("t_ns")
-    if t is not None and (not isinstance(t, int) or isinstance(t, bool) or not 0 <= t < INT64_LIMIT):
+    if t is not None and not _is_stamp(t):
         raise WireError(f"episode: t_ns={t!r} must be an integer in 0..2**63-1 (nanoseconds since "
                         "the Unix epoch) or absent")
     return msg
@@ -287,10 +292,19 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
 def _probabilities(values: Any, what: str) -> None:
-    """Numbers in [0, 1] (NaN fails the comparison): what the views draw as bars."""
-    if not all(_is_number(p) and 0.0 <= p <= 1.0 + 1e-9 for p in values):
-        raise WireError(f"{what} must hold probabilities in [0, 1], got {values!r}")
+    """Numbers in [0, 1]: what the views draw as bars. One comparison chain per value (this
+    runs for every belief a client decodes): NaN fails it, a non-number raises TypeError."""
+    try:
+        if all(0.0 <= p <= 1.0 + 1e-9 for p in values):
+            return
+    except TypeError:
+        pass
+    raise WireError(f"{what} must hold probabilities in [0, 1], got {values!r}")
 
 
 def _optional(msg: dict[str, Any], schema: str, **tests: Any) -> None:
@@ -321,7 +335,7 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         if not isinstance(decision, dict):
             raise WireError(f"belief: decision={decision!r} must be null or a map")
         _optional(decision, "belief: decision", action=lambda x: isinstance(x, str),
-                  probability=_is_number, frame=lambda x: isinstance(x, int) and not isinstance(x, bool))
+                  probability=_is_number, frame=_is_int)
     return msg
 
 
@@ -360,9 +374,8 @@ def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if not all(isinstance(k, str) for k in posterior):
         raise WireError(f"decision: posterior={posterior!r} must map action names to probabilities")
     _probabilities(list(posterior.values()), "decision: posterior")
-    is_int = lambda x: isinstance(x, int) and not isinstance(x, bool)  # noqa: E731
-    _optional(msg, "decision", probability=_is_number, latency_ms=_is_number, frame=is_int,
-              first_frame=is_int, t_capture_ns=is_int, label=lambda x: isinstance(x, str))
+    _optional(msg, "decision", probability=_is_number, latency_ms=_is_number, frame=_is_int,
+              first_frame=_is_int, t_capture_ns=_is_int, label=lambda x: isinstance(x, str))
     return msg
 
 

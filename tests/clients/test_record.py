@@ -167,7 +167,7 @@ def test_a_video_being_written_is_hidden_until_its_episode_ends(tmp_path: Path) 
     assert [p.name for p in (tmp_path / "a").iterdir()] == ["e.avi"]
 
 
-def test_a_second_recording_into_the_same_folder_does_not_overwrite(tmp_path: Path) -> None:
+def test_a_second_run_into_the_same_folder_overwrites_nothing(tmp_path: Path) -> None:
     for run in range(2):
         f = Feed(tmp_path)
         f.ep("start", "e", 0, label="a")
@@ -176,8 +176,13 @@ def test_a_second_recording_into_the_same_folder_does_not_overwrite(tmp_path: Pa
         f.ep("end", "e", 10 * MS)
         f.wait(1.0)
         f.wait(1.0)
+        f.rec.close()
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["e-1.avi", "e.avi"]
     assert np.array_equal(read_frames(tmp_path / "a" / "e-1.avi")[0], frame(10))
+    # The manifest lists both runs' sequences, not only the last run's.
+    manifest = json.loads((tmp_path / "recording.json").read_text())
+    assert [s["path"] for s in manifest["sequences"]] == ["a/e.avi", "a/e-1.avi"]
+    assert [r["counters"]["recorded"] for r in manifest["runs"]] == [3, 3]
 
 
 def test_episode_messages_without_time_apply_where_they_arrive(tmp_path: Path) -> None:
@@ -305,20 +310,6 @@ def test_slow_sources_get_their_rate(tmp_path: Path) -> None:
     f.ep("end", "lapse", 300_001 * MS)
     done = f.wait(1.0) + f.wait(1.0)
     assert done[0]["fps"] == pytest.approx(1 / 300, rel=1e-3) and done[0]["frames"] == 2
-
-
-def test_a_second_run_adds_to_the_manifest(tmp_path: Path) -> None:
-    for run in range(2):
-        f = Feed(tmp_path)
-        f.ep("start", "e", 0, label="a")
-        f.fr(run, 1 * MS)
-        f.ep("end", "e", 10 * MS)
-        f.wait(1.0)
-        f.wait(1.0)
-        f.rec.close()
-    manifest = json.loads((tmp_path / "recording.json").read_text())
-    assert [s["path"] for s in manifest["sequences"]] == ["a/e.avi", "a/e-1.avi"]
-    assert [r["counters"]["recorded"] for r in manifest["runs"]] == [1, 1]
 
 
 def test_a_folder_with_a_foreign_manifest_is_refused(tmp_path: Path) -> None:

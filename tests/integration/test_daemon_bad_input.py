@@ -120,9 +120,7 @@ def test_numbers_beyond_64_bits_are_rejected_not_fatal(daemon) -> None:
         for seq, t in ((2**63, time.time_ns()), (0, 2**63), (1, 2**64 - 1)):
             pub.put(good[0].tobytes(), attachment=wire.pack(
                 {"v": 1, "seq": seq, "t_capture_ns": t, "shape": [H, W], "dtype": "uint8"}))
-        for i in range(len(good)):
-            pub.put(good[i].tobytes(), attachment=wire.frame_meta(10 + i, time.time_ns(), H, W))
-        s.put(keys.episode, wire.episode_msg("end", "big", time.time_ns()), **BLOCK)
+        send_sequence(s, keys, good, "big", seq0=10, start=False, publisher=pub)
         final = col.wait_final("big")
         st = daemon.status(s)
     assert daemon.proc.poll() is None, daemon.log()[-3000:]
