@@ -5,7 +5,9 @@ it travels with encoding ``application/msgpack`` and the schema name below. Fram
 exception: raw 8-bit pixels as the payload, their metadata as a msgpack attachment.
 
 Times are integer nanoseconds since the Unix epoch (``time.time_ns()``); frame numbers count
-the *source's* frames (every camera frame), so they mean the same at any stride.
+the *source's* frames (every camera frame), so they mean the same at any stride. Every map,
+nested ones too, has string keys (msgpack also carries bytes keys, which JSON cannot), and a
+boolean is never an integer or a probability (msgpack has both types; Python's bool is an int).
 
 Messages (fields every version-1 message carries):
 
@@ -179,15 +181,28 @@ def pack(msg: dict[str, Any]) -> bytes:
     return msgpack.packb(msg, use_bin_type=True)
 
 
+def _string_keys(m: dict[Any, Any]) -> dict[str, Any]:
+    """msgpack's hook for every map it decodes, nested ones too: string keys only. A bytes key
+    (msgpack allows it, ``strict_map_key`` too) passed the checks and then ended ``sub --json``
+    and ``query`` in ``json.dumps``."""
+    for k in m:
+        if type(k) is not str:
+            raise WireError(f"map key {k!r} is not a string")
+    return m
+
+
 def unpack(data: bytes | bytearray | memoryview, schema: str = "message") -> dict[str, Any]:
-    """Decode a msgpack map and check its version; raise WireError otherwise."""
+    """Decode a msgpack map (string keys at every level) and check its version; raise
+    WireError otherwise."""
     try:
-        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, object_hook=_string_keys)
+    except WireError as exc:
+        raise WireError(f"{schema}: {exc}") from None
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise WireError(f"{schema}: undecodable payload ({type(exc).__name__}: {exc})") from None
     if not isinstance(msg, dict):
         raise WireError(f"{schema}: expected a msgpack map, got {type(msg).__name__}")
-    if msg.get("v") != VERSION:
+    if not _is_int(msg.get("v")) or msg["v"] != VERSION:
         raise WireError(f"{schema}: schema version v={msg.get('v')!r}, this build speaks v={VERSION}")
     return msg
 
@@ -210,7 +225,7 @@ def check_frame_meta(attachment: bytes | None, payload_len: int) -> dict[str, An
         raise WireError(f"frame: t_capture_ns={t!r} must be an integer in 0..2**63-1 "
                         "(nanoseconds since the Unix epoch)")
     if (not isinstance(shape, list) or len(shape) != 2
-            or not all(isinstance(s, int) and 0 < s <= MAX_FRAME_SIDE for s in shape)):
+            or not all(_is_int(s) and 0 < s <= MAX_FRAME_SIDE for s in shape)):
         raise WireError(f"frame: shape={shape!r} must be [height, width] with sides in 1..{MAX_FRAME_SIDE}")
     if dtype != "uint8":
         raise WireError(f"frame: dtype={dtype!r}, only 8-bit grey ('uint8') frames are accepted")
@@ -284,7 +299,7 @@ def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: in
 def _need(msg: dict[str, Any], schema: str, **types: Any) -> None:
     for name, typ in types.items():
         value = msg.get(name)
-        if not isinstance(value, typ) or (isinstance(value, bool) and typ in (int, (int, float))):
+        if not isinstance(value, typ) or (isinstance(value, bool) and typ is not bool):
             raise WireError(f"{schema}: {name}={value!r} has the wrong type")
 
 
@@ -298,9 +313,10 @@ def _is_int(x: Any) -> bool:
 
 def _probabilities(values: Any, what: str) -> None:
     """Numbers in [0, 1]: what the views draw as bars. One comparison chain per value (this
-    runs for every belief a client decodes): NaN fails it, a non-number raises TypeError."""
+    runs for every belief a client decodes): NaN fails it, a non-number raises TypeError, a
+    boolean (which compares as 0 or 1) is refused by identity."""
     try:
-        if all(0.0 <= p <= 1.0 + 1e-9 for p in values):
+        if all(p is not True and p is not False and 0.0 <= p <= 1.0 + 1e-9 for p in values):
             return
     except TypeError:
         pass
@@ -394,7 +410,7 @@ def check_status(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     msg = unpack(data, SCHEMA_STATUS)
     _need(msg, "status", cam=str, uptime_s=(int, float), model_id=str, actions=list, config=dict,
           counters=dict)
-    missing = [c for c in COUNTERS if not isinstance(msg["counters"].get(c), int)]
+    missing = [c for c in COUNTERS if not _is_int(msg["counters"].get(c))]
     if missing:
         raise WireError(f"status: counters {missing} missing or not integers")
     return msg

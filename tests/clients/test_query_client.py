@@ -10,6 +10,7 @@ import numpy as np
 import zenoh
 from standin_daemon import StandInDaemon, free_endpoint, peer_config, send_episode, wait_until
 
+from flexstate_clients import wire
 from flexstate_service.cli import main
 
 
@@ -68,3 +69,19 @@ def test_no_daemon_is_exit_3_with_a_message_not_a_hang() -> None:
 def test_bad_camera_id_is_a_usage_error(capsys) -> None:
     assert main(["query", "status", "--cam", "a/b", "--timeout", "0.2"]) == 2
     assert "one key chunk" in capsys.readouterr().err
+
+
+def test_an_answer_with_a_bytes_key_is_a_clear_error(capsys) -> None:
+    # A foreign queryable on the status key: its map has a bytes key, which json.dumps
+    # cannot print (it ended `flexstate query` with a TypeError).
+    endpoint = free_endpoint()
+    keys = wire.Keys(wire.DEFAULT_PREFIX, "odd")
+    status = {"v": 1, "cam": "odd", "uptime_s": 1.0, "model_id": "m", "actions": ["a"],
+              "config": {b"stride": 1}, "source": {}, "episode": None,
+              "counters": dict.fromkeys(wire.COUNTERS, 0)}
+    with zenoh.open(peer_config(listen=endpoint)) as s:
+        q = s.declare_queryable(keys.status, lambda query: query.reply(keys.status, wire.pack(status)))
+        assert main(["query", "status", "--cam", "odd", "-e", endpoint, "--timeout", "3"]) == 2
+        q.undeclare()
+    captured = capsys.readouterr()
+    assert "map key b'stride' is not a string" in captured.err and captured.out == ""

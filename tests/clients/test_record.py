@@ -333,3 +333,19 @@ def test_progress_says_what_is_going_on(tmp_path: Path) -> None:
     f.wait(1.0)
     assert f.rec.progress() == ("recording: 4 frames received, 1 sequences written (1 frames); "
                                 "episode 'going' open, 3 frames")
+
+
+def test_a_frame_with_boolean_sides_is_rejected_and_the_episode_kept(tmp_path: Path) -> None:
+    # shape [true, true] passed the int check (bool is an int) and the reshape then raised:
+    # the recorder ended and its open episode was lost.
+    f = Feed(tmp_path)
+    f.ep("start", "e", 0, label="a")
+    f.fr(0, 1 * MS)
+    odd = wire.pack({"v": 1, "seq": 1, "t_capture_ns": 2 * MS, "shape": [True, True], "dtype": "uint8"})
+    assert not f.rec.on_frame(b"\x07", odd, f.now)
+    f.fr(2, 3 * MS)
+    f.ep("end", "e", 10 * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    assert f.rec.counters["bad_reasons"] == {"meta": 1}
+    assert np.array_equal(read_frames(tmp_path / "a" / "e.avi"), np.stack([frame(0), frame(2)]))

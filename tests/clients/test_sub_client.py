@@ -9,6 +9,7 @@ import numpy as np
 import zenoh
 from standin_daemon import StandInDaemon, peer_config, send_episode, wait_until
 
+from flexstate_clients import wire
 from flexstate_service.cli import main
 
 
@@ -103,3 +104,22 @@ def test_undecodable_messages_are_skipped_with_a_note(standin: StandInDaemon, ca
     shown = [json.loads(x) for x in captured.out.splitlines()]
     assert [m["seq"] for m in shown if m["topic"] == "belief"] == [0, 1, 2, 3, 4]
     assert "early" in [m["kind"] for m in shown if m["topic"] == "decision"]
+
+
+def test_a_belief_with_a_bytes_key_is_skipped_not_fatal(standin: StandInDaemon, capsys) -> None:
+    # msgpack maps may have bytes keys; json.dumps cannot write them (it ended `sub --json`).
+    t, rc = _run_sub(["-e", standin.endpoint, "--json", "--count", "1", "--duration", "20"])
+    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
+    good = {"v": 1, "cam": "cam0", "episode": "x", "frame": 0, "seq": 0, "t_capture_ns": 1,
+            "t_publish_ns": 2, "missing": False, "map_state": 0, "state_posterior": [1.0],
+            "actions": ["a", "b"], "log_likelihood": [-1.0, -2.0], "posterior": [0.5, 0.5]}
+    standin.belief_pub.put(wire.pack({**good, "decision": {b"action": "a"}}))
+    standin.belief_pub.put(wire.pack({**good, "decision": None, b"extra": 1}))
+    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+        send_episode(cam, standin.keys, "ep-keys", _frames([1, 2, 3, 4, 5]))
+        t.join(20)
+    assert rc == [0]
+    captured = capsys.readouterr()
+    assert captured.err.count("is not a string") == 2 and "Traceback" not in captured.err
+    shown = [json.loads(x) for x in captured.out.splitlines()]
+    assert [m["seq"] for m in shown if m["topic"] == "belief"] == [0, 1, 2, 3, 4]

@@ -136,3 +136,97 @@ def test_what_the_validators_pass_the_views_can_show() -> None:
 
     run()
     assert min(shown) >= 5          # the generator does reach past the checks
+
+
+def _belief(**fields) -> dict:
+    return {"v": 1, "cam": "c", "episode": "e", "frame": 0, "seq": 0, "t_capture_ns": 1,
+            "t_publish_ns": 2, "missing": False, "map_state": 0, "state_posterior": [1.0],
+            "actions": ["a", "b"], "log_likelihood": [-1.0, -2.0], "posterior": [0.7, 0.3],
+            "decision": None, **fields}
+
+
+def _decision(**fields) -> dict:
+    return {"v": 1, "cam": "c", "episode": "e", "kind": "final", "action": "a", "probability": 0.7,
+            "posterior": {"a": 0.7, "b": 0.3}, "frame": 3, "n_processed": 4, "t_publish_ns": 5,
+            **fields}
+
+
+def _status(**fields) -> dict:
+    counters = dict.fromkeys(wire.COUNTERS, 0)
+    return {"v": 1, "cam": "c", "uptime_s": 1.0, "model_id": "m", "actions": ["a"], "config": {},
+            "source": {}, "episode": None, "counters": counters, **fields}
+
+
+def test_the_good_messages_pass() -> None:
+    assert wire.check_belief(wire.pack(_belief()))["posterior"] == [0.7, 0.3]
+    assert wire.check_decision(wire.pack(_decision()))["action"] == "a"
+    assert wire.check_status(wire.pack(_status()))["cam"] == "c"
+
+
+@pytest.mark.parametrize("check, msg", [
+    (wire.check_frame_meta, {"v": 1, "seq": 0, "t_capture_ns": 1, "shape": [True, True], "dtype": "uint8"}),
+    (wire.check_frame_meta, {"v": 1, "seq": 0, "t_capture_ns": 1, "shape": [1, True], "dtype": "uint8"}),
+    (wire.check_frame_meta, {"v": True, "seq": 0, "t_capture_ns": 1, "shape": [1, 1], "dtype": "uint8"}),
+    (wire.check_episode_msg, {"v": True, "kind": "start", "episode": "e"}),
+    (wire.check_belief, _belief(v=True)),
+    (wire.check_belief, _belief(posterior=[True, False])),
+    (wire.check_belief, _belief(state_posterior=[True])),
+    (wire.check_belief, _belief(frame=True)),
+    (wire.check_belief, _belief(decision={"action": "a", "probability": 1.0, "frame": False})),
+    (wire.check_decision, _decision(posterior={"a": True})),
+    (wire.check_decision, _decision(n_processed=True)),
+    (wire.check_status, _status(counters={**dict.fromkeys(wire.COUNTERS, 0), "received": True})),
+    (wire.check_status, _status(uptime_s=False)),
+])
+def test_booleans_are_not_integers(check, msg: dict) -> None:
+    # msgpack has a boolean type; Python's bool is an int, so isinstance(True, int) let
+    # shape [true, true] through to a 1-byte frame that ended `flexstate record`.
+    data = wire.pack(msg)
+    with pytest.raises(wire.WireError):
+        check(data, 1) if check is wire.check_frame_meta else check(data)
+
+
+@pytest.mark.parametrize("check, msg", [
+    (wire.check_belief, {**_belief(), b"extra": 1}),
+    (wire.check_belief, _belief(decision={b"action": "a"})),
+    (wire.check_belief, _belief(extra={"deep": {b"k": 1}})),
+    (wire.check_decision, _decision(posterior={b"a": 1.0})),
+    (wire.check_decision, _decision(extra=[{b"k": 1}])),
+    (wire.check_status, _status(config={b"stride": 1})),
+    (wire.check_status, _status(counters={**dict.fromkeys(wire.COUNTERS, 0), "bad_reasons": {b"x": 1}})),
+    (wire.check_episode_msg, {"v": 1, "kind": "start", "episode": "e", "x": {b"k": 0}}),
+])
+def test_maps_take_string_keys_only_at_every_level(check, msg: dict) -> None:
+    # A bytes key passed the checks and then ended `sub --json` and `query` in json.dumps.
+    with pytest.raises(wire.WireError, match="not a string"):
+        check(wire.pack(msg))
+
+
+def test_what_passes_a_check_is_json() -> None:
+    """The clients print checked messages with json.dumps: any msgpack map either fails its
+    check with a WireError or dumps (the fuzz finds the bytes-key crash without the check)."""
+    import json
+
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    keys = st.one_of(st.text(max_size=3), st.binary(max_size=3))
+    leaves = st.one_of(st.none(), st.booleans(), st.integers(0, 9), st.floats(0, 1), st.text(max_size=3))
+    values = st.recursive(leaves, lambda inner: st.lists(inner, max_size=2)
+                          | st.dictionaries(keys, inner, max_size=2), max_leaves=6)
+    cases = [(_belief, wire.check_belief, ["decision", "extra", "cam"]),
+             (_decision, wire.check_decision, ["posterior", "extra", "label"]),
+             (_status, wire.check_status, ["config", "source", "episode", "extra"])]
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(which=st.integers(0, 2), field=st.integers(0, 3), value=values)
+    def run(which, field, value) -> None:
+        make, check, names = cases[which]
+        msg = make(**{names[field % len(names)]: value})
+        try:
+            checked = check(wire.pack(msg))
+        except wire.WireError:
+            return
+        json.dumps(checked, default=str)
+
+    run()
