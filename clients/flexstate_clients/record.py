@@ -6,14 +6,19 @@ reads -- and writes every episode as one lossless video, ``DIR/<label>/<episode>
 ``replay`` take. ``DIR/recording.json`` lists what was recorded, with the frame numbers,
 the holes in the sender's numbering (frames lost on the way) and the counters.
 
-Episodes and frames travel on different keys and Zenoh does not order across keys, so, like
-the daemon, the recorder orders them by the sender's clock: a frame belongs to the episode
-whose ``start`` came at or before its ``t_capture_ns`` and whose ``end`` came after it. A
-frame is placed once it has waited ``--grace`` seconds (time for a late episode message to
-arrive); an episode is finished once its ``end`` has waited twice that. A video is written
-under a hidden ``.part`` name and renamed when its episode is finished, so the folder only
-ever shows whole episodes; an episode still open when the recorder stops is deleted unless
-``--keep-incomplete``.
+Episodes and frames travel on different keys and Zenoh does not order across keys, so the
+recorder orders them by the sender's clock with the daemon's rules (``flexstate_service``'s
+``Pipeline._due``): episode messages apply one after the other in the order they came, each
+before the first frame captured at or after its ``t_ns``, or -- the bound on a sender's clock
+-- before any frame that arrived ``--grace`` seconds or more after it (a message without
+``t_ns`` applies where it arrived among the frames). So one absurd stamp (a start at 2**63-1,
+a frame far in the future, a sender clock stepped back) costs at most ``--grace`` seconds of
+frames, never the rest of the recording. A frame is placed once it has waited ``--grace``
+(time for a late episode message to arrive); an episode is finished when its ``end`` applies
+(a frame after it is placed, or the ``end`` waited ``--grace`` with no earlier frame
+waiting). A video is written under a hidden ``.part`` name and renamed when its episode is
+finished, so the folder only ever shows whole episodes; an episode still open when the
+recorder stops is deleted unless ``--keep-incomplete``.
 """
 
 from __future__ import annotations
@@ -63,13 +68,23 @@ def _name(text: str) -> str:
     return safe
 
 
+@dataclass(frozen=True)
+class _Event:
+    """An episode message waiting to apply: ``t_ns`` the sender's stamp (None: it applies
+    where it arrived, ``position`` the frames taken in before it), ``arrival`` when it came."""
+
+    kind: str
+    episode: str
+    label: str | None
+    t_ns: int | None
+    arrival: float
+    position: int
+
+
 @dataclass
 class _Episode:
     id: str
     label: str | None
-    t_start: int
-    t_end: int | None = None
-    end_arrival: float | None = None
     ended_by: str = "end"
     frames: list[np.ndarray] = field(default_factory=list)   # the rate probe, before writing
     t_captures: list[int] = field(default_factory=list)
@@ -94,8 +109,8 @@ class Recorder:
     ahead of frames that came in earlier.
 
     Counters: ``received`` frames, ``recorded`` (in a kept video), ``bad`` (with
-    ``bad_reasons``), ``outside_episode`` (in no episode's window, or later than their
-    episode's end had waited), ``control_rejected``, ``discarded`` (frames of episodes not
+    ``bad_reasons``), ``outside_episode`` (placed where no episode was open),
+    ``control_rejected``, ``discarded`` (frames of episodes not
     kept: open at the stop, or whose video could not be written -- ``write_errors``),
     ``overflow`` (set by the caller: frames it dropped before they got here)."""
 
@@ -108,14 +123,16 @@ class Recorder:
         self.unlabelled = unlabelled
         self.keep_incomplete = keep_incomplete
         self.say = say or (lambda text: None)
-        self.episodes: list[_Episode] = []            # not finished yet, in start order
-        self.held: deque[tuple[float, int, int, np.ndarray]] = deque()  # (arrival, seq, t, frame)
+        self.current: _Episode | None = None           # open where the placed frames are
+        self.events: deque[_Event] = deque()           # episode messages not applied yet
+        self.open_id: str | None = None                # the open episode once they all apply
+        self.n_in = 0                                  # frames taken in (their positions)
+        self.held: deque[tuple[float, int, int, int, np.ndarray]] = deque()  # (arrival, idx, seq, t, frame)
+        self.done: list[dict[str, Any]] = []           # kept since the last poll
         self.kept: list[dict[str, Any]] = []
         self.counters: dict[str, Any] = {"received": 0, "recorded": 0, "bad": 0, "bad_reasons": {},
                                          "outside_episode": 0, "control_rejected": 0, "discarded": 0,
                                          "write_errors": 0, "overflow": 0}
-        self.t_latest = 0          # newest capture time seen: the time of an episode message without one
-        self.t_floor = 0           # a new start applies no earlier than the last start or end known
         self.earlier = self._earlier_runs()
         self.run = {"source": dict(source or {}), "started_ns": time.time_ns(), "counters": self.counters}
 
@@ -138,26 +155,18 @@ class Recorder:
             msg = wire.check_episode_msg(payload)
         except wire.WireError as exc:
             return self._reject_control(str(exc))
-        t = msg.get("t_ns")
-        t = self.t_latest + 1 if t is None else t
-        open_ep = self.episodes[-1] if self.episodes and self.episodes[-1].t_end is None else None
+        # Messages apply in the order they came (as in the daemon), so whether one is refused
+        # is known now, from the state they all leave.
+        ep = msg["episode"]
         if msg["kind"] == "start":
-            if open_ep is not None and open_ep.id == msg["episode"]:
-                return self._reject_control(f"a second start of {msg['episode']!r}")
-            # The daemon applies episode messages in the order they come, each at the first
-            # frame captured at or after its time: a start stamped before the last start or
-            # end known takes effect right after it.
-            t = max(t, self.t_floor)
-            if open_ep is not None:   # a start ends the open episode, as in the daemon
-                open_ep.t_end, open_ep.end_arrival, open_ep.ended_by = t, now, "superseded"
-            self.episodes.append(_Episode(msg["episode"], msg.get("label"), t))
-            self.t_floor = t
-            return True
-        if open_ep is None or open_ep.id != msg["episode"]:
-            return self._reject_control(f"end of {msg['episode']!r} matches no open episode")
-        t = max(t, open_ep.t_start)
-        open_ep.t_end, open_ep.end_arrival = t, now
-        self.t_floor = max(self.t_floor, t)
+            if self.open_id == ep:
+                return self._reject_control(f"a second start of {ep!r}")
+            self.open_id = ep            # a start ends the open episode (superseded)
+        elif self.open_id != ep:
+            return self._reject_control(f"end of {ep!r} matches no open episode")
+        else:
+            self.open_id = None
+        self.events.append(_Event(msg["kind"], ep, msg.get("label"), msg.get("t_ns"), now, self.n_in))
         return True
 
     def on_frame(self, payload: bytes, attachment: bytes | None, now: float) -> bool:
@@ -166,10 +175,9 @@ class Recorder:
             meta = wire.check_frame_meta(attachment, len(payload))
         except wire.WireError as exc:
             return self._bad("meta", str(exc))
-        seq, t = meta["seq"], meta["t_capture_ns"]
-        self.t_latest = max(self.t_latest, t)
         frame = np.frombuffer(payload, dtype=np.uint8).reshape(meta["shape"])  # a view: payload is kept
-        self.held.append((now, seq, t, frame))
+        self.held.append((now, self.n_in, meta["seq"], meta["t_capture_ns"], frame))
+        self.n_in += 1
         return True
 
     def step(self, frames: deque, control: deque, now: float, limit: int) -> int:
@@ -190,32 +198,55 @@ class Recorder:
 
     # -- placing frames, finishing episodes ---------------------------------------------
     def poll(self, now: float) -> list[dict[str, Any]]:
-        """Place the frames that waited long enough; finish the episodes whose end did.
-        Returns the sequences kept by this call (their manifest entries)."""
+        """Place the frames that waited long enough; apply the episode messages that waited
+        long enough with no earlier frame left. Returns the sequences kept since the last
+        call (their manifest entries)."""
         while self.held and now - self.held[0][0] >= self.grace_s:
-            self._place(*self.held.popleft()[1:])
-        done = []
-        while self.episodes and self.episodes[0].end_arrival is not None \
-                and now - self.episodes[0].end_arrival >= 2 * self.grace_s:
-            done.extend(self._finish(self.episodes[0], complete=True))
-            self.episodes.pop(0)
+            self._place(*self.held.popleft())
+        # A message that has waited the grace applies to every frame still to come (they
+        # arrive later still); only a waiting frame it does not apply to holds it back.
+        while self.events and now - self.events[0].arrival >= self.grace_s and (
+                not self.held or self._due(self.events[0], *self.held[0][:4])):
+            self._apply(self.events.popleft())
+        done, self.done = self.done, []
         return done
 
     def close(self) -> list[dict[str, Any]]:
-        """At stop: place every held frame, finish every episode (open ones are incomplete)."""
+        """At stop: place every held frame, apply every message, finish the episode still
+        open (incomplete)."""
         while self.held:
-            self._place(*self.held.popleft()[1:])
-        done = []
-        while self.episodes:
-            ep = self.episodes[0]
-            done.extend(self._finish(ep, complete=ep.t_end is not None))
-            self.episodes.pop(0)
+            self._place(*self.held.popleft())
+        while self.events:
+            self._apply(self.events.popleft())
+        if self.current is not None:
+            self._finish(self.current, complete=False)
+            self.current = None
         self.write_manifest()
+        done, self.done = self.done, []
         return done
 
-    def _place(self, seq: int, t: int, frame: np.ndarray) -> None:
-        ep = next((e for e in reversed(self.episodes) if e.t_start <= t), None)
-        if ep is None or (ep.t_end is not None and t >= ep.t_end):
+    def _due(self, ev: _Event, arrival: float, idx: int, seq: int, t: int) -> bool:
+        """Does ``ev`` apply before this frame? The daemon's rule (``Pipeline._due``): by the
+        sender's clock, bounded by arrival: a frame that came ``grace_s`` after the message
+        comes after it whatever its stamp."""
+        if ev.t_ns is None:
+            return arrival > ev.arrival or (arrival == ev.arrival and idx >= ev.position)
+        return t >= ev.t_ns or arrival - ev.arrival >= self.grace_s
+
+    def _apply(self, ev: _Event) -> None:
+        ep = self.current
+        if ep is not None:   # an end of it, or a start that supersedes it (checked on arrival)
+            ep.ended_by = "end" if ev.kind == "end" else "superseded"
+            self._finish(ep, complete=True)
+            self.current = None
+        if ev.kind == "start":
+            self.current = _Episode(ev.episode, ev.label)
+
+    def _place(self, arrival: float, idx: int, seq: int, t: int, frame: np.ndarray) -> None:
+        while self.events and self._due(self.events[0], arrival, idx, seq, t):
+            self._apply(self.events.popleft())
+        ep = self.current
+        if ep is None:
             self.counters["outside_episode"] += 1
             return
         if ep.failed:                 # its video is lost; its frames are counted as discarded
@@ -273,10 +304,10 @@ class Recorder:
                 ep.writer.path.unlink(missing_ok=True)
         ep.frames.clear()
 
-    def _finish(self, ep: _Episode, *, complete: bool) -> list[dict[str, Any]]:
+    def _finish(self, ep: _Episode, *, complete: bool) -> None:
         if ep.n_frames == 0:
             self.say(f"episode {ep.id!r}: no frames, nothing written")
-            return []
+            return
         keep = complete or self.keep_incomplete
         if not ep.failed and not keep:
             self._drop_part(ep)
@@ -293,7 +324,7 @@ class Recorder:
                 self._fail(ep, exc)
         if ep.failed or not keep:
             self.counters["discarded"] += ep.n_frames
-            return []
+            return
         self.counters["recorded"] += ep.n_frames
         entry = {"path": ep.path.relative_to(self.root).as_posix(), "episode": ep.id, "label": ep.label,
                  "frames": ep.n_frames, "fps": ep.fps, "video_fps": ep.writer.fps,
@@ -301,15 +332,15 @@ class Recorder:
                  "t_first_capture_ns": ep.t_first, "t_last_capture_ns": ep.t_last,
                  "complete": complete, "ended_by": ep.ended_by if complete else "stop"}
         self.kept.append(entry)
+        self.done.append(entry)
         self.write_manifest()
         gaps = f", {ep.seq_gaps} frames missing from the sender's numbering" if ep.seq_gaps else ""
         self.say(f"recorded {entry['path']}: {ep.n_frames} frames at {ep.fps:g} fps{gaps}")
-        return [entry]
 
     def progress(self) -> str:
         c = self.counters
-        open_eps = [e for e in self.episodes if e.t_end is None]
-        now = f"; episode {open_eps[-1].id!r} open, {open_eps[-1].n_frames} frames" if open_eps else ""
+        ep = self.current
+        now = f"; episode {ep.id!r} open, {ep.n_frames} frames" if ep is not None else ""
         return (f"recording: {c['received']} frames received, {len(self.kept)} sequences written "
                 f"({c['recorded']} frames){now}")
 

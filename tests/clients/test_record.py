@@ -60,8 +60,8 @@ def test_frames_land_in_their_episode_by_capture_time_whatever_the_arrival_order
     assert f.ep("end", "ep-1", 20 * MS)
     for seq in range(13, 20):
         f.fr(seq, (5 + seq) * MS)
-    assert f.wait(0.6) == []               # frames placed; the end has not waited 2 x grace yet
-    done = f.wait(0.5)
+    assert f.wait(0.4) == []               # the frames wait for late messages
+    done = f.wait(0.2)                     # placed; frame 15 (t=20 ms) is after the end: done
     assert [d["path"] for d in done] == ["fold/ep-1.avi"]
     video = read_frames(tmp_path / "fold" / "ep-1.avi")
     assert np.array_equal(video, np.stack([frame(s) for s in range(5, 15)]))  # bit-identical
@@ -349,3 +349,80 @@ def test_a_frame_with_boolean_sides_is_rejected_and_the_episode_kept(tmp_path: P
     f.wait(1.0)
     assert f.rec.counters["bad_reasons"] == {"meta": 1}
     assert np.array_equal(read_frames(tmp_path / "a" / "e.avi"), np.stack([frame(0), frame(2)]))
+
+
+def _episode_of_frames(f: Feed, name: str, seq0: int, t0_ns: int, n: int = 5, dt_s: float = 0.01) -> None:
+    """An episode as a sender plays it: start, ``n`` frames ``dt_s`` apart (arrival and
+    capture clocks advancing together), end."""
+    f.ep("start", name, t0_ns, label="a")
+    for k in range(n):
+        f.fr(seq0 + k, t0_ns + k * int(dt_s * 1e9) + 1)
+        f.wait(dt_s)
+    f.ep("end", name, t0_ns + n * int(dt_s * 1e9) + 1)
+    f.wait(dt_s)
+
+
+@pytest.mark.parametrize("bad", ["start at 2**63-1", "frame in the future", "clock back 10 s"])
+def test_one_bad_clock_stamp_costs_at_most_the_grace(tmp_path: Path, bad: str) -> None:
+    """The daemon's rule: a message applies by the sender's clock, but never later than
+    ``grace`` after it arrived. Before, a start stamped 2**63-1 became the floor of every
+    later start, a frame from the future the time of every unstamped message, a clock
+    stepped back put every later frame before its episode: nothing more was recorded."""
+    f = Feed(tmp_path)
+    t0 = 100 * 10**9
+    _episode_of_frames(f, "before", 0, t0)
+    if bad == "start at 2**63-1":
+        f.ep("start", "odd", 2**63 - 1, label="a")
+        for k in range(80):                  # 0.8 s of frames: the first 0.5 s before "odd" applies
+            f.fr(10 + k, t0 + 10**9 + k * 10 * MS)
+            f.wait(0.01)
+        f.ep("end", "odd", t0 + 2 * 10**9)
+        f.wait(0.01)
+        t_next = t0 + 3 * 10**9
+    elif bad == "frame in the future":
+        f.fr(10, 2**62)                      # outside any episode
+        f.wait(0.01)
+        t_next = None                        # the next episode's messages carry no time
+    else:
+        t_next = t0 - 10 * 10**9             # the sender's clock stepped back 10 s
+    f.wait(1.0)   # (frames sent within the grace of the last message go where the daemon puts them)
+    if t_next is None:
+        f.ep("start", "after", None, label="a")
+        for k in range(5):
+            f.fr(100 + k, t0 + 10**9 + k * 10 * MS)
+            f.wait(0.01)
+        f.ep("end", "after", None)
+    else:
+        _episode_of_frames(f, "after", 100, t_next)
+    f.wait(1.0)
+    f.wait(1.0)
+    kept = {k["episode"]: k for k in f.rec.kept}
+    assert kept["before"]["frames"] == 5 and kept["after"]["frames"] == 5
+    assert (kept["after"]["first_seq"], kept["after"]["last_seq"]) == (100, 104)
+    if bad == "start at 2**63-1":
+        # Frames that came grace_s or more after the start are in it, the rest outside.
+        assert 25 <= kept["odd"]["frames"] <= 35 and kept["odd"]["last_seq"] == 89
+    assert f.rec.counters["bad"] == 0 and f.rec.counters["control_rejected"] == 0
+
+
+def test_seq_gaps_count_per_episode_and_never_from_a_rejected_frame(tmp_path: Path) -> None:
+    """A sender that restarts its numbering with each episode (which the README allows):
+    the frames it lost are counted in the episode they were lost from; a frame rejected
+    (another shape, outside every episode) with seq 2**63-1 hides nothing."""
+    f = Feed(tmp_path)
+    f.ep("start", "one", 1 * MS, label="a")
+    for seq in (0, 1, 2, 3):
+        f.fr(seq, (2 + seq) * MS)
+    f.fr(2**63 - 1, 7 * MS, frame(0, (H + 1, W)))         # rejected: another shape
+    for seq in (14, 15):                                   # 10 frames lost on the way
+        f.fr(seq, (8 + seq) * MS)
+    f.ep("end", "one", 30 * MS)
+    f.fr(2**63 - 1, 35 * MS)                               # outside every episode
+    f.ep("start", "two", 40 * MS, label="a")
+    for seq in (0, 1, 5):                                  # numbering restarted; 3 lost
+        f.fr(seq, (41 + seq) * MS)
+    f.ep("end", "two", 50 * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    assert [(k["episode"], k["seq_gaps"], k["frames"]) for k in f.rec.kept] == [("one", 10, 6), ("two", 3, 3)]
+    assert f.rec.counters["bad_reasons"] == {"shape": 1} and f.rec.counters["outside_episode"] == 1
