@@ -44,14 +44,15 @@ from flexstate.errors import FlexstateError
 from . import wire
 from ._session import NoAnswerError, add_client_arguments, keys_from_args, open_session
 
-__all__ = ["HELP", "add_arguments", "run", "Recorder"]
+__all__ = ["HELP", "add_arguments", "run", "Recorder", "read_recording"]
 
 HELP = "record a Zenoh frame stream into a labelled dataset (one lossless video per episode)"
 
 GRACE_S = 0.5
 FPS_PROBE = 32             # frames buffered to measure an episode's frame rate before writing
 INBOX_BYTES = 512 * 2**20  # frames waiting for the recorder; beyond, new ones are dropped (counted)
-MANIFEST = "recording.json"
+MANIFEST = "recording.json"       # the summary: runs and their counters
+SEQUENCES = "recording.jsonl"     # one line per recorded sequence, appended
 NAME_BYTES = 80            # of a label or episode id in a file name (the limit is 255)
 REPORT_S = 10.0            # between progress lines on stderr
 
@@ -63,7 +64,7 @@ def _name(text: str) -> str:
     safe = re.sub(r"[^\w.-]+", "_", text).lstrip(".") or "_"
     while len(safe.encode()) > NAME_BYTES:
         safe = safe[:-1]
-    if safe != text or safe.lower() == MANIFEST:
+    if safe != text or safe.lower() in (MANIFEST, SEQUENCES):
         safe = f"{safe}-{hashlib.sha1(text.encode()).hexdigest()[:6]}"
     return safe
 
@@ -133,21 +134,12 @@ class Recorder:
         self.counters: dict[str, Any] = {"received": 0, "recorded": 0, "bad": 0, "bad_reasons": {},
                                          "outside_episode": 0, "control_rejected": 0, "discarded": 0,
                                          "write_errors": 0, "overflow": 0}
-        self.earlier = self._earlier_runs()
+        self.earlier_runs, old_sequences = _read_summary(self.root)
         self.run = {"source": dict(source or {}), "started_ns": time.time_ns(), "counters": self.counters}
-
-    def _earlier_runs(self) -> dict[str, list]:
-        """What a manifest already in ``root`` lists: this run is added to it, not over it."""
-        path = self.root / MANIFEST
-        if not path.exists():
-            return {"sequences": [], "runs": []}
-        try:
-            doc = json.loads(path.read_text())
-            if doc.get("v") != 1 or not isinstance(doc.get("sequences"), list):
-                raise ValueError("not a flexstate recording manifest")
-            return {"sequences": doc["sequences"], "runs": list(doc.get("runs", []))}
-        except (OSError, ValueError, AttributeError) as exc:
-            raise FlexstateError(f"{path}: {exc}; record into another folder") from None
+        self.sequences_file: Any = None    # recording.jsonl, opened for appending on first use
+        if old_sequences:    # a version-1 manifest listed them itself: carried over once
+            self._append(old_sequences)
+            self.write_manifest()
 
     # -- input -------------------------------------------------------------------------
     def on_episode(self, payload: bytes, now: float) -> bool:
@@ -222,6 +214,9 @@ class Recorder:
             self._finish(self.current, complete=False)
             self.current = None
         self.write_manifest()
+        if self.sequences_file is not None:
+            self.sequences_file.close()
+            self.sequences_file = None
         done, self.done = self.done, []
         return done
 
@@ -333,7 +328,7 @@ class Recorder:
                  "complete": complete, "ended_by": ep.ended_by if complete else "stop"}
         self.kept.append(entry)
         self.done.append(entry)
-        self.write_manifest()
+        self._append([entry])
         gaps = f", {ep.seq_gaps} frames missing from the sender's numbering" if ep.seq_gaps else ""
         self.say(f"recorded {entry['path']}: {ep.n_frames} frames at {ep.fps:g} fps{gaps}")
 
@@ -344,10 +339,28 @@ class Recorder:
         return (f"recording: {c['received']} frames received, {len(self.kept)} sequences written "
                 f"({c['recorded']} frames){now}")
 
+    def _append(self, entries: list[dict[str, Any]]) -> None:
+        """One line per sequence at the end of recording.jsonl: the cost of an episode does
+        not grow with the recording (rewriting one JSON document per episode took 135 ms at
+        10k episodes, 652 ms at 50k, on the recorder's one thread)."""
+        if self.sequences_file is None:
+            self.root.mkdir(parents=True, exist_ok=True)
+            path = self.root / SEQUENCES
+            self.sequences_file = open(path, "a+b")  # noqa: SIM115 - open for the recorder's life
+            if self.sequences_file.tell():     # a line cut short (a crash, a full disk) ends here
+                self.sequences_file.seek(-1, 2)
+                if self.sequences_file.read(1) != b"\n":
+                    self.sequences_file.write(b"\n")
+        lines = b"".join(json.dumps({**e, "run_started_ns": e.get("run_started_ns", self.run["started_ns"])},
+                                    ensure_ascii=False).encode() + b"\n" for e in entries)
+        self.sequences_file.write(lines)
+        self.sequences_file.flush()
+
     def write_manifest(self) -> None:
+        """The summary (recording.json: every run and its counters, the sequences' file):
+        small, rewritten at the start, on the progress timer and at the stop."""
         self.root.mkdir(parents=True, exist_ok=True)
-        doc = {"v": 1, "sequences": self.earlier["sequences"] + self.kept,
-               "runs": self.earlier["runs"] + [self.run]}
+        doc = {"v": 2, "sequences": SEQUENCES, "runs": self.earlier_runs + [self.run]}
         tmp = self.root / f".{MANIFEST}.part"
         tmp.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
         tmp.replace(self.root / MANIFEST)
@@ -364,6 +377,41 @@ class Recorder:
         self.counters["control_rejected"] += 1
         self.say(f"rejected an episode message: {detail}")
         return False
+
+
+def _read_summary(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The runs a summary already in ``root`` lists (this run is added to them, not over
+    them), and the sequences of a version-1 manifest (which listed them itself)."""
+    path = root / MANIFEST
+    if not path.exists():
+        return [], []
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("v") == 1 and isinstance(doc.get("sequences"), list):
+            return list(doc.get("runs", [])), doc["sequences"]
+        if doc.get("v") != 2 or doc.get("sequences") != SEQUENCES or not isinstance(doc.get("runs"), list):
+            raise ValueError("not a flexstate recording manifest")
+        return doc["runs"], []
+    except (OSError, ValueError, AttributeError) as exc:
+        raise FlexstateError(f"{path}: {exc}; record into another folder") from None
+
+
+def read_recording(root: str | Path) -> dict[str, Any]:
+    """What a recording folder holds: ``{"runs": [...], "sequences": [...]}`` (the summary's
+    runs, the sequences' lines in the order they were written; a line cut short by a crash
+    or a full disk is skipped)."""
+    root = Path(root)
+    runs, sequences = _read_summary(root)
+    path = root / SEQUENCES
+    if path.exists():
+        for line in path.read_bytes().splitlines():
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(entry, dict):
+                sequences.append(entry)
+    return {"runs": runs, "sequences": sequences}
 
 
 def _shape_of(ep: _Episode) -> tuple[int, ...]:
@@ -458,6 +506,7 @@ def run(args: argparse.Namespace) -> int:
                 if time.monotonic() >= next_report:   # a sign of life on a long recording
                     next_report += REPORT_S
                     say(rec.progress())
+                    rec.write_manifest()              # the counters, every REPORT_S
                 if args.episodes and len(rec.kept) >= args.episodes:
                     break
         finally:

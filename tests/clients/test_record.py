@@ -12,7 +12,7 @@ import pytest
 
 from flexstate.data import find_dataset, read_frames
 from flexstate_clients import wire
-from flexstate_clients.record import Recorder
+from flexstate_clients.record import Recorder, read_recording
 
 H, W = 24, 32
 MS = 1_000_000  # ns
@@ -92,7 +92,7 @@ def test_the_folder_is_a_dataset_with_the_labels_as_actions(tmp_path: Path) -> N
     # Spaces and slashes become '_', and a hash of the id says the name was changed.
     assert [n[:8] for n in names] == ["run_0_x-", "run_1_x-", "run_2_x-", "run_3_x-"]
     assert len(set(n[8:] for n in names)) == 4
-    manifest = json.loads((tmp_path / "recording.json").read_text())
+    manifest = read_recording(tmp_path)
     assert [s["label"] for s in manifest["sequences"]] == ["widen", "heighten", "widen", None]
     assert all(s["frames"] == 40 and s["fps"] == pytest.approx(500.0) for s in manifest["sequences"])
     assert manifest["runs"][-1]["counters"]["recorded"] == 160
@@ -143,7 +143,7 @@ def test_an_episode_open_at_the_stop_is_not_kept_unless_asked(tmp_path: Path) ->
         f.wait(0.1)
         f.rec.close()
         files = sorted(p.name for p in (root / "a").iterdir())
-        manifest = json.loads((root / "recording.json").read_text())
+        manifest = read_recording(root)
         if keep:
             assert files == ["cut.avi"] and len(read_frames(root / "a" / "cut.avi")) == 50
             assert manifest["sequences"][0]["complete"] is False
@@ -180,7 +180,7 @@ def test_a_second_run_into_the_same_folder_overwrites_nothing(tmp_path: Path) ->
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["e-1.avi", "e.avi"]
     assert np.array_equal(read_frames(tmp_path / "a" / "e-1.avi")[0], frame(10))
     # The manifest lists both runs' sequences, not only the last run's.
-    manifest = json.loads((tmp_path / "recording.json").read_text())
+    manifest = read_recording(tmp_path)
     assert [s["path"] for s in manifest["sequences"]] == ["a/e.avi", "a/e-1.avi"]
     assert [r["counters"]["recorded"] for r in manifest["runs"]] == [3, 3]
 
@@ -270,7 +270,7 @@ def test_a_start_stamped_before_the_last_end_applies_after_it(tmp_path: Path) ->
 
 def test_labels_keep_apart_when_their_names_are_changed(tmp_path: Path) -> None:
     f = Feed(tmp_path)
-    labels = ["pick up", "pick_up", "抓取", "放下", "recording.json", "x" * 250]
+    labels = ["pick up", "pick_up", "抓取", "放下", "recording.json", "recording.jsonl", "x" * 250]
     for i, label in enumerate(labels):
         f.ep("start", f"e{i}" * 60, (10 * i + 1) * MS, label=label)   # a 120-160 character id
         f.fr(i, (10 * i + 2) * MS)
@@ -281,7 +281,7 @@ def test_labels_keep_apart_when_their_names_are_changed(tmp_path: Path) -> None:
     assert len(folders) == len(labels)                # six labels, six training classes
     assert "pick_up" in folders and "抓取" in folders
     assert all(len(name.encode()) <= 100 for name in folders)
-    manifest = json.loads((tmp_path / "recording.json").read_text())
+    manifest = read_recording(tmp_path)
     assert sorted(s["label"] for s in manifest["sequences"]) == sorted(labels)
     assert f.rec.counters["recorded"] == len(labels) and f.rec.counters["write_errors"] == 0
 
@@ -426,3 +426,45 @@ def test_seq_gaps_count_per_episode_and_never_from_a_rejected_frame(tmp_path: Pa
     f.wait(1.0)
     assert [(k["episode"], k["seq_gaps"], k["frames"]) for k in f.rec.kept] == [("one", 10, 6), ("two", 3, 3)]
     assert f.rec.counters["bad_reasons"] == {"shape": 1} and f.rec.counters["outside_episode"] == 1
+
+
+def test_a_finished_episode_appends_one_line_and_rewrites_nothing(tmp_path: Path) -> None:
+    """The sequences go to recording.jsonl, one line each, appended: the lines already
+    written stay as they are and the summary (recording.json) is not rewritten per episode
+    (it was, whole: 135 ms at 10k episodes, 652 ms at 50k)."""
+    f = Feed(tmp_path)
+    f.rec.write_manifest()                        # what `flexstate record` does at its start
+    summary = (tmp_path / "recording.json").stat()
+    lines: list[bytes] = []
+    for i in range(3):
+        f.ep("start", f"e{i}", (10 * i + 1) * MS, label="a")
+        f.fr(i, (10 * i + 2) * MS)
+        f.ep("end", f"e{i}", (10 * i + 3) * MS)
+        f.wait(1.0)
+        now = (tmp_path / "recording.jsonl").read_bytes().splitlines(keepends=True)
+        assert now[:len(lines)] == lines and len(now) == len(lines) + 1
+        lines = now
+        assert (tmp_path / "recording.json").stat().st_ino == summary.st_ino   # not replaced
+    f.rec.close()
+    got = read_recording(tmp_path)
+    assert [s["episode"] for s in got["sequences"]] == ["e0", "e1", "e2"]
+    assert got["runs"][-1]["counters"]["recorded"] == 3
+
+
+def test_a_version_1_manifest_and_a_cut_line_are_carried_on(tmp_path: Path) -> None:
+    old = {"v": 1, "sequences": [{"path": "a/old.avi", "episode": "old", "frames": 1}],
+           "runs": [{"counters": {"recorded": 1}}]}
+    (tmp_path / "recording.json").write_text(json.dumps(old))
+    Recorder(tmp_path).close()                    # a run that recorded nothing, then crashed
+    with open(tmp_path / "recording.jsonl", "ab") as fh:   # ... in the middle of a line
+        fh.write(b'{"path": "a/cut')
+    f = Feed(tmp_path)
+    f.ep("start", "new", 1 * MS, label="a")
+    f.fr(0, 2 * MS)
+    f.ep("end", "new", 3 * MS)
+    f.wait(1.0)
+    f.rec.close()
+    got = read_recording(tmp_path)
+    assert [s["episode"] for s in got["sequences"]] == ["old", "new"]
+    assert [r["counters"]["recorded"] for r in got["runs"]] == [1, 0, 1]
+    assert read_recording(Recorder(tmp_path).root)["sequences"] == got["sequences"]   # not twice

@@ -18,6 +18,7 @@ from daemon_helpers import client_conf
 from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate.data import find_dataset, read_frames
+from flexstate_clients.record import read_recording
 
 N_FRAMES = 40
 PLAN = [("heighten", 611), ("widen", 612), ("heighten", 613)]
@@ -70,7 +71,7 @@ def test_record_what_replay_sends(daemon, tmp_path: Path) -> None:
     # One video per replayed sequence, under its label, the same frames bit for bit.
     ds = find_dataset(out)
     assert ds.actions == ("heighten", "widen")
-    manifest = json.loads((out / "recording.json").read_text())
+    manifest = read_recording(out)
     by_episode = {s["episode"]: s for s in manifest["sequences"]}
     assert len(by_episode) == len(PLAN)
     for seq in report["sequences"]:
