@@ -60,6 +60,7 @@ __all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handler
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
+PULL_BUDGET_S = 0.002  # one pull from the Zenoh channel moves frames for at most this long
 _rl = RateLimitedLog()
 
 
@@ -269,7 +270,8 @@ class Daemon:
             finally:
                 # Stop intake first, then score what is waiting, then say the final word.
                 if frames_sub is not None:
-                    self._pull_frames(frames_sub)   # what Zenoh queued is scored in the drain
+                    # What Zenoh queued is scored in the drain (a last pull, bounded too).
+                    self._pull_frames(frames_sub, budget_s=DRAIN_S / 5)
                     frames_sub.undeclare()
                 if self.source is not None:
                     self.stop.set()
@@ -298,15 +300,25 @@ class Daemon:
         if self.source is not None:
             self.source.start()
 
-    def _pull_frames(self, frames_sub: Any) -> None:
+    def _pull_frames(self, frames_sub: Any, budget_s: float = PULL_BUDGET_S,
+                     stop: threading.Event | None = None) -> None:
         """Move the frames Zenoh has queued into the ring (validated and counted by Ingest;
         a full ring drops the newest, counted). The channel holds ``ring_capacity`` samples
         and drops its oldest beyond that; it only fills when this thread stalls for that
-        long, and such frames show as holes in the sender's numbering (``seq_gaps``)."""
+        long, and such frames show as holes in the sender's numbering (``seq_gaps``).
+
+        One pull moves frames for at most ``budget_s`` and ends when ``stop`` is set: a
+        sender that fills the channel as fast as we empty it must not keep the pipeline (or
+        SIGTERM) waiting. The samples go to Ingest as Zenoh gave them (ZBytes): it checks
+        their sizes before anything is copied or decoded."""
         offer = self.ingest.offer_wire
+        t_end = time.monotonic() + budget_s
+        n = 0
         while (sample := frames_sub.try_recv()) is not None:
-            att = sample.attachment
-            offer(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            offer(sample.payload, sample.attachment)
+            n += 1
+            if n % 16 == 0 and (time.monotonic() >= t_end or (stop is not None and stop.is_set())):
+                return
 
     def _loop(self, pipe: Pipeline, frames_sub: Any = None) -> None:
         idle = 0
@@ -314,7 +326,7 @@ class Daemon:
             sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
         while not self.stop.is_set():
             if frames_sub is not None:
-                self._pull_frames(frames_sub)
+                self._pull_frames(frames_sub, stop=self.stop)
             if pipe.run_once():
                 idle = 0
                 continue

@@ -23,7 +23,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sized
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,10 +34,14 @@ from flexstate_clients.wire import WireError, check_episode_msg, check_frame_met
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
 
-__all__ = ["IngestCounters", "Ingest", "ControlEvent", "ControlInbox", "SourceStatus", "Backoff",
+__all__ = ["MAX_ATTACHMENT_BYTES", "IngestCounters", "Ingest", "ControlEvent", "ControlInbox", "SourceStatus", "Backoff",
            "FileSource", "CameraSource", "to_grey"]
 
 _rl = RateLimitedLog()
+
+# A frame's metadata packs to about 60 bytes (wire.frame_meta); 4 KiB leaves room for fields
+# a later schema adds and is still nothing to decode.
+MAX_ATTACHMENT_BYTES = 4096
 
 
 @dataclass
@@ -64,6 +68,7 @@ class Ingest:
         self.ring = ring
         self.counters = counters
         self.shape = ring.shape
+        self._frame_bytes = ring.shape[0] * ring.shape[1]   # uint8 pixels
         self.clock = clock
         self._lock = threading.Lock()
         self._last_wire_seq: int | None = None
@@ -89,15 +94,31 @@ class Ingest:
                     time.sleep(0.0005)
             return self.ring.try_push(frame, seq, t_capture_ns, self.clock())
 
-    def offer_wire(self, payload: bytes, attachment: bytes | None) -> bool:
-        """A frame sample from Zenoh: raw pixels + msgpack metadata (wire.check_frame_meta)."""
+    def offer_wire(self, payload: Sized, attachment: Sized | None) -> bool:
+        """A frame sample from Zenoh: raw pixels + msgpack metadata (wire.check_frame_meta).
+
+        ``payload`` and ``attachment`` are bytes or ``zenoh.ZBytes`` (anything with ``len``
+        and ``to_bytes``): sizes are checked first, on the sample as it came, and only what
+        can be a frame of this camera is copied and decoded. A payload of another size than
+        H*W is no frame of ours, and an attachment over ``MAX_ATTACHMENT_BYTES`` is no frame
+        metadata: decoding a 60 MB msgpack attachment first held the GIL for seconds and
+        froze the pipeline (issue 12)."""
         t_rx = self.clock()
         with self._lock:
             self.counters.received += 1
-            if len(payload) == 0:
+            n = len(payload)
+            if n == 0:
                 return self._bad("empty", bytes=0)
+            if n != self._frame_bytes:
+                return self._bad("size", bytes=n, expected=self._frame_bytes)
+            if attachment is not None and len(attachment) > MAX_ATTACHMENT_BYTES:
+                return self._bad("attachment_size", bytes=len(attachment), limit=MAX_ATTACHMENT_BYTES)
+            if not isinstance(payload, bytes | bytearray | memoryview):
+                payload = payload.to_bytes()  # type: ignore[attr-defined]
+            if attachment is not None and not isinstance(attachment, bytes | bytearray | memoryview):
+                attachment = attachment.to_bytes()  # type: ignore[attr-defined]
             try:
-                meta = check_frame_meta(attachment, len(payload))
+                meta = check_frame_meta(attachment, n)  # type: ignore[arg-type]
             except WireError as exc:
                 return self._bad("wire", error=str(exc))
             # Frames that never got here (lost by the sender, on the way, or in Zenoh's queue
@@ -110,7 +131,7 @@ class Ingest:
                 self._last_wire_seq = seq
             if tuple(meta["shape"]) != self.shape:
                 return self._bad("shape", seq=seq, shape=meta["shape"], expected=list(self.shape))
-            return self.ring.try_push_bytes(payload, seq, meta["t_capture_ns"], t_rx)
+            return self.ring.try_push_bytes(payload, seq, meta["t_capture_ns"], t_rx)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ def test_bad_frames_and_control_messages_are_counted_and_survived(daemon) -> Non
 
         ctl("start", "bad-ep", "widen")
         ctl("start", "bad-ep", "widen")                      # duplicate start
-        frame(10, np.zeros((H // 2, W // 2), np.uint8))       # wrong shape (metadata says so)
+        frame(10, np.zeros((H // 2, W // 2), np.uint8))       # no frame of this camera (size)
         pub.put(b"\0" * 100, attachment=wire.frame_meta(11, time.time_ns(), H, W))  # size mismatch
         pub.put(b"\0" * (H * W), attachment=wire.pack(       # wrong dtype
             {"v": 1, "seq": 12, "t_capture_ns": time.time_ns(), "shape": [H, W], "dtype": "uint16"}))
@@ -80,7 +80,7 @@ def test_bad_frames_and_control_messages_are_counted_and_survived(daemon) -> Non
     assert not col.errors
     c = st["counters"]
     assert c["outside_episode"] == 3
-    assert c["bad_reasons"] == {"shape": 1, "wire": 5, "empty": 1, "seq": 2}
+    assert c["bad_reasons"] == {"size": 2, "wire": 4, "empty": 1, "seq": 2}
     assert c["bad"] == 9
     assert c["control_rejected"] == 5  # never-started, garbage, kind=pause, duplicate start, someone-else
     assert c["received"] == (c["processed"] + c["decimated"] + c["dropped"] + c["bad"]

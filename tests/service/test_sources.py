@@ -46,16 +46,38 @@ def test_ingest_wire_validation() -> None:
     assert not ingest.offer_wire(b"", wire.frame_meta(6, 0, H, W))
     assert not ingest.offer_wire(img.tobytes(), None)
     assert not ingest.offer_wire(img.tobytes(), b"\x93garbage")
-    assert not ingest.offer_wire(img[:32].tobytes(), wire.frame_meta(7, 0, H // 2, W))  # another shape
+    assert not ingest.offer_wire(img[:32].tobytes(), wire.frame_meta(7, 0, H // 2, W))  # another size
     assert not ingest.offer_wire(img.tobytes()[:-1], wire.frame_meta(8, 0, H, W))       # size mismatch
+    assert not ingest.offer_wire(img.tobytes(), wire.frame_meta(8, 0, H * 2, W // 2))   # same bytes, another shape
     assert ingest.offer_wire(img.tobytes(), wire.frame_meta(9, 0, H, W))
     assert not ingest.offer_wire(img.tobytes(), wire.frame_meta(10, 0, H, W))  # ring full: dropped
-    assert counters.received == 8
-    assert counters.bad == {"empty": 1, "wire": 3, "shape": 1}
+    assert counters.received == 9
+    assert counters.bad == {"empty": 1, "wire": 2, "size": 2, "shape": 1}
     assert ring.dropped == 1
     frames, seqs = drain(ring)
     assert seqs.tolist() == [5, 9] and np.array_equal(frames[0], img)
     assert ring.t_capture_ns[0] == 123
+
+
+def test_ingest_checks_sizes_before_it_copies_or_decodes() -> None:
+    """What cannot be a frame of this camera is rejected by its size alone: the payload must
+    be H*W bytes and the attachment small. Garbage behind a wrong size is never decoded (it
+    would be a "wire" error), and Zenoh's ZBytes are only copied once they pass."""
+    import msgpack
+    import zenoh
+
+    ring, counters, ingest, _ = make(capacity=4)
+    H, W = SHAPE
+    img = ellipse_sequence("widen", 1)[0].tobytes()
+    huge = msgpack.packb({"x": [0] * 100_000})            # 100 kB of metadata: no frame's
+    assert not ingest.offer_wire(b"\0", b"\xc1 never decoded")
+    assert not ingest.offer_wire(zenoh.ZBytes(b"\0"), zenoh.ZBytes(wire.frame_meta(0, 0, 1, 1)))
+    assert not ingest.offer_wire(img, huge)
+    assert not ingest.offer_wire(zenoh.ZBytes(img), zenoh.ZBytes(huge))
+    assert ingest.offer_wire(zenoh.ZBytes(img), zenoh.ZBytes(wire.frame_meta(1, 5, H, W)))
+    assert counters.bad == {"size": 2, "attachment_size": 2} and counters.received == 5
+    frames, seqs = drain(ring)
+    assert seqs.tolist() == [1] and frames[0].tobytes() == img and ring.t_capture_ns[0] == 5
 
 
 def test_ingest_counts_holes_in_the_senders_numbering() -> None:
@@ -67,7 +89,7 @@ def test_ingest_counts_holes_in_the_senders_numbering() -> None:
     assert counters.seq_gaps == 2
     ingest.offer_wire(img[:-1], wire.frame_meta(9, 0, H, W))     # unreadable: its seq is unknown
     ingest.offer_wire(img, wire.frame_meta(12, 0, H, W))
-    assert counters.seq_gaps == 2 + 3 and counters.bad == {"wire": 1}
+    assert counters.seq_gaps == 2 + 3 and counters.bad == {"size": 1}
     ingest.offer_wire(img, wire.frame_meta(0, 0, H, W))          # a restarted sender: no hole
     ingest.offer_wire(img, wire.frame_meta(13, 0, H, W))
     assert counters.seq_gaps == 5
