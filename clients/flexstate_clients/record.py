@@ -130,6 +130,7 @@ class Recorder:
         self.n_in = 0                                  # frames taken in (their positions)
         self.held: deque[tuple[float, int, int, int, np.ndarray]] = deque()  # (arrival, idx, seq, t, frame)
         self.done: list[dict[str, Any]] = []           # kept since the last poll
+        self.broken = False                            # the manifest could not be written: stopped
         self.kept: list[dict[str, Any]] = []
         self.counters: dict[str, Any] = {"received": 0, "recorded": 0, "bad": 0, "bad_reasons": {},
                                          "outside_episode": 0, "control_rejected": 0, "discarded": 0,
@@ -177,6 +178,8 @@ class Recorder:
         ``(arrival, ...)``, oldest first), then poll -- at the arrival time of the oldest frame
         still waiting, if any: a recorder that fell behind places and finishes nothing ahead
         of frames that came in before. Returns the number of frames taken."""
+        if self.broken:
+            return 0
         while control:
             arrival, message = control.popleft()
             self.on_episode(message, arrival)
@@ -206,6 +209,8 @@ class Recorder:
     def close(self) -> list[dict[str, Any]]:
         """At stop: place every held frame, apply every message, finish the episode still
         open (incomplete)."""
+        if self.broken:
+            return []
         while self.held:
             self._place(*self.held.popleft())
         while self.events:
@@ -224,9 +229,10 @@ class Recorder:
         """Does ``ev`` apply before this frame? The daemon's rule (``Pipeline._due``): by the
         sender's clock, bounded by arrival: a frame that came ``grace_s`` after the message
         comes after it whatever its stamp."""
+        after = arrival > ev.arrival or (arrival == ev.arrival and idx >= ev.position)
         if ev.t_ns is None:
-            return arrival > ev.arrival or (arrival == ev.arrival and idx >= ev.position)
-        return t >= ev.t_ns or arrival - ev.arrival >= self.grace_s
+            return after
+        return t >= ev.t_ns or (after and arrival - ev.arrival >= self.grace_s)
 
     def _apply(self, ev: _Event) -> None:
         ep = self.current
@@ -313,6 +319,7 @@ class Recorder:
                 if ep.writer is None:
                     self._open(ep)
                 ep.writer.close()
+                _check_video(ep.writer.path, ep.n_frames)
                 assert ep.path is not None
                 ep.writer.path.rename(ep.path)
             except Exception as exc:  # noqa: BLE001 - see _place
@@ -328,7 +335,7 @@ class Recorder:
                  "complete": complete, "ended_by": ep.ended_by if complete else "stop"}
         self.kept.append(entry)
         self.done.append(entry)
-        self._append([entry])
+        self._append([entry], video=ep.path)
         gaps = f", {ep.seq_gaps} frames missing from the sender's numbering" if ep.seq_gaps else ""
         self.say(f"recorded {entry['path']}: {ep.n_frames} frames at {ep.fps:g} fps{gaps}")
 
@@ -339,7 +346,7 @@ class Recorder:
         return (f"recording: {c['received']} frames received, {len(self.kept)} sequences written "
                 f"({c['recorded']} frames){now}")
 
-    def _append(self, entries: list[dict[str, Any]]) -> None:
+    def _append(self, entries: list[dict[str, Any]], video: Path | None = None) -> None:
         """One line per sequence at the end of recording.jsonl: the cost of an episode does
         not grow with the recording (rewriting one JSON document per episode took 135 ms at
         10k episodes, 652 ms at 50k, on the recorder's one thread)."""
@@ -353,8 +360,12 @@ class Recorder:
                     self.sequences_file.write(b"\n")
         lines = b"".join(json.dumps({**e, "run_started_ns": e.get("run_started_ns", self.run["started_ns"])},
                                     ensure_ascii=False).encode() + b"\n" for e in entries)
-        self.sequences_file.write(lines)
-        self.sequences_file.flush()
+        try:
+            self.sequences_file.write(lines)
+            self.sequences_file.flush()
+        except OSError as exc:
+            also = f"; {video} is whole but not listed" if video is not None else ""
+            self._broken(self.root / SEQUENCES, exc, also)
 
     def write_manifest(self) -> None:
         """The summary (recording.json: every run and its counters, the sequences' file):
@@ -362,8 +373,29 @@ class Recorder:
         self.root.mkdir(parents=True, exist_ok=True)
         doc = {"v": 2, "sequences": SEQUENCES, "runs": self.earlier_runs + [self.run]}
         tmp = self.root / f".{MANIFEST}.part"
-        tmp.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
-        tmp.replace(self.root / MANIFEST)
+        try:
+            tmp.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
+            tmp.replace(self.root / MANIFEST)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            self._broken(self.root / MANIFEST, exc, "")
+
+    def _broken(self, path: Path, exc: OSError, also: str) -> None:
+        """The manifest cannot be written (a full disk): nothing recorded from here on could
+        be listed, so the recorder stops, in one line. What is listed is whole."""
+        self.broken = True
+        if self.sequences_file is not None:
+            try:
+                self.sequences_file.close()
+            except OSError:
+                pass
+            self.sequences_file = None
+        if self.current is not None:          # its part file only takes the space
+            self._drop_part(self.current)
+            self.current = None
+        raise FlexstateError(f"{path}: cannot write the manifest ({exc.strerror or exc}); recording "
+                             f"stopped{also}; the {len(self.kept)} sequences listed in "
+                             f"{self.root / SEQUENCES} are whole") from None
 
     def _bad(self, reason: str, detail: str) -> bool:
         c = self.counters
@@ -377,6 +409,33 @@ class Recorder:
         self.counters["control_rejected"] += 1
         self.say(f"rejected an episode message: {detail}")
         return False
+
+
+def _check_video(path: Path, n_frames: int) -> None:
+    """Did the video get every frame? OpenCV's writer fails silently (a full disk: 200 frames
+    written, the file decodes to 29). Two cheap checks (4 ms, where decoding the last frame
+    back took 65 ms, OpenCV's seek being slow): the file is exactly the RIFF chunks its
+    headers announce (the muxer writes their sizes at the close, from what it believes it
+    wrote), and the file's index lists every frame."""
+    import cv2
+
+    size, pos = path.stat().st_size, 0
+    with open(path, "rb") as fh:
+        while pos < size:            # RIFF 'AVI ', then 'AVIX' chunks past 1 GB (OpenDML)
+            fh.seek(pos)
+            head = fh.read(12)
+            if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] not in (b"AVI ", b"AVIX"):
+                break
+            pos += 8 + int.from_bytes(head[4:8], "little")
+    if pos != size:
+        raise OSError(f"the video file is {size} bytes, its headers say {pos} (a full disk?)")
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if n != n_frames:
+        raise OSError(f"the video holds {n} of its {n_frames} frames (a full disk?)")
 
 
 def _read_summary(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -457,6 +516,10 @@ def run(args: argparse.Namespace) -> int:
     root = Path(args.output)
     if root.exists() and not root.is_dir():
         raise FlexstateError(f"{root}: exists and is not a folder")
+    import cv2
+
+    # A full disk makes OpenCV warn once per frame; the recorder says it once per episode.
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
     def say(text: str) -> None:
         print(text, file=sys.stderr, flush=True)

@@ -4,6 +4,8 @@ what is refused. The whole command over real Zenoh is in tests/integration/test_
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from collections import deque
 from pathlib import Path
 
@@ -468,3 +470,86 @@ def test_a_version_1_manifest_and_a_cut_line_are_carried_on(tmp_path: Path) -> N
     assert [s["episode"] for s in got["sequences"]] == ["old", "new"]
     assert [r["counters"]["recorded"] for r in got["runs"]] == [1, 0, 1]
     assert read_recording(Recorder(tmp_path).root)["sequences"] == got["sequences"]   # not twice
+
+
+# A full disk, for real: RLIMIT_FSIZE makes every write past the limit fail with EFBIG (SIGXFSZ
+# ignored), as ENOSPC does on a full disk -- the OS refuses, not a stand-in of our code.
+_LIMITED = """
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+limit = int(sys.argv[1])
+resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+"""
+
+_FEED = _LIMITED + """
+import numpy as np
+from flexstate.errors import FlexstateError
+from flexstate_clients import wire
+from flexstate_clients.record import Recorder
+
+rec = Recorder(sys.argv[2], grace_s=0.0, say=lambda text: print(text, flush=True))
+rec.write_manifest()
+t = 1000
+for i, (n, h, w) in enumerate(eval(sys.argv[3])):
+    rng = np.random.default_rng(i)
+    try:
+        rec.on_episode(wire.episode_msg("start", f"e{i}", t, "a"), float(i))
+        for k in range(n):
+            t += 1000
+            rec.on_frame(rng.integers(0, 256, (h, w), dtype=np.uint8).tobytes(),
+                         wire.frame_meta(k, t, h, w), float(i))
+        rec.on_episode(wire.episode_msg("end", f"e{i}", t + 1), float(i))
+        rec.poll(i + 0.5)
+    except FlexstateError as exc:
+        print("STOPPED", exc)
+        break
+rec.close()
+print("COUNTERS", rec.counters["recorded"], rec.counters["discarded"], rec.counters["write_errors"])
+"""
+
+
+def _run_limited(script: str, limit: int, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", script, str(limit), *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_a_video_the_full_disk_cut_short_is_dropped_and_counted(tmp_path: Path) -> None:
+    # 200 frames of 64x64 noise take 0.9 MB: cut at 200 kB, OpenCV says nothing and the old
+    # recorder listed a video of 200 frames that decodes to 64. 40 frames of 24x32 fit.
+    plan = [(200, 64, 64), (40, 24, 32)]
+    proc = _run_limited(_FEED, 200_000, str(tmp_path), repr(plan))
+    assert proc.returncode == 0, proc.stderr
+    line = next(x for x in proc.stdout.splitlines() if "'e0': cannot write its video" in x)
+    assert "its headers say" in line and "(a full disk?)" in line
+    assert "COUNTERS 40 200 1" in proc.stdout
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["e1.avi"]   # no part left
+    got = read_recording(tmp_path)
+    assert [s["episode"] for s in got["sequences"]] == ["e1"]
+    assert got["runs"][-1]["counters"]["write_errors"] == 1
+    rng = np.random.default_rng(1)
+    assert np.array_equal(read_frames(tmp_path / "a" / "e1.avi"),
+                          np.stack([rng.integers(0, 256, (24, 32), dtype=np.uint8) for _ in range(40)]))
+
+
+def test_a_manifest_the_full_disk_refuses_stops_the_recorder_in_one_line(tmp_path: Path) -> None:
+    # One-frame 8x8 videos (6 kB) fit under 7 kB; the list of sequences outgrows it.
+    proc = _run_limited(_FEED, 7000, str(tmp_path), repr([(1, 8, 8)] * 40))
+    assert proc.returncode == 0, proc.stderr
+    stopped = [x for x in proc.stdout.splitlines() if x.startswith("STOPPED")]
+    assert len(stopped) == 1 and "recording.jsonl: cannot write the manifest (File too large)" in stopped[0]
+    listed = read_recording(tmp_path)["sequences"]
+    assert 5 < len(listed) < 40
+    assert all(read_frames(tmp_path / s["path"]).shape == (1, 8, 8) for s in listed)
+
+
+def test_record_says_so_in_one_line_when_it_cannot_write_its_manifest_at_all(tmp_path: Path) -> None:
+    from flexstate_clients.zenoh_args import free_port
+
+    script = _LIMITED + "from flexstate_service.cli import main\nsys.exit(main(sys.argv[2:]))"
+    proc = _run_limited(script, 100, "record", "-o", str(tmp_path / "out"), "--mode", "peer",
+                        "-l", f"tcp/127.0.0.1:{free_port()}", "--duration", "5",
+                        "--cfg", "transport/shared_memory/enabled:false")   # shm is a file too
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("flexstate record: error: ")
+    assert "recording.json: cannot write the manifest (File too large)" in proc.stderr
+    assert "Traceback" not in proc.stderr
