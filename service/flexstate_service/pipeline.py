@@ -112,7 +112,8 @@ class Pipeline:
                  sink: Sink, *, cam: str, stride: int, batch: int = 8, seed: int = 0,
                  episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
                  still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
-                 control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns) -> None:
+                 control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns,
+                 monotonic: Callable[[], int] = time.monotonic_ns) -> None:
         self.model = model
         self.ring = ring
         self.inbox = inbox
@@ -131,7 +132,9 @@ class Pipeline:
         self.control_max_wait_s = control_max_wait_s
         self._hold_ns = int(control_grace_s * 1e9) if episode_mode == "control" else 0
         self._max_wait_ns = int(control_max_wait_s * 1e9)
-        self.clock = clock
+        self.clock = clock          # wall clock: the messages' t_publish_ns
+        self.monotonic = monotonic  # every wait and grace window (the frames' arrival stamps)
+        self._grace_ns = int(control_grace_s * 1e9)
         self.actions = list(model.actions)
         self.counters = PipelineCounters()
         self.episode: Episode | None = None
@@ -142,7 +145,7 @@ class Pipeline:
         self._batch = np.empty((self.batch_size, H, W), dtype=np.uint8)
         self._bseq = np.empty(self.batch_size, dtype=np.int64)
         self._btc = np.empty(self.batch_size, dtype=np.int64)
-        self._btr = np.empty(self.batch_size, dtype=np.int64)
+        self._bta = np.empty(self.batch_size, dtype=np.int64)   # arrival, monotonic
         self._bn = 0
         self._t_first: float | None = None   # first and last batch, for the processed rate
         self._t_last: float | None = None
@@ -161,17 +164,18 @@ class Pipeline:
         n = ring.pending()
         consumed = released = 0
         events = self.inbox.events
-        now = time.monotonic()
+        now = self.monotonic()
         while consumed < n and self._bn < self.batch_size:
             idx = r0 + consumed
             s = ring.slot(idx)
             tc = int(ring.t_capture_ns[s])
-            while events and self._due(events[0], idx, tc, int(ring.t_receive_ns[s])):
+            while events and self._due(events[0], idx, tc, int(ring.t_arrival_ns[s])):
                 ring.release(consumed - released)
                 released = consumed
                 self._flush()
                 self._apply(events.popleft())
-            if (self.episode is None and self._hold_ns and self.clock() - int(ring.t_receive_ns[s]) < self._hold_ns):
+            if (self.episode is None and self._hold_ns
+                    and self.monotonic() - int(ring.t_arrival_ns[s]) < self._hold_ns):
                 # No episode open: give a start message that is still on its way (Zenoh does
                 # not order it with the frames) the grace time before calling this frame
                 # outside any episode. The frame waits in the ring meanwhile.
@@ -187,7 +191,7 @@ class Pipeline:
                     self._flush()
                     change()
             consumed += 1
-            self._take(frame, seq, tc, int(ring.t_receive_ns[s]))
+            self._take(frame, seq, tc, int(ring.t_arrival_ns[s]))
             ep = self.episode
             if ep is not None and self.max_episode_frames and ep.n_frames >= self.max_episode_frames:
                 ring.release(consumed - released)
@@ -200,20 +204,21 @@ class Pipeline:
         # time to arrive (control_grace_s), or at once if they carry no time.
         if ring.pending() == 0:
             while events and (events[0].position <= r0 + consumed if events[0].t_ns is None
-                              else now - events[0].arrival_s >= self.control_grace_s):
+                              else now - events[0].arrival_ns >= self._grace_ns):
                 self._apply(events.popleft())
         return consumed
 
-    def _due(self, ev: ControlEvent, idx: int, t_capture_ns: int, t_receive_ns: int) -> bool:
+    def _due(self, ev: ControlEvent, idx: int, t_capture_ns: int, t_arrival_ns: int) -> bool:
         """Does ``ev`` apply before the frame at ring index ``idx``?"""
         if ev.t_ns is None:
             return ev.position <= idx
-        # A frame captured at/after the event's time comes after it. A frame that reached us
-        # long after the event did (clocks that disagree) comes after it too. Frames that
-        # wait in a backlog are judged by their capture time alone, however late we are.
-        return t_capture_ns >= ev.t_ns or t_receive_ns - ev.arrival_ns >= self._max_wait_ns
+        # A frame captured at/after the event's time comes after it (the sender's stamps, one
+        # clock). A frame that reached us long after the event did (clocks that disagree or
+        # stepped) comes after it too, by our monotonic clock. Frames that wait in a backlog
+        # are judged by their capture time alone, however late we are.
+        return t_capture_ns >= ev.t_ns or t_arrival_ns - ev.arrival_ns >= self._max_wait_ns
 
-    def _take(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_receive_ns: int) -> None:
+    def _take(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_arrival_ns: int) -> None:
         c = self.counters
         if self.last_seq is not None and seq <= self.last_seq:
             c.bad_seq += 1
@@ -232,7 +237,7 @@ class Pipeline:
             return
         b = self._bn
         np.copyto(self._batch[b], frame)
-        self._bseq[b], self._btc[b], self._btr[b] = seq, t_capture_ns, t_receive_ns
+        self._bseq[b], self._btc[b], self._bta[b] = seq, t_capture_ns, t_arrival_ns
         self._bn = b + 1
 
     def _flush(self) -> None:
@@ -262,13 +267,17 @@ class Pipeline:
             c.processed += 1
             c.missing += miss
             d = ep.rule.decision
+            # t_receive_ns on the wire is a wall-clock time: the publish time less the time
+            # the frame spent here (monotonic), so the two agree even across a clock step.
+            t_pub = self.clock()
+            t_rx = max(0, t_pub - (self.monotonic() - int(self._bta[j])))
             belief = wire.belief_msg(
                 cam=self.cam, episode=ep.id, frame=seq, seq=seq, t_capture_ns=int(self._btc[j]),
-                t_publish_ns=self.clock(), missing=miss, map_state=step.map_state,
+                t_publish_ns=t_pub, missing=miss, map_state=step.map_state,
                 state_posterior=step.state_posterior, actions=self.actions,
                 log_likelihood=step.log_likelihood, posterior=step.posterior,
                 decision=None if d is None else {"action": d.action, "probability": d.probability, "frame": d.frame},
-                t_receive_ns=int(self._btr[j]), n_processed=ep.n_processed)
+                t_receive_ns=t_rx, n_processed=ep.n_processed)
             self.sink.belief(belief, wire.pack(belief))
             c.published += 1
             if fired is not None:

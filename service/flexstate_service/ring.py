@@ -2,7 +2,7 @@
 
 One thread (a source) pushes, one thread (the pipeline) reads. Storage is allocated once:
 ``capacity`` frame slots of the daemon's frame shape plus per-slot metadata (sequence number,
-capture and receive times). Two monotonically increasing counters say what is where:
+the sender's capture time, and the arrival time on the daemon's monotonic clock). Two monotonically increasing counters say what is where:
 ``write_count`` (frames ever stored; only the producer advances it) and ``read_count``
 (frames ever released; only the consumer advances it). ``write_count - read_count`` frames
 are waiting, in slots ``i % capacity`` for ``read_count <= i < write_count``.
@@ -38,7 +38,9 @@ class FrameRing:
     Attributes (consumer reads them for slot ``ring.slot(i)``)
     ----------
     frames : ndarray of shape (capacity, height, width)
-    seq, t_capture_ns, t_receive_ns : int64 arrays of shape (capacity,)
+    seq, t_capture_ns, t_arrival_ns : int64 arrays of shape (capacity,); t_capture_ns is the
+        sender's wall-clock stamp, t_arrival_ns the daemon's ``time.monotonic_ns()`` when the
+        frame came (for time-outs: a wall clock can step backwards, NTP).
     dropped : frames discarded because the ring was full (producer side).
     """
 
@@ -53,7 +55,7 @@ class FrameRing:
         self.frames = np.zeros((self.capacity, *self.shape), dtype=self.dtype)
         self.seq = np.zeros(self.capacity, dtype=np.int64)
         self.t_capture_ns = np.zeros(self.capacity, dtype=np.int64)
-        self.t_receive_ns = np.zeros(self.capacity, dtype=np.int64)
+        self.t_arrival_ns = np.zeros(self.capacity, dtype=np.int64)
         self._frame_bytes = self.shape[0] * self.shape[1] * self.dtype.itemsize
         self._write = 0
         self._read = 0
@@ -80,7 +82,7 @@ class FrameRing:
         return i % self.capacity
 
     # -- producer -------------------------------------------------------------------------
-    def try_push(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_receive_ns: int = 0) -> bool:
+    def try_push(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_arrival_ns: int = 0) -> bool:
         """Copy ``frame`` (shape ``self.shape``) into the next slot; False (and counted) if full."""
         if frame.shape != self.shape or frame.dtype != self.dtype:
             raise ValueError(f"frame of shape {frame.shape} {frame.dtype}, ring holds {self.shape} {self.dtype}")
@@ -90,12 +92,12 @@ class FrameRing:
             return False
         s = w % self.capacity
         np.copyto(self.frames[s], frame)
-        self._store_meta(s, seq, t_capture_ns, t_receive_ns)
+        self._store_meta(s, seq, t_capture_ns, t_arrival_ns)
         self._write = w + 1  # publish only after the slot is complete
         return True
 
     def try_push_bytes(self, data: bytes | bytearray | memoryview, seq: int, t_capture_ns: int,
-                       t_receive_ns: int = 0) -> bool:
+                       t_arrival_ns: int = 0) -> bool:
         """Like try_push, from a buffer of exactly height*width pixels (row-major)."""
         if len(data) != self._frame_bytes:
             raise ValueError(f"buffer of {len(data)} bytes, a frame is {self._frame_bytes}")
@@ -105,14 +107,14 @@ class FrameRing:
             return False
         s = w % self.capacity
         self.frames[s].reshape(-1).view(np.uint8)[:] = np.frombuffer(data, dtype=np.uint8)
-        self._store_meta(s, seq, t_capture_ns, t_receive_ns)
+        self._store_meta(s, seq, t_capture_ns, t_arrival_ns)
         self._write = w + 1
         return True
 
-    def _store_meta(self, s: int, seq: int, t_capture_ns: int, t_receive_ns: int) -> None:
+    def _store_meta(self, s: int, seq: int, t_capture_ns: int, t_arrival_ns: int) -> None:
         self.seq[s] = seq
         self.t_capture_ns[s] = t_capture_ns
-        self.t_receive_ns[s] = t_receive_ns
+        self.t_arrival_ns[s] = t_arrival_ns
 
     # -- consumer -------------------------------------------------------------------------
     def release(self, n: int) -> None:

@@ -62,9 +62,11 @@ class Ingest:
     """The one door into the ring. Thread-safe for several producers (a source thread and
     the pipeline thread pulling Zenoh frames could both offer), through a lock that is
     uncontended when frames come from one source; the ring itself stays lock-free between
-    producer and consumer."""
+    producer and consumer. ``clock`` stamps each frame's arrival: monotonic, since the waits
+    measured from it must not stall when the host's wall clock steps back."""
 
-    def __init__(self, ring: FrameRing, counters: IngestCounters, clock: Callable[[], int] = time.time_ns) -> None:
+    def __init__(self, ring: FrameRing, counters: IngestCounters,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.ring = ring
         self.counters = counters
         self.shape = ring.shape
@@ -151,18 +153,19 @@ class ControlEvent:
     label: str | None = None
     origin: str = "control"  # "control" (a message), "source" (a file pass / camera stream)
     t_ns: int | None = None
-    arrival_s: float = 0.0   # time.monotonic() on arrival (for waits)
-    arrival_ns: int = 0      # time.time_ns() on arrival (compared with frames' receive times)
+    arrival_ns: int = 0      # time.monotonic_ns() on arrival (waits; compared with frames' arrivals)
 
 
 class ControlInbox:
     """Bounded FIFO of episode events, written by the control callback (or a source), read
     by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
 
-    def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024) -> None:
+    def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.ring = ring
         self.counters = counters
         self.capacity = capacity
+        self.clock = clock   # arrival stamps, on the same monotonic clock as Ingest's
         self.events: deque[ControlEvent] = deque()
 
     def offer_wire(self, payload: bytes) -> bool:
@@ -180,7 +183,7 @@ class ControlInbox:
         if len(self.events) >= self.capacity:
             return self.reject("inbox_full", episode=episode)
         self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin, t_ns,
-                                        time.monotonic(), time.time_ns()))
+                                        self.clock()))
         return True
 
     def reject(self, reason: str, **fields: Any) -> bool:

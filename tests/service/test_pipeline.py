@@ -219,3 +219,90 @@ def test_a_failing_feature_batch_is_counted_and_the_episode_goes_on(model) -> No
     c = rig.counters_add_up()
     assert c["bad_reasons"] == {"model_error": 2} and c["processed"] == 18
     assert rig.sink.finals()[0]["n_processed"] == 18
+
+
+# The daemon's clocks stood in for in a process of its own: the wall clock is made to step
+# back 10 s (an NTP correction) while frames wait. The stand-ins replace ``time``'s functions
+# before flexstate_service is imported, so every clock the service reads by default is one
+# the script moves; the sender shares the host's wall clock, as on one machine.
+_CLOCK_STEP_SCRIPT = r"""
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+from synthetic import SHAPE, ellipse_sequence, train_tiny_model
+model = train_tiny_model()
+frames = ellipse_sequence("widen", 60, seed=14)
+
+wall, mono = [1_700_000_000 * 10**9], [10**12]
+time.time_ns = lambda: wall[0]
+time.time = lambda: wall[0] / 1e9
+time.monotonic_ns = lambda: mono[0]
+time.monotonic = lambda: mono[0] / 1e9
+
+def advance(ms):
+    wall[0] += int(ms * 1e6)
+    mono[0] += int(ms * 1e6)
+
+from flexstate_service.pipeline import Pipeline
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import ControlInbox, Ingest, IngestCounters
+
+class Sink:
+    beliefs = []
+    def belief(self, msg, packed): self.beliefs.append(msg)
+    def decision(self, msg, packed): pass
+
+ring = FrameRing(32, SHAPE)
+counters = IngestCounters()
+ingest, inbox, sink = Ingest(ring, counters), ControlInbox(ring, counters), Sink()
+pipe = Pipeline(model, ring, inbox, counters, sink, cam="c", stride=1, seed=0)
+
+def run():
+    while pipe.run_once():
+        pass
+
+def send(lo, hi):
+    for i in range(lo, hi):
+        ingest.offer_frame(frames[i], i, time.time_ns())
+        advance(1)
+        run()
+
+inbox.offer("start", "a", t_ns=time.time_ns())
+send(0, 10)
+inbox.offer("end", "a", t_ns=time.time_ns())
+advance(100); run()
+for i in range(10, 20):                 # no episode open; the pipeline is busy meanwhile
+    ingest.offer_frame(frames[i], i, time.time_ns())
+    advance(1)
+wall[0] -= 10 * 10**9                   # the host's wall clock steps back 10 s
+advance(100); run()
+held = ring.pending()
+inbox.offer("start", "b", t_ns=time.time_ns())
+send(20, 60)
+inbox.offer("end", "b", t_ns=time.time_ns())
+advance(100); run()
+print(json.dumps({"held": held, "counters": pipe.counter_snapshot(),
+                  "b": [m["frame"] for m in sink.beliefs if m["episode"] == "b"],
+                  "t_receive_ok": all(m["t_receive_ns"] <= m["t_publish_ns"] for m in sink.beliefs)}))
+"""
+
+
+def test_a_wall_clock_stepping_back_stalls_nothing() -> None:
+    """Time-outs and grace windows run on the monotonic clock: frames waiting for a start when
+    the wall clock steps back 10 s are let go after the grace (outside the episode), not held
+    for 10 s while the ring fills and drops; the next episode gets every frame."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", _CLOCK_STEP_SCRIPT, str(Path(__file__).parent)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    c = r["counters"]
+    assert r["held"] == 0, c
+    assert c["dropped"] == 0 and c["pending"] == 0 and c["outside_episode"] == 10, c
+    assert r["b"] == list(range(20, 60)) and c["processed"] == 50
+    assert r["t_receive_ok"]
+    assert c["received"] == (c["processed"] + c["decimated"] + c["dropped"] + c["bad"]
+                             + c["outside_episode"] + c["pending"])
