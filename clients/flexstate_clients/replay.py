@@ -39,12 +39,13 @@ import argparse
 import array
 import collections
 import json
+import math
 import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +78,7 @@ __all__ = [
     "check_report",
     "percentiles",
     "latency_histogram",
+    "IntervalHistogram",
 ]
 
 HELP = "replay a dataset's frames to a daemon over Zenoh and report rate, latency and decisions"
@@ -189,6 +191,46 @@ def latency_histogram(values_ms: Sequence[float]) -> dict[str, list[float] | lis
     return {"edges_ms": list(HISTOGRAM_EDGES_MS), "counts": [int(c) for c in counts]}
 
 
+class IntervalHistogram:
+    """Frame intervals (ns) counted in log-spaced bins: constant memory and time per frame
+    (a list of every interval took 40 MB per million frames), percentiles within 1 % (a bin's
+    upper edge), the count, mean and maximum exact."""
+
+    RATIO = 1.01            # bin width: 1 %
+    FLOOR_NS = 1_000        # everything up to 1 us in the first bin
+    BINS = 2100             # 1 us * 1.01**2100 > 1000 s: the last bin holds anything longer
+
+    def __init__(self) -> None:
+        self.counts = array.array("q", bytes(8 * self.BINS))
+        self.n = 0
+        self.total_ns = 0
+        self.max_ns = 0
+        self._log_ratio = math.log(self.RATIO)
+
+    def add(self, ns: int) -> None:
+        i = 0 if ns <= self.FLOOR_NS else min(self.BINS - 1, math.ceil(math.log(ns / self.FLOOR_NS) / self._log_ratio))
+        self.counts[i] += 1
+        self.n += 1
+        self.total_ns += ns
+        self.max_ns = max(self.max_ns, ns)
+
+    def _quantile_ns(self, q: float) -> float:
+        rank, seen = max(1, math.ceil(q * self.n)), 0
+        for i, c in enumerate(self.counts):
+            seen += c
+            if seen >= rank:
+                return min(self.FLOOR_NS * self.RATIO ** i, self.max_ns)
+        return float(self.max_ns)
+
+    def summary_ms(self) -> dict[str, float | int | None]:
+        """What ``percentiles`` gives for a list: p50/p99/max/mean (ms) and the count."""
+        if not self.n:
+            return {"p50": None, "p99": None, "max": None, "mean": None, "n": 0}
+        return {"p50": round(self._quantile_ns(0.5) / 1e6, 4), "p99": round(self._quantile_ns(0.99) / 1e6, 4),
+                "max": round(self.max_ns / 1e6, 4), "mean": round(self.total_ns / self.n / 1e6, 4),
+                "n": self.n}
+
+
 def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> list[ReplaySequence]:
     """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), or a
     single video file or frame folder (label from ``label``)."""
@@ -223,6 +265,7 @@ class _Inbox:
         self.e2e_ms = array.array("d")        # capture -> belief received here
         self.at_daemon_ms = array.array("d")  # capture -> belief published by the daemon
         self.decisions: list[dict[str, Any]] = []
+        self.seen: set[tuple[str, str]] = set()   # (episode, kind) of the decisions kept
         self.new_decisions: collections.deque[dict[str, Any]] = collections.deque()
         self.undecodable = 0
         self.changed = threading.Condition(self.lock)
@@ -253,10 +296,12 @@ class _Inbox:
                 self.undecodable += 1
             return
         with self.changed:
-            # Recovery and the queryable fallback may bring a decision twice.
-            if any(d.get("episode") == msg["episode"] and d.get("kind") == msg["kind"]
-                   for d in self.decisions):
+            # Recovery and the queryable fallback may bring a decision twice. A set, not a
+            # scan of the list: that took 5.3 ms a callback at 20k episodes.
+            ident = (msg["episode"], msg["kind"])
+            if ident in self.seen:
                 return
+            self.seen.add(ident)
             self.decisions.append(msg)
             self.new_decisions.append(msg)
             self.changed.notify_all()
@@ -267,8 +312,7 @@ class _Inbox:
         while True:
             show()
             with self.changed:
-                if any(d.get("episode") == episode and d.get("kind") == kind
-                       for d in self.decisions):
+                if (episode, kind) in self.seen:
                     return True
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -283,7 +327,6 @@ class _EpisodeRecord:
     frames: int = 0
     first_seq: int = 0
     shape: tuple[int, int] = (0, 0)
-    intervals_ns: list[int] = field(default_factory=list)
 
 
 def _frame_in_sequence(decision: dict[str, Any] | None) -> int | None:
@@ -366,6 +409,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
         return sum(delta.get(k, 0) for k in _OUTCOMES)
 
     records: list[_EpisodeRecord] = []
+    intervals = IntervalHistogram()     # between consecutive frames of a sequence
     try:
         wait_matching(frames_pub, opts.connect_timeout,
                       f"no daemon listens for frames (looked at {opts.where or 'the endpoints'})")
@@ -409,7 +453,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                             next_seq, time.time_ns(), h, w))
                         next_seq += 1
                         if last:
-                            rec.intervals_ns.append(released - last)
+                            intervals.add(released - last)
                         else:
                             first = released
                         last = released
@@ -450,14 +494,13 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
         frames_pub.undeclare()
         episode_pub.undeclare()
 
-    return _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts)
+    return _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts,
+                         intervals)
 
 
 def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sent: int,
                   send_s: float, delta: dict[str, int], status: dict[str, Any],
-                  opts: ReplayOptions) -> dict[str, Any]:
-    import numpy as np
-
+                  opts: ReplayOptions, intervals: IntervalHistogram) -> dict[str, Any]:
     with inbox.lock:
         per_episode = dict(inbox.beliefs_per_episode)
         e2e, at_daemon = inbox.e2e_ms.tolist(), inbox.at_daemon_ms.tolist()
@@ -493,9 +536,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
             if first and rec.seq.label is not None else None,
         })
 
-    intervals = np.concatenate([np.asarray(r.intervals_ns, dtype=np.float64)
-                                for r in records]) if records else np.zeros(0)
-    achieved = float(1e9 / intervals.mean()) if intervals.size else None
+    achieved = 1e9 * intervals.n / intervals.total_ns if intervals.total_ns else None
     rejected = delta.get("bad", 0) + delta.get("outside_episode", 0)
     processed, decimated, dropped = (delta.get(k, 0) for k in ("processed", "decimated", "dropped"))
     labelled = [s for s in seqs if s["label"] is not None]
@@ -521,7 +562,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
         "rate": {
             "target_hz": opts.effective_rate or None,
             "achieved_hz": round(achieved, 3) if achieved else None,
-            "interval_ms": percentiles((intervals / 1e6).tolist()),
+            "interval_ms": intervals.summary_ms(),
             "send_s": round(send_s, 3),
         },
         "sequences": seqs,

@@ -207,3 +207,55 @@ def test_latency_histogram_buckets_by_hand():
     assert h["counts"] == [2, 2, 0, 1, 0, 0, 0, 0, 0, 0, 1, 1]
     assert len(h["counts"]) == len(h["edges_ms"]) + 1
     assert sum(latency_histogram([])["counts"]) == 0
+
+
+def test_frame_intervals_take_constant_memory_and_keep_their_percentiles() -> None:
+    """A histogram, not a list (about 40 MB per million frames): a million intervals take
+    the memory ten did, and the percentiles stay within the 1 % bins of the exact ones."""
+    import tracemalloc
+
+    from flexstate_clients.replay import IntervalHistogram, percentiles
+
+    rng = np.random.default_rng(0)
+    values = rng.lognormal(np.log(1e6), 0.3, size=1_000_000).astype(np.int64)   # ~1 ms apart
+    hist = IntervalHistogram()
+    for v in values[:10].tolist():
+        hist.add(v)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for v in values[10:].tolist():
+        hist.add(v)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 10_000                       # bytes, for 999,990 more intervals
+    got, exact = hist.summary_ms(), percentiles((values / 1e6).tolist())
+    assert got["n"] == exact["n"] == 1_000_000 and got["max"] == exact["max"]
+    assert got["mean"] == pytest.approx(exact["mean"], rel=1e-6)
+    for q in ("p50", "p99"):
+        assert exact[q] <= got[q] * 1.0001 and got[q] <= exact[q] * 1.0101
+
+
+def test_a_decision_brought_twice_is_kept_once_at_any_count() -> None:
+    """Recovery and the queryable may bring a decision again; the check is a set lookup,
+    not a scan of every decision so far (5.3 ms a callback at 20k episodes)."""
+    from types import SimpleNamespace
+
+    from flexstate_clients import wire
+    from flexstate_clients.replay import _Inbox
+
+    inbox = _Inbox("replay-x")
+
+    def sample(episode: str, kind: str):
+        msg = {"v": 1, "cam": "c", "episode": episode, "kind": kind, "action": "a", "probability": 0.9,
+               "posterior": {"a": 0.9}, "frame": 1, "n_processed": 1, "t_publish_ns": 1}
+        data = wire.pack(msg)
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
+
+    for i in range(20_000):
+        inbox.on_decision(sample(f"replay-x-{i}", "final"))
+    for i in (0, 9_999, 19_999):
+        inbox.on_decision(sample(f"replay-x-{i}", "final"))
+    inbox.on_decision(sample("replay-x-0", "early"))
+    assert len(inbox.decisions) == 20_001 and len(inbox.seen) == 20_001
+    assert inbox.wait_decision("replay-x-19999", "final", 0.0, lambda: None)
+    assert not inbox.wait_decision("replay-x-19999", "early", 0.0, lambda: None)
