@@ -68,7 +68,8 @@ def _decision_tag(decision: Any) -> str:
 
 
 def format_belief(msg: dict[str, Any], style: Style = Style(), width: int = 10) -> str:
-    """One line: camera, episode, frame, MAP state, a bar per action, the decision so far."""
+    """One line: camera, episode, ``frame N`` (the source's frame number), ``state S`` (the
+    most probable state, ``-`` without evidence), a bar per action, the decision so far."""
     actions = list(msg.get("actions") or [])
     posterior = list(msg.get("posterior") or [])
     best = max(range(len(posterior)), key=posterior.__getitem__) if posterior else -1
@@ -77,8 +78,8 @@ def format_belief(msg: dict[str, Any], style: Style = Style(), width: int = 10) 
         cell = f"{name} {bar(p, width, style)} {p:4.2f}"
         parts.append(style.bold(cell) if i == best else cell)
     state = "-" if msg.get("missing") else msg.get("map_state", "?")
-    head = (f"{msg.get('cam', '?')} {msg.get('episode', '?')} f{msg.get('frame', '?'):>6} "
-            f"s{state!s:>3}")
+    head = (f"{msg.get('cam', '?')} {msg.get('episode', '?')} frame {msg.get('frame', '?')!s:>6} "
+            f"state {state!s:>3}")
     if msg.get("missing"):
         head += style.dim(" (no evidence)")
     tag = _decision_tag(msg.get("decision"))

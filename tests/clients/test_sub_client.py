@@ -52,7 +52,7 @@ def test_text_view_draws_bars_and_highlights_decisions(standin: StandInDaemon, c
     assert rc == [0]
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
-    belief_lines = [x for x in lines if "ep-text f" in x]
+    belief_lines = [x for x in lines if "ep-text frame " in x]
     assert len(belief_lines) == 6
     assert "fold_ok ██████████ 1.00" in belief_lines[0]
     assert "fold_fail ██████████ 1.00" in belief_lines[-1]
@@ -74,7 +74,7 @@ def test_text_view_throttles_beliefs_but_never_decisions(standin: StandInDaemon,
     assert rc == [0]
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
-    assert len([x for x in lines if "ep-fast f" in x]) < 5     # 40 beliefs in well under 1 s
+    assert len([x for x in lines if "ep-fast frame " in x]) < 5     # 40 beliefs in well under 1 s
     assert len([x for x in lines if "decision" in x]) == 2
     assert "40 beliefs, 2 decisions" in captured.err
 

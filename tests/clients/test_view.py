@@ -68,3 +68,11 @@ def test_table_aligns_columns() -> None:
     rows = text.splitlines()
     assert rows[0].split() == ["name", "n"]
     assert rows[2] == "a      1" and rows[3] == "bbb   22"
+
+
+def test_belief_line_labels_its_numbers() -> None:
+    # The columns were "f    42 s  3": a reader had to guess what f and s stood for.
+    msg = {"cam": "cam0", "episode": "ep1", "frame": 42, "map_state": 3, "missing": False,
+           "actions": ["a", "b"], "posterior": [0.5, 0.5]}
+    assert format_belief(msg, PLAIN).startswith("cam0 ep1 frame     42 state   3  ")
+    assert "state   -" in format_belief({**msg, "missing": True}, PLAIN)
