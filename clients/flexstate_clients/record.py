@@ -77,6 +77,7 @@ class _Event:
     kind: str
     episode: str
     label: str | None
+    name: str | None      # the sender's name for the sequence (the video's name), else the id
     t_ns: int | None
     arrival: float
     position: int
@@ -86,6 +87,7 @@ class _Event:
 class _Episode:
     id: str
     label: str | None
+    name: str | None = None
     ended_by: str = "end"
     frames: list[np.ndarray] = field(default_factory=list)   # the rate probe, before writing
     t_captures: list[int] = field(default_factory=list)
@@ -159,7 +161,8 @@ class Recorder:
             return self._reject_control(f"end of {ep!r} matches no open episode")
         else:
             self.open_id = None
-        self.events.append(_Event(msg["kind"], ep, msg.get("label"), msg.get("t_ns"), now, self.n_in))
+        self.events.append(_Event(msg["kind"], ep, msg.get("label"), msg.get("name"), msg.get("t_ns"),
+                                  now, self.n_in))
         return True
 
     def on_frame(self, payload: bytes, attachment: bytes | None, now: float) -> bool:
@@ -241,7 +244,7 @@ class Recorder:
             self._finish(ep, complete=True)
             self.current = None
         if ev.kind == "start":
-            self.current = _Episode(ev.episode, ev.label)
+            self.current = _Episode(ev.episode, ev.label, ev.name)
 
     def _place(self, arrival: float, idx: int, seq: int, t: int, frame: np.ndarray) -> None:
         while self.events and self._due(self.events[0], arrival, idx, seq, t):
@@ -281,7 +284,7 @@ class Recorder:
 
         ep.fps = self.fps or _measured_fps(ep.t_captures)
         folder = self.root / _name(ep.label if ep.label is not None else self.unlabelled)
-        name = _name(ep.id)
+        name = _name(ep.name or ep.id)
         path, k = folder / f"{name}.avi", 1
         while path.exists() or (folder / f".{path.stem}.part.avi").exists():
             path, k = folder / f"{name}-{k}.avi", k + 1
@@ -328,7 +331,8 @@ class Recorder:
             self.counters["discarded"] += ep.n_frames
             return
         self.counters["recorded"] += ep.n_frames
-        entry = {"path": ep.path.relative_to(self.root).as_posix(), "episode": ep.id, "label": ep.label,
+        entry = {"path": ep.path.relative_to(self.root).as_posix(), "episode": ep.id, "name": ep.name,
+                 "label": ep.label,
                  "frames": ep.n_frames, "fps": ep.fps, "video_fps": ep.writer.fps,
                  "first_seq": ep.first_seq, "last_seq": ep.last_seq, "seq_gaps": ep.seq_gaps,
                  "t_first_capture_ns": ep.t_first, "t_last_capture_ns": ep.t_last,

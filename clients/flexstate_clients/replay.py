@@ -232,8 +232,9 @@ class IntervalHistogram:
 
 
 def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> list[ReplaySequence]:
-    """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), or a
-    single video file or frame folder (label from ``label``)."""
+    """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), a single
+    video file or frame folder, or a flat folder of them (``DATA/<sequence>``); the label of
+    the last two from ``label`` (None: unlabelled)."""
     from flexstate.data import find_dataset, is_sequence  # OpenCV: only when replaying
 
     root = Path(data)
@@ -243,6 +244,11 @@ def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> li
         return [ReplaySequence(str(root), label, root.stem)]
     if root.is_file():
         raise FlexstateError(f"{root}: not a video (.avi, .mp4, .mkv), a frame folder or a dataset")
+    inside = sorted(p for p in root.iterdir() if not p.name.startswith("."))
+    flat = [p for p in inside if is_sequence(p)]
+    if flat and len(flat) == len([p for p in inside if p.is_dir() or is_sequence(p)]):
+        # Only sequences here, no action folders: a flat folder of videos (or frame folders).
+        return [ReplaySequence(str(p), label, p.stem) for p in flat]
     ds = find_dataset(root, min_actions=1)
     return [ReplaySequence(str(s.path), s.action if label is None else label, f"{s.action}/{s.name}")
             for s in ds.sequences]
@@ -435,11 +441,14 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                         cached_bytes += frames.nbytes
                 payloads = [f.tobytes() for f in frames]
                 h, w = (int(x) for x in frames.shape[1:])
-                rec = _EpisodeRecord(sequence, f"{run_id}-{n_pass}-{index}", len(payloads),
+                # Ids that sort as the dataset does (0, 1, ..., 10, not 0, 1, 10, 11); the
+                # start also tells the sequence's own name (a recorder names its video by it).
+                rec = _EpisodeRecord(sequence, f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
+                                     f"{index:0{len(str(len(sequences) - 1))}d}", len(payloads),
                                      next_seq, (h, w))
                 records.append(rec)
                 episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
-                                                 sequence.label))
+                                                 sequence.label, sequence.name.rsplit("/", 1)[-1]))
                 pacer = Pacer(opts.effective_rate, spin_ns=int(opts.spin_us * 1000))
                 first = last = 0
                 # A short switch interval lets the belief callbacks take the GIL from the

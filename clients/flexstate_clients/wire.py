@@ -13,8 +13,10 @@ Messages (fields every version-1 message carries):
 
 - frame (``<prefix>/<cam>/frames``, to the daemon): payload = H*W uint8 pixels, row-major;
   attachment = msgpack ``{v, seq, t_capture_ns, shape: [H, W], dtype: "uint8"}``.
-- episode (``<prefix>/<cam>/episode``, to the daemon): ``{v, kind: "start"|"end", episode, t_ns,
-  label?}``.
+- episode (``<prefix>/<cam>/episode``, to the daemon): ``{v, kind: "start"|"end", episode, t_ns?,
+  label?, name?}``; ``name`` (optional, 1-256 characters, added in version 1 and ignored by
+  the daemon) is the sender's name for the sequence (``replay`` sends the video's file name
+  without its suffix): ``flexstate record`` names the video by it instead of by the id.
 - belief (``<prefix>/<cam>/belief``, every processed frame; also the queryable's answer):
   ``{v, cam, episode, frame, seq, t_capture_ns, t_publish_ns, missing, map_state,
   state_posterior: [R], actions: [A], log_likelihood: [A], posterior: [A],
@@ -235,11 +237,15 @@ def check_frame_meta(attachment: bytes | None, payload_len: int) -> dict[str, An
     return meta
 
 
-def episode_msg(kind: str, episode: str, t_ns: int, label: str | None = None) -> bytes:
-    """A control message: ``kind`` is ``start`` or ``end``; ``label`` is optional ground truth."""
+def episode_msg(kind: str, episode: str, t_ns: int, label: str | None = None,
+                name: str | None = None) -> bytes:
+    """A control message: ``kind`` is ``start`` or ``end``; ``label`` is optional ground truth,
+    ``name`` the sequence's name where it came from (a recorder names its video by it)."""
     msg: dict[str, Any] = {"v": VERSION, "kind": kind, "episode": str(episode), "t_ns": int(t_ns)}
     if label is not None:
         msg["label"] = str(label)
+    if name is not None:
+        msg["name"] = str(name)
     return pack(msg)
 
 
@@ -260,6 +266,9 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     label = msg.get("label")
     if label is not None:
         check_label(label)
+    name = msg.get("name")
+    if name is not None and (not isinstance(name, str) or not name or len(name) > 256):
+        raise WireError(f"episode: name={name!r} must be a non-empty string of at most 256 characters")
     t = msg.get("t_ns")
     if t is not None and not _is_stamp(t):
         raise WireError(f"episode: t_ns={t!r} must be an integer in 0..2**63-1 (nanoseconds since "

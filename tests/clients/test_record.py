@@ -553,3 +553,22 @@ def test_record_says_so_in_one_line_when_it_cannot_write_its_manifest_at_all(tmp
     assert proc.stderr.strip().splitlines()[-1].startswith("flexstate record: error: ")
     assert "recording.json: cannot write the manifest (File too large)" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_start_that_tells_the_sequence_name_names_the_video(tmp_path: Path) -> None:
+    # The replay's episode ids (replay-1f2e-0-0, -0-1, ... -0-10) made the video names; the
+    # start's optional `name` is the source's own ("fold-007"); without it, the id.
+    f = Feed(tmp_path)
+    for i, (episode, name) in enumerate([("replay-x-0-0", "fold-007"), ("replay-x-0-1", None),
+                                         ("replay-x-0-2", "fold-007")]):
+        msg = {"v": 1, "kind": "start", "episode": episode, "t_ns": (10 * i + 1) * MS, "label": "a"}
+        if name is not None:
+            msg["name"] = name
+        assert f.rec.on_episode(wire.pack(msg), f.now)
+        f.fr(i, (10 * i + 2) * MS)
+        f.ep("end", episode, (10 * i + 3) * MS)
+    f.wait(1.0)
+    f.wait(1.0)
+    assert [(k["path"], k["name"]) for k in f.rec.kept] == [
+        ("a/fold-007.avi", "fold-007"), ("a/replay-x-0-1.avi", None), ("a/fold-007-1.avi", "fold-007")]
+    assert not f.rec.on_episode(wire.pack({"v": 1, "kind": "start", "episode": "e", "name": ""}), f.now)

@@ -259,3 +259,24 @@ def test_a_decision_brought_twice_is_kept_once_at_any_count() -> None:
     assert len(inbox.decisions) == 20_001 and len(inbox.seen) == 20_001
     assert inbox.wait_decision("replay-x-19999", "final", 0.0, lambda: None)
     assert not inbox.wait_decision("replay-x-19999", "early", 0.0, lambda: None)
+
+
+def test_a_flat_folder_of_videos_replays_with_its_label(tmp_path: Path, capsys) -> None:
+    # `replay DIR --label L` refused DIR/<video>.avi ("no action folders").
+    flat = tmp_path / "flat"
+    for i in range(2):
+        write_video(flat / f"take{i}.avi", np.full((6, 8, 8), 40 * (i + 1), np.uint8), 100.0)
+    (flat / "notes.txt").write_text("not a sequence: ignored")
+    seqs = find_sequences(flat, "fold_ok")
+    assert [(Path(s.path).name, s.label, s.name) for s in seqs] == [("take0.avi", "fold_ok", "take0"),
+                                                                    ("take1.avi", "fold_ok", "take1")]
+    endpoint = free_endpoint()
+    with StandInDaemon(endpoint, actions=ACTIONS) as daemon:
+        rc, out, err = _replay([str(flat), "--label", "fold_ok", "-e", endpoint, "--json", "--quiet",
+                                "--rate", "0", "--check"], capsys)
+        assert rc == 0, err
+        starts = [m for m in daemon.control if m["kind"] == "start"]
+    report = json.loads(out)
+    assert report["sent"] == 12 and [s["label"] for s in report["sequences"]] == ["fold_ok"] * 2
+    # The start tells the sequence's own name (what `flexstate record` names the video by).
+    assert [(m["label"], m["name"]) for m in starts] == [("fold_ok", "take0"), ("fold_ok", "take1")]

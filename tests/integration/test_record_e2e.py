@@ -74,6 +74,9 @@ def test_record_what_replay_sends(daemon, tmp_path: Path) -> None:
     manifest = read_recording(out)
     by_episode = {s["episode"]: s for s in manifest["sequences"]}
     assert len(by_episode) == len(PLAN)
+    # Named as the replay's sources were (its starts tell the name), not by the episode ids.
+    assert sorted(s["path"] for s in manifest["sequences"]) == sorted(
+        f"{action}/seq{i}.avi" for i, (action, _) in enumerate(PLAN))
     for seq in report["sequences"]:
         entry = by_episode[seq["episode"]]
         assert entry["label"] == seq["label"] and entry["frames"] == N_FRAMES
