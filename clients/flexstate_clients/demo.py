@@ -40,6 +40,10 @@ HELP = "start the daemon, replay freshly simulated sequences to it and show the 
 
 STARTUP_TIMEOUT_S = 60.0   # loading a model and opening the session; generous for slow disks
 STOP_TIMEOUT_S = 5.0
+# The helpers run as ``python -P -m ...``: without -P, ``-m`` puts the working directory first
+# on sys.path, and a folder there named ``flexstate`` (a checkout, a dataset) shadows the
+# package (ImportError: cannot import name '__version__').
+_PYTHON = (sys.executable, "-P")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,7 +95,7 @@ class DaemonProcess:
     def __init__(self, model: Path, endpoint: str, prefix: str, cam: str, log_path: Path) -> None:
         self.endpoint = endpoint
         self.log_path = log_path
-        cmd = [sys.executable, "-m", "flexstate_service.serve", "--model", str(model),
+        cmd = [*_PYTHON, "-m", "flexstate_service.serve", "--model", str(model),
                "--listen", endpoint, "--prefix", prefix, "--cam", cam]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         with open(log_path, "wb") as log:
@@ -150,7 +154,7 @@ def _simulate(n: int, out: Path, seed: int, frames: int | None = None) -> None:
         raise FlexstateError(f"--sequences={n}: must be at least 1")
     counts = {a: n // len(ACTIONS) + (i < n % len(ACTIONS)) for i, a in enumerate(ACTIONS)}
     per_class = ",".join(f"{a}={k}" for a, k in counts.items() if k)
-    cmd = [sys.executable, "-m", "flexstate_service.cli", "simulate", "dynamic",
+    cmd = [*_PYTHON, "-m", "flexstate_service.cli", "simulate", "dynamic",
            "--per-class", per_class, "-o", str(out), "--seed", str(seed)]
     if frames is not None:
         cmd += ["--frames", str(frames)]

@@ -54,7 +54,7 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     assert used < low or used > high
 
     # Live beliefs (bars per action) and decisions, then one summary row per sequence.
-    assert re.search(r"^cam0 replay-\S+ f\s*\d+ .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out
+    assert re.search(r"^cam0 replay-\S+ frame\s+\d+ state .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out
     assert out.count("EARLY decision") == len(PLAN) and out.count("FINAL decision") == len(PLAN)
     assert out.index("FINAL decision") < out.index("every frame accounted for")
     for i, (action, _) in enumerate(PLAN):
@@ -139,3 +139,16 @@ def test_demo_default_simulates_and_uses_the_shipped_model(tmp_path: Path) -> No
     report = json.loads((tmp_path / "r.json").read_text())
     assert len(report["sequences"]) == 2 and report["accounted"] is True
     assert all(s["final_decision"] is not None and s["label"] for s in report["sequences"])
+
+
+def test_demo_runs_from_a_folder_that_holds_one_named_flexstate(tiny_model_path: Path, tmp_path: Path) -> None:
+    # A checkout or a dataset folder called `flexstate` in the working directory shadowed the
+    # package in the helpers run with `python -m` (the simulator: ImportError ... '__version__').
+    (tmp_path / "flexstate").mkdir()
+    script = Path(sys.executable).with_name("flexstate")     # the console script a user runs
+    proc = subprocess.run([str(script), "demo", "--model", str(tiny_model_path), "-n", "1", "--frames", "20",
+                           "--seed", "3", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--belief-rate", "0"],
+                          capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert "ImportError" not in proc.stdout + proc.stderr and "Traceback" not in proc.stderr
+    # Simulated and served: the tiny model takes 64x64 frames, so the daemon says it scored none.
+    assert proc.returncode == 2 and "the daemon scored none of the frames (rejected: " in proc.stderr
