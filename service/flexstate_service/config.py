@@ -12,13 +12,17 @@ TOML layout (every key optional; names as the fields below)::
     mode = "peer"
     listen = ["tcp/127.0.0.1:7447"]
 
-Unknown keys are errors (a typo must not silently fall back to a default).
+Unknown keys are errors (a typo must not silently fall back to a default). Every value is
+checked, type first, when the config is made: a bad one is one ConfigError naming the key and
+the value, before anything starts. Relative paths in the file are relative to its folder.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +35,7 @@ __all__ = ["ServiceConfig", "SourceSpec", "parse_source", "parse_pace", "parse_s
 EPISODE_MODES = ("auto", "control", "source", "motion")
 LOG_FORMATS = ("kv", "json")
 LOG_LEVELS = ("debug", "info", "warning", "error")
+ZENOH_KEYS = ("config", "connect", "listen", "mode")
 
 
 @dataclass(frozen=True)
@@ -80,9 +85,29 @@ def parse_shape(value: str | list[int] | tuple[int, ...] | None) -> tuple[int, i
             value = [int(p) for p in parts]
         except ValueError:
             raise ConfigError(f"frame_shape={value!r}: use HEIGHTxWIDTH, e.g. 256x256") from None
-    if len(value) != 2 or not all(isinstance(v, int) and 0 < v <= 4096 for v in value):
+    if len(value) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 4096
+                                  for v in value):
         raise ConfigError(f"frame_shape={value!r}: need [height, width] with sides in 1..4096")
     return (int(value[0]), int(value[1]))
+
+
+MAX_RING_CAPACITY = 65_536   # 4 GiB of 256x256 frames: more is a typo, not a plan
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_str(x: Any) -> bool:
+    return isinstance(x, str) and x != ""
+
+
+def _optional(test: Callable[[Any], bool]) -> Callable[[Any], bool]:
+    return lambda x: x is None or test(x)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -123,6 +148,10 @@ class ServiceConfig:
             if not cond:
                 raise ConfigError(f"{name}={getattr(self, name)!r}: {what}")
 
+        # Types first, every field: a value of the wrong type (seed = "x", --seed -1 further
+        # down) passed here before and failed in the middle of serving (issue 12).
+        for name, test, what in _FIELD_TYPES:
+            check(test(getattr(self, name)), name, what)
         parse_source(self.source)  # a bad --source fails here, not when the daemon starts
         try:
             Keys(self.prefix, self.cam)
@@ -130,7 +159,8 @@ class ServiceConfig:
             raise ConfigError(str(exc)) from None
         check(self.stride is None or (isinstance(self.stride, int) and self.stride >= 1), "stride", "must be >= 1")
         check(1 <= self.batch <= 4096, "batch", "must be in 1..4096")
-        check(self.ring_capacity >= 1, "ring_capacity", "must be >= 1")
+        check(1 <= self.ring_capacity <= MAX_RING_CAPACITY, "ring_capacity", f"must be in 1..{MAX_RING_CAPACITY}")
+        check(self.seed is None or 0 <= self.seed < 2**63, "seed", "must be an integer in 0..2**63-1")
         for flag in ("busy_poll", "exit_when_done"):
             check(isinstance(getattr(self, flag), bool), flag, "must be true or false")
         object.__setattr__(self, "frame_shape", parse_shape(self.frame_shape))
@@ -181,16 +211,73 @@ class ServiceConfig:
         zen = data.pop("zenoh", None) or {}
         if not isinstance(zen, dict):
             raise ConfigError(f"{where}: [zenoh] must be a table")
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - fields) + sorted(f"zenoh.{k}" for k in set(zen) - {"mode", "connect", "listen", "config"})
+        fields = {f.name for f in dataclasses.fields(cls)} - {f"zenoh_{k}" for k in ZENOH_KEYS}
+        unknown = sorted(set(data) - fields)
         if unknown:
-            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: "
+                              f"{', '.join(sorted(fields))} and the [zenoh] table")
+        unknown = sorted(f"zenoh.{k}" for k in set(zen) - set(ZENOH_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known in [zenoh]: "
+                              f"{', '.join(ZENOH_KEYS)}")
         for k, v in zen.items():
             data[f"zenoh_{k}"] = v
         try:
             return cls(**data)
         except TypeError as exc:
             raise ConfigError(f"{where}: {exc}") from None
+
+
+_INT, _NUM, _STR = "must be an integer", "must be a finite number", "must be a non-empty string"
+_FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
+    ("model", _optional(_is_str), _STR),
+    ("source", _is_str, _STR),
+    ("cam", _is_str, _STR),
+    ("prefix", _is_str, _STR),
+    ("stride", _optional(_is_int), _INT),
+    ("batch", _is_int, _INT),
+    ("ring_capacity", _is_int, _INT),
+    ("busy_poll", lambda x: isinstance(x, bool), "must be true or false"),
+    ("frame_shape", lambda x: x is None or isinstance(x, str | list | tuple), "must be HEIGHTxWIDTH or [height, width]"),
+    ("pace", lambda x: isinstance(x, str) or _is_number(x), "must be 'native', 'max' or a number"),
+    ("fps", _optional(_is_number), _NUM),
+    ("loop", _is_int, _INT),
+    ("exit_when_done", lambda x: isinstance(x, bool), "must be true or false"),
+    ("episodes", lambda x: isinstance(x, str), "must be a string"),
+    ("motion_threshold", _is_number, _NUM),
+    ("still_threshold", _is_number, _NUM),
+    ("still_frames", _is_int, _INT),
+    ("max_episode_frames", _is_int, _INT),
+    ("decision_history", _is_int, _INT),
+    ("retry_initial_s", _is_number, _NUM),
+    ("retry_max_s", _is_number, _NUM),
+    ("seed", _optional(_is_int), "must be an integer in 0..2**63-1"),
+    ("log_level", lambda x: isinstance(x, str), "must be a string"),
+    ("log_format", lambda x: isinstance(x, str), "must be a string"),
+    ("zenoh_mode", _optional(lambda x: isinstance(x, str)), "must be a string"),
+    ("zenoh_config", _optional(_is_str), _STR),
+)
+assert {f for f, _, _ in _FIELD_TYPES} | {"zenoh_connect", "zenoh_listen"} == {
+    f.name for f in dataclasses.fields(ServiceConfig)}, "every field has a type check"
+
+
+def _beside(data: dict[str, Any], folder: Path) -> None:
+    """Relative paths written in a config file (model, a file: source, [zenoh] config) are
+    paths beside that file, wherever the daemon is started from; flags stay relative to the
+    working directory."""
+
+    def resolve(path: str) -> str:
+        q = Path(path).expanduser()
+        return str(q if q.is_absolute() else folder / q)
+
+    if isinstance(data.get("model"), str) and data["model"]:
+        data["model"] = resolve(data["model"])
+    src = data.get("source")
+    if isinstance(src, str) and src.startswith("file:") and len(src) > len("file:"):
+        data["source"] = "file:" + resolve(src[len("file:"):])
+    zen = data.get("zenoh")
+    if isinstance(zen, dict) and isinstance(zen.get("config"), str) and zen["config"]:
+        zen["config"] = resolve(zen["config"])
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConfig:
@@ -208,5 +295,6 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> ServiceConf
             raise ConfigError(f"{p}: not valid TOML ({exc})") from None
         if "serve" in data and isinstance(data["serve"], dict):
             data = {**data.pop("serve"), **data}  # a [serve] table is accepted too
+        _beside(data, p.parent)
     data.update({k: v for k, v in overrides.items() if v is not None})
     return ServiceConfig.from_mapping(data, where)

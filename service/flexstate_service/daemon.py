@@ -29,7 +29,9 @@ Zenoh entities (``Keys(prefix, cam)``):
 from __future__ import annotations
 
 import gc
+import json
 import logging
+import re
 import signal
 import sys
 import threading
@@ -41,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from flexstate.errors import ConfigError, FlexstateError
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
@@ -148,12 +151,13 @@ class Daemon:
         self.source: FileSource | CameraSource | None = None
         self.sink: ZenohSink | None = None
         self.pipeline: Pipeline | None = None
+        self.zenoh_effective: dict[str, Any] = {}   # set from the session's config (_zenoh_conf)
 
     # -- status ---------------------------------------------------------------------------
     def resolved_config(self) -> dict[str, Any]:
         d = self.cfg.to_dict()
         d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
-                 seed=self.seed, episodes=self.cfg.episode_mode)
+                 seed=self.seed, episodes=self.cfg.episode_mode, **self.zenoh_effective)
         return d
 
     def status(self) -> dict[str, Any]:
@@ -174,6 +178,8 @@ class Daemon:
 
     # -- the run --------------------------------------------------------------------------
     def _zenoh_conf(self, args: Any) -> Any:
+        import zenoh
+
         from flexstate_clients.zenoh_args import zenoh_config
 
         cfg = self.cfg
@@ -183,8 +189,17 @@ class Daemon:
             "listen": getattr(args, "listen", None) or (list(cfg.zenoh_listen) if cfg.zenoh_listen else None),
             "zenoh_config": getattr(args, "zenoh_config", None) or cfg.zenoh_config,
         }
-        conf = zenoh_config(args, role="server", **over)
-        conf.insert_json5("timestamping/enabled", "true")  # the AdvancedPublisher's cache needs it
+        try:
+            conf = zenoh_config(args, role="server", **over)
+            conf.insert_json5("timestamping/enabled", "true")  # the AdvancedPublisher's cache needs it
+            # What the session will really use (flags, file, defaults), for status.
+            self.zenoh_effective = {
+                "zenoh_mode": json.loads(conf.get_json("mode")),
+                "zenoh_connect": json.loads(conf.get_json("connect/endpoints")),
+                "zenoh_listen": json.loads(conf.get_json("listen/endpoints")),
+                "zenoh_config": over["zenoh_config"]}
+        except (zenoh.ZError, ValueError) as exc:
+            raise ConfigError(f"Zenoh configuration: {_zenoh_message(exc)}") from None
         return conf
 
     def warm_up(self) -> float:
@@ -223,7 +238,13 @@ class Daemon:
         gc.collect()
         gc.freeze()
         conf = self._zenoh_conf(args)
-        with zenoh.open(conf) as session:
+        try:
+            opened = zenoh.open(conf)
+        except zenoh.ZError as exc:   # a port in use, an endpoint that does not parse: one line
+            ep = self.zenoh_effective
+            raise FlexstateError(f"cannot open the Zenoh session (listen {ep.get('zenoh_listen')}, connect "
+                                 f"{ep.get('zenoh_connect')}): {_zenoh_message(exc)}") from None
+        with opened as session:
             self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
             self.pipeline = pipe = Pipeline(
                 self.model, self.ring, self.inbox, self.ingest_counters, sink, cam=cfg.cam,
@@ -345,6 +366,11 @@ class Daemon:
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
             idle = min(idle + 1, 20)
             time.sleep(0.00005 * idle)
+
+
+def _zenoh_message(exc: Exception) -> str:
+    """A ZError's text without the Rust source locations it carries."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
 
 
 def single_thread_pools() -> None:

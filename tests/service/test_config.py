@@ -39,6 +39,29 @@ def test_serve_table_is_accepted(tmp_path) -> None:
     ("[zenoh]\nport = 1", "zenoh.port"),
     ("stride = [", "not valid TOML"),
     ('busy_poll = "yes"', "busy_poll"),
+    # Each of these passed before and failed later, in the middle of serving (issue 12).
+    ('seed = "x"', "seed='x'"),
+    ("seed = -1", "seed=-1"),
+    ("seed = 9223372036854775808", "seed="),
+    ("seed = true", "seed=True"),
+    ('batch = "8"', "batch='8'"),
+    ("ring_capacity = 100000000", "ring_capacity"),
+    ("stride = 1.5", "stride=1.5"),
+    ("loop = true", "loop=True"),
+    ('fps = "30"', "fps='30'"),
+    ("fps = nan", "fps=nan"),
+    ("pace = [2]", "pace"),
+    ("frame_shape = [true, 64]", "frame_shape"),
+    ('motion_threshold = "high"', "motion_threshold='high'"),
+    ("still_frames = 2.0", "still_frames=2.0"),
+    ("retry_max_s = inf", "retry_max_s=inf"),
+    ("decision_history = 0", "decision_history=0"),
+    ("model = 3", "model=3"),
+    ("source = 1", "source=1"),
+    ("cam = 7", "cam=7"),
+    ("log_level = 1", "log_level=1"),
+    ("[zenoh]\nconnect = \"tcp/h:1\"", "zenoh_connect"),
+    ("[zenoh]\nmode = 5", "zenoh_mode=5"),
 ])
 def test_bad_values_are_named(tmp_path, text: str, needle: str) -> None:
     path = tmp_path / "bad.toml"
@@ -55,3 +78,35 @@ def test_missing_file_and_source_forms() -> None:
     assert parse_source("file:/a:b.avi").target == "/a:b.avi"
     with pytest.raises(ConfigError):
         ServiceConfig(source="file:")
+
+
+def test_a_typo_in_the_zenoh_table_lists_the_zenoh_keys(tmp_path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:7447"]\nconect = ["tcp/h:1"]\n')
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert "zenoh.conect" in msg and "known in [zenoh]: config, connect, listen, mode" in msg
+    assert "batch" not in msg    # not the top-level keys
+
+
+def test_flag_values_are_checked_like_the_files(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="seed=-1"):
+        load_config(None, seed=-1)
+    assert load_config(None, seed=0).seed == 0
+
+
+def test_paths_in_a_config_file_are_relative_to_its_folder(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "conf"
+    folder.mkdir()
+    path = folder / "serve.toml"
+    path.write_text('model = "m.flexmodel"\nsource = "file:clips/a.avi"\n[zenoh]\nconfig = "z.json5"\n')
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(path)
+    assert cfg.model == str(folder / "m.flexmodel")
+    assert cfg.source == f"file:{folder / 'clips' / 'a.avi'}"
+    assert cfg.zenoh_config == str(folder / "z.json5")
+    # Absolute paths stay, and a flag is relative to where the command runs.
+    path.write_text(f'model = "{tmp_path / "abs.flexmodel"}"\n')
+    assert load_config(path).model == str(tmp_path / "abs.flexmodel")
+    assert load_config(path, model="here.flexmodel").model == "here.flexmodel"
