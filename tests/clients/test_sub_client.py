@@ -123,3 +123,45 @@ def test_a_belief_with_a_bytes_key_is_skipped_not_fatal(standin: StandInDaemon, 
     assert captured.err.count("is not a string") == 2 and "Traceback" not in captured.err
     shown = [json.loads(x) for x in captured.out.splitlines()]
     assert [m["seq"] for m in shown if m["topic"] == "belief"] == [0, 1, 2, 3, 4]
+
+
+def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(standin: StandInDaemon) -> None:
+    """The README's minimal subscriber, as written (aimed at the stand-in): it prints a
+    decision, and Ctrl-C ends it with exit 0, no traceback (it ended in KeyboardInterrupt)."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    tail = readme[readme.index("A minimal subscriber of your own"):]
+    code = re.search(r"```python\n(.*?)```", tail, re.S).group(1)
+    assert code.count("tcp/127.0.0.1:7447") == 1
+    code = code.replace("tcp/127.0.0.1:7447", standin.endpoint)
+    proc = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: standin.decision_pub is not None and proc.poll() is None, what="the example")
+        first = ""
+        with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
+            for i in range(20):                       # until the example (still starting) sees one
+                send_episode(cam, standin.keys, f"ep-readme-{i}", _frames([200] * 6), label="fold_ok")
+                wait_until(lambda: standin.counters["decisions"] >= 2 * (i + 1), what="the decisions")
+                first = proc.stdout.readline() if _readable(proc) else ""
+                if first:
+                    break
+        assert first.startswith("ep-readme-"), proc.stderr.read() if proc.poll() is not None else first
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) == 0
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def _readable(proc, timeout: float = 0.5) -> bool:
+    import select
+
+    return bool(select.select([proc.stdout], [], [], timeout)[0])
