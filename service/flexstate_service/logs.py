@@ -67,10 +67,16 @@ class RateLimitedLog:
         self._state: dict[str, list[float]] = {}  # kind -> [tokens, last_time, suppressed]
 
     def __call__(self, level: int, name: str, kind: str, **fields: Any) -> None:
+        """Log ``name`` with ``kind=kind`` among its fields, limited per kind."""
+        self.limited(level, name, kind, kind=kind, **fields)
+
+    def limited(self, level: int, name: str, key: str, **fields: Any) -> None:
+        """Log ``name`` with ``fields`` as they are, limited per ``key``; the first line after
+        a suppression says how many were left out (``suppressed``)."""
         now = time.monotonic()
-        st = self._state.get(kind)
+        st = self._state.get(key)
         if st is None:
-            st = self._state[kind] = [float(self.burst), now, 0.0]
+            st = self._state[key] = [float(self.burst), now, 0.0]
         if now - st[1] >= self.interval_s:
             st[0], st[1] = float(self.burst), now
         if st[0] >= 1:
@@ -78,6 +84,6 @@ class RateLimitedLog:
             if st[2]:
                 fields["suppressed"] = int(st[2])
                 st[2] = 0
-            event(level, name, kind=kind, **fields)
+            event(level, name, **fields)
         else:
             st[2] += 1

@@ -28,13 +28,17 @@ from typing import Any, Protocol
 import numpy as np
 
 from flexstate_clients import wire
-from flexstate_service.logs import RateLimitedLog, event
+from flexstate_service.logs import RateLimitedLog
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import ControlEvent, ControlInbox, IngestCounters
 
 __all__ = ["Sink", "PipelineCounters", "Episode", "Pipeline", "MotionDetector"]
 
 _rl = RateLimitedLog()
+# Episode starts and decisions: a line each at any sane rate (a 1 kHz replay of short
+# sequences makes about 7 episodes a second), a bounded trickle when a sender floods starts
+# (20k starts in 3.5 s wrote 14k lines, 8.4 MB, before this limit).
+_episode_log = RateLimitedLog(burst=20, interval_s=1.0)
 
 
 class Sink(Protocol):
@@ -314,7 +318,8 @@ class Pipeline:
                                rule=m.new_decision_rule())
         self.last_seq = None  # a publisher may restart seq at 0 for every sequence
         self.counters.episodes += 1
-        event(logging.INFO, "episode_start", episode=episode_id, origin=origin, label=label)
+        _episode_log.limited(logging.INFO, "episode_start", "episode_start", episode=episode_id,
+                             origin=origin, label=label)
 
     def _close(self, reason: str) -> None:
         """End the open episode with a final decision (flush first)."""
@@ -340,9 +345,10 @@ class Pipeline:
                                 t_publish_ns=self.clock(), reason=reason, label=ep.label)
         self.sink.decision(msg, wire.pack(msg))
         self.counters.decisions += 1
-        event(logging.INFO, "decision", episode=ep.id, kind=kind, reason=reason, action=action,
-              probability=None if probability is None else round(probability, 4), frame=frame,
-              n_processed=ep.n_processed, label=ep.label, latency_ms=msg["latency_ms"])
+        _episode_log.limited(logging.INFO, "decision", "decision", episode=ep.id, kind=kind, reason=reason,
+                             action=action, probability=None if probability is None else round(probability, 4),
+                             frame=frame, n_processed=ep.n_processed, label=ep.label,
+                             latency_ms=msg["latency_ms"])
 
     def _motion_change(self, frame: np.ndarray) -> Callable[[], None] | None:
         """In motion mode: the episode change this frame causes, if any (applied by the caller)."""

@@ -306,3 +306,40 @@ def test_a_wall_clock_stepping_back_stalls_nothing() -> None:
     assert r["t_receive_ok"]
     assert c["received"] == (c["processed"] + c["decimated"] + c["dropped"] + c["bad"]
                              + c["outside_episode"] + c["pending"])
+
+
+def test_a_flood_of_episode_starts_is_not_a_flood_of_log_lines(model) -> None:
+    """Each start (and the final decision of the episode it supersedes) logs a line at a sane
+    rate, and a bounded number a second when a sender floods starts (issue 12: 20k starts
+    wrote 14k lines)."""
+    import logging
+    import math
+    import time
+
+    from flexstate_service.logs import LOGGER
+
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    log = logging.getLogger(LOGGER)
+    log.addHandler(handler)
+    old_level = log.level
+    log.setLevel(logging.INFO)
+    try:
+        rig = Rig(model, capacity=8)
+        t0 = time.monotonic()
+        for i in range(3000):
+            rig.inbox.offer("start", f"s{i}")
+            if len(rig.inbox.events) >= 512:
+                rig.run()
+        rig.run()
+        elapsed = time.monotonic() - t0
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(old_level)
+    c = rig.counters_add_up()
+    assert c["episodes"] == 3000 and c["decisions"] == 2999   # all applied, all counted
+    per_kind = {name: [r for r in records if r.getMessage() == name] for name in ("episode_start", "decision")}
+    allowed = 20 * (math.ceil(elapsed) + 1)
+    for name, lines in per_kind.items():
+        assert 0 < len(lines) <= allowed, (name, len(lines), elapsed)
