@@ -81,6 +81,7 @@ class Episode:
     last_t_capture_ns: int | None = None
     still_run: int = 0
     t_start_ns: int = field(default_factory=time.time_ns)
+    start_t_ns: int | None = None    # the start message's t_ns (the sender's clock), if stamped
 
     def summary(self) -> dict[str, Any]:
         return {"id": self.id, "label": self.label, "origin": self.origin, "first_frame": self.first_seq,
@@ -294,11 +295,15 @@ class Pipeline:
         ep = self.episode
         if ev.kind == "start":
             if ep is not None and ep.id == ev.episode:
-                self._reject("duplicate_start", episode=ev.episode)
-                return
+                # The same start again (a resent message) is refused; a start of the same id
+                # stamped later is the sender beginning anew (a sender that restarted, a
+                # half-run example run again): the stale episode ends, superseded.
+                if ev.t_ns is None or ep.start_t_ns is None or ev.t_ns <= ep.start_t_ns:
+                    self._reject("duplicate_start", episode=ev.episode)
+                    return
             if ep is not None:
                 self._close("superseded")
-            self._open(ev.episode, ev.label, ev.origin)
+            self._open(ev.episode, ev.label, ev.origin, ev.t_ns)
         else:
             if ep is None:
                 self._reject("end_without_start", episode=ev.episode)
@@ -311,11 +316,11 @@ class Pipeline:
         self.counters.control_rejected += 1
         _rl(logging.WARNING, "control_rejected", reason, **fields)
 
-    def _open(self, episode_id: str, label: str | None, origin: str) -> None:
+    def _open(self, episode_id: str, label: str | None, origin: str, t_ns: int | None = None) -> None:
         m = self.model
         self.episode = Episode(id=episode_id, label=label, origin=origin,
                                rng=np.random.default_rng(self.seed), filter=m.new_filter(),
-                               rule=m.new_decision_rule())
+                               rule=m.new_decision_rule(), start_t_ns=t_ns)
         self.last_seq = None  # a publisher may restart seq at 0 for every sequence
         self.counters.episodes += 1
         _episode_log.limited(logging.INFO, "episode_start", "episode_start", episode=episode_id,

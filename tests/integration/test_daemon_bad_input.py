@@ -42,8 +42,9 @@ def test_bad_frames_and_control_messages_are_counted_and_survived(daemon) -> Non
         s.put(keys.episode, b"\xc1\xc1 not msgpack", **BLOCK)
         s.put(keys.episode, wire.pack({"v": 1, "kind": "pause", "episode": "x", "t_ns": 0}), **BLOCK)
 
-        ctl("start", "bad-ep", "widen")
-        ctl("start", "bad-ep", "widen")                      # duplicate start
+        start = wire.episode_msg("start", "bad-ep", time.time_ns(), "widen")
+        s.put(keys.episode, start, **BLOCK)
+        s.put(keys.episode, start, **BLOCK)                   # the same start again: duplicate
         frame(10, np.zeros((H // 2, W // 2), np.uint8))       # no frame of this camera (size)
         pub.put(b"\0" * 100, attachment=wire.frame_meta(11, time.time_ns(), H, W))  # size mismatch
         pub.put(b"\0" * (H * W), attachment=wire.pack(       # wrong dtype

@@ -1,5 +1,6 @@
-"""The README's Python examples, run as written against the real daemon (only the endpoint,
-the prefix and the camera are the test's own, and ``camera`` is a list of frames)."""
+"""The README's Python examples, run as written against the real daemon (only the endpoint
+and the prefix are the test's own; the frame publisher plays the ``fold.avi`` it names, which
+the test writes in the folder it runs the example in)."""
 
 from __future__ import annotations
 
@@ -26,23 +27,24 @@ def _aimed_at(code: str, daemon) -> str:
     return code
 
 
-def _camera(frames, fps: float):
-    """A stand-in for the user's camera: the frames at its rate (the example publishes with
-    Zenoh's default congestion control, which drops under a burst, as a camera would)."""
-    t0 = time.monotonic()
-    for i, f in enumerate(frames):
-        time.sleep(max(0.0, t0 + i / fps - time.monotonic()))
-        yield f
+def _run_publisher_example(daemon, frames, folder: Path, monkeypatch) -> None:
+    """The frame-publisher example exactly as the README has it, in ``folder`` with
+    ``frames`` as its ``fold.avi``."""
+    from synthetic import write_video
 
-
-def test_the_frame_publisher_example_gets_a_final_decision(daemon) -> None:
     code = _aimed_at(_python_block("Frames from a program of your own"), daemon)
+    write_video(folder / "fold.avi", frames, fps=1000)
+    monkeypatch.chdir(folder)
+    exec(compile(code, "README.md", "exec"), {"__name__": "__main__"})
+
+
+def test_the_frame_publisher_example_gets_a_final_decision(daemon, tmp_path, monkeypatch) -> None:
     frames = ellipse_sequence("widen", 40, seed=21)
     col = Collector()
     with daemon.session() as s:
         col.subscribe(s, daemon.keys)
         daemon.status(s)
-        exec(compile(code, "README.md", "exec"), {"camera": _camera(frames, 1000.0)})
+        _run_publisher_example(daemon, frames, tmp_path, monkeypatch)
         final = col.wait_final("fold-001", timeout=10)
         st = daemon.status(s)
     assert final is not None, daemon.log()[-2000:]
@@ -51,6 +53,36 @@ def test_the_frame_publisher_example_gets_a_final_decision(daemon) -> None:
     assert final["n_processed"] == len(range(0, len(frames), stride))
     assert len(col.beliefs_of("fold-001")) == final["n_processed"]
     assert st["counters"]["bad"] == 0
+
+
+def test_the_example_run_again_after_a_half_run_just_works(daemon, tmp_path, monkeypatch) -> None:
+    """A run cut short left fold-001 open (its frames numbered from 0, no end). The next run's
+    start, stamped later, ends the stale episode and begins it anew: every frame of the new
+    run is scored (refused as duplicate_start, its frames were all rejected as seq <= the
+    stale episode's last)."""
+    from daemon_helpers import send_sequence
+
+    frames = ellipse_sequence("widen", 40, seed=23)
+    col = Collector()
+    with daemon.session() as s:
+        col.subscribe(s, daemon.keys)
+        daemon.status(s)
+        send_sequence(s, daemon.keys, frames[:30], "fold-001", label="success", end=False)
+        t_end = time.monotonic() + 10
+        while len(col.beliefs_of("fold-001")) < 15 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        _run_publisher_example(daemon, frames, tmp_path, monkeypatch)
+        t_end = time.monotonic() + 10
+        while len([d for d in col.decisions if d["kind"] == "final"]) < 2 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        st = daemon.wait_status(s, lambda st: st["counters"]["pending"] == 0)
+    finals = [d for d in col.decisions if d["episode"] == "fold-001" and d["kind"] == "final"]
+    assert [d["reason"] for d in finals] == ["superseded", "end"], daemon.log()[-2000:]
+    stride = st["config"]["stride"]
+    assert finals[0]["n_processed"] == 15
+    assert finals[1]["n_processed"] == len(range(0, len(frames), stride)) and finals[1]["first_frame"] == 0
+    c = st["counters"]
+    assert c["bad"] == 0 and c["control_rejected"] == 0 and c["episodes"] == 2, c
 
 
 def test_the_subscriber_example_prints_decisions(daemon) -> None:

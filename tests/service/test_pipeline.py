@@ -343,3 +343,21 @@ def test_a_flood_of_episode_starts_is_not_a_flood_of_log_lines(model) -> None:
     allowed = 20 * (math.ceil(elapsed) + 1)
     for name, lines in per_kind.items():
         assert 0 < len(lines) <= allowed, (name, len(lines), elapsed)
+
+
+def test_a_later_start_of_the_open_id_begins_it_anew_the_same_start_is_refused(model) -> None:
+    frames = ellipse_sequence("widen", 30, seed=15)
+    rig = Rig(model, stride=1)
+    rig.inbox.offer("start", "a", t_ns=1000)
+    rig.inbox.offer("start", "a", t_ns=1000)     # resent: refused
+    rig.push(frames[:10])                         # captured at 1000..1009
+    rig.inbox.offer("start", "a", t_ns=1010)     # the sender began anew, numbering from 0
+    rig.inbox.offer("start", "a")                 # no stamp: cannot tell, refused
+    rig.push(frames[10:], seq0=0, t0=1010)
+    rig.inbox.offer("end", "a")
+    rig.run()
+    finals = rig.sink.finals()
+    assert [(d["reason"], d["n_processed"], d["first_frame"]) for d in finals] == [
+        ("superseded", 10, 0), ("end", 20, 0)]
+    c = rig.counters_add_up()
+    assert c["control_rejected"] == 2 and c["bad"] == 0 and c["episodes"] == 2
