@@ -147,7 +147,7 @@ def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(standin: StandInDa
         with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
             for i in range(20):                       # until the example (still starting) sees one
                 send_episode(cam, standin.keys, f"ep-readme-{i}", _frames([200] * 6), label="fold_ok")
-                wait_until(lambda: standin.counters["decisions"] >= 2 * (i + 1), what="the decisions")
+                wait_until(lambda n=2 * (i + 1): standin.counters["decisions"] >= n, what="the decisions")
                 first = proc.stdout.readline() if _readable(proc) else ""
                 if first:
                     break

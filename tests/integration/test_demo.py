@@ -126,8 +126,10 @@ def test_demo_simulates_and_says_when_the_model_does_not_fit(tiny_model_path: Pa
     labels = re.findall(r"^(success|failure)/\S+\s+(success|failure)\s", proc.stdout, re.M)
     assert len(labels) == 2 and all(folder == label for folder, label in labels)
     assert "rejected 80)" in proc.stdout
-    assert ("flexstate demo: error: the daemon scored none of the frames (rejected: shape 80); "
-            f"{tiny_model_path.name} takes 64x64 frames") in proc.stderr
+    # The reason is the daemon's word for a frame of another size ("size" since it checks the
+    # payload's length before anything is copied, "shape" before).
+    assert re.search(r"flexstate demo: error: the daemon scored none of the frames \(rejected: (size|shape) 80\); "
+                     + re.escape(f"{tiny_model_path.name} takes 64x64 frames"), proc.stderr), proc.stderr
 
 
 @pytest.mark.slow
