@@ -43,8 +43,9 @@ Additions the daemon makes (version 1, additive; readers ignore fields they do n
   ``counters.bad_reasons`` ({reason: count}). ``received == processed + decimated + dropped +
   bad + outside_episode + pending`` holds in every status answer; with no frames in flight
   pending is 0. ``counters.seq_gaps``: Zenoh frames the sender numbered that never reached
-  the daemon (holes in ``seq`` between consecutive readable frames; outside the identity
-  above, since the daemon never received them).
+  the daemon (holes in ``seq`` between consecutive frames of one episode that passed the
+  checks, so a sender may restart its numbering at every start and a rejected frame's seq
+  counts for nothing; outside the identity above, since the daemon never received them).
 
 Frames and episodes, as the daemon reads them:
 

@@ -39,6 +39,10 @@ __all__ = ["MAX_ATTACHMENT_BYTES", "IngestCounters", "Ingest", "ControlEvent", "
 
 _rl = RateLimitedLog()
 
+# The pipeline's bound on a sender's clock (Pipeline control_max_wait_s): a frame that
+# arrived this long after an episode message comes after it whatever its stamp.
+CONTROL_MAX_WAIT_NS = 500_000_000
+
 # A frame's metadata packs to about 60 bytes (wire.frame_meta); 4 KiB leaves room for fields
 # a later schema adds and is still nothing to decode.
 MAX_ATTACHMENT_BYTES = 4096
@@ -49,10 +53,13 @@ class IngestCounters:
     """Producer-side counts (written by the one producer thread at a time)."""
 
     received: int = 0
-    seq_gaps: int = 0      # Zenoh frames: seq numbers skipped between consecutive readable frames
+    seq_gaps: int = 0      # Zenoh frames: seq numbers skipped within an episode (Ingest._count_seq)
     bad: dict[str, int] = field(default_factory=dict)
     control_rejected: int = 0
     control_received: int = 0
+    # Not a count: the Ingest that counts ``seq_gaps`` into these counters, told by the
+    # ControlInbox sharing them of every episode message it takes in (seq_gaps are per episode).
+    seq_runs: Ingest | None = field(default=None, repr=False, compare=False)
 
     def bad_total(self) -> int:
         return sum(self.bad.values())
@@ -73,7 +80,16 @@ class Ingest:
         self._frame_bytes = ring.shape[0] * ring.shape[1]   # uint8 pixels
         self.clock = clock
         self._lock = threading.Lock()
+        # seq_gaps, per run: the frames since the last episode start (a publisher may restart
+        # its numbering at every start). _recent: this run's frames of the last
+        # CONTROL_MAX_WAIT_NS (seq, t_capture_ns, arrival, gap counted, seq before).
         self._last_wire_seq: int | None = None
+        self._run_episode: str | None = None    # the episode whose start began the run, open
+        self._run_t_ns: int | None = None       # its start's stamp
+        self._run_arrival = 0
+        self._prev_last_seq: int | None = None  # the run before, for its late frames
+        self._recent: deque[tuple[int, int, int, int, int | None]] = deque(maxlen=4096)
+        counters.seq_runs = self
 
     def _bad(self, reason: str, **fields: Any) -> bool:
         c = self.counters
@@ -123,17 +139,71 @@ class Ingest:
                 meta = check_frame_meta(attachment, n)  # type: ignore[arg-type]
             except WireError as exc:
                 return self._bad("wire", error=str(exc))
-            # Frames that never got here (lost by the sender, on the way, or in Zenoh's queue
-            # when the pipeline stalled) show as holes in the sender's numbering. A seq that
-            # does not increase (a restarted sender) is no hole.
-            seq, last = meta["seq"], self._last_wire_seq
-            if last is not None and seq > last + 1:
-                self.counters.seq_gaps += seq - last - 1
-            if last is None or seq > last:
-                self._last_wire_seq = seq
+            seq = meta["seq"]
             if tuple(meta["shape"]) != self.shape:
                 return self._bad("shape", seq=seq, shape=meta["shape"], expected=list(self.shape))
+            # Counted once the frame passed every check (a rejected frame's seq says nothing),
+            # before the push (a frame dropped on a full ring reached us: no hole).
+            self._count_seq(seq, meta["t_capture_ns"], t_rx)
             return self.ring.try_push_bytes(payload, seq, meta["t_capture_ns"], t_rx)  # type: ignore[arg-type]
+
+    def _count_seq(self, seq: int, t: int, t_rx: int) -> None:
+        """Frames that never got here (lost by the sender, on the way, or in Zenoh's queue
+        when the pipeline stalled) show as holes in the sender's numbering, counted per run:
+        the frames after one episode start, ordered with it as the pipeline does (by the
+        sender's clock, bounded by arrival), since a publisher may restart its numbering at
+        every start. Within a run only a seq above the last counts; one that is not (a
+        duplicate, out of order, a numbering restarted without a start) is a frame the
+        pipeline rejects (``seq``) and moves nothing. A start that arrives after frames
+        stamped after it (Zenoh does not order the two keys) takes their holes back: they
+        were counted against the run before."""
+        if (self._run_t_ns is not None and t < self._run_t_ns
+                and t_rx - self._run_arrival < CONTROL_MAX_WAIT_NS):
+            prev = self._prev_last_seq          # a late frame of the run before the start
+            if prev is None or seq > prev:
+                self.counters.seq_gaps += 0 if prev is None else seq - prev - 1
+                self._prev_last_seq = seq
+            return
+        last = self._last_wire_seq
+        if last is None or seq > last:
+            gap = 0 if last is None else seq - last - 1
+            self.counters.seq_gaps += gap
+            self._last_wire_seq = seq
+            recent = self._recent
+            while recent and t_rx - recent[0][2] >= CONTROL_MAX_WAIT_NS:
+                recent.popleft()
+            recent.append((seq, t, t_rx, gap, last))
+
+    def episode_mark(self, kind: str, episode: str, t_ns: int | None, arrival: int) -> None:
+        """An episode message ControlInbox took in (its thread)."""
+        with self._lock:
+            self._mark(kind, episode, t_ns, arrival)
+
+    def _mark(self, kind: str, episode: str, t_ns: int | None, arrival: int) -> None:
+        """A start begins a new run (unless the pipeline will refuse it: the open episode's
+        start again, not stamped later)."""
+        if kind == "end":
+            if episode == self._run_episode:
+                self._run_episode = None
+            return
+        if episode == self._run_episode and (t_ns is None or self._run_t_ns is None or t_ns <= self._run_t_ns):
+            return
+        # This run's frames that arrived shortly before the start but are stamped after it
+        # are the new run's first frames.
+        moved, kept = [], []
+        for r in self._recent if t_ns is not None else ():
+            (moved if r[1] >= t_ns and arrival - r[2] < CONTROL_MAX_WAIT_NS else kept).append(r)
+        self.counters.seq_gaps -= sum(r[3] for r in moved)
+        self._prev_last_seq = (kept[-1][0] if kept else moved[0][4]) if moved else self._last_wire_seq
+        self._recent.clear()
+        self._last_wire_seq = None
+        self._run_episode, self._run_t_ns, self._run_arrival = episode, t_ns, arrival
+        for seq, t, t_rx, _gap, _before in moved:
+            last = self._last_wire_seq
+            gap = 0 if last is None else seq - last - 1
+            self.counters.seq_gaps += gap
+            self._last_wire_seq = seq
+            self._recent.append((seq, t, t_rx, gap, last))
 
 
 @dataclass(frozen=True)
@@ -176,14 +246,20 @@ class ControlInbox:
             return self.reject("invalid", error=str(exc))
         t_ns = msg.get("t_ns")
         t_ns = t_ns if isinstance(t_ns, int) and not isinstance(t_ns, bool) else None
-        return self.offer(msg["kind"], msg["episode"], msg.get("label"), t_ns=t_ns)
+        arrival = self.clock()
+        if not self.offer(msg["kind"], msg["episode"], msg.get("label"), t_ns=t_ns, arrival_ns=arrival):
+            return False
+        runs = self.counters.seq_runs   # Ingest's seq_gaps: the Zenoh frames' runs begin at starts
+        if runs is not None:
+            runs.episode_mark(msg["kind"], msg["episode"], t_ns, arrival)
+        return True
 
     def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control",
-              t_ns: int | None = None) -> bool:
+              t_ns: int | None = None, arrival_ns: int | None = None) -> bool:
         if len(self.events) >= self.capacity:
             return self.reject("inbox_full", episode=episode)
         self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin, t_ns,
-                                        self.clock()))
+                                        self.clock() if arrival_ns is None else arrival_ns))
         return True
 
     def reject(self, reason: str, **fields: Any) -> bool:

@@ -54,9 +54,9 @@ def test_every_sequence_gets_beliefs_and_a_right_final_decision(polling_daemon) 
 
     assert not col.errors
     assert st["config"]["busy_poll"] is daemon.busy_poll
-    # The sender numbered its episodes 7.., 1007.., 2007.., 3007..: the holes between them.
-    firsts = sorted(seq0s.values())
-    assert st["counters"]["seq_gaps"] == sum(b - (a + N_FRAMES) for a, b in zip(firsts, firsts[1:], strict=False))
+    # The sender numbered its episodes 7.., 1007.., 2007.., 3007..: holes are counted per
+    # episode, and no frame of one was lost (tests/integration/test_daemon_seq_gaps.py).
+    assert st["counters"]["seq_gaps"] == 0
     n_proc = len(range(0, N_FRAMES, stride))
     for ep, action, seed in plan:
         frames = ellipse_sequence(action, N_FRAMES, seed=seed)

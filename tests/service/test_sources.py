@@ -224,3 +224,107 @@ def test_camera_reconnects_after_failures(tmp_path) -> None:
     assert [(e.kind, e.origin) for e in inbox.events] == [("start", "source")]
     assert counters.bad == {}
     assert src.status.state == "stopped"
+
+
+class _Clock:
+    """The arrival clock, stepped by the test (Ingest and ControlInbox share it)."""
+
+    def __init__(self) -> None:
+        self.ns = 10**12
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+def test_ingest_counts_seq_gaps_per_episode_never_from_a_rejected_frame() -> None:
+    """seq_gaps counts per episode: a publisher restarting its numbering at a start (which
+    the README allows) still has its losses counted; a frame rejected (another shape, the
+    same bytes) with seq 2**63-1 moves nothing; a jump between two episodes is no hole."""
+    import zenoh
+
+    H, W = SHAPE
+    clock = _Clock()
+    ring = FrameRing(256, SHAPE)
+    counters = IngestCounters()
+    ingest, inbox = Ingest(ring, counters, clock=clock), ControlInbox(ring, counters, clock=clock)
+    img = ellipse_sequence("widen", 1)[0].tobytes()
+
+    def frame(seq: int, t: int, shape: tuple[int, int] = (H, W)) -> bool:
+        clock.ns += 1_000_000
+        return ingest.offer_wire(zenoh.ZBytes(img), zenoh.ZBytes(wire.frame_meta(seq, t, *shape)))
+
+    def episode(kind: str, ep: str, t: int) -> bool:
+        clock.ns += 1_000_000
+        return inbox.offer_wire(wire.episode_msg(kind, ep, t))
+
+    assert episode("start", "one", 100)
+    for seq in range(0, 10):
+        assert frame(seq, 100 + seq)
+    assert not frame(2**63 - 1, 110, (H * 2, W // 2))      # rejected: another shape
+    for seq in range(20, 30):                               # 10 lost
+        assert frame(seq, 100 + seq)
+    assert episode("end", "one", 130)
+    assert counters.seq_gaps == 10
+    assert episode("start", "two", 200)
+    for seq in (*range(0, 5), *range(15, 20)):              # numbering restarted; 10 lost
+        assert frame(seq, 200 + seq)
+    assert episode("end", "two", 220)
+    assert counters.seq_gaps == 20
+    assert episode("start", "three", 300)                   # numbering goes on: no hole between
+    for seq in range(1000, 1005):
+        assert frame(seq, 300 + seq)
+    assert counters.seq_gaps == 20 and counters.bad == {"shape": 1}
+    frame(1003, 2000)                 # not above the last: the pipeline rejects it (seq)
+    frame(1007, 2001)
+    assert counters.seq_gaps == 20 + 2
+
+
+def test_ingest_seq_runs_follow_the_senders_clock_and_the_pipelines_start_rules() -> None:
+    """Zenoh does not order the episode key with the frames: a start that arrives after its
+    first frames takes back the hole they were counted as; late frames of the episode before
+    count there. The open episode's start again (a resend) begins no new run, the same id
+    stamped later does (the pipeline's rules)."""
+    import zenoh
+
+    H, W = SHAPE
+    clock = _Clock()
+    ring = FrameRing(256, SHAPE)
+    counters = IngestCounters()
+    ingest, inbox = Ingest(ring, counters, clock=clock), ControlInbox(ring, counters, clock=clock)
+    img = ellipse_sequence("widen", 1)[0].tobytes()
+
+    def frame(seq: int, t: int) -> None:
+        clock.ns += 1_000_000
+        assert ingest.offer_wire(zenoh.ZBytes(img), zenoh.ZBytes(wire.frame_meta(seq, t, H, W)))
+
+    def episode(kind: str, ep: str, t: int) -> None:
+        clock.ns += 1_000_000
+        assert inbox.offer_wire(wire.episode_msg(kind, ep, t))
+
+    episode("start", "a", 100)
+    for seq in range(50, 60):
+        frame(seq, 100 + seq)
+    episode("end", "a", 160)
+    for seq in (500, 501, 503):        # b's first frames, before its start; 502 lost
+        frame(seq, 200 + seq)
+    episode("start", "b", 700)
+    assert counters.seq_gaps == 1      # not 500 - 59 - 1 + 1
+    frame(505, 705)                    # 504 lost
+    frame(60, 160)                     # a late frame of a, stamped before b's start
+    frame(62, 162)                     # 61 lost, in a
+    frame(506, 706)
+    assert counters.seq_gaps == 3
+    episode("start", "b", 700)         # b's start again: refused by the pipeline, no new run
+    frame(508, 708)                    # 507 lost
+    assert counters.seq_gaps == 4
+    episode("start", "b", 800)         # b begun anew: a new run
+    frame(0, 800)
+    frame(3, 803)                      # 1, 2 lost
+    assert counters.seq_gaps == 6
+    episode("start", "c", 2**63 - 1)   # an absurd stamp: frames that came 0.5 s after are c's
+    frame(4, 804)
+    clock.ns += 600_000_000
+    frame(0, 900)
+    frame(2, 902)                      # 1 lost, in c
+    assert counters.seq_gaps == 7
+    assert counters.bad == {}
