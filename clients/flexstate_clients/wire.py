@@ -12,7 +12,8 @@ boolean is never an integer or a probability (msgpack has both types; Python's b
 Messages (fields every version-1 message carries):
 
 - frame (``<prefix>/<cam>/frames``, to the daemon): payload = H*W uint8 pixels, row-major;
-  attachment = msgpack ``{v, seq, t_capture_ns, shape: [H, W], dtype: "uint8"}``.
+  attachment = msgpack ``{v, seq, t_capture_ns, shape: [H, W], dtype: "uint8"}``, at most
+  ``MAX_ATTACHMENT_BYTES`` (4096) bytes.
 - episode (``<prefix>/<cam>/episode``, to the daemon): ``{v, kind: "start"|"end", episode, t_ns?,
   label?, name?}``; ``name`` (optional, 1-256 characters, added in version 1 and ignored by
   the daemon) is the sender's name for the sequence (``replay`` sends the video's file name
@@ -65,12 +66,20 @@ Frames and episodes, as the daemon reads them:
   open are held 50 ms in case their ``start`` is on its way. An episode that ended by
   ``max_episode_frames`` makes its later ``end`` a rejected one.
 - ``start`` while another episode is open ends that one (final decision, reason
-  ``superseded``); a second ``start`` of the open episode, an ``end`` without a ``start`` or
-  with another id are rejected (``control_rejected``).
+  ``superseded``). So does a ``start`` of the open episode's own id stamped later (``t_ns``)
+  than the start that opened it: the sender beginning it anew (restarted, or a half-run
+  example run again); the stale one ends, ``superseded``, and a new one of that id begins.
+  The same start again (a resent message: no ``t_ns``, or one not later) is rejected
+  (``duplicate_start``), as are an ``end`` without a ``start`` (``end_without_start``) or
+  with another id (``unknown_episode``); all count in ``control_rejected``. ``flexstate
+  record`` applies the same rules.
 - All-black / edge-less frames are not errors: they are *missing evidence* (belief
-  ``missing: true``, the filter advances by the transitions only). Empty payloads, payloads
-  that do not match the metadata, frames of another shape than the daemon's and undecodable
-  metadata are rejected (``bad``).
+  ``missing: true``, the filter advances by the transitions only). Frames are rejected
+  (``bad``, by reason in ``bad_reasons``), sizes first, before anything is decoded:
+  ``empty`` (no payload), ``size`` (a payload of another size than the daemon's H*W bytes),
+  ``attachment_size`` (metadata over ``MAX_ATTACHMENT_BYTES``), ``wire`` (metadata missing,
+  undecodable or not matching the payload), ``shape`` (another shape than the daemon's, the
+  same bytes), ``seq`` (not above the last one of the episode).
 
 Late joiners (a subscriber that starts after a decision was published) get the recent
 decisions in either of two ways; both are served by the daemon at all times:
@@ -105,12 +114,14 @@ __all__ = [
     "SCHEMA_BELIEF",
     "SCHEMA_DECISION",
     "SCHEMA_STATUS",
+    "SCHEMA_PREVIEW",
     "WireError",
     "Keys",
     "pack",
     "unpack",
     "frame_meta",
     "check_frame_meta",
+    "MAX_ATTACHMENT_BYTES",
     "episode_msg",
     "check_episode_msg",
     "check_label",
@@ -122,6 +133,9 @@ __all__ = [
     "check_decision",
     "status_msg",
     "check_status",
+    "preview_msg",
+    "check_preview",
+    "PREVIEW_FORMATS",
     "COUNTERS",
     "FINAL_REASONS",
 ]
@@ -135,8 +149,13 @@ SCHEMA_EPISODE = "flexstate.episode.v1"
 SCHEMA_BELIEF = "flexstate.belief.v1"
 SCHEMA_DECISION = "flexstate.decision.v1"
 SCHEMA_STATUS = "flexstate.status.v1"
+SCHEMA_PREVIEW = "flexstate.preview.v1"
 
 MAX_FRAME_SIDE = 4096
+# A frame's metadata packs to about 60 bytes (frame_meta); 4 KiB leaves room for fields a
+# later schema adds and is still nothing to decode. Checked before decoding, by the daemon
+# and the recorder alike: a 60 MB msgpack attachment decoded first froze the daemon.
+MAX_ATTACHMENT_BYTES = 4096
 INT64_LIMIT = 2**63      # msgpack carries integers up to 2**64 - 1; seq and times are int64 here
 
 
@@ -173,6 +192,7 @@ class Keys:
         self.status = f"{base}/status"
         self.alive = f"{base}/alive"
         self.recorder = f"{base}/recorder"     # liveliness: a ``flexstate record`` is listening
+        self.preview = f"{base}/preview"       # a few small frames a second, for the live view
 
     @staticmethod
     def any_cam(prefix: str, what: str) -> str:
@@ -423,4 +443,46 @@ def check_status(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     missing = [c for c in COUNTERS if not _is_int(msg["counters"].get(c))]
     if missing:
         raise WireError(f"status: counters {missing} missing or not integers")
+    return msg
+
+
+# -- preview (``<prefix>/<cam>/preview``): what the live view draws of the frames -----------
+PREVIEW_FORMATS = ("jpeg", "png")
+MAX_PREVIEW_BYTES = 256 * 1024   # a 128x128 grey JPEG is ~3-6 KB; far more is no preview
+MAX_PREVIEW_POINTS = 4096
+
+
+def preview_msg(*, cam: str, seq: int, t_capture_ns: int, t_publish_ns: int, image: bytes, fmt: str,
+                size: tuple[int, int], frame_shape: tuple[int, int], points: Any,
+                roi: Any = None) -> dict[str, Any]:
+    """A downscaled frame and its key points. ``size`` = the image's (height, width);
+    ``points`` = key points ``[[x, y], ...]`` in the *frame's* pixel coordinates (of
+    ``frame_shape``), empty when the frame has too few edges (missing evidence); ``roi`` =
+    ``[x0, y0, x1, y1]`` around them in frame coordinates, or None."""
+    return {"v": VERSION, "cam": cam, "seq": int(seq), "t_capture_ns": int(t_capture_ns),
+            "t_publish_ns": int(t_publish_ns), "format": fmt, "image": bytes(image),
+            "size": [int(size[0]), int(size[1])], "frame_shape": [int(frame_shape[0]), int(frame_shape[1])],
+            "points": [[int(x), int(y)] for x, y in points],
+            "roi": None if roi is None else [int(v) for v in roi]}
+
+
+def check_preview(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    msg = unpack(data, SCHEMA_PREVIEW)
+    _need(msg, "preview", cam=str, seq=int, t_capture_ns=int, t_publish_ns=int, format=str,
+          image=bytes, size=list, frame_shape=list, points=list)
+    if msg["format"] not in PREVIEW_FORMATS:
+        raise WireError(f"preview: format={msg['format']!r} must be one of {PREVIEW_FORMATS}")
+    if not msg["image"] or len(msg["image"]) > MAX_PREVIEW_BYTES:
+        raise WireError(f"preview: image of {len(msg['image'])} bytes, need 1..{MAX_PREVIEW_BYTES}")
+    for name in ("size", "frame_shape"):
+        v = msg[name]
+        if len(v) != 2 or not all(_is_int(s) and 0 < s <= MAX_FRAME_SIDE for s in v):
+            raise WireError(f"preview: {name}={v!r} must be [height, width] with sides in 1..{MAX_FRAME_SIDE}")
+    pts = msg["points"]
+    if len(pts) > MAX_PREVIEW_POINTS or not all(
+            isinstance(p, list) and len(p) == 2 and _is_int(p[0]) and _is_int(p[1]) for p in pts):
+        raise WireError(f"preview: points must be at most {MAX_PREVIEW_POINTS} [x, y] integer pairs")
+    roi = msg.get("roi")
+    if roi is not None and (not isinstance(roi, list) or len(roi) != 4 or not all(_is_int(v) for v in roi)):
+        raise WireError(f"preview: roi={roi!r} must be null or [x0, y0, x1, y1] integers")
     return msg

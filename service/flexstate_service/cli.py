@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "query": "flexstate_clients.query",
     "replay": "flexstate_clients.replay",
     "record": "flexstate_clients.record",
+    "view": "flexstate_clients.view",
 }
 
 

@@ -133,6 +133,7 @@ class ServiceConfig:
     still_frames: int = 20              # motion mode: this many still frames in a row end it
     max_episode_frames: int = 0         # any mode: end an episode after this many source frames; 0 = off
     decision_history: int = 64          # recent decisions kept for late joiners
+    preview_hz: float = 15.0            # <prefix>/<cam>/preview images a second for the live view; 0 = off
     retry_initial_s: float = 0.5        # source back-off: first wait ...
     retry_max_s: float = 10.0           # ... doubling up to this
     seed: int | None = None             # key-point sampling seed per episode; None: the model's
@@ -173,6 +174,7 @@ class ServiceConfig:
         check(self.still_frames >= 1, "still_frames", "must be >= 1")
         check(self.max_episode_frames >= 0, "max_episode_frames", "must be >= 0 (0 = off)")
         check(1 <= self.decision_history <= 10_000, "decision_history", "must be in 1..10000")
+        check(0 <= self.preview_hz <= 1000, "preview_hz", "must be in 0..1000 (0 = off)")
         check(0 < self.retry_initial_s <= self.retry_max_s, "retry_initial_s", "must be in (0, retry_max_s]")
         check(self.log_level in LOG_LEVELS, "log_level", f"choose one of {LOG_LEVELS}")
         check(self.log_format in LOG_FORMATS, "log_format", f"choose one of {LOG_FORMATS}")
@@ -249,6 +251,7 @@ _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("still_frames", _is_int, _INT),
     ("max_episode_frames", _is_int, _INT),
     ("decision_history", _is_int, _INT),
+    ("preview_hz", _is_number, _NUM),
     ("retry_initial_s", _is_number, _NUM),
     ("retry_max_s", _is_number, _NUM),
     ("seed", _optional(_is_int), "must be an integer in 0..2**63-1"),

@@ -49,6 +49,7 @@ from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.pipeline import Pipeline
+from flexstate_service.preview import with_preview
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import (
     CameraSource,
@@ -143,6 +144,8 @@ class Daemon:
         self.ring = FrameRing(cfg.ring_capacity, self.frame_shape)
         self.ingest_counters = IngestCounters()
         self.ingest = Ingest(self.ring, self.ingest_counters)
+        # The live view's frames: a tap on the ingest, encoded on a thread of its own (preview.py).
+        self.ingest, self.preview = with_preview(self.ingest, model, cfg.cam, cfg.preview_hz)
         self.inbox = ControlInbox(self.ring, self.ingest_counters)
         self.stop = threading.Event()
         self.t_start = time.monotonic()
@@ -281,6 +284,8 @@ class Daemon:
                 frames_sub = session.declare_subscriber(
                     keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
             token = session.liveliness().declare_token(keys.alive)
+            if self.preview is not None:
+                self.preview.start(session, keys)
             self._start_source()
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,
@@ -301,6 +306,8 @@ class Daemon:
                 rate = pipe.processed_per_s()
                 event(logging.INFO, "stopped", processed_per_s=None if rate is None else round(rate, 1),
                       **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
+                if self.preview is not None:
+                    self.preview.stop()
                 token.undeclare()
                 for e in entities:
                     e.undeclare()

@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="end an episode after N source frames (default 0 = never)")
     a("--decision-history", type=int, default=None, metavar="N",
       help="recent decisions kept for late subscribers (default 64)")
+    a("--preview-hz", type=float, default=None, metavar="HZ",
+      help="preview images a second on <prefix>/<cam>/preview for `flexstate view` (default 15; 0 = off)")
     a("--seed", type=int, default=None, help="key-point sampling seed (default: the model's)")
     a("--log-level", default=None, choices=["debug", "info", "warning", "error"])
     a("--log-format", default=None, choices=["kv", "json"], help="log lines on stderr (default kv)")
@@ -56,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 _FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "busy_poll", "frame_shape",
                 "pace", "fps", "loop", "exit_when_done", "episodes", "max_episode_frames",
-                "decision_history", "seed", "log_level", "log_format")
+                "decision_history", "preview_hz", "seed", "log_level", "log_format")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,321 @@
+// flexstate view: the page side. Server-Sent Events from /events carry what changed per
+// camera; this keeps a model per camera and redraws on the next animation frame.
+"use strict";
+
+const COLORS = ["#5aa9e6", "#f2a65a", "#7bd389", "#e56b6f", "#b388eb", "#f2e26b", "#4ecdc4", "#ff8fab"];
+const cams = new Map();       // cam id -> {model, el}
+let dirty = new Set();
+let lastEvent = 0;
+
+function $(root, sel) { return root.querySelector(sel); }
+function fmt(x, nd = 3) { return x === null || x === undefined ? "–" : Number(x).toFixed(nd); }
+function fmtInt(x) { return x === null || x === undefined ? "–" : Number(x).toLocaleString("en-US"); }
+function fmtUptime(s) {
+  if (s === null || s === undefined) return "–";
+  s = Math.floor(s);
+  const h = Math.floor(s / 3600), m = Math.floor((s % 3600) / 60), sec = s % 60;
+  return (h ? h + "h " : "") + (h || m ? m + "m " : "") + sec + "s";
+}
+function color(i) { return COLORS[i % COLORS.length]; }
+
+function newCamera(id) {
+  const tpl = document.getElementById("cam-template");
+  const el = tpl.content.firstElementChild.cloneNode(true);
+  el.dataset.cam = id;
+  el.id = "cam-" + id;
+  $(el, ".cam-id").textContent = id;
+  const main = document.getElementById("cams");
+  const after = [...main.querySelectorAll("section.cam")].find((s) => s.dataset.cam > id);
+  main.insertBefore(el, after || null);
+  document.getElementById("empty").classList.add("hidden");
+  const model = { alive: false, actions: [], belief: null, trace: null, previous: null,
+                  decisions: [], preview: null, previewImg: null, status: null, statusAt: 0 };
+  const cam = { model, el };
+  cams.set(id, cam);
+  return cam;
+}
+
+function mergeTrace(old, u) {
+  if (!old || u.reset || old.serial !== u.serial) {
+    return { ...u, frames: u.frames.slice(), posteriors: u.posteriors.slice() };
+  }
+  old.frames.push(...u.frames);
+  old.posteriors.push(...u.posteriors);
+  Object.assign(old, { label: u.label, truncated: u.truncated, decision_frame: u.decision_frame });
+  return old;
+}
+
+function applyUpdate(msg) {
+  for (const [id, u] of Object.entries(msg.cams || {})) {
+    const cam = cams.get(id) || newCamera(id);
+    const m = cam.model;
+    if ("alive" in u) m.alive = u.alive;
+    if (u.actions) m.actions = u.actions;
+    if ("belief" in u) m.belief = u.belief;
+    if (u.previous) m.previous = u.previous;
+    if (u.trace) {
+      if (u.trace.reset && m.trace && m.trace.serial !== u.trace.serial && !u.previous) m.previous = m.trace;
+      m.trace = mergeTrace(m.trace, u.trace);
+    }
+    if (u.trace_head && m.trace && m.trace.serial === u.trace_head.serial) Object.assign(m.trace, u.trace_head);
+    if (u.previous_head && m.previous && m.previous.serial === u.previous_head.serial) Object.assign(m.previous, u.previous_head);
+    if (u.decisions) m.decisions = u.decisions;
+    if (u.status) { m.status = u.status; m.statusAt = performance.now(); }
+    if (u.preview) {
+      m.preview = u.preview;
+      const img = new Image();
+      img.onload = () => { m.previewImg = img; dirty.add(id); schedule(); };
+      img.src = u.preview.src;
+    }
+    dirty.add(id);
+  }
+  schedule();
+}
+
+let scheduled = false;
+function schedule() {
+  if (scheduled) return;
+  scheduled = true;
+  requestAnimationFrame(() => {
+    scheduled = false;
+    const todo = dirty;
+    dirty = new Set();
+    for (const id of todo) render(cams.get(id));
+  });
+}
+
+function render(cam) {
+  const { model: m, el } = cam;
+  const alive = $(el, ".badge.alive");
+  alive.textContent = m.alive ? "live" : "offline";
+  alive.className = "badge alive " + (m.alive ? "on" : "off");
+  el.classList.toggle("offline", !m.alive);
+  const st = m.status;
+  const t = m.trace;
+  $(el, ".episode").textContent = (st && st.episode) || (t && t.episode) || "–";
+  $(el, ".label").textContent = (st && st.episode && st.label) || (t && t.label) || "–";
+  $(el, ".model").textContent = st ? st.model_id.slice(0, 12) : "–";
+  $(el, ".source").textContent = st ? (st.source || "–") : "–";
+  $(el, ".uptime").textContent = st ? fmtUptime(st.uptime_s) : "–";
+  renderLegend(el, m);
+  renderFrame(el, m);
+  renderPlot(el, m);
+  renderBelief(el, m);
+  renderStatus(el, m);
+  renderDecisions(el, m);
+}
+
+function renderLegend(el, m) {
+  const box = $(el, ".legend");
+  const post = m.belief ? m.belief.posterior : [];
+  box.replaceChildren(...m.actions.map((a, i) => {
+    const item = document.createElement("span");
+    item.className = "item";
+    item.innerHTML = `<span class="sw" style="background:${color(i)}"></span><span class="name"></span> <span class="p"></span>`;
+    item.querySelector(".name").textContent = a;
+    item.querySelector(".p").textContent = post[i] === undefined ? "–" : fmt(post[i]);
+    return item;
+  }));
+}
+
+function renderFrame(el, m) {
+  const c = $(el, ".frame-canvas");
+  const g = c.getContext("2d");
+  const p = m.preview;
+  if (!p || !m.previewImg) return;
+  g.imageSmoothingEnabled = true;
+  g.drawImage(m.previewImg, 0, 0, c.width, c.height);
+  const [fh, fw] = p.frame_shape;
+  const sx = c.width / fw, sy = c.height / fh;
+  if (p.roi) {
+    const [x0, y0, x1, y1] = p.roi;
+    g.strokeStyle = "rgba(242,193,78,0.9)";
+    g.setLineDash([4, 3]);
+    g.lineWidth = 1;
+    g.strokeRect(x0 * sx - 2, y0 * sy - 2, (x1 - x0) * sx + 4, (y1 - y0) * sy + 4);
+    g.setLineDash([]);
+  }
+  g.fillStyle = "#ff4fa3";
+  g.strokeStyle = "rgba(0,0,0,0.8)";
+  for (const [x, y] of p.points) {
+    g.beginPath();
+    g.arc((x + 0.5) * sx, (y + 0.5) * sy, 2.6, 0, 2 * Math.PI);
+    g.fill();
+    g.stroke();
+  }
+  $(el, ".frame-caption").textContent =
+    `seq ${p.seq} · frame ${fw}×${fh} (shown from ${p.size[1]}×${p.size[0]}) · ` +
+    (p.points.length ? `${p.points.length} key points` : "too few edges: missing evidence");
+}
+
+function renderPlot(el, m) {
+  const c = $(el, ".plot-canvas");
+  const dpr = window.devicePixelRatio || 1;
+  const W = Math.max(200, Math.round(c.clientWidth * dpr)), H = Math.round(256 * dpr);
+  if (c.width !== W || c.height !== H) { c.width = W; c.height = H; }
+  const g = c.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  const w = W / dpr, h = H / dpr;
+  const L = 40, R = 12, T = 10, B = 26;
+  g.clearRect(0, 0, w, h);
+  const traces = [m.previous, m.trace].filter((t) => t && t.frames.length);
+  let xmax = 10;
+  for (const t of traces) xmax = Math.max(xmax, t.frames[t.frames.length - 1]);
+  xmax = niceCeil(xmax);
+  const X = (f) => L + (f / xmax) * (w - L - R);
+  const Y = (p) => T + (1 - p) * (h - T - B);
+  // grid and axes
+  g.strokeStyle = "#2c323d"; g.lineWidth = 1; g.fillStyle = "#8a93a3";
+  g.font = "11px DejaVu Sans Mono, monospace";
+  g.textAlign = "right"; g.textBaseline = "middle";
+  for (const p of [0, 0.25, 0.5, 0.75, 1]) {
+    g.beginPath(); g.moveTo(L, Y(p)); g.lineTo(w - R, Y(p)); g.stroke();
+    g.fillText(p.toFixed(2), L - 5, Y(p));
+  }
+  g.textAlign = "center"; g.textBaseline = "top";
+  const step = xmax / 5;
+  for (let i = 0; i <= 5; i++) {
+    const f = Math.round(i * step);
+    g.beginPath(); g.moveTo(X(f), T); g.lineTo(X(f), h - B); g.stroke();
+    g.fillText(String(f), X(f), h - B + 4);
+  }
+  g.textAlign = "right";
+  g.fillText("frame in episode", w - R, h - 12);
+  const A = m.actions.length;
+  const draw = (t, alpha, width, dash) => {
+    g.globalAlpha = alpha; g.lineWidth = width; g.setLineDash(dash);
+    for (let a = 0; a < A; a++) {
+      g.strokeStyle = color(a);
+      g.beginPath();
+      t.frames.forEach((f, i) => { const y = Y(t.posteriors[i][a]); i ? g.lineTo(X(f), y) : g.moveTo(X(f), y); });
+      g.stroke();
+    }
+    g.globalAlpha = 1; g.setLineDash([]);
+  };
+  if (m.previous && m.previous.frames.length) draw(m.previous, 0.28, 1.5, [5, 3]);
+  if (m.trace && m.trace.frames.length) {
+    draw(m.trace, 1, 2.2, []);
+    const df = m.trace.decision_frame;
+    if (df !== null && df !== undefined) {
+      g.strokeStyle = "#f2c14e"; g.lineWidth = 1.5; g.setLineDash([3, 3]);
+      g.beginPath(); g.moveTo(X(df), T); g.lineTo(X(df), h - B); g.stroke(); g.setLineDash([]);
+      const d = m.belief && m.belief.decision;
+      g.fillStyle = "#f2c14e"; g.textAlign = "left"; g.textBaseline = "top";
+      g.font = "bold 12px DejaVu Sans, sans-serif";
+      g.fillText("decided" + (d ? `: ${d.action} ${fmt(d.probability)}` : ""), Math.min(X(df) + 4, w - 160), T + 2);
+    }
+  }
+  if (!traces.length) {
+    g.fillStyle = "#8a93a3"; g.textAlign = "center"; g.textBaseline = "middle";
+    g.font = "13px DejaVu Sans, sans-serif";
+    g.fillText("no belief yet in this view", w / 2, h / 2);
+  }
+}
+
+function niceCeil(x) {
+  const e = Math.pow(10, Math.floor(Math.log10(x)));
+  for (const k of [1, 2, 2.5, 5, 10]) if (k * e >= x) return k * e;
+  return 10 * e;
+}
+
+function renderBelief(el, m) {
+  const b = m.belief;
+  $(el, ".frame-no").textContent = b ? b.frame : "–";
+  $(el, ".map-state").textContent = b ? `${b.map_state} of ${b.n_states}` : "–";
+  $(el, ".missing").classList.toggle("hidden", !(b && b.missing));
+  const c = $(el, ".states-canvas");
+  const g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  if (b) {
+    const n = b.state_posterior.length, bw = c.width / n;
+    g.font = "9px DejaVu Sans Mono, monospace"; g.textAlign = "center"; g.textBaseline = "bottom";
+    b.state_posterior.forEach((p, i) => {
+      const hh = Math.max(1, p * (c.height - 12));
+      g.fillStyle = i === b.map_state ? "#f2c14e" : "#4a5466";
+      g.fillRect(i * bw + 1, c.height - 11 - hh, bw - 2, hh);
+      g.fillStyle = "#8a93a3";
+      if (n <= 20) g.fillText(String(i), i * bw + bw / 2, c.height);
+    });
+  }
+  const box = $(el, ".decided");
+  const d = b && b.decision;
+  if (d) {
+    box.innerHTML = `early decision: <span class="big"></span> p <span class="mono p"></span> at frame <span class="mono f"></span>`;
+    box.querySelector(".big").textContent = d.action;
+    box.querySelector(".p").textContent = fmt(d.probability);
+    box.querySelector(".f").textContent = d.frame;
+  } else {
+    box.textContent = b ? `no early decision yet (${b.n_processed ?? "?"} frames processed)` : "";
+  }
+}
+
+const COUNTER_ROWS = [["received", true], ["processed", true], ["decimated", false], ["dropped", true],
+  ["bad", true], ["outside_episode", false], ["pending", false], ["seq_gaps", false],
+  ["episodes", false], ["decisions", false]];
+
+function renderStatus(el, m) {
+  const st = m.status;
+  const body = $(el, ".counters tbody");
+  if (!st) { body.innerHTML = `<tr><td class="dim">no status answer yet</td></tr>`; return; }
+  const rows = COUNTER_ROWS.map(([name, rated]) => {
+    const v = st.counters[name];
+    const r = rated && st.rates && st.rates[name] !== undefined ? `${fmt(st.rates[name], 1)}/s` : "";
+    const alert = (name === "dropped" || name === "bad") && v > 0 ? "alert" : "";
+    return `<tr class="${alert}"><td>${name.replace("_", " ")}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>`;
+  });
+  rows.push(`<tr><td>capture→belief</td><td class="n">p99 ${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
+  body.innerHTML = rows.join("");
+}
+
+function renderDecisions(el, m) {
+  const body = $(el, ".decisions tbody");
+  const rows = m.decisions.slice().reverse().map((d) => {
+    const tr = document.createElement("tr");
+    tr.className = d.kind;
+    const when = new Date(d.t_publish_ns / 1e6).toLocaleTimeString("en-GB");
+    const right = d.correct === null || d.correct === undefined ? ["–", ""] : d.correct ? ["✓ right", "ok"] : ["✗ wrong", "no"];
+    const cells = [[when], [d.episode], [d.kind, "kind"], [d.reason || "–"], [d.action || "–"],
+      [fmt(d.probability)], [d.frame_in_episode ?? d.frame ?? "–"], [d.latency_ms === null ? "–" : `${fmt(d.latency_ms, 2)} ms`],
+      [d.label || "–"], right];
+    for (const [text, cls] of cells) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      if (cls) td.className = cls;
+      tr.appendChild(td);
+    }
+    return tr;
+  });
+  if (!rows.length) {
+    const tr = document.createElement("tr");
+    tr.innerHTML = `<td colspan="10" class="dim">no decision yet</td>`;
+    rows.push(tr);
+  }
+  body.replaceChildren(...rows);
+}
+
+function connect() {
+  const conn = document.getElementById("conn");
+  const es = new EventSource("/events");
+  es.addEventListener("hello", (e) => {
+    const h = JSON.parse(e.data);
+    document.getElementById("prefix").textContent = "prefix " + h.prefix;
+    conn.textContent = "connected"; conn.className = "badge on";
+  });
+  es.addEventListener("update", (e) => {
+    lastEvent = performance.now();
+    applyUpdate(JSON.parse(e.data));
+  });
+  es.onopen = () => { conn.textContent = "connected"; conn.className = "badge on"; };
+  es.onerror = () => { conn.textContent = "view server unreachable, retrying…"; conn.className = "badge off"; };
+}
+
+setInterval(() => {
+  document.getElementById("clock").textContent = new Date().toLocaleTimeString("en-GB");
+  for (const cam of cams.values()) {
+    const age = cam.model.statusAt ? (performance.now() - cam.model.statusAt) / 1000 : null;
+    const el = $(cam.el, ".status-age");
+    el.textContent = age === null ? "" : age < 3 ? "· live" : `· ${age.toFixed(0)} s old`;
+  }
+}, 500);
+
+connect();

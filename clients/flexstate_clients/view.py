@@ -1,0 +1,531 @@
+"""``flexstate view``: a live web page of every camera the daemon serves.
+
+One Zenoh session in this process subscribes to ``<prefix>/*/belief``, ``/decision`` (an
+advanced subscriber asking for the history, as ``flexstate sub``), ``/preview`` and the
+``alive`` liveliness tokens, and asks every camera's ``status`` queryable once a second. What
+arrives goes into ``LiveState`` (one lock, a revision counter); the page gets it by
+Server-Sent Events from ``/events``.
+
+Why the standard library's ``http.server`` (``ThreadingHTTPServer``): the page has a handful
+of viewers at most, SSE is plain HTTP/1.x writes that a thread per client does well, and it
+needs no dependency (aiohttp and starlette/uvicorn are not installed here and would bring an
+event loop that Zenoh's callback threads would have to cross into). Each client's thread
+waits on the state's condition and sends what changed since *its* cursor, at most
+``PUSH_HZ`` times a second, so a slow client gets bigger updates, not a growing queue.
+
+The page is three files shipped in the package (``static/``): no CDN, no build step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from typing import Any
+
+from . import wire
+from ._session import NoAnswerError, client_config, describe_endpoints
+from .zenoh_args import add_zenoh_arguments
+
+__all__ = ["HELP", "add_arguments", "run", "LiveState", "Cursor", "sse_event", "make_server",
+           "parse_http", "ViewSession"]
+
+HELP = "a live web page: each camera's frames with key points, beliefs, decisions and status"
+
+DEFAULT_HTTP = "127.0.0.1:8080"
+PUSH_HZ = 20              # most updates a second to one page
+HEARTBEAT_S = 10.0        # an SSE comment when nothing changed, so proxies and the page see life
+STATUS_PERIOD_S = 1.0     # status queries
+MAX_TRACE = 20_000        # beliefs kept per episode for the plot (a 20 s episode at 1 kHz)
+DECISIONS_KEPT = 12
+LATENCY_WINDOW_S = 5.0    # p99 over the beliefs of the last few seconds
+STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
+                "/index.html": ("index.html", "text/html; charset=utf-8"),
+                "/view.js": ("view.js", "text/javascript; charset=utf-8"),
+                "/view.css": ("view.css", "text/css; charset=utf-8")}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
+                        help=f"where the page is served (default {DEFAULT_HTTP}; bind another "
+                             "host only on a network you trust: the page has no login)")
+    parser.add_argument("--prefix", default=wire.DEFAULT_PREFIX,
+                        help=f"key expression prefix (default: {wire.DEFAULT_PREFIX})")
+    parser.add_argument("--cam", action="append", default=None, metavar="ID",
+                        help="show this camera (repeatable; default: every camera found alive)")
+    parser.add_argument("--status-period", type=float, default=STATUS_PERIOD_S, metavar="S",
+                        help=f"seconds between status queries (default {STATUS_PERIOD_S:g})")
+    add_zenoh_arguments(parser)
+
+
+def parse_http(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise ValueError(f"--http {text!r}: use HOST:PORT, e.g. {DEFAULT_HTTP}")
+    return host.strip("[]"), int(port)
+
+
+def sse_event(event: str, data: Any, event_id: int | None = None) -> bytes:
+    """One Server-Sent Event: ``event:``, one ``data:`` line per line of the JSON text, a blank
+    line. (JSON from ``json.dumps`` has no newline, but a field must never carry one raw.)"""
+    text = data if isinstance(data, str) else json.dumps(data, separators=(",", ":"), allow_nan=False)
+    lines = [f"event: {event}"]
+    if event_id is not None:
+        lines.append(f"id: {event_id}")
+    lines += [f"data: {line}" for line in text.split("\n")]
+    return ("\n".join(lines) + "\n\n").encode("utf-8")
+
+
+def _finite(x: float | None, nd: int = 4) -> float | None:
+    return None if x is None or x != x or x in (float("inf"), float("-inf")) else round(float(x), nd)
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    v = sorted(values)
+    return v[min(len(v) - 1, int(q / 100.0 * len(v)))]
+
+
+@dataclass
+class Trace:
+    """The posterior over one episode's processed frames, for the plot."""
+
+    serial: int                   # this view's number for the episode (ids may repeat)
+    episode: str
+    first_frame: int
+    frames: list[int] = field(default_factory=list)          # frame - first_frame
+    posteriors: list[list[float]] = field(default_factory=list)
+    truncated: bool = False
+    label: str | None = None
+    decision_frame: int | None = None   # within the episode
+
+    def head(self) -> dict[str, Any]:
+        return {"serial": self.serial, "episode": self.episode, "label": self.label,
+                "truncated": self.truncated, "decision_frame": self.decision_frame}
+
+
+@dataclass
+class Camera:
+    cam: str
+    alive: bool = False
+    actions: list[str] = field(default_factory=list)
+    belief: dict[str, Any] | None = None
+    belief_rev: int = 0
+    trace: Trace | None = None
+    previous: Trace | None = None
+    decisions: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=DECISIONS_KEPT))
+    decisions_seen: set[tuple[Any, ...]] = field(default_factory=set)
+    decision_rev: int = 0
+    preview: dict[str, Any] | None = None
+    preview_rev: int = 0
+    status: dict[str, Any] | None = None
+    status_rev: int = 0
+    alive_rev: int = 0
+    latencies: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=50_000))
+    beliefs_received: int = 0
+
+
+@dataclass
+class Cursor:
+    """What one page has been sent: per camera the revisions and the trace position."""
+
+    seen: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rev: int = -1
+
+
+class LiveState:
+    """Everything the page shows, fed from Zenoh's threads, read by the HTTP threads."""
+
+    def __init__(self, prefix: str, cams: list[str] | None = None,
+                 clock: Any = time.monotonic) -> None:
+        self.prefix = prefix
+        self.only = set(cams) if cams else None
+        self.cams: dict[str, Camera] = {c: Camera(c) for c in cams or []}
+        self.cond = threading.Condition()
+        self.rev = 0
+        self.bad = 0
+        self.clock = clock
+        self._serial = 0
+
+    def _camera(self, cam: str) -> Camera | None:
+        if self.only is not None and cam not in self.only:
+            return None
+        c = self.cams.get(cam)
+        if c is None:
+            c = self.cams[cam] = Camera(cam)
+        return c
+
+    def _changed(self) -> None:
+        self.rev += 1
+        self.cond.notify_all()
+
+    # -- inputs (Zenoh threads) -----------------------------------------------------------
+    def on_alive(self, cam: str, alive: bool) -> None:
+        with self.cond:
+            c = self._camera(cam)
+            if c is None or c.alive == alive:
+                return
+            c.alive = alive
+            c.alive_rev += 1
+            self._changed()
+
+    def on_belief(self, b: dict[str, Any]) -> None:
+        now = self.clock()
+        with self.cond:
+            c = self._camera(b["cam"])
+            if c is None:
+                return
+            c.beliefs_received += 1
+            c.actions = b["actions"]
+            t = c.trace
+            if t is None or t.episode != b["episode"] or b["frame"] < t.first_frame + (t.frames[-1] if t.frames else 0):
+                self._serial += 1
+                c.previous = t
+                t = c.trace = Trace(self._serial, b["episode"], b["frame"])
+            if len(t.frames) < MAX_TRACE:
+                t.frames.append(b["frame"] - t.first_frame)
+                t.posteriors.append([round(p, 4) for p in b["posterior"]])
+            else:
+                t.truncated = True
+            d = b.get("decision")
+            if d and t.decision_frame is None and isinstance(d.get("frame"), int):
+                t.decision_frame = d["frame"] - t.first_frame
+            c.belief = {"episode": b["episode"], "frame": b["frame"], "map_state": b["map_state"],
+                        "n_states": len(b["state_posterior"]),
+                        "state_posterior": [round(p, 3) for p in b["state_posterior"]],
+                        "posterior": [round(p, 4) for p in b["posterior"]], "missing": b["missing"],
+                        "n_processed": b.get("n_processed"), "decision": d}
+            c.belief_rev += 1
+            c.latencies.append((now, (b["t_publish_ns"] - b["t_capture_ns"]) / 1e6))
+            self._changed()
+
+    def on_decision(self, d: dict[str, Any]) -> None:
+        with self.cond:
+            c = self._camera(d["cam"])
+            if c is None:
+                return
+            ident = (d["episode"], d["kind"], d["t_publish_ns"])
+            if ident in c.decisions_seen:
+                return
+            c.decisions_seen.add(ident)
+            if len(c.decisions_seen) > 4 * DECISIONS_KEPT:   # history and live may overlap: remember a few
+                c.decisions_seen = {(x["episode"], x["kind"], x["t_publish_ns"]) for x in c.decisions}
+                c.decisions_seen.add(ident)
+            label = d.get("label")
+            first = d.get("first_frame")
+            row = {"episode": d["episode"], "kind": d["kind"], "reason": d.get("reason"),
+                   "action": d.get("action"), "probability": _finite(d.get("probability")),
+                   "frame": d.get("frame"),
+                   "frame_in_episode": None if d.get("frame") is None or first is None else d["frame"] - first,
+                   "latency_ms": _finite(d.get("latency_ms"), 2), "label": label,
+                   "correct": None if label is None or d.get("action") is None else d["action"] == label,
+                   "t_publish_ns": d["t_publish_ns"]}
+            c.decisions.append(row)
+            for t in (c.trace, c.previous):
+                if t is not None and t.episode == d["episode"]:
+                    t.label = label or t.label
+            c.decision_rev += 1
+            self._changed()
+
+    def on_preview(self, p: dict[str, Any]) -> None:
+        with self.cond:
+            c = self._camera(p["cam"])
+            if c is None:
+                return
+            mime = "image/jpeg" if p["format"] == "jpeg" else "image/png"
+            c.preview = {"seq": p["seq"], "src": f"data:{mime};base64," + base64.b64encode(p["image"]).decode(),
+                         "size": p["size"], "frame_shape": p["frame_shape"], "points": p["points"],
+                         "roi": p.get("roi"), "t_capture_ns": p["t_capture_ns"]}
+            c.preview_rev += 1
+            self._changed()
+
+    def on_status(self, st: dict[str, Any]) -> None:
+        now = self.clock()
+        with self.cond:
+            c = self._camera(st["cam"])
+            if c is None:
+                return
+            k = st["counters"]
+            prev = c.status
+            rates: dict[str, float | None] = {}
+            if prev is not None and st["uptime_s"] > prev["uptime_s"]:
+                dt = st["uptime_s"] - prev["uptime_s"]
+                rates = {n: round(max(0, k[n] - prev["counters"].get(n, 0)) / dt, 1)
+                         for n in ("received", "processed", "dropped", "bad")}
+            while c.latencies and c.latencies[0][0] < now - LATENCY_WINDOW_S:
+                c.latencies.popleft()
+            lat = [ms for _, ms in c.latencies]
+            c.actions = st.get("actions") or c.actions
+            episode = st.get("episode")
+            c.status = {"uptime_s": st["uptime_s"], "model_id": st["model_id"],
+                        "counters": {n: k.get(n) for n in (*wire.COUNTERS, "pending", "seq_gaps")},
+                        "rates": rates, "p50_ms": _finite(_percentile(lat, 50), 2),
+                        "p99_ms": _finite(_percentile(lat, 99), 2), "latency_n": len(lat),
+                        "source": (st.get("source") or {}).get("state"),
+                        "episode": None if not isinstance(episode, dict) else episode.get("id"),
+                        "label": None if not isinstance(episode, dict) else episode.get("label"),
+                        "stride": (st.get("config") or {}).get("stride"),
+                        "t": now}
+            if isinstance(episode, dict) and c.trace is not None and c.trace.episode == episode.get("id"):
+                c.trace.label = episode.get("label") or c.trace.label
+            c.status_rev += 1
+            self._changed()
+
+    # -- output (HTTP threads) ------------------------------------------------------------
+    def wait(self, cursor: Cursor, timeout: float) -> bool:
+        """Block until something changed since ``cursor`` (True) or ``timeout`` (False)."""
+        with self.cond:
+            return self.cond.wait_for(lambda: self.rev != cursor.rev, timeout)
+
+    def update_since(self, cursor: Cursor) -> dict[str, Any] | None:
+        """What changed since ``cursor`` (and advance it); None when nothing did."""
+        with self.cond:
+            if self.rev == cursor.rev:
+                return None
+            cursor.rev = self.rev
+            out: dict[str, Any] = {}
+            for cam, c in sorted(self.cams.items()):
+                seen = cursor.seen.setdefault(cam, {})
+                u: dict[str, Any] = {}
+                if seen.get("alive") != c.alive_rev:
+                    u["alive"] = c.alive
+                if seen.get("belief") != c.belief_rev:
+                    u["belief"] = c.belief
+                    u["actions"] = c.actions
+                    t = c.trace
+                    if t is not None:
+                        if seen.get("serial") != t.serial:
+                            u["trace"] = {**t.head(), "reset": True, "frames": t.frames, "posteriors": t.posteriors}
+                            if c.previous is not None:
+                                p = c.previous
+                                u["previous"] = {**p.head(), "frames": p.frames, "posteriors": p.posteriors}
+                        else:
+                            n = seen.get("n", 0)
+                            u["trace"] = {**t.head(), "reset": False, "frames": t.frames[n:],
+                                          "posteriors": t.posteriors[n:]}
+                        seen["serial"], seen["n"] = t.serial, len(t.frames)
+                if seen.get("decision") != c.decision_rev:
+                    u["decisions"] = list(c.decisions)
+                    if c.trace is not None:   # labels learnt from decisions
+                        u.setdefault("trace_head", c.trace.head())
+                    if c.previous is not None:
+                        u["previous_head"] = c.previous.head()
+                if seen.get("preview") != c.preview_rev and c.preview is not None:
+                    u["preview"] = c.preview
+                if seen.get("status") != c.status_rev and c.status is not None:
+                    u["status"] = {k: v for k, v in c.status.items() if k != "t"}
+                seen.update(alive=c.alive_rev, belief=c.belief_rev, decision=c.decision_rev,
+                            preview=c.preview_rev, status=c.status_rev)
+                if u:
+                    out[cam] = u
+            return {"cams": out, "prefix": self.prefix, "bad": self.bad}
+
+    def snapshot(self) -> dict[str, Any]:
+        """The whole state as one JSON-able map (``/api/state``)."""
+        return self.update_since(Cursor()) or {"cams": {}}
+
+    def count_bad(self) -> None:
+        with self.cond:
+            self.bad += 1
+
+
+class ViewSession:
+    """The Zenoh side: subscribers, liveliness and the status poller, all into ``state``."""
+
+    def __init__(self, session: Any, state: LiveState, period_s: float = STATUS_PERIOD_S) -> None:
+        import zenoh
+        from zenoh import ext
+
+        self.session = session
+        self.state = state
+        self.period_s = period_s
+        self.stop = threading.Event()
+        prefix = state.prefix
+        keys = [(wire.Keys.any_cam(prefix, w), w) for w in ("belief", "preview")]
+        checks = {"belief": (wire.check_belief, state.on_belief),
+                  "preview": (wire.check_preview, state.on_preview),
+                  "decision": (wire.check_decision, state.on_decision)}
+
+        def handler(what: str):
+            check, apply = checks[what]
+
+            def callback(sample: Any) -> None:
+                try:
+                    msg = check(sample.payload.to_bytes())
+                except wire.WireError:
+                    state.count_bad()
+                    return
+                apply(msg)
+            return callback
+
+        self.entities = [session.declare_subscriber(k, handler(w)) for k, w in keys]
+        self.entities.append(ext.declare_advanced_subscriber(
+            session, wire.Keys.any_cam(prefix, "decision"), handler("decision"),
+            history=ext.HistoryConfig(detect_late_publishers=True),
+            recovery=ext.RecoveryConfig(heartbeat=True)))
+
+        def on_token(sample: Any) -> None:
+            parts = str(sample.key_expr).split("/")
+            if len(parts) >= 2:
+                state.on_alive(parts[-2], sample.kind == zenoh.SampleKind.PUT)
+
+        self.entities.append(session.liveliness().declare_subscriber(
+            wire.Keys.any_cam(prefix, "alive"), on_token, history=True))
+        self.poller = threading.Thread(target=self._poll, name="status-poll", daemon=True)
+        self.poller.start()
+
+    def _poll(self) -> None:
+        key = wire.Keys.any_cam(self.state.prefix, "status")
+        while not self.stop.is_set():
+            t0 = time.monotonic()
+            try:
+                for reply in self.session.get(key, timeout=max(0.2, min(self.period_s, 2.0))):
+                    if reply.ok is None:
+                        continue
+                    try:
+                        self.state.on_status(wire.check_status(reply.ok.payload.to_bytes()))
+                    except wire.WireError:
+                        self.state.count_bad()
+            except Exception:  # noqa: BLE001 - a closing session; the loop ends with stop
+                if self.stop.is_set():
+                    return
+            self.stop.wait(max(0.05, self.period_s - (time.monotonic() - t0)))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.poller.join(timeout=3.0)
+        for e in self.entities:
+            e.undeclare()
+
+
+def _static(name: str) -> bytes:
+    return resources.files("flexstate_clients").joinpath("static", name).read_bytes()
+
+
+def make_server(state: LiveState, host: str, port: int, *, stopping: threading.Event | None = None,
+                title: str = "flexstate view") -> ThreadingHTTPServer:
+    """The HTTP server of the page (``serve_forever`` it; ``shutdown`` ends it)."""
+    stopping = stopping or threading.Event()
+    pages = {path: (_static(name), ctype) for path, (name, ctype) in STATIC_FILES.items()}
+
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "flexstate-view"
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, format: str, *args: Any) -> None:   # noqa: A002 - the stdlib's name
+            pass   # one line per request would drown the terminal; errors show on the page
+
+        def _send(self, code: int, body: bytes, ctype: str) -> None:
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def do_GET(self) -> None:   # noqa: N802 - the stdlib's name
+            path = self.path.split("?", 1)[0]
+            if path in pages:
+                body, ctype = pages[path]
+                self._send(200, body, ctype)
+            elif path == "/api/state":
+                self._send(200, json.dumps(state.snapshot()).encode(), "application/json")
+            elif path == "/events":
+                self._events()
+            else:
+                self._send(404, b"not found\n", "text/plain; charset=utf-8")
+
+        def _events(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("X-Accel-Buffering", "no")
+            self.end_headers()
+            self.close_connection = True
+            cursor = Cursor()
+            try:
+                self.wfile.write(b"retry: 1000\n\n")
+                self.wfile.write(sse_event("hello", {"title": title, "prefix": state.prefix}))
+                self.wfile.flush()
+                last_beat = time.monotonic()
+                while not stopping.is_set():
+                    state.wait(cursor, timeout=1.0)
+                    update = state.update_since(cursor)
+                    if update is not None:
+                        self.wfile.write(sse_event("update", update))
+                        self.wfile.flush()
+                        last_beat = time.monotonic()
+                    elif time.monotonic() - last_beat >= HEARTBEAT_S:
+                        self.wfile.write(b": keep-alive\n\n")
+                        self.wfile.flush()
+                        last_beat = time.monotonic()
+                    stopping.wait(1.0 / PUSH_HZ)
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                return   # the page went away
+
+    server = ThreadingHTTPServer((host, port), Handler)
+    server.daemon_threads = True
+    return server
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    try:
+        host, port = parse_http(args.http)
+        cams = [wire.Keys(args.prefix, c).cam for c in args.cam or []]
+        wire.Keys(args.prefix, wire.DEFAULT_CAM)   # validates the prefix
+    except (ValueError, wire.WireError) as exc:
+        print(f"flexstate view: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.status_period > 0:
+        print("flexstate view: error: --status-period must be > 0", file=sys.stderr)
+        return 2
+    state = LiveState(args.prefix, cams or None)
+    stopping = threading.Event()
+    try:
+        server = make_server(state, host, port, stopping=stopping)
+    except OSError as exc:
+        print(f"flexstate view: error: cannot serve on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    try:
+        session = zenoh.open(client_config(args))
+    except zenoh.ZError as exc:
+        server.server_close()
+        reason = str(exc).split(" at /")[0].strip()
+        print(f"flexstate view: error: {NoAnswerError(reason)} (towards {describe_endpoints(args)})",
+              file=sys.stderr)
+        return 3
+    url_host = f"[{host}]" if ":" in host else host
+    print(f"flexstate view: http://{url_host}:{server.server_address[1]}/ (Zenoh: {describe_endpoints(args)}, "
+          f"prefix {args.prefix}, cameras {', '.join(cams) or 'every one alive'}); Ctrl-C ends it",
+          file=sys.stderr, flush=True)
+    with session:
+        zs = ViewSession(session, state, args.status_period)
+        http = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
+                                name="http", daemon=True)
+        http.start()
+        # SIGTERM ends it like Ctrl-C: the session must close (a process that exits with a
+        # callback subscriber open hangs, DESIGN.md).
+        previous = signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+        try:
+            while http.is_alive() and not stopping.is_set():
+                stopping.wait(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            stopping.set()
+            server.shutdown()
+            server.server_close()
+            zs.close()
+            signal.signal(signal.SIGTERM, previous)
+    return 0
