@@ -33,6 +33,7 @@ import statistics
 import sys
 import time
 from collections import deque
+from collections.abc import Sized
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,6 +130,7 @@ class Recorder:
         self.current: _Episode | None = None           # open where the placed frames are
         self.events: deque[_Event] = deque()           # episode messages not applied yet
         self.open_id: str | None = None                # the open episode once they all apply
+        self.open_t_ns: int | None = None              # the t_ns of the start that opened it
         self.n_in = 0                                  # frames taken in (their positions)
         self.held: deque[tuple[float, int, int, int, np.ndarray]] = deque()  # (arrival, idx, seq, t, frame)
         self.done: list[dict[str, Any]] = []           # kept since the last poll
@@ -152,21 +154,29 @@ class Recorder:
             return self._reject_control(str(exc))
         # Messages apply in the order they came (as in the daemon), so whether one is refused
         # is known now, from the state they all leave.
-        ep = msg["episode"]
+        ep, t_ns = msg["episode"], msg.get("t_ns")
         if msg["kind"] == "start":
-            if self.open_id == ep:
-                return self._reject_control(f"a second start of {ep!r}")
-            self.open_id = ep            # a start ends the open episode (superseded)
+            # The same start again (a resent message) is refused; one of the open episode's id
+            # stamped later is the sender beginning it anew: the stale one ends, superseded.
+            if self.open_id == ep and (t_ns is None or self.open_t_ns is None or t_ns <= self.open_t_ns):
+                return self._reject_control(f"duplicate_start: a second start of {ep!r}")
+            self.open_id, self.open_t_ns = ep, t_ns   # a start ends the open episode (superseded)
         elif self.open_id != ep:
             return self._reject_control(f"end of {ep!r} matches no open episode")
         else:
-            self.open_id = None
-        self.events.append(_Event(msg["kind"], ep, msg.get("label"), msg.get("name"), msg.get("t_ns"),
+            self.open_id = self.open_t_ns = None
+        self.events.append(_Event(msg["kind"], ep, msg.get("label"), msg.get("name"), t_ns,
                                   now, self.n_in))
         return True
 
-    def on_frame(self, payload: bytes, attachment: bytes | None, now: float) -> bool:
+    def on_frame(self, payload: bytes, attachment: Sized | None, now: float) -> bool:
+        """A frame sample. ``attachment`` is the metadata's bytes, or only something with its
+        size when it is over ``wire.MAX_ATTACHMENT_BYTES`` (the Zenoh callback copies no
+        more): the size is checked before anything is decoded, as in the daemon."""
         self.counters["received"] += 1
+        if attachment is not None and len(attachment) > wire.MAX_ATTACHMENT_BYTES:
+            return self._bad("attachment_size", f"metadata of {len(attachment)} bytes, "
+                                                f"at most {wire.MAX_ATTACHMENT_BYTES}")
         try:
             meta = wire.check_frame_meta(attachment, len(payload))
         except wire.WireError as exc:
@@ -415,6 +425,18 @@ class Recorder:
         return False
 
 
+class _Size:
+    """The size of an attachment not copied (over wire.MAX_ATTACHMENT_BYTES)."""
+
+    __slots__ = ("n",)
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+
 def _check_video(path: Path, n_frames: int) -> None:
     """Did the video get every frame? OpenCV's writer fails silently (a full disk: 200 frames
     written, the file decodes to 29). Two cheap checks (4 ms, where decoding the last frame
@@ -533,7 +555,7 @@ def run(args: argparse.Namespace) -> int:
                    source={"frames": keys.frames, "episode": keys.episode})
     # Filled from Zenoh's threads with each sample's arrival time, so that a recorder that
     # falls behind still orders by when things came, not by when it got to them.
-    frames: deque[tuple[float, bytes, bytes | None]] = deque()
+    frames: deque[tuple[float, bytes, bytes | _Size | None]] = deque()
     control: deque[tuple[float, bytes]] = deque()
     overflow = [0]                    # frames dropped because the recorder fell behind
 
@@ -543,7 +565,9 @@ def run(args: argparse.Namespace) -> int:
             overflow[0] += 1            # counted by this thread only; shows as seq gaps too
             return
         att = sample.attachment
-        frames.append((time.monotonic(), payload, None if att is None else att.to_bytes()))
+        if att is not None:             # metadata too big to be a frame's is not copied
+            att = att.to_bytes() if len(att) <= wire.MAX_ATTACHMENT_BYTES else _Size(len(att))
+        frames.append((time.monotonic(), payload, att))
 
     stop = [False]
 

@@ -79,7 +79,8 @@ Frames and episodes, as the daemon reads them:
   ``empty`` (no payload), ``size`` (a payload of another size than the daemon's H*W bytes),
   ``attachment_size`` (metadata over ``MAX_ATTACHMENT_BYTES``), ``wire`` (metadata missing,
   undecodable or not matching the payload), ``shape`` (another shape than the daemon's, the
-  same bytes), ``seq`` (not above the last one of the episode).
+  same bytes), ``seq`` (not above the last one of the episode), ``model_error`` (the model
+  failed on the frames).
 
 Late joiners (a subscriber that starts after a decision was published) get the recent
 decisions in either of two ways; both are served by the daemon at all times:

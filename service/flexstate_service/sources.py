@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from flexstate_clients.wire import WireError, check_episode_msg, check_frame_meta
+from flexstate_clients.wire import MAX_ATTACHMENT_BYTES, WireError, check_episode_msg, check_frame_meta
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
 
@@ -42,10 +42,6 @@ _rl = RateLimitedLog()
 # The pipeline's bound on a sender's clock (Pipeline control_max_wait_s): a frame that
 # arrived this long after an episode message comes after it whatever its stamp.
 CONTROL_MAX_WAIT_NS = 500_000_000
-
-# A frame's metadata packs to about 60 bytes (wire.frame_meta); 4 KiB leaves room for fields
-# a later schema adds and is still nothing to decode.
-MAX_ATTACHMENT_BYTES = 4096
 
 
 @dataclass

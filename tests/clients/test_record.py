@@ -222,7 +222,7 @@ def test_a_start_ends_the_open_episode_and_a_repeated_start_is_refused(tmp_path:
     f = Feed(tmp_path)
     f.ep("start", "a", 0, label="x")
     f.fr(0, 1 * MS)
-    assert not f.ep("start", "a", 2 * MS)          # the same episode again: refused, as in the daemon
+    assert not f.ep("start", "a", 0)               # the same start again: refused, as in the daemon
     f.fr(1, 3 * MS)
     assert f.ep("start", "b", 4 * MS, label="x")   # no end for "a": "b" supersedes it
     f.fr(2, 5 * MS)
@@ -231,6 +231,52 @@ def test_a_start_ends_the_open_episode_and_a_repeated_start_is_refused(tmp_path:
     assert [(d["episode"], d["frames"], d["ended_by"]) for d in done] == [("a", 2, "superseded"),
                                                                          ("b", 1, "end")]
     assert f.rec.counters["control_rejected"] == 1
+
+
+def test_a_start_of_the_open_id_stamped_later_begins_it_anew(tmp_path: Path) -> None:
+    """The daemon's rule (Pipeline._apply): a start of the open episode's own id stamped later
+    than the one that opened it is the sender beginning anew (a half-run example run again):
+    the stale one ends, superseded; the same start again, or one not stamped later or not
+    stamped at all, is refused (duplicate_start)."""
+    said: list[str] = []
+    f = Feed(tmp_path, say=said.append)
+    assert f.ep("start", "a", 10 * MS, label="x")
+    for seq in range(3):
+        f.fr(seq, (11 + seq) * MS)
+    assert f.ep("start", "a", 20 * MS, label="x")      # begun anew: 10 -> 20 ms
+    for seq in range(5):                              # its numbering restarts
+        f.fr(seq, (21 + seq) * MS)
+    assert not f.ep("start", "a", 20 * MS)            # the same start again
+    assert not f.ep("start", "a", 15 * MS)            # stamped before it
+    assert not f.ep("start", "a", None)               # not stamped
+    f.fr(5, 26 * MS)
+    assert f.ep("end", "a", 30 * MS)
+    done = f.wait(1.0) + f.wait(1.0)
+    assert [(d["path"], d["frames"], d["ended_by"], d["first_seq"]) for d in done] == [
+        ("x/a.avi", 3, "superseded", 0), ("x/a-1.avi", 6, "end", 0)]
+    assert f.rec.counters["control_rejected"] == 3 and f.rec.counters["bad"] == 0
+    assert sum("duplicate_start" in text for text in said) == 3
+    assert np.array_equal(read_frames(tmp_path / "x" / "a-1.avi"), np.stack([frame(s) for s in range(6)]))
+
+
+def test_an_attachment_too_big_for_a_frame_is_refused_before_it_is_decoded(tmp_path: Path) -> None:
+    """The daemon's bound (wire.MAX_ATTACHMENT_BYTES), checked first: a 60 MB msgpack map
+    decoded whole held the GIL for seconds. Valid metadata padded past the bound was taken,
+    garbage past it was decoded (a "meta" error); both are now "attachment_size"."""
+    import msgpack
+
+    f = Feed(tmp_path)
+    f.ep("start", "a", 0, label="x")
+    padded = msgpack.packb({**wire.unpack(wire.frame_meta(1, 2 * MS, H, W)), "pad": b"\0" * 100_000})
+    assert len(wire.frame_meta(0, 0, H, W)) < wire.MAX_ATTACHMENT_BYTES < len(padded)
+    f.fr(0, 1 * MS)
+    assert not f.rec.on_frame(frame(1).tobytes(), padded, f.now)
+    assert not f.rec.on_frame(frame(1).tobytes(), b"\xc1" * (wire.MAX_ATTACHMENT_BYTES + 1), f.now)
+    f.fr(2, 3 * MS)
+    f.ep("end", "a", 4 * MS)
+    done = f.wait(1.0)
+    assert [(d["frames"], d["seq_gaps"]) for d in done] == [(2, 1)]
+    assert f.rec.counters["bad_reasons"] == {"attachment_size": 2} and f.rec.counters["received"] == 4
 
 
 def test_a_recorder_that_fell_behind_loses_nothing(tmp_path: Path) -> None:
@@ -572,3 +618,49 @@ def test_a_start_that_tells_the_sequence_name_names_the_video(tmp_path: Path) ->
     assert [(k["path"], k["name"]) for k in f.rec.kept] == [
         ("a/fold-007.avi", "fold-007"), ("a/replay-x-0-1.avi", None), ("a/fold-007-1.avi", "fold-007")]
     assert not f.rec.on_episode(wire.pack({"v": 1, "kind": "start", "episode": "e", "name": ""}), f.now)
+
+
+def test_record_over_zenoh_refuses_big_attachments_uncopied(tmp_path: Path) -> None:
+    """``flexstate record`` as a process on a real Zenoh link: frames whose metadata is over
+    wire.MAX_ATTACHMENT_BYTES (valid msgpack, padded to 1 MB) are counted as attachment_size
+    and the episode around them is written whole."""
+    import time
+
+    import msgpack
+    import zenoh
+
+    from flexstate_clients.zenoh_args import free_port, zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", "record", "-o", str(out),
+                             "--mode", "peer", "-l", endpoint, "--episodes", "1", "--duration", "60",
+                             "--prefix", "bigatt"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    keys = wire.Keys("bigatt")
+    block = {"congestion_control": zenoh.CongestionControl.BLOCK}
+    try:
+        with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+            t_end = time.monotonic() + 30
+            while not any(r.ok is not None for r in s.liveliness().get(keys.recorder, timeout=0.5)):
+                assert proc.poll() is None and time.monotonic() < t_end, proc.communicate()
+                time.sleep(0.1)
+            pub = s.declare_publisher(keys.frames, **block)
+            s.put(keys.episode, wire.episode_msg("start", "big", time.time_ns(), "x"), **block)
+            for seq in range(40):
+                meta = wire.frame_meta(seq, time.time_ns(), H, W)
+                if seq % 4 == 1:
+                    meta = msgpack.packb({**wire.unpack(meta), "pad": b"\0" * 2**20})
+                pub.put(frame(seq).tobytes(), attachment=meta)
+            s.put(keys.episode, wire.episode_msg("end", "big", time.time_ns() + 1), **block)
+            _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    got = read_recording(out)
+    [entry] = got["sequences"]
+    kept = [seq for seq in range(40) if seq % 4 != 1]
+    assert entry["frames"] == 30 and entry["seq_gaps"] == 10
+    assert got["runs"][-1]["counters"]["bad_reasons"] == {"attachment_size": 10}, got["runs"][-1]
+    assert np.array_equal(read_frames(out / entry["path"]), np.stack([frame(seq) for seq in kept]))
