@@ -27,6 +27,9 @@ from flexstate.sim.static import COURSE_MODES, SHAPE_MODES, StaticParams, fold_p
 from flexstate.sim.static import simulate_sequence as static_sequence
 
 SMALL = dict(nx=9, ny=11)
+# The whip that folds the cloth needs the default grid (15 x 19): on a coarse one the lower rim
+# of version 3's swing (no wind-up dip) does not reach the jaw.
+FOLD: dict = {}
 
 
 def _hanging(nx: int = 9, ny: int = 11, **material) -> Cloth:
@@ -108,37 +111,47 @@ def _arriving_swing(seed: int) -> DynamicParams:
     """A sampled swing whose lower rim reaches the jaw (most do)."""
     for k in range(20):
         p = DynamicParams.sample(np.random.default_rng([seed, k]))
-        if simulate_physics(p, 10, **SMALL).outcome.arrived:
+        if simulate_physics(p, 10, **FOLD).outcome.arrived:
             return p
     raise AssertionError("no arriving swing in 20 draws")
 
 
 def test_outcome_is_the_arrival_speed_against_what_the_jaw_holds():
     p = _arriving_swing(5)
-    base = simulate_physics(p, 50, **SMALL).outcome
+    base = simulate_physics(p, 50, **FOLD).outcome
     v = base.rim_speed
     # The jaw was triggered by the rim: it is within reach of the jaw line.
     assert base.arrived and base.rim_distance <= p.reach
     assert base.grasp_frame <= base.rest_frame + TIMEOUT_FRAMES
-    slow = simulate_physics(dataclasses.replace(p, hold_speed=v + 0.2), 50, **SMALL).outcome
-    fast = simulate_physics(dataclasses.replace(p, hold_speed=v - 0.2), 50, **SMALL).outcome
+    slow = simulate_physics(dataclasses.replace(p, hold_speed=v + 0.2), 50, **FOLD).outcome
+    fast = simulate_physics(dataclasses.replace(p, hold_speed=v - 0.2), 50, **FOLD).outcome
     # Same motion, same arrival; only what the jaw can hold moves the label.
     assert slow.rim_speed == fast.rim_speed == v and slow.grasp_frame == fast.grasp_frame
     assert slow.success and not fast.success
     assert slow.grasped_particles > 0 and fast.grasped_particles == 0
 
 
-def test_the_recording_ends_as_the_jaw_starts_to_close():
-    # (Whether the jaw was triggered by the rim or closed at the timeout.)
-    p = dataclasses.replace(DynamicParams.sample(np.random.default_rng([6, 0])), post_ms=1.0)
-    res = simulate_physics(p, 40, **SMALL)
-    o = res.outcome
-    assert len(res.positions) == 40
-    assert o.first_frame + 40 - 1 == o.grasp_frame + 1      # the last frame: 1 ms after the trigger
-    # ...so the camera never sees whether the jaw holds the rim.
-    assert o.closed_frame > o.first_frame + 40 - 1
-    # The same physics recorded from the start agrees frame by frame.
-    full = simulate_physics(p, o.grasp_frame + 2, window="start", **SMALL)
+def test_the_recording_is_locked_to_the_program_and_runs_past_the_grasp():
+    # Version 3: the motion starts at a time fixed by the robot's program (and its speed),
+    # the rim arrives near frame 216 of 384, and the camera keeps recording the consequence.
+    for k in range(3):
+        p = DynamicParams.sample(np.random.default_rng([6, k]))
+        assert p.grasp_at == 216
+        res = simulate_physics(p, 384, **SMALL)
+        o = res.outcome
+        assert len(res.positions) == len(res.gripper) == 384
+        assert 180 <= o.grasp_index <= 270
+        # The jaw has shut and the pull is over well before the end.
+        assert o.end_frame - o.first_frame < 384 - 20 and o.pull_frame > o.closed_frame
+        # The recording starts before (or within a few ms of) the motion, the cloth hanging.
+        assert p.start_ms > -6.0
+        assert np.abs(res.gripper[1] - res.gripper[0]).max() < 1e-4
+    # Where the motion starts depends on the robot's speed setting, never on the cloth.
+    a = DynamicParams.sample(np.random.default_rng([6, 0]))
+    b = dataclasses.replace(a, hold_speed=0.1, drag=0.9, mass=0.02)
+    assert simulate_physics(b, 5, **SMALL).outcome.first_frame == simulate_physics(a, 5, **SMALL).outcome.first_frame
+    # The same physics recorded from the simulation's start agrees frame by frame.
+    full = simulate_physics(p, o.first_frame + 384, window="start", **SMALL)
     np.testing.assert_array_equal(full.positions[o.first_frame:], res.positions)
 
 
@@ -154,13 +167,13 @@ def test_a_successful_grasp_holds_the_rim():
     # Raise what the jaw holds until this swing is caught, then check that the caught rim
     # moves with the gripper afterwards while the same swing with a weak jaw leaves it free.
     p = _arriving_swing(11)
-    out = simulate_physics(p, 10, **SMALL).outcome
+    out = simulate_physics(p, 10, **FOLD).outcome
     # Record from the start, past the grasp, so there are frames after the caught rim settles.
     n = out.closed_frame + PULL_FRAMES + 25
     caught = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed + 0.5), n,
-                              window="start", **SMALL)
+                              window="start", **FOLD)
     missed = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed - 0.5), n,
-                              window="start", **SMALL)
+                              window="start", **FOLD)
     assert caught.outcome.success and not missed.outcome.success
     held = caught.outcome.closed_frame + PULL_FRAMES
     assert len(caught.positions) == n > held + 20
@@ -173,6 +186,40 @@ def test_a_successful_grasp_holds_the_rim():
 
     assert rim_motion(caught).min() < 1e-5              # held particles do not move on the gripper
     assert rim_motion(missed).min() > 1e-3              # a free rim keeps moving
+
+
+def test_after_the_grasp_a_held_rim_follows_the_hand_and_a_missed_one_flies_on():
+    # The same swing, caught (a strong jaw) or not (a weak one), in the default recording:
+    # the hand does exactly the same in both (the pull is the program's, not the outcome's);
+    # the held rim stays at the hand while it pulls down and rests, the free one moves on.
+    p = _arriving_swing(11)
+    out = simulate_physics(p, 10, **FOLD).outcome
+    caught = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed + 0.5), 384, **FOLD)
+    missed = simulate_physics(dataclasses.replace(p, hold_speed=out.rim_speed - 0.5), 384, **FOLD)
+    assert caught.outcome.success and not missed.outcome.success
+    np.testing.assert_array_equal(caught.gripper, missed.gripper)
+    o = caught.outcome
+    held = o.closed_frame + PULL_FRAMES - o.first_frame        # recording frame: the rim is held
+    assert held < 280                                            # ...with 100 ms of recording left
+    nx, ny = caught.nx, caught.ny
+    # The hand pulls down by ``pull`` after the grasp (plus what is left of the swing), then rests.
+    drop = caught.gripper[o.pull_frame - o.first_frame - 1, 2] - caught.gripper[-1, 2]
+    assert p.pull - 0.002 < drop < p.pull + 0.03
+    assert np.abs(caught.gripper[-1] - caught.gripper[-2]).max() < 1e-9
+
+    def rim_from_hand(res):
+        """Mean lower rim minus the hand, per recorded frame from ``held`` on."""
+        lower = res.positions[held:, (ny - 1) * nx:].astype(np.float64).mean(axis=1)
+        return lower - res.gripper[held:]
+
+    c, m = rim_from_hand(caught), rim_from_hand(missed)
+    # Held: the rim's mean moves with the hand (its free particles sway by a few mm at most).
+    assert np.linalg.norm(c - c[0], axis=1).max() < 0.015
+    # Missed: within 50 ms it is centimetres away from where the hand has it, and stays away.
+    assert np.linalg.norm(m[50] - m[0]) > 0.03
+    assert np.linalg.norm(m[-1] - m[0]) > 0.05
+    # In absolute terms the held rim went down with the hand; the free one did not follow it.
+    assert caught.positions[-1, (ny - 1) * nx:, 2].mean() < missed.positions[-1, (ny - 1) * nx:, 2].mean() - 0.03
 
 
 # -- rendering and determinism ---------------------------------------------------------------
@@ -241,7 +288,7 @@ def test_correct_fold_ends_as_the_folded_rectangle():
 def test_dynamic_dataset_loads_through_the_core_loader(tmp_path):
     man = simulate_dataset("dynamic", tmp_path / "d", n=2, seed=3, n_frames=24)
     ds = find_dataset(tmp_path / "d", min_actions=1)
-    assert ds.manifest == man
+    assert ds.manifest == man and man["version"] == "3"
     assert len(ds.sequences) == 2
     by_path = {s["path"]: s for s in man["sequences"]}
     for ref in ds.sequences:

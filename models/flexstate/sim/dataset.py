@@ -38,12 +38,14 @@ class Scenario:
 
 SCENARIOS: dict[str, Scenario] = {
     "dynamic": Scenario(
-        name="dynamic", generator="flexstate.sim.dynamic", version="2", actions=dynamic.ACTIONS,
+        name="dynamic", generator="flexstate.sim.dynamic", version="3", actions=dynamic.ACTIONS,
         fps=dynamic.FPS, default_frames=384,
         label_rule="success iff outcome.arrived and outcome.rim_speed <= outcome.hold_speed: the jaw "
                    "closes when the lower rim comes within outcome.reach of its line and holds it only "
-                   "if it arrives slowly enough (decided by the physics; the recording ends as the jaw "
-                   "starts to close)",
+                   "if it arrives slowly enough (decided by the physics at the grasp; the recording is "
+                   "locked to the robot's program, the grasp near frame params.grasp_at, exactly at "
+                   "outcome.grasp_index, and runs on: a held rim follows the hand as it pulls down and "
+                   "rests, a missed one flies on and falls freely)",
     ),
     "static": Scenario(
         name="static", generator="flexstate.sim.static", version="2", actions=static.ACTIONS,
@@ -149,8 +151,8 @@ def simulate_dataset(
             render_rng = np.random.default_rng([seed, index, 1])
             tries += 1
             if scenario == "dynamic":
-                params = dynamic.DynamicParams.sample(rng, scene_seed=seed)
                 length = n_frames or sc.default_frames
+                params = dynamic.DynamicParams.sample(rng, scene_seed=seed, n_frames=length)
                 physics = dynamic.simulate_physics(params, length)
                 label = physics.outcome.label
                 if want is not None and counts[label] >= want[label]:
@@ -181,7 +183,8 @@ def simulate_dataset(
                 "params": _jsonable(param_dict), "outcome": _jsonable(outcome),
             })
             if preview and sum(1 for row in sheet_rows if row[0].startswith(label + " ")) < 3:
-                picks = pick_frames(len(frames))
+                picks = (_dynamic_picks(len(frames), physics.outcome.grasp_index) if scenario == "dynamic"
+                         else pick_frames(len(frames)))
                 caption = f"{label} {name}"
                 if scenario == "dynamic":
                     caption += (f"  rim {outcome['rim_speed']:.1f} m/s (holds {outcome['hold_speed']:.1f})"
@@ -216,6 +219,16 @@ def simulate_dataset(
         sheet_rows.sort(key=lambda row: sc.actions.index(row[0].split(" ")[0]))
         write_contact_sheet(out_dir / PREVIEW, sheet_rows)
     return manifest
+
+
+def _dynamic_picks(n_frames: int, grasp: int) -> np.ndarray:
+    """Preview columns of a dynamic sequence: the swing, the grasp and what follows it (at
+    384 frames and the grasp at 216, the frames of the dev set's preview)."""
+    if n_frames < 10:
+        return pick_frames(n_frames)
+    k = n_frames / 384.0
+    picks = [0, 60 * k, 120 * k, 170 * k, 200 * k, grasp, grasp + 24, grasp + 48, grasp + 104, n_frames - 1]
+    return np.clip(np.round(picks).astype(int), 0, n_frames - 1)
 
 
 def _rescale(params: static.StaticParams, n_frames: int) -> list[int]:

@@ -10,9 +10,13 @@ the gripper stopped. The fold succeeds iff the rim arrived and arrived slowly en
 the jaw to hold it (``rim_speed <= hold_speed``): a rim that comes too short, or too fast,
 is not caught. Nothing assigns the label; it is read off the simulated cloth.
 
-The recording ends as the jaw starts to close, so every sequence ends with the rim at the
-jaw: whether it is held depends mostly on how it got there (how fast the fold went), less
-on where it is in the last frame (``flexstate.sim.oracle`` measures both).
+Generator version 3: the recording is locked to the robot's program (its motion starts at
+a fixed time before the frame ``grasp_at`` = 216 of 384, where the rim arrives on average)
+and runs on after the grasp. After the jaw has shut, the hand pulls down by ``pull`` and
+rests (the same program whatever happened): a held rim follows the hand, a rim that was
+missed or slipped out flies on and falls freely. So the consequence of the grasp is in
+view for ~150 ms, as on a real lab's recording, while the swing before it is the same
+physics as in version 2 (without its wind-up dip).
 
 Coordinates: x to the right (along the rim), y towards the camera, z up; metres, seconds.
 The camera looks at the cloth from the front (from +y) and records 1000 frames/s.
@@ -95,8 +99,9 @@ class DynamicParams:
     lift: float = 3.4                   # peak upward speed, m/s (before ``speed``)
     drop: float = 2.6                   # peak downward speed after the reversal, m/s
     back: float = 0.8                   # backward speed while moving down, m/s
-    start_ms: float = 40.0              # recording starts this long before the motion
-    post_ms: float = 2.0                # (sample) the recording ends this long after the jaw starts to close
+    start_ms: float = 26.0              # the motion starts this long after the recording's first frame, ms (may be < 0)
+    grasp_at: int = 216                 # the recording frame the program aims the grasp at (start_ms is set from it)
+    pull: float = 0.11                  # after the grasp the hand pulls down this far, m, and rests
     reach: float = 0.05                 # the jaw closes when the rim is this close to its line, m
     hold_speed: float = 2.2             # the jaw holds a rim that arrives at most this fast, m/s
     # camera, light and sensor (nuisance)
@@ -127,9 +132,11 @@ class DynamicParams:
         the cloth hangs (sag, tilt, twist, sway, position), how taut the rim is held, its
         stretch, stiffness, damping and drag, and the swing.
 
-        The recording (``simulate_physics``) ends ``post_ms`` after the jaw starts to close;
-        ``start_ms`` (the motion's start after the simulation's) is long enough that it
-        begins with the cloth hanging still.
+        The recording (``simulate_physics``) is locked to the robot's program: its motion
+        starts ``start_ms`` after the first frame, chosen so that the rim arrives (on
+        average, at ``GRASP_PROGRAM_TIME``) at frame ``grasp_at`` = 56 % of ``n_frames``
+        (216 of 384), give or take 5 ms of trigger jitter; the recording then runs on
+        past the grasp, the pull and the rest.
         """
         scene = np.random.default_rng([scene_seed, 0x5CE2E])
         p = cls(
@@ -167,13 +174,17 @@ class DynamicParams:
             lift=_u(rng, 3.4, 4.0),
             drop=_u(rng, 2.2, 3.0),
             back=_u(rng, 0.6, 1.0),
-            post_ms=_u(rng, 0.0, 2.0),
-            start_ms=_u(rng, 0.0, 20.0),
+            pull=_u(rng, 0.08, 0.14),               # (version 2 drew post_ms here)
+            start_ms=_u(rng, -5.0, 5.0),            # the camera's trigger against the robot's start
         )
-        # Start the motion early enough that the recording (which ends when the rim arrives,
-        # up to ~60 ms before the gripper stops) begins with the cloth hanging.
-        motion_ms = 1000.0 * float(_keyframes(p.lift, p.drop, p.back)[-1, 0]) / p.speed
-        return dataclasses.replace(p, start_ms=float(max(n_frames + 60.0 - motion_ms, 0.0) + p.start_ms))
+        # Lock the recording to the program: the motion starts so that a rim arriving at the
+        # program's nominal grasp time is at frame grasp_at. This depends on the robot's own
+        # speed setting only, never on what the cloth does (a recording aligned on the actual
+        # arrival would tell the arrival time, which goes with the label, from the swing's
+        # phase in every early frame).
+        grasp_at = int(round(GRASP_FRACTION * n_frames))
+        start_ms = grasp_at - 1000.0 * GRASP_PROGRAM_TIME / p.speed + p.start_ms
+        return dataclasses.replace(p, grasp_at=grasp_at, start_ms=float(start_ms))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -196,33 +207,46 @@ def _ramp(t: float) -> float:
 
 
 # The robot's program as velocity keyframes (program time s, v_z m/s, v_y m/s) at speed 1;
-# velocities are cosine-interpolated between keyframes. A small wind-up dip, 100 ms of
-# acceleration upwards to ``lift``, a 30 ms reversal to ``drop`` downwards while moving
-# back by ``back``, and 80 ms to rest. The gripper closes at the last keyframe.
+# velocities are cosine-interpolated between keyframes. 100 ms of acceleration upwards to
+# ``lift``, a 30 ms reversal to ``drop`` downwards while moving back by ``back``, and 80 ms
+# to rest (the swing; version 2 began with an 80 ms wind-up dip, dropped so that the whole
+# swing fits into the 216 frames before the grasp). Once the jaw has shut (whatever it
+# holds), the hand pulls down by ``pull`` in ``PULL_TIME`` (a cosine bump of velocity, added
+# to what is left of the swing) and rests: the same motion whether the rim was caught or not.
+SWING_REST = 3              # keyframe index: the swing has come to rest
+PULL_DELAY_FRAMES = 2       # the pull starts this long after the jaw has shut
+PULL_TIME = 0.06            # s (at speed 1)
+GRASP_PROGRAM_TIME = 0.19   # program time at which the rim arrives on average, s
+GRASP_FRACTION = 216 / 384  # the recording frame (fraction) the program aims the grasp at
+
+
 def _keyframes(lift: float, drop: float, back: float) -> np.ndarray:
     return np.array([
         [0.000, 0.0, 0.0],
-        [0.040, -0.8, 0.0],
-        [0.080, 0.0, 0.0],
-        [0.180, lift, 0.0],
-        [0.210, -drop, -back],
-        [0.290, 0.0, 0.0],
+        [0.100, lift, 0.0],
+        [0.130, -drop, -back],
+        [0.210, 0.0, 0.0],
     ])
 
 
 @dataclass(frozen=True)
 class GripperProgram:
-    """The robot's swing (see ``_keyframes``); ``speed`` scales velocities and time."""
+    """The robot's program: the swing (see ``_keyframes``), then the pull once the jaw has
+    shut; ``speed`` scales velocities and time."""
 
     lift: float
     drop: float
     back: float
     speed: float
-    t_start: float               # seconds after the recording starts
+    t_start: float               # the motion's start, seconds after the simulation's first frame
+    pull: float = 0.0            # m
 
     @classmethod
-    def of(cls, p: DynamicParams) -> GripperProgram:
-        return cls(lift=p.lift, drop=p.drop, back=p.back, speed=p.speed, t_start=p.start_ms / 1000.0)
+    def of(cls, p: DynamicParams, lead_ms: float = 0.0) -> GripperProgram:
+        """The program of ``p``; ``lead_ms``: the simulation starts this long before the
+        recording's first frame."""
+        return cls(lift=p.lift, drop=p.drop, back=p.back, speed=p.speed,
+                   t_start=(p.start_ms + lead_ms) / 1000.0, pull=p.pull)
 
     @property
     def keyframes(self) -> np.ndarray:
@@ -230,18 +254,28 @@ class GripperProgram:
 
     @property
     def t_grasp(self) -> float:
-        return self.t_start + float(self.keyframes[-1, 0]) / self.speed
+        """The swing has come to rest (the jaw closes by 20 ms after this at the latest)."""
+        return self.t_start + float(self.keyframes[SWING_REST, 0]) / self.speed
 
-    def velocity(self, t: float) -> np.ndarray:
+    @property
+    def pull_time(self) -> float:
+        return PULL_TIME / self.speed
+
+    def velocity(self, t: float, t_pull: float | None = None) -> np.ndarray:
+        """The gripper's velocity at ``t``; with ``t_pull``, the pull started then."""
         kf = self.keyframes
         tau = (t - self.t_start) * self.speed            # program time
-        if tau <= 0 or tau >= kf[-1, 0]:
-            return np.zeros(3)
-        k = int(np.searchsorted(kf[:, 0], tau, side="right")) - 1
-        a = _ramp((tau - kf[k, 0]) / (kf[k + 1, 0] - kf[k, 0]))
-        vz = kf[k, 1] + (kf[k + 1, 1] - kf[k, 1]) * a
-        vy = kf[k, 2] + (kf[k + 1, 2] - kf[k, 2]) * a
-        return np.array([0.0, vy * self.speed, vz * self.speed])
+        v = np.zeros(3)
+        if 0 < tau < kf[-1, 0]:
+            k = int(np.searchsorted(kf[:, 0], tau, side="right")) - 1
+            a = _ramp((tau - kf[k, 0]) / (kf[k + 1, 0] - kf[k, 0]))
+            v[1] = (kf[k, 2] + (kf[k + 1, 2] - kf[k, 2]) * a) * self.speed
+            v[2] = (kf[k, 1] + (kf[k + 1, 1] - kf[k, 1]) * a) * self.speed
+        if t_pull is not None and t_pull < t < t_pull + self.pull_time:
+            # A velocity bump 0 -> peak -> 0 of mean pull / pull_time.
+            u = (t - t_pull) / self.pull_time
+            v[2] -= (self.pull / self.pull_time) * (1.0 - np.cos(2.0 * np.pi * u))
+        return v
 
 
 @dataclass(frozen=True)
@@ -262,12 +296,19 @@ class DynamicOutcome:
     hold_speed: float            # success iff arrived and rim_speed <= hold_speed
     grasp_frame: int             # the jaw starts to close (simulation frame)
     closed_frame: int            # the jaw is shut
-    rest_frame: int              # the gripper came to rest
+    rest_frame: int              # the swing came to rest
     rim_offset_y: float          # mean lower rim minus jaw at grasp_frame, m (towards the camera +)
     rim_offset_z: float          # (up +)
     max_stretch: float           # largest relative stretch of any stretch constraint
     grasped_particles: int       # lower-rim particles held after a successful grasp
     first_frame: int             # simulation frame of the first recorded frame
+    pull_frame: int = 0          # the hand starts to pull down (simulation frame; PULL_DELAY_FRAMES after closed_frame)
+    end_frame: int = 0           # the pull ends: the hand rests for good
+
+    @property
+    def grasp_index(self) -> int:
+        """The frame of the recording at which the jaw starts to close."""
+        return self.grasp_frame - self.first_frame
 
     @property
     def label(self) -> str:
@@ -276,6 +317,7 @@ class DynamicOutcome:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["label"] = self.label
+        d["grasp_index"] = self.grasp_index
         return d
 
 
@@ -293,25 +335,28 @@ JAW_OFFSET = np.array([0.0, 0.03, -0.01])
 CLOSE_FRAMES = 8        # the jaw takes 8 ms to shut
 PULL_FRAMES = 6         # a caught rim is drawn a little into the shut jaw over 6 ms
 TIMEOUT_FRAMES = 20     # the jaw closes anyway this long after the gripper stopped
-WATCH_FROM = 0.21       # program time (s, at speed 1) from which the controller watches the rim
+WATCH_FROM = 0.13       # program time (s, at speed 1) from which the controller watches the rim (the reversal's end)
+LEAD_FRAMES = 30        # the simulation starts at least this long before the recording (and before the motion)
 OCCLUSION_STEP = 0.008  # m: a layer this far in front of another shades it (contact shadow)
 
 
 def simulate_physics(
     p: DynamicParams, n_frames: int, *, nx: int = 15, ny: int = 19, substeps: int = 8,
-    settle_ms: int = 30, window: str = "grasp",
+    settle_ms: int = 30, window: str = "record",
 ) -> PhysicsResult:
     """Integrate the cloth at ``FPS * substeps`` Hz and record ``n_frames`` frames.
 
-    ``window="grasp"`` (the recording): the ``n_frames`` frames that end ``post_ms`` after
-    the jaw starts to close, i.e. the camera sees the rim arrive but not whether the jaw
-    holds it (repeating the first simulated frame if the motion started too soon).
-    ``window="start"``: frames ``0 .. n_frames-1`` of the simulation, which may run past
-    the grasp. The simulation always runs to the shut jaw, so the outcome is defined either
+    ``window="record"`` (the recording): ``n_frames`` frames from the recording's first
+    frame, the motion starting ``p.start_ms`` after it; the rim arrives near frame
+    ``p.grasp_at`` and the recording runs on past the grasp. The simulation starts
+    ``LEAD_FRAMES`` (or more, if the motion starts before the recording) earlier, the cloth
+    hanging (swaying by ``p.sway``), so the first frame is a frame of the same physics.
+    ``window="start"``: frames ``0 ..  n_frames-1`` of the simulation, the lead included.
+    The simulation always runs at least to the shut jaw, so the outcome is defined either
     way. Positions are recorded at the end of each frame interval.
     """
-    if window not in ("grasp", "start"):
-        raise ValueError(f"window={window!r}: 'grasp' or 'start'")
+    if window not in ("record", "start"):
+        raise ValueError(f"window={window!r}: 'record' or 'start'")
     cloth = Cloth.hanging(nx=nx, ny=ny, width=p.width, height=p.height, material=p.material(),
                           origin=np.array([p.start_x, 0.0, p.start_z]))
     g = cloth.grid()
@@ -335,7 +380,8 @@ def simulate_physics(
     rim_offsets = cloth.x[top] - np.array([p.start_x, 0.0, p.start_z])
 
     dt = 1.0 / (FPS * substeps)
-    program = GripperProgram.of(p)
+    lead = LEAD_FRAMES + max(0, int(np.ceil(-p.start_ms)))   # simulation frames before the recording
+    program = GripperProgram.of(p, lead_ms=lead)
     gripper = np.array([p.start_x, 0.0, p.start_z])
     # Let the constraints relax before recording (the gripper is still).
     for _ in range(settle_ms * substeps):
@@ -343,7 +389,8 @@ def simulate_physics(
 
     rest_frame = int(round(program.t_grasp * FPS))
     watch_frame = int(np.ceil((program.t_start + WATCH_FROM / program.speed) * FPS))
-    post = int(round(p.post_ms))
+    first = lead if window == "record" else 0
+    need = first + n_frames                  # simulation frames to record
     lower = np.arange((ny - 1) * nx, ny * nx)
     positions: list[np.ndarray] = []
     grip_track: list[np.ndarray] = []
@@ -351,20 +398,19 @@ def simulate_physics(
     grasp: tuple[int, bool, float, np.ndarray, float] | None = None
     outcome: DynamicOutcome | None = None
     held_from = held_to = np.zeros((0, 3))
+    t_pull: float | None = None
     f = 0
     while True:
         closed_frame = grasp[0] + CLOSE_FRAMES if grasp else None
-        end = (n_frames if window == "start" else
-               (grasp[0] + post + 1 if grasp else None))
-        if closed_frame is not None and f > closed_frame and end is not None and f >= end:
+        if closed_frame is not None and f > closed_frame and f >= need:
             break
-        # A caught rim is drawn into the closed jaw over PULL_FRAMES frames.
+        # A caught rim is drawn into the closed jaw over PULL_FRAMES frames, then held.
         a = 0.0 if closed_frame is None else min(max(f - closed_frame, 0) / PULL_FRAMES, 1.0)
         offsets = np.concatenate([rim_offsets, held_from + a * (held_to - held_from)])
         accel = cloth.external_acceleration()    # drag changes slowly within a frame
         for k in range(substeps):
             t = (f + (k + 1) / substeps) / FPS
-            gripper = gripper + program.velocity(t) * dt
+            gripper = gripper + program.velocity(t, t_pull) * dt
             cloth.step(dt, offsets + gripper, accel)
         max_stretch = max(max_stretch, float(cloth.strain("stretch").max()))
         jaw = gripper + JAW_OFFSET
@@ -373,11 +419,14 @@ def simulate_physics(
             dist = float(np.sqrt(rel[:, 1] ** 2 + rel[:, 2] ** 2).mean())   # to the jaw line (along x)
             arrived = dist <= p.reach
             if arrived or f >= rest_frame + TIMEOUT_FRAMES:
-                v_jaw = program.velocity((f + 1) / FPS)
+                v_jaw = program.velocity((f + 1) / FPS, t_pull)
                 speed = float(np.linalg.norm(cloth.v[lower] - v_jaw, axis=1).mean())
                 grasp = (f, arrived, dist, rel.mean(axis=0), speed)
         if grasp is not None and f == grasp[0] + CLOSE_FRAMES:
             g_frame, arrived, dist, mean_rel, speed = grasp
+            # The jaw is shut (at the end of this frame): the hand pulls down, whatever it holds.
+            pull_frame = f + 1 + PULL_DELAY_FRAMES
+            t_pull = pull_frame / FPS
             # A rim that arrives faster than the jaw can hold slips out before it shuts.
             success = arrived and speed <= p.hold_speed
             grasped = 0
@@ -396,23 +445,16 @@ def simulate_physics(
                 rim_speed=speed, hold_speed=p.hold_speed, grasp_frame=g_frame,
                 closed_frame=g_frame + CLOSE_FRAMES, rest_frame=rest_frame,
                 rim_offset_y=float(mean_rel[1]), rim_offset_z=float(mean_rel[2]),
-                max_stretch=max_stretch, grasped_particles=grasped, first_frame=0,
+                max_stretch=max_stretch, grasped_particles=grasped, first_frame=first,
+                pull_frame=pull_frame, end_frame=int(np.ceil((t_pull + program.pull_time) * FPS)),
             )
         positions.append(cloth.x.astype(np.float32))
         grip_track.append(gripper.copy())
         f += 1
     assert outcome is not None and grasp is not None
-    if window == "start":
-        first = 0
-        pos = np.stack(positions[:n_frames])
-        grip = np.stack(grip_track[:n_frames])
-    else:
-        stop = grasp[0] + post + 1
-        first = stop - n_frames
-        idx = np.clip(np.arange(first, stop), 0, None)    # before frame 0: the hanging cloth
-        pos = np.stack([positions[i] for i in idx])
-        grip = np.stack([grip_track[i] for i in idx])
-    outcome = dataclasses.replace(outcome, max_stretch=max_stretch, first_frame=int(first))
+    pos = np.stack(positions[first:need])
+    grip = np.stack(grip_track[first:need])
+    outcome = dataclasses.replace(outcome, max_stretch=max_stretch)
     return PhysicsResult(pos, grip, outcome, nx, ny)
 
 
