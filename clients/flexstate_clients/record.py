@@ -313,7 +313,7 @@ class Recorder:
     def _drop_part(self, ep: _Episode) -> None:
         if ep.writer is not None:
             try:
-                ep.writer.close()
+                ep.writer.close(check=False)   # deleted anyway
             finally:
                 ep.writer.path.unlink(missing_ok=True)
         ep.frames.clear()
@@ -331,8 +331,7 @@ class Recorder:
             try:
                 if ep.writer is None:
                     self._open(ep)
-                ep.writer.close()
-                _check_video(ep.writer.path, ep.n_frames)
+                ep.writer.close()   # checks the file: OpenCV's writer fails silently (a full disk)
                 assert ep.path is not None
                 ep.writer.path.rename(ep.path)
             except Exception as exc:  # noqa: BLE001 - see _place
@@ -435,33 +434,6 @@ class _Size:
 
     def __len__(self) -> int:
         return self.n
-
-
-def _check_video(path: Path, n_frames: int) -> None:
-    """Did the video get every frame? OpenCV's writer fails silently (a full disk: 200 frames
-    written, the file decodes to 29). Two cheap checks (4 ms, where decoding the last frame
-    back took 65 ms, OpenCV's seek being slow): the file is exactly the RIFF chunks its
-    headers announce (the muxer writes their sizes at the close, from what it believes it
-    wrote), and the file's index lists every frame."""
-    import cv2
-
-    size, pos = path.stat().st_size, 0
-    with open(path, "rb") as fh:
-        while pos < size:            # RIFF 'AVI ', then 'AVIX' chunks past 1 GB (OpenDML)
-            fh.seek(pos)
-            head = fh.read(12)
-            if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] not in (b"AVI ", b"AVIX"):
-                break
-            pos += 8 + int.from_bytes(head[4:8], "little")
-    if pos != size:
-        raise OSError(f"the video file is {size} bytes, its headers say {pos} (a full disk?)")
-    cap = cv2.VideoCapture(str(path))
-    try:
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-    finally:
-        cap.release()
-    if n != n_frames:
-        raise OSError(f"the video holds {n} of its {n_frames} frames (a full disk?)")
 
 
 def _read_summary(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

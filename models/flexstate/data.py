@@ -16,7 +16,8 @@ import numpy as np
 from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
-           "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "MIN_VIDEO_FPS", "VideoWriter", "write_video"]
+           "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "MIN_VIDEO_FPS", "VideoWriter", "check_video",
+           "write_video"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -176,12 +177,15 @@ class VideoWriter:
     (measured: 1000.01 fps keeps 30 of 50, 2000 fps 17, and the file says 600 fps). Faster
     sources are written declaring ``MAX_VIDEO_FPS``, slower than ``MIN_VIDEO_FPS`` (a
     time-lapse; OpenCV will not open a writer at 0.001 fps) declaring that; ``self.fps`` is
-    what the file declares."""
+    what the file declares. And a full disk: every write fails and nothing says so (200
+    frames written, the file decodes to 29), so ``close`` checks the file it finished
+    (``check_video``) and raises DatasetError when it holds less than was written into it."""
 
     def __init__(self, path: str | Path, fps: float, shape: tuple[int, int]) -> None:
         self.path = Path(path)
         self.shape = (int(shape[0]), int(shape[1]))
         self.n_frames = 0
+        self._closed = False
         if not np.isfinite(fps) or fps <= 0:
             raise DatasetError(f"{self.path}: frame rate {fps!r} must be a positive number")
         self.fps = min(max(float(fps), MIN_VIDEO_FPS), MAX_VIDEO_FPS)
@@ -199,14 +203,51 @@ class VideoWriter:
         self._writer.write(np.ascontiguousarray(frame))
         self.n_frames += 1
 
-    def close(self) -> None:
+    def close(self, *, check: bool = True) -> None:
+        """Finish the file; with ``check`` (unless a file about to be deleted) raise
+        DatasetError if it is not whole. Closing again does nothing."""
+        if self._closed:
+            return
+        self._closed = True
         self._writer.release()
+        if check:
+            check_video(self.path, self.n_frames)
 
     def __enter__(self) -> VideoWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(check=exc_type is None)   # an error on its way says more than the file
+
+
+def check_video(path: str | Path, n_frames: int) -> None:
+    """Raise DatasetError unless the AVI at ``path`` holds ``n_frames`` frames whole. OpenCV's
+    writer fails silently (a full disk: 200 frames written, the file decodes to 29). Two cheap
+    checks (4 ms, where decoding the last frame back took 65 ms, OpenCV's seek being slow):
+    the file is exactly the RIFF chunks its headers announce (the muxer writes their sizes at
+    the close, from what it believes it wrote), and the file's index lists every frame."""
+    path = Path(path)
+    try:
+        size, pos = path.stat().st_size, 0
+        with open(path, "rb") as fh:
+            while pos < size:            # RIFF 'AVI ', then 'AVIX' chunks past 1 GB (OpenDML)
+                fh.seek(pos)
+                head = fh.read(12)
+                if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] not in (b"AVI ", b"AVIX"):
+                    break
+                pos += 8 + int.from_bytes(head[4:8], "little")
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read the video back ({exc.strerror or exc})") from None
+    if pos != size:
+        raise DatasetError(f"{path}: the video file is {size} bytes, its headers say {pos} "
+                           "(a full disk?)")
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if n != n_frames:
+        raise DatasetError(f"{path}: the video holds {n} of its {n_frames} frames (a full disk?)")
 
 
 def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
