@@ -146,7 +146,7 @@ class LiveState:
     """Everything the page shows, fed from Zenoh's threads, read by the HTTP threads."""
 
     def __init__(self, prefix: str, cams: list[str] | None = None,
-                 clock: Any = time.monotonic) -> None:
+                 clock: Any = time.monotonic, wall: Any = time.time) -> None:
         self.prefix = prefix
         self.only = set(cams) if cams else None
         self.cams: dict[str, Camera] = {c: Camera(c) for c in cams or []}
@@ -154,6 +154,7 @@ class LiveState:
         self.rev = 0
         self.bad = 0
         self.clock = clock
+        self.wall = wall
         self._serial = 0
 
     def _camera(self, cam: str) -> Camera | None:
@@ -267,6 +268,8 @@ class LiveState:
             c.actions = st.get("actions") or c.actions
             episode = st.get("episode")
             c.status = {"uptime_s": st["uptime_s"], "model_id": st["model_id"],
+                        # when that daemon started, by this host's clock: a restart shows as a change
+                        "started_ms": round(1e3 * (self.wall() - st["uptime_s"])),
                         "counters": {n: k.get(n) for n in (*wire.COUNTERS, "pending", "seq_gaps")},
                         "rates": rates, "p50_ms": _finite(_percentile(lat, 50), 2),
                         "p99_ms": _finite(_percentile(lat, 99), 2), "latency_n": len(lat),

@@ -5,7 +5,8 @@ into the ring) plus, after a frame is accepted, one clock read; when a preview i
 ``1/hz`` seconds) it copies the frame it just stored into the encoder's buffer (64 KiB for
 256x256, a few microseconds) and wakes the encoder thread. The encoder thread downscales
 (``cv2.resize``, INTER_AREA), encodes a JPEG, takes the frame's key points with the paper's
-edge detector and sampling (``flexstate.features.frame_key_points``, its own random start,
+edge detector and sampling (``flexstate.features``: the edge list of the model's fast path,
+``key_point_indices``; its own random start,
 the same for every method: the view shows what the camera gives the model) and publishes
 with congestion control DROP at a low priority. OpenCV releases the GIL in all three image
 steps, so they run beside the pipeline on the other core; what holds the GIL is tens of
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from flexstate_clients import wire
-from flexstate_service.logs import RateLimitedLog
+from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import Ingest, IngestCounters
 
@@ -61,7 +62,7 @@ class PreviewEncoder:
         """``frame`` : ndarray of shape (H, W), uint8."""
         import cv2
 
-        from flexstate.features import frame_key_points
+        from flexstate.features import frame_edge_indices, key_point_indices
 
         h, w = frame.shape
         scale = min(1.0, self.side / max(h, w))
@@ -73,14 +74,19 @@ class PreviewEncoder:
             ok, buf = cv2.imencode(".png", small, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise ValueError(f"OpenCV could not encode a {size} {self.fmt} preview")
-        kp = frame_key_points(frame, self.feature_config, self.rng)
-        if kp is None:
+        # The edge list the model's fast path takes (numba, GIL released; 0.8 ms a frame
+        # through the reference edge_map), then the paper's key-point sampling on it.
+        cfg = self.feature_config
+        flat = frame_edge_indices(frame, cfg)
+        n = len(flat)
+        if n < max(cfg.min_edge_points, 2):
             points: np.ndarray = np.empty((0, 2), np.int64)
             roi = None
         else:
-            points = np.rint(kp).astype(np.int64)
-            roi = [int(points[:, 0].min()), int(points[:, 1].min()),
-                   int(points[:, 0].max()), int(points[:, 1].max())]
+            sel = flat[key_point_indices(n, cfg.n_keypoints, int(self.rng.integers(n)))]
+            ys, xs = np.divmod(sel, w)
+            points = np.stack([xs, ys], axis=1)
+            roi = [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]
         return wire.preview_msg(cam=self.cam, seq=seq, t_capture_ns=t_capture_ns, t_publish_ns=time.time_ns(),
                                 image=buf.tobytes(), fmt=self.fmt, size=size, frame_shape=(h, w),
                                 points=points.tolist(), roi=roi)
@@ -143,6 +149,9 @@ class PreviewTap:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._pub.undeclare()
+            n = max(self.published + self.errors, 1)
+            event(logging.INFO, "preview_stopped", published=self.published, errors=self.errors,
+                  encode_ms_mean=round(1e3 * self.encode_s / n, 3))
 
     def _run(self) -> None:
         while not self._stop.is_set():

@@ -101,15 +101,15 @@ class DaemonProc:
 
 
 def start_daemon(tmp_path: Path, model_path: Path, *args: str, cam: str = "cam0",
-                 prefix: str | None = None, wait: bool = True) -> DaemonProc:
-    """Start ``flexstate serve`` as a subprocess listening on a free loopback port; wait until
-    its status queryable answers."""
+                 prefix: str | None = None, wait: bool = True, endpoint: str | None = None) -> DaemonProc:
+    """Start ``flexstate serve`` as a subprocess listening on a free loopback port (or on
+    ``endpoint``: a daemon coming back where it was); wait until its status queryable answers."""
     import zenoh
 
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    port = endpoint.rsplit(":", 1)[1]
     prefix = prefix or f"fst{uuid.uuid4().hex[:8]}"
-    log_path = tmp_path / f"daemon-{port}.log"
+    log_path = tmp_path / f"daemon-{port}-{uuid.uuid4().hex[:6]}.log"   # one per start
     cmd = [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
            "--cam", cam, "--prefix", prefix, "--listen", endpoint, *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1")

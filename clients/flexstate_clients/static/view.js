@@ -92,11 +92,17 @@ function render(cam) {
   el.classList.toggle("offline", !m.alive);
   const st = m.status;
   const t = m.trace;
-  $(el, ".episode").textContent = (st && st.episode) || (t && t.episode) || "–";
-  $(el, ".label").textContent = (st && st.episode && st.label) || (t && t.label) || "–";
+  // The latest belief's episode (a status answer is up to a second older).
+  const episode = (t && t.episode) || (st && st.episode) || null;
+  $(el, ".episode").textContent = episode || "–";
+  $(el, ".label").textContent = (t && t.episode === episode && t.label) || (st && st.episode === episode && st.label) || "–";
   $(el, ".model").textContent = st ? st.model_id.slice(0, 12) : "–";
   $(el, ".source").textContent = st ? (st.source || "–") : "–";
   $(el, ".uptime").textContent = st ? fmtUptime(st.uptime_s) : "–";
+  if (st) {
+    el.dataset.started = String(Math.round(st.started_ms / 1000));   // seconds: jitter of the clocks stays below
+    $(el, ".uptime").title = "started " + new Date(st.started_ms).toLocaleTimeString("en-GB");
+  }
   renderLegend(el, m);
   renderFrame(el, m);
   renderPlot(el, m);
@@ -214,7 +220,7 @@ function renderPlot(el, m) {
 
 function niceCeil(x) {
   const e = Math.pow(10, Math.floor(Math.log10(x)));
-  for (const k of [1, 2, 2.5, 5, 10]) if (k * e >= x) return k * e;
+  for (const k of [1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10]) if (k * e >= x) return k * e;
   return 10 * e;
 }
 
@@ -261,9 +267,9 @@ function renderStatus(el, m) {
     const v = st.counters[name];
     const r = rated && st.rates && st.rates[name] !== undefined ? `${fmt(st.rates[name], 1)}/s` : "";
     const alert = (name === "dropped" || name === "bad") && v > 0 ? "alert" : "";
-    return `<tr class="${alert}"><td>${name.replace("_", " ")}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>`;
+    return `<tr class="${alert}"><td>${name}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>`;
   });
-  rows.push(`<tr><td>capture→belief</td><td class="n">p99 ${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
+  rows.push(`<tr><td>capture→belief p99</td><td class="n">${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
   body.innerHTML = rows.join("");
 }
 

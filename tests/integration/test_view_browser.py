@@ -1,0 +1,196 @@
+"""``flexstate view`` in a real browser: headless Chromium (the system's, driven by Playwright)
+loads the page while the real daemon serves a replay, both subprocesses on a loopback Zenoh
+endpoint. The page must show the camera, the action names and probabilities, draw the frame
+and the plot, move while frames come, and live through the daemon going away and coming
+back on the same endpoint.
+
+Every wait is on a condition in the page, with generous time-outs (a loaded 2-core CI
+machine); the only fixed pause is the one second between the two screenshots the test
+compares.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+from daemon_helpers import ACTIONS, ellipse_sequence, free_port, start_daemon
+from synthetic import write_video
+
+CHROMIUM = "/usr/bin/chromium"
+playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")
+if not (Path(CHROMIUM).exists() or shutil.which("chromium")):
+    pytest.skip("no Chromium at /usr/bin/chromium (apt-get install chromium; .ci/run does)",
+                allow_module_level=True)
+
+WAIT_MS = 60_000   # per condition: the machine may be busy, nothing here measures speed
+N_FRAMES = 60
+
+
+def _cli(*args: str, log: Path) -> subprocess.Popen:
+    with open(log, "wb") as out:
+        return subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", *args], stdout=out,
+                                stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _wait_http(url: str, proc: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        assert proc.poll() is None, f"view exited with {proc.returncode}:\n{log.read_text()}"
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"the view did not serve {url} in {timeout} s:\n{log.read_text()}")
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> Path:
+    root = tmp_path / "data"
+    for i, action in enumerate(ACTIONS * 2):
+        (root / action).mkdir(parents=True, exist_ok=True)
+        write_video(root / action / f"seq{i}.avi", ellipse_sequence(action, N_FRAMES, seed=700 + i))
+    return root
+
+
+def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
+        tmp_path: Path, tiny_model_path: Path, dataset: Path) -> None:
+    daemon = start_daemon(tmp_path, tiny_model_path, "--preview-hz", "15")
+    target = ["-e", daemon.endpoint, "--prefix", daemon.prefix]
+    http = f"127.0.0.1:{free_port()}"
+    url = f"http://{http}/"
+    view_log = tmp_path / "view.log"
+    view = _cli("view", "--http", http, *target, log=view_log)
+    procs = [view]
+
+    def replay() -> subprocess.Popen:
+        # About 0.4 s a pass at 600 Hz; far more passes than the test needs (stopped at the end).
+        p = _cli("replay", str(dataset), *target, "--cam", daemon.cam, "--rate", "600", "--loop", "500",
+                 "--quiet", "--connect-timeout", "30", log=tmp_path / f"replay-{len(procs)}.log")
+        procs.append(p)
+        return p
+
+    try:
+        _wait_http(url, view, view_log)
+        replay_proc = replay()
+        with playwright_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.set_default_timeout(WAIT_MS)
+            page.goto(url)
+            card = page.locator(f"section.cam[data-cam='{daemon.cam}']")
+            card.wait_for()
+            page.wait_for_function(
+                "cam => { const c = document.querySelector(`section.cam[data-cam='${cam}']`);"
+                " return c && c.querySelector('.badge.alive').textContent === 'live'"
+                " && /key points|missing evidence/.test(c.querySelector('.frame-caption').textContent)"
+                " && c.querySelectorAll('.legend .item').length === 2"
+                " && /^\\d\\.\\d{3}$/.test(c.querySelector('.legend .p').textContent)"
+                " && c.querySelector('.counters td.n') !== null; }", arg=daemon.cam)
+
+            # The text: camera id, action names with probabilities, counters, a decision.
+            text = card.inner_text()
+            assert daemon.cam in text
+            legend = card.locator(".legend").inner_text()
+            for action in ACTIONS:
+                assert action in legend, legend
+            probs = [float(x) for x in re.findall(r"\d\.\d{3}", legend)]
+            assert len(probs) == 2 and abs(sum(probs) - 1.0) < 0.01, legend
+            assert "received" in text and "processed" in text and "p99" in text
+            page.wait_for_function(
+                "cam => /early|final/.test(document.querySelector("
+                "`section.cam[data-cam='${cam}'] .decisions tbody`).textContent)", arg=daemon.cam)
+            decisions = card.locator(".decisions tbody").inner_text()
+            assert any(a in decisions for a in ACTIONS) and ("right" in decisions or "wrong" in decisions), decisions
+
+            # Drawn: the frame (a grey ellipse on black, key points over it) and the plot
+            # (the actions' colours on the dark background).
+            drawn = page.evaluate("""cam => {
+                const c = document.querySelector(`section.cam[data-cam='${cam}']`);
+                const px = (cv) => cv.getContext('2d').getImageData(0, 0, cv.width, cv.height).data;
+                const f = px(c.querySelector('.frame-canvas'));
+                let lo = 255, hi = 0, pink = 0;
+                for (let i = 0; i < f.length; i += 4) {
+                  lo = Math.min(lo, f[i + 1]); hi = Math.max(hi, f[i + 1]);
+                  if (f[i] > 200 && f[i + 1] < 120 && f[i + 2] > 120) pink++;
+                }
+                const p = px(c.querySelector('.plot-canvas'));
+                let blue = 0, orange = 0;
+                for (let i = 0; i < p.length; i += 4) {
+                  if (p[i] < 120 && p[i + 2] > 200 && p[i + 3] > 200) blue++;
+                  if (p[i] > 220 && p[i + 1] > 130 && p[i + 2] < 120 && p[i + 3] > 200) orange++;
+                }
+                return {lo, hi, pink, blue, orange};
+            }""", daemon.cam)
+            assert drawn["hi"] - drawn["lo"] > 50 and drawn["pink"] > 20, drawn
+            assert drawn["blue"] > 50 and drawn["orange"] > 50, drawn
+
+            # Live: two pictures of the camera's panel a second apart differ.
+            body = card.locator(".cam-body")
+            first = body.screenshot()
+            page.wait_for_timeout(1000)
+            second = body.screenshot()
+            assert first != second, "the frame and the plot did not move in one second"
+            page.screenshot(path=str(tmp_path / "view-live.png"), full_page=True)
+
+            # The daemon goes away: the page says so and keeps what it had.
+            _stop(replay_proc)
+            daemon.stop()
+            page.wait_for_function(
+                "cam => document.querySelector(`section.cam[data-cam='${cam}'] .badge.alive`)"
+                ".textContent === 'offline'", arg=daemon.cam)
+            assert card.locator(".legend .item").count() == 2
+            seq_before = card.locator(".frame-caption").inner_text()
+            started_before = card.get_attribute("data-started")
+            assert started_before
+
+            # ... and comes back on the same endpoint: live again, new frames drawn.
+            again = start_daemon(tmp_path, tiny_model_path, "--preview-hz", "15", endpoint=daemon.endpoint,
+                                 prefix=daemon.prefix, cam=daemon.cam)
+            try:
+                replay()
+                page.wait_for_function(
+                    "([cam, before]) => { const c = document.querySelector(`section.cam[data-cam='${cam}']`);"
+                    " return c.querySelector('.badge.alive').textContent === 'live'"
+                    " && c.querySelector('.frame-caption').textContent !== before; }",
+                    arg=[daemon.cam, seq_before])
+                # The status is the new daemon's (started later, by more than the clocks' jitter)
+                # and it counts the new replay's frames.
+                page.wait_for_function(
+                    "([cam, before]) => { const c = document.querySelector(`section.cam[data-cam='${cam}']`);"
+                    " const r = [...c.querySelectorAll('.counters tr')].find(tr => tr.cells[0].textContent === 'received');"
+                    " return Number(c.dataset.started) > Number(before) + 1"
+                    " && r && parseInt(r.cells[1].textContent.replace(/,/g, '')) > 0; }",
+                    arg=[daemon.cam, started_before])
+                assert page.locator("#conn").inner_text() == "connected"
+                page.screenshot(path=str(tmp_path / "view-after-restart.png"), full_page=True)
+            finally:
+                for p in procs[1:]:
+                    _stop(p)
+                again.stop()
+            browser.close()
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        daemon.stop()
+    assert view.returncode == 0, view_log.read_text()
