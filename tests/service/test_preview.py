@@ -1,0 +1,132 @@
+"""The preview encoder and its tap on the daemon's Ingest (service/flexstate_service/preview.py)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+
+from flexstate.config import FeatureConfig
+from flexstate.features import frame_key_points
+from flexstate_clients import wire
+from flexstate_clients.zenoh_args import free_port, zenoh_config
+from flexstate_service.preview import PreviewEncoder, PreviewIngest, PreviewTap, with_preview
+from flexstate_service.ring import FrameRing
+from flexstate_service.sources import Ingest, IngestCounters
+
+CFG = FeatureConfig(n_keypoints=64, min_edge_points=16)
+
+
+def ellipse(shape: tuple[int, int] = (256, 256), angle: float = 20.0) -> np.ndarray:
+    h, w = shape
+    f = np.full(shape, 30, np.uint8)
+    cv2.ellipse(f, (w // 2, h // 2), (w // 4, h // 6), angle, 0, 360, 210, -1)
+    return f
+
+
+def test_a_preview_is_the_frame_downscaled_with_the_models_key_points() -> None:
+    frame = ellipse()
+    msg = PreviewEncoder("cam0", CFG, seed=5).encode(frame, seq=7, t_capture_ns=123)
+    back = wire.check_preview(wire.pack(msg))
+    assert (back["cam"], back["seq"], back["t_capture_ns"], back["format"]) == ("cam0", 7, 123, "jpeg")
+    assert back["size"] == [128, 128] and back["frame_shape"] == [256, 256]
+    img = cv2.imdecode(np.frombuffer(back["image"], np.uint8), cv2.IMREAD_GRAYSCALE)
+    want = cv2.resize(frame, (128, 128), interpolation=cv2.INTER_AREA)
+    assert img.shape == (128, 128) and np.abs(img.astype(int) - want).mean() < 3.0
+    # The points are the ones the paper's key-point sampling takes (same draw from the rng),
+    # in the frame's coordinates, each on an edge of the ellipse, inside the roi.
+    kp = frame_key_points(frame, CFG, np.random.default_rng(5))
+    assert kp is not None
+    assert back["points"] == np.rint(kp).astype(int).tolist()
+    pts = np.array(back["points"])
+    x0, y0, x1, y1 = back["roi"]
+    assert (x0, y0, x1, y1) == (pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max())
+    inside = cv2.erode((frame > 120).astype(np.uint8), np.ones((7, 7), np.uint8))
+    outside = cv2.erode((frame <= 120).astype(np.uint8), np.ones((7, 7), np.uint8))
+    assert not inside[pts[:, 1], pts[:, 0]].any() and not outside[pts[:, 1], pts[:, 0]].any()
+
+
+def test_a_frame_without_edges_has_no_points_and_other_shapes_keep_their_aspect() -> None:
+    enc = PreviewEncoder("c", CFG, fmt="png")
+    msg = enc.encode(np.zeros((64, 96), np.uint8), 0, 0)
+    assert msg["points"] == [] and msg["roi"] is None
+    assert msg["size"] == [64, 96]                 # smaller than the preview side: not scaled up
+    tall = enc.encode(ellipse((512, 300)), 1, 1)
+    assert tall["size"] == [128, 75] and tall["frame_shape"] == [512, 300]
+    img = cv2.imdecode(np.frombuffer(tall["image"], np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert np.array_equal(img, cv2.resize(ellipse((512, 300)), (75, 128), interpolation=cv2.INTER_AREA))  # PNG: lossless
+
+
+@pytest.mark.parametrize("bad", [
+    {"format": "gif"}, {"image": b""}, {"image": b"x" * (wire.MAX_PREVIEW_BYTES + 1)},
+    {"size": [0, 5]}, {"size": [True, 4]}, {"points": [[1, 2, 3]]}, {"points": [[1.5, 2]]},
+    {"roi": [1, 2, 3]}, {"seq": -1.0}, {"v": 2},
+])
+def test_check_preview_refuses_what_breaks_the_contract(bad: dict) -> None:
+    msg = PreviewEncoder("c", CFG).encode(ellipse((64, 64)), 0, 0)
+    with pytest.raises(wire.WireError):
+        wire.check_preview(wire.pack({**msg, **bad}))
+
+
+def test_the_tap_takes_at_most_one_frame_a_period_and_none_while_the_encoder_is_busy() -> None:
+    ring = FrameRing(8, (64, 64))
+    counters = IngestCounters()
+    tap = PreviewTap(ring, PreviewEncoder("c", CFG), hz=0.001)    # one frame, then 1000 s of nothing
+    ingest = PreviewIngest(ring, counters, tap)
+    tap._publish = lambda packed: None      # started (without the encoder thread): frames may be taken
+    assert ingest.offer_frame(ellipse((64, 64)), 10, 1000)
+    assert tap._busy and tap._seq == 10 and np.array_equal(tap._frame, ellipse((64, 64)))
+    assert ingest.offer_frame(np.zeros((64, 64), np.uint8), 11, 2000)
+    assert tap._seq == 10                   # not due, and the encoder owns the buffer
+    tap._busy, tap._next_ns = False, 0
+    assert not ingest.offer_frame(np.zeros((32, 32), np.uint8), 12, 3000)   # rejected: no preview of it
+    assert tap._seq == 10 and not tap._busy
+    assert counters.received == 3 and counters.bad == {"shape": 1} and ring.pending() == 2
+
+
+def test_with_preview_is_the_plain_ingest_at_zero_hz() -> None:
+    ring, counters = FrameRing(4, (8, 8)), IngestCounters()
+    ingest = Ingest(ring, counters)
+    assert with_preview(ingest, None, "c", 0) == (ingest, None)
+    tapped, tap = with_preview(ingest, None, "c", 15.0)
+    assert isinstance(tapped, PreviewIngest) and tap is not None
+    assert tapped.ring is ring and tapped.counters is counters and tap.period_ns == int(1e9 / 15)
+
+
+def test_previews_go_out_over_zenoh_from_the_encoder_thread() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = wire.Keys("fsttest", "cam9")
+    ring = FrameRing(16, (64, 64))
+    tap = PreviewTap(ring, PreviewEncoder("cam9", CFG), hz=1000.0)
+    ingest = PreviewIngest(ring, IngestCounters(), tap)
+    got: list[dict] = []
+    arrived = threading.Event()
+
+    def on_preview(sample: zenoh.Sample) -> None:
+        got.append(wire.check_preview(sample.payload.to_bytes()))
+        arrived.set()
+
+    with zenoh.open(zenoh_config(None, role="server", listen=[endpoint])) as daemon_side, \
+            zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as viewer:
+        sub = viewer.declare_subscriber(keys.preview, on_preview)
+        tap.start(daemon_side, keys)
+        try:
+            t_end = time.monotonic() + 30
+            seq = 0
+            while not arrived.is_set() and time.monotonic() < t_end:   # until the route is up
+                ingest.offer_frame(ellipse((64, 64), angle=seq), seq, 1000 + seq)
+                ring.release(ring.pending())
+                seq += 1
+                arrived.wait(0.05)
+        finally:
+            tap.stop()
+            sub.undeclare()
+    assert got, "no preview arrived in 30 s"
+    p = got[0]
+    assert p["cam"] == "cam9" and p["frame_shape"] == [64, 64] and p["t_capture_ns"] == 1000 + p["seq"]
+    assert 0 < len(p["points"]) <= CFG.n_keypoints
+    assert tap.published >= len(got) and tap.errors == 0
