@@ -160,24 +160,27 @@ class PreviewTap:
             self._wake.clear()
             if self._stop.is_set() or not self._busy:
                 continue
-            t0 = time.perf_counter()
+            self._encode_and_publish()
+
+    def _encode_and_publish(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            packed = wire.pack(self.encoder.encode(self._frame, self._seq, self._t_capture_ns))
+        except Exception as exc:  # noqa: BLE001 - a preview must never end the daemon
+            self.errors += 1
+            _rl(logging.WARNING, "preview_failed", "encode", error=f"{type(exc).__name__}: {exc}")
+            packed = None
+        finally:
+            self.encode_s += time.perf_counter() - t0
+            self._busy = False
+        publish = self._publish
+        if packed is not None and publish is not None:
             try:
-                packed = wire.pack(self.encoder.encode(self._frame, self._seq, self._t_capture_ns))
-            except Exception as exc:  # noqa: BLE001 - a preview must never end the daemon
+                publish(packed)
+                self.published += 1
+            except Exception as exc:  # noqa: BLE001 - zenoh.ZError; the frame path goes on
                 self.errors += 1
-                _rl(logging.WARNING, "preview_failed", "encode", error=f"{type(exc).__name__}: {exc}")
-                packed = None
-            finally:
-                self.encode_s += time.perf_counter() - t0
-                self._busy = False
-            publish = self._publish
-            if packed is not None and publish is not None:
-                try:
-                    publish(packed)
-                    self.published += 1
-                except Exception as exc:  # noqa: BLE001 - zenoh.ZError; the frame path goes on
-                    self.errors += 1
-                    _rl(logging.WARNING, "preview_failed", "publish", error=str(exc))
+                _rl(logging.WARNING, "preview_failed", "publish", error=str(exc))
 
 
 class PreviewIngest(Ingest):
