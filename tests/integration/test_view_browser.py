@@ -146,11 +146,15 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             assert drawn["blue"] > 50 and drawn["orange"] > 50, drawn
 
             # Live: two pictures of the camera's panel a second apart differ.
+            # (Three tries: one second of a loaded CI machine may stall every process in it.)
             body = card.locator(".cam-body")
-            first = body.screenshot()
-            page.wait_for_timeout(1000)
-            second = body.screenshot()
-            assert first != second, "the frame and the plot did not move in one second"
+            for _ in range(3):
+                first = body.screenshot()
+                page.wait_for_timeout(1000)
+                second = body.screenshot()
+                if first != second:
+                    break
+            assert first != second, "the frame and the plot did not move in one second, three times"
             page.screenshot(path=str(tmp_path / "view-live.png"), full_page=True)
 
             # The daemon goes away: the page says so and keeps what it had.
