@@ -28,6 +28,10 @@ Messages (fields every version-1 message carries):
 - status (``<prefix>/<cam>/status``, queryable): ``{v, cam, uptime_s, model_id, actions, config,
   source, episode, counters: {received, decimated, dropped, bad, processed, published,
   outside_episode, episodes, decisions, control_rejected}}``.
+- preview (``<prefix>/<cam>/preview``, at most ``--preview-hz`` a second, for ``flexstate
+  view``): ``{v, cam, seq, t_capture_ns, t_publish_ns, format: "jpeg"|"png", image: bytes,
+  size: [h, w], frame_shape: [H, W], points: [[x, y], ...], roi: null|[x0, y0, x1, y1]}``;
+  points in the frame's pixels (empty: too few edges), the image downscaled to ``size``.
 
 Additions the daemon makes (version 1, additive; readers ignore fields they do not know):
 

@@ -267,3 +267,19 @@ def test_the_view_session_follows_cameras_over_zenoh() -> None:
             queryable.undeclare()
         finally:
             vs.close()
+
+
+def test_the_command_says_what_is_wrong_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    from flexstate_service.cli import main
+
+    assert main(["view", "--http", "8080"]) == 2
+    assert "--http '8080': use HOST:PORT" in capsys.readouterr().err
+    assert main(["view", "--cam", "a/b"]) == 2
+    assert "one key chunk" in capsys.readouterr().err
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main(["view", "--http", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot serve on 127.0.0.1:{port}" in err and err.count("\n") == 1
