@@ -130,3 +130,22 @@ def test_previews_go_out_over_zenoh_from_the_encoder_thread() -> None:
     assert p["cam"] == "cam9" and p["frame_shape"] == [64, 64] and p["t_capture_ns"] == 1000 + p["seq"]
     assert 0 < len(p["points"]) <= CFG.n_keypoints
     assert tap.published >= len(got) and tap.errors == 0
+
+
+def test_preview_hz_is_a_serve_setting_checked_like_the_others(tmp_path) -> None:
+    from flexstate.errors import ConfigError
+    from flexstate_service.config import ServiceConfig, load_config
+    from flexstate_service.serve import add_arguments
+
+    assert ServiceConfig().preview_hz == 15.0
+    toml = tmp_path / "serve.toml"
+    toml.write_text("preview_hz = 5\n")
+    assert load_config(toml).preview_hz == 5
+    import argparse
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--preview-hz", "0"])
+    assert load_config(toml, preview_hz=args.preview_hz).preview_hz == 0    # the flag over the file
+    for bad in (-1, 1001, "x", True, float("nan")):
+        with pytest.raises(ConfigError, match="preview_hz"):
+            ServiceConfig(preview_hz=bad)
