@@ -24,6 +24,7 @@ from flexstate.hmm import (
     transition_counts,
     transition_matrix,
 )
+from flexstate.method import ClassifyResult, Decision, OnlineStep, check_frames, run_episode
 from flexstate.shapemes import ShapemeCodebook, shapeme_histograms
 from flexstate.states import StateSpace
 
@@ -56,14 +57,6 @@ class SequenceFeatures:
     descriptors: np.ndarray
     missing: np.ndarray
     frame_numbers: np.ndarray
-
-
-@dataclass(frozen=True)
-class Decision:
-    action_index: int
-    action: str
-    probability: float
-    frame: int          # source frame number at which the rule fired
 
 
 class EarlyDecision:
@@ -99,14 +92,38 @@ class EarlyDecision:
         return None
 
 
-@dataclass
-class ClassifyResult:
-    action: str
-    posterior: dict[str, float]
-    log_likelihood: np.ndarray              # (A,)
-    decision: Decision | None               # the early decision, if it fired
-    trace: np.ndarray = field(repr=False)   # (T, A) per-frame action posterior
-    frame_numbers: np.ndarray = field(repr=False)
+class PaperEpisode:
+    """One episode of the paper's method behind the ``EpisodeReader`` interface: its own
+    random generator (seeded by the model's seed, so an episode's key points do not depend
+    on what came before it), the forward filter and the early-decision rule."""
+
+    def __init__(self, model: FlexModel) -> None:
+        self.model = model
+        self.rng = np.random.default_rng(model.config.seed)
+        self.filter = model.new_filter()
+        self.rule = model.new_decision_rule()
+        self._last: Any = None
+
+    @property
+    def decision(self) -> Decision | None:
+        return self.rule.decision
+
+    def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.model._frame_log_emissions(frames, self.rng)
+
+    def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
+        st = self.filter.step(evidence)
+        self._last = st
+        fired = self.rule.update(st.posterior, frame)
+        return OnlineStep(st.log_likelihood, st.posterior, st.state_posterior, st.map_state,
+                          False, fired)
+
+    def final(self, frame: int | None) -> Decision | None:
+        if self._last is None:
+            return None
+        # The paper's class: argmax of the per-action likelihood (= of the posterior).
+        a = int(np.argmax(self._last.log_likelihood))
+        return Decision(a, self.model.actions[a], float(self._last.posterior[a]), int(frame or 0), "final")
 
 
 class FlexModel:
@@ -121,6 +138,8 @@ class FlexModel:
     startprob : (A, R); transmat : (A, R, R); counts : (A, R, R) raw transition counts
     meta : dict, training metadata (data path, counts, date, library versions, frame_shape)
     """
+
+    method = "paper"
 
     def __init__(self, *, config: ModelConfig, actions: Sequence[str], shapemes: np.ndarray,
                  state_space: StateSpace, startprob: np.ndarray, transmat: np.ndarray,
@@ -137,6 +156,22 @@ class FlexModel:
     @property
     def n_states(self) -> int:
         return self.state_space.n_states
+
+    @property
+    def stride(self) -> int:
+        return int(self.config.stride)
+
+    @property
+    def seed(self) -> int:
+        return int(self.config.seed)
+
+    @property
+    def frame_shape(self) -> tuple[int, int] | None:
+        fs = self.meta.get("frame_shape")
+        return (int(fs[0]), int(fs[1])) if fs else None
+
+    def new_episode(self) -> PaperEpisode:
+        return PaperEpisode(self)
 
     @property
     def model_id(self) -> str:
@@ -159,6 +194,10 @@ class FlexModel:
     def frame_log_emissions(self, frames: np.ndarray, rng: np.random.Generator
                             ) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W) uint8 -> log O_i(x) (B, R) float64, missing (B,) bool."""
+        return self._frame_log_emissions(check_frames(frames, self.frame_shape), rng)
+
+    def _frame_log_emissions(self, frames: np.ndarray, rng: np.random.Generator
+                             ) -> tuple[np.ndarray, np.ndarray]:
         sh, missing = self.shapeme_histograms(frames, rng)
         return self.log_emissions_from_sh(sh), missing
 
@@ -200,11 +239,19 @@ class FlexModel:
         return self.classify_emissions(self.log_emissions_from_sh(sh), features.missing,
                                        features.frame_numbers)
 
-    def classify_frames(self, frames: np.ndarray, rng: np.random.Generator | None = None,
-                        frame_numbers: np.ndarray | None = None) -> ClassifyResult:
-        """Classify one sequence of already strided frames (T, H, W)."""
-        rng = rng if rng is not None else np.random.default_rng(self.config.seed)
-        log_em, missing = self.frame_log_emissions(frames, rng)
+    def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
+                        rng: np.random.Generator | None = None) -> ClassifyResult:
+        """Classify one sequence of already strided frames (T, H, W) uint8: the same answer
+        alone, in any batch and in the daemon (each sequence draws its key points from a
+        generator seeded by the model's seed, as the daemon seeds each episode)."""
+        frames = check_frames(frames, self.frame_shape)
+        if isinstance(frame_numbers, np.random.Generator):   # the old (frames, rng, numbers) order
+            frame_numbers, rng = rng, frame_numbers
+        if frame_numbers is None:
+            frame_numbers = np.arange(len(frames)) * self.config.stride
+        if rng is None:
+            return run_episode(self.new_episode(), frames, np.asarray(frame_numbers), self.actions)
+        log_em, missing = self._frame_log_emissions(frames, rng)
         return self.classify_emissions(log_em, missing, frame_numbers)
 
     # -- generative use -------------------------------------------------------------------

@@ -17,6 +17,9 @@ __all__ = [
     "DecisionConfig",
     "PRESETS",
     "preset",
+    "FlexConfig",
+    "FLEX_PRESETS",
+    "flex_preset",
 ]
 
 
@@ -159,3 +162,71 @@ def preset(name: str) -> ModelConfig:
         return PRESETS[name]
     except KeyError:
         raise ConfigError(f"preset={name!r}: choose one of {sorted(PRESETS)}") from None
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlexConfig:
+    """flexstate's own method (flexstate.flexmethod): object masks, silhouette numbers, the
+    calibrated read-out over time, the early-decision target, novelty. Defaults measured on
+    three data sets (docs/results.md, "flexstate's method")."""
+
+    stride: int = 3                 # use every stride-th source frame
+    polarity: str = "auto"          # object brighter ("bright") or darker ("dark") than its
+                                    # background; "auto": chosen by cross-validation
+    mask_threshold: float = 12.0    # grey levels an object pixel differs by
+    C: float = 1.0                  # inverse L2 penalty of the per-time logistic regressions
+    half: int = 2                   # frames each side pooled into one time's regression
+    fit_every: int = 4              # a regression every fit_every frames (the weights hold between)
+    smooth: int = 5                 # moving average (frames) over the per-time parameters
+    n_folds: int = 6                # cross-validation folds for weights, calibration, rule
+    evidence_penalty: float = 6.0   # nats (x 0.5 log N) a time must gain to add evidence
+    novelty_margin: float = 5.0     # novel: running feature deviation > margin x training max
+    target_precision: float = 0.9   # early decisions must be right this often (cross-validated)
+    k: int = 3                      # frames the belief must hold above the threshold
+    min_frames: int = 10            # no early decision before this many processed frames
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.stride >= 1, "stride", self.stride, "must be >= 1")
+        _check(self.polarity in ("auto", "bright", "dark"), "polarity", self.polarity,
+               "must be 'auto', 'bright' or 'dark'")
+        _check(0 < self.mask_threshold < 255, "mask_threshold", self.mask_threshold, "must be in (0, 255)")
+        _check(self.C > 0, "C", self.C, "must be > 0")
+        _check(self.half >= 0, "half", self.half, "must be >= 0")
+        _check(self.fit_every >= 1, "fit_every", self.fit_every, "must be >= 1")
+        _check(self.smooth >= 1, "smooth", self.smooth, "must be >= 1")
+        _check(self.n_folds >= 2, "n_folds", self.n_folds, "must be >= 2")
+        _check(self.evidence_penalty >= 0, "evidence_penalty", self.evidence_penalty, "must be >= 0")
+        _check(self.novelty_margin > 0, "novelty_margin", self.novelty_margin, "must be > 0")
+        _check(0.5 <= self.target_precision < 1, "target_precision", self.target_precision,
+               "must be in [0.5, 1)")
+        _check(self.k >= 1, "k", self.k, "must be >= 1")
+        _check(self.min_frames >= 1, "min_frames", self.min_frames, "must be >= 1")
+        _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
+               "seed", self.seed, "must be an integer >= 0")
+
+    def replace(self, **changes: Any) -> FlexConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FlexConfig:
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ConfigError(f"unknown or missing configuration field: {exc}") from exc
+
+
+FLEX_PRESETS: dict[str, FlexConfig] = {
+    "dynamic": FlexConfig(stride=3),
+    "static": FlexConfig(stride=5),
+}
+
+
+def flex_preset(name: str) -> FlexConfig:
+    try:
+        return FLEX_PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"preset={name!r}: choose one of {sorted(FLEX_PRESETS)}") from None

@@ -1,7 +1,9 @@
 """The model file: one msgpack document, data only (never pickle), with a checksum.
 
 Layout: an outer msgpack map ``{magic, format_version, sha256, body}`` where ``body`` is the
-msgpack bytes of ``{config, actions, meta, arrays}`` and ``sha256`` its digest. Arrays are
+msgpack bytes of ``{method, config, actions, meta, arrays}`` (``method``: "paper" or "flex",
+and for "flex" a ``header`` with its config, polarity and stopping rule) and ``sha256`` its
+digest. Format version 1 (no ``method``: always the paper's) still loads. Arrays are
 ``{dtype, shape, data}`` with little-endian raw bytes. Loading checks the magic, the version,
 the digest, then every array's dtype and shape against the config, and fails with one
 ``ModelFileError`` naming the file and what to do.
@@ -20,13 +22,16 @@ import numpy as np
 
 from flexstate.classify import FlexModel
 from flexstate.config import ModelConfig
+from flexstate.flexmethod import FlexMethodModel
+from flexstate.method import Method
 from flexstate.errors import FlexstateError, ModelFileError
 from flexstate.states import StateSpace
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions"]
 
 MAGIC = "flexstate-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_READS = (1, 2)
 _DTYPES = {"float32": "<f4", "float64": "<f8"}
 
 
@@ -55,24 +60,35 @@ def _dec(d: Any, name: str) -> np.ndarray:
     return a.reshape(shape).astype(d["dtype"])
 
 
-def save_model(model: FlexModel, path: str | os.PathLike) -> Path:
-    """Write ``model`` to ``path`` atomically (a temporary file, then rename)."""
-    ss = model.state_space
-    arrays = {
-        "shapemes": model.shapemes, "pca_mean": ss.pca_mean_, "pca_components": ss.pca_components_,
-        "gmm_weights": ss.weights_, "gmm_means": ss.means_, "gmm_covariances": ss.covariances_,
-        "startprob": model.startprob, "transmat": model.transmat, "transition_counts": model.counts,
-    }
-    body = msgpack.packb({
-        "config": model.config.to_dict(), "actions": list(model.actions), "meta": model.meta,
-        "arrays": {k: _enc(v) for k, v in arrays.items()},
-    }, use_bin_type=True)
+def save_model(model: Method, path: str | os.PathLike) -> Path:
+    """Write ``model`` to ``path`` atomically (a temporary file, fsync, then rename: a
+    reader or a crash never sees half a file)."""
+    doc_body: dict[str, Any] = {"method": model.method, "actions": list(model.actions), "meta": model.meta}
+    if isinstance(model, FlexMethodModel):
+        header, arrays = model.to_arrays()
+        doc_body["header"] = header
+        doc_body["config"] = header["config"]
+    elif isinstance(model, FlexModel):
+        ss = model.state_space
+        arrays = {
+            "shapemes": model.shapemes, "pca_mean": ss.pca_mean_, "pca_components": ss.pca_components_,
+            "gmm_weights": ss.weights_, "gmm_means": ss.means_, "gmm_covariances": ss.covariances_,
+            "startprob": model.startprob, "transmat": model.transmat, "transition_counts": model.counts,
+        }
+        doc_body["config"] = model.config.to_dict()
+    else:
+        raise TypeError(f"cannot save a {type(model).__name__}: not a flexstate method")
+    doc_body["arrays"] = {k: _enc(v) for k, v in arrays.items()}
+    body = msgpack.packb(doc_body, use_bin_type=True)
     doc = msgpack.packb({"magic": MAGIC, "format_version": FORMAT_VERSION,
                          "sha256": hashlib.sha256(body).hexdigest(), "body": body},
                         use_bin_type=True)
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(doc)
+    with open(tmp, "wb") as fh:
+        fh.write(doc)
+        fh.flush()
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
     return path
 
@@ -89,9 +105,9 @@ def _outer(path: Path) -> dict[str, Any]:
         raise ModelFileError(f"{path}: not a flexstate model file (undecodable or truncated); {hint}") from None
     if not isinstance(doc, dict) or doc.get("magic") != MAGIC:
         raise ModelFileError(f"{path}: not a flexstate model file (no '{MAGIC}' header); {hint}")
-    if doc.get("format_version") != FORMAT_VERSION:
+    if doc.get("format_version") not in _READS:
         raise ModelFileError(f"{path}: model format version {doc.get('format_version')!r}, this flexstate "
-                             f"reads version {FORMAT_VERSION}; {hint}")
+                             f"reads versions {', '.join(map(str, _READS))}; {hint}")
     body = doc.get("body")
     if not isinstance(body, bytes) or hashlib.sha256(body).hexdigest() != doc.get("sha256"):
         raise ModelFileError(f"{path}: checksum mismatch, the file is damaged or was altered; {hint}")
@@ -104,15 +120,28 @@ def read_header(path: str | os.PathLike) -> dict[str, Any]:
     doc = _outer(Path(path))
     body = doc["body"]
     return {"format_version": doc["format_version"], "sha256": doc["sha256"],
-            "config": body.get("config"), "actions": body.get("actions"), "meta": body.get("meta"),
+            "method": body.get("method", "paper"), "config": body.get("config"), "actions": body.get("actions"), "meta": body.get("meta"),
             "arrays": {k: {"dtype": v.get("dtype"), "shape": v.get("shape")}
                        for k, v in (body.get("arrays") or {}).items()}}
 
 
-def load_model(path: str | os.PathLike) -> FlexModel:
-    """Load and validate a model file; one ModelFileError for anything wrong with it."""
+def load_model(path: str | os.PathLike) -> Method:
+    """Load and validate a model file (any method); one ModelFileError for anything wrong."""
     path = Path(path)
     body = _outer(path)["body"]
+    method = body.get("method", "paper")
+    if method not in ("paper", "flex"):
+        raise ModelFileError(f"{path}: model method {method!r} is unknown to this flexstate (it knows "
+                             "'paper' and 'flex'); update flexstate or retrain the model")
+    if method == "flex":
+        try:
+            actions = [str(a) for a in body["actions"]]
+            arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
+            return FlexMethodModel.from_arrays(body["header"], arr, actions, body.get("meta") or {})
+        except FlexstateError as exc:
+            raise ModelFileError(f"{path}: invalid model: {exc}") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{path}: invalid model contents ({exc}); retrain it with `flexstate train`") from None
     try:
         config = ModelConfig.from_dict(body["config"])
         actions = [str(a) for a in body["actions"]]

@@ -8,7 +8,7 @@ import pytest
 
 from synth import write_dataset
 
-FLAGS = ["--stride", "2", "-M", "48", "-K", "12", "-R", "4", "-Q", "3"]
+FLAGS = ["--method", "paper", "--stride", "2", "-M", "48", "-K", "12", "-R", "4", "-Q", "3"]
 
 
 def flexstate(*args, check=True):

@@ -7,14 +7,22 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["add_model_flags", "config_from_args", "load_sequences", "progress_bar"]
+__all__ = ["add_model_flags", "config_from_args", "flex_config_from_args", "load_sequences", "progress_bar"]
 
 
-def add_model_flags(p: argparse.ArgumentParser) -> None:
-    """--preset and the paper's parameters; a flag given overrides the preset."""
+def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
+    """--method, --preset and the methods' parameters; a flag given overrides the preset."""
+    if method:
+        p.add_argument("--method", choices=["flex", "paper"], default="flex",
+                       help="flex (default): flexstate's own method (object masks, silhouette numbers, "
+                            "a calibrated read-out over time, early decisions with a stated precision, "
+                            "'unknown' for novel episodes); paper: the paper's pipeline, exactly")
     p.add_argument("--preset", choices=["dynamic", "static"], default="dynamic",
-                   help="the paper's settings: dynamic = stride 3, M=128, K=32, R=13, Q=5; "
-                        "static = stride 5, M=250, K=32, R=11, Q=7 (default: dynamic)")
+                   help="dynamic = stride 3 (paper: M=128, K=32, R=13, Q=5); "
+                        "static = stride 5 (paper: M=250, K=32, R=11, Q=7) (default: dynamic)")
+    p.add_argument("--target-precision", type=float,
+                   help="flex: early decisions must be right this often, estimated by cross-validation "
+                        "on the training data; it abstains (only the final decision) otherwise (default 0.9)")
     p.add_argument("--stride", type=int, help="use every N-th source frame")
     p.add_argument("--keypoints", "-M", type=int, help="key points per frame (M)")
     p.add_argument("--shapemes", "-K", type=int, help="k-means codebook size (K)")
@@ -25,6 +33,23 @@ def add_model_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learned-prior", action="store_true", default=None,
                    help="count the start state distribution instead of the paper's uniform one")
     p.add_argument("--seed", type=int, help="random seed (key-point starts, k-means, GMM)")
+
+
+def flex_config_from_args(args: argparse.Namespace):
+    from flexstate.config import flex_preset
+
+    from flexstate.errors import ConfigError
+
+    paper_only = [f"--{f.replace('_', '-')}" for f in ("keypoints", "shapemes", "states", "components",
+                                                        "pseudo_count", "learned_prior")
+                  if getattr(args, f, None) is not None]
+    if paper_only:
+        raise ConfigError(f"{', '.join(paper_only)}: the paper method's parameters; add --method paper")
+    cfg = flex_preset(args.preset)
+    changes = {k: getattr(args, f) for f, k in (("stride", "stride"), ("seed", "seed"),
+                                                ("target_precision", "target_precision"))
+               if getattr(args, f, None) is not None}
+    return cfg.replace(**changes) if changes else cfg
 
 
 def config_from_args(args: argparse.Namespace):

@@ -1,10 +1,16 @@
-"""``flexstate classify``: the predicted action, final posterior and early-decision frame of
-each video or frame folder."""
+"""``flexstate classify``: the predicted action, final posterior and early decision of each
+video or frame folder.
+
+Each file is read and classified on its own (its answer is the same alone, in any batch and
+in the daemon); a file that cannot be read or does not fit the model is reported on stderr
+and skipped, the others are answered, and the exit status is 1 if any file failed.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 HELP = "classify videos or frame folders with a trained model"
@@ -12,41 +18,80 @@ HELP = "classify videos or frame folders with a trained model"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=Path, metavar="MODEL", help="model file from `flexstate train`")
-    p.add_argument("paths", type=Path, nargs="+", metavar="PATH", help="video files or frame folders")
+    p.add_argument("paths", type=Path, nargs="+", metavar="PATH",
+                   help="video files, frame folders, or folders of videos")
     p.add_argument("--stride", type=int, help="use every N-th frame (default: the model's training stride)")
     p.add_argument("--json", action="store_true",
-                   help="one JSON object per input per line: path, action, posterior, decision_frame, ...")
+                   help="one JSON object per input per line: path, action, posterior, decision_frame, "
+                        "decision_action, decision_probability, novel, ...")
+
+
+def _expand(paths: list[Path]) -> list[Path]:
+    """A folder that holds videos (not frames) stands for its videos."""
+    from flexstate.data import _image_files, is_sequence
+
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir() and not _image_files(p):
+            inner = sorted(q for q in p.iterdir() if is_sequence(q) and q.is_file())
+            if inner:
+                out += inner
+                continue
+        out.append(p)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from flexstate.errors import ConfigError
+    from flexstate.data import read_frames
+    from flexstate.errors import ConfigError, FlexstateError
     from flexstate.persist import load_model
-    from flexstate_service.commands._common import load_sequences
+    from flexstate_service.commands._common import progress_bar
 
     model = load_model(args.model)
-    stride = args.stride if args.stride is not None else model.config.stride
+    stride = args.stride if args.stride is not None else model.stride
     if stride < 1:
         raise ConfigError(f"--stride {stride}: must be >= 1")
-    frames, numbers = load_sequences(args.paths, stride, desc="reading")
-    rng = np.random.default_rng(model.config.seed)
-    width = max(len(str(p)) for p in args.paths)
-    for path, f, fn in zip(args.paths, frames, numbers, strict=True):
-        res = model.classify_frames(f, rng, fn)
-        d = res.decision
-        if args.json:
-            print(json.dumps({
-                "path": str(path), "action": res.action, "posterior": res.posterior,
-                "decision_frame": d.frame if d else None,
-                "decision_action": d.action if d else None,
-                "decision_probability": d.probability if d else None,
-                "log_likelihood": {a: float(v) for a, v in zip(model.actions, res.log_likelihood, strict=True)},
-                "processed": len(f), "stride": stride,
-            }), flush=True)
-        else:
-            post = "  ".join(f"{a}={p:.3f}" for a, p in res.posterior.items())
-            early = (f"early: {d.action} at frame {d.frame} (p={d.probability:.2f})" if d
-                     else "early: no decision")
-            print(f"{str(path):<{width}}  {res.action:<12} {post}   {early}", flush=True)
-    return 0
+    paths = _expand(list(args.paths))
+    width = max(len(str(p)) for p in paths)
+    failed = 0
+    with progress_bar(len(paths), "classifying") as bar:
+        for path in paths:
+            bar.update(1)
+            try:
+                frames = read_frames(path, stride)
+                res = model.classify_frames(frames, frame_numbers=_numbers(len(frames), stride))
+            except (FlexstateError, ValueError, OSError) as exc:
+                failed += 1
+                print(f"flexstate classify: {path}: {exc}", file=sys.stderr, flush=True)
+                continue
+            _print(args, model, path, res, len(frames), stride, width)
+    if failed:
+        print(f"flexstate classify: {failed} of {len(paths)} inputs failed", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _numbers(n: int, stride: int):
+    import numpy as np
+
+    return np.arange(n) * stride
+
+
+def _print(args, model, path, res, n, stride, width) -> None:
+    d, fin = res.decision, res.final
+    if args.json:
+        print(json.dumps({
+            "path": str(path), "action": res.action, "posterior": res.posterior,
+            "probability": fin.probability if fin else None,
+            "decision_frame": d.frame if d else None,
+            "decision_action": d.action if d else None,
+            "decision_probability": d.probability if d else None,
+            "novel": bool(res.novel),
+            "log_likelihood": {a: float(v) for a, v in zip(model.actions, res.log_likelihood, strict=True)},
+            "processed": n, "stride": stride, "method": model.method, "model_id": model.model_id,
+        }), flush=True)
+        return
+    post = "  ".join(f"{a}={p:.3f}" for a, p in res.posterior.items())
+    early = (f"early: {d.action} at frame {d.frame} (p={d.probability:.2f})" if d
+             else "early: no decision")
+    novel = "  NOVEL (unlike every training episode)" if res.novel else ""
+    print(f"{str(path):<{width}}  {res.action:<12} {post}   {early}{novel}", flush=True)

@@ -20,10 +20,15 @@ def run(args: argparse.Namespace) -> int:
     header = read_header(args.model)
     model = load_model(args.model)   # validates every array, not only the checksum
     header["model_id"] = model.model_id
+    meta = header["meta"] or {}
+    header["estimates"] = meta.get("estimates")
     if args.json:
         print(json.dumps(header, indent=2, default=str))
         return 0
-    cfg, meta = header["config"], header["meta"] or {}
+    if header["method"] == "flex":
+        _print_flex(args, header, model)
+        return 0
+    cfg = header["config"]
     f = cfg["features"]
     print(f"{args.model}: flexstate model {model.model_id} (format v{header['format_version']}, "
           f"sha256 {header['sha256'][:16]}…)")
@@ -41,3 +46,28 @@ def run(args: argparse.Namespace) -> int:
     for name, a in header["arrays"].items():
         print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
     return 0
+
+
+def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
+    cfg, meta = header["config"], header["meta"] or {}
+    print(f"{args.model}: flexstate model {model.model_id} (method flex, format v{header['format_version']}, "
+          f"sha256 {header['sha256'][:16]}…)")
+    print(f"  actions : {', '.join(header['actions'])}")
+    print(f"  features: silhouettes of a {model.polarity}-object mask and a change mask "
+          f"(threshold {cfg['mask_threshold']}), with velocities; stride {cfg['stride']}")
+    print(f"  read-out: per-time regressions over {model.readout.horizon} processed frames, "
+          f"cross-validated evidence weights and calibration")
+    est = meta.get("estimates") or {}
+    if est.get("threshold") is None:
+        print(f"  decision: no early decisions (none reached precision {cfg['target_precision']} out of fold); "
+              "final decision only")
+    else:
+        print(f"  decision: belief >= {est['threshold']:.2f} for {model.rule.k} frames after {model.rule.min_frames}; "
+              f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
+              f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}), fires on {est['fired']:.0%}, "
+              f"at {est['earliness']:.0%} of a sequence on average")
+    for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
+        if key in meta:
+            print(f"  {key:<16}: {meta[key]}")
+    for name, a in header["arrays"].items():
+        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")

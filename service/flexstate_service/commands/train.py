@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import os
 import time
 from pathlib import Path
 
@@ -21,60 +22,113 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the training summary as JSON")
 
 
+def _check_output(path: Path) -> None:
+    """Fail before training, not after it, when the model cannot be written."""
+    from flexstate.errors import ConfigError
+
+    folder = path.resolve().parent
+    if not folder.is_dir():
+        raise ConfigError(f"-o {path}: folder {folder} does not exist; create it first")
+    if path.is_dir():
+        raise ConfigError(f"-o {path}: is a folder; give a file name such as {path / 'model.flexmodel'}")
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"-o {path}: folder {folder} is not writable")
+
+
+def _meta(args: argparse.Namespace, ds, frames) -> dict:
+    from flexstate.persist import library_versions
+
+    meta = {
+        "data": str(Path(args.data).resolve()),
+        "counts": ds.counts(),
+        "n_sequences": len(frames),
+        "n_frames": int(sum(len(f) for f in frames)),
+        "frame_shape": [int(s) for s in frames[0].shape[1:3]],
+        "trained_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "libraries": library_versions(),
+    }
+    shapes = {f.shape[1:] for f in frames}
+    if len(shapes) > 1:
+        meta["frame_shapes"] = sorted([list(s) for s in shapes])
+    return meta
+
+
 def run(args: argparse.Namespace) -> int:
-    from flexstate.classify import extract_features, fit_from_features
     from flexstate.data import find_dataset
+    from flexstate.persist import save_model
+
+    _check_output(args.output)
+    ds = find_dataset(args.data)
+    t0 = time.perf_counter()
+    if args.method == "flex":
+        model, summary = _train_flex(args, ds)
+    else:
+        model, summary = _train_paper(args, ds)
+    lines = summary.pop("_lines")
+    model.meta["train_seconds"] = round(time.perf_counter() - t0, 3)
+    save_model(model, args.output)
+    summary.update({"model": str(args.output), "model_id": model.model_id, "method": model.method,
+                    "actions": list(ds.actions), "counts": ds.counts(), "stride": model.stride,
+                    "frames": model.meta["n_frames"],
+                    "seconds": model.meta["train_seconds"]})
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"wrote {args.output} (model {model.model_id}, method {model.method})")
+    print(f"  actions: {', '.join(f'{a} ({n})' for a, n in ds.counts().items())}")
+    print(f"  frames: {model.meta['n_frames']} at stride {model.stride}")
+    for line in lines:
+        print(f"  {line}")
+    print(f"  {model.meta['train_seconds']:.1f} s")
+    return 0
+
+
+def _train_flex(args: argparse.Namespace, ds):
+    from flexstate.flexmethod import FlexMethodModel
+    from flexstate_service.commands._common import flex_config_from_args, progress_bar
+
+    cfg = flex_config_from_args(args)
+    frames, _ = load_sequences([s.path for s in ds.sequences], cfg.stride)
+    meta = _meta(args, ds, frames)
+    with progress_bar(len(frames), "silhouettes") as bar:
+        model = FlexMethodModel.fit(frames, ds.labels(), cfg, actions=ds.actions, meta=meta,
+                                    progress=bar.update)
+    est = model.meta["estimates"]
+    if est.get("threshold") is None:
+        rule = (f"early decisions: none (no rule reached precision {cfg.target_precision:.2f} out of fold); "
+                "only the final decision is made")
+    else:
+        rule = (f"early decisions: belief >= {est['threshold']:.2f} for {model.rule.k} frames, after "
+                f"{model.rule.min_frames}; estimated precision {est['precision']:.2f} "
+                f"(95% CI {est['precision_low']:.2f}-{est['precision_high']:.2f}, {est['right']}/{est['n_fired']} "
+                f"out of fold), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
+    lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule]
+    return model, {"estimates": est, "polarity": model.polarity, "_lines": lines}
+
+
+def _train_paper(args: argparse.Namespace, ds):
+    from flexstate.classify import extract_features, fit_from_features
     from flexstate.errors import DatasetError
-    from flexstate.persist import library_versions, save_model
     from flexstate_service.commands._common import progress_bar
 
     cfg = config_from_args(args)
-    ds = find_dataset(args.data)
-    t0 = time.perf_counter()
-    paths = [s.path for s in ds.sequences]
     labels = ds.labels()
-    frames, numbers = load_sequences(paths, cfg.stride)
-    shapes = {f.shape[1:] for f in frames}
+    frames, numbers = load_sequences([s.path for s in ds.sequences], cfg.stride)
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, cfg, frame_numbers=numbers, progress=bar.update)
     n_valid = sum(int((~f.missing).sum()) for f in feats)
     if n_valid < max(cfg.n_states, cfg.n_components + 1):
         raise DatasetError(f"{args.data}: only {n_valid} frames with at least "
                            f"{cfg.features.min_edge_points} edge points; check the videos show the object")
-    meta = {
-        "data": str(Path(args.data).resolve()),
-        "counts": ds.counts(),
-        "n_sequences": len(paths),
-        "n_frames": int(sum(len(f) for f in frames)),
-        "n_missing_frames": int(sum(int(f.missing.sum()) for f in feats)),
-        "n_shape_contexts": n_valid * cfg.features.n_keypoints,
-        "frame_shape": [int(s) for s in frames[0].shape[1:3]],
-        "trained_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "libraries": library_versions(),
-    }
-    if len(shapes) > 1:
-        meta["frame_shapes"] = sorted([list(s) for s in shapes])
+    meta = _meta(args, ds, frames)
+    meta.update({"n_missing_frames": int(sum(int(f.missing.sum()) for f in feats)),
+                 "n_shape_contexts": n_valid * cfg.features.n_keypoints})
     model = fit_from_features(feats, labels, cfg, actions=ds.actions, meta=meta)
     # Resubstitution accuracy: an optimistic sanity check, not a measure of generalisation.
-    correct = 0
-    for f, lab in zip(feats, labels, strict=True):
-        correct += model.classify_features(f).action == lab
+    correct = sum(model.classify_features(f).action == lab for f, lab in zip(feats, labels, strict=True))
     model.meta["train_accuracy"] = correct / len(labels)
-    model.meta["train_seconds"] = round(time.perf_counter() - t0, 3)
-    save_model(model, args.output)
-    summary = {"model": str(args.output), "model_id": model.model_id, "actions": list(ds.actions),
-               "counts": meta["counts"], "frames": meta["n_frames"],
-               "shape_contexts": meta["n_shape_contexts"], "stride": cfg.stride,
-               "train_accuracy": model.meta["train_accuracy"],
-               "seconds": model.meta["train_seconds"]}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"wrote {args.output} (model {model.model_id})")
-        print(f"  actions: {', '.join(f'{a} ({n})' for a, n in meta['counts'].items())}")
-        print(f"  frames: {meta['n_frames']} at stride {cfg.stride}, {meta['n_missing_frames']} missing; "
-              f"shape contexts: {meta['n_shape_contexts']}")
-        print(f"  M={cfg.features.n_keypoints} K={cfg.n_shapemes} R={cfg.n_states} Q={cfg.n_components}"
-              f"  training accuracy (on the training set): {model.meta['train_accuracy']:.2f}")
-        print(f"  {model.meta['train_seconds']:.1f} s")
-    return 0
+    lines = [f"shape contexts: {meta['n_shape_contexts']}, {meta['n_missing_frames']} frames missing",
+             f"M={cfg.features.n_keypoints} K={cfg.n_shapemes} R={cfg.n_states} Q={cfg.n_components}"
+             f"  training accuracy (on the training set): {model.meta['train_accuracy']:.2f}"]
+    return model, {"frames": meta["n_frames"], "shape_contexts": meta["n_shape_contexts"],
+                   "train_accuracy": model.meta["train_accuracy"], "_lines": lines}

@@ -1,0 +1,236 @@
+"""flexstate's own method (``--method flex``, the default of both presets): see the object,
+keep what decides the outcome, read it out over time with calibrated probabilities, decide
+early only with a stated precision, and say "unknown" for an episode unlike the training.
+
+Stages (each its own module): ``flexstate.silhouette`` (causal object masks, 16 numbers a
+frame), ``flexstate.readout`` (velocities, per-time regressions, weighted evidence,
+calibration, the stopping rule, novelty). This module is the fitted whole behind the
+``flexstate.method.Method`` interface, and its per-episode reader.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from flexstate.config import FlexConfig
+from flexstate.errors import DatasetError
+from flexstate.method import UNKNOWN, ClassifyResult, Decision, OnlineStep, check_frames, run_episode
+from flexstate.readout import LAG, StoppingRule, TimeReadout, velocity_features
+from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
+
+__all__ = ["FlexMethodModel", "FlexEpisode"]
+
+
+class FlexEpisode:
+    """One episode: the tracker's causal background, the last LAG frames' numbers (for the
+    velocities), the read-out's accumulated evidence, the stopping rule's streak."""
+
+    def __init__(self, model: FlexMethodModel) -> None:
+        self.model = model
+        self.tracker = SilhouetteTracker(polarity=model.polarity, threshold=model.config.mask_threshold)
+        self.state = model.readout.new_state()
+        self._history: list[np.ndarray] = []
+        self.decision: Decision | None = None
+        self._streak = 0
+        self._leader = -1
+        self._posterior = np.full(len(model.actions), 1.0 / len(model.actions))
+        self._novel = False
+        self._novel_run = 0
+
+    def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.tracker.update(frames), np.zeros(len(frames), dtype=bool)
+
+    def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
+        m = self.model
+        x = None
+        if evidence is not None:
+            h = self._history
+            prev = h[0] if len(h) >= LAG else (h[0] if h else evidence)
+            x = np.concatenate([evidence, evidence - prev])
+            h.append(evidence)
+            if len(h) > LAG:
+                h.pop(0)
+        p, novelty = m.readout.step(self.state, x)
+        self._posterior = p
+        rule = m.rule
+        n = self.state.t
+        self._novel_run = self._novel_run + 1 if (novelty > 1.0 and n >= rule.min_frames) else 0
+        self._novel = self._novel or self._novel_run >= rule.k
+        fired = None
+        if self.decision is None and not self._novel:
+            a = int(np.argmax(p))
+            if p[a] >= rule.threshold:
+                self._streak = self._streak + 1 if a == self._leader else 1
+                self._leader = a
+            else:
+                self._streak, self._leader = 0, -1
+            if n >= rule.min_frames and self._streak >= rule.k:
+                fired = self.decision = Decision(a, m.actions[a], float(p[a]), int(frame), "early")
+        return OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
+                          state_posterior=p, map_state=int(np.argmax(p)), novel=self._novel,
+                          fired=fired)
+
+    def final(self, frame: int | None) -> Decision | None:
+        if self.state.t == 0:
+            return None
+        if self._novel:
+            return Decision(-1, UNKNOWN, float(np.max(self._posterior)), int(frame or 0), "novel")
+        a = int(np.argmax(self._posterior))
+        return Decision(a, self.model.actions[a], float(self._posterior[a]), int(frame or 0), "final")
+
+
+class FlexMethodModel:
+    """The fitted flex method.
+
+    Parameters
+    ----------
+    config : FlexConfig; actions : A names; polarity : the mask polarity chosen;
+    readout : fitted TimeReadout; rule : StoppingRule; meta : training metadata, with
+    ``estimates`` (the cross-validated precision and earliness of the early decisions).
+
+    Example
+    -------
+    >>> rng = np.random.default_rng(0)
+    >>> def episode(up):  # a bright square moving up or down on a dark field
+    ...     f = np.full((24, 64, 64), 40, np.uint8)
+    ...     for t in range(24):
+    ...         y = 28 + (-t if up else t)
+    ...         f[t, y:y + 8, 28:36] = 200
+    ...     return f
+    >>> seqs = [episode(i % 2 == 0) for i in range(12)]
+    >>> labels = ["up" if i % 2 == 0 else "down" for i in range(12)]
+    >>> m = FlexMethodModel.fit(seqs, labels, FlexConfig(stride=1, min_frames=4, n_folds=3))
+    >>> m.classify_frames(episode(True)).action
+    'up'
+    """
+
+    method = "flex"
+
+    def __init__(self, *, config: FlexConfig, actions: Sequence[str], polarity: str,
+                 readout: TimeReadout, rule: StoppingRule, meta: dict[str, Any] | None = None) -> None:
+        self.config = config
+        self.actions = tuple(actions)
+        self.polarity = polarity
+        self.readout = readout
+        self.rule = rule
+        self.meta = dict(meta or {})
+
+    # -- the Method interface -----------------------------------------------------------
+    @property
+    def model_id(self) -> str:
+        h = hashlib.sha256()
+        h.update(b"flex\0")
+        h.update(repr(sorted(self.config.to_dict().items())).encode())
+        h.update("\0".join(self.actions).encode())
+        h.update(self.polarity.encode())
+        h.update(repr((self.rule.threshold, self.rule.k, self.rule.min_frames)).encode())
+        for a in self.readout.to_arrays().values():
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:12]
+
+    @property
+    def stride(self) -> int:
+        return int(self.config.stride)
+
+    @property
+    def seed(self) -> int:
+        return int(self.config.seed)
+
+    @property
+    def frame_shape(self) -> tuple[int, int] | None:
+        fs = self.meta.get("frame_shape")
+        return (int(fs[0]), int(fs[1])) if fs else None
+
+    def new_episode(self) -> FlexEpisode:
+        return FlexEpisode(self)
+
+    def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
+                        rng: Any = None) -> ClassifyResult:
+        """Classify one sequence of already strided frames (T, H, W) uint8 (``rng`` is
+        accepted for the paper method's signature; this method draws no random numbers)."""
+        frames = check_frames(frames, self.frame_shape)
+        if frame_numbers is None:
+            frame_numbers = np.arange(len(frames)) * self.stride
+        return run_episode(self.new_episode(), frames, np.asarray(frame_numbers), self.actions)
+
+    # -- fitting ------------------------------------------------------------------------
+    @classmethod
+    def fit(cls, sequences: Sequence[np.ndarray], labels: Sequence[str], config: FlexConfig, *,
+            actions: Sequence[str] | None = None, meta: dict[str, Any] | None = None,
+            progress: Callable[[int], None] | None = None) -> FlexMethodModel:
+        """Fit on (strided) frame sequences (T_i, H, W) uint8 with one label each."""
+        if len(sequences) != len(labels):
+            raise ValueError(f"{len(sequences)} sequences but {len(labels)} labels")
+        actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
+        if len(actions) < 2:
+            raise DatasetError(f"need at least two actions to tell apart, got {list(actions)}")
+        y = np.array([actions.index(lab) for lab in labels])
+        if np.bincount(y, minlength=len(actions)).min() < 2:
+            raise DatasetError("every action needs at least two training sequences "
+                               f"(have {dict(zip(actions, np.bincount(y, minlength=len(actions)).tolist()))})")
+        polarities = POLARITIES if config.polarity == "auto" else (config.polarity,)
+        numbers: dict[str, list[np.ndarray]] = {p: [] for p in polarities}
+        for s in sequences:
+            s = check_frames(s, None, "training sequence")
+            for p in polarities:
+                numbers[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold)))
+            if progress:
+                progress(1)
+        return cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta)
+
+    @classmethod
+    def fit_from_numbers(cls, numbers: dict[str, list[np.ndarray]], y: np.ndarray, config: FlexConfig,
+                         *, actions: Sequence[str], meta: dict[str, Any] | None = None) -> FlexMethodModel:
+        """Fit from per-polarity silhouette numbers with velocities (the evaluation protocol
+        computes those once per sequence and refits only this per split)."""
+        best = None
+        for pol, seqs in numbers.items():
+            r = TimeReadout(n_actions=len(actions), C=config.C, half=config.half,
+                            fit_every=config.fit_every, smooth=config.smooth, n_folds=config.n_folds,
+                            evidence_penalty=config.evidence_penalty,
+                            novelty_margin=config.novelty_margin, seed=config.seed).fit(seqs, y)
+            P = r.oof_proba_
+            ok = ~np.isnan(P[:, :, 0])
+            idx = np.broadcast_to(y[:, None], ok.shape)
+            ll = float(-np.log(np.clip(np.take_along_axis(np.nan_to_num(P), idx[..., None], 2)[..., 0],
+                                       1e-12, 1))[ok].mean())
+            if best is None or ll < best[0]:
+                best = (ll, pol, r)
+        assert best is not None
+        _, pol, readout = best
+        rule, est = StoppingRule.choose(readout.oof_proba_, y, config.target_precision, k=config.k,
+                                        min_frames=config.min_frames)
+        meta = dict(meta or {})
+        est = {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in est.items()}
+        est["target_precision"] = config.target_precision
+        est["threshold"] = rule.threshold if rule.threshold <= 1 else None
+        est["min_frames"] = rule.min_frames
+        est["cv_log_loss"] = round(best[0], 4)
+        meta["estimates"] = est
+        return cls(config=config, actions=actions, polarity=pol, readout=readout, rule=rule, meta=meta)
+
+    # -- the model file -----------------------------------------------------------------
+    def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        header = {"config": self.config.to_dict(), "polarity": self.polarity,
+                  "rule": {"threshold": self.rule.threshold, "k": self.rule.k,
+                           "min_frames": self.rule.min_frames}}
+        return header, self.readout.to_arrays()
+
+    @classmethod
+    def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
+                    meta: dict[str, Any]) -> FlexMethodModel:
+        config = FlexConfig.from_dict(header["config"])
+        polarity = str(header["polarity"])
+        if polarity not in POLARITIES:
+            raise ValueError(f"polarity {polarity!r} is not one of {POLARITIES}")
+        r = header["rule"]
+        rule = StoppingRule(float(r["threshold"]), int(r["k"]), int(r["min_frames"]))
+        readout = TimeReadout.from_arrays(arrays, len(actions))
+        for name, a in arrays.items():
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"array {name!r} holds non-finite values")
+        return cls(config=config, actions=actions, polarity=polarity, readout=readout, rule=rule, meta=meta)

@@ -1,0 +1,169 @@
+"""The one interface every method implements, and the registry of methods by name.
+
+The daemon's pipeline, ``classify``, ``evaluate`` and the model file use a model only
+through these members, so they never need to know which method is inside (as scikit-learn's
+estimators share ``fit``/``predict``). Two methods implement it:
+
+- ``paper`` (``flexstate.classify.FlexModel``): the paper's pipeline, kept exactly;
+- ``flex`` (``flexstate.flexmethod.FlexMethodModel``): flexstate's own (object masks,
+  silhouette numbers, a calibrated read-out over time, early decisions with a stated
+  precision, novelty).
+
+A new method: a class with these members, registered in ``METHODS`` and in
+``flexstate.persist`` (its ``to_arrays``/``from_arrays``), and run through the contract
+tests in tests/models/test_method_contract.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "METHODS",
+           "check_frames", "UNKNOWN"]
+
+UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
+
+
+@dataclass(frozen=True)
+class Decision:
+    action_index: int       # -1 for UNKNOWN
+    action: str
+    probability: float      # the method's probability that the action is right
+    frame: int              # source frame number at which it was made
+    reason: str = "early"   # "early", "final" or "novel"
+
+
+@dataclass(frozen=True)
+class OnlineStep:
+    """What a method knows after one processed frame of an episode.
+
+    log_likelihood : (A,) per-action log-likelihood (paper) or accumulated evidence (flex)
+    posterior : (A,) the belief over actions
+    state_posterior : (R,) over the method's states; map_state its argmax
+    novel : the episode so far is unlike every training episode
+    fired : the early decision made at this frame, if one was
+    """
+
+    log_likelihood: np.ndarray
+    posterior: np.ndarray
+    state_posterior: np.ndarray
+    map_state: int
+    novel: bool = False
+    fired: Decision | None = None
+
+
+@dataclass
+class ClassifyResult:
+    action: str
+    posterior: dict[str, float]
+    log_likelihood: np.ndarray              # (A,)
+    decision: Decision | None               # the early decision, if it fired
+    trace: np.ndarray = field(repr=False)   # (T, A) per-frame action posterior
+    frame_numbers: np.ndarray = field(repr=False)
+    final: Decision | None = None           # the decision at the end (always made)
+    novel: bool = False
+
+
+@runtime_checkable
+class EpisodeReader(Protocol):
+    """One episode's online state: batched evidence from frames, then one step per frame."""
+
+    decision: Decision | None               # the early decision once made
+
+    def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W) uint8 frames, in order -> per-frame evidence (B, ...), missing (B,)."""
+
+    def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
+        """Advance by one processed frame (evidence None when missing)."""
+
+    def final(self, frame: int | None) -> Decision | None:
+        """The decision at the episode's end (None when no frame was processed)."""
+
+
+@runtime_checkable
+class Method(Protocol):
+    method: str                      # the registry name
+    actions: tuple[str, ...]
+    meta: dict[str, Any]
+
+    @property
+    def model_id(self) -> str: ...
+    @property
+    def stride(self) -> int: ...
+    @property
+    def seed(self) -> int: ...
+    @property
+    def frame_shape(self) -> tuple[int, int] | None: ...
+
+    def new_episode(self) -> EpisodeReader: ...
+
+    def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None
+                        ) -> ClassifyResult: ...
+
+
+def check_frames(frames: Any, frame_shape: tuple[int, int] | None, where: str = "frames") -> np.ndarray:
+    """The door of every public per-frame entry: (T, H, W) uint8 of the model's frame size."""
+    from flexstate.errors import DatasetError
+
+    a = np.asarray(frames)
+    if a.dtype != np.uint8:
+        raise DatasetError(f"{where}: dtype {a.dtype}, need uint8 grey frames")
+    if a.ndim != 3:
+        raise DatasetError(f"{where}: shape {a.shape}, need (T, H, W) grey frames (one frame: frames[None])")
+    if frame_shape is not None and tuple(a.shape[1:]) != tuple(frame_shape):
+        raise DatasetError(f"{where}: frames are {a.shape[2]}x{a.shape[1]}, the model was trained on "
+                           f"{frame_shape[1]}x{frame_shape[0]}; resize them or train a model on this size")
+    return a
+
+
+def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.ndarray,
+                actions: tuple[str, ...]) -> ClassifyResult:
+    """Run one whole sequence through an episode reader as the daemon would, batch by batch."""
+    T = len(frames)
+    if T == 0:
+        raise ValueError("cannot classify an empty sequence")
+    trace = np.empty((T, len(actions)))
+    step = None
+    novel = False
+    for lo in range(0, T, 64):
+        ev, missing = reader.evidence(frames[lo:lo + 64])
+        for j in range(len(missing)):
+            t = lo + j
+            step = reader.step(None if missing[j] else ev[j], int(frame_numbers[t]))
+            trace[t] = step.posterior
+            novel = step.novel
+    assert step is not None
+    final = reader.final(int(frame_numbers[-1]))
+    a = int(np.argmax(step.posterior))
+    return ClassifyResult(
+        action=final.action if final is not None else actions[a],
+        posterior={n: float(p) for n, p in zip(actions, step.posterior, strict=True)},
+        log_likelihood=step.log_likelihood, decision=reader.decision, trace=trace,
+        frame_numbers=np.asarray(frame_numbers), final=final, novel=novel)
+
+
+def _registry() -> dict[str, type]:
+    from flexstate.classify import FlexModel
+    from flexstate.flexmethod import FlexMethodModel
+
+    return {"paper": FlexModel, "flex": FlexMethodModel}
+
+
+class _Methods:
+    """``METHODS[name]`` -> the model class (imported on first use: no import circle)."""
+
+    names = ("flex", "paper")
+
+    def __getitem__(self, name: str) -> type:
+        from flexstate.errors import ConfigError
+
+        reg = _registry()
+        if name not in reg:
+            raise ConfigError(f"method={name!r}: choose one of {sorted(reg)}")
+        return reg[name]
+
+
+METHODS = _Methods()

@@ -1,0 +1,395 @@
+"""A calibrated read-out that uses time (flexstate's own method, stages 3-5; not in the paper).
+
+The paper multiplies per-frame likelihoods of two count HMMs: frames of one episode are far
+from independent, so the product is far more confident than it is right (docs/results.md).
+Here, per processed frame ``t`` since the episode's start:
+
+1. the frame's features are standardised by the training episodes' mean and spread *at that
+   time* (``mu_t``, ``sd_t``: what is unusual for this moment of the motion, not for the
+   whole episode);
+2. a multinomial logistic regression fitted at that time (on the training frames within
+   ``± half`` of it) gives per-action logits ``L_t``;
+3. the evidence accumulates, each time weighted by how much its logits were worth out of
+   fold: ``S_t = sum_{u <= t} q_u L_u`` with ``q_u`` the temperature that made the
+   cross-validated logits of time ``u`` best calibrated (0 where a time says nothing);
+4. the belief is ``softmax(a_t S_t)``, ``a_t`` fitted the same way on the cross-validated
+   ``S_t``: a probability that is right as often as it says, measured on training episodes
+   the model had not seen.
+
+Early decisions (``StoppingRule``) fire once the belief holds ``>= threshold`` for ``k``
+frames; the threshold is the lowest that made the cross-validated early decisions right
+with the target precision (with a Laplace correction for the small sample), or none at all.
+Novelty: the mean squared standardised feature over the episode so far, against the largest
+the training episodes had out of fold at that time, times a margin (Park & Kemp's
+progress-varying likelihood threshold, in its simplest form).
+
+Everything here is numpy arrays in, numpy arrays out; the per-frame step is a few small
+matrix-vector products (bench/run.py, ``readout step``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "velocity_features", "fold_ids",
+           "clopper_pearson"]
+
+ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
+NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
+LAG = 4                       # velocities over LAG processed frames
+_TEMPS = np.r_[0.0, np.geomspace(0.01, 2.0, 40)]
+
+
+def velocity_features(f: np.ndarray) -> np.ndarray:
+    """(T, d) per-frame numbers -> (T, 2d): the numbers and their change over LAG frames."""
+    prev = np.concatenate([np.repeat(f[:1], LAG, 0), f[:-LAG]], 0)[: len(f)]
+    return np.concatenate([f, f - prev], 1)
+
+
+def fold_ids(y: np.ndarray, n_folds: int, seed: int) -> np.ndarray:
+    """Stratified fold index per sequence."""
+    rng = np.random.default_rng(seed)
+    out = np.empty(len(y), int)
+    for c in np.unique(y):
+        idx = rng.permutation(np.flatnonzero(y == c))
+        out[idx] = np.arange(len(idx)) % n_folds
+    return out
+
+
+def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
+    """Exact two-sided (1 - alpha) interval for a binomial proportion k / n."""
+    from scipy.stats import beta
+
+    if n == 0:
+        return 0.0, 1.0
+    lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return lo, hi
+
+
+def _smooth(a: np.ndarray, w: int) -> np.ndarray:
+    """Moving average along axis 0, edges repeated."""
+    if w <= 1 or len(a) < 2:
+        return a
+    k = np.ones(w) / w
+    pad = w // 2
+    ap = np.concatenate([np.repeat(a[:1], pad, 0), a, np.repeat(a[-1:], w - 1 - pad, 0)], 0)
+    flat = ap.reshape(len(ap), -1)
+    out = np.stack([np.convolve(flat[:, j], k, "valid") for j in range(flat.shape[1])], 1)
+    return out.reshape((len(a),) + a.shape[1:])
+
+
+def _log_softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(-1, keepdims=True)
+    return z - np.log(np.exp(z).sum(-1, keepdims=True))
+
+
+def _best_temperature(logits: np.ndarray, y: np.ndarray, penalty: float = 0.0) -> float:
+    """The temperature in [0, 2] that minimises the total log loss of softmax(tau * logits);
+    0 (the logits say nothing) unless it gains more than ``penalty`` nats over the uniform
+    belief (a BIC-like price of one fitted parameter: a time whose out-of-fold logits agree
+    with the labels by chance must not add to the evidence)."""
+    losses = np.array([-_log_softmax(t * logits)[np.arange(len(y)), y].sum() for t in _TEMPS])
+    best = int(np.argmin(losses))
+    return float(_TEMPS[best]) if losses[0] - losses[best] > penalty else 0.0
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, n_classes: int, C: float,
+                 n_iter: int = 25) -> tuple[np.ndarray, np.ndarray]:
+    """L2-penalised multinomial logistic regression by Newton's method: minimises
+    ``C * sum_i -log softmax(W x_i + b)[y_i] + ||W||^2 / 2`` (scikit-learn's convention,
+    intercepts unpenalised). Returns W (A, d), b (A,).
+
+    For the small problems here (about a hundred rows, a few dozen features) this is 30-50x
+    faster than scikit-learn's lbfgs (measured: 0.3 vs 40 ms a fit on this machine) and
+    gives the same optimum (tests/models/test_readout.py compares them).
+    """
+    N, d = X.shape
+    A = n_classes
+    Xb = np.concatenate([X, np.ones((N, 1))], 1)
+    Y = np.zeros((N, A))
+    Y[np.arange(N), y] = 1.0
+    theta = np.zeros((A, d + 1))
+    reg = np.full(d + 1, 1.0 / C)
+    reg[-1] = 1e-8                                  # intercept: unpenalised (a ridge for the solve)
+
+    def loss(th: np.ndarray) -> float:
+        lp = _log_softmax(Xb @ th.T)
+        return float(-(lp * Y).sum() + 0.5 * (reg * th * th).sum())
+
+    f = loss(theta)
+    for _ in range(n_iter):
+        P = np.exp(_log_softmax(Xb @ theta.T))      # (N, A)
+        g = ((P - Y).T @ Xb + reg * theta).ravel()
+        H = np.empty((A, d + 1, A, d + 1))
+        for a in range(A):
+            for c in range(a, A):
+                w = P[:, a] * ((a == c) - P[:, c])
+                blk = (Xb * w[:, None]).T @ Xb
+                H[a, :, c, :] = blk
+                H[c, :, a, :] = blk
+            H[a, :, a, :] += np.diag(reg)
+        H2 = H.reshape(A * (d + 1), A * (d + 1))
+        try:
+            delta = np.linalg.solve(H2 + 1e-10 * np.eye(len(H2)), g).reshape(A, d + 1)
+        except np.linalg.LinAlgError:
+            delta = np.linalg.lstsq(H2, g, rcond=None)[0].reshape(A, d + 1)
+        step = 1.0
+        while step > 1e-4:
+            new = theta - step * delta
+            fn = loss(new)
+            if fn <= f:
+                break
+            step /= 2
+        else:
+            break
+        done = f - fn < 1e-10 * max(1.0, abs(f))
+        theta, f = new, fn
+        if done:
+            break
+    return theta[:, :d], theta[:, d]
+
+
+@dataclass
+class ReadoutState:
+    """What one episode's read-out carries from frame to frame."""
+
+    t: int
+    evidence: np.ndarray        # (A,) S_t
+    novelty_sum: float
+
+
+class TimeReadout:
+    """Per-time standardisation, per-time logistic regressions, weighted accumulation and
+    calibration. ``fit(sequences, y)`` with sequences a list of (T_i, d) arrays (features
+    with velocities) and y integer labels in [0, A)."""
+
+    def __init__(self, *, n_actions: int, C: float = 1.0, half: int = 2, fit_every: int = 4,
+                 smooth: int = 5, n_folds: int = 6, min_sequences: int = 4,
+                 novelty_margin: float = 5.0, evidence_penalty: float = 6.0, stable: bool = True,
+                 sd_floor: float = 0.0, seed: int = 0) -> None:
+        self.n_actions = n_actions
+        self.C = C
+        self.half = half
+        self.fit_every = fit_every
+        self.smooth = smooth
+        self.n_folds = n_folds
+        self.min_sequences = min_sequences
+        self.novelty_margin = novelty_margin
+        self.evidence_penalty = evidence_penalty
+        self.stable = stable
+        self.sd_floor = sd_floor
+        self.seed = seed
+
+    # -- the parts fitted on one set of sequences ---------------------------------------
+    def _fit_core(self, seqs: list[np.ndarray], y: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        A = self.n_actions
+        d = seqs[0].shape[1]
+        lengths = np.array([len(s) for s in seqs])
+        # The time axis runs while enough sequences of every action are still going.
+        per_action = [np.sort(lengths[y == a])[::-1] for a in range(A)]
+        need = min(self.min_sequences, min(len(p) for p in per_action))
+        T = int(min(p[need - 1] for p in per_action))
+        X = np.stack([s[:T] for s in seqs])                       # (N, T, d)
+        mu = _smooth(X.mean(0), self.smooth)
+        # A spread floor from the whole episode: where every training episode looks the same
+        # (the first frames) a new one's tiny difference must not become a huge z-score
+        # (measured: without it, confident wrong decisions in the first frames).
+        floor = self.sd_floor * X.reshape(-1, d).std(0) + 1e-3
+        sd = np.sqrt(_smooth(X.std(0), self.smooth) ** 2 + floor ** 2)
+        Z = np.clip((X - mu) / sd, -ZCLIP, ZCLIP)
+        W = np.zeros((T, A, d))
+        b = np.zeros((T, A))
+        for t0 in range(0, T, self.fit_every):
+            lo, hi = max(0, t0 - self.half), min(T, t0 + self.half + 1)
+            coef, icpt = fit_logistic(Z[:, lo:hi].reshape(-1, d), np.repeat(y, hi - lo), A, self.C)
+            W[t0:t0 + self.fit_every] = coef
+            b[t0:t0 + self.fit_every] = icpt
+        return mu, sd, W, b
+
+    def _weights(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-time weights q (T,) and calibration a (T,) from out-of-fold logits (N, T, A)."""
+        T = L.shape[1]
+        q = np.zeros(T)
+        for t in range(T):
+            if ok[:, t].sum() >= 2:
+                q[t] = _best_temperature(L[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+        q = _smooth(q, self.smooth)
+        S = np.cumsum(np.nan_to_num(L) * q[None, :, None], 1)
+        a = np.zeros(T)
+        for t in range(T):
+            if ok[:, t].sum() >= 2:
+                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+        return q, _smooth(a, self.smooth)
+
+    def _penalty(self, n: int) -> float:
+        return self.evidence_penalty * 0.5 * np.log(max(n, 2))
+
+    @staticmethod
+    def _logits(seq: np.ndarray, mu: np.ndarray, sd: np.ndarray, W: np.ndarray, b: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-time logits (T', A) and novelty scores (T',) of one sequence, T' = min(T_i, T)."""
+        T = min(len(seq), len(mu))
+        z = np.clip((seq[:T] - mu[:T]) / sd[:T], -NCLIP, NCLIP)
+        zc = np.clip(z, -ZCLIP, ZCLIP)
+        return np.einsum("tad,td->ta", W[:T], zc) + b[:T], (z * z).mean(1)
+
+    def fit(self, seqs: list[np.ndarray], y: np.ndarray) -> TimeReadout:
+        y = np.asarray(y, int)
+        A = self.n_actions
+        n_folds = int(max(2, min(self.n_folds, np.bincount(y, minlength=A).min())))
+        folds = fold_ids(y, n_folds, self.seed)
+        self.mu_, self.sd_, self.W_, self.b_ = self._fit_core(seqs, y)
+        T = len(self.mu_)
+        # Out-of-fold logits and novelty scores of every training sequence.
+        L = np.full((len(seqs), T, A), np.nan)
+        nov = np.full((len(seqs), T), np.nan)
+        for f in range(n_folds):
+            tr = np.flatnonzero(folds != f)
+            core = self._fit_core([seqs[i] for i in tr], y[tr])
+            for i in np.flatnonzero(folds == f):
+                li, ni = self._logits(seqs[i], *core)
+                L[i, :len(li)], nov[i, :len(ni)] = li, ni
+        ok = ~np.isnan(L[:, :, 0])
+        self.q_, self.a_ = self._weights(L, ok, y)
+        # Novelty: running mean of the score; threshold = margin x the largest out of fold.
+        run = np.cumsum(np.nan_to_num(nov), 1) / np.arange(1, T + 1)
+        run[~ok] = np.nan
+        self.novelty_threshold_ = self.novelty_margin * _smooth(np.nanmax(run, 0), self.smooth)
+        # Stability selection: a time adds evidence only if most of the fold-wise fits (on
+        # the other folds' out-of-fold logits) find it worth something too.
+        votes = np.zeros(T)
+        for f in range(n_folds):
+            other = folds != f
+            votes += self._weights(L[other], ok[other], y[other])[0] > 0
+        if self.stable:
+            self.q_ = self.q_ * (votes >= n_folds / 2)
+        # What the stopping rule is chosen on: the out-of-fold logits, weighted and calibrated.
+        S = np.cumsum(np.nan_to_num(L) * self.q_[None, :, None], 1)
+        P = np.exp(_log_softmax(self.a_[None, :, None] * S))
+        P[~ok] = np.nan
+        # No belief beyond what N training episodes can show: every action keeps at least
+        # 1 / (A (N + 2)) (Laplace), so "1.000" is never claimed from 24 episodes.
+        self.floor_ = 1.0 / (A * (len(seqs) + 2))
+        P = self.floor_ + (1.0 - A * self.floor_) * P
+        self.oof_proba_ = P
+        self.oof_novelty_ = run
+        return self
+
+    # -- the online step ----------------------------------------------------------------
+    @property
+    def horizon(self) -> int:
+        return len(self.mu_)
+
+    def new_state(self) -> ReadoutState:
+        return ReadoutState(0, np.zeros(self.n_actions), 0.0)
+
+    def step(self, state: ReadoutState, x: np.ndarray | None) -> tuple[np.ndarray, float]:
+        """Advance by one processed frame with features ``x`` (d,), None when missing.
+        Returns the calibrated action posterior (A,) and the episode's novelty ratio
+        (running score / threshold; > 1 is novel). Past the training horizon the evidence
+        stays as it was and the last time's calibration holds."""
+        t = min(state.t, len(self.mu_) - 1)
+        if x is not None and state.t < len(self.mu_):
+            z = np.clip((x - self.mu_[t]) / self.sd_[t], -NCLIP, NCLIP)
+            state.evidence += self.q_[t] * (self.W_[t] @ np.clip(z, -ZCLIP, ZCLIP) + self.b_[t])
+            state.novelty_sum += float(z @ z) / len(z)
+        state.t += 1
+        logits = self.a_[t] * state.evidence
+        p = np.exp(logits - logits.max())
+        p = self.floor_ + (1.0 - len(p) * self.floor_) * p / p.sum()
+        novelty = state.novelty_sum / min(state.t, len(self.mu_)) / self.novelty_threshold_[t]
+        return p, novelty
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"mu": self.mu_, "sd": self.sd_, "W": self.W_, "b": self.b_, "q": self.q_,
+                "a": self.a_, "novelty_threshold": self.novelty_threshold_,
+                "floor": np.array([self.floor_])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], n_actions: int) -> TimeReadout:
+        r = cls(n_actions=n_actions)
+        r.mu_, r.sd_, r.W_, r.b_ = arrays["mu"], arrays["sd"], arrays["W"], arrays["b"]
+        r.q_, r.a_, r.novelty_threshold_ = arrays["q"], arrays["a"], arrays["novelty_threshold"]
+        r.floor_ = float(arrays["floor"][0])
+        if not 0 <= r.floor_ < 1.0 / n_actions:
+            raise ValueError(f"floor {r.floor_} must be in [0, 1/{n_actions})")
+        T, d = r.mu_.shape
+        expected = {"sd": (T, d), "W": (T, n_actions, d), "b": (T, n_actions), "q": (T,),
+                    "a": (T,), "novelty_threshold": (T,)}
+        for name, shape in expected.items():
+            if arrays[name].shape != shape:
+                raise ValueError(f"array {name!r} has shape {arrays[name].shape}, expected {shape}")
+        return r
+
+
+@dataclass(frozen=True)
+class StoppingRule:
+    """Fire when the calibrated belief holds >= threshold for k frames, not before
+    min_frames; ``threshold`` > 1 means never early (only the final decision)."""
+
+    threshold: float
+    k: int = 3
+    min_frames: int = 10
+
+    def first_decision(self, proba: np.ndarray, novelty: np.ndarray | None = None) -> tuple[int, int] | None:
+        """(time index, action) of the first decision on a (T, A) belief trace, or None."""
+        streak, leader = 0, -1
+        for t, p in enumerate(proba):
+            if np.isnan(p[0]):
+                break
+            a = int(np.argmax(p))
+            if p[a] >= self.threshold and (novelty is None or novelty[t] <= 1.0):
+                streak = streak + 1 if a == leader else 1
+                leader = a
+            else:
+                streak, leader = 0, -1
+            if t + 1 >= self.min_frames and streak >= self.k:
+                return t, a
+        return None
+
+    @classmethod
+    def choose(cls, proba: np.ndarray, y: np.ndarray, target: float, *, k: int = 3,
+               min_frames: int = 10) -> tuple[StoppingRule, dict[str, float]]:
+        """The rule (threshold, earliest frame) chosen on cross-validated beliefs (N, T, A):
+        the threshold is never below the target (a calibrated belief of p is right with
+        probability p; lower thresholds that looked right on the training episodes were not
+        on new ones: dev set, 0.6 chosen, 0.59 right before frame 150); among the pairs whose decisions are right with Laplace-corrected precision
+        (right + 1) / (fired + 2) >= target, the one with the most right decisions, each
+        worth more the earlier it comes (1 - t/T); none at all (threshold 2: only the final
+        decision) when no pair qualifies."""
+        N, T = proba.shape[:2]
+        lengths = np.sum(~np.isnan(proba[:, :, 0]), 1)
+        best: tuple[float, StoppingRule, dict[str, float]] | None = None
+        starts = sorted({min_frames, *range(min_frames, T, max(1, T // 16))})
+        for t_min in starts:
+            for thr in np.r_[np.arange(target, 0.99, 0.01), 0.99, 0.995]:
+                rule = cls(float(round(thr, 4)), k, int(t_min))
+                fired = right = 0
+                value = 0.0
+                when = []
+                for i in range(N):
+                    d = rule.first_decision(proba[i])
+                    if d is None:
+                        continue
+                    fired += 1
+                    frac = (d[0] + 1) / lengths[i]
+                    when.append(frac)
+                    if d[1] == y[i]:
+                        right += 1
+                        value += 1.0 - frac
+                if not fired or (right + 1) / (fired + 2) < target:
+                    continue
+                if best is None or value > best[0] + 1e-12:
+                    lo, hi = clopper_pearson(right, fired)
+                    best = (value, rule, {"precision": right / fired, "precision_low": lo,
+                                          "precision_high": hi, "fired": fired / N, "right": right,
+                                          "n_fired": fired, "earliness": float(np.mean(when)), "n": N})
+        if best is None:
+            return cls(2.0, k, min_frames), {"precision": float("nan"), "fired": 0.0, "n_fired": 0,
+                                             "right": 0, "earliness": 1.0, "n": N,
+                                             "precision_low": 0.0, "precision_high": 1.0}
+        return best[1], best[2]
