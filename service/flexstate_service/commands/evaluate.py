@@ -7,7 +7,9 @@ from pathlib import Path
 
 from flexstate_service.commands._common import add_model_flags, config_from_args, load_sequences
 
-HELP = "evaluate the method on a dataset with the paper's repeated random splits (Table I, Fig. 4/7/9)"
+HELP = ("evaluate on a dataset with the paper's repeated random splits: --method flex (default) compares "
+        "flexstate's method with the paper's on the same splits (early decisions, accuracy vs earliness); "
+        "--method paper gives the paper's report (Table I, Fig. 4/7/9)")
 
 
 def _grid(values: list[str]) -> list[tuple[int, int]]:
@@ -28,9 +30,14 @@ def _grid(values: list[str]) -> list[tuple[int, int]]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", type=Path, metavar="DATA", help="dataset folder DATA/<action>/<sequence>")
     add_model_flags(p)
-    p.add_argument("--repeats", type=int, default=100, help="random splits (default 100, as the paper)")
+    p.add_argument("--repeats", type=int, default=None,
+                   help="random splits (default: 100 with --method paper, as the paper; 20 with --method flex)")
     p.add_argument("--train-per-class", type=int, default=6,
-                   help="training sequences per action in each split (default 6)")
+                   help="training sequences per action in each split (default 6; the issue-11 protocol on "
+                        "the dev set is 12)")
+    p.add_argument("--deadline", default=None, metavar="FRAME|PCT%",
+                   help="--method flex: 'decided right by' this source frame, or this share of each "
+                        "sequence (e.g. 75%%) (default: frame 264 for --preset dynamic, 75%% for static)")
     p.add_argument("--grid", nargs="+", default=None, metavar="AXIS=LIST",
                    help="e.g. --grid R=9,11,13 Q=3,5,7,9 (default: the preset's R and Q)")
     p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
@@ -50,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
     )
     from flexstate_service.commands._common import progress_bar
 
+    if args.method == "flex":
+        return _run_flex(args)
     cfg = config_from_args(args)
+    if args.repeats is None:
+        args.repeats = 100
     if args.repeats < 1:
         raise ConfigError(f"--repeats {args.repeats}: must be >= 1")
     if args.train_per_class < 1:
@@ -80,5 +91,67 @@ def run(args: argparse.Namespace) -> int:
                          title=args.title or f"flexstate evaluation of {args.data}", paper=paper)
     print(markdown_table(ev, paper))
     print(f"\n{probe_summary(ev)}")
+    print(f"\nwrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _deadline(value: str | None, preset: str) -> tuple[int | None, float | None]:
+    from flexstate.errors import ConfigError
+
+    if value is None:
+        return (264, None) if preset == "dynamic" else (None, 0.75)
+    try:
+        if value.endswith("%"):
+            frac = float(value[:-1]) / 100
+            if not 0 < frac <= 1:
+                raise ValueError
+            return None, frac
+        frame = int(value)
+        if frame < 0:
+            raise ValueError
+        return frame, None
+    except ValueError:
+        raise ConfigError(f"--deadline {value!r}: a source frame (e.g. 264) or a share (e.g. 75%)") from None
+
+
+def _run_flex(args: argparse.Namespace) -> int:
+    """flexstate's method beside the paper's (at the preset's R, Q), on the same splits."""
+    from flexstate.classify import extract_features
+    from flexstate.data import find_dataset
+    from flexstate.early import compare, comparison_table, flex_numbers, write_comparison
+    from flexstate.errors import ConfigError, DatasetError
+    from flexstate_service.commands._common import flex_config_from_args, progress_bar
+
+    if args.grid:
+        raise ConfigError("--grid: the paper method's (R, Q) grid; add --method paper")
+    fcfg = flex_config_from_args(args)
+    pcfg = config_from_args(args)          # the preset's R, Q (paper-only flags refused above)
+    if args.repeats is None:
+        args.repeats = 20
+    if args.repeats < 1:
+        raise ConfigError(f"--repeats {args.repeats}: must be >= 1")
+    if args.train_per_class < 2:
+        raise ConfigError(f"--train-per-class {args.train_per_class}: the flex method needs at least 2")
+    deadline_frame, deadline_fraction = _deadline(args.deadline, args.preset)
+    ds = find_dataset(args.data)
+    short = {a: n for a, n in ds.counts().items() if n <= args.train_per_class}
+    if short:
+        raise DatasetError(f"{args.data}: actions {short} have no sequence left for testing with "
+                           f"--train-per-class {args.train_per_class}")
+    frames, numbers = load_sequences([s.path for s in ds.sequences], fcfg.stride)
+    with progress_bar(len(frames), "silhouettes") as bar:
+        nums = flex_numbers(frames, fcfg, progress=bar.update)
+    with progress_bar(len(frames), "shape contexts") as bar:
+        feats = extract_features(frames, pcfg, frame_numbers=numbers, progress=bar.update)
+    del frames
+    with progress_bar(args.repeats, "splits", unit="split") as bar:
+        c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
+                    frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,
+                    seed=pcfg.seed, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
+                    progress=bar.update)
+    c.meta["data"] = str(args.data)
+    c.meta["preset"] = args.preset
+    paths = write_comparison(c, args.out, title=args.title or f"flexstate's method beside the paper's on {args.data}")
+    print(comparison_table(c))
     print(f"\nwrote {', '.join(str(p) for p in paths.values())}")
     return 0
