@@ -315,8 +315,11 @@ def _floats(values: Any) -> list[float]:
 def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: int, t_publish_ns: int,
                missing: bool, map_state: int, state_posterior: Any, actions: Any, log_likelihood: Any,
                posterior: Any, decision: dict[str, Any] | None = None, t_receive_ns: int | None = None,
-               n_processed: int | None = None) -> dict[str, Any]:
-    """The belief after one processed frame (a dict; ``pack`` it to send)."""
+               n_processed: int | None = None, novel: bool | None = None,
+               model_id: str | None = None) -> dict[str, Any]:
+    """The belief after one processed frame (a dict; ``pack`` it to send). ``novel``: the
+    episode so far is unlike every training episode (flex method); ``model_id``: the model
+    that made it."""
     msg: dict[str, Any] = {
         "v": VERSION, "cam": cam, "episode": episode, "frame": int(frame), "seq": int(seq),
         "t_capture_ns": int(t_capture_ns), "t_publish_ns": int(t_publish_ns), "missing": bool(missing),
@@ -328,6 +331,10 @@ def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: in
         msg["t_receive_ns"] = int(t_receive_ns)
     if n_processed is not None:
         msg["n_processed"] = int(n_processed)
+    if novel is not None:
+        msg["novel"] = bool(novel)
+    if model_id is not None:
+        msg["model_id"] = str(model_id)
     return msg
 
 
@@ -387,13 +394,14 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
             raise WireError(f"belief: decision={decision!r} must be null or a map")
         _optional(decision, "belief: decision", action=lambda x: isinstance(x, str),
                   probability=_is_number, frame=_is_int)
+    _optional(msg, "belief", novel=lambda x: isinstance(x, bool), model_id=lambda x: isinstance(x, str))
     return msg
 
 
 def decision_msg(*, cam: str, episode: str, kind: str, action: str | None, probability: float | None,
                  posterior: dict[str, float], frame: int | None, first_frame: int | None, n_processed: int,
                  t_capture_ns: int | None, t_publish_ns: int, reason: str,
-                 label: str | None = None) -> dict[str, Any]:
+                 label: str | None = None, model_id: str | None = None) -> dict[str, Any]:
     """An early or final decision. ``latency_ms`` is computed here (publish - capture)."""
     if kind not in ("early", "final"):
         raise WireError(f"decision: kind={kind!r} must be 'early' or 'final'")
@@ -410,6 +418,8 @@ def decision_msg(*, cam: str, episode: str, kind: str, action: str | None, proba
     }
     if label is not None:
         msg["label"] = str(label)
+    if model_id is not None:
+        msg["model_id"] = str(model_id)
     return msg
 
 
@@ -426,7 +436,8 @@ def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise WireError(f"decision: posterior={posterior!r} must map action names to probabilities")
     _probabilities(list(posterior.values()), "decision: posterior")
     _optional(msg, "decision", probability=_is_number, latency_ms=_is_number, frame=_is_int,
-              first_frame=_is_int, t_capture_ns=_is_int, label=lambda x: isinstance(x, str))
+              first_frame=_is_int, t_capture_ns=_is_int, label=lambda x: isinstance(x, str),
+              model_id=lambda x: isinstance(x, str))
     return msg
 
 

@@ -97,9 +97,9 @@ class PaperEpisode:
     random generator (seeded by the model's seed, so an episode's key points do not depend
     on what came before it), the forward filter and the early-decision rule."""
 
-    def __init__(self, model: FlexModel) -> None:
+    def __init__(self, model: FlexModel, seed: int | None = None) -> None:
         self.model = model
-        self.rng = np.random.default_rng(model.config.seed)
+        self.rng = np.random.default_rng(model.config.seed if seed is None else seed)
         self.filter = model.new_filter()
         self.rule = model.new_decision_rule()
         self._last: Any = None
@@ -170,8 +170,8 @@ class FlexModel:
         fs = self.meta.get("frame_shape")
         return (int(fs[0]), int(fs[1])) if fs else None
 
-    def new_episode(self) -> PaperEpisode:
-        return PaperEpisode(self)
+    def new_episode(self, seed: int | None = None) -> PaperEpisode:
+        return PaperEpisode(self, seed)
 
     @property
     def model_id(self) -> str:

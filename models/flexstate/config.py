@@ -180,7 +180,7 @@ class FlexConfig:
     smooth: int = 5                 # moving average (frames) over the per-time parameters
     n_folds: int = 6                # cross-validation folds for weights, calibration, rule
     evidence_penalty: float = 6.0   # nats (x 0.5 log N) a time must gain to add evidence
-    novelty_margin: float = 5.0     # novel: running feature deviation > margin x training max
+    novelty_margin: float = 4.0     # novel: running feature deviation > margin x its training median
     target_precision: float = 0.9   # early decisions must be right this often (cross-validated)
     k: int = 3                      # frames the belief must hold above the threshold
     min_frames: int = 10            # no early decision before this many processed frames

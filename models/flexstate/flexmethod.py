@@ -63,7 +63,7 @@ class FlexEpisode:
         fired = None
         if self.decision is None and not self._novel:
             a = int(np.argmax(p))
-            if p[a] >= rule.threshold:
+            if p[a] >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
                 self._streak = self._streak + 1 if a == self._leader else 1
                 self._leader = a
             else:
@@ -145,7 +145,8 @@ class FlexMethodModel:
         fs = self.meta.get("frame_shape")
         return (int(fs[0]), int(fs[1])) if fs else None
 
-    def new_episode(self) -> FlexEpisode:
+    def new_episode(self, seed: int | None = None) -> FlexEpisode:
+        """``seed`` is accepted for the interface; this method draws no random numbers."""
         return FlexEpisode(self)
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
@@ -172,6 +173,9 @@ class FlexMethodModel:
         if np.bincount(y, minlength=len(actions)).min() < 2:
             raise DatasetError("every action needs at least two training sequences "
                                f"(have {dict(zip(actions, np.bincount(y, minlength=len(actions)).tolist()))})")
+        meta = dict(meta or {})
+        if sequences:   # as classify.fit_model: frames of another size are refused later
+            meta.setdefault("frame_shape", [int(s) for s in np.shape(sequences[0])[1:3]])
         polarities = POLARITIES if config.polarity == "auto" else (config.polarity,)
         numbers: dict[str, list[np.ndarray]] = {p: [] for p in polarities}
         for s in sequences:

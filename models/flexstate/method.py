@@ -98,7 +98,8 @@ class Method(Protocol):
     @property
     def frame_shape(self) -> tuple[int, int] | None: ...
 
-    def new_episode(self) -> EpisodeReader: ...
+    def new_episode(self, seed: int | None = None) -> EpisodeReader:
+        """A fresh episode; ``seed`` overrides the model's for methods that draw random numbers."""
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None
                         ) -> ClassifyResult: ...

@@ -37,6 +37,7 @@ __all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "veloc
            "clopper_pearson"]
 
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
+NOVELTY_FLOOR = 0.25          # novelty's spread floor, as a share of the whole-episode spread
 NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
 LAG = 4                       # velocities over LAG processed frames
 _TEMPS = np.r_[0.0, np.geomspace(0.01, 2.0, 40)]
@@ -168,8 +169,8 @@ class TimeReadout:
 
     def __init__(self, *, n_actions: int, C: float = 1.0, half: int = 2, fit_every: int = 4,
                  smooth: int = 5, n_folds: int = 6, min_sequences: int = 4,
-                 novelty_margin: float = 5.0, evidence_penalty: float = 6.0, stable: bool = True,
-                 sd_floor: float = 0.0, seed: int = 0) -> None:
+                 novelty_margin: float = 4.0, evidence_penalty: float = 6.0, stable: bool = True,
+                 seed: int = 0) -> None:
         self.n_actions = n_actions
         self.C = C
         self.half = half
@@ -180,7 +181,6 @@ class TimeReadout:
         self.novelty_margin = novelty_margin
         self.evidence_penalty = evidence_penalty
         self.stable = stable
-        self.sd_floor = sd_floor
         self.seed = seed
 
     # -- the parts fitted on one set of sequences ---------------------------------------
@@ -198,8 +198,12 @@ class TimeReadout:
         # A spread floor from the whole episode: where every training episode looks the same
         # (the first frames) a new one's tiny difference must not become a huge z-score
         # (measured: without it, confident wrong decisions in the first frames).
-        floor = self.sd_floor * X.reshape(-1, d).std(0) + 1e-3
-        sd = np.sqrt(_smooth(X.std(0), self.smooth) ** 2 + floor ** 2)
+        spread = _smooth(X.std(0), self.smooth)
+        sd = np.sqrt(spread ** 2 + 1e-6)
+        # Novelty is judged against a spread floored by the whole episode's (a quarter of
+        # it): where every training episode looks the same (the first frames, an empty
+        # change mask) any new episode would otherwise look infinitely strange.
+        nsd = np.sqrt(spread ** 2 + (NOVELTY_FLOOR * X.reshape(-1, d).std(0)) ** 2 + 1e-6)
         Z = np.clip((X - mu) / sd, -ZCLIP, ZCLIP)
         W = np.zeros((T, A, d))
         b = np.zeros((T, A))
@@ -208,7 +212,7 @@ class TimeReadout:
             coef, icpt = fit_logistic(Z[:, lo:hi].reshape(-1, d), np.repeat(y, hi - lo), A, self.C)
             W[t0:t0 + self.fit_every] = coef
             b[t0:t0 + self.fit_every] = icpt
-        return mu, sd, W, b
+        return mu, sd, W, b, nsd
 
     def _weights(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-time weights q (T,) and calibration a (T,) from out-of-fold logits (N, T, A)."""
@@ -229,20 +233,20 @@ class TimeReadout:
         return self.evidence_penalty * 0.5 * np.log(max(n, 2))
 
     @staticmethod
-    def _logits(seq: np.ndarray, mu: np.ndarray, sd: np.ndarray, W: np.ndarray, b: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def _logits(seq: np.ndarray, mu: np.ndarray, sd: np.ndarray, W: np.ndarray, b: np.ndarray,
+                nsd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-time logits (T', A) and novelty scores (T',) of one sequence, T' = min(T_i, T)."""
         T = min(len(seq), len(mu))
-        z = np.clip((seq[:T] - mu[:T]) / sd[:T], -NCLIP, NCLIP)
-        zc = np.clip(z, -ZCLIP, ZCLIP)
-        return np.einsum("tad,td->ta", W[:T], zc) + b[:T], (z * z).mean(1)
+        zc = np.clip((seq[:T] - mu[:T]) / sd[:T], -ZCLIP, ZCLIP)
+        zn = np.clip((seq[:T] - mu[:T]) / nsd[:T], -NCLIP, NCLIP)
+        return np.einsum("tad,td->ta", W[:T], zc) + b[:T], (zn * zn).mean(1)
 
     def fit(self, seqs: list[np.ndarray], y: np.ndarray) -> TimeReadout:
         y = np.asarray(y, int)
         A = self.n_actions
         n_folds = int(max(2, min(self.n_folds, np.bincount(y, minlength=A).min())))
         folds = fold_ids(y, n_folds, self.seed)
-        self.mu_, self.sd_, self.W_, self.b_ = self._fit_core(seqs, y)
+        self.mu_, self.sd_, self.W_, self.b_, self.nsd_ = self._fit_core(seqs, y)
         T = len(self.mu_)
         # Out-of-fold logits and novelty scores of every training sequence.
         L = np.full((len(seqs), T, A), np.nan)
@@ -255,10 +259,14 @@ class TimeReadout:
                 L[i, :len(li)], nov[i, :len(ni)] = li, ni
         ok = ~np.isnan(L[:, :, 0])
         self.q_, self.a_ = self._weights(L, ok, y)
-        # Novelty: running mean of the score; threshold = margin x the largest out of fold.
+        # Novelty: running mean of the score; threshold = margin x its median out of fold (the
+        # largest is a poor anchor with a few dozen episodes: one odd training episode, or the
+        # harsher fits of small folds, moved it by 2x on the synthetic sets), capped at half
+        # the largest score there is: a threshold beyond reach would flag nothing.
         run = np.cumsum(np.nan_to_num(nov), 1) / np.arange(1, T + 1)
         run[~ok] = np.nan
-        self.novelty_threshold_ = self.novelty_margin * _smooth(np.nanmax(run, 0), self.smooth)
+        self.novelty_threshold_ = np.minimum(self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth),
+                                             NCLIP ** 2 / 2)
         # Stability selection: a time adds evidence only if most of the fold-wise fits (on
         # the other folds' out-of-fold logits) find it worth something too.
         votes = np.zeros(T)
@@ -294,9 +302,10 @@ class TimeReadout:
         stays as it was and the last time's calibration holds."""
         t = min(state.t, len(self.mu_) - 1)
         if x is not None and state.t < len(self.mu_):
-            z = np.clip((x - self.mu_[t]) / self.sd_[t], -NCLIP, NCLIP)
-            state.evidence += self.q_[t] * (self.W_[t] @ np.clip(z, -ZCLIP, ZCLIP) + self.b_[t])
-            state.novelty_sum += float(z @ z) / len(z)
+            dev = x - self.mu_[t]
+            state.evidence += self.q_[t] * (self.W_[t] @ np.clip(dev / self.sd_[t], -ZCLIP, ZCLIP) + self.b_[t])
+            zn = np.clip(dev / self.nsd_[t], -NCLIP, NCLIP)
+            state.novelty_sum += float(zn @ zn) / len(zn)
         state.t += 1
         logits = self.a_[t] * state.evidence
         p = np.exp(logits - logits.max())
@@ -306,7 +315,7 @@ class TimeReadout:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"mu": self.mu_, "sd": self.sd_, "W": self.W_, "b": self.b_, "q": self.q_,
-                "a": self.a_, "novelty_threshold": self.novelty_threshold_,
+                "a": self.a_, "novelty_threshold": self.novelty_threshold_, "novelty_sd": self.nsd_,
                 "floor": np.array([self.floor_])}
 
     @classmethod
@@ -315,10 +324,11 @@ class TimeReadout:
         r.mu_, r.sd_, r.W_, r.b_ = arrays["mu"], arrays["sd"], arrays["W"], arrays["b"]
         r.q_, r.a_, r.novelty_threshold_ = arrays["q"], arrays["a"], arrays["novelty_threshold"]
         r.floor_ = float(arrays["floor"][0])
+        r.nsd_ = arrays["novelty_sd"]
         if not 0 <= r.floor_ < 1.0 / n_actions:
             raise ValueError(f"floor {r.floor_} must be in [0, 1/{n_actions})")
         T, d = r.mu_.shape
-        expected = {"sd": (T, d), "W": (T, n_actions, d), "b": (T, n_actions), "q": (T,),
+        expected = {"sd": (T, d), "novelty_sd": (T, d), "W": (T, n_actions, d), "b": (T, n_actions), "q": (T,),
                     "a": (T,), "novelty_threshold": (T,)}
         for name, shape in expected.items():
             if arrays[name].shape != shape:

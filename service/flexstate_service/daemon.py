@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from flexstate.errors import ConfigError, FlexstateError
+from flexstate.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
@@ -132,15 +133,15 @@ class ZenohSink:
 class Daemon:
     """``flexstate serve``: build everything from a ServiceConfig and a loaded model."""
 
-    def __init__(self, cfg: ServiceConfig, model: Any, model_path: str | Path) -> None:
+    def __init__(self, cfg: ServiceConfig, model: Method, model_path: str | Path) -> None:
         self.cfg = cfg
         self.model = model
         self.model_path = str(model_path)
         self.keys = Keys(cfg.prefix, cfg.cam)
         shape = cfg.frame_shape or tuple(model.meta.get("frame_shape") or DEFAULT_FRAME_SHAPE)
         self.frame_shape = (int(shape[0]), int(shape[1]))
-        self.stride = cfg.stride or int(model.config.stride)
-        self.seed = cfg.seed if cfg.seed is not None else int(model.config.seed)
+        self.stride = cfg.stride or model.stride
+        self.seed = cfg.seed if cfg.seed is not None else model.seed
         self.ring = FrameRing(cfg.ring_capacity, self.frame_shape)
         self.ingest_counters = IngestCounters()
         self.ingest = Ingest(self.ring, self.ingest_counters)
@@ -161,6 +162,8 @@ class Daemon:
         d = self.cfg.to_dict()
         d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
                  seed=self.seed, episodes=self.cfg.episode_mode, **self.zenoh_effective)
+        # What the model says of its own decisions (flex: cross-validated on its training data).
+        d.update(method=self.model.method, estimates=self.model.meta.get("estimates"))
         return d
 
     def status(self) -> dict[str, Any]:
@@ -221,10 +224,11 @@ class Daemon:
         frame = np.full((h, w), 40, np.uint8)
         cv2.ellipse(frame, (w // 2, h // 2), (max(w // 4, 2), max(h // 3, 2)), 15, 0, 360, 200, -1)
         frames = np.repeat(frame[None], max(self.cfg.batch, 1), axis=0)
-        log_em, missing = self.model.frame_log_emissions(frames, np.random.default_rng(0))
-        filt = self.model.new_filter()
-        for e, m in zip(log_em, missing, strict=True):
-            filt.step(None if m else e)
+        reader = self.model.new_episode(0)
+        evidence, missing = reader.evidence(frames)
+        for j, m in enumerate(missing):
+            reader.step(None if m else evidence[j], j)
+        reader.final(len(missing))
         return time.perf_counter() - t0
 
     def run(self, args: Any = None) -> int:

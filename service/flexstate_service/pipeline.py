@@ -27,6 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from flexstate.method import EpisodeReader, Method
 from flexstate_clients import wire
 from flexstate_service.logs import RateLimitedLog
 from flexstate_service.ring import FrameRing
@@ -70,9 +71,7 @@ class Episode:
     id: str
     label: str | None
     origin: str
-    rng: np.random.Generator
-    filter: Any
-    rule: Any
+    reader: EpisodeReader        # the method's online state for this episode
     first_seq: int | None = None
     n_frames: int = 0            # source frames of this episode taken from the ring, in order
     n_processed: int = 0
@@ -86,7 +85,7 @@ class Episode:
     def summary(self) -> dict[str, Any]:
         return {"id": self.id, "label": self.label, "origin": self.origin, "first_frame": self.first_seq,
                 "frames": self.n_frames, "n_processed": self.n_processed,
-                "decision": None if self.rule.decision is None else self.rule.decision.action}
+                "decision": None if self.reader.decision is None else self.reader.decision.action}
 
 
 class MotionDetector:
@@ -113,7 +112,7 @@ class Pipeline:
     episode_mode : "control" | "source" | "motion"; motion thresholds as in ServiceConfig.
     """
 
-    def __init__(self, model: Any, ring: FrameRing, inbox: ControlInbox, ingest_counters: IngestCounters,
+    def __init__(self, model: Method, ring: FrameRing, inbox: ControlInbox, ingest_counters: IngestCounters,
                  sink: Sink, *, cam: str, stride: int, batch: int = 8, seed: int = 0,
                  episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
                  still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
@@ -141,6 +140,7 @@ class Pipeline:
         self.monotonic = monotonic  # every wait and grace window (the frames' arrival stamps)
         self._grace_ns = int(control_grace_s * 1e9)
         self.actions = list(model.actions)
+        self.model_id = model.model_id
         self.counters = PipelineCounters()
         self.episode: Episode | None = None
         self.last_seq: int | None = None      # across the stream; reset by a start
@@ -256,7 +256,7 @@ class Pipeline:
             self._t_first = time.monotonic()
         c = self.counters
         try:
-            log_em, missing = self.model.frame_log_emissions(self._batch[:n], ep.rng)
+            evidence, missing = ep.reader.evidence(self._batch[:n])
         except Exception as exc:  # noqa: BLE001 - a frame the core cannot take must not end the service
             c.bad_model += n
             _rl(logging.ERROR, "features_failed", "model_error", episode=ep.id, frames=n,
@@ -264,14 +264,14 @@ class Pipeline:
             return
         for j in range(n):
             miss = bool(missing[j])
-            step = ep.filter.step(None if miss else log_em[j])
             seq = int(self._bseq[j])
+            step = ep.reader.step(None if miss else evidence[j], seq)
             ep.n_processed += 1
             ep.last_step, ep.last_seq, ep.last_t_capture_ns = step, seq, int(self._btc[j])
-            fired = ep.rule.update(step.posterior, seq)
+            fired = step.fired
             c.processed += 1
             c.missing += miss
-            d = ep.rule.decision
+            d = ep.reader.decision
             # t_receive_ns on the wire is a wall-clock time: the publish time less the time
             # the frame spent here (monotonic), so the two agree even across a clock step.
             t_pub = self.clock()
@@ -282,7 +282,7 @@ class Pipeline:
                 state_posterior=step.state_posterior, actions=self.actions,
                 log_likelihood=step.log_likelihood, posterior=step.posterior,
                 decision=None if d is None else {"action": d.action, "probability": d.probability, "frame": d.frame},
-                t_receive_ns=t_rx, n_processed=ep.n_processed)
+                t_receive_ns=t_rx, n_processed=ep.n_processed, novel=step.novel, model_id=self.model_id)
             self.sink.belief(belief, wire.pack(belief))
             c.published += 1
             if fired is not None:
@@ -319,8 +319,7 @@ class Pipeline:
     def _open(self, episode_id: str, label: str | None, origin: str, t_ns: int | None = None) -> None:
         m = self.model
         self.episode = Episode(id=episode_id, label=label, origin=origin,
-                               rng=np.random.default_rng(self.seed), filter=m.new_filter(),
-                               rule=m.new_decision_rule(), start_t_ns=t_ns)
+                               reader=m.new_episode(self.seed), start_t_ns=t_ns)
         self.last_seq = None  # a publisher may restart seq at 0 for every sequence
         self.counters.episodes += 1
         _episode_log.limited(logging.INFO, "episode_start", "episode_start", episode=episode_id,
@@ -334,12 +333,13 @@ class Pipeline:
             return
         self.episode = None
         step = ep.last_step
-        if step is None:
+        final = ep.reader.final(ep.last_seq)
+        if step is None or final is None:
             self._decide(ep, "final", reason, None, None, None, None, None)
         else:
-            a = int(np.argmax(step.posterior))
-            self._decide(ep, "final", reason, step.posterior, self.actions[a], float(step.posterior[a]),
-                         ep.last_seq, ep.last_t_capture_ns)
+            # An episode unlike every training episode ends with action "unknown", reason "novel".
+            self._decide(ep, "final", "novel" if final.reason == "novel" else reason, step.posterior,
+                         final.action, final.probability, ep.last_seq, ep.last_t_capture_ns)
 
     def _decide(self, ep: Episode, kind: str, reason: str, posterior: np.ndarray | None, action: str | None,
                 probability: float | None, frame: int | None, t_capture_ns: int | None) -> None:
@@ -347,7 +347,8 @@ class Pipeline:
         msg = wire.decision_msg(cam=self.cam, episode=ep.id, kind=kind, action=action, probability=probability,
                                 posterior=post, frame=frame, first_frame=ep.first_seq,
                                 n_processed=ep.n_processed, t_capture_ns=t_capture_ns,
-                                t_publish_ns=self.clock(), reason=reason, label=ep.label)
+                                t_publish_ns=self.clock(), reason=reason, label=ep.label,
+                                model_id=self.model_id)
         self.sink.decision(msg, wire.pack(msg))
         self.counters.decisions += 1
         _episode_log.limited(logging.INFO, "decision", "decision", episode=ep.id, kind=kind, reason=reason,

@@ -14,11 +14,13 @@ import cv2
 import numpy as np
 
 from flexstate.classify import FlexModel, fit_model
-from flexstate.config import DecisionConfig, FeatureConfig, ModelConfig
+from flexstate.config import DecisionConfig, FeatureConfig, FlexConfig, ModelConfig
+from flexstate.flexmethod import FlexMethodModel
 from flexstate.data import write_video as _write_video
 from flexstate.persist import save_model
 
-__all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence", "write_video", "train_tiny_model"]
+__all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "TINY_FLEX", "ellipse_sequence", "write_video",
+           "train_tiny_model", "train_tiny_flex_model"]
 
 ACTIONS = ("heighten", "widen")
 SHAPE = (64, 64)
@@ -28,6 +30,9 @@ TINY_CONFIG = ModelConfig(
     features=FeatureConfig(n_keypoints=32, min_edge_points=16),
     decision=DecisionConfig(threshold=0.9, k=3, min_frames=4),
 )
+
+
+TINY_FLEX = FlexConfig(stride=2, n_folds=6, min_frames=4, evidence_penalty=1.0)
 
 
 def ellipse_sequence(action: str, n_frames: int = 40, seed: int = 0,
@@ -71,6 +76,16 @@ def train_tiny_model(path: str | Path | None = None, config: ModelConfig = TINY_
     seqs, labels = train_sequences()
     strided = [s[:: config.stride] for s in seqs]
     model = fit_model(strided, labels, config)
+    if path is not None:
+        save_model(model, path)
+    return model
+
+
+def train_tiny_flex_model(path: str | Path | None = None, config: FlexConfig = TINY_FLEX) -> FlexMethodModel:
+    """The same data, flexstate's own method; saved to ``path`` if given."""
+    seqs, labels = train_sequences(n_per_action=6)
+    model = FlexMethodModel.fit([s[:: config.stride] for s in seqs], labels, config,
+                                meta={"frame_shape": list(SHAPE)})
     if path is not None:
         save_model(model, path)
     return model

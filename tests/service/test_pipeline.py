@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from synthetic import SHAPE, ellipse_sequence, train_tiny_model
+from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
 
 from flexstate_clients import wire
 from flexstate_service.pipeline import Pipeline
@@ -80,6 +80,50 @@ def test_beliefs_match_the_offline_model_at_any_batch_size(model, batch: int) ->
     assert final["action"] == want.action and final["posterior"] == pytest.approx(want.posterior, rel=1e-9)
     c = rig.counters_add_up()
     assert c["processed"] == 15 and c["decimated"] == 15 and c["pending"] == 0
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
+    """The daemon's path (batched evidence, one step a frame) gives flexstate's own method
+    exactly what ``classify`` gives, early and final decisions included."""
+    model = train_tiny_flex_model()
+    for action, seed in (("widen", 31), ("heighten", 32)):
+        frames = ellipse_sequence(action, 40, seed=seed)
+        rig = Rig(model, batch=batch, stride=model.stride)
+        rig.inbox.offer("start", "e", action)
+        rig.push(frames)
+        rig.inbox.offer("end", "e")
+        rig.run()
+        want = model.classify_frames(frames[:: model.stride])
+        np.testing.assert_allclose([b["posterior"] for b in rig.sink.beliefs], want.trace, rtol=1e-12)
+        assert all(b["model_id"] == model.model_id and b["novel"] is False for b in rig.sink.beliefs)
+        (final,) = rig.sink.finals()
+        assert final["action"] == want.action == action and final["model_id"] == model.model_id
+        early = [d for d in rig.sink.decisions if d["kind"] == "early"]
+        if want.decision is None:
+            assert early == []
+        else:
+            assert [(d["action"], d["frame"]) for d in early] == [(want.decision.action, want.decision.frame)]
+            assert early[0]["probability"] == pytest.approx(want.decision.probability)
+
+
+def test_a_novel_episode_ends_unknown(model) -> None:
+    """An episode of an action the model never saw (a small square sliding along the top, not
+    an ellipse deforming in the middle) ends with action "unknown", reason "novel". (An early
+    decision may come first: the flag needs its frames of evidence, and on this tiny training
+    set the first frames' threshold is high.)"""
+    flex = train_tiny_flex_model()
+    square = np.zeros((40, *SHAPE), np.uint8)
+    for t in range(40):
+        square[t, 5:15, 2 + t:12 + t] = 200
+    rig = Rig(flex, stride=flex.stride)
+    rig.inbox.offer("start", "e")
+    rig.push(square)
+    rig.inbox.offer("end", "e")
+    rig.run()
+    (final,) = rig.sink.finals()
+    assert final["action"] == "unknown" and final["reason"] == "novel"
+    assert rig.sink.beliefs[-1]["novel"] is True and rig.sink.beliefs[0]["novel"] is False
 
 
 def test_control_events_are_ordered_by_sender_time(model) -> None:
@@ -200,10 +244,17 @@ class _Flaky:
     def __getattr__(self, name: str):
         return getattr(self._m, name)
 
-    def frame_log_emissions(self, frames, rng):
-        if (frames[:, 0, 0] == 1).any():
-            raise FloatingPointError("synthetic failure")
-        return self._m.frame_log_emissions(frames, rng)
+    def new_episode(self, seed=None):
+        reader = self._m.new_episode(seed)
+        evidence = reader.evidence
+
+        def flaky(frames):
+            if (frames[:, 0, 0] == 1).any():
+                raise FloatingPointError("synthetic failure")
+            return evidence(frames)
+
+        reader.evidence = flaky
+        return reader
 
 
 def test_a_failing_feature_batch_is_counted_and_the_episode_goes_on(model) -> None:
@@ -228,7 +279,7 @@ def test_a_failing_feature_batch_is_counted_and_the_episode_goes_on(model) -> No
 _CLOCK_STEP_SCRIPT = r"""
 import json, sys, time
 sys.path.insert(0, sys.argv[1])
-from synthetic import SHAPE, ellipse_sequence, train_tiny_model
+from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
 model = train_tiny_model()
 frames = ellipse_sequence("widen", 60, seed=14)
 
