@@ -124,8 +124,11 @@ def _run_flex(args: argparse.Namespace) -> int:
 
     if args.grid:
         raise ConfigError("--grid: the paper method's (R, Q) grid; add --method paper")
-    fcfg = flex_config_from_args(args)
-    pcfg = config_from_args(args)          # the preset's R, Q (paper-only flags refused above)
+    # The paper's flags (-M, -K, -R, -Q, ...) set the paper side of the comparison (default:
+    # the preset's); the shared ones (--stride, --seed) both.
+    paper_only = ("keypoints", "shapemes", "states", "components", "pseudo_count", "learned_prior")
+    fcfg = flex_config_from_args(argparse.Namespace(**{**vars(args), **{f: None for f in paper_only}}))
+    pcfg = config_from_args(args)
     if args.repeats is None:
         args.repeats = 20
     if args.repeats < 1:
