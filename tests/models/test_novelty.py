@@ -1,0 +1,51 @@
+"""Novelty: a flex model says "unknown" for an action it never saw, and not for the ones it did."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from motion_synth import MOTIONS, make_motion, make_novel
+
+from flexstate.config import FlexConfig
+from flexstate.flexmethod import FlexMethodModel
+from flexstate.method import UNKNOWN
+
+FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0)
+
+
+@pytest.fixture(scope="module")
+def model():
+    rng = np.random.default_rng(0)
+    train = [make_motion(a, rng, 30) for a in MOTIONS for _ in range(10)]
+    return FlexMethodModel.fit(train, [a for a in MOTIONS for _ in range(10)], FLEX)
+
+
+def test_an_unseen_action_is_flagged_novel(model):
+    rng = np.random.default_rng(1)
+    results = [model.classify_frames(make_novel(rng, 30)) for _ in range(8)]
+    flagged = [r for r in results if r.novel]
+    assert len(flagged) >= 7, f"{len(flagged)} of 8 unseen-action episodes flagged"
+    for r in flagged:
+        assert r.action == UNKNOWN
+        assert r.final.action == UNKNOWN and r.final.reason == "novel" and r.final.action_index == -1
+
+
+def test_fresh_episodes_of_the_trained_actions_are_not_flagged(model):
+    rng = np.random.default_rng(2)
+    results = [model.classify_frames(make_motion(a, rng, 30)) for a in MOTIONS for _ in range(10)]
+    assert sum(r.novel for r in results) <= 1
+    assert sum(r.action == a for r, a in zip(results, [a for a in MOTIONS for _ in range(10)], strict=True)) >= 18
+
+
+def test_the_reader_flags_online_and_decides_nothing_after(model):
+    """The daemon's path: novel shows in the step, no early decision on a novel episode."""
+    frames = make_novel(np.random.default_rng(3), 30)
+    reader = model.new_episode()
+    ev, _ = reader.evidence(frames)
+    steps = [reader.step(e, t) for t, e in enumerate(ev)]
+    first = next((t for t, s in enumerate(steps) if s.novel), None)
+    assert first is not None and first >= model.rule.min_frames - 1
+    assert all(s.novel for s in steps[first:])             # once novel, novel for the episode
+    assert all(s.fired is None for s in steps[first:])
+    d = reader.final(29)
+    assert d.action == UNKNOWN and d.reason == "novel" and d.frame == 29

@@ -1,0 +1,113 @@
+"""The model file with both methods: format 1 (the paper's, no method field) still loads, a
+damaged flex file is refused in one line."""
+
+from __future__ import annotations
+
+import hashlib
+
+import msgpack
+import numpy as np
+import pytest
+from motion_synth import MOTIONS, make_motion
+
+from flexstate.classify import fit_model
+from flexstate.config import FlexConfig, preset
+from flexstate.errors import ModelFileError
+from flexstate.flexmethod import FlexMethodModel
+from flexstate.persist import load_model, read_header, save_model
+from synth import ACTIONS, make_sequence
+
+PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
+                                  features__n_keypoints=40, features__min_edge_points=40)
+
+
+def _rewrite(path, edit_body, version=None):
+    """Edit a model file's body and re-sign it (so only the content checks can catch it)."""
+    doc = msgpack.unpackb(path.read_bytes(), raw=False)
+    body = msgpack.unpackb(doc["body"], raw=False)
+    edit_body(body)
+    doc["body"] = msgpack.packb(body, use_bin_type=True)
+    doc["sha256"] = hashlib.sha256(doc["body"]).hexdigest()
+    if version is not None:
+        doc["format_version"] = version
+    path.write_bytes(msgpack.packb(doc, use_bin_type=True))
+
+
+@pytest.fixture(scope="module")
+def paper():
+    rng = np.random.default_rng(0)
+    seqs = [make_sequence(a, rng, 30) for a in ACTIONS for _ in range(3)]
+    return fit_model(seqs, [a for a in ACTIONS for _ in range(3)], PAPER), [make_sequence(ACTIONS[0], rng, 30)]
+
+
+@pytest.fixture(scope="module")
+def flex():
+    rng = np.random.default_rng(0)
+    seqs = [make_motion(a, rng, 24) for a in MOTIONS for _ in range(6)]
+    cfg = FlexConfig(stride=1, n_folds=3, min_frames=4, evidence_penalty=1.0)
+    return FlexMethodModel.fit(seqs, [a for a in MOTIONS for _ in range(6)], cfg)
+
+
+def test_a_format_1_paper_file_still_loads(tmp_path, paper):
+    model, test = paper
+    path = save_model(model, tmp_path / "v1.flexmodel")
+
+    def to_v1(body):                 # version 1 had no method field (and no header)
+        del body["method"]
+        body.pop("header", None)
+
+    _rewrite(path, to_v1, version=1)
+    h = read_header(path)
+    assert h["format_version"] == 1 and h["method"] == "paper"
+    loaded = load_model(path)
+    assert loaded.method == "paper" and loaded.model_id == model.model_id
+    a, b = model.classify_frames(test[0]), loaded.classify_frames(test[0])
+    assert a.posterior == b.posterior and a.decision == b.decision and np.array_equal(a.trace, b.trace)
+
+
+def test_saved_files_carry_their_method(tmp_path, paper, flex):
+    assert read_header(save_model(paper[0], tmp_path / "p.flexmodel"))["method"] == "paper"
+    h = read_header(save_model(flex, tmp_path / "f.flexmodel"))
+    assert h["method"] == "flex" and h["format_version"] == 2 and "W" in h["arrays"]
+
+
+@pytest.mark.parametrize("name, shape, match", [
+    ("q", lambda s: s + [1], r"array 'q' has shape"),            # same values, wrong shape
+    ("W", lambda s: [s[0] + 1] + s[1:], r"array 'W' holds"),     # fewer values than the shape
+])
+def test_a_flex_file_with_a_damaged_array_shape_is_refused_in_one_line(tmp_path, flex, name, shape, match):
+    path = save_model(flex, tmp_path / "f.flexmodel")
+
+    def damage(body):
+        body["arrays"][name]["shape"] = shape(list(body["arrays"][name]["shape"]))
+
+    _rewrite(path, damage)
+    with pytest.raises(ModelFileError, match=match) as exc:
+        load_model(path)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg
+
+
+def test_an_unknown_method_is_refused(tmp_path, flex):
+    path = save_model(flex, tmp_path / "f.flexmodel")
+    _rewrite(path, lambda body: body.update(method="magic"))
+    with pytest.raises(ModelFileError, match="'magic' is unknown"):
+        load_model(path)
+
+
+def test_a_flex_file_with_a_bad_polarity_or_non_finite_values_is_refused(tmp_path, flex):
+    path = save_model(flex, tmp_path / "f.flexmodel")
+    _rewrite(path, lambda body: body["header"].update(polarity="grey"))
+    with pytest.raises(ModelFileError, match="polarity"):
+        load_model(path)
+    path = save_model(flex, tmp_path / "g.flexmodel")
+
+    def nan(body):
+        a = body["arrays"]["a"]
+        v = np.frombuffer(a["data"], "<f8").copy()
+        v[0] = np.nan
+        a["data"] = v.tobytes()
+
+    _rewrite(path, nan)
+    with pytest.raises(ModelFileError, match="non-finite"):
+        load_model(path)

@@ -1,0 +1,118 @@
+"""flexstate.readout against plain references and on sequences of known separability."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.linear_model import LogisticRegression
+
+from flexstate.readout import StoppingRule, TimeReadout, clopper_pearson, fit_logistic
+
+T, D = 40, 4
+
+
+def _objective(W, b, X, y, C):
+    z = X @ W.T + b
+    z = z - z.max(1, keepdims=True)
+    lp = z - np.log(np.exp(z).sum(1, keepdims=True))
+    return C * -lp[np.arange(len(y)), y].sum() + 0.5 * (W * W).sum()
+
+
+@pytest.mark.parametrize("C", [0.1, 1.0, 10.0])
+def test_fit_logistic_matches_sklearn_multinomial_on_three_classes(C):
+    rng = np.random.default_rng(0)
+    centres = rng.normal(0, 1.5, (3, 5))
+    y = rng.integers(0, 3, 150)
+    X = centres[y] + rng.normal(0, 1, (150, 5))
+    W, b = fit_logistic(X, y, 3, C)
+    ref = LogisticRegression(C=C, tol=1e-12, max_iter=20_000).fit(X, y)
+    np.testing.assert_allclose(W, ref.coef_, atol=1e-5)
+    # intercepts are defined up to a common shift (unpenalised, softmax): compare centred
+    np.testing.assert_allclose(b - b.mean(), ref.intercept_ - ref.intercept_.mean(), atol=1e-5)
+    assert _objective(W, b, X, y, C) <= _objective(ref.coef_, ref.intercept_, X, y, C) + 1e-8
+
+
+def _sequences(rng, n, signal, t0=0, t1=T, noise=1.0):
+    """n sequences (T, D) with labels 0/1: feature 0 moves by +-signal from time t0 to t1."""
+    y = np.arange(n) % 2
+    seqs = []
+    for yi in y:
+        x = rng.normal(0, noise, (T, D))
+        x[t0:t1, 0] += signal * (2 * yi - 1)
+        seqs.append(x)
+    return seqs, y
+
+
+def _beliefs(r: TimeReadout, seqs) -> np.ndarray:
+    out = np.empty((len(seqs), T, r.n_actions))
+    for i, s in enumerate(seqs):
+        st = r.new_state()
+        for t, x in enumerate(s):
+            out[i, t] = r.step(st, x)[0]
+    return out
+
+
+def test_pure_noise_stays_near_uniform_and_no_rule_fires_often():
+    rng = np.random.default_rng(1)
+    seqs, y = _sequences(rng, 40, signal=0.0)
+    r = TimeReadout(n_actions=2).fit(seqs, y)
+    test, _ = _sequences(rng, 60, signal=0.0)
+    P = _beliefs(r, test)
+    assert np.abs(P[:, :, 0] - 0.5).mean() < 0.05
+    assert np.abs(P[:, -1, 0] - 0.5).max() < 0.25
+    rule, est = StoppingRule.choose(r.oof_proba_, y, 0.9, min_frames=4)
+    fired = sum(rule.first_decision(p) is not None for p in P)
+    assert rule.threshold > 1 or fired <= 0.1 * len(test)
+
+
+def test_signal_from_t0_early_decisions_come_after_it_and_meet_the_target():
+    t0 = 20
+    rng = np.random.default_rng(2)
+    seqs, y = _sequences(rng, 48, signal=1.0, t0=t0)
+    r = TimeReadout(n_actions=2).fit(seqs, y)
+    rule, est = StoppingRule.choose(r.oof_proba_, y, 0.9, min_frames=4)
+    assert rule.threshold <= 1, "a clear signal must give an early rule"
+    assert est["precision"] >= 0.9 - 1e-9
+    # before t0 nothing is known: the evidence weights are (about) zero there
+    assert np.all(r.q_[:t0 - 4] == 0) and r.q_[t0 + 2:].max() > 0
+    test, yt = _sequences(rng, 200, signal=1.0, t0=t0)
+    P = _beliefs(r, test)
+    decisions = [rule.first_decision(p) for p in P]
+    fired = [(d, yi) for d, yi in zip(decisions, yt, strict=True) if d is not None]
+    assert len(fired) >= 0.5 * len(test)
+    times = np.array([d[0] for d, _ in fired])
+    assert times.min() >= t0 - 3 and np.median(times) >= t0
+    right = sum(d[1] == yi for d, yi in fired)
+    lo, hi = clopper_pearson(right, len(fired))
+    assert hi >= 0.9, f"{right}/{len(fired)} right: below 0.9 beyond what the sample allows"
+
+
+def test_final_beliefs_are_calibrated_on_fresh_sequences():
+    rng = np.random.default_rng(3)
+    # a weak signal over a few frames: final beliefs spread between 0.5 and 1
+    seqs, y = _sequences(rng, 48, signal=0.7, t0=10, t1=16)
+    r = TimeReadout(n_actions=2).fit(seqs, y)
+    test, yt = _sequences(rng, 400, signal=0.7, t0=10, t1=16)
+    final = _beliefs(r, test)[:, -1]
+    claimed = final.max(1)
+    acc = float(np.mean(final.argmax(1) == yt))
+    assert 0.6 < acc < 0.99, "the problem must be neither hopeless nor trivial for this test"
+    assert claimed.std() > 0.03
+    lo, hi = clopper_pearson(int(round(acc * len(yt))), len(yt))
+    assert lo - 0.05 <= claimed.mean() <= hi + 0.05
+
+
+def test_clopper_pearson_known_values():
+    assert clopper_pearson(24, 24)[0] == pytest.approx(0.025 ** (1 / 24))     # two-sided: k = n
+    lo, hi = clopper_pearson(5, 10)
+    assert lo == pytest.approx(0.187, abs=1e-3) and hi == pytest.approx(0.813, abs=1e-3)
+    assert clopper_pearson(0, 0) == (0.0, 1.0)
+
+
+def test_stopping_rule_first_decision():
+    p = np.array([[0.5, 0.5], [0.95, 0.05], [0.95, 0.05], [0.1, 0.9], [0.05, 0.95],
+                  [0.05, 0.95], [0.05, 0.95]])
+    assert StoppingRule(0.9, k=2, min_frames=1).first_decision(p) == (2, 0)
+    assert StoppingRule(0.9, k=3, min_frames=1).first_decision(p) == (5, 1)
+    assert StoppingRule(0.9, k=2, min_frames=7).first_decision(p) == (6, 1)
+    assert StoppingRule(2.0).first_decision(p) is None
