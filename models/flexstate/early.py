@@ -271,7 +271,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             numbers: dict[str, list[np.ndarray]], features: Sequence[SequenceFeatures],
             frame_numbers: Sequence[np.ndarray], repeats: int = 20, train_per_class: int = 6,
             seed: int = 0, deadline_frame: int | None = None, deadline_fraction: float | None = None,
-            thresholds: Sequence[float] = THRESHOLDS,
+            thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False,
             progress: Callable[[int], None] | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
@@ -280,6 +280,9 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     frame_numbers : source frame number of every processed frame of every sequence
     deadline_frame / deadline_fraction : "right by the deadline" = by that source frame / by
         that fraction of the sequence's source frames (at most one; neither: the end)
+    cut_training : cut the flex method's training sequences of each split to the shortest of
+        them (a workaround: ``TimeReadout.fit`` fails on sequences of unequal length when one
+        is shorter than its time axis, as on the static simulator; test sequences are not cut)
     """
     if deadline_frame is not None and deadline_fraction is not None:
         raise ValueError("give deadline_frame or deadline_fraction, not both")
@@ -315,7 +318,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             test += [int(i) for i in perm[train_per_class:]]
         # flex
         fcfg = flex_config.replace(seed=flex_config.seed + rep)
-        flex = FlexMethodModel.fit_from_numbers({p: [s[i] for i in train] for p, s in numbers.items()},
+        cut = min(len(numbers[next(iter(numbers))][i]) for i in train) if cut_training else None
+        flex = FlexMethodModel.fit_from_numbers({p: [s[i][:cut] for i in train] for p, s in numbers.items()},
                                                 y[train], fcfg, actions=actions)
         estimates.append({"split": rep, "polarity": flex.polarity, **flex.meta.get("estimates", {})})
         for i in test:
@@ -363,7 +367,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                                       "n_components": paper_config.n_components,
                                       "n_keypoints": paper_config.features.n_keypoints,
                                       "n_shapemes": paper_config.n_shapemes},
-                            "seed": seed},
+                            "seed": seed, "cut_training": cut_training},
                       records=records)
 
 

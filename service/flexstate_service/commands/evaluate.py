@@ -40,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "sequence (e.g. 75%%) (default: frame 264 for --preset dynamic, 75%% for static)")
     p.add_argument("--grid", nargs="+", default=None, metavar="AXIS=LIST",
                    help="e.g. --grid R=9,11,13 Q=3,5,7,9 (default: the preset's R and Q)")
+    p.add_argument("--cut-training", action="store_true",
+                   help="--method flex: cut the flex method's training sequences of each split to the "
+                        "shortest (a workaround: its read-out fails on unequal lengths, e.g. the static "
+                        "simulator)")
     p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     p.add_argument("--title", default=None, help="title of the markdown report")
 
@@ -151,7 +155,7 @@ def _run_flex(args: argparse.Namespace) -> int:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,
                     seed=pcfg.seed, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
-                    progress=bar.update)
+                    cut_training=args.cut_training, progress=bar.update)
     c.meta["data"] = str(args.data)
     c.meta["preset"] = args.preset
     paths = write_comparison(c, args.out, title=args.title or f"flexstate's method beside the paper's on {args.data}")
