@@ -37,6 +37,7 @@ __all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "veloc
            "clopper_pearson"]
 
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
+MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions
 NOVELTY_FLOOR = 0.25          # novelty's spread floor, as a share of the whole-episode spread
 NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
 LAG = 4                       # velocities over LAG processed frames
@@ -193,23 +194,24 @@ class TimeReadout:
         per_action = [np.sort(lengths[y == a])[::-1] for a in range(A)]
         need = min(self.min_sequences, min(len(p) for p in per_action))
         T = int(min(p[need - 1] for p in per_action))
-        X = np.stack([s[:T] for s in seqs])                       # (N, T, d)
-        mu = _smooth(X.mean(0), self.smooth)
-        # A spread floor from the whole episode: where every training episode looks the same
-        # (the first frames) a new one's tiny difference must not become a huge z-score
-        # (measured: without it, confident wrong decisions in the first frames).
-        spread = _smooth(X.std(0), self.smooth)
+        X = np.full((len(seqs), T, d), np.nan)                   # (N, T, d), NaN past an end
+        for i, s in enumerate(seqs):
+            X[i, :min(len(s), T)] = s[:T]
+        mu = _smooth(np.nanmean(X, 0), self.smooth)
+        spread = _smooth(np.nanstd(X, 0), self.smooth)
         sd = np.sqrt(spread ** 2 + 1e-6)
         # Novelty is judged against a spread floored by the whole episode's (a quarter of
         # it): where every training episode looks the same (the first frames, an empty
         # change mask) any new episode would otherwise look infinitely strange.
-        nsd = np.sqrt(spread ** 2 + (NOVELTY_FLOOR * X.reshape(-1, d).std(0)) ** 2 + 1e-6)
+        nsd = np.sqrt(spread ** 2 + (NOVELTY_FLOOR * np.nanstd(X.reshape(-1, d), 0)) ** 2 + 1e-6)
         Z = np.clip((X - mu) / sd, -ZCLIP, ZCLIP)
         W = np.zeros((T, A, d))
         b = np.zeros((T, A))
         for t0 in range(0, T, self.fit_every):
             lo, hi = max(0, t0 - self.half), min(T, t0 + self.half + 1)
-            coef, icpt = fit_logistic(Z[:, lo:hi].reshape(-1, d), np.repeat(y, hi - lo), A, self.C)
+            rows = Z[:, lo:hi].reshape(-1, d)
+            there = ~np.isnan(rows[:, 0])
+            coef, icpt = fit_logistic(rows[there], np.repeat(y, hi - lo)[there], A, self.C)
             W[t0:t0 + self.fit_every] = coef
             b[t0:t0 + self.fit_every] = icpt
         return mu, sd, W, b, nsd
@@ -230,7 +232,11 @@ class TimeReadout:
         return q, _smooth(a, self.smooth)
 
     def _penalty(self, n: int) -> float:
-        return self.evidence_penalty * 0.5 * np.log(max(n, 2))
+        """evidence_penalty x the BIC price of one parameter, but never more than half of what
+        a time can gain at most (n log A nats: every episode right for sure): with few
+        training episodes the full price would silence every time (measured: 12 episodes,
+        all weights 0)."""
+        return min(self.evidence_penalty * 0.5 * np.log(max(n, 2)), 0.5 * n * np.log(self.n_actions))
 
     @staticmethod
     def _logits(seq: np.ndarray, mu: np.ndarray, sd: np.ndarray, W: np.ndarray, b: np.ndarray,
@@ -265,8 +271,8 @@ class TimeReadout:
         # the largest score there is: a threshold beyond reach would flag nothing.
         run = np.cumsum(np.nan_to_num(nov), 1) / np.arange(1, T + 1)
         run[~ok] = np.nan
-        self.novelty_threshold_ = np.minimum(self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth),
-                                             NCLIP ** 2 / 2)
+        self.novelty_threshold_ = np.clip(self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth),
+                                          1.0, NCLIP ** 2 / 2)   # >= 1: the score of a typical frame
         # Stability selection: a time adds evidence only if most of the fold-wise fits (on
         # the other folds' out-of-fold logits) find it worth something too.
         votes = np.zeros(T)
@@ -391,7 +397,7 @@ class StoppingRule:
                     if d[1] == y[i]:
                         right += 1
                         value += 1.0 - frac
-                if not fired or (right + 1) / (fired + 2) < target:
+                if fired < MIN_FIRED or (right + 1) / (fired + 2) < target:
                     continue
                 if best is None or value > best[0] + 1e-12:
                     lo, hi = clopper_pearson(right, fired)
