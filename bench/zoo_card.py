@@ -23,35 +23,53 @@ def main(name: str, work: Path) -> None:
               / max(1, truth.count(a)) for a in actions}
     fired = [(r, t) for r, t in zip(rows, truth, strict=True) if r["decision_frame"] is not None]
     early_acc = sum(r["decision_action"] == t for r, t in fired) / len(fired) if fired else None
-    f = cfg["features"]
     balanced = sum(recall.values()) / len(actions)
+    n_novel = sum(bool(r.get("novel")) for r in rows)
+    early_right = sum(r["decision_action"] == t for r, t in fired)
+    est = meta.get("estimates") or {}
+    if h.get("method") == "flex":
+        config_lines = [
+            f"flexstate's own method (`--method flex`): silhouette numbers of a {cfg.get('polarity')} "
+            f"object mask (chosen: {train.get('polarity')}) and a change mask, threshold {cfg['mask_threshold']}, "
+            f"with velocities; a per-time calibrated read-out; stride {cfg['stride']}; early decisions for "
+            f"a target precision of {cfg['target_precision']}.",
+            "", "Cross-validated on its training data (what `flexstate info` and `status` report): "
+            + (f"early decisions at belief ≥ {est['threshold']:.2f}, estimated precision "
+               f"{est['precision']:.2f} (95 % CI {est['precision_low']:.2f}-{est['precision_high']:.2f}), "
+               f"fired on {est['fired']:.0%}, at {est['earliness']:.0%} of a sequence on average."
+               if est.get("threshold") is not None else "no early-decision rule reached the target; "
+               "final decisions only."),
+        ]
+        data_line = (f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
+                     f"{meta['n_frames']} frames at stride {cfg['stride']}, frames {meta['frame_shape'][0]}×{meta['frame_shape'][1]};")
+    else:
+        f = cfg["features"]
+        config_lines = [
+            f"The paper's method: stride {cfg['stride']}, M = {f['n_keypoints']}, {f['n_r']}×{f['n_theta']} bins, "
+            f"K = {cfg['n_shapemes']}, Q = {cfg['n_components']}, R = {cfg['n_states']}, pseudo-count "
+            f"{cfg['pseudo_count']}; early decision: posterior ≥ {cfg['decision']['threshold']} for "
+            f"{cfg['decision']['k']} frames after {cfg['decision']['min_frames']}."]
+        data_line = (f"- training: {meta['n_sequences']} sequences, {meta['n_frames']} frames at stride {cfg['stride']}, "
+                     f"{meta.get('n_shape_contexts')} shape contexts;")
     lines = [
         f"# `{name}` — shipped default model", "",
-        f"Model id `{train['model_id']}`, {model.stat().st_size // 1024} KiB, format v{h['format_version']}, "
-        f"trained {meta.get('trained_at')}.", "",
+        f"Model id `{train['model_id']}`, method `{h.get('method', 'paper')}`, {model.stat().st_size // 1024} KiB, "
+        f"format v{h['format_version']}, trained {meta.get('trained_at')}.", "",
         "## Data and command", "",
         "Simulated (`flexstate simulate`, see docs/simulators.md), several lab setups (one per seed) "
         "so the model is not tied to one camera and cloth; made by `bash bench/make_zoo.sh`:", "",
-        f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
-        f"{meta['n_frames']} frames at stride {cfg['stride']}, {meta['n_shape_contexts']} shape contexts, "
-        f"frames {meta['frame_shape'][0]}×{meta['frame_shape'][1]};",
+        data_line,
         f"- `flexstate train <train-data> -o {name}.flexmodel --preset {name}` ({train['seconds']:.0f} s).", "",
-        "## Config", "",
-        f"stride {cfg['stride']}, M = {f['n_keypoints']}, {f['n_r']}×{f['n_theta']} bins, K = {cfg['n_shapemes']}, "
-        f"Q = {cfg['n_components']}, R = {cfg['n_states']}, pseudo-count {cfg['pseudo_count']}, Canny without "
-        f"hysteresis (threshold {f['canny_high']}); early decision: posterior ≥ {cfg['decision']['threshold']} for "
-        f"{cfg['decision']['k']} frames after {cfg['decision']['min_frames']}.", "",
+        "## Config", "", *config_lines, "",
         "## Measured accuracy", "",
         f"On {len(rows)} held-out sequences from lab setups the model never saw (other seeds):", "",
         "| | " + " | ".join(actions) + " | balanced |", "|---|" + "---|" * (len(actions) + 1),
         "| recall | " + " | ".join(f"{recall[a]:.2f}" for a in actions)
         + f" | {balanced:.2f} |", "",
         f"Early decision fired on {len(fired)} of {len(rows)}"
-        + (f", right on {early_acc:.2f} of those." if fired else "."), "",
-        f"Training-set accuracy (optimistic): {train['train_accuracy']:.2f}. "
-        + ("That is close to chance: on the simulated data the method does not separate the classes "
-           "well (docs/results.md says how far and why). " if balanced < 0.65 else "")
-        + "The model is shipped so the daemon and the demo run out of the box; train on your own "
+        + (f", right on {early_right} of those ({early_acc:.2f})." if fired else ".")
+        + (f" {n_novel} flagged novel (final answer `unknown`)." if n_novel else ""), "",
+        "The model is shipped so the daemon and the demo run out of the box; train on your own "
         "recordings for real decisions.", "",
     ]
     (model.with_suffix(".md")).write_text("\n".join(lines))

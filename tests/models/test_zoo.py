@@ -1,10 +1,10 @@
-"""The shipped default models: they load, carry the paper's presets, and classify a freshly
-simulated sequence of their own scenario."""
+"""The shipped default models: they load, are flexstate's own method at its presets, and
+classify a freshly simulated sequence of their own scenario."""
 
 import numpy as np
 import pytest
 
-from flexstate.config import preset
+from flexstate.config import flex_preset
 from flexstate.persist import load_model
 from flexstate.sim import dynamic, static
 from flexstate.zoo import available, default_model_path
@@ -20,11 +20,11 @@ def test_both_scenarios_are_shipped_with_cards():
 @pytest.mark.parametrize("name", ["dynamic", "static"])
 def test_shipped_model_has_the_preset(name):
     model = load_model(default_model_path(name))
-    p = preset(name)
-    assert (model.config.stride, model.config.features.n_keypoints, model.config.n_shapemes,
-            model.config.n_states, model.config.n_components) == (
-        p.stride, p.features.n_keypoints, p.n_shapemes, p.n_states, p.n_components)
+    assert model.method == "flex"
+    assert model.config == flex_preset(name).replace(polarity=model.config.polarity)
     assert model.meta["frame_shape"] == [256, 256]
+    est = model.meta["estimates"]
+    assert est["target_precision"] == 0.9 and 0.0 <= est["fired"] <= 1.0
 
 
 def test_dynamic_model_classifies_a_fresh_simulation():
@@ -32,10 +32,10 @@ def test_dynamic_model_classifies_a_fresh_simulation():
     assert set(model.actions) == {"success", "failure"}
     params = dynamic.DynamicParams.sample(np.random.default_rng(123), scene_seed=99)
     frames, outcome = dynamic.simulate_sequence(params, np.random.default_rng(1))
-    res = model.classify_frames(frames[:: model.config.stride])
+    res = model.classify_frames(frames[:: model.stride])
     assert res.action in model.actions
     assert sum(res.posterior.values()) == pytest.approx(1.0)
-    assert res.trace.shape == (len(frames[:: model.config.stride]), 2)
+    assert res.trace.shape == (len(frames[:: model.stride]), 2)
     assert np.isfinite(res.log_likelihood).all()     # real frames: no missing-evidence collapse
 
 
@@ -44,5 +44,5 @@ def test_static_model_classifies_a_fresh_simulation():
     assert set(model.actions) == {"good_fold", "bad_fold"}
     params = static.StaticParams.sample(np.random.default_rng(5), "bad_fold", scene_seed=99)
     frames, facts = static.simulate_sequence(params, np.random.default_rng(2))
-    res = model.classify_frames(frames[:: model.config.stride])
+    res = model.classify_frames(frames[:: model.stride])
     assert res.action in model.actions and np.isfinite(res.log_likelihood).all()
