@@ -169,7 +169,7 @@ class TimeReadout:
     with velocities) and y integer labels in [0, A)."""
 
     def __init__(self, *, n_actions: int, C: float = 1.0, half: int = 2, fit_every: int = 4,
-                 smooth: int = 5, n_folds: int = 6, min_sequences: int = 4,
+                 smooth: int = 5, n_folds: int = 6, min_sequences: int | None = None,
                  novelty_margin: float = 4.0, evidence_penalty: float = 6.0, stable: bool = True,
                  seed: int = 0) -> None:
         self.n_actions = n_actions
@@ -192,7 +192,9 @@ class TimeReadout:
         lengths = np.array([len(s) for s in seqs])
         # The time axis runs while enough sequences of every action are still going.
         per_action = [np.sort(lengths[y == a])[::-1] for a in range(A)]
-        need = min(self.min_sequences, min(len(p) for p in per_action))
+        # None: every training sequence (the time axis ends with the shortest; measured on
+        # the static simulator, 408-598 frames: running on with 4 per action, 0.47; 0.62 so)
+        need = min(self.min_sequences or 10**9, min(len(p) for p in per_action))
         T = int(min(p[need - 1] for p in per_action))
         X = np.full((len(seqs), T, d), np.nan)                   # (N, T, d), NaN past an end
         for i, s in enumerate(seqs):
@@ -262,6 +264,7 @@ class TimeReadout:
             core = self._fit_core([seqs[i] for i in tr], y[tr])
             for i in np.flatnonzero(folds == f):
                 li, ni = self._logits(seqs[i], *core)
+                li, ni = li[:T], ni[:T]         # a fold's time axis may run longer than the whole's
                 L[i, :len(li)], nov[i, :len(ni)] = li, ni
         ok = ~np.isnan(L[:, :, 0])
         self.q_, self.a_ = self._weights(L, ok, y)
