@@ -51,6 +51,27 @@ def test_classify_json(model, dataset):
     assert correct >= 7
 
 
+def test_classify_takes_folders_and_answers_each_file_as_alone(model, dataset, tmp_path):
+    """A folder of videos and a dataset folder stand for their videos; each answer is the
+    one the file gets alone (no shared random state across files); a bad file is reported
+    and skipped, the others answered, exit 1."""
+    videos = sorted(dataset.glob("*/*.avi"))
+    alone = {str(v): json.loads(flexstate("classify", model, v, "--json").stdout) for v in videos[:3]}
+    rows = [json.loads(line) for line in flexstate("classify", model, dataset, "--json").stdout.splitlines()]
+    assert sorted(r["path"] for r in rows) == sorted(str(v) for v in videos)
+    for r in rows:
+        if r["path"] in alone:
+            assert r == alone[r["path"]]
+    folder = videos[0].parent
+    rows = [json.loads(line) for line in flexstate("classify", model, folder, "--json").stdout.splitlines()]
+    assert [r["path"] for r in rows] == [str(v) for v in sorted(folder.glob("*.avi"))]
+    bad = tmp_path / "bad.avi"
+    bad.write_bytes(b"not a video")
+    p = flexstate("classify", model, videos[0], bad, "--json", check=False)
+    assert p.returncode == 1 and "bad.avi" in p.stderr and "Traceback" not in p.stderr
+    assert [json.loads(line)["path"] for line in p.stdout.splitlines()] == [str(videos[0])]
+
+
 def test_classify_stride_override_changes_frame_count(model, dataset):
     video = sorted(dataset.glob("tri_to_square/*.avi"))[0]
     row = json.loads(flexstate("classify", model, video, "--json", "--stride", "5").stdout)

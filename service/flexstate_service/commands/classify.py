@@ -27,13 +27,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _expand(paths: list[Path]) -> list[Path]:
-    """A folder that holds videos (not frames) stands for its videos."""
+    """A folder that holds videos (not frames) stands for its videos; a dataset folder
+    (DATA/<action>/<video>) for all of them."""
     from flexstate.data import _image_files, is_sequence
 
     out: list[Path] = []
     for p in paths:
         if p.is_dir() and not _image_files(p):
             inner = sorted(q for q in p.iterdir() if is_sequence(q) and q.is_file())
+            if not inner:   # a dataset folder DATA/<action>/<video>: its videos
+                inner = sorted(q for d in sorted(p.iterdir()) if d.is_dir()
+                               for q in d.iterdir() if is_sequence(q) and q.is_file())
             if inner:
                 out += inner
                 continue
