@@ -40,12 +40,28 @@ class FlexEpisode:
         self._posterior = np.full(len(model.actions), 1.0 / len(model.actions))
         self._novel = False
         self._novel_run = 0
+        self._first_frame: int | None = None
+        self._last: OnlineStep | None = None
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.tracker.update(frames), np.zeros(len(frames), dtype=bool)
 
     def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
+        """One processed frame. The read-out's clock is the model's training stride in source
+        frames since the episode's first: a daemon or ``classify`` that processes more often
+        (``--stride 1`` with a model trained at 3) repeats the last belief between the
+        model's frames, and a gap in the frame numbers advances the clock without evidence
+        (measured: stepping every frame of a stride-3 model at 1 kHz, 12 of 16 episodes
+        flagged novel)."""
         m = self.model
+        if self._first_frame is None:
+            self._first_frame = int(frame)
+        t_idx, off = divmod(int(frame) - self._first_frame, m.stride)
+        if self._last is not None and (off or t_idx < self.state.t):
+            return OnlineStep(self._last.log_likelihood, self._last.posterior, self._last.state_posterior,
+                              self._last.map_state, self._novel, None)
+        if t_idx > self.state.t:
+            self.state.t = t_idx          # frames of the model's clock that never came
         x = None
         if evidence is not None:
             h = self._history
@@ -70,9 +86,10 @@ class FlexEpisode:
                 self._streak, self._leader = 0, -1
             if n >= rule.min_frames and self._streak >= rule.k:
                 fired = self.decision = Decision(a, m.actions[a], float(p[a]), int(frame), "early")
-        return OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
-                          state_posterior=p, map_state=int(np.argmax(p)), novel=self._novel,
-                          fired=fired)
+        self._last = OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
+                                state_posterior=p, map_state=int(np.argmax(p)), novel=self._novel,
+                                fired=fired)
+        return self._last
 
     def final(self, frame: int | None) -> Decision | None:
         if self.state.t == 0:
