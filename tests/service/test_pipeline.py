@@ -107,6 +107,27 @@ def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
             assert early[0]["probability"] == pytest.approx(want.decision.probability)
 
 
+def test_flex_at_every_frame_keeps_the_models_clock() -> None:
+    """A daemon processing every frame (stride 1) with a model trained at stride 2 steps the
+    read-out on the model's clock: a new belief every second frame, the same one between, the
+    same answer as at the model's stride, and no episode flagged novel."""
+    model = train_tiny_flex_model()
+    assert model.stride == 2
+    for action, seed in (("widen", 41), ("heighten", 42)):
+        frames = ellipse_sequence(action, 40, seed=seed)
+        rig = Rig(model, stride=1)
+        rig.inbox.offer("start", "e", action)
+        rig.push(frames)
+        rig.inbox.offer("end", "e")
+        rig.run()
+        post = [b["posterior"] for b in rig.sink.beliefs]
+        assert len(post) == 40 and all(post[i] == post[i + 1] for i in range(0, 40, 2))
+        (final,) = rig.sink.finals()
+        want = model.classify_frames(frames[::2])
+        assert final["action"] == want.action == action
+        assert not any(b["novel"] for b in rig.sink.beliefs)
+
+
 def test_a_novel_episode_ends_unknown(model) -> None:
     """An episode of an action the model never saw (a small square sliding along the top, not
     an ellipse deforming in the middle) ends with action "unknown", reason "novel". (An early
