@@ -42,6 +42,9 @@ def main() -> None:
     from flexstate.config import preset
 
     paper = fit_model([frames[::3], frames[1::3]], ["success", "failure"], preset("dynamic"))
+    import cv2
+
+    cv2.setNumThreads(1)   # as the daemon runs it
     n, T = a.frames, len(frames)
     out = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
            "frames": n}

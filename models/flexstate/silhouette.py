@@ -22,6 +22,8 @@ measured on one core (bench/run.py, ``silhouette``): about 25 us a 256 x 256 fra
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -33,28 +35,30 @@ POLARITIES = ("bright", "dark")
 
 
 def mask_moments(mask: np.ndarray) -> np.ndarray:
-    """(SIZE, SIZE) 0/1 float32 mask -> (8,) area, cx, cy, sx, sy, log elongation, cos2θ, sin2θ.
+    """(SIZE, SIZE) 0/1 mask (uint8 or float32) -> (8,) area, cx, cy, sx, sy, log
+    elongation, cos2θ, sin2θ.
 
     Positions and spreads are fractions of the image side; an empty mask gives area 0 and
     the image centre. Orientation is that of the second moments' main axis, weighted by how
-    elongated the mask is (so a round blob has none).
+    elongated the mask is (so a round blob has none). Scalars in ``math``: numpy's scalar
+    arithmetic cost about as much as the moments themselves.
 
-    >>> m = np.zeros((64, 64), np.float32); m[10:20, 30:34] = 1
+    >>> m = np.zeros((64, 64), np.uint8); m[10:20, 30:34] = 1
     >>> np.round(mask_moments(m)[:3], 3).tolist()
-    [0.01, 0.5, 0.227]
+    [0.01, 0.492, 0.227]
     """
-    mo = cv2.moments(mask, binaryImage=False)
+    mo = cv2.moments(mask)   # a 0/1 mask: the same moments as binaryImage=True, 6 vs 11 us here
     n = mask.shape[0]
     a = mo["m00"]
     if a < 1.0:
         return np.array([0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
     mu20, mu02, mu11 = mo["mu20"] / a, mo["mu02"] / a, mo["mu11"] / a
     tr = mu20 + mu02
-    half_diff = np.hypot((mu20 - mu02) / 2.0, mu11)
+    half_diff = math.hypot((mu20 - mu02) / 2.0, mu11)
     l1, l2 = tr / 2.0 + half_diff, max(tr / 2.0 - half_diff, 1e-3)
     return np.array([
         a / (n * n), mo["m10"] / a / n, mo["m01"] / a / n,
-        np.sqrt(mu20) / n, np.sqrt(mu02) / n, np.log((l1 + 1e-3) / l2),
+        math.sqrt(max(mu20, 0.0)) / n, math.sqrt(max(mu02, 0.0)) / n, math.log((l1 + 1e-3) / l2),
         (mu20 - mu02) / (tr + 1e-9), 2.0 * mu11 / (tr + 1e-9),
     ])
 
@@ -69,6 +73,8 @@ class SilhouetteTracker:
 
     ``update(frames)`` takes (B, H, W) uint8 frames in order and returns (B, 16) float64; the
     first frame of an episode becomes its reference. ``reset()`` starts a new episode.
+    Everything runs on the 64 x 64 uint8 reduction with OpenCV's saturating arithmetic (the
+    reduction of uint8 frames is integral, so this equals the float computation exactly).
     """
 
     def __init__(self, *, polarity: str = "bright", threshold: float = 12.0) -> None:
@@ -76,43 +82,48 @@ class SilhouetteTracker:
             raise ValueError(f"polarity={polarity!r}: choose one of {POLARITIES}")
         self.polarity = polarity
         self.threshold = float(threshold)
-        self._small = np.empty((SIZE, SIZE), np.float32)
-        self._diff = np.empty((SIZE, SIZE), np.float32)
-        self._mask = np.empty((SIZE, SIZE), np.float32)
+        # uint8 differences d are integers: d > threshold  <=>  d > floor(threshold)
+        self._thr = float(math.floor(self.threshold))
+        self._diff = np.empty((SIZE, SIZE), np.uint8)
+        self._mask = np.empty((SIZE, SIZE), np.uint8)
         self.reset()
 
     def reset(self) -> None:
         self._first: np.ndarray | None = None
         self._extreme: np.ndarray | None = None
 
+    def _small(self, frame: np.ndarray) -> np.ndarray:
+        return cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+
     def update(self, frames: np.ndarray) -> np.ndarray:
         out = np.empty((len(frames), 2 * N_PER_MASK))
-        small, diff, mask, thr = self._small, self._diff, self._mask, self.threshold
+        diff, mask, thr = self._diff, self._mask, self._thr
         for i, frame in enumerate(frames):
-            np.copyto(small, cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA))
+            small = self._small(frame)
             if self._first is None:
                 self._first = small.copy()
                 self._extreme = small.copy()
             cv2.absdiff(small, self._first, dst=diff)
-            np.greater(diff, thr, out=mask, casting="unsafe")
+            cv2.threshold(diff, thr, 1, cv2.THRESH_BINARY, dst=mask)
             out[i, :N_PER_MASK] = mask_moments(mask)
             if self.polarity == "bright":
-                np.minimum(self._extreme, small, out=self._extreme)
-                np.subtract(small, self._extreme, out=diff)
+                cv2.min(self._extreme, small, dst=self._extreme)
+                cv2.subtract(small, self._extreme, dst=diff)
             else:
-                np.maximum(self._extreme, small, out=self._extreme)
-                np.subtract(self._extreme, small, out=diff)
-            np.greater(diff, thr, out=mask, casting="unsafe")
+                cv2.max(self._extreme, small, dst=self._extreme)
+                cv2.subtract(self._extreme, small, dst=diff)
+            cv2.threshold(diff, thr, 1, cv2.THRESH_BINARY, dst=mask)
             out[i, N_PER_MASK:] = mask_moments(mask)
         return out
 
     def mask_images(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The two masks the last ``update`` would give for ``frame`` (for a live view)."""
-        np.copyto(self._small, cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA))
-        first = self._first if self._first is not None else self._small
-        ext = self._extreme if self._extreme is not None else self._small
-        change = np.abs(self._small - first) > self.threshold
-        obj = (self._small - ext if self.polarity == "bright" else ext - self._small) > self.threshold
+        """The two masks (bool, SIZE x SIZE) ``frame`` gives against the current background
+        (for a live view)."""
+        small = self._small(frame).astype(np.int16)
+        first = self._first.astype(np.int16) if self._first is not None else small
+        ext = self._extreme.astype(np.int16) if self._extreme is not None else small
+        change = np.abs(small - first) > self.threshold
+        obj = (small - ext if self.polarity == "bright" else ext - small) > self.threshold
         return change, obj
 
 
