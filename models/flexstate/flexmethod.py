@@ -120,7 +120,8 @@ class FlexMethodModel:
     ...     return f
     >>> seqs = [episode(i % 2 == 0) for i in range(12)]
     >>> labels = ["up" if i % 2 == 0 else "down" for i in range(12)]
-    >>> m = FlexMethodModel.fit(seqs, labels, FlexConfig(stride=1, min_frames=4, n_folds=3))
+    >>> m = FlexMethodModel.fit(seqs, labels, FlexConfig(stride=1, min_frames=4, n_folds=3,
+    ...                                                  evidence_penalty=1.0))
     >>> m.classify_frames(episode(True)).action
     'up'
     """
