@@ -341,12 +341,17 @@ def filter_run(alpha, pred, transmat, loglik, le, missing, n_steps, trace):  # p
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) every kernel with the types the library uses."""
-    from flexstate.config import FeatureConfig
-    from flexstate.features import shape_contexts_fast
+    """Compile (or load from the cache) every kernel with the types the library uses.
 
-    pts = np.stack([np.arange(8), np.arange(8)[::-1]], 1).astype(np.float32)
-    shape_contexts_fast(pts[None], FeatureConfig(n_keypoints=8, min_edge_points=8))
+    Called with small arrays of exactly the dtypes ``flexstate.features`` passes, so this
+    module imports nothing of flexstate's (it is a leaf: no import circle through accel)."""
+    half = 3
+    stride = 2 * half - 1
+    table = np.ones(stride * stride, np.float32)
+    bins = np.zeros(stride * stride, np.uint8)
+    shape_contexts(np.array([[0, 1, stride, stride + 1]], np.int64), table, bins, bins.copy(),
+                   (half - 1) * stride + (half - 1), np.array([0.5, 1.0, 2.0], np.float32), 2,
+                   np.float32(1.0), np.empty((1, 4, 6), np.float32))
     d = np.zeros((8, 8), np.int16)
     canny_indices(d, d, 100, np.zeros((10, 10), np.int32), np.empty(64, np.int64))
     A, R = 2, 3
