@@ -90,7 +90,7 @@ def main() -> None:
 
 def _frames(n: int) -> np.ndarray:
     """The cloth simulator's frames, as the suite's daemon rows use (bench/run.py)."""
-    from run import _sim_frames   # bench/ is on sys.path when this runs as a script
+    from run import _sim_frames  # bench/ is on sys.path when this runs as a script
 
     frames = _sim_frames(n)
     if frames is None:

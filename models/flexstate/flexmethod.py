@@ -18,7 +18,14 @@ import numpy as np
 
 from flexstate.config import FlexConfig
 from flexstate.errors import DatasetError
-from flexstate.method import UNKNOWN, ClassifyResult, Decision, OnlineStep, check_frames, run_episode
+from flexstate.method import (
+    UNKNOWN,
+    ClassifyResult,
+    Decision,
+    OnlineStep,
+    check_frames,
+    run_episode,
+)
 from flexstate.readout import LAG, StoppingRule, TimeReadout, velocity_features
 from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
 
@@ -190,7 +197,7 @@ class FlexMethodModel:
         y = np.array([actions.index(lab) for lab in labels])
         if np.bincount(y, minlength=len(actions)).min() < 2:
             raise DatasetError("every action needs at least two training sequences "
-                               f"(have {dict(zip(actions, np.bincount(y, minlength=len(actions)).tolist()))})")
+                               f"(have {dict(zip(actions, np.bincount(y, minlength=len(actions)).tolist(), strict=True))})")
         meta = dict(meta or {})
         if sequences:   # as classify.fit_model: frames of another size are refused later
             meta.setdefault("frame_shape", [int(s) for s in np.shape(sequences[0])[1:3]])

@@ -22,9 +22,9 @@ import numpy as np
 
 from flexstate.classify import FlexModel
 from flexstate.config import ModelConfig
+from flexstate.errors import FlexstateError, ModelFileError
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.method import Method
-from flexstate.errors import FlexstateError, ModelFileError
 from flexstate.states import StateSpace
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions"]

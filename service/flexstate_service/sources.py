@@ -30,7 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from flexstate_clients.wire import MAX_ATTACHMENT_BYTES, WireError, check_episode_msg, check_frame_meta
+from flexstate_clients.wire import (
+    MAX_ATTACHMENT_BYTES,
+    WireError,
+    check_episode_msg,
+    check_frame_meta,
+)
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
 

@@ -77,9 +77,9 @@ def test_tradeoff_is_monotone_in_the_threshold(comparison):
         tr = m.tradeoff
         assert tr["threshold"] == sorted(tr["threshold"]) and len(tr["threshold"]) == len(THRESHOLDS)
         # a higher threshold never decides more, nor earlier
-        assert all(a >= b for a, b in zip(tr["decided"], tr["decided"][1:]))
-        assert all(a <= b + 1e-9 for a, b in zip(tr["earliness"], tr["earliness"][1:]))
-        for acc, e, hm in zip(tr["accuracy"], tr["earliness"], tr["hm"]):
+        assert all(a >= b for a, b in zip(tr["decided"][:-1], tr["decided"][1:], strict=True))
+        assert all(a <= b + 1e-9 for a, b in zip(tr["earliness"][:-1], tr["earliness"][1:], strict=True))
+        for acc, e, hm in zip(tr["accuracy"], tr["earliness"], tr["hm"], strict=True):
             assert 0 <= acc <= 1 and 0 < e <= 1 and 0 <= hm <= 1
 
 
@@ -97,7 +97,7 @@ def test_flex_reader_matches_classify_frames(data):
     seqs, labels, _ = data
     m = FlexMethodModel.fit(seqs[:6], labels[:6], FLEX)
     nums = flex_numbers(seqs[6:], FLEX)
-    for s, n in zip(seqs[6:], nums[m.polarity]):
+    for s, n in zip(seqs[6:], nums[m.polarity], strict=True):
         r = m.classify_frames(s)
         trace, _, dec, fin = _run_flex(m, n, np.arange(len(s)))
         np.testing.assert_allclose(trace, r.trace)

@@ -15,8 +15,8 @@ import numpy as np
 
 from flexstate.classify import FlexModel, fit_model
 from flexstate.config import DecisionConfig, FeatureConfig, FlexConfig, ModelConfig
-from flexstate.flexmethod import FlexMethodModel
 from flexstate.data import write_video as _write_video
+from flexstate.flexmethod import FlexMethodModel
 from flexstate.persist import save_model
 
 __all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "TINY_FLEX", "ellipse_sequence", "write_video",

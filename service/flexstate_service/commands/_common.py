@@ -37,7 +37,6 @@ def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
 
 def flex_config_from_args(args: argparse.Namespace):
     from flexstate.config import flex_preset
-
     from flexstate.errors import ConfigError
 
     paper_only = [f"--{f.replace('_', '-')}" for f in ("keypoints", "shapemes", "states", "components",
