@@ -24,7 +24,14 @@ from flexstate.hmm import (
     transition_counts,
     transition_matrix,
 )
-from flexstate.method import ClassifyResult, Decision, OnlineStep, check_frames, run_episode
+from flexstate.method import (
+    ClassifyResult,
+    Decision,
+    MethodBase,
+    OnlineStep,
+    check_frames,
+    run_episode,
+)
 from flexstate.shapemes import ShapemeCodebook, shapeme_histograms
 from flexstate.states import StateSpace
 
@@ -126,7 +133,7 @@ class PaperEpisode:
         return Decision(a, self.model.actions[a], float(self._last.posterior[a]), int(frame or 0), "final")
 
 
-class FlexModel:
+class FlexModel(MethodBase):
     """A fitted flexstate model: everything the daemon needs, as plain arrays.
 
     Attributes
@@ -156,19 +163,6 @@ class FlexModel:
     @property
     def n_states(self) -> int:
         return self.state_space.n_states
-
-    @property
-    def stride(self) -> int:
-        return int(self.config.stride)
-
-    @property
-    def seed(self) -> int:
-        return int(self.config.seed)
-
-    @property
-    def frame_shape(self) -> tuple[int, int] | None:
-        fs = self.meta.get("frame_shape")
-        return (int(fs[0]), int(fs[1])) if fs else None
 
     def new_episode(self, seed: int | None = None) -> PaperEpisode:
         return PaperEpisode(self, seed)
@@ -245,8 +239,6 @@ class FlexModel:
         alone, in any batch and in the daemon (each sequence draws its key points from a
         generator seeded by the model's seed, as the daemon seeds each episode)."""
         frames = check_frames(frames, self.frame_shape)
-        if isinstance(frame_numbers, np.random.Generator):   # the old (frames, rng, numbers) order
-            frame_numbers, rng = rng, frame_numbers
         if frame_numbers is None:
             frame_numbers = np.arange(len(frames)) * self.config.stride
         if rng is None:

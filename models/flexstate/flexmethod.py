@@ -22,6 +22,7 @@ from flexstate.method import (
     UNKNOWN,
     ClassifyResult,
     Decision,
+    MethodBase,
     OnlineStep,
     check_frames,
     run_episode,
@@ -107,7 +108,7 @@ class FlexEpisode:
         return Decision(a, self.model.actions[a], float(self._posterior[a]), int(frame or 0), "final")
 
 
-class FlexMethodModel:
+class FlexMethodModel(MethodBase):
     """The fitted flex method.
 
     Parameters
@@ -156,19 +157,6 @@ class FlexMethodModel:
         for a in self.readout.to_arrays().values():
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()[:12]
-
-    @property
-    def stride(self) -> int:
-        return int(self.config.stride)
-
-    @property
-    def seed(self) -> int:
-        return int(self.config.seed)
-
-    @property
-    def frame_shape(self) -> tuple[int, int] | None:
-        fs = self.meta.get("frame_shape")
-        return (int(fs[0]), int(fs[1])) if fs else None
 
     def new_episode(self, seed: int | None = None) -> FlexEpisode:
         """``seed`` is accepted for the interface; this method draws no random numbers."""

@@ -22,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "METHODS",
-           "check_frames", "UNKNOWN"]
+           "check_frames", "UNKNOWN", "MethodBase"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
 
@@ -103,6 +103,26 @@ class Method(Protocol):
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None
                         ) -> ClassifyResult: ...
+
+
+class MethodBase:
+    """What every method derives the same way from its ``config`` and ``meta``."""
+
+    config: Any
+    meta: dict[str, Any]
+
+    @property
+    def stride(self) -> int:
+        return int(self.config.stride)
+
+    @property
+    def seed(self) -> int:
+        return int(self.config.seed)
+
+    @property
+    def frame_shape(self) -> tuple[int, int] | None:
+        fs = self.meta.get("frame_shape")
+        return (int(fs[0]), int(fs[1])) if fs else None
 
 
 def check_frames(frames: Any, frame_shape: tuple[int, int] | None, where: str = "frames") -> np.ndarray:

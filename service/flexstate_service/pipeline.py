@@ -6,12 +6,12 @@ sender's clock, see ``sources.ControlEvent``; frames that arrive while no episod
 ``control_grace_s`` for a start still on its way), rejects a seq that
 does not increase (bad), counts it outside_episode when no episode is open, decimated when
 ``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
-most B frames, never spanning an episode change) goes through ``model.frame_log_emissions``
-in one call; the episode's ForwardFilter then steps once per frame (incremental, O(R^2)), the
+most B frames, never spanning an episode change) goes through the episode reader's ``evidence`` (``flexstate.method``)
+in one call; the episode reader (paper: its ForwardFilter, O(R^2)) then steps once per frame, the
 early-decision rule sees each posterior, and a belief is handed to the sink per frame.
 
 Key-point sampling uses a generator seeded per episode, so the daemon's beliefs for an
-episode equal ``model.classify_frames(strided_frames, rng=default_rng(seed))``.
+episode equal ``model.classify_frames(strided_frames)`` (the reader is seeded per episode).
 
 Every frame taken from the ring lands in exactly one counter:
 ``received == processed + decimated + dropped + bad + outside_episode + pending``.

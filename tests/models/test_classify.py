@@ -46,7 +46,7 @@ def test_learns_temporal_order_and_classifies_held_out():
     correct = 0
     for a in ACTIONS:
         for _ in range(10):
-            res = model.classify_frames(make_sequence(a, rng, 60), rng)
+            res = model.classify_frames(make_sequence(a, rng, 60), rng=rng)
             correct += res.action == a
             assert set(res.posterior) == set(ACTIONS) and sum(res.posterior.values()) == pytest.approx(1)
             assert res.trace.shape == (60, 2)
@@ -66,7 +66,7 @@ def test_any_number_of_actions():
         labels.append("triangle_only")
     model = fit_model(seqs, labels, CFG)
     assert len(model.actions) == 3 and model.transmat.shape == (3, 4, 4)
-    res = model.classify_frames(seqs[0], rng)
+    res = model.classify_frames(seqs[0], rng=rng)
     assert len(res.posterior) == 3
 
 

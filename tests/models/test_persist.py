@@ -31,8 +31,8 @@ def test_round_trip_gives_identical_predictions(tmp_path, model_and_data):
     assert loaded.config == model.config and loaded.actions == model.actions
     assert loaded.meta["data"] == "synthetic" and loaded.meta["frame_shape"] == [96, 96]
     for frames in test:
-        a = model.classify_frames(frames, np.random.default_rng(1))
-        b = loaded.classify_frames(frames, np.random.default_rng(1))
+        a = model.classify_frames(frames, rng=np.random.default_rng(1))
+        b = loaded.classify_frames(frames, rng=np.random.default_rng(1))
         assert a.action == b.action and np.array_equal(a.log_likelihood, b.log_likelihood)
         assert np.array_equal(a.trace, b.trace)
     assert read_header(path)["arrays"]["transmat"]["shape"] == [2, 4, 4]
