@@ -32,6 +32,12 @@ Messages (fields every version-1 message carries):
   view``): ``{v, cam, seq, t_capture_ns, t_publish_ns, format: "jpeg"|"png", image: bytes,
   size: [h, w], frame_shape: [H, W], points: [[x, y], ...], roi: null|[x0, y0, x1, y1]}``;
   points in the frame's pixels (empty: too few edges), the image downscaled to ``size``.
+  Optional ``mask: null | {size: [h, w], layers: [name, ...], bits: bytes}``: what the
+  method's episode reader sees of the object (``flex``: ``change`` and ``bright``/``dark``,
+  64x64), at most 64 cells a side and 4 layers, each covering the whole frame; ``bits`` =
+  the layers' cells one bit each, layer after layer, row-major, most significant bit first
+  (numpy's ``packbits`` of the (layers, h, w) array), ``ceil(layers*h*w/8)`` bytes (1 KiB
+  for two 64x64 layers). Absent or null: the method has no overlay (``paper``) or none yet.
 
 Additions the daemon makes (version 1, additive; readers ignore fields they do not know):
 
@@ -466,20 +472,43 @@ def check_status(data: bytes | bytearray | memoryview) -> dict[str, Any]:
 PREVIEW_FORMATS = ("jpeg", "png")
 MAX_PREVIEW_BYTES = 256 * 1024   # a 128x128 grey JPEG is ~3-6 KB; far more is no preview
 MAX_PREVIEW_POINTS = 4096
+MAX_MASK_SIDE = 64
+MAX_MASK_LAYERS = 4
 
 
 def preview_msg(*, cam: str, seq: int, t_capture_ns: int, t_publish_ns: int, image: bytes, fmt: str,
                 size: tuple[int, int], frame_shape: tuple[int, int], points: Any,
-                roi: Any = None) -> dict[str, Any]:
+                roi: Any = None, mask: dict[str, Any] | None = None) -> dict[str, Any]:
     """A downscaled frame and its key points. ``size`` = the image's (height, width);
     ``points`` = key points ``[[x, y], ...]`` in the *frame's* pixel coordinates (of
     ``frame_shape``), empty when the frame has too few edges (missing evidence); ``roi`` =
-    ``[x0, y0, x1, y1]`` around them in frame coordinates, or None."""
-    return {"v": VERSION, "cam": cam, "seq": int(seq), "t_capture_ns": int(t_capture_ns),
+    ``[x0, y0, x1, y1]`` around them in frame coordinates, or None; ``mask`` = the method's
+    overlay, ``{size, layers, bits}`` (``flexstate_service.preview.pack_mask``), or None."""
+    msg = {"v": VERSION, "cam": cam, "seq": int(seq), "t_capture_ns": int(t_capture_ns),
             "t_publish_ns": int(t_publish_ns), "format": fmt, "image": bytes(image),
             "size": [int(size[0]), int(size[1])], "frame_shape": [int(frame_shape[0]), int(frame_shape[1])],
             "points": [[int(x), int(y)] for x, y in points],
             "roi": None if roi is None else [int(v) for v in roi]}
+    if mask is not None:
+        msg["mask"] = {"size": [int(mask["size"][0]), int(mask["size"][1])],
+                       "layers": [str(n) for n in mask["layers"]], "bits": bytes(mask["bits"])}
+    return msg
+
+
+def _check_mask(mask: Any) -> None:
+    if not isinstance(mask, dict):
+        raise WireError(f"preview: mask={mask!r} must be null or a map")
+    size, layers, bits = mask.get("size"), mask.get("layers"), mask.get("bits")
+    if (not isinstance(size, list) or len(size) != 2
+            or not all(_is_int(s) and 0 < s <= MAX_MASK_SIDE for s in size)):
+        raise WireError(f"preview: mask size={size!r} must be [h, w] with sides in 1..{MAX_MASK_SIDE}")
+    if (not isinstance(layers, list) or not 0 < len(layers) <= MAX_MASK_LAYERS
+            or not all(isinstance(n, str) and 0 < len(n) <= 32 for n in layers)):
+        raise WireError(f"preview: mask layers={layers!r} must be 1..{MAX_MASK_LAYERS} names of 1-32 characters")
+    need = (len(layers) * size[0] * size[1] + 7) // 8
+    if not isinstance(bits, bytes) or len(bits) != need:
+        raise WireError(f"preview: mask bits must be {need} bytes for {len(layers)} layers of {size}, got "
+                        f"{len(bits) if isinstance(bits, bytes) else type(bits).__name__}")
 
 
 def check_preview(data: bytes | bytearray | memoryview) -> dict[str, Any]:
@@ -501,4 +530,6 @@ def check_preview(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     roi = msg.get("roi")
     if roi is not None and (not isinstance(roi, list) or len(roi) != 4 or not all(_is_int(v) for v in roi)):
         raise WireError(f"preview: roi={roi!r} must be null or [x0, y0, x1, y1] integers")
+    if msg.get("mask") is not None:
+        _check_mask(msg["mask"])
     return msg

@@ -99,6 +99,16 @@ class FlexEpisode:
                                 fired=fired)
         return self._last
 
+    def overlay(self, frame: np.ndarray) -> dict[str, np.ndarray] | None:
+        """The two object masks (64 x 64) ``frame`` gives against this episode's background so
+        far: ``change`` (against the first frame) and the polarity's running-extreme mask
+        (``bright`` or ``dark``); None before the episode's first frame. Read-only: called by
+        the daemon's preview thread while the pipeline steps (a mask a frame out of date)."""
+        if self._first_frame is None:
+            return None
+        change, obj = self.tracker.mask_images(frame)
+        return {"change": change, self.tracker.polarity: obj}
+
     def final(self, frame: int | None) -> Decision | None:
         if self.state.t == 0:
             return None

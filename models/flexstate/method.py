@@ -22,9 +22,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "METHODS",
-           "check_frames", "UNKNOWN", "MethodBase"]
+           "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
+MAX_OVERLAY_SIDE = 64     # an overlay mask is at most this many cells on a side
+MAX_OVERLAY_LAYERS = 4
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,14 @@ class EpisodeReader(Protocol):
     def final(self, frame: int | None) -> Decision | None:
         """The decision at the episode's end (None when no frame was processed)."""
 
+    # Optional (not part of the protocol's isinstance check; ``episode_overlay`` calls it):
+    # ``overlay(frame) -> dict[str, ndarray] | None``: what the method sees of the object in
+    # ``frame`` (H, W) uint8, for a live view: named boolean masks of one shape, at most
+    # MAX_OVERLAY_SIDE cells on a side and MAX_OVERLAY_LAYERS of them, each covering the
+    # whole frame; None when there is nothing to show yet. It is called from another
+    # thread than ``step`` (the daemon's preview encoder), so it must only read the
+    # reader's state, and a picture a step out of date is fine.
+
 
 @runtime_checkable
 class Method(Protocol):
@@ -138,6 +148,23 @@ def check_frames(frames: Any, frame_shape: tuple[int, int] | None, where: str = 
         raise DatasetError(f"{where}: frames are {a.shape[2]}x{a.shape[1]}, the model was trained on "
                            f"{frame_shape[1]}x{frame_shape[0]}; resize them or train a model on this size")
     return a
+
+
+def episode_overlay(reader: Any, frame: np.ndarray) -> dict[str, np.ndarray] | None:
+    """The reader's ``overlay(frame)`` when its method has one (flex: its two object masks at
+    64x64), else None (paper: its key points are the picture). Checked against the bounds."""
+    fn = getattr(reader, "overlay", None)
+    if fn is None:
+        return None
+    layers = fn(frame)
+    if not layers:
+        return None
+    shapes = {np.shape(m) for m in layers.values()}
+    if (len(layers) > MAX_OVERLAY_LAYERS or len(shapes) != 1
+            or len(next(iter(shapes))) != 2 or max(next(iter(shapes))) > MAX_OVERLAY_SIDE):
+        raise ValueError(f"overlay: {len(layers)} masks of shapes {sorted(shapes)}; need at most "
+                         f"{MAX_OVERLAY_LAYERS} 2-D masks of one shape, sides <= {MAX_OVERLAY_SIDE}")
+    return {str(k): np.asarray(m, dtype=bool) for k, m in layers.items()}
 
 
 def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.ndarray,

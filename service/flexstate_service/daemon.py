@@ -289,7 +289,7 @@ class Daemon:
                     keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
             token = session.liveliness().declare_token(keys.alive)
             if self.preview is not None:
-                self.preview.start(session, keys)
+                self.preview.start(session, keys, reader=lambda: getattr(pipe.episode, "reader", None))
             self._start_source()
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,

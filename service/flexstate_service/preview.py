@@ -14,6 +14,13 @@ microseconds a preview (docs/performance.md has the measured numbers).
 
 A frame arriving while the encoder is still busy with the last one is not copied: the
 preview rate bounds itself by the encoder's speed, and nothing queues.
+
+The overlay: when the daemon gives the tap a way to the open episode's reader
+(``start(..., reader=)``), the encoder thread also asks that reader for what its method sees
+of the object in this frame (``flexstate.method.episode_overlay``: flex's two 64x64 masks,
+nothing for the paper method) and sends it bit-packed in the same message (``pack_mask``,
+1 KiB). It only reads the reader's state (the pipeline may step meanwhile: a mask a frame out
+of date), costs the encoder ~0.1 ms, and a failure drops the mask, never the preview.
 """
 
 from __future__ import annotations
@@ -30,11 +37,39 @@ from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import Ingest, IngestCounters
 
-__all__ = ["PreviewEncoder", "PreviewTap", "PreviewIngest", "with_preview", "PREVIEW_SIDE", "JPEG_QUALITY"]
+__all__ = ["PreviewEncoder", "PreviewTap", "PreviewIngest", "with_preview", "PREVIEW_SIDE", "JPEG_QUALITY",
+           "pack_mask", "unpack_mask"]
 
 PREVIEW_SIDE = 128     # longest side of the preview image, pixels
 JPEG_QUALITY = 80
 _rl = RateLimitedLog()
+
+
+def pack_mask(layers: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Named boolean masks of one shape (h, w) -> the preview's ``mask`` field: ``{size,
+    layers, bits}``, one bit a cell (``np.packbits`` of the (layers, h, w) stack). Masks over
+    ``wire.MAX_MASK_SIDE`` on a side are reduced to it first (nearest cell)."""
+    import cv2
+
+    if not layers or len(layers) > wire.MAX_MASK_LAYERS:
+        raise ValueError(f"{len(layers)} mask layers: need 1..{wire.MAX_MASK_LAYERS}")
+    stack = np.stack([np.asarray(m, dtype=bool) for m in layers.values()])
+    _, h, w = stack.shape
+    if max(h, w) > wire.MAX_MASK_SIDE:
+        scale = wire.MAX_MASK_SIDE / max(h, w)
+        nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+        stack = np.stack([cv2.resize(m.view(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
+                          for m in stack])
+        h, w = nh, nw
+    return {"size": [int(h), int(w)], "layers": [str(n) for n in layers], "bits": np.packbits(stack).tobytes()}
+
+
+def unpack_mask(mask: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The inverse of ``pack_mask`` (for tests and tools; the page unpacks it in JavaScript)."""
+    h, w = mask["size"]
+    n = len(mask["layers"])
+    flat = np.unpackbits(np.frombuffer(mask["bits"], np.uint8), count=n * h * w).astype(bool)
+    return dict(zip(mask["layers"], flat.reshape(n, h, w), strict=True))
 
 
 class PreviewEncoder:
@@ -58,8 +93,10 @@ class PreviewEncoder:
         self.quality = int(quality)
         self.rng = np.random.default_rng(seed)
 
-    def encode(self, frame: np.ndarray, seq: int, t_capture_ns: int) -> dict[str, Any]:
-        """``frame`` : ndarray of shape (H, W), uint8."""
+    def encode(self, frame: np.ndarray, seq: int, t_capture_ns: int,
+               overlay: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+        """``frame`` : ndarray of shape (H, W), uint8; ``overlay`` : the method's masks for
+        it (``flexstate.method.episode_overlay``), sent bit-packed, or None."""
         import cv2
 
         from flexstate.features import frame_edge_indices, key_point_indices
@@ -89,7 +126,8 @@ class PreviewEncoder:
             roi = [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]
         return wire.preview_msg(cam=self.cam, seq=seq, t_capture_ns=t_capture_ns, t_publish_ns=time.time_ns(),
                                 image=buf.tobytes(), fmt=self.fmt, size=size, frame_shape=(h, w),
-                                points=points.tolist(), roi=roi)
+                                points=points.tolist(), roi=roi,
+                                mask=None if overlay is None else pack_mask(overlay))
 
 
 class PreviewTap:
@@ -112,9 +150,12 @@ class PreviewTap:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._publish: Any = None
+        self._reader: Any = None      # () -> the open episode's reader or None (the overlay)
         self.published = 0
         self.errors = 0
+        self.overlay_errors = 0
         self.encode_s = 0.0           # total encoder time, for the measurements
+        self.overlay_s = 0.0          # of which asking the reader for its overlay
 
     # -- producer side (the frame path) ---------------------------------------------------
     def offer(self) -> None:
@@ -131,8 +172,12 @@ class PreviewTap:
         self._wake.set()
 
     # -- the encoder thread ---------------------------------------------------------------
-    def start(self, session: Any, keys: wire.Keys) -> None:
+    def start(self, session: Any, keys: wire.Keys, reader: Any = None) -> None:
+        """Publish from now on. ``reader``: a callable returning the open episode's reader (or
+        None), asked from the encoder thread for the overlay; None: previews without one."""
         import zenoh
+
+        self._reader = reader
 
         pub = session.declare_publisher(
             keys.preview, encoding=zenoh.Encoding(wire.encoding_for(wire.SCHEMA_PREVIEW)),
@@ -151,7 +196,8 @@ class PreviewTap:
             self._pub.undeclare()
             n = max(self.published + self.errors, 1)
             event(logging.INFO, "preview_stopped", published=self.published, errors=self.errors,
-                  encode_ms_mean=round(1e3 * self.encode_s / n, 3))
+                  overlay_errors=self.overlay_errors, encode_ms_mean=round(1e3 * self.encode_s / n, 3),
+                  overlay_ms_mean=round(1e3 * self.overlay_s / n, 3))
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -164,8 +210,10 @@ class PreviewTap:
 
     def _encode_and_publish(self) -> None:
         t0 = time.perf_counter()
+        overlay = self._overlay()
+        self.overlay_s += time.perf_counter() - t0
         try:
-            packed = wire.pack(self.encoder.encode(self._frame, self._seq, self._t_capture_ns))
+            packed = wire.pack(self.encoder.encode(self._frame, self._seq, self._t_capture_ns, overlay))
         except Exception as exc:  # noqa: BLE001 - a preview must never end the daemon
             self.errors += 1
             _rl(logging.WARNING, "preview_failed", "encode", error=f"{type(exc).__name__}: {exc}")
@@ -181,6 +229,22 @@ class PreviewTap:
             except Exception as exc:  # noqa: BLE001 - zenoh.ZError; the frame path goes on
                 self.errors += 1
                 _rl(logging.WARNING, "preview_failed", "publish", error=str(exc))
+
+
+    def _overlay(self) -> dict[str, np.ndarray] | None:
+        """The open episode's masks for the frame being encoded; None without a reader, for a
+        method without an overlay, or when asking failed (counted, logged; the preview goes)."""
+        if self._reader is None:
+            return None
+        from flexstate.method import episode_overlay
+
+        try:
+            reader = self._reader()
+            return None if reader is None else episode_overlay(reader, self._frame)
+        except Exception as exc:  # noqa: BLE001 - a method's overlay must never end the preview
+            self.overlay_errors += 1
+            _rl(logging.WARNING, "preview_failed", "overlay", error=f"{type(exc).__name__}: {exc}")
+            return None
 
 
 class PreviewIngest(Ingest):

@@ -9,12 +9,21 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
+from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
 
 from flexstate.config import FeatureConfig
 from flexstate.features import frame_key_points
+from flexstate.method import episode_overlay
 from flexstate_clients import wire
 from flexstate_clients.zenoh_args import free_port, zenoh_config
-from flexstate_service.preview import PreviewEncoder, PreviewIngest, PreviewTap, with_preview
+from flexstate_service.preview import (
+    PreviewEncoder,
+    PreviewIngest,
+    PreviewTap,
+    pack_mask,
+    unpack_mask,
+    with_preview,
+)
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import Ingest, IngestCounters
 
@@ -149,3 +158,82 @@ def test_preview_hz_is_a_serve_setting_checked_like_the_others(tmp_path) -> None
     for bad in (-1, 1001, "x", True, float("nan")):
         with pytest.raises(ConfigError, match="preview_hz"):
             ServiceConfig(preview_hz=bad)
+
+
+# -- the overlay: the method's masks, bit-packed in the preview ----------------------------
+def test_pack_mask_is_one_bit_a_cell_and_unpacks_to_the_same_masks() -> None:
+    rng = np.random.default_rng(3)
+    layers = {"change": rng.random((64, 64)) > 0.7, "bright": rng.random((64, 64)) > 0.4}
+    m = pack_mask(layers)
+    assert m["size"] == [64, 64] and m["layers"] == ["change", "bright"] and len(m["bits"]) == 1024
+    back = unpack_mask(m)
+    assert list(back) == ["change", "bright"]
+    assert all(np.array_equal(back[k], layers[k]) for k in layers)
+    # Bit order: row-major, most significant bit first (what the page's JavaScript reads).
+    one = np.zeros((3, 5), bool)
+    one[0, 1] = one[2, 4] = True
+    assert pack_mask({"x": one})["bits"] == bytes([0b01000000, 0b00000010])
+    # Larger masks are reduced to 64 cells a side; more than 4 layers are refused.
+    big = pack_mask({"a": np.ones((256, 128), bool)})
+    assert big["size"] == [64, 32] and unpack_mask(big)["a"].all()
+    with pytest.raises(ValueError):
+        pack_mask({str(i): one for i in range(5)})
+
+
+def test_a_flex_readers_masks_travel_in_the_preview_and_the_paper_reader_has_none() -> None:
+    frames = ellipse_sequence("widen", 12, seed=1)
+    assert frames.shape[1:] == SHAPE
+    flex = train_tiny_flex_model()
+    reader = flex.new_episode()
+    assert episode_overlay(reader, frames[0]) is None          # no background before the first frame
+    ev, missing = reader.evidence(frames[:8])
+    for j in range(8):
+        reader.step(ev[j], j * flex.stride)
+    masks = episode_overlay(reader, frames[8])
+    assert masks is not None and list(masks) == ["change", flex.polarity]
+    want = reader.tracker.mask_images(frames[8])
+    assert all(np.array_equal(masks[k], w) for k, w in zip(masks, want, strict=True))
+    assert masks["change"].shape == (64, 64) and masks["change"].any()
+    msg = wire.check_preview(wire.pack(PreviewEncoder("c", CFG).encode(frames[8], 8, 0, masks)))
+    assert all(np.array_equal(unpack_mask(msg["mask"])[k], masks[k]) for k in masks)
+    assert len(wire.pack(msg)) < len(msg["image"]) + 2048        # the mask adds ~1 KiB
+    assert episode_overlay(train_tiny_model().new_episode(0), frames[8]) is None
+    with pytest.raises(ValueError):                             # a method breaking the bounds
+        episode_overlay(type("R", (), {"overlay": lambda self, f: {"a": np.ones((65, 65), bool)}})(), frames[0])
+
+
+def test_the_tap_asks_the_open_episodes_reader_and_a_failing_overlay_keeps_the_preview() -> None:
+    ring = FrameRing(4, (64, 64))
+    tap = PreviewTap(ring, PreviewEncoder("c", CFG), hz=1000.0)
+    sent: list[dict] = []
+    tap._publish = lambda packed: sent.append(wire.check_preview(packed))
+    tap._frame[:] = ellipse((64, 64))
+
+    class Reader:
+        def __init__(self, fail: bool) -> None:
+            self.fail = fail
+
+        def overlay(self, frame: np.ndarray) -> dict[str, np.ndarray]:
+            if self.fail:
+                raise RuntimeError("boom")
+            return {"object": frame[::4, ::4] > 120}
+
+    for reader_of in (None, lambda: None, lambda: Reader(False), lambda: Reader(True)):
+        tap._reader = reader_of
+        tap._busy = True
+        tap._encode_and_publish()
+    assert len(sent) == 4 and not tap._busy and tap.errors == 0 and tap.overlay_errors == 1
+    assert [("mask" in m) for m in sent] == [False, False, True, False]
+    assert np.array_equal(unpack_mask(sent[2]["mask"])["object"], ellipse((64, 64))[::4, ::4] > 120)
+
+
+@pytest.mark.parametrize("bad", [
+    "x", {"size": [65, 64], "layers": ["a"], "bits": b"\0" * 520}, {"size": [8, 8], "layers": [], "bits": b""},
+    {"size": [8, 8], "layers": ["a"] * 5, "bits": b"\0" * 40}, {"size": [8, 8], "layers": ["a"], "bits": b"\0" * 9},
+    {"size": [8, 8], "layers": [1], "bits": b"\0" * 8}, {"size": [8, 8], "layers": ["a"], "bits": "x" * 8},
+])
+def test_check_preview_refuses_a_mask_that_breaks_the_contract(bad: object) -> None:
+    msg = PreviewEncoder("c", CFG).encode(ellipse((64, 64)), 0, 0)
+    wire.check_preview(wire.pack({**msg, "mask": None}))
+    with pytest.raises(wire.WireError, match="mask"):
+        wire.check_preview(wire.pack({**msg, "mask": bad}))
