@@ -1,10 +1,13 @@
 """``flexstate view``: a live web page of every camera the daemon serves.
 
 One Zenoh session in this process subscribes to ``<prefix>/*/belief``, ``/decision`` (an
-advanced subscriber asking for the history, as ``flexstate sub``), ``/preview`` and the
-``alive`` liveliness tokens, and asks every camera's ``status`` queryable once a second. What
-arrives goes into ``LiveState`` (one lock, a revision counter); the page gets it by
-Server-Sent Events from ``/events``.
+advanced subscriber asking for the history, as ``flexstate sub``), ``/preview``, the
+``alive`` liveliness tokens, and, for the labels that say whether a decision was right,
+``/episode`` (a sender's ``start`` may carry the label and the sequence's name) and
+``/outcome`` (the told outcome of an episode, sent to the daemon for on-line learning, here
+only read); it asks every camera's ``status`` queryable once a second. What arrives goes into
+``LiveState`` (one lock, a revision counter); the page gets it by Server-Sent Events from
+``/events``.
 
 Why the standard library's ``http.server`` (``ThreadingHTTPServer``): the page has a handful
 of viewers at most, SSE is plain HTTP/1.x writes that a thread per client does well, and it
@@ -25,7 +28,7 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
@@ -38,7 +41,8 @@ from .zenoh_args import add_zenoh_arguments
 __all__ = ["HELP", "add_arguments", "run", "LiveState", "Cursor", "sse_event", "make_server",
            "parse_http", "ViewSession"]
 
-HELP = "a live web page: each camera's frames with key points, beliefs, decisions and status"
+HELP = ("a live web page: each camera's frames with key points and the model's mask, beliefs, "
+        "decisions (right or wrong where the label is known) and status")
 
 DEFAULT_HTTP = "127.0.0.1:8080"
 PUSH_HZ = 20              # most updates a second to one page
@@ -47,6 +51,7 @@ STATUS_PERIOD_S = 1.0     # status queries
 MAX_TRACE = 20_000        # beliefs kept per episode for the plot (a 20 s episode at 1 kHz)
 DECISIONS_KEPT = 12
 LATENCY_WINDOW_S = 5.0    # p99 over the beliefs of the last few seconds
+EPISODES_KEPT = 5_000     # per camera: labels, names and decisions of this many episodes (the tally)
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                 "/index.html": ("index.html", "text/html; charset=utf-8"),
                 "/view.js": ("view.js", "text/javascript; charset=utf-8"),
@@ -107,10 +112,40 @@ class Trace:
     truncated: bool = False
     label: str | None = None
     decision_frame: int | None = None   # within the episode
+    name: str | None = None             # the sender's name for the sequence
+    decision: str | None = None         # the early decision's action
 
     def head(self) -> dict[str, Any]:
-        return {"serial": self.serial, "episode": self.episode, "label": self.label,
-                "truncated": self.truncated, "decision_frame": self.decision_frame}
+        return {"serial": self.serial, "episode": self.episode, "first_frame": self.first_frame,
+                "label": self.label, "name": self.name,
+                "truncated": self.truncated, "decision_frame": self.decision_frame,
+                "decision": self.decision, "correct": _verdict(self.decision, self.label)}
+
+
+def _verdict(action: str | None, label: str | None) -> bool | None:
+    """Right (True), wrong (False), or not known: no label, no action, or the method's
+    ``unknown`` (an episode unlike the training: it abstained)."""
+    if label is None or action is None or action == "unknown":
+        return None
+    return action == label
+
+
+@dataclass
+class EpisodeFacts:
+    """What this view learnt of one episode, from whichever message said it."""
+
+    label: str | None = None
+    label_from: str | None = None       # "start", "decision", "status" or "outcome"
+    name: str | None = None
+    early: str | None = None            # the early decision's action
+    final: str | None = None
+
+    def set_label(self, label: str | None, source: str) -> bool:
+        """An outcome (told after the fact) wins over what the start or the daemon said."""
+        if not label or (self.label_from == "outcome" and source != "outcome") or label == self.label:
+            return False
+        self.label, self.label_from = label, source
+        return True
 
 
 @dataclass
@@ -132,6 +167,32 @@ class Camera:
     alive_rev: int = 0
     latencies: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=50_000))
     beliefs_received: int = 0
+    episodes: OrderedDict[str, EpisodeFacts] = field(default_factory=OrderedDict)
+    outcomes_received: int = 0
+
+    def facts(self, episode: str) -> EpisodeFacts:
+        f = self.episodes.get(episode)
+        if f is None:
+            f = self.episodes[episode] = EpisodeFacts()
+            while len(self.episodes) > EPISODES_KEPT:
+                self.episodes.popitem(last=False)
+        return f
+
+    def tally(self) -> dict[str, Any]:
+        """Early and final decisions of the episodes this view saw: right, wrong, abstained
+        (``unknown``), and without a label."""
+        out: dict[str, Any] = {}
+        for kind in ("early", "final"):
+            t = {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0}
+            for f in self.episodes.values():
+                action = getattr(f, kind)
+                if action is None:
+                    continue
+                v = _verdict(action, f.label)
+                t["abstained" if action == "unknown" else "unlabelled" if v is None else "right" if v else "wrong"] += 1
+            out[kind] = t
+        out["outcomes"] = self.outcomes_received
+        return out
 
 
 @dataclass
@@ -192,6 +253,9 @@ class LiveState:
                 self._serial += 1
                 c.previous = t
                 t = c.trace = Trace(self._serial, b["episode"], b["frame"])
+                f = c.episodes.get(b["episode"])
+                if f is not None:
+                    t.label, t.name = f.label, f.name
             if len(t.frames) < MAX_TRACE:
                 t.frames.append(b["frame"] - t.first_frame)
                 t.posteriors.append([round(p, 4) for p in b["posterior"]])
@@ -200,6 +264,7 @@ class LiveState:
             d = b.get("decision")
             if d and t.decision_frame is None and isinstance(d.get("frame"), int):
                 t.decision_frame = d["frame"] - t.first_frame
+                t.decision = d.get("action")
             c.belief = {"episode": b["episode"], "frame": b["frame"], "map_state": b["map_state"],
                         "n_states": len(b["state_posterior"]),
                         "state_posterior": [round(p, 3) for p in b["state_posterior"]],
@@ -221,21 +286,66 @@ class LiveState:
             if len(c.decisions_seen) > 4 * DECISIONS_KEPT:   # history and live may overlap: remember a few
                 c.decisions_seen = {(x["episode"], x["kind"], x["t_publish_ns"]) for x in c.decisions}
                 c.decisions_seen.add(ident)
-            label = d.get("label")
+            facts = c.facts(d["episode"])
+            facts.set_label(d.get("label"), "decision")
+            if d.get("action") is not None:
+                setattr(facts, d["kind"], d["action"])
+            label = facts.label
             first = d.get("first_frame")
             row = {"episode": d["episode"], "kind": d["kind"], "reason": d.get("reason"),
                    "action": d.get("action"), "probability": _finite(d.get("probability")),
                    "frame": d.get("frame"),
                    "frame_in_episode": None if d.get("frame") is None or first is None else d["frame"] - first,
                    "latency_ms": _finite(d.get("latency_ms"), 2), "label": label,
-                   "correct": None if label is None or d.get("action") is None else d["action"] == label,
-                   "t_publish_ns": d["t_publish_ns"]}
+                   "label_from": facts.label_from, "correct": _verdict(d.get("action"), label),
+                   "name": facts.name, "t_publish_ns": d["t_publish_ns"]}
             c.decisions.append(row)
             for t in (c.trace, c.previous):
                 if t is not None and t.episode == d["episode"]:
                     t.label = label or t.label
+                    if d["kind"] == "early" and t.decision is None:
+                        t.decision = d.get("action")
             c.decision_rev += 1
             self._changed()
+
+    def _relabel(self, c: Camera, episode: str) -> None:
+        """A label learnt after the decisions: their rows and the plot's traces say it now."""
+        f = c.episodes[episode]
+        for row in c.decisions:
+            if row["episode"] == episode:
+                row.update(label=f.label, label_from=f.label_from, correct=_verdict(row["action"], f.label),
+                           name=f.name)
+        for t in (c.trace, c.previous):
+            if t is not None and t.episode == episode:
+                t.label, t.name = f.label, f.name or t.name
+        c.decision_rev += 1
+        self._changed()
+
+    def on_episode(self, cam: str, msg: dict[str, Any]) -> None:
+        """A sender's episode ``start``/``end`` (``check_episode_msg``): its label and name."""
+        with self.cond:
+            c = self._camera(cam)
+            if c is None:
+                return
+            f = c.facts(msg["episode"])
+            named = msg.get("name") is not None and msg["name"] != f.name
+            if named:
+                f.name = msg["name"]
+            if f.set_label(msg.get("label"), "start") or named:
+                self._relabel(c, msg["episode"])
+
+    def on_outcome(self, cam: str, msg: dict[str, Any]) -> None:
+        """The told outcome of an episode (``<prefix>/<cam>/outcome``): its true label."""
+        with self.cond:
+            c = self._camera(cam)
+            if c is None:
+                return
+            c.outcomes_received += 1
+            if c.facts(msg["episode"]).set_label(msg["label"], "outcome"):
+                self._relabel(c, msg["episode"])
+            else:
+                c.decision_rev += 1    # the count of outcomes changed
+                self._changed()
 
     def on_preview(self, p: dict[str, Any]) -> None:
         with self.cond:
@@ -246,6 +356,10 @@ class LiveState:
             c.preview = {"seq": p["seq"], "src": f"data:{mime};base64," + base64.b64encode(p["image"]).decode(),
                          "size": p["size"], "frame_shape": p["frame_shape"], "points": p["points"],
                          "roi": p.get("roi"), "t_capture_ns": p["t_capture_ns"]}
+            m = p.get("mask")
+            if m is not None:   # bit-packed (wire.py); the page unpacks it
+                c.preview["mask"] = {"size": m["size"], "layers": m["layers"],
+                                     "bits": base64.b64encode(m["bits"]).decode()}
             c.preview_rev += 1
             self._changed()
 
@@ -277,9 +391,12 @@ class LiveState:
                         "episode": None if not isinstance(episode, dict) else episode.get("id"),
                         "label": None if not isinstance(episode, dict) else episode.get("label"),
                         "stride": (st.get("config") or {}).get("stride"),
+                        "method": (st.get("config") or {}).get("method"),
                         "t": now}
-            if isinstance(episode, dict) and c.trace is not None and c.trace.episode == episode.get("id"):
-                c.trace.label = episode.get("label") or c.trace.label
+            if isinstance(episode, dict) and isinstance(episode.get("id"), str):
+                f = c.facts(episode["id"])
+                if f.set_label(episode.get("label"), "status"):
+                    self._relabel(c, episode["id"])
             c.status_rev += 1
             self._changed()
 
@@ -318,6 +435,7 @@ class LiveState:
                         seen["serial"], seen["n"] = t.serial, len(t.frames)
                 if seen.get("decision") != c.decision_rev:
                     u["decisions"] = list(c.decisions)
+                    u["tally"] = c.tally()
                     if c.trace is not None:   # labels learnt from decisions
                         u.setdefault("trace_head", c.trace.head())
                     if c.previous is not None:
@@ -370,7 +488,26 @@ class ViewSession:
                 apply(msg)
             return callback
 
+        def by_key(check: Any, apply: Any):
+            """Messages without a ``cam`` field (to the daemon): the camera from the key."""
+            def callback(sample: Any) -> None:
+                parts = str(sample.key_expr).split("/")
+                try:
+                    msg = check(sample.payload.to_bytes())
+                except wire.WireError:
+                    state.count_bad()
+                    return
+                if len(parts) >= 2:
+                    apply(parts[-2], msg)
+            return callback
+
         self.entities = [session.declare_subscriber(k, handler(w)) for k, w in keys]
+        self.entities += [
+            session.declare_subscriber(wire.Keys.any_cam(prefix, "episode"),
+                                       by_key(wire.check_episode_msg, state.on_episode)),
+            session.declare_subscriber(wire.Keys.any_cam(prefix, "outcome"),
+                                       by_key(getattr(wire, "check_outcome", check_outcome), state.on_outcome)),
+        ]
         self.entities.append(ext.declare_advanced_subscriber(
             session, wire.Keys.any_cam(prefix, "decision"), handler("decision"),
             history=ext.HistoryConfig(detect_late_publishers=True),
@@ -408,6 +545,20 @@ class ViewSession:
         self.poller.join(timeout=3.0)
         for e in self.entities:
             e.undeclare()
+
+
+def check_outcome(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """``{v, episode, label, t_ns?}`` (the on-line learning's outcome message). The view uses
+    ``wire.check_outcome`` where the wire module has it; this is the same check until then."""
+    msg = wire.unpack(data, "flexstate.outcome.v1")
+    ep = msg.get("episode")
+    if not isinstance(ep, str) or not ep or len(ep) > 256:
+        raise wire.WireError(f"outcome: episode={ep!r} must be a non-empty string of at most 256 characters")
+    wire.check_label(msg.get("label"))
+    t = msg.get("t_ns")
+    if t is not None and not (isinstance(t, int) and not isinstance(t, bool) and 0 <= t < 2**63):
+        raise wire.WireError(f"outcome: t_ns={t!r} must be an integer in 0..2**63-1 or absent")
+    return msg
 
 
 def _static(name: str) -> bytes:

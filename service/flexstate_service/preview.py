@@ -277,6 +277,10 @@ def with_preview(ingest: Ingest, model: Any, cam: str, hz: float, seed: int = 0
         return ingest, None
     from flexstate.features import FeatureConfig
 
-    features = getattr(getattr(model, "config", None), "features", None) or FeatureConfig()
+    features = getattr(getattr(model, "config", None), "features", None)
+    if features is None:
+        # A method without key points (flex reads masks, sent as the overlay): the paper's
+        # points drawn for orientation only, on any frame with a few edges.
+        features = FeatureConfig(n_keypoints=48, min_edge_points=16)
     tap = PreviewTap(ingest.ring, PreviewEncoder(cam, features, seed=seed), hz)
     return PreviewIngest(ingest.ring, ingest.counters, tap, clock=ingest.clock), tap

@@ -1,8 +1,9 @@
 """``flexstate view`` in a real browser: headless Chromium (the system's, driven by Playwright)
 loads the page while the real daemon serves a replay, both subprocesses on a loopback Zenoh
 endpoint. The page must show the camera, the action names and probabilities, draw the frame
-and the plot, move while frames come, and live through the daemon going away and coming
-back on the same endpoint.
+with the flex method's mask over it and the plot, move while frames come, say whether each
+decision was right (from the replay's labels, then from a told outcome), and live through the
+daemon going away and coming back on the same endpoint (with the paper method: no mask).
 
 Every wait is on a condition in the page, with generous time-outs (a loaded 2-core CI
 machine); the only fixed pause is the one second between the two screenshots the test
@@ -11,6 +12,7 @@ compares.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -22,8 +24,11 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from daemon_helpers import ACTIONS, ellipse_sequence, free_port, start_daemon
-from synthetic import write_video
+import zenoh
+from daemon_helpers import ACTIONS, client_conf, ellipse_sequence, free_port, start_daemon
+from synthetic import train_tiny_flex_model, write_video
+
+from flexstate_clients import wire
 
 CHROMIUM = "/usr/bin/chromium"
 playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")
@@ -64,6 +69,18 @@ def _wait_http(url: str, proc: subprocess.Popen, log: Path, timeout: float = 60.
     raise AssertionError(f"the view did not serve {url} in {timeout} s:\n{log.read_text()}")
 
 
+@pytest.fixture(scope="module")
+def tiny_flex_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("models") / "tiny-flex.flexmodel"
+    train_tiny_flex_model(path)
+    return path
+
+
+def _state(url: str) -> dict:
+    with urllib.request.urlopen(url + "api/state", timeout=5) as r:
+        return json.loads(r.read())
+
+
 @pytest.fixture
 def dataset(tmp_path: Path) -> Path:
     root = tmp_path / "data"
@@ -74,8 +91,8 @@ def dataset(tmp_path: Path) -> Path:
 
 
 def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
-        tmp_path: Path, tiny_model_path: Path, dataset: Path) -> None:
-    daemon = start_daemon(tmp_path, tiny_model_path, "--preview-hz", "15")
+        tmp_path: Path, tiny_model_path: Path, tiny_flex_model_path: Path, dataset: Path) -> None:
+    daemon = start_daemon(tmp_path, tiny_flex_model_path, "--preview-hz", "15")
     target = ["-e", daemon.endpoint, "--prefix", daemon.prefix]
     http = f"127.0.0.1:{free_port()}"
     url = f"http://{http}/"
@@ -103,7 +120,8 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             page.wait_for_function(
                 "cam => { const c = document.querySelector(`section.cam[data-cam='${cam}']`);"
                 " return c && c.querySelector('.badge.alive').textContent === 'live'"
-                " && /key points|missing evidence/.test(c.querySelector('.frame-caption').textContent)"
+                " && /key points|contour points|too few edges/.test(c.querySelector('.frame-caption').textContent)"
+                " && /change/.test(c.querySelector('.mask-legend').textContent)"
                 " && c.querySelectorAll('.legend .item').length === 2"
                 " && /^\\d\\.\\d{3}$/.test(c.querySelector('.legend .p').textContent)"
                 " && c.querySelector('.counters td.n') !== null; }", arg=daemon.cam)
@@ -123,16 +141,18 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             decisions = card.locator(".decisions tbody").inner_text()
             assert any(a in decisions for a in ACTIONS) and ("right" in decisions or "wrong" in decisions), decisions
 
-            # Drawn: the frame (a grey ellipse on black, key points over it) and the plot
-            # (the actions' colours on the dark background).
-            drawn = page.evaluate("""cam => {
+            # Drawn: the frame (a grey ellipse on black, key points over it, the flex
+            # method's masks translucent over it: cyan where the frame changed since the
+            # episode's first) and the plot (the actions' colours on the dark background).
+            drawn_js = """cam => {
                 const c = document.querySelector(`section.cam[data-cam='${cam}']`);
                 const px = (cv) => cv.getContext('2d').getImageData(0, 0, cv.width, cv.height).data;
                 const f = px(c.querySelector('.frame-canvas'));
-                let lo = 255, hi = 0, pink = 0;
+                let lo = 255, hi = 0, pink = 0, mask = 0;
                 for (let i = 0; i < f.length; i += 4) {
                   lo = Math.min(lo, f[i + 1]); hi = Math.max(hi, f[i + 1]);
                   if (f[i] > 200 && f[i + 1] < 120 && f[i + 2] > 120) pink++;
+                  if (f[i + 2] > f[i] + 50 && f[i + 1] > f[i] + 30) mask++;
                 }
                 const p = px(c.querySelector('.plot-canvas'));
                 let blue = 0, orange = 0;
@@ -140,10 +160,21 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
                   if (p[i] < 120 && p[i + 2] > 200 && p[i + 3] > 200) blue++;
                   if (p[i] > 220 && p[i + 1] > 130 && p[i + 2] < 120 && p[i + 3] > 200) orange++;
                 }
-                return {lo, hi, pink, blue, orange};
-            }""", daemon.cam)
+                return {lo, hi, pink, blue, orange, mask};
+            }"""
+            # The mask of a frame early in an episode may be empty (nothing moved yet): a few tries.
+            for _ in range(20):
+                drawn = page.evaluate(drawn_js, daemon.cam)
+                if drawn["mask"] > 100:
+                    break
+                page.wait_for_timeout(250)
             assert drawn["hi"] - drawn["lo"] > 50 and drawn["pink"] > 20, drawn
             assert drawn["blue"] > 50 and drawn["orange"] > 50, drawn
+            assert drawn["mask"] > 100, drawn
+            # The mask off: none of its colour is left.
+            card.locator(".show-mask").uncheck()
+            page.wait_for_function(f"() => ({drawn_js})('{daemon.cam}').mask === 0")
+            card.locator(".show-mask").check()
 
             # Live: two pictures of the camera's panel a second apart differ.
             # (Three tries: one second of a loaded CI machine may stall every process in it.)
@@ -157,8 +188,31 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             assert first != second, "the frame and the plot did not move in one second, three times"
             page.screenshot(path=str(tmp_path / "view-live.png"), full_page=True)
 
-            # The daemon goes away: the page says so and keeps what it had.
+            # A told outcome (<prefix>/<cam>/outcome) overrides the label the start carried:
+            # the replay stopped, the last decided episode is told the other action.
             _stop(replay_proc)
+            page.wait_for_timeout(500)
+            last = _state(url)["cams"][daemon.cam]["decisions"][-1]
+            assert last["correct"] is True, last      # the replay's label, by the daemon
+            other = next(a for a in ACTIONS if a != last["action"])
+            with zenoh.open(client_conf(daemon.endpoint)) as s:
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:      # until the view's subscriber is routed
+                    s.put(f"{daemon.prefix}/{daemon.cam}/outcome",
+                          wire.pack({"v": wire.VERSION, "episode": last["episode"], "label": other}))
+                    row = _state(url)["cams"][daemon.cam]["decisions"][-1]
+                    if row["label_from"] == "outcome":
+                        break
+                    time.sleep(0.3)
+            assert row["label"] == other and row["correct"] is False, row
+            page.wait_for_function(
+                "cam => { const c = document.querySelector(`section.cam[data-cam='${cam}']`);"
+                " const r = c.querySelector('.decisions tbody tr');"
+                " return /\\(outcome\\)/.test(r.textContent) && /wrong/.test(r.textContent)"
+                " && /told outcome/.test(c.querySelector('.tally').textContent); }", arg=daemon.cam)
+            page.screenshot(path=str(tmp_path / "view-outcome.png"), full_page=True)
+
+            # The daemon goes away: the page says so and keeps what it had.
             daemon.stop()
             page.wait_for_function(
                 "cam => document.querySelector(`section.cam[data-cam='${cam}'] .badge.alive`)"
@@ -168,7 +222,10 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             started_before = card.get_attribute("data-started")
             assert started_before
 
-            # ... and comes back on the same endpoint: live again, new frames drawn.
+            page.screenshot(path=str(tmp_path / "view-offline.png"), full_page=True)
+
+            # ... and comes back on the same endpoint, with the paper method this time: live
+            # again, new frames drawn, no mask (the paper's picture is its key points).
             again = start_daemon(tmp_path, tiny_model_path, "--preview-hz", "15", endpoint=daemon.endpoint,
                                  prefix=daemon.prefix, cam=daemon.cam)
             try:
@@ -187,6 +244,9 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
                     " && r && parseInt(r.cells[1].textContent.replace(/,/g, '')) > 0; }",
                     arg=[daemon.cam, started_before])
                 assert page.locator("#conn").inner_text() == "connected"
+                page.wait_for_function(
+                    "cam => /none from this method/.test(document.querySelector("
+                    "`section.cam[data-cam='${cam}'] .mask-legend`).textContent)", arg=daemon.cam)
                 page.screenshot(path=str(tmp_path / "view-after-restart.png"), full_page=True)
             finally:
                 for p in procs[1:]:

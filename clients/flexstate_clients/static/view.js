@@ -3,6 +3,13 @@
 "use strict";
 
 const COLORS = ["#5aa9e6", "#f2a65a", "#7bd389", "#e56b6f", "#b388eb", "#f2e26b", "#4ecdc4", "#ff8fab"];
+// The method's mask layers over the frame (flex: "change" against the episode's first frame,
+// "bright"/"dark" against the running extreme), translucent.
+const MASK_COLORS = { change: [0, 200, 255], bright: [110, 240, 80], dark: [110, 240, 80] };
+const MASK_FALLBACK = [[0, 200, 255], [110, 240, 80], [190, 120, 255], [255, 170, 60]];
+const MASK_ALPHA = 0.55;
+const MASK_TEXT = { change: "changed since the episode's first frame", bright: "brighter than the running minimum",
+                    dark: "darker than the running maximum" };
 const cams = new Map();       // cam id -> {model, el}
 let dirty = new Set();
 let lastEvent = 0;
@@ -29,8 +36,12 @@ function newCamera(id) {
   main.insertBefore(el, after || null);
   document.getElementById("empty").classList.add("hidden");
   const model = { alive: false, actions: [], belief: null, trace: null, previous: null,
-                  decisions: [], preview: null, previewImg: null, status: null, statusAt: 0 };
+                  decisions: [], tally: null, preview: null, previewImg: null, mask: null,
+                  status: null, statusAt: 0 };
   const cam = { model, el };
+  for (const box of el.querySelectorAll(".frame-legend input")) {
+    box.addEventListener("change", () => { dirty.add(id); schedule(); });
+  }
   cams.set(id, cam);
   return cam;
 }
@@ -41,7 +52,8 @@ function mergeTrace(old, u) {
   }
   old.frames.push(...u.frames);
   old.posteriors.push(...u.posteriors);
-  Object.assign(old, { label: u.label, truncated: u.truncated, decision_frame: u.decision_frame });
+  Object.assign(old, { label: u.label, name: u.name, truncated: u.truncated, decision_frame: u.decision_frame,
+                       decision: u.decision, correct: u.correct });
   return old;
 }
 
@@ -60,9 +72,11 @@ function applyUpdate(msg) {
     if (u.trace_head && m.trace && m.trace.serial === u.trace_head.serial) Object.assign(m.trace, u.trace_head);
     if (u.previous_head && m.previous && m.previous.serial === u.previous_head.serial) Object.assign(m.previous, u.previous_head);
     if (u.decisions) m.decisions = u.decisions;
+    if (u.tally) m.tally = u.tally;
     if (u.status) { m.status = u.status; m.statusAt = performance.now(); }
     if (u.preview) {
       m.preview = u.preview;
+      m.mask = u.preview.mask ? maskCanvas(u.preview.mask) : null;
       const img = new Image();
       img.onload = () => { m.previewImg = img; dirty.add(id); schedule(); };
       img.src = u.preview.src;
@@ -70,6 +84,36 @@ function applyUpdate(msg) {
     dirty.add(id);
   }
   schedule();
+}
+
+function maskColor(name, i) { return MASK_COLORS[name] || MASK_FALLBACK[i % MASK_FALLBACK.length]; }
+
+// {size: [h, w], layers: [...], bits: base64}: one bit a cell, layer after layer, row-major,
+// most significant bit first (numpy's packbits). -> an offscreen canvas of h x w cells.
+function maskCanvas(mask) {
+  const [h, w] = mask.size, n = h * w;
+  const raw = atob(mask.bits);
+  const c = document.createElement("canvas");
+  c.width = w; c.height = h;
+  const g = c.getContext("2d");
+  const img = g.createImageData(w, h);
+  const counts = mask.layers.map(() => 0);
+  mask.layers.forEach((name, l) => {
+    const [r, gg, b] = maskColor(name, l);
+    for (let i = 0; i < n; i++) {
+      const k = l * n + i;
+      if (!((raw.charCodeAt(k >> 3) >> (7 - (k & 7))) & 1)) continue;
+      counts[l]++;
+      const o = 4 * i;
+      if (img.data[o + 3]) {   // in two layers: their mean
+        img.data[o] = (img.data[o] + r) >> 1; img.data[o + 1] = (img.data[o + 1] + gg) >> 1; img.data[o + 2] = (img.data[o + 2] + b) >> 1;
+      } else {
+        img.data[o] = r; img.data[o + 1] = gg; img.data[o + 2] = b; img.data[o + 3] = 255;
+      }
+    }
+  });
+  g.putImageData(img, 0, 0);
+  return { canvas: c, layers: mask.layers, counts, size: mask.size };
 }
 
 let scheduled = false;
@@ -95,7 +139,9 @@ function render(cam) {
   // The latest belief's episode (a status answer is up to a second older).
   const episode = (t && t.episode) || (st && st.episode) || null;
   $(el, ".episode").textContent = episode || "–";
-  $(el, ".label").textContent = (t && t.episode === episode && t.label) || (st && st.episode === episode && st.label) || "–";
+  const label = (t && t.episode === episode && t.label) || (st && st.episode === episode && st.label) || null;
+  $(el, ".label").textContent = label || "–";
+  $(el, ".seqname").textContent = (t && t.episode === episode && t.name) || "–";
   $(el, ".model").textContent = st ? st.model_id.slice(0, 12) : "–";
   $(el, ".source").textContent = st ? (st.source || "–") : "–";
   $(el, ".uptime").textContent = st ? fmtUptime(st.uptime_s) : "–";
@@ -129,11 +175,40 @@ function renderFrame(el, m) {
   const g = c.getContext("2d");
   const p = m.preview;
   if (!p || !m.previewImg) return;
+  const [fh, fw] = p.frame_shape;
+  // The canvas keeps the frame's aspect: 256 px on its longer side.
+  const cw = fw >= fh ? 256 : Math.max(16, Math.round(256 * fw / fh));
+  const ch = fh >= fw ? 256 : Math.max(16, Math.round(256 * fh / fw));
+  if (c.width !== cw || c.height !== ch) { c.width = cw; c.height = ch; }
   g.imageSmoothingEnabled = true;
   g.drawImage(m.previewImg, 0, 0, c.width, c.height);
-  const [fh, fw] = p.frame_shape;
   const sx = c.width / fw, sy = c.height / fh;
-  if (p.roi) {
+  const showMask = $(el, ".show-mask").checked, showPoints = $(el, ".show-points").checked;
+  const legend = $(el, ".mask-legend");
+  if (m.mask) {
+    if (showMask) {
+      g.imageSmoothingEnabled = false;     // the mask's own cells (64 x 64), not a blur of them
+      g.globalAlpha = MASK_ALPHA;
+      g.drawImage(m.mask.canvas, 0, 0, c.width, c.height);
+      g.globalAlpha = 1;
+      g.imageSmoothingEnabled = true;
+    }
+    const cells = m.mask.size[0] * m.mask.size[1];
+    legend.replaceChildren(...m.mask.layers.map((name, i) => {
+      const span = document.createElement("span");
+      span.className = "mask-layer";
+      const [r, gg, b] = maskColor(name, i);
+      span.innerHTML = `<span class="sw" style="background:rgb(${r},${gg},${b})"></span> `;
+      span.append(`${name} ${(100 * m.mask.counts[i] / cells).toFixed(0)}%`);
+      span.title = MASK_TEXT[name] || name;
+      return span;
+    }), `(${m.mask.size[1]}×${m.mask.size[0]} mask)`);
+    legend.classList.remove("dim");
+  } else {
+    legend.textContent = "mask: none from this method";
+    legend.classList.add("dim");
+  }
+  if (p.roi && showPoints) {
     const [x0, y0, x1, y1] = p.roi;
     g.strokeStyle = "rgba(242,193,78,0.9)";
     g.setLineDash([4, 3]);
@@ -143,15 +218,21 @@ function renderFrame(el, m) {
   }
   g.fillStyle = "#ff4fa3";
   g.strokeStyle = "rgba(0,0,0,0.8)";
-  for (const [x, y] of p.points) {
+  const radius = m.mask ? 2.0 : 2.6;   // beside a mask the points are for orientation: smaller
+  for (const [x, y] of showPoints ? p.points : []) {
     g.beginPath();
-    g.arc((x + 0.5) * sx, (y + 0.5) * sy, 2.6, 0, 2 * Math.PI);
+    g.arc((x + 0.5) * sx, (y + 0.5) * sy, radius, 0, 2 * Math.PI);
     g.fill();
     g.stroke();
   }
+  // The paper method reads its key points (none: missing evidence); flex reads the mask, the
+  // points are drawn for orientation.
+  const method = m.status && m.status.method;
+  const paper = method === "paper";
   $(el, ".frame-caption").textContent =
     `seq ${p.seq} · frame ${fw}×${fh} (shown from ${p.size[1]}×${p.size[0]}) · ` +
-    (p.points.length ? `${p.points.length} key points` : "too few edges: missing evidence");
+    (p.points.length ? `${p.points.length} ${paper || !method ? "key points" : "contour points (the model reads the mask)"}`
+      : paper ? "too few edges: missing evidence" : "too few edges for points");
 }
 
 function renderPlot(el, m) {
@@ -211,11 +292,32 @@ function renderPlot(el, m) {
       g.fillText("decided" + (d ? `: ${d.action} ${fmt(d.probability)}` : ""), Math.min(X(df) + 4, w - 160), T + 2);
     }
   }
+  const prev = m.previous;
+  $(el, ".previous-line").replaceChildren(...(prev ? previousLine(prev) : []));
   if (!traces.length) {
     g.fillStyle = "#8a93a3"; g.textAlign = "center"; g.textBaseline = "middle";
     g.font = "13px DejaVu Sans, sans-serif";
     g.fillText("no belief yet in this view", w / 2, h / 2);
   }
+}
+
+function verdictSpan(correct, action) {
+  const s = document.createElement("span");
+  if (action === "unknown") { s.textContent = "abstained (unknown)"; s.className = "verdict dim"; }
+  else if (correct === true) { s.textContent = "✓ right"; s.className = "verdict ok"; }
+  else if (correct === false) { s.textContent = "✗ wrong"; s.className = "verdict no"; }
+  else { s.textContent = "right? no label yet"; s.className = "verdict dim"; }
+  return s;
+}
+
+function previousLine(t) {
+  const parts = [`previous: ${t.episode}` + (t.name ? ` (${t.name})` : "") + `, ${t.frames.length} frames`];
+  if (t.decision) parts.push(`, decided ${t.decision} at frame ${t.decision_frame}`);
+  else parts.push(", no early decision");
+  if (t.label) parts.push(`, label ${t.label}`);
+  const out = [parts.join("")];
+  if (t.decision) out.push(verdictSpan(t.correct, t.decision));
+  return out;
 }
 
 function niceCeil(x) {
@@ -226,7 +328,8 @@ function niceCeil(x) {
 
 function renderBelief(el, m) {
   const b = m.belief;
-  $(el, ".frame-no").textContent = b ? b.frame : "–";
+  const t = m.trace && b && m.trace.episode === b.episode ? m.trace : null;
+  $(el, ".frame-no").textContent = b ? (t ? `${b.frame - t.first_frame} (seq ${b.frame})` : b.frame) : "–";
   $(el, ".map-state").textContent = b ? `${b.map_state} of ${b.n_states}` : "–";
   $(el, ".missing").classList.toggle("hidden", !(b && b.missing));
   const c = $(el, ".states-canvas");
@@ -246,10 +349,16 @@ function renderBelief(el, m) {
   const box = $(el, ".decided");
   const d = b && b.decision;
   if (d) {
-    box.innerHTML = `early decision: <span class="big"></span> p <span class="mono p"></span> at frame <span class="mono f"></span>`;
+    // The published decision of this episode, when it came: the frame within the episode,
+    // latency and the verdict (its label from the start, the daemon or a told outcome).
+    const row = m.decisions.find((r) => r.episode === b.episode && r.kind === "early");
+    const inEp = row ? row.frame_in_episode : t ? t.decision_frame : null;
+    box.innerHTML = `early decision: <span class="big"></span> p <span class="mono p"></span> at frame <span class="mono f"></span><span class="lat dim"></span>`;
     box.querySelector(".big").textContent = d.action;
     box.querySelector(".p").textContent = fmt(d.probability);
-    box.querySelector(".f").textContent = d.frame;
+    box.querySelector(".f").textContent = inEp ?? d.frame;
+    box.querySelector(".lat").textContent = row && row.latency_ms !== null ? ` · ${fmt(row.latency_ms, 2)} ms` : "";
+    box.appendChild(verdictSpan(row ? row.correct : t ? t.correct : null, d.action));
   } else {
     box.textContent = b ? `no early decision yet (${b.n_processed ?? "?"} frames processed)` : "";
   }
@@ -273,16 +382,38 @@ function renderStatus(el, m) {
   body.innerHTML = rows.join("");
 }
 
+function renderTally(el, m) {
+  const box = $(el, ".tally");
+  const t = m.tally;
+  if (!t) { box.textContent = ""; return; }
+  const part = (kind) => {
+    const k = t[kind], n = k.right + k.wrong;
+    const s = document.createElement("span");
+    s.textContent = `${kind}: ` + (n ? `${k.right} of ${n} right (${(100 * k.right / n).toFixed(0)}%)` : "none labelled") +
+      (k.abstained ? `, ${k.abstained} abstained` : "") + (k.unlabelled ? `, ${k.unlabelled} without label` : "");
+    if (n) s.className = k.wrong ? "no" : "ok";
+    return s;
+  };
+  const sep = () => { const s = document.createElement("span"); s.className = "sep"; s.textContent = "·"; return s; };
+  const extra = document.createElement("span");
+  extra.className = "dim";
+  extra.textContent = `episodes seen by this view; ${t.outcomes} told outcome${t.outcomes === 1 ? "" : "s"}`;
+  box.replaceChildren(part("early"), sep(), part("final"), sep(), extra);
+}
+
 function renderDecisions(el, m) {
+  renderTally(el, m);
   const body = $(el, ".decisions tbody");
   const rows = m.decisions.slice().reverse().map((d) => {
     const tr = document.createElement("tr");
     tr.className = d.kind;
     const when = new Date(d.t_publish_ns / 1e6).toLocaleTimeString("en-GB");
-    const right = d.correct === null || d.correct === undefined ? ["–", ""] : d.correct ? ["✓ right", "ok"] : ["✗ wrong", "no"];
-    const cells = [[when], [d.episode], [d.kind, "kind"], [d.reason || "–"], [d.action || "–"],
+    const right = d.action === "unknown" ? ["abstained", "dim"]
+      : d.correct === null || d.correct === undefined ? ["–", ""] : d.correct ? ["✓ right", "ok"] : ["✗ wrong", "no"];
+    const label = d.label ? d.label + (d.label_from === "outcome" ? " (outcome)" : "") : "–";
+    const cells = [[when], [d.episode + (d.name ? ` · ${d.name}` : "")], [d.kind, "kind"], [d.reason || "–"], [d.action || "–"],
       [fmt(d.probability)], [d.frame_in_episode ?? d.frame ?? "–"], [d.latency_ms === null ? "–" : `${fmt(d.latency_ms, 2)} ms`],
-      [d.label || "–"], right];
+      [label], right];
     for (const [text, cls] of cells) {
       const td = document.createElement("td");
       td.textContent = text;
