@@ -4,6 +4,7 @@ side against real sessions on a loopback endpoint."""
 
 from __future__ import annotations
 
+import base64
 import http.client
 import json
 import socket
@@ -131,6 +132,56 @@ def test_decisions_say_whether_they_were_right_and_count_once() -> None:
     assert rows[0]["frame_in_episode"] == 10 and rows[0]["latency_ms"] == 5.0 and rows[0]["probability"] == 0.93
     trace = st.snapshot()["cams"]["cam0"]["trace"]
     assert trace["label"] == "fold_ok" and trace["decision_frame"] == 10
+
+
+def test_labels_from_the_start_and_a_told_outcome_say_right_or_wrong_and_are_tallied() -> None:
+    st = view.LiveState("p")
+    # The sender's start (subscribed by the view) names the sequence and carries its label.
+    st.on_episode("cam0", wire.check_episode_msg(wire.episode_msg("start", "e1", 5, label="fold_ok", name="ok/seq3")))
+    st.on_belief(belief("e1", 100, 0.9, decision={"action": "fold_ok", "probability": 0.93, "frame": 110}))
+    trace = st.snapshot()["cams"]["cam0"]["trace"]
+    assert (trace["label"], trace["name"], trace["decision"], trace["correct"]) == ("fold_ok", "ok/seq3", "fold_ok", True)
+    st.on_decision(decision("e1", "early", "fold_ok", None))                 # the daemon's copy had no label
+    st.on_decision(decision("e2", "early", "fold_fail", None, t=7))
+    st.on_decision(decision("e3", "early", "unknown", "fold_ok", t=8))      # novel: abstained
+    cur = view.Cursor()
+    u = st.update_since(cur)["cams"]["cam0"]
+    assert [(r["episode"], r["label"], r["correct"], r["name"]) for r in u["decisions"]] == [
+        ("e1", "fold_ok", True, "ok/seq3"), ("e2", None, None, None), ("e3", "fold_ok", None, None)]
+    assert u["tally"]["early"] == {"right": 1, "wrong": 0, "abstained": 1, "unlabelled": 1}
+    # Told outcomes: e2's label arrives after its decision; e1's outcome overrides its start.
+    st.on_outcome("cam0", view.check_outcome(wire.pack({"v": 1, "episode": "e2", "label": "fold_ok"})))
+    st.on_outcome("cam0", view.check_outcome(wire.pack({"v": 1, "episode": "e1", "label": "fold_fail", "t_ns": 9})))
+    u = st.update_since(cur)["cams"]["cam0"]
+    assert [(r["label"], r["label_from"], r["correct"]) for r in u["decisions"]] == [
+        ("fold_fail", "outcome", False), ("fold_ok", "outcome", False), ("fold_ok", "decision", None)]
+    assert u["tally"]["early"] == {"right": 0, "wrong": 2, "abstained": 1, "unlabelled": 0}
+    assert u["tally"]["outcomes"] == 2 and u["trace_head"]["correct"] is False
+    # The daemon's label (a status answer, a later decision) does not undo a told outcome.
+    st.on_status(status(1.0, 10, 5) | {"episode": {"id": "e1", "label": "fold_ok"}})
+    st.on_decision(decision("e1", "final", "fold_ok", "fold_ok", t=20))
+    rows = st.snapshot()["cams"]["cam0"]["decisions"]
+    assert rows[-1]["label"] == "fold_fail" and rows[-1]["correct"] is False
+    for bad in ({"v": 1, "episode": "", "label": "x"}, {"v": 1, "episode": "e", "label": 3},
+                {"v": 1, "episode": "e", "label": "x", "t_ns": -1}, {"v": 2, "episode": "e", "label": "x"}):
+        with pytest.raises(wire.WireError):
+            view.check_outcome(wire.pack(bad))
+
+
+def test_the_preview_mask_reaches_the_page_bit_packed() -> None:
+    from flexstate_service.preview import pack_mask
+
+    st = view.LiveState("p")
+    frame = np.zeros((64, 64), np.uint8)
+    frame[20:40, 10:50] = 200
+    layers = {"change": frame[::2, ::2] > 0, "bright": np.zeros((32, 32), bool)}
+    enc = PreviewEncoder("cam0", FeatureConfig(n_keypoints=16, min_edge_points=8))
+    st.on_preview(wire.check_preview(wire.pack(enc.encode(frame, 1, 2, layers))))
+    m = st.snapshot()["cams"]["cam0"]["preview"]["mask"]
+    assert m["size"] == [32, 32] and m["layers"] == ["change", "bright"]
+    assert base64.b64decode(m["bits"]) == pack_mask(layers)["bits"]
+    st.on_preview(wire.check_preview(wire.pack(enc.encode(frame, 2, 3))))   # the paper method: none
+    assert "mask" not in st.snapshot()["cams"]["cam0"]["preview"]
 
 
 def test_status_rates_and_latency_percentiles() -> None:
@@ -262,6 +313,16 @@ def test_the_view_session_follows_cameras_over_zenoh() -> None:
             assert c["preview"]["src"].startswith("data:image/jpeg;base64,") and c["preview"]["seq"] == 4
             assert c["preview"]["points"] == preview["points"] and c["belief"]["episode"] == "e9"
             assert st.bad > 0
+            # The labels: a sender's start and a told outcome, camera from the key.
+            t_end = time.monotonic() + 30
+            while time.monotonic() < t_end and not any(
+                    r["label_from"] == "outcome" for r in st.snapshot()["cams"]["camA"].get("decisions", [])):
+                daemon_side.put(keys.episode, wire.episode_msg("start", "e9", 1, label="fold_fail", name="s9"))
+                daemon_side.put(keys.decision, wire.pack({**decision("e9", "early", "fold_ok", None), "cam": "camA"}))
+                daemon_side.put(f"{keys.prefix}/{keys.cam}/outcome", wire.pack({"v": 1, "episode": "e9", "label": "fold_ok"}))
+                time.sleep(0.1)
+            row = st.snapshot()["cams"]["camA"]["decisions"][-1]
+            assert (row["name"], row["label"], row["correct"]) == ("s9", "fold_ok", True)
             token.undeclare()
             wait_for(lambda c: c.get("alive") is False, "the camera gone")
             queryable.undeclare()
