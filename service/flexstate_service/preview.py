@@ -38,7 +38,7 @@ from flexstate_service.ring import FrameRing
 from flexstate_service.sources import Ingest, IngestCounters
 
 __all__ = ["PreviewEncoder", "PreviewTap", "PreviewIngest", "with_preview", "PREVIEW_SIDE", "JPEG_QUALITY",
-           "pack_mask", "unpack_mask"]
+           "pack_mask", "unpack_mask", "preview_features"]
 
 PREVIEW_SIDE = 128     # longest side of the preview image, pixels
 JPEG_QUALITY = 80
@@ -269,18 +269,21 @@ class PreviewIngest(Ingest):
         return ok
 
 
+def preview_features(model: Any) -> Any:
+    """The ``FeatureConfig`` whose key points the previews carry: the model's (paper); for a
+    method without key points (flex reads masks, sent as the overlay) the paper's points,
+    fewer, drawn for orientation only, on any frame with a few edges."""
+    from flexstate.features import FeatureConfig
+
+    features = getattr(getattr(model, "config", None), "features", None)
+    return features if features is not None else FeatureConfig(n_keypoints=48, min_edge_points=16)
+
+
 def with_preview(ingest: Ingest, model: Any, cam: str, hz: float, seed: int = 0
                  ) -> tuple[Ingest, PreviewTap | None]:
     """The daemon's hook: ``ingest`` as it is when ``hz`` is 0, else an Ingest on the same
     ring and counters that taps previews, and the tap (``start``/``stop`` it with the session)."""
     if not hz:
         return ingest, None
-    from flexstate.features import FeatureConfig
-
-    features = getattr(getattr(model, "config", None), "features", None)
-    if features is None:
-        # A method without key points (flex reads masks, sent as the overlay): the paper's
-        # points drawn for orientation only, on any frame with a few edges.
-        features = FeatureConfig(n_keypoints=48, min_edge_points=16)
-    tap = PreviewTap(ingest.ring, PreviewEncoder(cam, features, seed=seed), hz)
+    tap = PreviewTap(ingest.ring, PreviewEncoder(cam, preview_features(model), seed=seed), hz)
     return PreviewIngest(ingest.ring, ingest.counters, tap, clock=ingest.clock), tap
