@@ -248,3 +248,25 @@ def test_state_space_arrays_round_trip():
     back = StateSpace().set_params_from_arrays(ss.pca_mean_, ss.pca_components_, ss.weights_,
                                                ss.means_, ss.covariances_)
     assert np.array_equal(ss.log_emission(sh), back.log_emission(sh))
+
+
+def test_an_overlay_if_any_is_within_bounds_and_does_not_change_the_answers(fitted):
+    """The optional ``overlay(frame)`` of an episode reader (the live view's mask): asking it
+    between steps, as the daemon's preview thread does, changes nothing the reader answers."""
+    from flexstate.method import MAX_OVERLAY_LAYERS, MAX_OVERLAY_SIDE, episode_overlay
+
+    name, model, _, _, test, _ = fitted
+    frames = test[0]
+    ref = model.classify_frames(frames)
+    reader = model.new_episode()
+    posts, shown = [], 0
+    for t in range(len(frames)):
+        ev, missing = reader.evidence(frames[t:t + 1])
+        masks = episode_overlay(reader, frames[t])
+        if masks is not None:
+            shown += 1
+            assert 0 < len(masks) <= MAX_OVERLAY_LAYERS
+            assert all(m.dtype == bool and m.ndim == 2 and max(m.shape) <= MAX_OVERLAY_SIDE for m in masks.values())
+        posts.append(reader.step(None if missing[0] else ev[0], t * model.stride).posterior)
+    np.testing.assert_allclose(np.array(posts), ref.trace, rtol=0, atol=1e-12)
+    assert shown == (len(frames) - 1 if name == "flex" else 0)   # flex: from its first step on; paper: none

@@ -378,7 +378,7 @@ function renderStatus(el, m) {
     const alert = (name === "dropped" || name === "bad") && v > 0 ? "alert" : "";
     return `<tr class="${alert}"><td>${name}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>`;
   });
-  rows.push(`<tr><td>capture→belief p99</td><td class="n">${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
+  rows.push(`<tr><td>capture→publish p99</td><td class="n">${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
   body.innerHTML = rows.join("");
 }
 
