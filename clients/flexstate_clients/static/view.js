@@ -391,7 +391,7 @@ function renderTally(el, m) {
     const s = document.createElement("span");
     s.textContent = `${kind}: ` + (n ? `${k.right} of ${n} right (${(100 * k.right / n).toFixed(0)}%)` : "none labelled") +
       (k.abstained ? `, ${k.abstained} abstained` : "") + (k.unlabelled ? `, ${k.unlabelled} without label` : "");
-    if (n) s.className = k.wrong ? "no" : "ok";
+    if (n) s.className = !k.wrong ? "ok" : k.wrong > k.right ? "no" : "warn";
     return s;
   };
   const sep = () => { const s = document.createElement("span"); s.className = "sep"; s.textContent = "·"; return s; };
@@ -451,7 +451,8 @@ setInterval(() => {
   for (const cam of cams.values()) {
     const age = cam.model.statusAt ? (performance.now() - cam.model.statusAt) / 1000 : null;
     const el = $(cam.el, ".status-age");
-    el.textContent = age === null ? "" : age < 3 ? "· live" : `· ${age.toFixed(0)} s old`;
+    el.textContent = age === null ? "" : !cam.model.alive ? `· daemon offline, last answer ${age.toFixed(0)} s ago`
+      : age < 3 ? "· live" : `· ${age.toFixed(0)} s old`;
   }
 }, 500);
 
