@@ -169,30 +169,36 @@ class Camera:
     beliefs_received: int = 0
     episodes: OrderedDict[str, EpisodeFacts] = field(default_factory=OrderedDict)
     outcomes_received: int = 0
+    counts: dict[str, dict[str, int]] = field(default_factory=lambda: {
+        k: {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0} for k in ("early", "final")})
 
-    def facts(self, episode: str) -> EpisodeFacts:
+    def _count(self, f: EpisodeFacts, sign: int) -> None:
+        for kind in ("early", "final"):
+            action = getattr(f, kind)
+            if action is not None:
+                v = _verdict(action, f.label)
+                bucket = "abstained" if action == "unknown" else "unlabelled" if v is None else "right" if v else "wrong"
+                self.counts[kind][bucket] += sign
+
+    def learn(self, episode: str, change: Any) -> Any:
+        """``change(facts)`` on the episode's facts (created if new, the oldest forgotten
+        beyond EPISODES_KEPT), keeping the tally's counts in step; returns what it returns."""
         f = self.episodes.get(episode)
         if f is None:
             f = self.episodes[episode] = EpisodeFacts()
             while len(self.episodes) > EPISODES_KEPT:
-                self.episodes.popitem(last=False)
-        return f
+                self._count(self.episodes.popitem(last=False)[1], -1)
+        self._count(f, -1)
+        try:
+            return change(f)
+        finally:
+            self._count(f, +1)
 
     def tally(self) -> dict[str, Any]:
-        """Early and final decisions of the episodes this view saw: right, wrong, abstained
-        (``unknown``), and without a label."""
-        out: dict[str, Any] = {}
-        for kind in ("early", "final"):
-            t = {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0}
-            for f in self.episodes.values():
-                action = getattr(f, kind)
-                if action is None:
-                    continue
-                v = _verdict(action, f.label)
-                t["abstained" if action == "unknown" else "unlabelled" if v is None else "right" if v else "wrong"] += 1
-            out[kind] = t
-        out["outcomes"] = self.outcomes_received
-        return out
+        """Early and final decisions of the episodes this view remembers: right, wrong,
+        abstained (``unknown``), and without a label."""
+        return {"early": dict(self.counts["early"]), "final": dict(self.counts["final"]),
+                "outcomes": self.outcomes_received}
 
 
 @dataclass
@@ -286,10 +292,13 @@ class LiveState:
             if len(c.decisions_seen) > 4 * DECISIONS_KEPT:   # history and live may overlap: remember a few
                 c.decisions_seen = {(x["episode"], x["kind"], x["t_publish_ns"]) for x in c.decisions}
                 c.decisions_seen.add(ident)
-            facts = c.facts(d["episode"])
-            facts.set_label(d.get("label"), "decision")
-            if d.get("action") is not None:
-                setattr(facts, d["kind"], d["action"])
+            def note(f: EpisodeFacts) -> EpisodeFacts:
+                f.set_label(d.get("label"), "decision")
+                if d.get("action") is not None:
+                    setattr(f, d["kind"], d["action"])
+                return f
+
+            facts = c.learn(d["episode"], note)
             label = facts.label
             first = d.get("first_frame")
             row = {"episode": d["episode"], "kind": d["kind"], "reason": d.get("reason"),
@@ -327,11 +336,13 @@ class LiveState:
             c = self._camera(cam)
             if c is None:
                 return
-            f = c.facts(msg["episode"])
-            named = msg.get("name") is not None and msg["name"] != f.name
-            if named:
-                f.name = msg["name"]
-            if f.set_label(msg.get("label"), "start") or named:
+            def note(f: EpisodeFacts) -> bool:
+                named = msg.get("name") is not None and msg["name"] != f.name
+                if named:
+                    f.name = msg["name"]
+                return f.set_label(msg.get("label"), "start") or named
+
+            if c.learn(msg["episode"], note):
                 self._relabel(c, msg["episode"])
 
     def on_outcome(self, cam: str, msg: dict[str, Any]) -> None:
@@ -341,7 +352,7 @@ class LiveState:
             if c is None:
                 return
             c.outcomes_received += 1
-            if c.facts(msg["episode"]).set_label(msg["label"], "outcome"):
+            if c.learn(msg["episode"], lambda f: f.set_label(msg["label"], "outcome")):
                 self._relabel(c, msg["episode"])
             else:
                 c.decision_rev += 1    # the count of outcomes changed
@@ -394,8 +405,7 @@ class LiveState:
                         "method": (st.get("config") or {}).get("method"),
                         "t": now}
             if isinstance(episode, dict) and isinstance(episode.get("id"), str):
-                f = c.facts(episode["id"])
-                if f.set_label(episode.get("label"), "status"):
+                if c.learn(episode["id"], lambda f: f.set_label(episode.get("label"), "status")):
                     self._relabel(c, episode["id"])
             c.status_rev += 1
             self._changed()

@@ -344,3 +344,19 @@ def test_the_command_says_what_is_wrong_in_one_line(capsys: pytest.CaptureFixtur
         assert main(["view", "--http", f"127.0.0.1:{port}"]) == 2
     err = capsys.readouterr().err
     assert f"cannot serve on 127.0.0.1:{port}" in err and err.count("\n") == 1
+
+
+def test_the_tally_is_kept_in_step_and_forgets_the_oldest_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(view, "EPISODES_KEPT", 3)
+    st = view.LiveState("p")
+    for i in range(6):
+        ep = f"e{i}"
+        st.on_episode("cam0", {"v": 1, "kind": "start", "episode": ep, "label": "fold_ok" if i % 2 else None})
+        st.on_decision(decision(ep, "early", "fold_ok", None, t=i))
+        if i == 5:
+            st.on_outcome("cam0", {"v": 1, "episode": ep, "label": "fold_fail"})
+    c = st.cams["cam0"]
+    assert list(c.episodes) == ["e3", "e4", "e5"]
+    # e3: fold_ok right; e4: no label; e5: told fold_fail, wrong
+    assert c.tally()["early"] == {"right": 1, "wrong": 1, "abstained": 0, "unlabelled": 1}
+    assert c.tally()["final"] == {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0}
