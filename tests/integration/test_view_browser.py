@@ -129,6 +129,7 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
             # The text: camera id, action names with probabilities, counters, a decision.
             text = card.inner_text()
             assert daemon.cam in text
+            assert re.match(rf"{daemon.cam} \w+ \d\.\d\d — flexstate view$", page.title()), page.title()
             legend = card.locator(".legend").inner_text()
             for action in ACTIONS:
                 assert action in legend, legend

@@ -125,6 +125,7 @@ function schedule() {
     const todo = dirty;
     dirty = new Set();
     for (const id of todo) render(cams.get(id));
+    updateTitle();
   });
 }
 
@@ -155,6 +156,19 @@ function render(cam) {
   renderBelief(el, m);
   renderStatus(el, m);
   renderDecisions(el, m);
+}
+
+// The tab's title says each camera's leading action (or that it is offline): a page kept
+// open in a background tab still tells what is going on.
+function updateTitle() {
+  const parts = [...cams.entries()].sort().map(([id, { model: m }]) => {
+    if (!m.alive) return `${id} offline`;
+    const p = m.belief ? m.belief.posterior : [];
+    if (!p.length) return id;
+    const a = p.indexOf(Math.max(...p));
+    return `${id} ${m.actions[a] ?? a} ${fmt(p[a], 2)}`;
+  });
+  document.title = (parts.length ? parts.join(" · ") + " — " : "") + "flexstate view";
 }
 
 function renderLegend(el, m) {
