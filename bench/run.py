@@ -10,9 +10,9 @@ Sections (``--only`` takes a comma-separated subset):
 - ``gmm``: the emission log-likelihoods of one frame vs scikit-learn's
   ``GaussianMixture.predict_proba`` per frame (and both batched).
 - ``filter``: one ``ForwardFilter.step`` for all actions (with the read-out).
-- ``score``: whole-sequence scoring (``ForwardFilter.score``) of 43- and 1000-frame sequences,
-  with the emissions given and with their computation, vs hmmlearn's ``GaussianHMM.score``
-  on the same model (one hmmlearn HMM per action); the results must agree.
+- ``score``: the filter stepped over 43- and 1000-frame sequences (``ForwardFilter.trace``,
+  emissions given) vs hmmlearn's ``GaussianHMM.score`` on the same model (one hmmlearn HMM
+  per action); the log-likelihoods must agree.
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
 - ``record``: the recorder per frame beside the FFV1 writer alone, and ``flexstate record``
@@ -406,6 +406,9 @@ def bench_filter(rep: Report, model, quick: bool) -> None:
 
 
 def bench_score(rep: Report, model, quick: bool) -> None:
+    """Whole sequences: the filter stepped over them (``ForwardFilter.trace``) beside
+    hmmlearn's ``score`` on the same model; the log-likelihoods must agree. (The fast
+    whole-sequence ``score`` had no caller outside tests and this suite: removed, issue 16.)"""
     from hmmlearn.hmm import GaussianHMM
 
     ss = model.state_space
@@ -421,20 +424,17 @@ def bench_score(rep: Report, model, quick: bool) -> None:
         # hmmlearn's GaussianHMM has no mixture weights in its emissions: compare the same model.
         le = ss.log_emission_pca(X, include_weights=False)
         ref = np.array([h.score(X) for h in hmms])
-        ours = f.score(le)
+        ours = f.trace(le)[-1]
         rel = float(np.max(np.abs(ours - ref) / np.abs(ref)))
-        assert rel < 1e-9, f"score disagrees with hmmlearn: {ours} vs {ref}"
+        assert rel < 1e-9, f"the forward filter disagrees with hmmlearn: {ours} vs {ref}"
         rounds = (5 if quick else 30) if T > 100 else (20 if quick else 200)
         res = compare({
-            "ours": lambda le=le: f.score(le),
-            "ours+em": lambda X=X: f.score(ss.log_emission_pca(X, include_weights=False)),
+            "ours": lambda le=le: f.trace(le),
             "hmmlearn": lambda X=X: [h.score(X) for h in hmms],
         }, rounds=rounds, items=1)
-        hm = {"hmmlearn GaussianHMM.score x2": res["hmmlearn"]}
-        rep.add("score", f"ForwardFilter.score, T={T}, emissions given", res["ours"], "sequence",
-                vs=hm, target=">= 20x vs hmmlearn", max_rel_diff_vs_hmmlearn=rel)
-        rep.add("score", f"emissions + ForwardFilter.score, T={T}", res["ours+em"], "sequence",
-                vs=hm, target=">= 20x vs hmmlearn")
+        rep.add("score", f"ForwardFilter.trace, T={T}, emissions given", res["ours"], "sequence",
+                vs={"hmmlearn GaussianHMM.score x2": res["hmmlearn"]},
+                max_rel_diff_vs_hmmlearn=rel)
         rep.add("score", f"  hmmlearn score x{len(hmms)}, T={T}", res["hmmlearn"], "sequence")
 
 

@@ -11,10 +11,8 @@ Each kernel does what its numpy version does, in one pass and without temporarie
   ``np.flatnonzero(cv2.Canny(img, t, t, L2gradient=True))``: with both thresholds equal,
   Canny keeps exactly the non-maximum-suppressed pixels whose squared gradient exceeds
   ``floor(t * t)`` (the weak ones it would trace all touch a strong one).
-- ``filter_step`` / ``filter_run``: the scaled forward recursion of ``hmm.ForwardFilter``,
-  one step with its read-out, or a whole sequence. Both call the same ``_advance``, so
-  stepping and whole-sequence runs agree bit for bit on this backend; against the numpy
-  backend they agree to rounding (about 1e-15 relative).
+- ``filter_step``: one step of the scaled forward recursion of ``hmm.ForwardFilter`` with
+  its read-out; against the numpy backend it agrees to rounding (about 1e-15 relative).
 
 All kernels release the GIL (``nogil``), so a feature thread and a filter thread overlap.
 Compiled on first use and cached on disk (``cache=True``).
@@ -26,7 +24,7 @@ import numba
 import numpy as np
 from numba import njit
 
-__all__ = ["numba_version", "canny_indices", "shape_contexts", "filter_step", "filter_run", "score_run", "row_max", "warm_up"]
+__all__ = ["numba_version", "canny_indices", "shape_contexts", "filter_step", "warm_up"]
 
 numba_version = numba.__version__
 
@@ -236,110 +234,6 @@ def filter_step(alpha, pred, transmat, loglik, le, has_emission, first, post,
     return best
 
 
-@njit(nogil=True, cache=True)
-def row_max(le, missing, out):  # pragma: no cover - compiled
-    """out[t] = max(le[t]) (NaN if any NaN), 0 for missing rows: the per-frame shift."""
-    T, R = le.shape
-    for t in range(T):
-        if missing[t]:
-            out[t] = 0.0
-            continue
-        m = le[t, 0]
-        for j in range(1, R):
-            v = le[t, j]
-            if v > m or np.isnan(v):
-                m = v
-        out[t] = m
-
-
-# Contraction to FMA and reassociation of the dot products vectorise the recursion (1.6x);
-# no nnan/ninf: -inf is a real result here.
-_SCORE_MATH = {"contract", "reassoc", "nsz", "arcp"}
-
-
-@njit(nogil=True, cache=True, fastmath=_SCORE_MATH)
-def score_run(alpha, transmat_t, loglik, E, m, missing, flush):  # pragma: no cover - compiled
-    """The scaled forward recursion over a whole sequence with the emissions given as
-    ``E[t] = exp(le[t] - m[t])`` (numpy's vectorised exp beats a scalar one per element).
-
-    The recursion of ``_advance``, arranged for speed: ``transmat_t[a] = T_a.T`` so the
-    prediction is R dot products, it multiplies by 1/c instead of dividing, and it collects
-    the scale factors c in a running product (each c <= 1), one log per ~1e-150 of
-    shrinkage instead of one per frame, and it flushes filtered probabilities below
-    ``flush`` to zero (subnormal arithmetic is ~100x slower; see ``hmm._flush_level`` for
-    when that is safe, else ``flush`` is 0). Rows must be finite (the caller checks);
-    missing rows are skipped. Agrees with ``filter_run`` to ~1e-15 relative.
-    """
-    A, R = alpha.shape
-    T = E.shape[0]
-    cur = np.empty(R)
-    nxt = np.empty(R)
-    for a in range(A):
-        for j in range(R):
-            cur[j] = alpha[a, j]
-        Ta = transmat_t[a]
-        prod = 1.0
-        acc = 0.0
-        live = True
-        for t in range(T):
-            if t > 0:
-                for j in range(R):
-                    row = Ta[j]
-                    s = 0.0
-                    for i in range(R):
-                        s += cur[i] * row[i]
-                    nxt[j] = s
-            else:
-                for j in range(R):
-                    nxt[j] = cur[j]
-            if missing[t]:
-                for j in range(R):
-                    cur[j] = nxt[j]
-                continue
-            c = 0.0
-            for j in range(R):
-                v = nxt[j] * E[t, j]
-                nxt[j] = v
-                c += v
-            if not c > 0.0:         # a zero-probability path: this action is out, for good
-                live = False
-                break
-            inv = 1.0 / c
-            for j in range(R):
-                v = nxt[j] * inv
-                # Flush what cannot matter (max(cur) >= 1/R): subnormals cost ~100x a multiply.
-                cur[j] = v if v >= flush else 0.0
-            acc += m[t]
-            if c < 1e-150:
-                acc += np.log(c)
-            else:
-                if prod < 1e-150:
-                    acc += np.log(prod)
-                    prod = 1.0
-                prod *= c
-        if live:
-            loglik[a] += acc + np.log(prod)
-            for j in range(R):
-                alpha[a, j] = cur[j]
-        else:
-            loglik[a] = -np.inf
-            for j in range(R):
-                alpha[a, j] = 0.0
-
-
-@njit(nogil=True, cache=True)
-def filter_run(alpha, pred, transmat, loglik, le, missing, n_steps, trace):  # pragma: no cover
-    """Run ``_advance`` over (T, R) emissions (``missing`` (T,) bool); writes the
-    log-likelihoods after every frame into ``trace`` (T, A) when it has T rows."""
-    T = le.shape[0]
-    keep = trace.shape[0] == T
-    for t in range(T):
-        _advance(alpha, pred, transmat, loglik, le[t], not missing[t], n_steps + t == 0)
-        if keep:
-            for a in range(loglik.shape[0]):
-                trace[t, a] = loglik[a]
-
-
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel with the types the library uses.
 
@@ -359,8 +253,4 @@ def warm_up() -> None:
     pred = np.empty(R)
     T = np.full((A, R, R), 1.0 / R)
     ll = np.zeros(A)
-    le = np.zeros((2, R))
-    filter_step(alpha, pred, T, ll, le[0], True, True, np.empty(A), np.empty(R))
-    filter_run(alpha, pred, T, ll, le, np.zeros(2, np.bool_), 0, np.empty((0, A)))
-    score_run(alpha, T, ll, np.ones((2, R)), np.zeros(2), np.zeros(2, np.bool_), 0.0)
-    row_max(le, np.zeros(2, np.bool_), np.empty(2))
+    filter_step(alpha, pred, T, ll, np.zeros(R), True, True, np.empty(A), np.empty(R))

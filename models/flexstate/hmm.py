@@ -5,11 +5,10 @@ Two implementations of the same recursion, kept side by side on purpose:
 - ``forward_log`` runs in log space on one HMM: the readable reference (hmmlearn's kernel).
 - ``ForwardFilter`` steps all actions' HMMs at once in linear space with per-step
   renormalisation (scaling): O(A R^2) a step, storage allocated once, no history kept, no
-  underflow on 10,000-frame sequences. ``trace`` is the same filter run over a sequence.
-  ``score`` gets the same numbers faster: with numba (``flexstate[fast]``) one compiled loop
-  over the frames; without it, a pairwise (tree) product of the per-frame transfer matrices
-  ``T_a diag(e_t)``, a few dozen numpy calls for any length instead of one Python step per
-  frame. Both agree with ``trace`` to about 1e-13 relative (tested).
+  underflow on 10,000-frame sequences. Its step runs on numpy or, when numba is installed
+  (``flexstate[fast]``), as one compiled call (``_kernels.filter_step``); which one is chosen
+  once per filter, from ``flexstate.accel``. ``trace`` is the same filter stepped over a
+  whole sequence; both agree with ``forward_log`` to about 1e-12 relative (tested).
 
 A missing frame (too few edge points) has no emission: the filter advances by the
 transition only. A zero-probability path (pure counts, ``pseudo_count=0``) gives a
@@ -34,7 +33,6 @@ __all__ = [
     "action_posterior",
     "FilterStep",
     "ForwardFilter",
-    "pair_tensor",
     "sample_states",
 ]
 
@@ -165,9 +163,8 @@ class ForwardFilter:
         self._alpha_row = self._alpha[:, None, :]
         self._pred_flat = self._pred[:, 0, :]
         self._scratch = np.empty(R)
-        self._transmat_t = np.ascontiguousarray(self.transmat.transpose(0, 2, 1))
-        self._flush = _flush_level(self.transmat)
-        self._pairs: np.ndarray | None = None
+        # The implementation, chosen once: the compiled step (numba) or numpy's.
+        self._kernels = accel.kernels()
         self.reset()
 
     @property
@@ -186,28 +183,24 @@ class ForwardFilter:
 
     def step(self, log_emission: np.ndarray | None) -> FilterStep:
         """Advance by one frame; ``log_emission`` is (R,) log O_i(x_t), None when missing."""
-        k = accel.kernels()
-        if k is None:
-            self._advance(log_emission)
-            return self._readout()
+        if self._kernels is not None:
+            return self._step_compiled(log_emission)
+        self._advance(log_emission)
+        return self._readout()
+
+    def _step_compiled(self, log_emission: np.ndarray | None) -> FilterStep:
+        """The step and its read-out in one compiled call (``_kernels.filter_step``)."""
         has = log_emission is not None
         le = np.asarray(log_emission, dtype=np.float64) if has else self._scratch
         post = np.empty(self.n_actions)
         sp = np.empty(self.n_states)
-        best = k.filter_step(self._alpha, self._scratch, self.transmat, self._loglik, le, has,
-                             self.n_steps == 0, post, sp)
+        best = self._kernels.filter_step(self._alpha, self._scratch, self.transmat, self._loglik,
+                                         le, has, self.n_steps == 0, post, sp)
         self.n_steps += 1
         return FilterStep(self._loglik.copy(), post, sp, best)
 
     def _advance(self, log_emission: np.ndarray | None) -> None:
-        k = accel.kernels()
-        if k is not None:
-            has = log_emission is not None
-            le = np.asarray(log_emission, dtype=np.float64) if has else self._scratch
-            k.filter_step(self._alpha, self._scratch, self.transmat, self._loglik, le, has,
-                          self.n_steps == 0, np.empty(self.n_actions), np.empty(self.n_states))
-            self.n_steps += 1
-            return
+        """The numpy step, in place: predict, weigh by the emission, renormalise."""
         alpha = self._alpha
         first = self.n_steps == 0
         self.n_steps += 1
@@ -258,157 +251,15 @@ class ForwardFilter:
     def log_likelihood(self) -> np.ndarray:
         return self._loglik.copy()
 
-    def score(self, log_emission: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
-        """Whole-sequence log-likelihoods, (T, R) -> (A,); resets first.
-
-        The numbers of ``trace(...)[-1]`` (to ~1e-13 relative), fast: see the module notes.
-        Leaves the filter reset.
-        """
-        le = np.asarray(log_emission, dtype=np.float64)
-        if le.ndim != 2 or le.shape[1] != self.n_states:
-            raise ValueError(f"log_emission must be (T, {self.n_states}), got {le.shape}")
-        if len(le) == 0:
-            raise ValueError("cannot score an empty sequence")
-        miss = (np.zeros(len(le), dtype=bool) if missing is None
-                else np.asarray(missing, dtype=bool))
-        k = accel.kernels()
-        if k is not None:
-            # numpy's vectorised exp for the whole sequence, then one compiled loop.
-            m = np.empty(len(le))
-            k.row_max(le, miss, m)
-            if np.isfinite(m).all():
-                self.reset()
-                E = _scaled_emissions(le, m, math.sqrt(self._flush))
-                k.score_run(self._alpha, self._transmat_t, self._loglik, E, m, miss, self._flush)
-                out = self._loglik.copy()
-                self.reset()
-                if np.isfinite(out).all():
-                    return out
-            out = self.trace(le, missing)[-1]
-            self.reset()
-            return out
-        out = _score_tree(self.startprob, self.transmat, self._pair_tensor(), le, miss,
-                          self._flush)
-        if not np.isfinite(out).all():
-            # Zero-probability paths: the exact -inf semantics of the step, frame by frame.
-            out = self.trace(le, missing)[-1]
-        self.reset()
-        return out
-
-    def _pair_tensor(self) -> np.ndarray:
-        if self._pairs is None:
-            self._pairs = pair_tensor(self.transmat)
-        return self._pairs
-
     def trace(self, log_emission: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
-        """Per-frame log-likelihoods (T, A): the online read-out over a whole sequence
-        (the same arithmetic as stepping, bit for bit)."""
+        """Per-frame log-likelihoods (T, A) of a whole sequence (T, R): ``step`` frame by
+        frame from a reset, so the same numbers bit for bit. Leaves the filter stepped."""
         self.reset()
-        T = len(log_emission)
-        out = np.empty((T, self.n_actions))
-        k = accel.kernels()
-        if k is not None and T:
-            miss = (np.zeros(T, dtype=bool) if missing is None
-                    else np.asarray(missing, dtype=bool))
-            k.filter_run(self._alpha, self._scratch, self.transmat, self._loglik,
-                         np.ascontiguousarray(log_emission, dtype=np.float64), miss, 0, out)
-            self.n_steps = T
-            return out
-        for t in range(T):
-            self._advance(None if missing is not None and missing[t] else log_emission[t])
-            out[t] = self._loglik
+        out = np.empty((len(log_emission), self.n_actions))
+        for t in range(len(log_emission)):
+            out[t] = self.step(None if missing is not None and missing[t]
+                               else log_emission[t]).log_likelihood
         return out
-
-
-def pair_tensor(transmat: np.ndarray) -> np.ndarray:
-    """``O[a, j, i*R + l] = T[a, i, j] T[a, j, l]``: then ``e @ O[a]`` is ``T_a diag(e) T_a``
-    flattened, for many ``e`` in one matrix product. (A, R, R*R)."""
-    A, R, _ = transmat.shape
-    return np.einsum("aij,ajl->ajil", transmat, transmat).reshape(A, R, R * R)
-
-
-def _flush_level(transmat: np.ndarray) -> float:
-    """Below what value ``score`` may flush (relative) probabilities to zero: 1e-100 when
-    every transition has probability t >= 1e-60 (any pseudo-count), else 0 (never).
-
-    With all T_ij >= t > 0, every state's predicted probability is >= t * max(alpha) >= t/R
-    and the rows of any product of transfer matrices are within a factor 1/t of each other,
-    so a dropped value below f (relative to a maximum of 1) changes a result by less than
-    f * R^2 / t relative: below 1e-30 here (emissions are flushed at sqrt(f) = 1e-50:
-    still below 1e-40), nothing a float64 can show. With zero
-    transitions a tiny path can be the only possible one, so nothing is flushed.
-    Flushing keeps subnormals (~100x slower arithmetic) out of the products.
-    """
-    return 1e-100 if float(np.min(transmat)) >= 1e-60 else 0.0
-
-
-def _scaled_emissions(le: np.ndarray, m: np.ndarray, flush: float) -> np.ndarray:
-    """exp(le - m) per row, with values below ``flush`` set to 0 (see ``_flush_level``).
-
-    The exponent is clipped first: exp of a very negative argument takes a slow underflow
-    path (14x here) and the result would be flushed (or be 0) anyway."""
-    d = le - m[:, None]
-    # <= 0 too: a missing row's shift is 0 and its values are never read.
-    np.clip(d, np.log(flush) - 1.0 if flush else -746.0, 0.0, out=d)   # exp(-746) == 0.0
-    E = np.exp(d)
-    if flush:
-        E *= E >= flush
-    return E
-
-
-def _score_tree(startprob: np.ndarray, transmat: np.ndarray, pairs: np.ndarray,
-                le: np.ndarray, missing: np.ndarray, flush: float = 0.0) -> np.ndarray:
-    """log P(x_1..x_T | lambda_a) for every action by a pairwise product of the transfer
-    matrices G_t = T_a diag(e_t) (t >= 2), with e_t = exp(le_t - max le_t) and a rescale of
-    the products (products of stochastic matrices and emissions <= 1 only shrink, so
-    rescaling is only against underflow). Missing frames have e_t = 1."""
-    T, R = le.shape
-    A = len(startprob)
-    le = le.copy()
-    le[missing] = 0.0
-    m = le.max(axis=1)
-    if not np.isfinite(m).all():
-        return np.full(A, -np.inf)
-    # Emissions flushed at sqrt(flush): first-level products (two frames) stay >= ~flush,
-    # so they need no rescale and meet no subnormal.
-    E = _scaled_emissions(le, m, math.sqrt(flush))
-    logs = np.full(A, m.sum())
-    v = startprob * E[0]
-    n = T - 1
-    P: np.ndarray | None = None
-    if n >= 2:
-        k = n // 2
-        # First level in one GEMM: G_{2p+1} G_{2p+2} = (T diag(e_{2p+1}) T) diag(e_{2p+2}).
-        P = np.matmul(E[1:2 * k:2], pairs)                                   # (A, k, R*R)
-        P *= np.tile(E[2:2 * k + 1:2], (1, R))[None]
-        P = P.reshape(A, k, R, R)
-        if n % 2:
-            P[:, -1] = P[:, -1] @ (transmat * E[-1][None, None, :])
-    elif n == 1:
-        P = (transmat * E[1][None, None, :])[:, None]
-    if P is not None:
-        ones = np.ones(R * R)
-        first = True
-        while P.shape[1] > 1:
-            k = P.shape[1]
-            if not first or not flush:
-                # Rescale to sum 1 (products only shrink: this is against underflow) and
-                # flush what cannot show, so no product meets a subnormal.
-                flat = P.reshape(A, k, R * R)
-                s = flat @ ones
-                s = np.where(s > 0, s, 1.0)
-                flat *= (1.0 / s)[:, :, None]
-                if flush:
-                    flat *= flat >= flush
-                logs += np.log(s).sum(axis=1)
-            first = False
-            Q = np.matmul(P[:, 0:k - 1:2], P[:, 1:k:2])
-            if k % 2:
-                Q[:, -1] = Q[:, -1] @ P[:, -1]
-            P = Q
-        v = np.matmul(v[:, None, :], P[:, 0])[:, 0]
-    with np.errstate(divide="ignore"):
-        return np.log(v.sum(axis=1)) + logs
 
 
 def sample_states(startprob: np.ndarray, transmat: np.ndarray, n_steps: int,

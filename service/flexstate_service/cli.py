@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
-from flexstate.errors import FlexstateError
+from flexstate.errors import ConfigError, FlexstateError
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
@@ -70,6 +71,26 @@ def _version() -> str:
         return "unknown"
 
 
+BACKEND_ENV = "FLEXSTATE_BACKEND"
+
+
+def set_backend_from_env() -> None:
+    """``FLEXSTATE_BACKEND=auto|numba|numpy`` chooses the hot paths' implementation for the
+    whole command (the learning core reads no environment; it takes ``accel.set_backend``)."""
+    choice = os.environ.get(BACKEND_ENV, "").strip().lower()
+    if not choice:
+        return
+    from flexstate import accel
+
+    if choice not in accel.BACKENDS:
+        raise ConfigError(f"{BACKEND_ENV}={choice!r}: choose one of {', '.join(accel.BACKENDS)}")
+    try:
+        accel.set_backend(choice)
+    except ImportError as exc:
+        raise ConfigError(f"{BACKEND_ENV}={choice!r}: numba cannot be imported ({exc}); "
+                          "install the 'fast' extra or choose numpy") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -77,6 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        set_backend_from_env()
         return int(args._run(args) or 0)
     except FlexstateError as exc:
         # Expected failures (bad dataset, damaged model file, bad config): one clear line.

@@ -91,7 +91,7 @@ def test_generative_sampling_follows_the_action():
     assert states.shape == (500,) and x.shape == (500, 3)
     # Sampled emissions scored by the model prefer the action they came from (most of the time).
     log_em = model.state_space.log_emission_pca(x)
-    ll = model.new_filter().score(log_em[:60])
+    ll = model.new_filter().trace(log_em[:60])[-1]
     assert ll[1] > ll[0]
 
 

@@ -255,9 +255,8 @@ def _model(rng, A, R, pseudo=0.1, zeros=False):
 
 @pytest.mark.parametrize("spread", [8.0, 3000.0])
 @pytest.mark.parametrize("T", [1, 2, 3, 4, 5, 43, 128, 1000])
-def test_score_equals_trace_and_forward_log(backend, T, spread):
-    # spread 3000: per-frame log emissions thousands of nats apart, like a fitted GMM's;
-    # score flushes the hopeless states to zero there (hmm._flush_level), trace never does.
+def test_trace_equals_forward_log(backend, T, spread):
+    # spread 3000: per-frame log emissions thousands of nats apart, like a fitted GMM's.
     from flexstate.hmm import ForwardFilter, forward_log
 
     rng = np.random.default_rng(T)
@@ -265,39 +264,34 @@ def test_score_equals_trace_and_forward_log(backend, T, spread):
     le = rng.normal(-30, spread, size=(T, 13))
     missing = rng.random(T) < 0.1
     f = ForwardFilter(start, trans)
-    score = f.score(le, missing)
     trace = f.trace(le, missing)[-1]
     ref = np.array([forward_log(start[a], trans[a], np.where(missing[:, None], 0.0, le))[0]
                     for a in range(2)])
-    assert np.allclose(score, trace, rtol=1e-12, atol=0)
-    assert np.allclose(score, ref, rtol=1e-12, atol=0)
+    assert np.allclose(trace, ref, rtol=1e-12, atol=0)
     assert f.n_steps == T and np.array_equal(f.log_likelihood, trace)   # trace left it stepped
-    f.score(le, missing)
-    assert f.n_steps == 0                                               # score leaves it reset
 
 
-def test_score_long_tiny_emissions_and_zero_probability_paths(backend):
+def test_long_tiny_emissions_and_zero_probability_paths(backend):
     from flexstate.hmm import ForwardFilter, forward_log
 
     rng = np.random.default_rng(20)
     start, trans = _model(rng, 3, 9, pseudo=0.0, zeros=True)   # pure counts: impossible moves
     le = rng.normal(-300, 40, size=(10_000, 9))                 # linear space would underflow
     f = ForwardFilter(start, trans)
-    score = f.score(le)
+    ll = f.trace(le)[-1]
     ref = np.array([forward_log(start[a], trans[a], le)[0] for a in range(3)])
-    assert np.allclose(score, ref, rtol=1e-11)
-    assert np.array_equal(np.isneginf(score), np.isneginf(ref))
+    assert np.allclose(ll, ref, rtol=1e-11)
+    assert np.array_equal(np.isneginf(ll), np.isneginf(ref))
     # A frame only state 1 can explain, after one only state 0 can: 0 -> 1 is impossible
     # wherever trans[a, 0, 1] == 0.
     le2 = np.full((2, 9), -np.inf)
     le2[0, 0] = 0.0
     le2[1, 1] = 0.0
-    s = f.score(le2)
+    s = f.trace(le2)[-1]
     assert np.array_equal(np.isneginf(s), trans[:, 0, 1] == 0) and not np.isnan(s).any()
-    assert np.array_equal(s, f.trace(le2)[-1])
     bad = le[:5].copy()
     bad[2] = -np.inf                                            # no state explains frame 2
-    assert (f.score(bad) == -np.inf).all()
+    assert (f.trace(bad)[-1] == -np.inf).all()
 
 
 def test_stepping_equals_trace_and_log_space_posteriors(backend):

@@ -37,7 +37,7 @@ def test_forward_equals_hmmlearn_score(seed):
     log_em = gaussian_log_density(X, means, precision_cholesky(covs))
     expected = ref.score(X)
     ll_log, _ = forward_log(start, T, log_em)
-    ll_filter = ForwardFilter(start[None], T[None]).score(log_em)[0]
+    ll_filter = ForwardFilter(start[None], T[None]).trace(log_em)[-1, 0]
     assert ll_log == pytest.approx(expected, rel=1e-9)
     assert ll_filter == pytest.approx(expected, rel=1e-9)
 
@@ -114,7 +114,7 @@ def test_no_underflow_on_ten_thousand_frames():
     T /= T.sum(-1, keepdims=True)
     log_em = rng.normal(loc=-30, scale=5, size=(10_000, R))   # tiny emissions: linear space underflows
     f = ForwardFilter(np.full((2, R), 1 / R), T)
-    ll = f.score(log_em)
+    ll = f.trace(log_em)[-1]
     assert np.all(np.isfinite(ll)) and ll[0] < -200_000
     assert ll[0] == pytest.approx(forward_log(np.full(R, 1 / R), T[0], log_em)[0], rel=1e-9)
 
