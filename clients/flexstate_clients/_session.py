@@ -57,11 +57,9 @@ def add_client_arguments(parser: argparse.ArgumentParser, *, any_cam: bool = Fal
 
 
 def keys_from_args(args: argparse.Namespace) -> wire.Keys:
-    """Keys for ``--prefix``/``--cam``; a bad value is a user error, not a traceback."""
-    try:
-        return wire.Keys(args.prefix, args.cam)
-    except wire.WireError as exc:
-        raise FlexstateError(str(exc)) from None
+    """Keys for ``--prefix``/``--cam``; a bad value raises WireError (a FlexstateError: the
+    command line shows it as one line)."""
+    return wire.Keys(args.prefix, args.cam)
 
 
 def key_for(args: argparse.Namespace, what: str) -> str:
@@ -73,11 +71,9 @@ def key_for(args: argparse.Namespace, what: str) -> str:
 
 
 def client_config(args: argparse.Namespace):
-    """The session configuration of a client (connects to the daemon's endpoint by default)."""
-    try:
-        return zenoh_config(args, role="client")
-    except ValueError as exc:
-        raise FlexstateError(str(exc)) from None
+    """The session configuration of a client (connects to the daemon's endpoint by default);
+    ConfigError naming the flag when one is wrong."""
+    return zenoh_config(args, role="client")
 
 
 def open_session(args: argparse.Namespace, timeout: float = 0.0):
@@ -147,7 +143,7 @@ def query_all(session: Any, key: str, timeout: float, schema: str) -> list[tuple
         try:
             answers.append((str(reply.ok.key_expr), decode_sample(reply.ok, schema)))
         except wire.WireError as exc:
-            raise FlexstateError(f"{key}: {exc}") from None
+            raise wire.WireError(f"{key}: {exc}") from None   # which key answered
     return answers
 
 

@@ -43,7 +43,7 @@ import numpy as np
 from flexstate.errors import FlexstateError
 
 from . import wire
-from ._session import NoAnswerError, add_client_arguments, keys_from_args, open_session
+from ._session import add_client_arguments, keys_from_args, open_session
 
 __all__ = ["HELP", "add_arguments", "run", "Recorder", "read_recording"]
 
@@ -546,10 +546,7 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum: int, _frame: Any) -> None:
         stop[0] = True   # Ctrl-C and SIGTERM alike: the loop ends between two steps
 
-    try:
-        session = open_session(args)
-    except NoAnswerError as exc:
-        raise FlexstateError(str(exc)) from None
+    session = open_session(args)   # NoAnswerError is a FlexstateError: one line, exit 2
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     deadline = time.monotonic() + args.duration if args.duration else None
     with session:

@@ -110,6 +110,8 @@ from typing import Any
 
 import msgpack
 
+from flexstate.errors import FlexstateError
+
 __all__ = [
     "VERSION",
     "DEFAULT_PREFIX",
@@ -174,8 +176,9 @@ COUNTERS = ("received", "decimated", "dropped", "bad", "processed", "published",
 FINAL_REASONS = ("end", "superseded", "max_length", "stillness", "source_end", "shutdown")
 
 
-class WireError(ValueError):
-    """A message that does not follow the contract. The text says which field and why."""
+class WireError(FlexstateError, ValueError):
+    """A message that does not follow the contract. The text says which field and why.
+    Under flexstate's one error root, so a command line shows it as one line."""
 
 
 class Keys:

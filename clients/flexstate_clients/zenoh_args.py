@@ -11,11 +11,15 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import re
 import socket
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "free_port", "port_is_free", "zenoh_config"]
+from flexstate.errors import ConfigError
+
+__all__ = ["DEFAULT_ENDPOINT", "add_zenoh_arguments", "free_port", "port_is_free", "zenoh_config",
+           "zenoh_reason"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -52,28 +56,49 @@ def zenoh_config(args: argparse.Namespace | None = None, *, role: str = "client"
             return overrides[name]
         return getattr(args, name, None) if args is not None else None
 
+    def insert(key: str, value: str, flag: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"{flag}: {zenoh_reason(exc)}") from None
+
     path = opt("zenoh_config")
-    conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise ConfigError(f"--zenoh-config {path}: {zenoh_reason(exc)}") from None
     mode, connect, listen = opt("mode"), opt("connect"), opt("listen")
     if not path or mode:
-        conf.insert_json5("mode", json.dumps(mode or "peer"))
+        insert("mode", json.dumps(mode or "peer"), f"--mode {mode}")
     if not path and not connect and not listen:
         if role == "server":
             listen = [DEFAULT_ENDPOINT]
         else:
             connect = [DEFAULT_ENDPOINT]
     if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        insert("connect/endpoints", json.dumps(list(connect)), f"--connect {' '.join(connect)}")
     if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        insert("listen/endpoints", json.dumps(list(listen)), f"--listen {' '.join(listen)}")
     if not opt("multicast_scouting") and not path:
         conf.insert_json5("scouting/multicast/enabled", "false")
     for entry in opt("cfg") or []:
         key, sep, value = entry.partition(":")
         if not sep:
-            raise ValueError(f"--cfg {entry!r}: expected KEY:VALUE")
-        conf.insert_json5(key, value)
+            raise ConfigError(f"--cfg {entry!r}: expected KEY:VALUE")
+        insert(key, value, f"--cfg {entry!r}")
     return conf
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """One line of a Zenoh error: its message without the Rust source location and the
+    JSON5 parser's picture of the input (``Json5Err(Message { msg: "..." })`` -> the msg)."""
+    text = str(exc)
+    m = re.search(r'(?:msg: |Str\()"((?:[^"\\]|\\.)*)"', text)
+    if m:
+        text = m.group(1).replace("\\n", "\n").replace('\\"', '"')
+    lines = [ln.split(" at /")[0].strip(" |=") for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln.strip("^-> 0123456789:")]
+    return lines[-1] if lines else text.split(" at /")[0].strip()
 
 
 def _ephemeral_range() -> tuple[int, int]:

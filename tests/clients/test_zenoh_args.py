@@ -1,8 +1,11 @@
-"""free_port: the port the demo and the tests give a daemon to listen on."""
+"""free_port: the port the demo and the tests give a daemon to listen on; the Zenoh flags
+refused in one line."""
 
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -57,3 +60,36 @@ def test_free_port_on_ipv6_loopback() -> None:
     port = free_port("[::1]")
     with socket.socket(socket.AF_INET6, socket.SOCK_STREAM) as s:
         s.bind(("::1", port))
+
+
+# A bad Zenoh flag is the command line's one clear line (exit 2), never a traceback: the
+# flags are checked as the session configuration is built (issue 16).
+BAD_FLAGS = [
+    (["--cfg", "scouting/multicast/enabled:notjson"],
+     "--cfg 'scouting/multicast/enabled:notjson': expected array, boolean, null, number, object, or string"),
+    (["--cfg", "scouting/multicast/enabled"], "--cfg 'scouting/multicast/enabled': expected KEY:VALUE"),
+    (["--cfg", "no/such/key:1"], "--cfg 'no/such/key:1': unknown key"),
+    (["--connect", "nowhere"], "--connect nowhere: Endpoints must be of the form"),
+]
+
+
+@pytest.mark.parametrize("command", [["sub"], ["query", "status"], ["view", "--http", "127.0.0.1:0"]])
+@pytest.mark.parametrize("flags, message", BAD_FLAGS)
+def test_a_bad_zenoh_flag_is_one_clear_line(command, flags, message) -> None:
+    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", *command, *flags],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"flexstate {command[0]}: error: {message}"), proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_the_daemon_refuses_a_bad_cfg_in_one_line() -> None:
+    from flexstate.zoo import default_model_path
+
+    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "serve", "--model",
+                           str(default_model_path("dynamic")), "--cfg", "no/such/key:1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]     # after the daemon's own log lines
+    assert last == "flexstate serve: error: Zenoh configuration: --cfg 'no/such/key:1': unknown key"
+    assert "Traceback" not in proc.stderr
