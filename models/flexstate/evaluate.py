@@ -16,11 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from flexstate.baselines import BagOfStatesSVM, LastFrameSVM, NearestSequenceDTW
 from flexstate.classify import (
-    BagOfStatesSVM,
     FlexModel,
-    LastFrameSVM,
-    NearestSequenceDTW,
     SequenceFeatures,
     fit_codebook,
     fit_from_features,
