@@ -13,6 +13,9 @@ Sections (``--only`` takes a comma-separated subset):
 - ``score``: the filter stepped over 43- and 1000-frame sequences (``ForwardFilter.trace``,
   emissions given) vs hmmlearn's ``GaussianHMM.score`` on the same model (one hmmlearn HMM
   per action); the log-likelihoods must agree.
+- ``flex``: flexstate's own method stage by stage (the shipped ``dynamic`` model): the
+  silhouette numbers of a frame and one read-out step, beside the paper's features and
+  filter step on the same simulator frames.
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
 - ``record``: the recorder per frame beside the FFV1 writer alone, and ``flexstate record``
@@ -46,6 +49,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -57,7 +61,6 @@ from frames import ACTIONS, cloth_frames, cloth_sequence, write_dataset  # noqa:
 from plain import plain_frame_log_emission  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SECTIONS = ("features", "gmm", "filter", "score", "train", "daemon", "record")
 
 
 # -- timing ------------------------------------------------------------------------------------
@@ -438,6 +441,60 @@ def bench_score(rep: Report, model, quick: bool) -> None:
         rep.add("score", f"  hmmlearn score x{len(hmms)}, T={T}", res["hmmlearn"], "sequence")
 
 
+def bench_flex(rep: Report, model, quick: bool) -> None:
+    """flexstate's own method stage by stage (the shipped ``dynamic`` model), beside the
+    paper's stages on the same simulator frames, round-robin in one run: the silhouette
+    numbers of a frame (``flexstate.silhouette``, through the episode's ``evidence``) beside
+    the paper's features -> log emissions; one read-out step with the stopping rule
+    (``FlexEpisode.step``, every call on the model's clock) beside the paper's filter step
+    with its decision rule (``PaperEpisode.step``)."""
+    from flexstate.persist import load_model
+    from flexstate.zoo import default_model_path
+
+    flex = load_model(default_model_path("dynamic"))
+    assert flex.method == "flex", flex.method
+    frames = _sim_frames(64 if quick else 256)
+    if frames is None:
+        return
+    T = len(frames)
+    rounds = 3 if quick else 10
+
+    def flex_evidence():                      # one frame a call, as the daemon feeds it
+        ep = flex.new_episode()
+        for t in range(T):
+            ep.evidence(frames[t:t + 1])
+
+    def paper_evidence(batch):
+        ep = model.new_episode()
+        for t in range(0, T, batch):
+            ep.evidence(frames[t:t + batch])
+
+    res = compare({"flex": flex_evidence, "paper1": lambda: paper_evidence(1),
+                   "paper8": lambda: paper_evidence(8)}, rounds=rounds, items=T)
+    rep.add("flex", "silhouette numbers, 256x256, one frame a call", res["flex"], "frame",
+            vs={"paper features, one frame a call": res["paper1"]}, target="<= 50 us")
+    rep.add("flex", "  paper: features -> log emissions, B=1", res["paper1"], "frame")
+    rep.add("flex", "  paper: features -> log emissions, B=8", res["paper8"], "frame")
+
+    ev, _ = flex.new_episode().evidence(frames)
+    le, missing = model.new_episode().evidence(frames)
+
+    def flex_steps():
+        ep = flex.new_episode()
+        for t in range(T):
+            ep.step(ev[t], t * flex.stride)
+
+    def paper_steps():
+        ep = model.new_episode()
+        for t in range(T):
+            ep.step(None if missing[t] else le[t], t * model.stride)
+
+    res = compare({"flex": flex_steps, "paper": paper_steps}, rounds=rounds, items=T)
+    rep.add("flex", "read-out step + stopping rule (FlexEpisode.step)", res["flex"], "step",
+            vs={"paper filter step + decision rule": res["paper"]}, target="<= 20 us")
+    rep.add("flex", "  paper: filter step + decision rule (PaperEpisode.step)", res["paper"], "step")
+
+
 def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
     n_seq, n_proc = (2, 48) if quick else (6, 128)
     stride = 3
@@ -702,6 +759,35 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
 
 
 # -- main ---------------------------------------------------------------------------------------
+def _daemon_runs(args: argparse.Namespace) -> tuple[tuple[int, bool], ...]:
+    """(stride, busy_poll) of each daemon run, from --daemon-strides and --daemon-busy-poll."""
+    strides = tuple(int(x) for x in args.daemon_strides.split(","))
+    mode = args.daemon_busy_poll
+    runs = []
+    if mode in (None, "off", "both"):
+        runs += [(st, False) for st in strides]
+    if mode in ("on", "both"):
+        runs += [(st, True) for st in strides]
+    elif mode is None and 1 in strides:
+        runs.append((1, True))           # the setting for every frame at 1 kHz
+    return tuple(runs)
+
+
+# Section name -> how it runs, given the report, the benchmark model and the flags.
+SECTIONS: dict[str, Callable[[Report, Any, argparse.Namespace], None]] = {
+    "features": lambda rep, model, args: bench_features(rep, model, args.quick),
+    "gmm": lambda rep, model, args: bench_gmm(rep, model, args.quick),
+    "filter": lambda rep, model, args: bench_filter(rep, model, args.quick),
+    "score": lambda rep, model, args: bench_score(rep, model, args.quick),
+    "flex": lambda rep, model, args: bench_flex(rep, model, args.quick),
+    "train": lambda rep, model, args: bench_train(rep, args.quick, rep.backend),
+    "daemon": lambda rep, model, args: bench_daemon(rep, args.quick, model, args.daemon_seconds,
+                                                    _daemon_runs(args)),
+    "record": lambda rep, model, args: bench_record(rep, model, args.quick),
+}
+PER_BACKEND = ("features", "filter", "score", "flex", "train")   # measured on numpy and numba
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
@@ -728,30 +814,15 @@ def main(argv: list[str] | None = None) -> int:
     from flexstate import accel
 
     t0 = time.perf_counter()
-    model = (bench_model(args.quick)
-             if set(only) & {"features", "gmm", "filter", "score", "daemon", "record"} else None)
+    model = bench_model(args.quick) if set(only) - {"train"} else None
     for section in only:
         # The hot paths run on each backend in turn; the alternatives are measured alongside.
-        for be in (backends() if section in ("features", "filter", "score", "train") else [None]):
+        for be in (backends() if section in PER_BACKEND else [None]):
             if be is not None:
                 accel.set_backend(be)
                 accel.warm_up()
             rep.backend = be
-            if section == "train":
-                bench_train(rep, args.quick, be)
-            elif section == "daemon":
-                strides = tuple(int(x) for x in args.daemon_strides.split(","))
-                mode = args.daemon_busy_poll
-                runs = []
-                if mode in (None, "off", "both"):
-                    runs += [(st, False) for st in strides]
-                if mode in ("on", "both"):
-                    runs += [(st, True) for st in strides]
-                elif mode is None and 1 in strides:
-                    runs.append((1, True))           # the setting for every frame at 1 kHz
-                bench_daemon(rep, args.quick, model, args.daemon_seconds, tuple(runs))
-            else:
-                globals()[f"bench_{section}"](rep, model, args.quick)
+            SECTIONS[section](rep, model, args)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
                   file=sys.stderr, flush=True)
         accel.set_backend("auto")
