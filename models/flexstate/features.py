@@ -106,15 +106,15 @@ def frame_edge_indices(frame: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     hysteresis: OpenCV's blur and Sobel, then one compiled pass for the suppression, the
     threshold and the list (no edge mask, no ``flatnonzero``). The result is a view of a
     per-thread buffer, valid until this thread's next call: copy it to keep it."""
-    k = accel.kernels()
-    if k is None or cfg.hysteresis or frame.ndim != 2:
+    kernels = accel.kernels()
+    if kernels is None or cfg.hysteresis or frame.ndim != 2:
         return edge_indices(edge_map(frame, cfg))
     frame = np.ascontiguousarray(frame, dtype=np.uint8)
     b = _edge_buffers(frame.shape)
     img = _blur(frame, cfg, dst=b.blur)
     cv2.Sobel(img, cv2.CV_16S, 1, 0, dst=b.dx, ksize=3, borderType=cv2.BORDER_REPLICATE)
     cv2.Sobel(img, cv2.CV_16S, 0, 1, dst=b.dy, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    return b.idx[:k.canny_indices(b.dx, b.dy, canny_threshold(cfg), b.mag, b.idx)]
+    return b.idx[:kernels.canny_indices(b.dx, b.dy, canny_threshold(cfg), b.mag, b.idx)]
 
 
 def edge_points(edges: np.ndarray) -> np.ndarray:
@@ -293,11 +293,11 @@ def _sc_counts(codes: np.ndarray, tab: _Tables, cfg: FeatureConfig,
                divisor: float = 1.0) -> np.ndarray:
     """Shape contexts of ``(B, M)`` pixel codes: ``counts / divisor`` (float32), bit-identical
     to ``shape_contexts`` on the same points (divided by float32 ``divisor``)."""
-    k = accel.kernels()
+    kernels = accel.kernels()
     B, M = codes.shape
-    if k is not None:
+    if kernels is not None:
         out = np.empty((B, M, cfg.n_bins), dtype=np.float32)
-        k.shape_contexts(codes, tab.dist, tab.theta_bin, tab.theta_bin_rev, tab.off,
+        kernels.shape_contexts(codes, tab.dist, tab.theta_bin, tab.theta_bin_rev, tab.off,
                          radial_edges(cfg).astype(np.float32), cfg.n_theta, np.float32(divisor),
                          out)
         return out

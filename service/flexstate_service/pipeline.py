@@ -147,11 +147,11 @@ class Pipeline:
         self.motion = MotionDetector() if episode_mode == "motion" else None
         self._auto_n = 0
         H, W = ring.shape
-        self._batch = np.empty((self.batch_size, H, W), dtype=np.uint8)
-        self._bseq = np.empty(self.batch_size, dtype=np.int64)
-        self._btc = np.empty(self.batch_size, dtype=np.int64)
-        self._bta = np.empty(self.batch_size, dtype=np.int64)   # arrival, monotonic
-        self._bn = 0
+        self._batch_frames = np.empty((self.batch_size, H, W), dtype=np.uint8)
+        self._batch_seq = np.empty(self.batch_size, dtype=np.int64)
+        self._batch_t_capture_ns = np.empty(self.batch_size, dtype=np.int64)
+        self._batch_t_arrival_ns = np.empty(self.batch_size, dtype=np.int64)   # monotonic clock
+        self._batch_len = 0
         self._t_first: float | None = None   # first and last batch, for the processed rate
         self._t_last: float | None = None
 
@@ -170,7 +170,7 @@ class Pipeline:
         consumed = released = 0
         events = self.inbox.events
         now = self.monotonic()
-        while consumed < n and self._bn < self.batch_size:
+        while consumed < n and self._batch_len < self.batch_size:
             idx = r0 + consumed
             s = ring.slot(idx)
             tc = int(ring.t_capture_ns[s])
@@ -240,34 +240,34 @@ class Pipeline:
         if (seq - ep.first_seq) % self.stride:
             c.decimated += 1
             return
-        b = self._bn
-        np.copyto(self._batch[b], frame)
-        self._bseq[b], self._btc[b], self._bta[b] = seq, t_capture_ns, t_arrival_ns
-        self._bn = b + 1
+        b = self._batch_len
+        np.copyto(self._batch_frames[b], frame)
+        self._batch_seq[b], self._batch_t_capture_ns[b], self._batch_t_arrival_ns[b] = seq, t_capture_ns, t_arrival_ns
+        self._batch_len = b + 1
 
     def _flush(self) -> None:
-        n = self._bn
+        n = self._batch_len
         if n == 0:
             return
-        self._bn = 0
+        self._batch_len = 0
         ep = self.episode
         assert ep is not None  # a batch never outlives its episode: every change flushes first
         if self._t_first is None:
             self._t_first = time.monotonic()
         c = self.counters
         try:
-            evidence, missing = ep.reader.evidence(self._batch[:n])
+            evidence, missing = ep.reader.evidence(self._batch_frames[:n])
         except Exception as exc:  # noqa: BLE001 - a frame the core cannot take must not end the service
             c.bad_model += n
             _rl(logging.ERROR, "features_failed", "model_error", episode=ep.id, frames=n,
-                first_seq=int(self._bseq[0]), error=f"{type(exc).__name__}: {exc}")
+                first_seq=int(self._batch_seq[0]), error=f"{type(exc).__name__}: {exc}")
             return
         for j in range(n):
             miss = bool(missing[j])
-            seq = int(self._bseq[j])
+            seq = int(self._batch_seq[j])
             step = ep.reader.step(None if miss else evidence[j], seq)
             ep.n_processed += 1
-            ep.last_step, ep.last_seq, ep.last_t_capture_ns = step, seq, int(self._btc[j])
+            ep.last_step, ep.last_seq, ep.last_t_capture_ns = step, seq, int(self._batch_t_capture_ns[j])
             fired = step.fired
             c.processed += 1
             c.missing += miss
@@ -275,9 +275,9 @@ class Pipeline:
             # t_receive_ns on the wire is a wall-clock time: the publish time less the time
             # the frame spent here (monotonic), so the two agree even across a clock step.
             t_pub = self.clock()
-            t_rx = max(0, t_pub - (self.monotonic() - int(self._bta[j])))
+            t_rx = max(0, t_pub - (self.monotonic() - int(self._batch_t_arrival_ns[j])))
             belief = wire.belief_msg(
-                cam=self.cam, episode=ep.id, frame=seq, seq=seq, t_capture_ns=int(self._btc[j]),
+                cam=self.cam, episode=ep.id, frame=seq, seq=seq, t_capture_ns=int(self._batch_t_capture_ns[j]),
                 t_publish_ns=t_pub, missing=miss, map_state=step.map_state,
                 state_posterior=step.state_posterior, actions=self.actions,
                 log_likelihood=step.log_likelihood, posterior=step.posterior,
@@ -287,7 +287,7 @@ class Pipeline:
             c.published += 1
             if fired is not None:
                 self._decide(ep, "early", "early", step.posterior, fired.action, fired.probability,
-                             fired.frame, int(self._btc[j]))
+                             fired.frame, int(self._batch_t_capture_ns[j]))
         self._t_last = time.monotonic()
 
     # -- episodes -------------------------------------------------------------------------
