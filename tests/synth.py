@@ -1,8 +1,21 @@
-"""Small synthetic datasets written as real video files, for tests.
+"""The tests' synthetic frames, all in one place (each scene is what some tests need):
 
-Two actions that visit the *same* shapes in a different temporal order (the paper's point:
-the information is in the transitions): ``tri_to_square`` shows a triangle, then a square;
-``square_to_tri`` the reverse. Pose, size and the switch time are randomised per sequence.
+- ``make_sequence`` / ``write_dataset``: two actions that visit the *same* shapes in a
+  different temporal order (the paper's point: the information is in the transitions):
+  ``tri_to_square`` shows a triangle, then a square; ``square_to_tri`` the reverse. Pose,
+  size and the switch time are randomised per sequence.
+- ``ellipse_sequence``: a circle deforming into a wide (``widen``) or tall (``heighten``)
+  ellipse, wobbling a little so every frame differs: what the daemon's tiny model
+  (``tests/service/synthetic.py``) tells apart within a few frames.
+- ``make_motion`` / ``make_novel``: flexstate's own method's scenes, an object moving on a
+  textured background. ``up`` and ``down``: a bright square rests at a random place for a
+  random while (nothing tells the actions apart), then moves up or down; ``make_novel``: an
+  action no model here is trained on (a large dark bar sweeping sideways over a bright
+  frame). The background is a fixed smooth texture per episode, so a method must see the
+  object, not the room.
+- ``cloth_frames``: filled smooth blobs with fold lines and noise (the fast paths' frames).
+
+``write_video`` writes any of them as a lossless video file.
 """
 
 from __future__ import annotations
@@ -12,11 +25,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flexstate.data import write_video
+from flexstate.data import write_video as _write_video
+
+__all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "make_sequence",
+           "write_dataset", "ellipse_sequence", "texture", "square_path", "make_motion",
+           "make_novel", "cloth_frames", "write_video"]
 
 ACTIONS = ("square_to_tri", "tri_to_square")
+ELLIPSE_ACTIONS = ("heighten", "widen")
+ELLIPSE_SHAPE = (64, 64)
+MOTIONS = ("down", "up")
 
 
+def write_video(path: str | Path, frames: np.ndarray, fps: float = 100.0) -> Path:
+    """Lossless FFV1 video (the core's writer), at 100 fps unless told otherwise."""
+    return _write_video(path, frames, fps)
+
+
+# -- shapes in a different order -------------------------------------------------------------
 def _polygon(n_sides: int, center, radius: float, angle: float) -> np.ndarray:
     a = angle + np.arange(n_sides) * 2 * np.pi / n_sides
     return np.stack([center[0] + radius * np.cos(a), center[1] + radius * np.sin(a)], 1).astype(np.int32)
@@ -46,3 +72,100 @@ def write_dataset(root: Path, n_per_action: int = 4, n_frames: int = 60, size: i
         for i in range(n_per_action):
             write_video(root / action / f"seq{i:02d}.avi", make_sequence(action, rng, n_frames, size), 30.0)
     return root
+
+
+# -- deforming ellipses ----------------------------------------------------------------------
+def ellipse_sequence(action: str, n_frames: int = 40, seed: int = 0,
+                     shape: tuple[int, int] = ELLIPSE_SHAPE) -> np.ndarray:
+    """(n_frames, H, W) uint8: a filled grey ellipse on black deforming as ``action`` says."""
+    if action not in ELLIPSE_ACTIONS:
+        raise ValueError(f"action={action!r}: one of {ELLIPSE_ACTIONS}")
+    rng = np.random.default_rng(seed)
+    H, W = shape
+    out = np.zeros((n_frames, H, W), np.uint8)
+    r0 = min(H, W) * 0.18
+    grow = min(H, W) * 0.22
+    for t in range(n_frames):
+        s = t / max(n_frames - 1, 1)
+        a = r0 + grow * s + rng.normal(0, 0.4)   # the axis that grows
+        b = r0 - 0.35 * r0 * s + rng.normal(0, 0.4)
+        ax = (a, b) if action == "widen" else (b, a)
+        centre = (int(W / 2 + rng.integers(-2, 3)), int(H / 2 + rng.integers(-2, 3)))
+        cv2.ellipse(out[t], centre, (max(int(ax[0]), 2), max(int(ax[1]), 2)),
+                    float(rng.normal(0, 3)), 0, 360, 200, -1)
+    return out
+
+
+# -- an object moving on a texture -----------------------------------------------------------
+def texture(rng: np.random.Generator, size: int, lo: int, hi: int) -> np.ndarray:
+    """A smooth random grey texture in [lo, hi]."""
+    t = cv2.GaussianBlur(rng.uniform(0, 1, (size, size)).astype(np.float32), (0, 0), 2.0)
+    t = (t - t.min()) / (np.ptp(t) + 1e-9)
+    return (lo + (hi - lo) * t).astype(np.uint8)
+
+
+def square_path(action: str, rng: np.random.Generator, n_frames: int, size: int):
+    """Per-frame (x, y) of the square's top-left corner and its side."""
+    side = int(rng.integers(8, 12))
+    x0 = rng.uniform(size * 0.3, size * 0.6)
+    y0 = rng.uniform(size * 0.35, size * 0.5)
+    start = int(rng.integers(4, 9))
+    speed = rng.uniform(0.6, 1.0) * (-1 if action == "up" else 1)
+    t = np.arange(n_frames)
+    y = y0 + speed * np.clip(t - start, 0, None)
+    x = x0 + 0.1 * np.sin(t / 3.0)
+    return x, y, side
+
+
+def _noisy(f: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    if noise <= 0:
+        return f
+    return np.clip(f + rng.normal(0, noise, f.shape), 0, 255).astype(np.uint8)
+
+
+def make_motion(action: str, rng: np.random.Generator, n_frames: int = 30, size: int = 64,
+                noise: float = 3.0) -> np.ndarray:
+    """(n_frames, size, size) uint8 frames of one ``up`` or ``down`` episode, with Gaussian
+    sensor noise of ``noise`` grey levels."""
+    bg = texture(rng, size, 20, 70)
+    x, y, side = square_path(action, rng, n_frames, size)
+    out = np.empty((n_frames, size, size), np.uint8)
+    for i in range(n_frames):
+        f = bg.copy()
+        xi, yi = int(round(x[i])), int(round(y[i]))
+        f[max(yi, 0):max(yi + side, 0), max(xi, 0):max(xi + side, 0)] = 210
+        out[i] = _noisy(f, rng, noise)
+    return out
+
+
+def make_novel(rng: np.random.Generator, n_frames: int = 30, size: int = 64, noise: float = 3.0) -> np.ndarray:
+    """An unseen action: a tall dark bar sweeping fast across a bright textured frame."""
+    bg = texture(rng, size, 150, 230)
+    out = np.empty((n_frames, size, size), np.uint8)
+    width = int(rng.integers(14, 20))
+    for i in range(n_frames):
+        f = bg.copy()
+        x = int(round(i * (size - width) / (n_frames - 1)))
+        f[2:size - 2, x:x + width] = 10
+        out[i] = _noisy(f, rng, noise)
+    return out
+
+
+# -- cloth-like blobs ------------------------------------------------------------------------
+def cloth_frames(n: int, size: int, seed: int) -> np.ndarray:
+    """Filled smooth blobs with fold lines and noise: ~500-1500 edge pixels at 256."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, size, size), np.uint8)
+    ang = np.linspace(0, 2 * np.pi, 128, endpoint=False)
+    for t in range(n):
+        img = np.full((size, size), 40.0, np.float32)
+        k = np.arange(1, 5)[:, None]
+        r = 0.3 * size * (1 + (rng.normal(0, 0.1, (4, 1)) / k * np.cos(k * ang + rng.uniform(0, 6, (4, 1)))).sum(0))
+        c = size / 2 + rng.normal(0, 0.02 * size, 2)
+        poly = np.stack([c[0] + r * np.cos(ang), c[1] + 0.8 * r * np.sin(ang)], 1)
+        cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], 170.0, cv2.LINE_AA, shift=4)
+        p0, p1 = (c + rng.normal(0, 0.1 * size, (2, 2))).astype(int)
+        cv2.line(img, tuple(map(int, p0)), tuple(map(int, p1)), 110.0, 3, cv2.LINE_AA)
+        img += rng.normal(0, 3, img.shape).astype(np.float32)
+        out[t] = np.clip(img, 0, 255).astype(np.uint8)
+    return out

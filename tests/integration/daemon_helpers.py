@@ -31,11 +31,12 @@ import numpy as np
 # The synthetic data helpers live beside the service unit tests.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
 
-from synthetic import ACTIONS, SHAPE, TINY_CONFIG, ellipse_sequence, train_tiny_model  # noqa: E402
+from synthetic import ACTIONS, SHAPE, TINY_CONFIG, train_tiny_model  # noqa: E402
 
 from flexstate_clients import wire  # noqa: E402
 from flexstate_clients.wire import Keys  # noqa: E402
 from flexstate_clients.zenoh_args import free_port  # noqa: E402
+from synth import ellipse_sequence  # noqa: E402
 
 __all__ = ["free_port", "client_conf", "DaemonProc", "start_daemon", "send_sequence", "Collector",
            "ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence", "train_tiny_model"]

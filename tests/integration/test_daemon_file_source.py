@@ -8,7 +8,8 @@ import signal
 import time
 
 from daemon_helpers import Collector, ellipse_sequence
-from synthetic import write_video
+
+from synth import write_video
 
 N = 40
 

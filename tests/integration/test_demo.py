@@ -11,9 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate_clients.zenoh_args import free_port
+from synth import ellipse_sequence, write_video
 
 N_FRAMES = 40
 PLAN = [("heighten", 701), ("widen", 702), ("widen", 703)]

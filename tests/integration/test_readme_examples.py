@@ -30,7 +30,7 @@ def _aimed_at(code: str, daemon) -> str:
 def _run_publisher_example(daemon, frames, folder: Path, monkeypatch) -> None:
     """The frame-publisher example exactly as the README has it, in ``folder`` with
     ``frames`` as its ``fold.avi``."""
-    from synthetic import write_video
+    from synth import write_video
 
     code = _aimed_at(_python_block("Frames from a program of your own"), daemon)
     write_video(folder / "fold.avi", frames, fps=1000)

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 from daemon_helpers import client_conf
-from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate.data import find_dataset, read_frames
 from flexstate_clients.record import read_recording
+from synth import ellipse_sequence, write_video
 
 N_FRAMES = 40
 PLAN = [("heighten", 611), ("widen", 612), ("heighten", 613)]

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic import ACTIONS, ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate.data import read_frames
 from flexstate.persist import load_model
+from synth import ELLIPSE_ACTIONS as ACTIONS
+from synth import ellipse_sequence, write_video
 
 N_FRAMES = 40
 PLAN = [("heighten", 601), ("widen", 602), ("heighten", 603), ("widen", 604)]

@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import zenoh
-from synthetic import ellipse_sequence, write_video  # on sys.path via conftest
 
 from flexstate_clients.zenoh_args import free_port
+from synth import ellipse_sequence, write_video
 
 N_FRAMES = 30
 

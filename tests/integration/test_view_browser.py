@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pytest
 from daemon_helpers import ACTIONS, ellipse_sequence, free_port, start_daemon
-from synthetic import write_video
+
+from synth import write_video
 
 CHROMIUM = "/usr/bin/chromium"
 playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")

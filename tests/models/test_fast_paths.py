@@ -5,7 +5,6 @@ Each test runs on the numpy backend and, when numba is installed (``flexstate[fa
 the compiled kernels too. No timing here: speed lives in ``bench/run.py``.
 """
 
-import cv2
 import numpy as np
 import pytest
 
@@ -26,6 +25,7 @@ from flexstate.features import (
     shape_contexts,
     shape_contexts_fast,
 )
+from synth import cloth_frames
 
 CFG = FeatureConfig()
 
@@ -39,25 +39,6 @@ def backend(request):
     accel.set_backend(previous)
 
 
-def _cloth_frames(n, size, seed):
-    """Filled smooth blobs with fold lines and noise: ~500-1500 edge pixels at 256."""
-    rng = np.random.default_rng(seed)
-    out = np.empty((n, size, size), np.uint8)
-    ang = np.linspace(0, 2 * np.pi, 128, endpoint=False)
-    for t in range(n):
-        img = np.full((size, size), 40.0, np.float32)
-        k = np.arange(1, 5)[:, None]
-        r = 0.3 * size * (1 + (rng.normal(0, 0.1, (4, 1)) / k * np.cos(k * ang + rng.uniform(0, 6, (4, 1)))).sum(0))
-        c = size / 2 + rng.normal(0, 0.02 * size, 2)
-        poly = np.stack([c[0] + r * np.cos(ang), c[1] + 0.8 * r * np.sin(ang)], 1)
-        cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], 170.0, cv2.LINE_AA, shift=4)
-        p0, p1 = (c + rng.normal(0, 0.1 * size, (2, 2))).astype(int)
-        cv2.line(img, tuple(map(int, p0)), tuple(map(int, p1)), 110.0, 3, cv2.LINE_AA)
-        img += rng.normal(0, 3, img.shape).astype(np.float32)
-        out[t] = np.clip(img, 0, 255).astype(np.uint8)
-    return out
-
-
 # -- edges ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("blur", [0, 3, 5, 7])
 @pytest.mark.parametrize("high", [10.0, 100.0, 100.5, 300.0])
@@ -65,7 +46,7 @@ def test_frame_edge_indices_equals_opencv_canny(backend, blur, high):
     """The compiled suppression + list against cv2.Canny + flatnonzero, on cloth-like frames,
     noise (every gradient direction, ties) and tiny frames (borders everywhere)."""
     rng = np.random.default_rng(int(high) + blur)
-    frames = list(_cloth_frames(6, 96, seed=blur)) + [
+    frames = list(cloth_frames(6, 96, seed=blur)) + [
         rng.integers(0, 256, (int(rng.integers(1, 40)), int(rng.integers(1, 50)))).astype(np.uint8)
         for _ in range(40)]
     frames += [np.zeros((16, 16), np.uint8), np.tile(np.arange(0, 256, 8, dtype=np.uint8), (8, 1))]
@@ -169,7 +150,7 @@ def test_mean_distance_does_not_depend_on_summation_order():
 # -- frame features -------------------------------------------------------------------------
 @pytest.mark.parametrize("size", [96, 256, 512])
 def test_frame_features_equal_reference_and_draw_the_same_numbers(backend, size):
-    frames = _cloth_frames(6, size, seed=size)
+    frames = cloth_frames(6, size, seed=size)
     frames[2] = 0                                    # a missing frame in the middle
     rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
     desc, missing = frame_features(frames, CFG, rng_a)
@@ -180,7 +161,7 @@ def test_frame_features_equal_reference_and_draw_the_same_numbers(backend, size)
 
 
 def test_frame_features_non_square_frames(backend):
-    frames = _cloth_frames(3, 256, seed=9)[:, 40:200, :]
+    frames = cloth_frames(3, 256, seed=9)[:, 40:200, :]
     a = frame_features(frames, CFG, np.random.default_rng(2))
     b = frame_features_reference(frames, CFG, np.random.default_rng(2))
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])

@@ -12,7 +12,6 @@ import copy
 
 import numpy as np
 import pytest
-from motion_synth import MOTIONS, make_motion
 
 from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
@@ -23,7 +22,7 @@ from flexstate.persist import load_model, read_header, save_model
 from flexstate.readout import TimeReadout
 from flexstate.shapemes import ShapemeCodebook
 from flexstate.states import StateSpace
-from synth import ACTIONS, make_sequence
+from synth import ACTIONS, MOTIONS, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
                                   features__n_keypoints=40, features__min_edge_points=40)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from motion_synth import MOTIONS, make_motion, make_novel
 
 from flexstate.config import FlexConfig
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.method import UNKNOWN
+from synth import MOTIONS, make_motion, make_novel
 
 FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0)
 

@@ -8,14 +8,13 @@ import hashlib
 import msgpack
 import numpy as np
 import pytest
-from motion_synth import MOTIONS, make_motion
 
 from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
 from flexstate.errors import ModelFileError
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.persist import load_model, read_header, save_model
-from synth import ACTIONS, make_sequence
+from synth import ACTIONS, MOTIONS, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
                                   features__n_keypoints=40, features__min_edge_points=40)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from motion_synth import texture
 
 from flexstate.silhouette import (
     N_PER_MASK,
@@ -13,6 +12,7 @@ from flexstate.silhouette import (
     mask_moments,
     sequence_silhouettes,
 )
+from synth import texture
 
 
 def _brute(mask):

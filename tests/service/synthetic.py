@@ -1,29 +1,27 @@
-"""Synthetic test data for the daemon: deforming ellipses drawn with OpenCV, and a tiny model.
+"""The daemon's tiny models, trained on the deforming ellipses of ``tests/synth.py``.
 
 Two actions that a small model tells apart within a few frames: "widen" stretches a circle
-into a wide ellipse, "heighten" into a tall one; both wobble a little so every frame differs.
-Frames are small (64x64) and the model is tiny (M=32, K=8, R=4, Q=3) so training takes
-about a second and the daemon runs at hundreds of frames per second.
+into a wide ellipse, "heighten" into a tall one. Frames are small (64x64) and the model is
+tiny (M=32, K=8, R=4, Q=3) so training takes about a second and the daemon runs at hundreds
+of frames per second.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from flexstate.classify import FlexModel, fit_model
 from flexstate.config import DecisionConfig, FeatureConfig, FlexConfig, ModelConfig
-from flexstate.data import write_video as _write_video
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.persist import save_model
+from synth import ELLIPSE_ACTIONS, ELLIPSE_SHAPE, ellipse_sequence
 
-__all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "TINY_FLEX", "ellipse_sequence", "write_video",
-           "train_tiny_model", "train_tiny_flex_model"]
+__all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "TINY_FLEX", "train_tiny_model", "train_tiny_flex_model"]
 
-ACTIONS = ("heighten", "widen")
-SHAPE = (64, 64)
+ACTIONS = ELLIPSE_ACTIONS     # the tiny models' actions
+SHAPE = ELLIPSE_SHAPE         # and their frame shape
 TINY_CONFIG = ModelConfig(
     stride=2, n_shapemes=8, n_components=3, n_states=4, pseudo_count=0.5,
     kmeans_max_samples=20_000,
@@ -33,32 +31,6 @@ TINY_CONFIG = ModelConfig(
 
 
 TINY_FLEX = FlexConfig(stride=2, n_folds=6, min_frames=4, evidence_penalty=1.0)
-
-
-def ellipse_sequence(action: str, n_frames: int = 40, seed: int = 0,
-                     shape: tuple[int, int] = SHAPE) -> np.ndarray:
-    """(n_frames, H, W) uint8: a filled grey ellipse on black deforming as ``action`` says."""
-    if action not in ACTIONS:
-        raise ValueError(f"action={action!r}: one of {ACTIONS}")
-    rng = np.random.default_rng(seed)
-    H, W = shape
-    out = np.zeros((n_frames, H, W), np.uint8)
-    r0 = min(H, W) * 0.18
-    grow = min(H, W) * 0.22
-    for t in range(n_frames):
-        s = t / max(n_frames - 1, 1)
-        a = r0 + grow * s + rng.normal(0, 0.4)   # the axis that grows
-        b = r0 - 0.35 * r0 * s + rng.normal(0, 0.4)
-        ax = (a, b) if action == "widen" else (b, a)
-        centre = (int(W / 2 + rng.integers(-2, 3)), int(H / 2 + rng.integers(-2, 3)))
-        cv2.ellipse(out[t], centre, (max(int(ax[0]), 2), max(int(ax[1]), 2)),
-                    float(rng.normal(0, 3)), 0, 360, 200, -1)
-    return out
-
-
-def write_video(path: str | Path, frames: np.ndarray, fps: float = 100.0) -> Path:
-    """Lossless FFV1 video (the core's writer), at 100 fps unless told otherwise."""
-    return _write_video(path, frames, fps)
 
 
 def train_sequences(n_per_action: int = 4, n_frames: int = 40, seed: int = 100

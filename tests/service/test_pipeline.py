@@ -8,12 +8,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
+from synthetic import SHAPE, train_tiny_flex_model, train_tiny_model
 
 from flexstate_clients import wire
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import ControlInbox, IngestCounters
+from synth import ellipse_sequence
 
 
 class ListSink:
@@ -298,9 +299,10 @@ def test_a_failing_feature_batch_is_counted_and_the_episode_goes_on(model) -> No
 # before flexstate_service is imported, so every clock the service reads by default is one
 # the script moves; the sender shares the host's wall clock, as on one machine.
 _CLOCK_STEP_SCRIPT = r"""
-import json, sys, time
-sys.path.insert(0, sys.argv[1])
-from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
+import json, os, sys, time
+sys.path[:0] = [sys.argv[1], os.path.dirname(sys.argv[1])]   # tests/service, tests
+from synth import ellipse_sequence
+from synthetic import SHAPE, train_tiny_flex_model, train_tiny_model
 model = train_tiny_model()
 frames = ellipse_sequence("widen", 60, seed=14)
 

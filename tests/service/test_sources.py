@@ -11,7 +11,7 @@ import time
 
 import cv2
 import numpy as np
-from synthetic import SHAPE, ellipse_sequence, write_video
+from synthetic import SHAPE
 
 from flexstate_clients import wire
 from flexstate_service.ring import FrameRing
@@ -23,6 +23,7 @@ from flexstate_service.sources import (
     Ingest,
     IngestCounters,
 )
+from synth import ellipse_sequence, write_video
 
 
 def make(capacity: int = 256, shape: tuple[int, int] = SHAPE):
