@@ -215,10 +215,13 @@ def bench_features(rep: Report, model, quick: bool) -> None:
         batches = [frames[i:i + batch] for i in range(0, n, batch)]
         n_plain = min(n, 32)
 
+        # An episode's evidence: frame_log_emissions without the check at the door, which
+        # refuses frames of another size than the model's (the 512x512 rows). Seed 0: the
+        # key points drawn from default_rng(0), as the plain version draws them.
         def ours(batches=batches):
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for b in batches:
-                model.frame_log_emissions(b, rng)
+                ep.evidence(b)
 
         def plain(frames=frames[:n_plain]):
             rng = np.random.default_rng(0)
@@ -228,14 +231,14 @@ def bench_features(rep: Report, model, quick: bool) -> None:
         small = [frames[i:i + 8] for i in range(0, n, 8)]     # the daemon's default batch
 
         def ours8(small=small):
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for b in small:
-                model.frame_log_emissions(b, rng)
+                ep.evidence(b)
 
         def ours1(frames=frames):                              # the daemon keeping up at 1 kHz
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for i in range(len(frames)):
-                model.frame_log_emissions(frames[i:i + 1], rng)
+                ep.evidence(frames[i:i + 1])
 
         fns = {"ours": ours, "plain": plain}
         if label == "256x256":
@@ -249,7 +252,7 @@ def bench_features(rep: Report, model, quick: bool) -> None:
                 res[k][key] /= items
             res[k]["per_s"] = 1e6 / res[k]["median_us"]
         # Same seed, same numbers: the batched fast path against the plain one, frame by frame.
-        le, miss = model.frame_log_emissions(frames[:n_plain], np.random.default_rng(0))
+        le, miss = model.new_episode(seed=0).evidence(frames[:n_plain])
         rng = np.random.default_rng(0)
         diffs = []
         for b in range(n_plain):
