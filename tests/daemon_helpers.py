@@ -1,4 +1,4 @@
-"""Helpers for integration tests with the real daemon (fixtures: conftest.py): a tiny model trained on synthetic
+"""Helpers for tests with the real daemon (fixtures: tests/conftest.py): a tiny model trained on synthetic
 ellipses, the daemon started as a subprocess (``python -m flexstate_service.serve``) on a
 free loopback port, and a client session that talks to it.
 
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-# The synthetic data helpers live beside the service unit tests.
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+# The tiny models live beside the service unit tests.
+sys.path.insert(0, str(Path(__file__).resolve().parent / "service"))
 
 from synthetic import ACTIONS, SHAPE, TINY_CONFIG, train_tiny_model  # noqa: E402
 

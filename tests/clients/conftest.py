@@ -1,4 +1,5 @@
-"""Fixtures for the client tests: a free loopback endpoint and the stand-in daemon on it.
+"""Fixtures for the client tests: a free loopback endpoint and the stand-in daemon on it (the
+real daemon's fixtures, for the tests that can use it, are in tests/conftest.py).
 
 Helpers live in ``standin_daemon`` (import them from there, not from ``conftest``: with
 several conftest.py files in the suite, ``import conftest`` may find another one).

@@ -1,7 +1,9 @@
 """A small stand-in for ``flexstate serve`` that speaks wire.py over a real Zenoh session.
 
-It lets the client tests run before (and independently of) the real daemon: it listens on
-an explicit loopback endpoint, takes frames and episode messages, keeps the status counters
+The client tests that need to know the daemon's answers in advance use it (``sub``'s
+drawing of exact bars, ``replay``'s accounting of rejected frames and of final decisions lost
+on a lossy link); the rest use the real daemon with the tiny model (``tests/conftest.py``:
+``daemon``, ``daemon_factory``). It listens on an explicit loopback endpoint, takes frames and episode messages, keeps the status counters
 the daemon keeps, publishes a belief per processed frame and the decisions, and answers the
 ``belief`` and ``status`` queryables. Its "model" is trivial on purpose and known to the
 tests: the posterior of ``actions[0]`` is the mean grey level / 255 of the frame, and the

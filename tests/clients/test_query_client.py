@@ -1,4 +1,5 @@
-"""``flexstate query``: one answer from the queryables, as JSON; a clear failure otherwise."""
+"""``flexstate query`` against the real daemon (tiny model): one answer from the queryables,
+as JSON; a clear failure otherwise."""
 
 from __future__ import annotations
 
@@ -7,52 +8,75 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import zenoh
-from standin_daemon import StandInDaemon, free_endpoint, peer_config, send_episode, wait_until
+from daemon_helpers import Collector, DaemonProc, send_sequence
+from standin_daemon import free_endpoint, peer_config
 
+from flexstate.persist import load_model
 from flexstate_clients import wire
 from flexstate_service.cli import main
+from synth import ellipse_sequence
 
 
-def test_status_prints_the_daemons_counters(standin: StandInDaemon, capsys) -> None:
-    frames = np.full((7, 8, 8), 100, np.uint8)
-    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
-        send_episode(cam, standin.keys, "ep-q", frames, label="fold_ok")
-        # Closing a session right after put may drop what is still queued: wait first.
-        wait_until(lambda: standin.counters["decisions"] == 2, what="the final decision")
-    assert main(["query", "status", "-e", standin.endpoint]) == 0
+def _play(daemon: DaemonProc, frames: np.ndarray, episode: str, **kw) -> dict:
+    """Send one episode to the daemon and wait until it has said its final word; its status."""
+    col = Collector()
+    with daemon.session() as s:
+        subs = col.subscribe(s, daemon.keys)
+        daemon.status(s)   # the answer comes after our subscriber declarations were seen
+        send_sequence(s, daemon.keys, frames, episode, **kw)
+        assert col.wait_final(episode) is not None, daemon.log()[-2000:]
+        st = daemon.wait_status(s, lambda st: st["counters"]["pending"] == 0)
+        for sub in subs:
+            sub.undeclare()
+    return st
+
+
+def test_status_prints_the_daemons_counters(daemon: DaemonProc, capsys) -> None:
+    frames = ellipse_sequence("widen", 7, seed=3)
+    st = _play(daemon, frames, "ep-q", label="widen")
+    args = ["query", "status", "-e", daemon.endpoint, "--prefix", daemon.prefix]
+    assert main(args) == 0
     status = json.loads(capsys.readouterr().out)
-    assert status["cam"] == "cam0" and status["model_id"] == "standin"
-    assert status["counters"] == standin.counters
-    assert status["counters"]["processed"] == 7
+    assert status["cam"] == "cam0" and status["model_id"] == load_model(daemon.model_path).model_id
+    assert status["counters"] == st["counters"]     # nothing happened in between
+    assert status["counters"]["processed"] == 4 and status["counters"]["decimated"] == 3   # stride 2
 
 
-def test_belief_prints_the_latest_belief(standin: StandInDaemon, capsys) -> None:
-    frames = np.stack([np.full((4, 6), v, np.uint8) for v in (10, 20, 204)])
-    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
-        send_episode(cam, standin.keys, "ep-b", frames, seq0=100)
-        wait_until(lambda: standin.counters["processed"] == 3, what="three processed frames")
-    assert main(["query", "belief", "--compact", "-e", standin.endpoint]) == 0
+def test_belief_prints_the_latest_belief(daemon: DaemonProc, capsys) -> None:
+    frames = ellipse_sequence("heighten", 5, seed=4)
+    _play(daemon, frames, "ep-b", seq0=100)
+    assert main(["query", "belief", "--compact", "-e", daemon.endpoint, "--prefix", daemon.prefix]) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1  # --compact: one line
     belief = json.loads(out)
-    assert belief["episode"] == "ep-b" and belief["seq"] == 102 and belief["frame"] == 2
-    assert belief["posterior"][0] == 204 / 255
+    assert belief["episode"] == "ep-b" and belief["seq"] == 104 and belief["frame"] == 104
+    model = load_model(daemon.model_path)   # the daemon's answer is the model's, offline
+    want = model.classify_frames(frames[::model.stride], rng=np.random.default_rng(model.seed))
+    assert belief["posterior"] == pytest.approx(want.trace[-1].tolist(), rel=1e-9, abs=1e-12)
 
 
-def test_an_error_reply_is_a_clear_error(standin: StandInDaemon, capsys) -> None:
-    # The stand-in has no belief before any frame and says so with an error reply.
-    assert main(["query", "belief", "-e", standin.endpoint, "--timeout", "2"]) == 2
+def test_an_error_reply_is_a_clear_error(capsys) -> None:
+    # The daemon never answers with an error; a queryable that does stands in for one that
+    # would, so the client's handling of it is seen.
+    endpoint = free_endpoint()
+    keys = wire.Keys(wire.DEFAULT_PREFIX, wire.DEFAULT_CAM)
+    with zenoh.open(peer_config(listen=endpoint)) as s:
+        q = s.declare_queryable(keys.belief, lambda query: query.reply_err(b"no belief yet"))
+        assert main(["query", "belief", "-e", endpoint, "--timeout", "2"]) == 2
+        q.undeclare()
     err = capsys.readouterr().err
     assert "answered with an error: no belief yet" in err
 
 
-def test_every_camera_answers_with_cam_star(capsys) -> None:
-    ep0, ep1 = free_endpoint(), free_endpoint()
-    with StandInDaemon(ep0, cam="left"), StandInDaemon(ep1, cam="right"):
-        assert main(["query", "status", "--cam", "*", "-e", ep0, "-e", ep1]) == 0
+def test_every_camera_answers_with_cam_star(daemon_factory, capsys) -> None:
+    left = daemon_factory(cam="left")
+    right = daemon_factory(cam="right", prefix=left.prefix)
+    assert main(["query", "status", "--cam", "*", "--prefix", left.prefix,
+                 "-e", left.endpoint, "-e", right.endpoint]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [json.loads(x)["cam"] for x in lines] == ["left", "right"]
+    assert sorted(json.loads(x)["cam"] for x in lines) == ["left", "right"]
 
 
 def test_no_daemon_is_exit_3_with_a_message_not_a_hang() -> None:
