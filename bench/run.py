@@ -10,9 +10,12 @@ Sections (``--only`` takes a comma-separated subset):
 - ``gmm``: the emission log-likelihoods of one frame vs scikit-learn's
   ``GaussianMixture.predict_proba`` per frame (and both batched).
 - ``filter``: one ``ForwardFilter.step`` for all actions (with the read-out).
-- ``score``: whole-sequence scoring (``ForwardFilter.score``) of 43- and 1000-frame sequences,
-  with the emissions given and with their computation, vs hmmlearn's ``GaussianHMM.score``
-  on the same model (one hmmlearn HMM per action); the results must agree.
+- ``score``: the filter stepped over 43- and 1000-frame sequences (``ForwardFilter.trace``,
+  emissions given) vs hmmlearn's ``GaussianHMM.score`` on the same model (one hmmlearn HMM
+  per action); the log-likelihoods must agree.
+- ``flex``: flexstate's own method stage by stage (the shipped ``dynamic`` model): the
+  silhouette numbers of a frame and one read-out step, beside the paper's features and
+  filter step on the same simulator frames.
 - ``train``: ``flexstate train`` end to end from videos at the paper's size (12 sequences x
   128 processed frames x 128 key points, about 200k shape contexts).
 - ``record``: the recorder per frame beside the FFV1 writer alone, and ``flexstate record``
@@ -46,6 +49,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -57,7 +61,6 @@ from frames import ACTIONS, cloth_frames, cloth_sequence, write_dataset  # noqa:
 from plain import plain_frame_log_emission  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SECTIONS = ("features", "gmm", "filter", "score", "train", "daemon", "record")
 
 
 # -- timing ------------------------------------------------------------------------------------
@@ -212,10 +215,13 @@ def bench_features(rep: Report, model, quick: bool) -> None:
         batches = [frames[i:i + batch] for i in range(0, n, batch)]
         n_plain = min(n, 32)
 
+        # An episode's evidence: frame_log_emissions without the check at the door, which
+        # refuses frames of another size than the model's (the 512x512 rows). Seed 0: the
+        # key points drawn from default_rng(0), as the plain version draws them.
         def ours(batches=batches):
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for b in batches:
-                model.frame_log_emissions(b, rng)
+                ep.evidence(b)
 
         def plain(frames=frames[:n_plain]):
             rng = np.random.default_rng(0)
@@ -225,14 +231,14 @@ def bench_features(rep: Report, model, quick: bool) -> None:
         small = [frames[i:i + 8] for i in range(0, n, 8)]     # the daemon's default batch
 
         def ours8(small=small):
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for b in small:
-                model.frame_log_emissions(b, rng)
+                ep.evidence(b)
 
         def ours1(frames=frames):                              # the daemon keeping up at 1 kHz
-            rng = np.random.default_rng(0)
+            ep = model.new_episode(seed=0)
             for i in range(len(frames)):
-                model.frame_log_emissions(frames[i:i + 1], rng)
+                ep.evidence(frames[i:i + 1])
 
         fns = {"ours": ours, "plain": plain}
         if label == "256x256":
@@ -246,7 +252,7 @@ def bench_features(rep: Report, model, quick: bool) -> None:
                 res[k][key] /= items
             res[k]["per_s"] = 1e6 / res[k]["median_us"]
         # Same seed, same numbers: the batched fast path against the plain one, frame by frame.
-        le, miss = model.frame_log_emissions(frames[:n_plain], np.random.default_rng(0))
+        le, miss = model.new_episode(seed=0).evidence(frames[:n_plain])
         rng = np.random.default_rng(0)
         diffs = []
         for b in range(n_plain):
@@ -406,6 +412,9 @@ def bench_filter(rep: Report, model, quick: bool) -> None:
 
 
 def bench_score(rep: Report, model, quick: bool) -> None:
+    """Whole sequences: the filter stepped over them (``ForwardFilter.trace``) beside
+    hmmlearn's ``score`` on the same model; the log-likelihoods must agree. (The fast
+    whole-sequence ``score`` had no caller outside tests and this suite: removed, issue 16.)"""
     from hmmlearn.hmm import GaussianHMM
 
     ss = model.state_space
@@ -421,21 +430,72 @@ def bench_score(rep: Report, model, quick: bool) -> None:
         # hmmlearn's GaussianHMM has no mixture weights in its emissions: compare the same model.
         le = ss.log_emission_pca(X, include_weights=False)
         ref = np.array([h.score(X) for h in hmms])
-        ours = f.score(le)
+        ours = f.trace(le)[-1]
         rel = float(np.max(np.abs(ours - ref) / np.abs(ref)))
-        assert rel < 1e-9, f"score disagrees with hmmlearn: {ours} vs {ref}"
+        assert rel < 1e-9, f"the forward filter disagrees with hmmlearn: {ours} vs {ref}"
         rounds = (5 if quick else 30) if T > 100 else (20 if quick else 200)
         res = compare({
-            "ours": lambda le=le: f.score(le),
-            "ours+em": lambda X=X: f.score(ss.log_emission_pca(X, include_weights=False)),
+            "ours": lambda le=le: f.trace(le),
             "hmmlearn": lambda X=X: [h.score(X) for h in hmms],
         }, rounds=rounds, items=1)
-        hm = {"hmmlearn GaussianHMM.score x2": res["hmmlearn"]}
-        rep.add("score", f"ForwardFilter.score, T={T}, emissions given", res["ours"], "sequence",
-                vs=hm, target=">= 20x vs hmmlearn", max_rel_diff_vs_hmmlearn=rel)
-        rep.add("score", f"emissions + ForwardFilter.score, T={T}", res["ours+em"], "sequence",
-                vs=hm, target=">= 20x vs hmmlearn")
+        rep.add("score", f"ForwardFilter.trace, T={T}, emissions given", res["ours"], "sequence",
+                vs={"hmmlearn GaussianHMM.score x2": res["hmmlearn"]},
+                max_rel_diff_vs_hmmlearn=rel)
         rep.add("score", f"  hmmlearn score x{len(hmms)}, T={T}", res["hmmlearn"], "sequence")
+
+
+def bench_flex(rep: Report, model, quick: bool) -> None:
+    """flexstate's own method stage by stage (the shipped ``dynamic`` model), beside the
+    paper's stages on the same simulator frames, round-robin in one run: the silhouette
+    numbers of a frame (``flexstate.silhouette``, through the episode's ``evidence``) beside
+    the paper's features -> log emissions; one read-out step with the stopping rule
+    (``FlexEpisode.step``, every call on the model's clock) beside the paper's filter step
+    with its decision rule (``PaperEpisode.step``)."""
+    from flexstate.persist import load_model
+    from flexstate.zoo import default_model_path
+
+    flex = load_model(default_model_path("dynamic"))
+    assert flex.method == "flex", flex.method
+    frames = _sim_frames(64 if quick else 256)
+    if frames is None:
+        return
+    T = len(frames)
+    rounds = 3 if quick else 10
+
+    def flex_evidence():                      # one frame a call, as the daemon feeds it
+        ep = flex.new_episode()
+        for t in range(T):
+            ep.evidence(frames[t:t + 1])
+
+    def paper_evidence(batch):
+        ep = model.new_episode()
+        for t in range(0, T, batch):
+            ep.evidence(frames[t:t + batch])
+
+    res = compare({"flex": flex_evidence, "paper1": lambda: paper_evidence(1),
+                   "paper8": lambda: paper_evidence(8)}, rounds=rounds, items=T)
+    rep.add("flex", "silhouette numbers, 256x256, one frame a call", res["flex"], "frame",
+            vs={"paper features, one frame a call": res["paper1"]}, target="<= 50 us")
+    rep.add("flex", "  paper: features -> log emissions, B=1", res["paper1"], "frame")
+    rep.add("flex", "  paper: features -> log emissions, B=8", res["paper8"], "frame")
+
+    ev, _ = flex.new_episode().evidence(frames)
+    le, missing = model.new_episode().evidence(frames)
+
+    def flex_steps():
+        ep = flex.new_episode()
+        for t in range(T):
+            ep.step(ev[t], t * flex.stride)
+
+    def paper_steps():
+        ep = model.new_episode()
+        for t in range(T):
+            ep.step(None if missing[t] else le[t], t * model.stride)
+
+    res = compare({"flex": flex_steps, "paper": paper_steps}, rounds=rounds, items=T)
+    rep.add("flex", "read-out step + stopping rule (FlexEpisode.step)", res["flex"], "step",
+            vs={"paper filter step + decision rule": res["paper"]}, target="<= 20 us")
+    rep.add("flex", "  paper: filter step + decision rule (PaperEpisode.step)", res["paper"], "step")
 
 
 def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
@@ -702,6 +762,35 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
 
 
 # -- main ---------------------------------------------------------------------------------------
+def _daemon_runs(args: argparse.Namespace) -> tuple[tuple[int, bool], ...]:
+    """(stride, busy_poll) of each daemon run, from --daemon-strides and --daemon-busy-poll."""
+    strides = tuple(int(x) for x in args.daemon_strides.split(","))
+    mode = args.daemon_busy_poll
+    runs = []
+    if mode in (None, "off", "both"):
+        runs += [(st, False) for st in strides]
+    if mode in ("on", "both"):
+        runs += [(st, True) for st in strides]
+    elif mode is None and 1 in strides:
+        runs.append((1, True))           # the setting for every frame at 1 kHz
+    return tuple(runs)
+
+
+# Section name -> how it runs, given the report, the benchmark model and the flags.
+SECTIONS: dict[str, Callable[[Report, Any, argparse.Namespace], None]] = {
+    "features": lambda rep, model, args: bench_features(rep, model, args.quick),
+    "gmm": lambda rep, model, args: bench_gmm(rep, model, args.quick),
+    "filter": lambda rep, model, args: bench_filter(rep, model, args.quick),
+    "score": lambda rep, model, args: bench_score(rep, model, args.quick),
+    "flex": lambda rep, model, args: bench_flex(rep, model, args.quick),
+    "train": lambda rep, model, args: bench_train(rep, args.quick, rep.backend),
+    "daemon": lambda rep, model, args: bench_daemon(rep, args.quick, model, args.daemon_seconds,
+                                                    _daemon_runs(args)),
+    "record": lambda rep, model, args: bench_record(rep, model, args.quick),
+}
+PER_BACKEND = ("features", "filter", "score", "flex", "train")   # measured on numpy and numba
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
@@ -728,30 +817,15 @@ def main(argv: list[str] | None = None) -> int:
     from flexstate import accel
 
     t0 = time.perf_counter()
-    model = (bench_model(args.quick)
-             if set(only) & {"features", "gmm", "filter", "score", "daemon", "record"} else None)
+    model = bench_model(args.quick) if set(only) - {"train"} else None
     for section in only:
         # The hot paths run on each backend in turn; the alternatives are measured alongside.
-        for be in (backends() if section in ("features", "filter", "score", "train") else [None]):
+        for be in (backends() if section in PER_BACKEND else [None]):
             if be is not None:
                 accel.set_backend(be)
                 accel.warm_up()
             rep.backend = be
-            if section == "train":
-                bench_train(rep, args.quick, be)
-            elif section == "daemon":
-                strides = tuple(int(x) for x in args.daemon_strides.split(","))
-                mode = args.daemon_busy_poll
-                runs = []
-                if mode in (None, "off", "both"):
-                    runs += [(st, False) for st in strides]
-                if mode in ("on", "both"):
-                    runs += [(st, True) for st in strides]
-                elif mode is None and 1 in strides:
-                    runs.append((1, True))           # the setting for every frame at 1 kHz
-                bench_daemon(rep, args.quick, model, args.daemon_seconds, tuple(runs))
-            else:
-                globals()[f"bench_{section}"](rep, model, args.quick)
+            SECTIONS[section](rep, model, args)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
                   file=sys.stderr, flush=True)
         accel.set_backend("auto")

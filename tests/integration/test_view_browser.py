@@ -26,9 +26,10 @@ from pathlib import Path
 import pytest
 import zenoh
 from daemon_helpers import ACTIONS, client_conf, ellipse_sequence, free_port, start_daemon
-from synthetic import train_tiny_flex_model, write_video
+from synthetic import train_tiny_flex_model
 
 from flexstate_clients import wire
+from synth import write_video
 
 CHROMIUM = "/usr/bin/chromium"
 playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")
