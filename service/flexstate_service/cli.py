@@ -26,6 +26,8 @@ COMMANDS: dict[str, str] = {
     "info": "flexstate_service.commands.info",
     "simulate": "flexstate_service.commands.simulate",
     "serve": "flexstate_service.serve",
+    "router": "flexstate_service.router",
+    "keys": "flexstate_service.keys",
     "sub": "flexstate_clients.sub",
     "query": "flexstate_clients.query",
     "replay": "flexstate_clients.replay",

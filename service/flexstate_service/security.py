@@ -1,0 +1,377 @@
+"""Mutual TLS and access control for a deployment through a Zenoh router (``flexstate keys``).
+
+A small private CA signs one certificate per role; the router requires a certificate from
+that CA on every link (mutual TLS) and grants each role, by its certificate's common name,
+only the key expressions it needs (default deny). Everything here is data in, data out:
+the certificates come from ``cryptography``, the Zenoh configurations are plain dicts, and
+``write_deployment`` is the only function that touches the disk.
+
+How Zenoh 1.x applies the rules (zenoh's ``access_control`` interceptor, checked here with
+real processes): the router checks every message on each link, *ingress* (what a node sends
+to the router) and *egress* (what the router forwards to it), against the rules of the
+subjects that link matches (``cert_common_names``: the CN of the certificate the peer
+presented). A message reaches its destination only if the sender's ingress and the
+receiver's egress both allow it. Declarations count too: a publisher learns that a
+subscriber exists (``matching_status``) only if the subscriber's declaration may pass
+egress to it, and a client may hold back its puts until it does.
+
+Wildcards do not match ``@``-chunks in Zenoh key expressions, so the decision publisher's
+``zenoh.ext`` machinery (cache queryable, heartbeats, liveliness token under
+``<key>/@adv/...``) needs rules of its own.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import ipaddress
+import json
+import os
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flexstate.errors import ConfigError, FlexstateError
+
+__all__ = ["ROLES", "CLIENT_ROLES", "TlsEndpoint", "parse_tls_endpoint", "common_name", "role_rights",
+           "access_control", "router_config", "client_config", "KeyPair", "make_ca", "issue",
+           "write_deployment"]
+
+ROLES = ("router", "daemon", "camera", "controller", "viewer", "replay")
+CLIENT_ROLES = ROLES[1:]
+DEFAULT_DAYS = 365
+
+# Per direction, what a node may send (ingress at the router) and receive (egress to it) for
+# each kind of use of a key expression.
+_USES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    # use: (ingress messages, egress messages)
+    "publish": (("put", "delete"), ("declare_subscriber",)),
+    "subscribe": (("declare_subscriber",), ("put", "delete")),
+    "get": (("query",), ("reply", "declare_queryable")),
+    "answer": (("declare_queryable", "reply"), ("query",)),
+    "token": (("liveliness_token",), ()),
+    "watch": (("declare_liveliness_subscriber", "liveliness_query"), ("liveliness_token",)),
+}
+
+
+def _keys(prefix: str, *whats: str) -> list[str]:
+    return [f"{prefix}/*/{w}" for w in whats]
+
+
+def role_rights(prefix: str) -> dict[str, dict[str, list[str]]]:
+    """Each client role's key expressions, by use (``publish``, ``subscribe``, ``get``,
+    ``answer``, ``token``, ``watch``). ``<prefix>/*/decision/@adv/**`` is the zenoh.ext
+    protocol of the decision publisher (history, miss recovery, publisher detection):
+    the daemon answers and publishes there, readers only ask and listen."""
+    adv = [f"{prefix}/*/decision/@adv/**"]
+    alive = _keys(prefix, "alive")
+    reader = {"subscribe": _keys(prefix, "belief", "decision", "preview") + adv,
+              "get": _keys(prefix, "status", "belief", "decision") + adv,
+              "watch": alive + adv}
+    camera = {"publish": _keys(prefix, "frames", "episode"), "watch": alive}
+    controller = {"publish": _keys(prefix, "episode", "outcome"),
+                  # "get anything", plus the decisions as they come: a controller acts on an
+                  # early decision the moment it is published.
+                  "get": [f"{prefix}/**"] + adv,
+                  "subscribe": _keys(prefix, "decision") + adv,
+                  "watch": alive + adv}
+    rights = {
+        "daemon": {"subscribe": _keys(prefix, "frames", "episode", "outcome"),
+                   "publish": _keys(prefix, "belief", "decision", "preview") + adv,
+                   "answer": _keys(prefix, "status", "belief", "decision") + adv,
+                   "token": alive + adv},
+        "camera": camera,
+        "controller": controller,
+        "viewer": reader,
+        "replay": _union(camera, reader, controller),
+    }
+    return rights
+
+
+def _union(*rights: dict[str, list[str]]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for r in rights:
+        for use, keys in r.items():
+            out.setdefault(use, [])
+            out[use] += [k for k in keys if k not in out[use]]
+    return out
+
+
+def common_name(role: str) -> str:
+    """The certificate common name of a role, the subject the router's rules name."""
+    if role not in ROLES:
+        raise ConfigError(f"role {role!r}: not one of {', '.join(ROLES)}")
+    return f"flexstate-{role}"
+
+
+def access_control(prefix: str) -> dict[str, Any]:
+    """The router's ``access_control`` section: default deny, one subject per client role
+    (by certificate common name), its rules allowing exactly ``role_rights``."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for role, uses in role_rights(prefix).items():
+        ids = []
+        for use, keys in uses.items():
+            for flow, messages in zip(("ingress", "egress"), _USES[use], strict=True):
+                if not messages:
+                    continue
+                rid = f"{role}-{use}-{flow}"
+                rules.append({"id": rid, "permission": "allow", "flows": [flow],
+                              "messages": list(messages), "key_exprs": list(keys)})
+                ids.append(rid)
+        subjects.append({"id": role, "cert_common_names": [common_name(role)]})
+        policies.append({"id": role, "rules": ids, "subjects": [role]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+@dataclass(frozen=True, kw_only=True)
+class TlsEndpoint:
+    host: str       # as written, IPv6 without brackets
+    port: int
+
+    def __str__(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"tls/{host}:{self.port}"
+
+    @property
+    def is_ip(self) -> bool:
+        return _ip(self.host) is not None
+
+
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?:\[(?P<ip6>[^\]]+)\]|(?P<host>[^:/\[\]#?]+)):(?P<port>\d+)$")
+
+
+def parse_tls_endpoint(endpoint: str) -> TlsEndpoint:
+    """``tls/HOST:PORT`` where clients reach the router; ConfigError saying what to write."""
+    m = _ENDPOINT.match(endpoint.strip())
+    example = "e.g. tls/router.lab:7447 or tls/10.0.0.2:7447"
+    if not m:
+        raise ConfigError(f"--router {endpoint!r}: expected tls/HOST:PORT, {example}")
+    if m["proto"] != "tls":
+        raise ConfigError(f"--router {endpoint!r}: the router's endpoint must be a tls/ one "
+                          f"(mutual TLS), {example}")
+    host = m["ip6"] or m["host"]
+    port = int(m["port"])
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"--router {endpoint!r}: port {port} is not in 1-65535")
+    ip = _ip(host)
+    if ip is not None and ip.is_unspecified:
+        raise ConfigError(f"--router {endpoint!r}: clients connect to this address, and {host} is "
+                          f"nobody's; give the router's name or address ({example}); to listen on "
+                          f"every interface run `flexstate router -c router.json5 -l tls/0.0.0.0:{port}`")
+    return TlsEndpoint(host=host, port=port)
+
+
+def _ip(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    try:
+        return ipaddress.ip_address(host)
+    except ValueError:
+        return None
+
+
+def _b64(pem: bytes) -> str:
+    return base64.b64encode(pem).decode("ascii")
+
+
+def router_config(endpoint: TlsEndpoint, ca_pem: bytes, cert_pem: bytes, key_pem: bytes,
+                  prefix: str) -> dict[str, Any]:
+    """The router's Zenoh configuration: listens on ``endpoint`` only, TLS only, a client
+    certificate from the CA required, access control on. Certificates inline (base64 of the
+    PEM), so the file alone is the router's whole identity and can be mounted anywhere."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [str(endpoint)]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"], "tls": {
+            "root_ca_certificate_base64": _b64(ca_pem),
+            "listen_certificate_base64": _b64(cert_pem),
+            "listen_private_key_base64": _b64(key_pem),
+            "enable_mtls": True,
+            "close_link_on_expiration": True,
+        }}},
+        "access_control": access_control(prefix),
+    }
+
+
+def client_config(endpoint: TlsEndpoint, ca_pem: bytes, cert_pem: bytes, key_pem: bytes) -> dict[str, Any]:
+    """A role's Zenoh configuration: client mode, connecting to the router over TLS with the
+    role's certificate, checking that the router's certificate names ``endpoint``'s host."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [str(endpoint)]},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"], "tls": {
+            "root_ca_certificate_base64": _b64(ca_pem),
+            "connect_certificate_base64": _b64(cert_pem),
+            "connect_private_key_base64": _b64(key_pem),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+            "close_link_on_expiration": True,
+        }}},
+    }
+
+
+@dataclass(frozen=True)
+class KeyPair:
+    key_pem: bytes    # PKCS#8, unencrypted (the file is 0600)
+    cert_pem: bytes
+
+
+def _new_key():
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _pem_key(key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _validity(days: int) -> tuple[dt.datetime, dt.datetime]:
+    if days < 1:
+        raise ConfigError(f"--days {days}: a certificate must be valid for at least 1 day")
+    now = dt.datetime.now(dt.UTC)
+    return now - dt.timedelta(minutes=5), now + dt.timedelta(days=days)   # a little clock skew
+
+
+def make_ca(days: int = DEFAULT_DAYS, name: str = "flexstate private CA") -> KeyPair:
+    """A self-signed CA certificate (path length 0: it signs end-entity certificates only)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.x509.oid import NameOID
+
+    key = _new_key()
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    not_before, not_after = _validity(days)
+    ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(not_before).not_valid_after(not_after)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False,
+                                         encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(ski, critical=False)
+            .sign(key, hashes.SHA256()))
+    from cryptography.hazmat.primitives import serialization
+
+    return KeyPair(_pem_key(key), cert.public_bytes(serialization.Encoding.PEM))
+
+
+def issue(ca: KeyPair, role: str, days: int = DEFAULT_DAYS, hosts: Sequence[str] = ()) -> KeyPair:
+    """A certificate for ``role`` signed by ``ca``: CN = ``common_name(role)``; the router's
+    is a server certificate for ``hosts`` (DNS names or IP addresses), the others client
+    certificates."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    ca_key = serialization.load_pem_private_key(ca.key_pem, password=None)
+    ca_cert = x509.load_pem_x509_certificate(ca.cert_pem)
+    key = _new_key()
+    not_before, not_after = _validity(days)
+    server = role == "router"
+    b = (x509.CertificateBuilder()
+         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name(role))]))
+         .issuer_name(ca_cert.subject).public_key(key.public_key())
+         .serial_number(x509.random_serial_number())
+         .not_valid_before(not_before).not_valid_after(min(not_after, ca_cert.not_valid_after_utc))
+         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+         .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
+                                      content_commitment=False, key_encipherment=False,
+                                      data_encipherment=False, key_agreement=False,
+                                      encipher_only=False, decipher_only=False), critical=True)
+         .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
+                                               else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
+                        critical=False))
+    if server:
+        if not hosts:
+            raise ConfigError("the router's certificate needs at least one host name or address")
+        names: list[x509.GeneralName] = []
+        for h in dict.fromkeys(hosts):
+            ip = _ip(h)
+            names.append(x509.IPAddress(ip) if ip is not None else x509.DNSName(h))
+        b = b.add_extension(x509.SubjectAlternativeName(names), critical=False)
+    cert = b.sign(ca_key, hashes.SHA256())
+    return KeyPair(_pem_key(key), cert.public_bytes(serialization.Encoding.PEM))
+
+
+_HOST = re.compile(r"^(?=.{1,253}$)(\*\.)?[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                   r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def _check_host(h: str) -> str:
+    if _ip(h) is None and not _HOST.match(h):
+        raise ConfigError(f"--host {h!r}: not a DNS name or an IP address (e.g. router.lab, 10.0.0.2)")
+    return h
+
+
+def _write(path: Path, data: bytes, secret: bool) -> None:
+    mode = 0o600 if secret else 0o644
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    try:
+        os.fchmod(fd, mode)       # O_CREAT's mode is masked by the umask; this is not
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+
+
+def _json5(doc: dict[str, Any], header: str) -> bytes:
+    return (f"// {header}\n" + json.dumps(doc, indent=2) + "\n").encode()
+
+
+def write_deployment(out: Path, router: str, *, hosts: Iterable[str] = (), days: int = DEFAULT_DAYS,
+                     prefix: str = "flexstate", force: bool = False) -> list[Path]:
+    """Write the CA, a certificate and key per role and one Zenoh configuration per role
+    into ``out``; returns the files written. Keys and configurations (they hold the keys)
+    are 0600."""
+    from flexstate_clients import wire
+
+    try:
+        wire.Keys(prefix, wire.DEFAULT_CAM)
+    except wire.WireError as exc:
+        raise ConfigError(f"--prefix: {exc}") from None
+    endpoint = parse_tls_endpoint(router)
+    names = [endpoint.host, *(_check_host(h) for h in hosts)]
+    if out.exists() and not out.is_dir():
+        raise FlexstateError(f"{out}: exists and is not a directory; give a directory for the keys")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise FlexstateError(f"{out}: not empty (keys already there?); give an empty or new "
+                             f"directory, or --force to replace the files flexstate keys writes "
+                             f"(every certificate then changes: copy the new configs everywhere)")
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
+    ca = make_ca(days)
+    written: list[Path] = []
+
+    def put(name: str, data: bytes, secret: bool) -> None:
+        _write(out / name, data, secret)
+        written.append(out / name)
+
+    put("ca.pem", ca.cert_pem, secret=False)
+    put("ca.key", ca.key_pem, secret=True)
+    for role in ROLES:
+        pair = issue(ca, role, days, names if role == "router" else ())
+        put(f"{role}.pem", pair.cert_pem, secret=False)
+        put(f"{role}.key", pair.key_pem, secret=True)
+        if role == "router":
+            doc = router_config(endpoint, ca.cert_pem, pair.cert_pem, pair.key_pem, prefix)
+            header = (f"flexstate keys: the router, listening on {endpoint}, mutual TLS, access "
+                      f"control on {prefix}/** (default deny). Holds its private key: keep it 0600.")
+        else:
+            doc = client_config(endpoint, ca.cert_pem, pair.cert_pem, pair.key_pem)
+            header = (f"flexstate keys: role {role} (certificate CN {common_name(role)}), client "
+                      f"of the router at {endpoint}. Holds its private key: keep it 0600.")
+        put(f"{role}.json5", _json5(doc, header), secret=True)
+    return written
