@@ -1,0 +1,165 @@
+"""`flexstate keys` and the access rules it writes (real certificates from `cryptography`, the
+configs parsed by Zenoh itself); the rules at work: tests/integration/test_secure_router.py."""
+
+from __future__ import annotations
+
+import json
+import stat
+from pathlib import Path
+
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from flexstate.errors import ConfigError
+from flexstate_service.cli import main
+from flexstate_service.security import (
+    CLIENT_ROLES,
+    ROLES,
+    access_control,
+    common_name,
+    parse_tls_endpoint,
+    role_rights,
+)
+
+
+def _keys(tmp_path: Path, *args: str) -> int:
+    return main(["keys", str(tmp_path), *args])
+
+
+def _cert(path: Path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def _json5(path: Path) -> dict:
+    return json.loads("\n".join(ln for ln in path.read_text().splitlines() if not ln.startswith("//")))
+
+
+def test_writes_a_ca_a_certificate_and_a_config_per_role(tmp_path: Path) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/router.lab:7447", "--host", "10.0.0.2", "--host", "localhost",
+                 "--days", "30") == 0
+    ca = _cert(out / "ca.pem")
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for role in ROLES:
+        cert = _cert(out / f"{role}.pem")
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == common_name(role)
+        days = (cert.not_valid_after_utc - cert.not_valid_before_utc).days
+        assert 29 <= days <= 30
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert list(eku) == [ExtendedKeyUsageOID.SERVER_AUTH if role == "router" else ExtendedKeyUsageOID.CLIENT_AUTH]
+        # Every config is one Zenoh reads.
+        zenoh.Config.from_file(str(out / f"{role}.json5"))
+    san = _cert(out / "router.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["router.lab", "localhost"]
+    assert [str(ip) for ip in san.get_values_for_type(x509.IPAddress)] == ["10.0.0.2"]
+
+
+def test_keys_and_configs_are_0600_certificates_readable(tmp_path: Path) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447") == 0
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    for path in out.iterdir():
+        mode = stat.S_IMODE(path.stat().st_mode)
+        assert mode == (0o644 if path.suffix == ".pem" else 0o600), path.name
+
+
+def test_configs_router_listens_clients_connect_all_over_mutual_tls(tmp_path: Path) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/[::1]:7447", "--prefix", "lab1") == 0
+    router = _json5(out / "router.json5")
+    assert router["mode"] == "router" and router["listen"]["endpoints"] == ["tls/[::1]:7447"]
+    tls = router["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] is True and router["transport"]["link"]["protocols"] == ["tls"]
+    assert router["access_control"]["enabled"] is True
+    assert router["access_control"]["default_permission"] == "deny"
+    assert all(k.startswith("lab1/") for r in router["access_control"]["rules"] for k in r["key_exprs"])
+    for role in CLIENT_ROLES:
+        doc = _json5(out / f"{role}.json5")
+        assert doc["mode"] == "client" and doc["connect"]["endpoints"] == ["tls/[::1]:7447"]
+        ctls = doc["transport"]["link"]["tls"]
+        assert ctls["verify_name_on_connect"] is True and ctls["enable_mtls"] is True
+        assert {"connect_certificate_base64", "connect_private_key_base64",
+                "root_ca_certificate_base64"} <= set(ctls)
+
+
+def test_a_non_empty_directory_needs_force(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447") == 0
+    first = (out / "ca.pem").read_bytes()
+    capsys.readouterr()
+    assert _keys(out, "--router", "tls/127.0.0.1:7447") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("flexstate keys: error:") and "--force" in err and len(err.splitlines()) == 1
+    assert (out / "ca.pem").read_bytes() == first
+    assert _keys(out, "--router", "tls/127.0.0.1:7447", "--force") == 0
+    assert (out / "ca.pem").read_bytes() != first
+
+
+@pytest.mark.parametrize("endpoint, says", [
+    ("tcp/127.0.0.1:7447", "must be a tls/ one"),
+    ("tls/127.0.0.1", "expected tls/HOST:PORT"),
+    ("127.0.0.1:7447", "expected tls/HOST:PORT"),
+    ("tls/127.0.0.1:70000", "not in 1-65535"),
+    ("tls/0.0.0.0:7447", "flexstate router -c router.json5 -l tls/0.0.0.0:7447"),
+    ("tls/[::]:7447", "nobody's"),
+])
+def test_a_bad_router_endpoint_says_what_to_write(endpoint: str, says: str, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    assert _keys(tmp_path / "k", "--router", endpoint) == 2
+    err = capsys.readouterr().err
+    assert says in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "k").exists()
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--host", "bad host!"], "--host 'bad host!'"),
+    (["--days", "0"], "--days 0"),
+    (["--prefix", "a/*"], "--prefix"),
+])
+def test_other_bad_flags_say_which(args: list[str], says: str, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    assert _keys(tmp_path / "k", "--router", "tls/127.0.0.1:7447", *args) == 2
+    assert says in capsys.readouterr().err
+
+
+def test_parse_tls_endpoint() -> None:
+    assert str(parse_tls_endpoint("tls/router.lab:7447")) == "tls/router.lab:7447"
+    assert parse_tls_endpoint("tls/[fe80::1]:1").host == "fe80::1"
+    with pytest.raises(ConfigError):
+        parse_tls_endpoint("tls/a:b:7447")
+
+
+def _allowed(acl: dict, role: str, flow: str, message: str) -> list[str]:
+    policy = next(p for p in acl["policies"] if p["subjects"] == [role])
+    rules = [r for r in acl["rules"] if r["id"] in policy["rules"]]
+    return sorted({k for r in rules if flow in r["flows"] and message in r["messages"] for k in r["key_exprs"]})
+
+
+def test_the_access_rules_give_each_role_what_the_issue_says() -> None:
+    acl = access_control("p")
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert subjects == {r: [common_name(r)] for r in CLIENT_ROLES}   # no rule names the router
+    put = {r: _allowed(acl, r, "ingress", "put") for r in CLIENT_ROLES}
+    assert put["camera"] == ["p/*/episode", "p/*/frames"]
+    assert put["controller"] == ["p/*/episode", "p/*/outcome"]
+    assert put["viewer"] == []
+    assert put["replay"] == ["p/*/episode", "p/*/frames", "p/*/outcome"]
+    assert put["daemon"] == ["p/*/belief", "p/*/decision", "p/*/decision/@adv/**", "p/*/preview"]
+    # Only the daemon answers queries and declares tokens: nobody else can pose as it.
+    for role in ("camera", "controller", "viewer", "replay"):
+        assert _allowed(acl, role, "ingress", "declare_queryable") == []
+        assert _allowed(acl, role, "ingress", "reply") == []
+        assert _allowed(acl, role, "ingress", "liveliness_token") == []
+    assert _allowed(acl, "daemon", "ingress", "liveliness_token") == ["p/*/alive", "p/*/decision/@adv/**"]
+    # Every role sees the daemon's liveliness token.
+    for role in ("camera", "controller", "viewer", "replay"):
+        assert "p/*/alive" in _allowed(acl, role, "egress", "liveliness_token")
+        assert "p/*/alive" in _allowed(acl, role, "ingress", "declare_liveliness_subscriber")
+    assert _allowed(acl, "viewer", "ingress", "query") == ["p/*/belief", "p/*/decision",
+                                                           "p/*/decision/@adv/**", "p/*/status"]
+    assert "p/**" in _allowed(acl, "controller", "ingress", "query")
+    assert _allowed(acl, "camera", "ingress", "query") == []
+    assert set(role_rights("p")) == set(CLIENT_ROLES)
