@@ -12,7 +12,8 @@ RUN python3 -m venv .venv && .venv/bin/pip install --no-cache-dir -e '.[dev]'
 ENV PATH="/app/.venv/bin:${PATH}" \
     PYTHONUNBUFFERED=1
 
-# 7447: the Zenoh endpoint when the daemon runs in peer mode and listens itself.
+# 7447: the Zenoh endpoint when the daemon runs in peer mode and listens itself (compose.yaml
+# runs it as a client of the router instead, with --zenoh-config).
 EXPOSE 7447
 ENTRYPOINT ["flexstate"]
 CMD ["serve", "--listen", "tcp/0.0.0.0:7447"]

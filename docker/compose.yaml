@@ -1,13 +1,20 @@
 # A Zenoh router, the flexstate daemon and a replay client, wired through the router in
-# client mode (no multicast: Docker networks do not carry it).
+# client mode over mutual TLS, with the router's access control on (README: A secured
+# deployment). Make the keys first, naming the router as the containers reach it:
+#   flexstate keys docker/keys --router tls/router:7447
 #   docker compose -f docker/compose.yaml up --build
-# The replay's report lands in docker/out/report.json. Not run on the development machines
-# (no Docker engine there); see README.
+# The replay's report lands in docker/out/report.json. docker/keys/ is mounted read-only and
+# never copied into the image (Dockerfile.dockerignore). Not run on the development machines
+# (no Docker engine there); the same configs are tested with `flexstate router` instead.
 services:
   router:
-    # Keep the router's version with the eclipse-zenoh the package installs.
+    # The upstream router, with the configuration `flexstate router` uses. Keep its version
+    # with the eclipse-zenoh the package installs.
     image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
     restart: unless-stopped
+    command: ["-c", "/keys/router.json5"]
+    volumes:
+      - ./keys:/keys:ro
     ports:
       - "7447:7447"
 
@@ -16,7 +23,9 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     image: flexstate
-    command: ["serve", "--mode", "client", "--connect", "tcp/router:7447"]
+    command: ["serve", "--zenoh-config", "/keys/daemon.json5"]
+    volumes:
+      - ./keys:/keys:ro
     depends_on:
       - router
     restart: unless-stopped
@@ -31,7 +40,8 @@ services:
     command:
       - >-
         flexstate simulate dynamic -n 6 -o /tmp/data --seed 1 &&
-        flexstate replay /tmp/data --mode client --connect tcp/router:7447
+        flexstate replay /tmp/data --zenoh-config /keys/replay.json5
         --connect-timeout 120 --report /out/report.json
     volumes:
+      - ./keys:/keys:ro
       - ./out:/out

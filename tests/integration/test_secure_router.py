@@ -8,6 +8,7 @@ seconds); each test measures the daemon's counters before and after what it does
 from __future__ import annotations
 
 import json
+import re
 import signal
 import time
 import uuid
@@ -56,7 +57,9 @@ def deployment(tmp_path_factory: pytest.TempPathFactory, tiny_model_path: Path) 
     made = flexstate_cli("keys", str(keys_dir), "--router", f"tls/127.0.0.1:{port}", "--host", "localhost",
                          "--prefix", "fsecure")
     assert made.returncode == 0, made.stderr
-    router = start_router(tmp, "--zenoh-config", str(keys_dir / "router.json5"), port=port)
+    # Zenoh's access-control log: each denied message, one debug line.
+    router = start_router(tmp, "--zenoh-config", str(keys_dir / "router.json5"), port=port,
+                          env={"RUST_LOG": "zenoh::net::routing::interceptor=debug"})
     daemon = start_daemon_with(tmp, tiny_model_path, keys_dir / "daemon.json5", "--stride", "1",
                                "--preview-hz", "0", prefix="fsecure")
     try:
@@ -114,7 +117,8 @@ def test_a_viewer_reads_status_and_beliefs_but_its_puts_never_reach_the_daemon(d
         for s in subs:
             s.undeclare()
 
-        # It writes frames, an episode, an outcome: the router drops them all.
+        # It writes frames, an episode, an outcome: none reaches the daemon.
+        viewer_zid = str(viewer.info.zid())
         before = _counters(d)
         send_sequence(viewer, d.keys, _frames(3), "from-viewer", label="widen", period_s=0.001)
         viewer.put(f"{d.keys.prefix}/{d.keys.cam}/outcome", wire.pack({"v": 1, "episode": "from-viewer",
@@ -127,6 +131,12 @@ def test_a_viewer_reads_status_and_beliefs_but_its_puts_never_reach_the_daemon(d
     for name in ("received", "episodes", "control_rejected", "bad", "outside_episode", "processed"):
         assert after[name] == before[name], (name, before, after)
     assert "from-viewer" not in d.daemon.log()
+    # The router never shows the viewer the daemon's subscribers, so its session holds most
+    # of these back; the ones it does send, the router refuses (its access-control log).
+    denied = [what for what in ("frames", "episode", "outcome")
+              if re.search(rf"{viewer_zid} is unauthorized to Put \(ingress\) on "
+                           rf"{d.keys.prefix}/{d.keys.cam}/{what}\b", d.router.log())]
+    assert denied, d.router.log()[-3000:]
 
 
 def _no_cert_conf(d: Deployment, tmp: Path) -> zenoh.Config:
