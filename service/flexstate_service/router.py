@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
     from flexstate_service.logs import event, setup_logging
 
     setup_logging(args.log_level, args.log_format)
-    # Zenoh's own log (RUST_LOG, e.g. zenoh::net::routing::interceptor=debug shows every
-    # message the access rules deny); errors only by default.
+    # Zenoh's own log (RUST_LOG, e.g. zenoh::net::routing::interceptor=trace shows every
+    # message the access rules allow or deny); errors only by default.
     zenoh.init_log_from_env_or("error")
     conf = router_conf(args)
     stop = threading.Event()

@@ -57,9 +57,9 @@ def deployment(tmp_path_factory: pytest.TempPathFactory, tiny_model_path: Path) 
     made = flexstate_cli("keys", str(keys_dir), "--router", f"tls/127.0.0.1:{port}", "--host", "localhost",
                          "--prefix", "fsecure")
     assert made.returncode == 0, made.stderr
-    # Zenoh's access-control log: each denied message, one debug line.
+    # Zenoh's access-control log (trace level: each message allowed or denied).
     router = start_router(tmp, "--zenoh-config", str(keys_dir / "router.json5"), port=port,
-                          env={"RUST_LOG": "zenoh::net::routing::interceptor=debug"})
+                          env={"RUST_LOG": "zenoh::net::routing::interceptor=trace"})
     daemon = start_daemon_with(tmp, tiny_model_path, keys_dir / "daemon.json5", "--stride", "1",
                                "--preview-hz", "0", prefix="fsecure")
     try:
