@@ -102,6 +102,7 @@ def echo_main(conf_path: str, endpoint: str | None, prefix: str) -> None:
     keys = Keys(prefix, "cam0")
     conf = (zenoh.Config.from_file(conf_path) if conf_path
             else zenoh_config(None, mode="client", connect=[endpoint]))
+    no_shm(conf)
     answer = bytes(300)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -111,6 +112,16 @@ def echo_main(conf_path: str, endpoint: str | None, prefix: str) -> None:
         print("ready", flush=True)
         while not done.wait(0.2):
             pass
+
+
+SHM_OFF = ["--cfg", "transport/shared_memory/enabled:false"]
+
+
+def no_shm(conf) -> None:
+    """With FLEXSTATE_BENCH_SHM=0, shared memory off: on one host Zenoh moves payloads of 3 KiB
+    and more through shared memory, not through the link (TLS then encrypts descriptors)."""
+    if os.environ.get("FLEXSTATE_BENCH_SHM", "1") == "0":
+        conf.insert_json5("transport/shared_memory/enabled", "false")
 
 
 def ping_round(conf, prefix: str, n: int, router_pid: int) -> dict[str, Any]:
@@ -207,6 +218,9 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3, help="rounds of each kind (default 3)")
     p.add_argument("--daemon-seconds", type=int, default=20, help="per daemon round (default 20; 0 skips)")
     p.add_argument("--daemon-rounds", type=int, default=2)
+    p.add_argument("--shm", choices=["on", "off"], default="on",
+                   help="Zenoh's shared memory for large payloads on one host (default on, Zenoh's "
+                        "default); off: every byte goes through the link, as from another host")
     p.add_argument("--out", type=Path, default=REPO / "bench/results/tls.json")
     p.add_argument("--echo", nargs=3, metavar=("CONF", "ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -220,7 +234,10 @@ def main() -> None:
     from flexstate_service.security import write_deployment
 
     info = machine()
-    out: dict[str, Any] = {"machine": info, "ping_pong": [], "daemon": []}
+    if args.shm == "off":
+        os.environ["FLEXSTATE_BENCH_SHM"] = "0"     # the echo subprocesses read it too
+    shm_args = SHM_OFF if args.shm == "off" else []
+    out: dict[str, Any] = {"machine": info, "shared_memory": args.shm, "ping_pong": [], "daemon": []}
     with tempfile.TemporaryDirectory(prefix="flexstate-bench-tls-") as tmpd:
         tmp = Path(tmpd)
         tls_port, tcp_port = free_port(), free_port()
@@ -228,10 +245,10 @@ def main() -> None:
         write_deployment(keys, f"tls/127.0.0.1:{tls_port}", prefix="benchp")
         routers = {
             "tls": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", "-c",
-                                     str(keys / "router.json5")],
+                                     str(keys / "router.json5"), *shm_args],
                                     stdout=open(tmp / "router-tls.log", "wb"), stderr=subprocess.STDOUT),
-            "tcp": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", "-l",
-                                     f"tcp/127.0.0.1:{tcp_port}"],
+            "tcp": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", *shm_args,
+                                     "-l", f"tcp/127.0.0.1:{tcp_port}"],
                                     stdout=open(tmp / "router-tcp.log", "wb"), stderr=subprocess.STDOUT),
         }
         tcp_ep = f"tcp/127.0.0.1:{tcp_port}"
@@ -251,6 +268,7 @@ def main() -> None:
                             raise RuntimeError(f"echo did not start: {line}{echo.stdout.read()}")
                         conf = (zenoh.Config.from_file(client_conf) if client_conf
                                 else zenoh_config(None, mode="client", connect=[tcp_ep]))
+                        no_shm(conf)
                         row = ping_round(conf, "benchp", args.pings, routers[kind].pid)
                     finally:
                         stop(echo)
@@ -286,12 +304,14 @@ def main() -> None:
 
 
 def _daemon_kind(kind: str, tmp: Path, data: Path, seconds: int, tcp_ep: str, routers) -> dict[str, Any]:
+    shm = SHM_OFF if os.environ.get("FLEXSTATE_BENCH_SHM", "1") == "0" else []
     if kind == "tcp":
-        z = ["--mode", "client", "-e", tcp_ep]
+        z = ["--mode", "client", "-e", tcp_ep, *shm]
         return daemon_round(kind, z, z, data, seconds, routers["tcp"].pid, tmp)
     keys = tmp / "keys"
-    return daemon_round(kind, ["--zenoh-config", str(keys / "daemon.json5")],
-                        ["--zenoh-config", str(keys / "replay.json5")], data, seconds, routers["tls"].pid, tmp)
+    return daemon_round(kind, ["--zenoh-config", str(keys / "daemon.json5"), *shm],
+                        ["--zenoh-config", str(keys / "replay.json5"), *shm], data, seconds,
+                        routers["tls"].pid, tmp)
 
 
 def _summary(out: dict[str, Any]) -> dict[str, Any]:
