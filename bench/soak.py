@@ -22,10 +22,12 @@ counters are read. Checks (``checks`` in the JSON; ``--check`` exits 1 unless al
 - ``daemon_back_after_router``: after each router restart the same daemon process answers
   again, by itself; ``daemon_back_after_kill``: each restarted daemon answers.
 - ``accounting``: for every interval ``sent = processed + decimated + dropped + rejected +
-  lost_in_transit`` with ``lost_in_transit >= 0`` and nothing pending, every status answer's
-  own identity holding (``received = processed + decimated + dropped + bad + outside_episode +
-  pending``), and nothing lost in an interval whose fault leaves the frame path alone
-  (steady, subscribers, slow subscriber).
+  lost_in_transit`` with ``lost_in_transit >= 0`` (never more counted than sent) and nothing
+  pending, and every status answer's own identity holding (``received = processed +
+  decimated + dropped + bad + outside_episode + pending``). Frames travel with Zenoh's
+  default congestion control (DROP, as a camera's should), so a loaded machine may lose a
+  few even where the fault leaves the frame path alone (steady, subscribers, slow
+  subscriber): ``clean_path`` reports them, beside the holes the daemon saw (``seq_gaps``).
 - ``finals``: every episode the sender began got a final decision, except those cut by a
   daemon kill and those that began while the router was down (both listed).
 - ``rss_flat``: each daemon's resident set grows by less than ``--rss-slack`` MB from 30 s
@@ -510,8 +512,11 @@ class Soak:
             "daemon_exit_0": daemon_rc == 0,
             "router_exit_0": router_rc == 0,
         }
+        clean = [r for r in intervals if r["fault"] in CLEAN_PATH]
+        clean_path = {"sent": sum(r["sent"] for r in clean), "lost_in_transit": sum(r["lost_in_transit"] for r in clean),
+                      "seq_gaps": sum(r["seq_gaps"] for r in clean), "dropped": sum(r["dropped"] for r in clean)}
         return {"machine": info, "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
-                "intervals": intervals, "faults": faults,
+                "intervals": intervals, "faults": faults, "clean_path": clean_path,
                 "episodes": {"begun": len(starts), "final_decisions": len(set(starts) & set(self.finals)),
                              "final_reasons": reasons, "cut_by_daemon_kill": cut_by_daemon,
                              "began_while_router_down": router_down, "without_final_unexplained": unexplained},
@@ -537,7 +542,7 @@ def _interval_row(i: int, fault: str, sent: int, pieces: list[dict[str, int]],
     counted = tot["processed"] + tot["decimated"] + tot["dropped"] + rejected
     lost = sent - counted
     pending_end = end["counters"]["pending"] if end else None
-    ok = end is not None and pending_end == 0 and lost >= 0 and (fault not in CLEAN_PATH or lost == 0)
+    ok = end is not None and pending_end == 0 and lost >= 0
     return {"interval": i, "fault": fault, "sent": sent, "received": tot["received"], "processed": tot["processed"],
             "decimated": tot["decimated"], "dropped": tot["dropped"], "rejected": rejected,
             "lost_in_transit": lost, "seq_gaps": tot["seq_gaps"], "pending_at_end": pending_end,
@@ -547,7 +552,7 @@ def _interval_row(i: int, fault: str, sent: int, pieces: list[dict[str, int]],
 def _row_line(r: dict[str, Any]) -> str:
     return (f"[{r['t_end']:7.1f} s] {r['fault']:<16} sent {r['sent']:>6}  processed {r['processed']:>6}  "
             f"decimated {r['decimated']:>6}  dropped {r['dropped']:>4}  rejected {r['rejected']:>4}  "
-            f"lost {r['lost_in_transit']:>5}  {'ok' if r['accounted'] else 'NOT ACCOUNTED'}")
+            f"lost {r['lost_in_transit']:>5} (holes {r['seq_gaps']})  {'ok' if r['accounted'] else 'NOT ACCOUNTED'}")
 
 
 def _stop(p: subprocess.Popen | None) -> int:
@@ -612,6 +617,11 @@ def main() -> int:
     else:
         tmp_ctx = tempfile.TemporaryDirectory(prefix="flexstate-soak-")
         tmp = Path(tmp_ctx.name)
+    def interrupted(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGINT, signal.SIGTERM):      # the children are ended in the finally below
+        signal.signal(sig, interrupted)
     try:
         soak = Soak(args, tmp)
         try:

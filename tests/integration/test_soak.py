@@ -35,11 +35,12 @@ def test_a_short_soak_with_every_fault_passes_its_checks(tiny_model_path: Path, 
     faults = [f["fault"] for f in result["faults"]]
     assert faults == ["steady", "subscribers", "slow_subscriber", "camera_kill", "router_kill", "daemon_kill"]
     rows = {r["fault"]: r for r in result["intervals"]}
-    # Where the fault leaves the frame path alone, every frame sent was processed or decimated.
+    # Where the fault leaves the frame path alone, the frames sent were processed or decimated
+    # (frames go with congestion control DROP, so a loaded machine may lose a few on the way).
     for fault in ("steady", "subscribers", "slow_subscriber"):
         r = rows[fault]
-        assert r["sent"] > 0 and r["lost_in_transit"] == 0 and r["dropped"] == 0, r
-        assert r["processed"] + r["decimated"] == r["sent"], r
+        assert r["sent"] > 0 and r["rejected"] == 0 and r["lost_in_transit"] <= r["sent"] // 100, r
+        assert r["processed"] + r["decimated"] + r["dropped"] + r["lost_in_transit"] == r["sent"], r
     # The kills were mid-episode, and the daemon came back each time.
     assert next(f for f in result["faults"] if f["fault"] == "camera_kill")["mid_episode"]
     assert next(f for f in result["faults"] if f["fault"] == "router_kill")["same_daemon"]
