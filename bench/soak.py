@@ -359,6 +359,12 @@ class Soak:
         a = self.args
         self.port = free_port()
         write_deployment(self.keys_dir, f"tls/127.0.0.1:{self.port}", prefix=PREFIX)
+        if a.shm == "on":     # flexstate keys writes it off
+            for conf in self.keys_dir.glob("*.json5"):
+                lines = conf.read_text().splitlines()
+                doc = json.loads("\n".join(ln for ln in lines if not ln.startswith("//")))
+                doc["transport"]["shared_memory"] = {"enabled": True}
+                conf.write_text(json.dumps(doc, indent=2) + "\n")
         np.save(self.tmp / "frames.npy", make_frames(a))
         info = machine()
         self.start_router()
@@ -589,6 +595,9 @@ def main() -> int:
     p.add_argument("--stride", type=int, help="the daemon's --stride (default: the model's)")
     p.add_argument("--frames-npy", type=Path, help="(S, T, H, W) uint8 sequences to send, in the model's frame shape")
     p.add_argument("--faults", type=lambda s: s.split(","), help=f"the schedule (default {','.join(FAULTS)})")
+    p.add_argument("--shm", choices=["on", "off"], default="off",
+                   help="Zenoh's shared memory for large payloads on this host (default off, as "
+                        "flexstate keys writes the configs; on: Zenoh's own default)")
     p.add_argument("--router-down", type=float, default=2.0, help="seconds the router stays dead (default 2)")
     p.add_argument("--settle", type=float, default=1.5, help="seconds between the sender's pause and the count")
     p.add_argument("--rss-slack", type=float, default=20.0, help="MB a daemon's resident set may grow")

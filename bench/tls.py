@@ -102,7 +102,7 @@ def echo_main(conf_path: str, endpoint: str | None, prefix: str) -> None:
     keys = Keys(prefix, "cam0")
     conf = (zenoh.Config.from_file(conf_path) if conf_path
             else zenoh_config(None, mode="client", connect=[endpoint]))
-    no_shm(conf)
+    set_shm(conf)
     answer = bytes(300)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -114,14 +114,19 @@ def echo_main(conf_path: str, endpoint: str | None, prefix: str) -> None:
             pass
 
 
-SHM_OFF = ["--cfg", "transport/shared_memory/enabled:false"]
+def shm_on() -> bool:
+    return os.environ.get("FLEXSTATE_BENCH_SHM", "1") != "0"
 
 
-def no_shm(conf) -> None:
-    """With FLEXSTATE_BENCH_SHM=0, shared memory off: on one host Zenoh moves payloads of 3 KiB
-    and more through shared memory, not through the link (TLS then encrypts descriptors)."""
-    if os.environ.get("FLEXSTATE_BENCH_SHM", "1") == "0":
-        conf.insert_json5("transport/shared_memory/enabled", "false")
+def shm_args() -> list[str]:
+    """Every process gets the same shared-memory setting (``flexstate keys`` writes it off,
+    Zenoh's own default is on): on one host Zenoh moves payloads of 3 KiB and more through
+    shared memory, not through the link, and TLS then encrypts little of a frame."""
+    return ["--cfg", f"transport/shared_memory/enabled:{'true' if shm_on() else 'false'}"]
+
+
+def set_shm(conf) -> None:
+    conf.insert_json5("transport/shared_memory/enabled", "true" if shm_on() else "false")
 
 
 def ping_round(conf, prefix: str, n: int, router_pid: int) -> dict[str, Any]:
@@ -219,8 +224,9 @@ def main() -> None:
     p.add_argument("--daemon-seconds", type=int, default=20, help="per daemon round (default 20; 0 skips)")
     p.add_argument("--daemon-rounds", type=int, default=2)
     p.add_argument("--shm", choices=["on", "off"], default="on",
-                   help="Zenoh's shared memory for large payloads on one host (default on, Zenoh's "
-                        "default); off: every byte goes through the link, as from another host")
+                   help="Zenoh's shared memory for large payloads on one host, in every process "
+                        "(default on, Zenoh's default); off: every byte goes through the link, as "
+                        "from another host (and as the configs of flexstate keys have it)")
     p.add_argument("--out", type=Path, default=REPO / "bench/results/tls.json")
     p.add_argument("--echo", nargs=3, metavar=("CONF", "ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -234,9 +240,8 @@ def main() -> None:
     from flexstate_service.security import write_deployment
 
     info = machine()
-    if args.shm == "off":
-        os.environ["FLEXSTATE_BENCH_SHM"] = "0"     # the echo subprocesses read it too
-    shm_args = SHM_OFF if args.shm == "off" else []
+    os.environ["FLEXSTATE_BENCH_SHM"] = "0" if args.shm == "off" else "1"   # the echo subprocesses read it too
+    shm = shm_args()
     out: dict[str, Any] = {"machine": info, "shared_memory": args.shm, "ping_pong": [], "daemon": []}
     with tempfile.TemporaryDirectory(prefix="flexstate-bench-tls-") as tmpd:
         tmp = Path(tmpd)
@@ -245,9 +250,9 @@ def main() -> None:
         write_deployment(keys, f"tls/127.0.0.1:{tls_port}", prefix="benchp")
         routers = {
             "tls": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", "-c",
-                                     str(keys / "router.json5"), *shm_args],
+                                     str(keys / "router.json5"), *shm],
                                     stdout=open(tmp / "router-tls.log", "wb"), stderr=subprocess.STDOUT),
-            "tcp": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", *shm_args,
+            "tcp": subprocess.Popen([sys.executable, "-m", "flexstate_service.router", *shm,
                                      "-l", f"tcp/127.0.0.1:{tcp_port}"],
                                     stdout=open(tmp / "router-tcp.log", "wb"), stderr=subprocess.STDOUT),
         }
@@ -268,7 +273,7 @@ def main() -> None:
                             raise RuntimeError(f"echo did not start: {line}{echo.stdout.read()}")
                         conf = (zenoh.Config.from_file(client_conf) if client_conf
                                 else zenoh_config(None, mode="client", connect=[tcp_ep]))
-                        no_shm(conf)
+                        set_shm(conf)
                         row = ping_round(conf, "benchp", args.pings, routers[kind].pid)
                     finally:
                         stop(echo)
@@ -304,7 +309,7 @@ def main() -> None:
 
 
 def _daemon_kind(kind: str, tmp: Path, data: Path, seconds: int, tcp_ep: str, routers) -> dict[str, Any]:
-    shm = SHM_OFF if os.environ.get("FLEXSTATE_BENCH_SHM", "1") == "0" else []
+    shm = shm_args()
     if kind == "tcp":
         z = ["--mode", "client", "-e", tcp_ep, *shm]
         return daemon_round(kind, z, z, data, seconds, routers["tcp"].pid, tmp)

@@ -177,6 +177,14 @@ def _b64(pem: bytes) -> str:
     return base64.b64encode(pem).decode("ascii")
 
 
+# Zenoh's shared memory off in every role: on one host it hands payloads of 3 KiB and more
+# over in a 16 MiB pool per sending session, and the receiver keeps a dead sender's pool
+# mapped (measured with bench/soak.py: the daemon's resident set grew ~20 MB at every
+# restart of the camera sender, 5 restarts +82 MB; with it off +7 MB). Across hosts it is
+# never used, so off costs nothing there; on one host, a copy of each frame.
+_NO_SHM = {"enabled": False}
+
+
 def router_config(endpoint: TlsEndpoint, ca_pem: bytes, cert_pem: bytes, key_pem: bytes,
                   prefix: str) -> dict[str, Any]:
     """The router's Zenoh configuration: listens on ``endpoint`` only, TLS only, a client
@@ -187,7 +195,7 @@ def router_config(endpoint: TlsEndpoint, ca_pem: bytes, cert_pem: bytes, key_pem
         "listen": {"endpoints": [str(endpoint)]},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": {
+        "transport": {"shared_memory": dict(_NO_SHM), "link": {"protocols": ["tls"], "tls": {
             "root_ca_certificate_base64": _b64(ca_pem),
             "listen_certificate_base64": _b64(cert_pem),
             "listen_private_key_base64": _b64(key_pem),
@@ -206,7 +214,7 @@ def client_config(endpoint: TlsEndpoint, ca_pem: bytes, cert_pem: bytes, key_pem
         "connect": {"endpoints": [str(endpoint)]},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": {
+        "transport": {"shared_memory": dict(_NO_SHM), "link": {"protocols": ["tls"], "tls": {
             "root_ca_certificate_base64": _b64(ca_pem),
             "connect_certificate_base64": _b64(cert_pem),
             "connect_private_key_base64": _b64(key_pem),

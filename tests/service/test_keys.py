@@ -73,6 +73,7 @@ def test_configs_router_listens_clients_connect_all_over_mutual_tls(tmp_path: Pa
     assert router["mode"] == "router" and router["listen"]["endpoints"] == ["tls/[::1]:7447"]
     tls = router["transport"]["link"]["tls"]
     assert tls["enable_mtls"] is True and router["transport"]["link"]["protocols"] == ["tls"]
+    assert router["transport"]["shared_memory"] == {"enabled": False}   # see security._NO_SHM
     assert router["access_control"]["enabled"] is True
     assert router["access_control"]["default_permission"] == "deny"
     assert all(k.startswith("lab1/") for r in router["access_control"]["rules"] for k in r["key_exprs"])
@@ -81,6 +82,7 @@ def test_configs_router_listens_clients_connect_all_over_mutual_tls(tmp_path: Pa
         assert doc["mode"] == "client" and doc["connect"]["endpoints"] == ["tls/[::1]:7447"]
         ctls = doc["transport"]["link"]["tls"]
         assert ctls["verify_name_on_connect"] is True and ctls["enable_mtls"] is True
+        assert doc["transport"]["shared_memory"] == {"enabled": False}
         assert {"connect_certificate_base64", "connect_private_key_base64",
                 "root_ca_certificate_base64"} <= set(ctls)
 
