@@ -29,7 +29,8 @@ counters are read. Checks (``checks`` in the JSON; ``--check`` exits 1 unless al
   few even where the fault leaves the frame path alone (steady, subscribers, slow
   subscriber): ``clean_path`` reports them, beside the holes the daemon saw (``seq_gaps``).
 - ``finals``: every episode the sender began got a final decision, except those cut by a
-  daemon kill and those that began while the router was down (both listed).
+  daemon kill (open at the kill, begun while it was down, or ended less than 1 s before it,
+  its end not yet applied) and those that began while the router was down (both listed).
 - ``rss_flat``: each daemon's resident set grows by less than ``--rss-slack`` MB from 30 s
   after its start to its end.
 
@@ -61,6 +62,7 @@ REPO = Path(__file__).resolve().parents[1]
 FAULTS = ("steady", "subscribers", "slow_subscriber", "camera_kill", "router_kill", "daemon_kill")
 CLEAN_PATH = ("steady", "subscribers", "slow_subscriber")   # faults that leave the frames alone
 PREFIX = "soak"
+END_MARGIN_S = 1.0
 
 # The sender's shared state: frames put, episodes begun, paused, in an episode, episode index,
 # ready (its signal handlers are in place: a SIGUSR1 before that would end the process).
@@ -490,7 +492,10 @@ class Soak:
         cut_by_daemon, router_down, unexplained = [], [], []
         for ep in missing:
             t_s, t_e = starts[ep], ends.get(ep, starts[ep] + 10.0)
-            if any(t_s <= b and t_e >= k for k, b in self.daemon_down):
+            # Cut by a daemon kill: alive at the kill, begun while it was down, or ended less
+            # than END_MARGIN_S before it (its end message not yet applied: the daemon orders
+            # an end with the frames, up to 50 ms after it arrives, later on a busy machine).
+            if any(t_s <= b and t_e >= k - END_MARGIN_S for k, b in self.daemon_down):
                 cut_by_daemon.append(ep)
             elif any(k <= t_s <= b for k, b in self.router_down):
                 router_down.append(ep)

@@ -254,7 +254,7 @@ def _validity(days: int) -> tuple[dt.datetime, dt.datetime]:
 def make_ca(days: int = DEFAULT_DAYS, name: str = "flexstate private CA") -> KeyPair:
     """A self-signed CA certificate (path length 0: it signs end-entity certificates only)."""
     from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.x509.oid import NameOID
 
     key = _new_key()
@@ -271,8 +271,6 @@ def make_ca(days: int = DEFAULT_DAYS, name: str = "flexstate private CA") -> Key
                                          encipher_only=False, decipher_only=False), critical=True)
             .add_extension(ski, critical=False)
             .sign(key, hashes.SHA256()))
-    from cryptography.hazmat.primitives import serialization
-
     return KeyPair(_pem_key(key), cert.public_bytes(serialization.Encoding.PEM))
 
 
