@@ -24,6 +24,14 @@ from flexstate.hmm import (
     transition_counts,
     transition_matrix,
 )
+from flexstate.learning import (
+    MAX_RECORD_FRAMES,
+    EpisodeData,
+    TrainingSet,
+    fitted_episodes,
+    order_actions,
+    with_lineage,
+)
 from flexstate.method import (
     ClassifyResult,
     Decision,
@@ -45,6 +53,7 @@ __all__ = [
     "hard_states",
     "fit_codebook",
     "fit_from_features",
+    "fit_from_histograms",
     "fit_model",
     "BagOfStatesSVM",
     "LastFrameSVM",
@@ -104,19 +113,37 @@ class PaperEpisode:
     random generator (seeded by the model's seed, so an episode's key points do not depend
     on what came before it), the forward filter and the early-decision rule."""
 
-    def __init__(self, model: FlexModel, seed: int | None = None) -> None:
+    def __init__(self, model: FlexModel, seed: int | None = None, record: bool = False) -> None:
         self.model = model
         self.rng = np.random.default_rng(model.config.seed if seed is None else seed)
         self.filter = model.new_filter()
         self.rule = model.new_decision_rule()
         self._last: Any = None
+        # For on-line learning: the shapeme histograms and missing flags of the processed
+        # frames (what learning needs of an episode, a few hundred bytes a frame).
+        self._rec: list[tuple[np.ndarray, np.ndarray]] | None = [] if record else None
+        self._rec_n = 0
 
     @property
     def decision(self) -> Decision | None:
         return self.rule.decision
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.model._frame_log_emissions(frames, self.rng)
+        sh, missing = self.model.shapeme_histograms(frames, self.rng)
+        if self._rec is not None:
+            self._rec_n += len(sh)
+            if self._rec_n <= MAX_RECORD_FRAMES:
+                self._rec.append((sh, np.array(missing, dtype=bool)))
+        return self.model.log_emissions_from_sh(sh), missing
+
+    def learning_data(self) -> dict[str, np.ndarray] | None:
+        """The episode as learning needs it: ``{"sh": (T, K), "missing": (T,)}`` of the frames
+        given to ``evidence``; None when not recording, no frame came, or the episode was
+        longer than MAX_RECORD_FRAMES."""
+        if not self._rec or self._rec_n > MAX_RECORD_FRAMES:
+            return None
+        return {"sh": np.concatenate([r[0] for r in self._rec]),
+                "missing": np.concatenate([r[1] for r in self._rec])}
 
     def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
         st = self.filter.step(evidence)
@@ -144,13 +171,16 @@ class FlexModel(MethodBase):
     state_space : StateSpace (PCA + GMM)
     startprob : (A, R); transmat : (A, R, R); counts : (A, R, R) raw transition counts
     meta : dict, training metadata (data path, counts, date, library versions, frame_shape)
+    training : TrainingSet or None, the shapeme histograms of the episodes it learnt from
+        (None: a model file written before they were kept)
     """
 
     method = "paper"
 
     def __init__(self, *, config: ModelConfig, actions: Sequence[str], shapemes: np.ndarray,
                  state_space: StateSpace, startprob: np.ndarray, transmat: np.ndarray,
-                 counts: np.ndarray, meta: dict[str, Any] | None = None) -> None:
+                 counts: np.ndarray, meta: dict[str, Any] | None = None,
+                 training: TrainingSet | None = None) -> None:
         self.config = config
         self.actions = tuple(actions)
         self.shapemes = np.asarray(shapemes, dtype=np.float32)
@@ -159,13 +189,65 @@ class FlexModel(MethodBase):
         self.transmat = np.asarray(transmat, dtype=np.float64)
         self.counts = np.asarray(counts, dtype=np.float64)
         self.meta = dict(meta or {})
+        self.training = training
 
     @property
     def n_states(self) -> int:
         return self.state_space.n_states
 
-    def new_episode(self, seed: int | None = None) -> PaperEpisode:
-        return PaperEpisode(self, seed)
+    def new_episode(self, seed: int | None = None, record: bool = False) -> PaperEpisode:
+        """A fresh episode; ``record`` keeps what learning needs of it (``learning_data``)."""
+        return PaperEpisode(self, seed, record)
+
+    def training_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"sh": (len(self.shapemes),), "missing": ()}
+
+    # -- on-line learning (issue 13) -----------------------------------------------------
+    def episode_states(self, data: dict[str, np.ndarray]) -> np.ndarray:
+        """Hard states (T,) of a recorded episode under this model's state space (-1 missing)."""
+        return hard_states(self.state_space, data["sh"], np.asarray(data["missing"], bool))
+
+    def learn(self, data: dict[str, np.ndarray], label: str) -> FlexModel:
+        """A new model: this one plus the transition counts of one told episode, counted as
+        offline training counts them (``transition_counts`` of its hard states under the
+        state space, held fixed). A label the model does not know starts a new action from
+        this episode (uniform start, its counts, the pseudo-count). This model is unchanged."""
+        states = self.episode_states(data)
+        R = self.n_states
+        add = transition_counts([states], R)
+        actions = order_actions(self.actions, [label])
+        counts = np.zeros((len(actions), R, R))
+        counts[:len(self.actions)] = self.counts
+        a = actions.index(label)
+        counts[a] += add
+        startprob = np.full((len(actions), R), 1.0 / R)
+        startprob[:len(self.actions)] = self.startprob
+        if a == len(self.actions):
+            startprob[a] = start_distribution([states], R, learned=self.config.learned_prior,
+                                              pseudo_count=self.config.pseudo_count)
+        training = (self.training or TrainingSet()).added(
+            EpisodeData(label, {"sh": np.asarray(data["sh"]), "missing": np.asarray(data["missing"], bool)},
+                        online=True))
+        return FlexModel(config=self.config, actions=actions, shapemes=self.shapemes,
+                         state_space=self.state_space, startprob=startprob,
+                         transmat=transition_matrix(counts, self.config.pseudo_count), counts=counts,
+                         meta=with_lineage(self.meta, self.model_id), training=training)
+
+    def refit(self) -> FlexModel | None:
+        """The whole model refitted from every kept episode (PCA + GMM + counts; the shapeme
+        codebook is kept: refitting it needs the shape contexts, which are not kept). None
+        when the model keeps fewer episodes than it was fitted on (a model file written
+        before episodes were kept: a refit on its on-line episodes alone would forget)."""
+        t = self.training
+        if t is None or len(t) < max(1, fitted_episodes(self.meta)):
+            return None
+        labels = t.labels()
+        model = fit_from_histograms(t.arrays_of("sh"), t.arrays_of("missing"), labels, self.config,
+                                    shapemes=self.shapemes, actions=order_actions(self.actions, labels),
+                                    meta=self.meta, online=[e.online for e in t.episodes])
+        model.meta = with_lineage(model.meta, self.model_id)
+        model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
+        return model
 
     @property
     def model_id(self) -> str:
@@ -298,17 +380,30 @@ def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str
     """
     if len(features) != len(labels):
         raise ValueError(f"{len(features)} sequences but {len(labels)} labels")
-    actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
-    if len(actions) < 2:
-        raise ValueError(f"need at least two actions to tell apart, got {list(actions)}")
     if shapemes is None:
         shapemes = fit_codebook(features, config)
     sh = [shapeme_histograms(f.descriptors, shapemes) for f in features]
+    return fit_from_histograms(sh, [f.missing for f in features], labels, config, shapemes=shapemes,
+                               actions=actions, meta=meta)
+
+
+def fit_from_histograms(sh: Sequence[np.ndarray], missing: Sequence[np.ndarray], labels: Sequence[str],
+                        config: ModelConfig, *, shapemes: np.ndarray, actions: Sequence[str] | None = None,
+                        meta: dict[str, Any] | None = None,
+                        online: Sequence[bool] | None = None) -> FlexModel:
+    """PCA + GMM -> counted HMM transitions from per-sequence shapeme histograms (T_i, K) and
+    missing flags (T_i,); the model keeps them (``training``) to go on learning."""
+    if not (len(sh) == len(missing) == len(labels)):
+        raise ValueError(f"{len(sh)} sequences but {len(labels)} labels")
+    actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
+    if len(actions) < 2:
+        raise ValueError(f"need at least two actions to tell apart, got {list(actions)}")
+    missing = [np.asarray(m, dtype=bool) for m in missing]
     state_space = StateSpace(n_components=config.n_components, n_states=config.n_states,
                              reg_covar=config.gmm_reg_covar, n_init=config.gmm_n_init,
                              seed=config.seed)
-    state_space.fit(np.concatenate([h[~f.missing] for h, f in zip(sh, features, strict=True)]))
-    states = [hard_states(state_space, h, f.missing) for h, f in zip(sh, features, strict=True)]
+    state_space.fit(np.concatenate([h[~m] for h, m in zip(sh, missing, strict=True)]))
+    states = [hard_states(state_space, h, m) for h, m in zip(sh, missing, strict=True)]
     R = config.n_states
     A = len(actions)
     counts = np.zeros((A, R, R))
@@ -321,9 +416,14 @@ def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str
         startprob[a] = start_distribution(seqs, R, learned=config.learned_prior,
                                           pseudo_count=config.pseudo_count)
     transmat = transition_matrix(counts, config.pseudo_count)
-    return FlexModel(config=config, actions=actions, shapemes=shapemes,
-                     state_space=state_space, startprob=startprob, transmat=transmat,
-                     counts=counts, meta=meta)
+    flags = list(online) if online is not None else [False] * len(labels)
+    training = TrainingSet([EpisodeData(str(lab), {"sh": h, "missing": m}, bool(o))
+                            for h, m, lab, o in zip(sh, missing, labels, flags, strict=True)])
+    model = FlexModel(config=config, actions=actions, shapemes=shapemes,
+                      state_space=state_space, startprob=startprob, transmat=transmat,
+                      counts=counts, meta=meta, training=training)
+    model.meta["fitted_episodes"] = len(labels)
+    return model
 
 
 def fit_model(sequences: Sequence[np.ndarray], labels: Sequence[str], config: ModelConfig, *,

@@ -18,6 +18,14 @@ import numpy as np
 
 from flexstate.config import FlexConfig
 from flexstate.errors import DatasetError
+from flexstate.learning import (
+    MAX_RECORD_FRAMES,
+    EpisodeData,
+    TrainingSet,
+    fitted_episodes,
+    order_actions,
+    with_lineage,
+)
 from flexstate.method import (
     UNKNOWN,
     ClassifyResult,
@@ -37,8 +45,11 @@ class FlexEpisode:
     """One episode: the tracker's causal background, the last LAG frames' numbers (for the
     velocities), the read-out's accumulated evidence, the stopping rule's streak."""
 
-    def __init__(self, model: FlexMethodModel) -> None:
+    def __init__(self, model: FlexMethodModel, record: bool = False) -> None:
         self.model = model
+        # For on-line learning: the read-out's input (numbers with velocities) at each step of
+        # the model's clock, what ``fit_from_numbers`` takes of a training episode.
+        self._rec: list[np.ndarray] | None = [] if record else None
         self.tracker = SilhouetteTracker(polarity=model.polarity, threshold=model.config.mask_threshold)
         self.state = model.readout.new_state()
         self._history: list[np.ndarray] = []
@@ -68,6 +79,7 @@ class FlexEpisode:
         if self._last is not None and (off or t_idx < self.state.t):
             return OnlineStep(self._last.log_likelihood, self._last.posterior, self._last.state_posterior,
                               self._last.map_state, self._novel, None)
+        gap = t_idx - self.state.t
         if t_idx > self.state.t:
             self.state.t = t_idx          # frames of the model's clock that never came
         x = None
@@ -78,6 +90,12 @@ class FlexEpisode:
             h.append(evidence)
             if len(h) > LAG:
                 h.pop(0)
+            rec = self._rec
+            if rec is not None and len(rec) <= MAX_RECORD_FRAMES:
+                # A step of the clock that never came repeats the last numbers (the training
+                # arrays have one row per step of the model's clock).
+                rec.extend([rec[-1] if rec else x] * max(gap, 0))
+                rec.append(x)
         p, novelty = m.readout.step(self.state, x)
         self._posterior = p
         rule = m.rule
@@ -98,6 +116,13 @@ class FlexEpisode:
                                 state_posterior=p, map_state=int(np.argmax(p)), novel=self._novel,
                                 fired=fired)
         return self._last
+
+    def learning_data(self) -> dict[str, np.ndarray] | None:
+        """``{"numbers": (T, 32)}``: this episode's read-out input at each step of the model's
+        clock; None when not recording, empty, or longer than MAX_RECORD_FRAMES."""
+        if not self._rec or len(self._rec) > MAX_RECORD_FRAMES:
+            return None
+        return {"numbers": np.stack(self._rec)}
 
     def final(self, frame: int | None) -> Decision | None:
         if self.state.t == 0:
@@ -137,13 +162,15 @@ class FlexMethodModel(MethodBase):
     method = "flex"
 
     def __init__(self, *, config: FlexConfig, actions: Sequence[str], polarity: str,
-                 readout: TimeReadout, rule: StoppingRule, meta: dict[str, Any] | None = None) -> None:
+                 readout: TimeReadout, rule: StoppingRule, meta: dict[str, Any] | None = None,
+                 training: TrainingSet | None = None) -> None:
         self.config = config
         self.actions = tuple(actions)
         self.polarity = polarity
         self.readout = readout
         self.rule = rule
         self.meta = dict(meta or {})
+        self.training = training     # the episodes it was fitted on and learnt from, or None
 
     # -- the Method interface -----------------------------------------------------------
     @property
@@ -158,9 +185,62 @@ class FlexMethodModel(MethodBase):
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()[:12]
 
-    def new_episode(self, seed: int | None = None) -> FlexEpisode:
-        """``seed`` is accepted for the interface; this method draws no random numbers."""
-        return FlexEpisode(self)
+    def new_episode(self, seed: int | None = None, record: bool = False) -> FlexEpisode:
+        """``seed`` is accepted for the interface; this method draws no random numbers.
+        ``record`` keeps what learning needs of the episode (``learning_data``)."""
+        return FlexEpisode(self, record)
+
+    # -- on-line learning (issue 13) -----------------------------------------------------
+    MIN_EPISODES = 2    # per action: the read-out's cross-validation needs two folds
+
+    def training_shapes(self) -> dict[str, tuple[int, ...]]:
+        d = self.readout.mu_.shape[1] if self.readout is not None else 32
+        return {"numbers": (d,)}
+
+    def learn(self, data: dict[str, np.ndarray], label: str) -> FlexMethodModel:
+        """A new model that keeps one more told episode. The read-out is discriminative (a
+        logistic regression per time): nothing to add by counting, so the served read-out is
+        the same (same ``model_id``) until ``refit``. This model is unchanged."""
+        ep = EpisodeData(label, {"numbers": np.asarray(data["numbers"], dtype=np.float64)}, online=True)
+        training = (self.training or TrainingSet()).added(ep)
+        return FlexMethodModel(config=self.config, actions=self.actions, polarity=self.polarity,
+                               readout=self.readout, rule=self.rule, meta=self.meta, training=training)
+
+    def refit_actions(self) -> tuple[str, ...]:
+        """The actions a refit would cover: every kept action with >= MIN_EPISODES episodes
+        (a new action is held until it has them), the model's own first."""
+        if self.training is None:
+            return ()
+        c = self.training.counts()
+        return tuple(a for a in order_actions(self.actions, self.training.labels())
+                     if c.get(a, 0) >= self.MIN_EPISODES)
+
+    def refit(self) -> FlexMethodModel | None:
+        """The read-out, calibration and stopping rule refitted from every kept episode of the
+        actions ``refit_actions`` gives, with the model's polarity (what ``flexstate train``
+        fits on the same episodes with that polarity). None when fewer than two actions
+        qualify, or when it would be fitted on fewer episodes than the served read-out was
+        (a model file written before episodes were kept: a refit on its on-line episodes
+        alone would forget what it was trained on)."""
+        actions = self.refit_actions()
+        if len(actions) < 2:
+            return None
+        assert self.training is not None
+        eps = [e for e in self.training.episodes if e.label in actions]
+        if len(eps) < fitted_episodes(self.meta):
+            return None
+        y = np.array([actions.index(e.label) for e in eps])
+        model = FlexMethodModel.fit_from_numbers({self.polarity: [e.arrays["numbers"] for e in eps]}, y,
+                                                 self.config, actions=actions, meta=self.meta,
+                                                 online=[e.online for e in eps])
+        # Episodes of actions still held stay kept for the next refit.
+        held = [e for e in self.training.episodes if e.label not in actions]
+        if held:
+            assert model.training is not None
+            model.training = TrainingSet([*model.training.episodes, *held])
+        model.meta = with_lineage(model.meta, self.model_id)
+        model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
+        return model
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
                         rng: Any = None) -> ClassifyResult:
@@ -201,9 +281,12 @@ class FlexMethodModel(MethodBase):
 
     @classmethod
     def fit_from_numbers(cls, numbers: dict[str, list[np.ndarray]], y: np.ndarray, config: FlexConfig,
-                         *, actions: Sequence[str], meta: dict[str, Any] | None = None) -> FlexMethodModel:
+                         *, actions: Sequence[str], meta: dict[str, Any] | None = None,
+                         online: Sequence[bool] | None = None) -> FlexMethodModel:
         """Fit from per-polarity silhouette numbers with velocities (the evaluation protocol
-        computes those once per sequence and refits only this per split)."""
+        computes those once per sequence and refits only this per split). The model keeps
+        the chosen polarity's numbers (``training``) to go on learning; ``online`` flags the
+        episodes learnt while serving."""
         best = None
         for pol, seqs in numbers.items():
             r = TimeReadout(n_actions=len(actions), C=config.C, half=config.half,
@@ -228,7 +311,13 @@ class FlexMethodModel(MethodBase):
         est["min_frames"] = rule.min_frames
         est["cv_log_loss"] = round(best[0], 4)
         meta["estimates"] = est
-        return cls(config=config, actions=actions, polarity=pol, readout=readout, rule=rule, meta=meta)
+        flags = list(online) if online is not None else [False] * len(y)
+        training = TrainingSet([EpisodeData(actions[int(c)], {"numbers": np.asarray(seq, dtype=np.float64)},
+                                            bool(o))
+                                for seq, c, o in zip(numbers[pol], y, flags, strict=True)])
+        meta["fitted_episodes"] = len(y)
+        return cls(config=config, actions=actions, polarity=pol, readout=readout, rule=rule, meta=meta,
+                   training=training)
 
     # -- the model file -----------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -240,6 +329,8 @@ class FlexMethodModel(MethodBase):
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
                     meta: dict[str, Any]) -> FlexMethodModel:
+        """The inverse of ``to_arrays`` (the kept training episodes are ``persist``'s)."""
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("train.")}
         config = FlexConfig.from_dict(header["config"])
         polarity = str(header["polarity"])
         if polarity not in POLARITIES:

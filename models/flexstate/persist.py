@@ -7,6 +7,11 @@ digest. Format version 1 (no ``method``: always the paper's) still loads. Arrays
 ``{dtype, shape, data}`` with little-endian raw bytes. Loading checks the magic, the version,
 the digest, then every array's dtype and shape against the config, and fails with one
 ``ModelFileError`` naming the file and what to do.
+
+Format version 3 adds what a model keeps of its training episodes to go on learning
+(``flexstate.learning``): arrays ``train.<name>`` concatenated over the episodes,
+``train.lengths``, and a ``training`` map ``{labels, online}`` in the body. Versions 1 and 2
+(no episodes kept) still load; such a model learns on-line from what it is told.
 """
 
 from __future__ import annotations
@@ -24,15 +29,17 @@ from flexstate.classify import FlexModel
 from flexstate.config import ModelConfig
 from flexstate.errors import FlexstateError, ModelFileError
 from flexstate.flexmethod import FlexMethodModel
+from flexstate.learning import TrainingSet
 from flexstate.method import Method
 from flexstate.states import StateSpace
 
-__all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions"]
+__all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions",
+           "model_bytes", "model_from_bytes"]
 
 MAGIC = "flexstate-model"
-FORMAT_VERSION = 2
-_READS = (1, 2)
-_DTYPES = {"float32": "<f4", "float64": "<f8"}
+FORMAT_VERSION = 3
+_READS = (1, 2, 3)
+_DTYPES = {"float32": "<f4", "float64": "<f8", "int64": "<i8", "bool": "|b1"}
 
 
 def library_versions() -> dict[str, str]:
@@ -60,9 +67,8 @@ def _dec(d: Any, name: str) -> np.ndarray:
     return a.reshape(shape).astype(d["dtype"])
 
 
-def save_model(model: Method, path: str | os.PathLike) -> Path:
-    """Write ``model`` to ``path`` atomically (a temporary file, fsync, then rename: a
-    reader or a crash never sees half a file)."""
+def model_bytes(model: Method) -> bytes:
+    """The model file's bytes (what ``save_model`` writes)."""
     doc_body: dict[str, Any] = {"method": model.method, "actions": list(model.actions), "meta": model.meta}
     if isinstance(model, FlexMethodModel):
         header, arrays = model.to_arrays()
@@ -78,27 +84,54 @@ def save_model(model: Method, path: str | os.PathLike) -> Path:
         doc_body["config"] = model.config.to_dict()
     else:
         raise TypeError(f"cannot save a {type(model).__name__}: not a flexstate method")
+    training = getattr(model, "training", None)
+    if training is not None:
+        header, train_arrays = training.to_arrays()
+        doc_body["training"] = header
+        arrays = {**arrays, **train_arrays}
     doc_body["arrays"] = {k: _enc(v) for k, v in arrays.items()}
     body = msgpack.packb(doc_body, use_bin_type=True)
-    doc = msgpack.packb({"magic": MAGIC, "format_version": FORMAT_VERSION,
-                         "sha256": hashlib.sha256(body).hexdigest(), "body": body},
-                        use_bin_type=True)
+    return msgpack.packb({"magic": MAGIC, "format_version": FORMAT_VERSION,
+                          "sha256": hashlib.sha256(body).hexdigest(), "body": body},
+                         use_bin_type=True)
+
+
+def save_model(model: Method, path: str | os.PathLike) -> Path:
+    """Write ``model`` to ``path`` atomically (a temporary file, fsync, then rename, then
+    fsync of the folder: a reader or a crash never sees half a file, and after a crash the
+    file is the previous version or this one)."""
+    doc = model_bytes(model)
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(doc)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(doc)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return path
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems do not sync folders; the rename is still atomic
+    finally:
+        os.close(fd)
     return path
 
 
-def _outer(path: Path) -> dict[str, Any]:
+def _outer(path: Path, raw: bytes | None = None) -> dict[str, Any]:
     hint = "retrain it with `flexstate train` or pass the right file"
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ModelFileError(f"{path}: cannot read model file ({exc.strerror})") from None
+    if raw is None:
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise ModelFileError(f"{path}: cannot read model file ({exc.strerror})") from None
     try:
         doc = msgpack.unpackb(raw, raw=False)
     except Exception:  # msgpack raises several types on garbage or truncation
@@ -125,10 +158,28 @@ def read_header(path: str | os.PathLike) -> dict[str, Any]:
                        for k, v in (body.get("arrays") or {}).items()}}
 
 
+def model_from_bytes(raw: bytes, where: str = "model bytes") -> Method:
+    """A model from the bytes ``model_bytes`` gave (checked as a file is)."""
+    return _load(Path(where), raw)
+
+
 def load_model(path: str | os.PathLike) -> Method:
     """Load and validate a model file (any method); one ModelFileError for anything wrong."""
-    path = Path(path)
-    body = _outer(path)["body"]
+    return _load(Path(path), None)
+
+
+def _training(body: dict[str, Any], arr: dict[str, np.ndarray], model: Any) -> None:
+    """Attach the kept training episodes (format 3) to ``model``; raises ValueError."""
+    header = body.get("training")
+    if header is None:
+        return
+    if not isinstance(header, dict):
+        raise ValueError("training episodes: not a map")
+    model.training = TrainingSet.from_arrays(header, arr, model.training_shapes())
+
+
+def _load(path: Path, raw: bytes | None) -> Method:
+    body = _outer(path, raw)["body"]
     method = body.get("method", "paper")
     if method not in ("paper", "flex"):
         raise ModelFileError(f"{path}: model method {method!r} is unknown to this flexstate (it knows "
@@ -137,7 +188,9 @@ def load_model(path: str | os.PathLike) -> Method:
         try:
             actions = [str(a) for a in body["actions"]]
             arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
-            return FlexMethodModel.from_arrays(body["header"], arr, actions, body.get("meta") or {})
+            model = FlexMethodModel.from_arrays(body["header"], arr, actions, body.get("meta") or {})
+            _training(body, arr, model)
+            return model
         except FlexstateError as exc:
             raise ModelFileError(f"{path}: invalid model: {exc}") from None
         except (KeyError, TypeError, ValueError) as exc:
@@ -161,9 +214,11 @@ def load_model(path: str | os.PathLike) -> Method:
         ss = StateSpace(n_components=Q, n_states=R).set_params_from_arrays(
             arr["pca_mean"], arr["pca_components"], arr["gmm_weights"], arr["gmm_means"],
             arr["gmm_covariances"])
-        return FlexModel(config=config, actions=actions, shapemes=arr["shapemes"], state_space=ss,
-                         startprob=arr["startprob"], transmat=arr["transmat"],
-                         counts=arr["transition_counts"], meta=body.get("meta") or {})
+        model = FlexModel(config=config, actions=actions, shapemes=arr["shapemes"], state_space=ss,
+                          startprob=arr["startprob"], transmat=arr["transmat"],
+                          counts=arr["transition_counts"], meta=body.get("meta") or {})
+        _training(body, arr, model)
+        return model
     except FlexstateError as exc:
         raise ModelFileError(f"{path}: invalid model: {exc}") from None
     except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:

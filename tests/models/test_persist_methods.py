@@ -68,7 +68,22 @@ def test_a_format_1_paper_file_still_loads(tmp_path, paper):
 def test_saved_files_carry_their_method(tmp_path, paper, flex):
     assert read_header(save_model(paper[0], tmp_path / "p.flexmodel"))["method"] == "paper"
     h = read_header(save_model(flex, tmp_path / "f.flexmodel"))
-    assert h["method"] == "flex" and h["format_version"] == 2 and "W" in h["arrays"]
+    assert h["method"] == "flex" and h["format_version"] == 3 and "W" in h["arrays"]
+    assert "train.numbers" in h["arrays"] and "train.lengths" in h["arrays"]
+
+
+def test_a_format_2_file_without_training_episodes_still_loads(tmp_path, paper, flex):
+    for model in (paper[0], flex):
+        path = save_model(model, tmp_path / f"{model.method}.flexmodel")
+
+        def to_v2(body):             # version 2 kept no training episodes
+            body.pop("training")
+            for k in [k for k in body["arrays"] if k.startswith("train.")]:
+                del body["arrays"][k]
+
+        _rewrite(path, to_v2, version=2)
+        loaded = load_model(path)
+        assert loaded.training is None and loaded.model_id == model.model_id
 
 
 @pytest.mark.parametrize("name, shape, match", [
