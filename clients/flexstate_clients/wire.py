@@ -18,6 +18,10 @@ Messages (fields every version-1 message carries):
   label?, name?}``; ``name`` (optional, 1-256 characters, added in version 1 and ignored by
   the daemon) is the sender's name for the sequence (``replay`` sends the video's file name
   without its suffix): ``flexstate record`` names the video by it instead of by the id.
+- outcome (``<prefix>/<cam>/outcome``, to the daemon, for on-line learning): ``{v, episode,
+  label, t_ns?}``: the ground truth of an episode that is open or recently ended (the robot
+  controller knows, a second after the fold, whether it worked); ``episode`` and ``label``
+  1-256 characters, ``t_ns`` (optional) when the sender learnt it.
 - belief (``<prefix>/<cam>/belief``, every processed frame; also the queryable's answer):
   ``{v, cam, episode, frame, seq, t_capture_ns, t_publish_ns, missing, map_state,
   state_posterior: [R], actions: [A], log_likelihood: [A], posterior: [A],
@@ -120,6 +124,7 @@ __all__ = [
     "SCHEMA_DECISION",
     "SCHEMA_STATUS",
     "SCHEMA_PREVIEW",
+    "SCHEMA_OUTCOME",
     "WireError",
     "Keys",
     "pack",
@@ -130,6 +135,8 @@ __all__ = [
     "episode_msg",
     "check_episode_msg",
     "check_label",
+    "outcome_msg",
+    "check_outcome",
     "MSGPACK_ENCODING",
     "encoding_for",
     "belief_msg",
@@ -155,6 +162,7 @@ SCHEMA_BELIEF = "flexstate.belief.v1"
 SCHEMA_DECISION = "flexstate.decision.v1"
 SCHEMA_STATUS = "flexstate.status.v1"
 SCHEMA_PREVIEW = "flexstate.preview.v1"
+SCHEMA_OUTCOME = "flexstate.outcome.v1"
 
 MAX_FRAME_SIDE = 4096
 # A frame's metadata packs to about 60 bytes (frame_meta); 4 KiB leaves room for fields a
@@ -198,6 +206,7 @@ class Keys:
         self.alive = f"{base}/alive"
         self.recorder = f"{base}/recorder"     # liveliness: a ``flexstate record`` is listening
         self.preview = f"{base}/preview"       # a few small frames a second, for the live view
+        self.outcome = f"{base}/outcome"       # the told outcome of an episode (on-line learning)
 
     @staticmethod
     def any_cam(prefix: str, what: str) -> str:
@@ -299,6 +308,30 @@ def check_episode_msg(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     if t is not None and not _is_stamp(t):
         raise WireError(f"episode: t_ns={t!r} must be an integer in 0..2**63-1 (nanoseconds since "
                         "the Unix epoch) or absent")
+    return msg
+
+
+def outcome_msg(episode: str, label: str, t_ns: int | None = None) -> bytes:
+    """The told outcome (ground-truth label) of an episode, for the daemon to learn from."""
+    msg: dict[str, Any] = {"v": VERSION, "episode": str(episode), "label": str(label)}
+    if t_ns is not None:
+        msg["t_ns"] = int(t_ns)
+    return pack(msg)
+
+
+def check_outcome(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Validate an outcome message: ``episode`` and ``label`` non-empty strings of at most 256
+    characters, ``t_ns`` an integer in 0..2**63-1 or absent."""
+    msg = unpack(data, SCHEMA_OUTCOME)
+    ep = msg.get("episode")
+    if not isinstance(ep, str) or not ep or len(ep) > 256:
+        raise WireError(f"outcome: episode={ep!r} must be a non-empty string of at most 256 characters")
+    label = msg.get("label")
+    if not isinstance(label, str) or not label or len(label) > 256:
+        raise WireError(f"outcome: label={label!r} must be a non-empty string of at most 256 characters")
+    t = msg.get("t_ns")
+    if t is not None and not _is_stamp(t):
+        raise WireError(f"outcome: t_ns={t!r} must be an integer in 0..2**63-1 or absent")
     return msg
 
 

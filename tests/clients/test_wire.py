@@ -48,6 +48,25 @@ def test_an_episode_message_without_time_is_accepted() -> None:
     assert wire.check_episode_msg(wire.pack({"v": 1, "kind": "end", "episode": "e"}))["episode"] == "e"
 
 
+def test_a_good_outcome_passes_with_or_without_its_time() -> None:
+    assert wire.check_outcome(wire.outcome_msg("ep-1", "success", 5)) == {
+        "v": 1, "episode": "ep-1", "label": "success", "t_ns": 5}
+    assert wire.check_outcome(wire.outcome_msg("ep-1", "x" * 256))["label"] == "x" * 256
+    assert wire.Keys("p", "c").outcome == "p/c/outcome"
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"label": ""}, "label="), ({"label": "x" * 257}, "label="), ({"label": 3}, "label="),
+    ({"label": None}, "label="), ({"episode": ""}, "episode="), ({"episode": "e" * 257}, "episode="),
+    ({"episode": 7}, "episode="), ({"t_ns": -1}, "t_ns="), ({"t_ns": 2**63}, "t_ns="),
+    ({"t_ns": True}, "t_ns="), ({"v": 2}, "schema version"),
+])
+def test_outcomes_out_of_range_are_refused(fields: dict, words: str) -> None:
+    msg = {"v": 1, "episode": "e", "label": "success", **fields}
+    with pytest.raises(wire.WireError, match=words):
+        wire.check_outcome(wire.pack(msg))
+
+
 def test_the_validators_raise_only_wire_errors() -> None:
     """The clients catch WireError around every decode: anything else would end them."""
     import msgpack
@@ -60,9 +79,11 @@ def test_the_validators_raise_only_wire_errors() -> None:
                           | st.dictionaries(st.text(max_size=4), inner, max_size=3), max_leaves=8)
     fields = ["v", "cam", "episode", "frame", "seq", "kind", "reason", "action", "probability",
               "posterior", "actions", "log_likelihood", "state_posterior", "decision", "counters",
-              "config", "model_id", "uptime_s", "t_capture_ns", "t_publish_ns", "n_processed"]
+              "config", "model_id", "uptime_s", "t_capture_ns", "t_publish_ns", "n_processed", "label",
+              "t_ns"]
     maps = st.dictionaries(st.sampled_from(fields), st.one_of(st.just(1), values), max_size=len(fields))
-    checks = [wire.check_belief, wire.check_decision, wire.check_status, wire.check_episode_msg]
+    checks = [wire.check_belief, wire.check_decision, wire.check_status, wire.check_episode_msg,
+              wire.check_outcome]
 
     @settings(max_examples=400, deadline=None)
     @given(msg=st.one_of(maps, values), raw=st.binary(max_size=12))
