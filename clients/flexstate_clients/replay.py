@@ -108,6 +108,7 @@ class ReplayOptions:
     spin_us: float = 0.0          # spin this long before each deadline instead of sleeping
     connect_timeout: float = 10.0  # seconds to wait for the daemon at the start
     where: str = ""               # endpoints, for error messages
+    feedback: bool = False        # send each sequence's label as its outcome after its end
 
     def __post_init__(self) -> None:
         if not self.rate >= 0:
@@ -383,6 +384,11 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     episode_pub = session.declare_publisher(
         keys.episode, encoding=encoding(wire.SCHEMA_EPISODE),
         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    # --feedback: the robot controller's part, the outcome of each sequence after its end.
+    outcome_pub = session.declare_publisher(
+        keys.outcome, encoding=encoding(wire.SCHEMA_OUTCOME),
+        congestion_control=zenoh.CongestionControl.BLOCK) if opts.feedback else None
+    outcomes_sent = 0
 
     def show() -> None:
         while inbox.new_decisions:
@@ -473,6 +479,9 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                     sys.setswitchinterval(old_switch)
                 episode_pub.put(wire.episode_msg("end", rec.episode, time.time_ns(),
                                                  sequence.label))
+                if outcome_pub is not None and sequence.label is not None:
+                    outcome_pub.put(wire.outcome_msg(rec.episode, sequence.label, time.time_ns()))
+                    outcomes_sent += 1
                 show()
         sent = next_seq
         # The daemon applies an end once it knows no earlier frame is still on the way, so
@@ -502,9 +511,39 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
             s_.undeclare()
         frames_pub.undeclare()
         episode_pub.undeclare()
+        if outcome_pub is not None:
+            outcome_pub.undeclare()
 
-    return _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts,
-                         intervals)
+    report = _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts,
+                           intervals)
+    if opts.feedback:
+        report["outcomes_sent"] = outcomes_sent
+        report["learning"] = _learning_delta(status_before, status, outcomes_sent, opts.settle, log)
+    return report
+
+
+def _learning_delta(before: dict[str, Any], status: Callable[[], dict[str, Any]], sent: int,
+                    settle: float, log: Callable[[str], None]) -> dict[str, Any]:
+    """What the daemon did with the outcomes sent: learnt and rejected over the run (waits up to
+    ``settle`` for every outcome to be learnt or rejected), and its model now."""
+    b = before.get("learning") or {}
+    if not b.get("enabled"):
+        log("--feedback: the daemon does not learn (start it with `serve --learn`); outcomes ignored")
+        return {"enabled": False}
+    deadline = time.monotonic() + settle
+    while True:
+        a = status().get("learning") or {}
+        learnt = int(a.get("learnt", 0)) - int(b.get("learnt", 0))
+        rejected = int(a.get("rejected", 0)) - int(b.get("rejected", 0))
+        if learnt + rejected >= sent or time.monotonic() >= deadline:
+            break
+        time.sleep(0.02)
+    reasons = {k: int(v) - int((b.get("rejected_reasons") or {}).get(k, 0))
+               for k, v in (a.get("rejected_reasons") or {}).items()}
+    return {"enabled": True, "learnt": learnt, "rejected": rejected,
+            "rejected_reasons": {k: v for k, v in reasons.items() if v},
+            "model_id": a.get("learnt_model_id"), "refits": int(a.get("refits", 0)) - int(b.get("refits", 0)),
+            "training_episodes": a.get("training_episodes"), "online_episodes": a.get("online_episodes")}
 
 
 def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sent: int,
@@ -633,6 +672,14 @@ def report_table(report: dict[str, Any], max_rows: int = TABLE_ROWS) -> str:
     if report["accuracy"] is not None:
         lines.append(f"\naccuracy {report['accuracy']:.3f} (first decision), "
                      f"{report['final_accuracy']:.3f} (final)")
+    learning = report.get("learning")
+    if learning is not None:
+        if learning.get("enabled"):
+            lines.append(f"outcomes sent {report['outcomes_sent']}: learnt {learning['learnt']}, rejected "
+                         f"{learning['rejected']} {learning['rejected_reasons'] or ''}, refits {learning['refits']}; "
+                         f"model now {learning['model_id']}")
+        else:
+            lines.append(f"outcomes sent {report['outcomes_sent']}: the daemon does not learn (no `serve --learn`)")
     return "\n".join(lines)
 
 
@@ -660,6 +707,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                         help="seconds to wait for the daemon to answer (default: 10)")
     parser.add_argument("--quiet", action="store_true", help="do not show decisions live")
+    parser.add_argument("--feedback", action="store_true",
+                        help="after each sequence's end, send its label (its folder name) as the outcome on "
+                             "<prefix>/<cam>/outcome, as a robot controller would (for `serve --learn`)")
     parser.add_argument("--check", action="store_true",
                         help="exit 1 unless every frame is accounted for, every sequence got a "
                              "final decision and every processed frame a belief")
@@ -685,7 +735,7 @@ def run(args: argparse.Namespace) -> int:
     from flexstate.data import read_frames  # OpenCV comes in here, never at import
 
     opts = ReplayOptions(rate=args.rate, speed=args.speed, loop=args.loop, settle=args.settle,
-                         spin_us=args.spin_us,
+                         spin_us=args.spin_us, feedback=args.feedback,
                          connect_timeout=args.connect_timeout, where=describe_endpoints(args))
     keys = keys_from_args(args)
     if args.label is not None:

@@ -137,6 +137,13 @@ class ServiceConfig:
     retry_initial_s: float = 0.5        # source back-off: first wait ...
     retry_max_s: float = 10.0           # ... doubling up to this
     seed: int | None = None             # key-point sampling seed per episode; None: the model's
+    learn: bool = False                 # fold told outcomes (<prefix>/<cam>/outcome) into the live model
+    learn_to: str | None = None         # ... and write every new version to this file (implies learn)
+    refit_every: int = 10               # refit the whole model after this many learnt episodes; 0 = never
+    learn_actions: tuple[str, ...] | None = None  # the labels an outcome may carry; None: any
+    learn_keep: int = 256               # ended episodes kept for an outcome still to come ...
+    learn_keep_mb: float = 64.0         # ... and at most this many MB of them
+    outcome_wait_s: float = 30.0        # an outcome for an open episode waits this long for its end
     log_level: str = "info"
     log_format: str = "kv"
     zenoh_mode: str | None = None
@@ -162,7 +169,22 @@ class ServiceConfig:
         check(1 <= self.batch <= 4096, "batch", "must be in 1..4096")
         check(1 <= self.ring_capacity <= MAX_RING_CAPACITY, "ring_capacity", f"must be in 1..{MAX_RING_CAPACITY}")
         check(self.seed is None or 0 <= self.seed < 2**63, "seed", "must be an integer in 0..2**63-1")
-        for flag in ("busy_poll", "exit_when_done"):
+        check(self.refit_every >= 0, "refit_every", "must be >= 0 (0 = never)")
+        check(1 <= self.learn_keep <= 100_000, "learn_keep", "must be in 1..100000")
+        check(0 < self.learn_keep_mb <= 65_536, "learn_keep_mb", "must be in (0, 65536]")
+        check(self.outcome_wait_s > 0, "outcome_wait_s", "must be > 0")
+        if self.learn_actions is not None:
+            v = self.learn_actions
+            if isinstance(v, str):
+                v = tuple(a.strip() for a in v.split(",") if a.strip())
+            if (not isinstance(v, list | tuple) or not v
+                    or not all(isinstance(a, str) and 0 < len(a) <= 256 for a in v)):
+                raise ConfigError(f"learn_actions={self.learn_actions!r}: must be a non-empty list of labels "
+                                  "(1-256 characters each)")
+            object.__setattr__(self, "learn_actions", tuple(v))
+        if self.learn_to is not None:
+            object.__setattr__(self, "learn", True)
+        for flag in ("busy_poll", "exit_when_done", "learn"):
             check(isinstance(getattr(self, flag), bool), flag, "must be true or false")
         object.__setattr__(self, "frame_shape", parse_shape(self.frame_shape))
         object.__setattr__(self, "pace", parse_pace(self.pace))
@@ -255,6 +277,13 @@ _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("retry_initial_s", _is_number, _NUM),
     ("retry_max_s", _is_number, _NUM),
     ("seed", _optional(_is_int), "must be an integer in 0..2**63-1"),
+    ("learn", lambda x: isinstance(x, bool), "must be true or false"),
+    ("learn_to", _optional(_is_str), _STR),
+    ("refit_every", _is_int, _INT),
+    ("learn_actions", lambda x: x is None or isinstance(x, str | list | tuple), "must be a list of labels"),
+    ("learn_keep", _is_int, _INT),
+    ("learn_keep_mb", _is_number, _NUM),
+    ("outcome_wait_s", _is_number, _NUM),
     ("log_level", lambda x: isinstance(x, str), "must be a string"),
     ("log_format", lambda x: isinstance(x, str), "must be a string"),
     ("zenoh_mode", _optional(lambda x: isinstance(x, str)), "must be a string"),
@@ -273,8 +302,9 @@ def _beside(data: dict[str, Any], folder: Path) -> None:
         q = Path(path).expanduser()
         return str(q if q.is_absolute() else folder / q)
 
-    if isinstance(data.get("model"), str) and data["model"]:
-        data["model"] = resolve(data["model"])
+    for key in ("model", "learn_to"):
+        if isinstance(data.get(key), str) and data[key]:
+            data[key] = resolve(data[key])
     src = data.get("source")
     if isinstance(src, str) and src.startswith("file:") and len(src) > len("file:"):
         data["source"] = "file:" + resolve(src[len("file:"):])

@@ -48,6 +48,7 @@ from flexstate.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
+from flexstate_service.learning import Learner
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.preview import with_preview
@@ -156,6 +157,12 @@ class Daemon:
         self.sink: ZenohSink | None = None
         self.pipeline: Pipeline | None = None
         self.zenoh_effective: dict[str, Any] = {}   # set from the session's config (_zenoh_conf)
+        self.learner: Learner | None = None
+        if cfg.learn:
+            self.learner = Learner(model, learn_to=cfg.learn_to, refit_every=cfg.refit_every,
+                                   learn_actions=cfg.learn_actions, keep_episodes=cfg.learn_keep,
+                                   keep_bytes=int(cfg.learn_keep_mb * (1 << 20)),
+                                   outcome_wait_s=cfg.outcome_wait_s)
 
     # -- status ---------------------------------------------------------------------------
     def resolved_config(self) -> dict[str, Any]:
@@ -163,7 +170,8 @@ class Daemon:
         d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
                  seed=self.seed, episodes=self.cfg.episode_mode, **self.zenoh_effective)
         # What the model says of its own decisions (flex: cross-validated on its training data).
-        d.update(method=self.model.method, estimates=self.model.meta.get("estimates"))
+        model = self.pipeline.model if self.pipeline is not None else self.model
+        d.update(method=model.method, estimates=model.meta.get("estimates"))
         return d
 
     def status(self) -> dict[str, Any]:
@@ -173,14 +181,17 @@ class Daemon:
         src = self.source.status if self.source is not None else self.source_status
         if self.source is None:
             src.frames = self.ingest_counters.received  # Zenoh frames: what the subscriber got
+        served = self.pipeline.model
+        extra: dict[str, Any] = {"learning": {"enabled": False} if self.learner is None
+                                 else self.learner.status()}
         return wire.status_msg(
-            cam=self.cfg.cam, uptime_s=time.monotonic() - self.t_start, model_id=self.model.model_id,
-            actions=self.model.actions, config=self.resolved_config(), source=src.to_dict(),
+            cam=self.cfg.cam, uptime_s=time.monotonic() - self.t_start, model_id=self.pipeline.model_id,
+            actions=served.actions, config=self.resolved_config(), source=src.to_dict(),
             episode=None if ep is None else ep.summary(), counters=counters,
             ring={"capacity": self.ring.capacity, "pending": self.ring.pending()},
             publish_errors=0 if self.sink is None else self.sink.publish_errors,
             processed_per_s=self.pipeline.processed_per_s(),
-            advanced_decisions=bool(self.sink and self.sink.advanced))
+            advanced_decisions=bool(self.sink and self.sink.advanced), **extra)
 
     # -- the run --------------------------------------------------------------------------
     def _zenoh_conf(self, args: Any) -> Any:
@@ -257,7 +268,8 @@ class Daemon:
                 self.model, self.ring, self.inbox, self.ingest_counters, sink, cam=cfg.cam,
                 stride=self.stride, batch=cfg.batch, seed=self.seed, episode_mode=cfg.episode_mode,
                 motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
-                still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames)
+                still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames,
+                learner=self.learner)
             status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
 
             def on_status(query: Any) -> None:
@@ -278,6 +290,12 @@ class Daemon:
                 session.declare_queryable(keys.decision, on_decision),
                 session.declare_subscriber(keys.episode, lambda s: self.inbox.offer_wire(s.payload.to_bytes())),
             ]
+            learner = self.learner
+            if learner is not None:
+                # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
+                entities.append(session.declare_subscriber(
+                    keys.outcome, lambda s: learner.offer_wire(s.payload.to_bytes())))
+                learner.start()
             frames_sub = None
             if self.source_spec.kind == "zenoh":
                 # Pulled by the pipeline thread (``_pull_frames``), not pushed by a callback:
@@ -293,6 +311,7 @@ class Daemon:
             self._start_source()
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,
+                  learn=cfg.learn, learn_to=cfg.learn_to,
                   frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,
                   advanced_decisions=sink.advanced)
             try:
@@ -307,6 +326,8 @@ class Daemon:
                     self.stop.set()
                     self.source.join(timeout=0.5)
                 pipe.drain(DRAIN_S)
+                if self.learner is not None:
+                    self.learner.stop()
                 rate = pipe.processed_per_s()
                 event(logging.INFO, "stopped", processed_per_s=None if rate is None else round(rate, 1),
                       **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})

@@ -13,6 +13,12 @@ early-decision rule sees each posterior, and a belief is handed to the sink per 
 Key-point sampling uses a generator seeded per episode, so the daemon's beliefs for an
 episode equal ``model.classify_frames(strided_frames)`` (the reader is seeded per episode).
 
+On-line learning (``learner``, flexstate_service.learning): each episode's reader records
+what learning needs of it, handed to the learner when the episode ends; a model the learner
+has made is taken when the next episode opens, so one model scores an episode from start to
+end and beliefs and decisions carry the ``model_id`` that made them. The learner's work
+happens on its own thread and process, never here.
+
 Every frame taken from the ring lands in exactly one counter:
 ``received == processed + decimated + dropped + bad + outside_episode + pending``.
 """
@@ -117,8 +123,10 @@ class Pipeline:
                  episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
                  still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
                  control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns,
-                 monotonic: Callable[[], int] = time.monotonic_ns) -> None:
+                 monotonic: Callable[[], int] = time.monotonic_ns, learner: Any = None) -> None:
         self.model = model
+        self.learner = learner
+        self.swaps = 0              # models taken from the learner
         self.ring = ring
         self.inbox = inbox
         self.ingest_counters = ingest_counters
@@ -317,9 +325,17 @@ class Pipeline:
         _rl(logging.WARNING, "control_rejected", reason, **fields)
 
     def _open(self, episode_id: str, label: str | None, origin: str, t_ns: int | None = None) -> None:
-        m = self.model
-        self.episode = Episode(id=episode_id, label=label, origin=origin,
-                               reader=m.new_episode(self.seed), start_t_ns=t_ns)
+        learner = self.learner
+        if learner is None:
+            reader = self.model.new_episode(self.seed)
+        else:
+            new = learner.take_model()
+            if new is not None:         # between episodes: the learnt model takes over here
+                self.model, self.model_id, self.actions = new, new.model_id, list(new.actions)
+                self.swaps += 1
+            reader = self.model.new_episode(self.seed, record=True)
+            learner.episode_opened(episode_id)
+        self.episode = Episode(id=episode_id, label=label, origin=origin, reader=reader, start_t_ns=t_ns)
         self.last_seq = None  # a publisher may restart seq at 0 for every sequence
         self.counters.episodes += 1
         _episode_log.limited(logging.INFO, "episode_start", "episode_start", episode=episode_id,
@@ -334,6 +350,8 @@ class Pipeline:
         self.episode = None
         step = ep.last_step
         final = ep.reader.final(ep.last_seq)
+        if self.learner is not None:
+            self.learner.episode_closed(ep.id, ep.reader.learning_data())  # type: ignore[attr-defined]
         if step is None or final is None:
             self._decide(ep, "final", reason, None, None, None, None, None)
         else:

@@ -51,6 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--preview-hz", type=float, default=None, metavar="HZ",
       help="preview images a second on <prefix>/<cam>/preview for `flexstate view` (default 15; 0 = off)")
     a("--seed", type=int, default=None, help="key-point sampling seed (default: the model's)")
+    a("--learn", action="store_const", const=True, default=None,
+      help="on-line learning: fold the outcomes told on <prefix>/<cam>/outcome into the live model")
+    a("--learn-to", default=None, metavar="FILE",
+      help="learn, and write every new version of the model to FILE atomically (serve FILE to go on)")
+    a("--refit-every", type=int, default=None, metavar="N",
+      help="refit the whole model in the background after every N learnt episodes (default 10; 0 = never)")
+    a("--learn-actions", default=None, metavar="A,B,...",
+      help="the labels an outcome may carry (default: any; a new one starts a new action)")
+    a("--learn-keep", type=int, default=None, metavar="N",
+      help="ended episodes kept for an outcome still to come (default 256, at most learn_keep_mb MB)")
     a("--log-level", default=None, choices=["debug", "info", "warning", "error"])
     a("--log-format", default=None, choices=["kv", "json"], help="log lines on stderr (default kv)")
     add_zenoh_arguments(parser)
@@ -58,7 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 _FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "busy_poll", "frame_shape",
                 "pace", "fps", "loop", "exit_when_done", "episodes", "max_episode_frames",
-                "decision_history", "preview_hz", "seed", "log_level", "log_format")
+                "decision_history", "preview_hz", "seed", "log_level", "log_format", "learn", "learn_to",
+                "refit_every", "learn_actions", "learn_keep")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +98,17 @@ def run(args: argparse.Namespace) -> int:
         if not model_path.is_file():
             raise ModelFileError(f"--model {model_path}: no such file (train one with `flexstate train`)")
     model = load_model(model_path)
+    if cfg.learn and cfg.stride is not None and cfg.stride != model.stride:
+        from flexstate.errors import ConfigError
+
+        raise ConfigError(f"--stride {cfg.stride} with --learn: learning records the episodes at the "
+                          f"model's stride ({model.stride}); drop --stride or retrain at that stride")
+    if cfg.learn_to is not None:
+        out = Path(cfg.learn_to).resolve()
+        if not out.parent.is_dir():
+            from flexstate.errors import ConfigError
+
+            raise ConfigError(f"--learn-to {cfg.learn_to}: folder {out.parent} does not exist")
     daemon = Daemon(cfg, model, model_path)
     install_signal_handlers(daemon.stop)
     return daemon.run(args)
