@@ -228,3 +228,100 @@ def test_the_written_file_is_always_whole_and_a_sigkill_leaves_a_loadable_versio
     assert reads > 0 and len(ids) >= 2
     last = load_model(out)                      # whole: some version, never half of one
     assert 6 <= sum(last.training.counts(online_only=True).values()) <= 12
+
+
+def _flex_model(folder):
+    # beside the service tests (daemon_helpers puts that folder on the path)
+    from synthetic import train_tiny_flex_model
+
+    path = folder / "tiny-flex.flexmodel"
+    train_tiny_flex_model(path)
+    return path
+
+
+def test_a_refit_is_swapped_in_between_episodes_while_frames_flow(daemon_factory, tmp_path) -> None:
+    """flexstate's method learns by refitting: with --refit-every 2 the refits run in the
+    background while the next episodes stream; each episode is scored by one model from its
+    first frame to its last, the model changes only between episodes, and every frame sent
+    is accounted for once (one belief per processed frame, none twice)."""
+    model_path = _flex_model(tmp_path)
+    d = daemon_factory("--learn", "--refit-every", "2", model_path=model_path)
+    col = Collector()
+    episodes: list[str] = []
+    after_refit = 0
+    with d.session() as s:
+        col.subscribe(s, d.keys)
+        st = d.status(s)
+        first_id = st["model_id"]
+        pub = s.declare_publisher(d.keys.frames, **BLOCK)
+        t_end = time.monotonic() + 120      # a refit here: a spawned process at nice 19, 5-15 s
+        for k in range(2000):
+            if time.monotonic() > t_end:
+                break
+            action = ("widen", "heighten")[k % 2]
+            ep = f"r-{k}"
+            send_sequence(s, d.keys, ellipse_sequence(action, N_FRAMES, seed=1000 + k), ep, label=action,
+                          seq0=100 * k, publisher=pub, period_s=0.002)
+            episodes.append(ep)
+            tell(s, d.keys, ep, action)
+            if learning(d.status(s))["refits"] >= 1:
+                after_refit += 1
+                if after_refit >= 3:
+                    break
+            time.sleep(0.1)
+        for ep in episodes:
+            assert col.wait_final(ep) is not None, ep
+        # Outcomes told while a refit runs wait for it, then are learnt.
+        st = d.wait_status(s, lambda st: st["counters"]["pending"] == 0
+                           and learning(st)["learnt"] == len(episodes), timeout=60)
+    lr = learning(st)
+    assert lr["refits"] >= 1 and lr["refit_failures"] == 0, (lr, d.log()[-3000:])
+    assert lr["learnt"] == len(episodes) and lr["rejected"] == 0
+    served = []
+    for ep in episodes:
+        beliefs = col.beliefs_of(ep)
+        ids = {b["model_id"] for b in beliefs}
+        assert len(ids) == 1, (ep, ids)                        # one model per episode
+        assert col.final(ep)["model_id"] in ids
+        # Every processed frame of the episode scored once (its final decision counts them;
+        # beliefs travel with congestion control DROP, so the test checks those it got).
+        k = episodes.index(ep)
+        frames = [b["frame"] for b in beliefs]
+        assert col.final(ep)["n_processed"] == N_FRAMES // 2, col.final(ep)
+        assert len(frames) == len(set(frames)) and set(frames) <= set(range(100 * k, 100 * k + N_FRAMES, 2)), (
+            ep, frames)
+        served.append(ids.pop())
+    assert served[0] == first_id and served[-1] != first_id
+    changes = [i for i in range(1, len(served)) if served[i] != served[i - 1]]
+    assert changes, served
+    c = st["counters"]
+    assert c["received"] == len(episodes) * N_FRAMES
+    assert c["processed"] == c["published"] == len(episodes) * N_FRAMES // 2
+    assert sum(len(col.beliefs_of(ep)) for ep in episodes) >= 0.95 * c["processed"]
+    assert c["dropped"] == c["bad"] == c["outside_episode"] == c["pending"] == 0
+    assert st["model_id"] == lr["learnt_model_id"] or lr["refit_running"]
+
+
+def test_flex_holds_a_new_action_until_its_second_episode(daemon_factory, tmp_path) -> None:
+    model_path = _flex_model(tmp_path)
+    d = daemon_factory("--learn", "--refit-every", "100", model_path=model_path)
+    col = Collector()
+    with d.session() as s:
+        col.subscribe(s, d.keys)
+        d.status(s)
+        for k in range(2):
+            ep = f"h-{k}"
+            send_sequence(s, d.keys, ellipse_sequence("widen", N_FRAMES, seed=1100 + k), ep, seq0=100 * k)
+            assert col.wait_final(ep) is not None
+            tell(s, d.keys, ep, "stretch")
+            st = d.wait_status(s, lambda st, k=k: learning(st)["learnt"] == k + 1)
+            if k == 0:
+                assert learning(st)["held_actions"] == {"stretch": 1}
+                assert st["actions"] == ["heighten", "widen"] and learning(st)["refits"] == 0
+        st = d.wait_status(s, lambda st: learning(st)["refits"] == 1, timeout=60)
+        assert learning(st)["refits"] == 1, (learning(st), d.log()[-3000:])
+        send_sequence(s, d.keys, ellipse_sequence("widen", N_FRAMES, seed=1102), "h-2", seq0=300)
+        assert col.wait_final("h-2") is not None
+        st = d.status(s)
+    assert st["actions"] == ["heighten", "widen", "stretch"] and learning(st)["held_actions"] == {}
+    assert col.beliefs_of("h-2")[0]["actions"] == ["heighten", "widen", "stretch"]
