@@ -125,6 +125,17 @@ def test_a_restarted_daemon_goes_on_from_the_learnt_file(daemon_factory, tmp_pat
     again = load_model(out)
     assert again.meta["lineage"][-1] == first_id
     assert again.training.counts() == {"heighten": 5, "widen": 5}
+    # `flexstate info --json` says the same of the file.
+    import json
+    import subprocess
+    import sys
+
+    info = json.loads(subprocess.run([sys.executable, "-m", "flexstate_service.cli", "info", str(out), "--json"],
+                                     capture_output=True, text=True, check=True).stdout)
+    assert info["actions"] == ["heighten", "widen"] and info["model_id"] == again.model_id
+    assert info["training_episodes"] == {"heighten": 5, "widen": 5}
+    assert info["online_episodes"] == {"heighten": 1, "widen": 1}
+    assert info["learnt_from"] == first_id and info["lineage"][-1] == first_id and len(info["lineage"]) == 2
 
 
 def test_every_bad_outcome_is_rejected_by_reason_and_changes_nothing(daemon_factory, tmp_path) -> None:

@@ -22,6 +22,7 @@ def run(args: argparse.Namespace) -> int:
     header["model_id"] = model.model_id
     meta = header["meta"] or {}
     header["estimates"] = meta.get("estimates")
+    _learning(header, model, meta)
     if args.json:
         print(json.dumps(header, indent=2, default=str))
         return 0
@@ -39,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
           f"R={cfg['n_states']} pseudo_count={cfg['pseudo_count']}")
     d = cfg["decision"]
     print(f"  decision: posterior >= {d['threshold']} for {d['k']} frames, after {d['min_frames']}")
+    _print_learning(header)
     for key in ("data", "counts", "n_frames", "n_shape_contexts", "frame_shape", "trained_at",
                 "train_accuracy", "train_seconds", "libraries"):
         if key in meta:
@@ -46,6 +48,30 @@ def run(args: argparse.Namespace) -> int:
     for name, a in header["arrays"].items():
         print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
     return 0
+
+
+def _learning(header: dict, model, meta: dict) -> None:
+    """What the model has learnt from (issue 13): per action every episode and those learnt
+    while serving, and its lineage (the model it was learnt from, and that one's ancestors)."""
+    from flexstate.learning import episode_counts
+
+    training = getattr(model, "training", None)
+    header["training_episodes"], header["online_episodes"] = episode_counts(meta, training)
+    header["keeps_training_episodes"] = training is not None
+    header["learnt_from"] = meta.get("learnt_from")
+    header["lineage"] = list(meta.get("lineage") or [])
+    header["refits"] = int(meta.get("refits", 0))
+
+
+def _print_learning(header: dict) -> None:
+    def fmt(c: dict) -> str:
+        return ", ".join(f"{a} {n}" for a, n in c.items()) or "none"
+
+    print(f"  episodes: {fmt(header['training_episodes'])} (learnt while serving: {fmt(header['online_episodes'])})"
+          + ("" if header["keeps_training_episodes"] else "; its training episodes are not kept (older file)"))
+    if header["learnt_from"]:
+        print(f"  learnt from: {header['learnt_from']} ({len(header['lineage'])} versions back to "
+              f"{header['lineage'][0]}; {header['refits']} refits)")
 
 
 def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
@@ -66,6 +92,7 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
               f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}), fires on {est['fired']:.0%}, "
               f"at {est['earliness']:.0%} of a sequence on average")
+    _print_learning(header)
     for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
         if key in meta:
             print(f"  {key:<16}: {meta[key]}")
