@@ -336,3 +336,32 @@ def test_flex_holds_a_new_action_until_its_second_episode(daemon_factory, tmp_pa
         st = d.status(s)
     assert st["actions"] == ["heighten", "widen", "stretch"] and learning(st)["held_actions"] == {}
     assert col.beliefs_of("h-2")[0]["actions"] == ["heighten", "widen", "stretch"]
+
+
+def test_replay_feedback_teaches_the_daemon_every_sequence(daemon_factory, tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from synthetic import write_video
+
+    root = tmp_path / "data"
+    plan = [("heighten", 1201), ("widen", 1202), ("heighten", 1203), ("widen", 1204)]
+    for i, (action, seed) in enumerate(plan):
+        (root / action).mkdir(parents=True, exist_ok=True)
+        write_video(root / action / f"seq{i}.avi", ellipse_sequence(action, N_FRAMES, seed=seed))
+    out = tmp_path / "learnt.flexmodel"
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "0")
+    report_path = tmp_path / "report.json"
+    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
+                           "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report_path),
+                           "--check", "--connect-timeout", "20", "--settle", "10"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
+    report = json.loads(report_path.read_text())
+    assert report["outcomes_sent"] == 4
+    lr = report["learning"]
+    assert lr["enabled"] and lr["learnt"] == 4 and lr["rejected"] == 0, lr
+    assert lr["online_episodes"] == {"heighten": 2, "widen": 2}
+    assert "outcomes sent 4: learnt 4" in proc.stdout
+    assert load_model(out).training.counts(online_only=True) == {"heighten": 2, "widen": 2}
