@@ -131,6 +131,7 @@ class Learner:
         self._child: Any = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._idle = True       # the learner thread waits with nothing queued and no refit due
         self._served_id = model.model_id
         self._learnt_id = model.model_id
         self._status_counts = episode_counts(model.meta, getattr(model, "training", None))
@@ -234,7 +235,9 @@ class Learner:
         while True:
             with self._lock:
                 if not self._queue and not self._stop.is_set():
+                    self._idle = True
                     self._lock.wait(0.1)
+                self._idle = not self._queue
                 items = list(self._queue)
                 self._queue.clear()
                 self._expire_pending()
@@ -361,6 +364,7 @@ class Learner:
             self._reject("queue_full", episode=episode)
             return
         self._queue.append((episode, label, data))
+        self._idle = False
         self._lock.notify_all()
 
     def _expire_pending(self) -> None:
@@ -406,6 +410,7 @@ class Learner:
                 "held_bytes": self._record_bytes, "waiting_outcomes": len(self._pending),
                 "queued": len(self._queue), "refits": c.refits, "refits_skipped": c.refits_skipped,
                 "refit_failures": c.refit_failures, "refit_running": self._refit_running,
+                "idle": self._idle and not self._queue and not self._refit_running,
                 "last_refit_s": self._last_refit_s, "refit_note": self._refit_note,
                 "since_refit": self._since_refit, "written": c.written, "write_errors": c.write_errors,
                 "training_episodes": training, "online_episodes": online, "held_actions": held,
