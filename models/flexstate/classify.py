@@ -245,6 +245,7 @@ class FlexModel(MethodBase):
         model = fit_from_histograms(t.arrays_of("sh"), t.arrays_of("missing"), labels, self.config,
                                     shapemes=self.shapemes, actions=order_actions(self.actions, labels),
                                     meta=self.meta, online=[e.online for e in t.episodes])
+        model.training = t          # the same episodes, in the same order
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model

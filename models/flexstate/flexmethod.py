@@ -233,11 +233,9 @@ class FlexMethodModel(MethodBase):
         model = FlexMethodModel.fit_from_numbers({self.polarity: [e.arrays["numbers"] for e in eps]}, y,
                                                  self.config, actions=actions, meta=self.meta,
                                                  online=[e.online for e in eps])
-        # Episodes of actions still held stay kept for the next refit.
-        held = [e for e in self.training.episodes if e.label not in actions]
-        if held:
-            assert model.training is not None
-            model.training = TrainingSet([*model.training.episodes, *held])
+        # Every kept episode stays, in the order told (episodes of actions still held wait for
+        # a later refit; the order decides the folds of the next one, as it does offline).
+        model.training = self.training
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model

@@ -95,6 +95,18 @@ class TrainingSet:
                 arrays[f"train.{name}"] = np.concatenate([e.arrays[name] for e in self.episodes])
         return header, arrays
 
+    def array_parts(self) -> tuple[dict[str, Any], dict[str, tuple[tuple[int, ...], list[np.ndarray]]]]:
+        """What ``to_arrays`` gives, without concatenating: per array its shape and the
+        per-episode parts, in order (the model file writes them one after the other)."""
+        header = {"labels": self.labels(), "online": [bool(e.online) for e in self.episodes]}
+        lengths = np.array([e.n_frames for e in self.episodes], dtype=np.int64)
+        parts: dict[str, tuple[tuple[int, ...], list[np.ndarray]]] = {"train.lengths": (lengths.shape, [lengths])}
+        if self.episodes:
+            for name, first in self.episodes[0].arrays.items():
+                arrs = [e.arrays[name] for e in self.episodes]
+                parts[f"train.{name}"] = ((int(lengths.sum()), *first.shape[1:]), arrs)
+        return header, parts
+
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray],
                     expected: dict[str, tuple[int, ...]]) -> TrainingSet:

@@ -51,10 +51,26 @@ def library_versions() -> dict[str, str]:
             "msgpack": ".".join(map(str, msgpack.version))}
 
 
-def _enc(a: np.ndarray) -> dict[str, Any]:
-    a = np.ascontiguousarray(a)
-    name = a.dtype.name
-    return {"dtype": name, "shape": list(a.shape), "data": a.astype(_DTYPES[name]).tobytes()}
+class _Blob:
+    """An array's data as the parts it is stored in (no copy): one contiguous little-endian
+    array, or the per-episode arrays of a training set written one after the other."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        self.parts = [memoryview(p).cast("B") for p in parts if p.size]
+        self.nbytes = sum(len(p) for p in self.parts)
+
+
+def _le(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    return np.ascontiguousarray(a, dtype=np.dtype(_DTYPES[a.dtype.name]))
+
+
+def _enc(a: np.ndarray | list[np.ndarray], shape: tuple[int, ...] | None = None) -> dict[str, Any]:
+    parts = [_le(p) for p in a] if isinstance(a, list) else [_le(a)]
+    name = parts[0].dtype.name if parts else "float64"
+    if isinstance(a, list):
+        name = np.asarray(a[0]).dtype.name if a else name
+    return {"dtype": name, "shape": list(shape if shape is not None else parts[0].shape), "data": _Blob(parts)}
 
 
 def _dec(d: Any, name: str) -> np.ndarray:
@@ -67,8 +83,36 @@ def _dec(d: Any, name: str) -> np.ndarray:
     return a.reshape(shape).astype(d["dtype"])
 
 
-def model_bytes(model: Method) -> bytes:
-    """The model file's bytes (what ``save_model`` writes)."""
+_CHUNK = 1 << 18   # written and hashed 256 KiB at a time
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else (b"\xde" + n.to_bytes(2, "big") if n < 1 << 16
+                                             else b"\xdf" + n.to_bytes(4, "big"))
+
+
+def _bin_header(n: int) -> bytes:
+    return (b"\xc4" + n.to_bytes(1, "big") if n < 1 << 8 else b"\xc5" + n.to_bytes(2, "big") if n < 1 << 16
+            else b"\xc6" + n.to_bytes(4, "big"))
+
+
+def _pieces(value: Any, out: list[bytes | memoryview]) -> None:
+    """msgpack of ``value`` as a list of pieces: maps and array data piece by piece, so that a
+    big array is never copied into one bytes object (each copy held the GIL: saving a model
+    with 5 MB of training episodes stalled another thread up to 30 ms, measured)."""
+    if isinstance(value, _Blob):
+        out.append(_bin_header(value.nbytes))
+        out.extend(value.parts)
+    elif isinstance(value, dict):
+        out.append(_map_header(len(value)))
+        for k, v in value.items():
+            out.append(msgpack.packb(k, use_bin_type=True))
+            _pieces(v, out)
+    else:
+        out.append(msgpack.packb(value, use_bin_type=True))
+
+
+def _document(model: Method) -> dict[str, Any]:
     doc_body: dict[str, Any] = {"method": model.method, "actions": list(model.actions), "meta": model.meta}
     if isinstance(model, FlexMethodModel):
         header, arrays = model.to_arrays()
@@ -84,28 +128,54 @@ def model_bytes(model: Method) -> bytes:
         doc_body["config"] = model.config.to_dict()
     else:
         raise TypeError(f"cannot save a {type(model).__name__}: not a flexstate method")
+    encoded = {k: _enc(v) for k, v in arrays.items()}
     training = getattr(model, "training", None)
     if training is not None:
-        header, train_arrays = training.to_arrays()
+        header, parts = training.array_parts()
         doc_body["training"] = header
-        arrays = {**arrays, **train_arrays}
-    doc_body["arrays"] = {k: _enc(v) for k, v in arrays.items()}
-    body = msgpack.packb(doc_body, use_bin_type=True)
-    return msgpack.packb({"magic": MAGIC, "format_version": FORMAT_VERSION,
-                          "sha256": hashlib.sha256(body).hexdigest(), "body": body},
-                         use_bin_type=True)
+        for name, (shape, arrs) in parts.items():
+            encoded[name] = _enc(arrs, shape) if arrs else _enc(np.zeros(shape))
+    doc_body["arrays"] = encoded
+    return doc_body
+
+
+def _write(model: Method, fh: Any) -> None:
+    """The model file, written to ``fh`` piece by piece: ``{magic, format_version, body,
+    sha256}`` with the digest of the body computed as it is written."""
+    body: list[bytes | memoryview] = []
+    _pieces(_document(model), body)
+    n = sum(len(p) for p in body)
+    fh.write(_map_header(4))
+    for k, v in (("magic", MAGIC), ("format_version", FORMAT_VERSION)):
+        fh.write(msgpack.packb(k) + msgpack.packb(v))
+    fh.write(msgpack.packb("body") + _bin_header(n))
+    digest = hashlib.sha256()
+    for p in body:
+        for lo in range(0, len(p), _CHUNK):
+            chunk = p[lo:lo + _CHUNK]
+            digest.update(chunk)        # hashlib and write release the GIL for big chunks
+            fh.write(chunk)
+    fh.write(msgpack.packb("sha256") + msgpack.packb(digest.hexdigest()))
+
+
+def model_bytes(model: Method) -> bytes:
+    """The model file's bytes (what ``save_model`` writes)."""
+    import io
+
+    buf = io.BytesIO()
+    _write(model, buf)
+    return buf.getvalue()
 
 
 def save_model(model: Method, path: str | os.PathLike) -> Path:
     """Write ``model`` to ``path`` atomically (a temporary file, fsync, then rename, then
     fsync of the folder: a reader or a crash never sees half a file, and after a crash the
     file is the previous version or this one)."""
-    doc = model_bytes(model)
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
-            fh.write(doc)
+            _write(model, fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)

@@ -69,7 +69,10 @@ class LearnCounters:
 
 
 def _refit_child(conn: Any) -> None:
-    """In a spawned child process: model bytes in, refitted model bytes (or b"" for none) out."""
+    """In a spawned child process: the path of a model file in, the refitted model's bytes
+    without its training episodes (the parent has them) out, b"" for none, b"ERR..." on error.
+    Only small things cross: a model with megabytes of episodes packed or unpacked in the
+    daemon holds the GIL against the frame path for milliseconds."""
     import os
 
     try:
@@ -78,12 +81,14 @@ def _refit_child(conn: Any) -> None:
         pass
     from threadpoolctl import threadpool_limits
 
-    from flexstate.persist import model_bytes, model_from_bytes
+    from flexstate.persist import load_model, model_bytes
 
     threadpool_limits(1)
-    raw = conn.recv_bytes()
+    path = conn.recv_bytes().decode()
     try:
-        new = model_from_bytes(raw).refit()  # type: ignore[attr-defined]
+        new = load_model(path).refit()  # type: ignore[attr-defined]
+        if new is not None:
+            new.training = None
         conn.send_bytes(b"" if new is None else model_bytes(new))
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which counts it
         conn.send_bytes(b"ERR" + f"{type(exc).__name__}: {exc}".encode()[:2000])
@@ -275,9 +280,14 @@ class Learner:
         return ready is not None and bool(set(ready()) - set(self.model.actions))
 
     def _refit(self) -> None:
-        from flexstate.persist import model_bytes, model_from_bytes
+        import shutil
+        import tempfile
+
+        from flexstate.persist import model_from_bytes, save_model
 
         self._since_refit = 0
+        sent = self.model
+        folder = Path(tempfile.mkdtemp(prefix="flexstate-refit-"))
         ctx = multiprocessing.get_context("spawn")   # fork() after a Zenoh session breaks the child
         parent, child_conn = ctx.Pipe()
         proc = ctx.Process(target=_refit_child, args=(child_conn,), name="flexstate-refit", daemon=True)
@@ -287,10 +297,11 @@ class Learner:
         result: bytes | None = None
         error = None
         try:
+            save_model(sent, folder / "model.flexmodel")   # written piece by piece (persist)
             proc.start()
             child_conn.close()
             self._child = proc
-            parent.send_bytes(model_bytes(self.model))
+            parent.send_bytes(str(folder / "model.flexmodel").encode())
             while not self._stop.is_set():
                 if parent.poll(0.1):
                     result = parent.recv_bytes()
@@ -306,6 +317,7 @@ class Learner:
             if proc.is_alive():
                 proc.terminate()
             parent.close()
+            shutil.rmtree(folder, ignore_errors=True)
             with self._lock:
                 self._refit_running = False
                 self._last_refit_s = round(time.monotonic() - t0, 3)
@@ -325,6 +337,7 @@ class Learner:
             event(logging.INFO, "refit_skipped", reason=self._refit_note, model_id=self.model.model_id)
             return
         new = model_from_bytes(result, "refitted model")
+        new.training = getattr(sent, "training", None)  # type: ignore[attr-defined]
         with self._lock:
             self.counters.refits += 1
             self._refit_note = None
