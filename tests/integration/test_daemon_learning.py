@@ -365,3 +365,15 @@ def test_replay_feedback_teaches_the_daemon_every_sequence(daemon_factory, tmp_p
     assert lr["online_episodes"] == {"heighten": 2, "widen": 2}
     assert "outcomes sent 4: learnt 4" in proc.stdout
     assert load_model(out).training.counts(online_only=True) == {"heighten": 2, "widen": 2}
+
+
+def test_learning_at_another_stride_than_the_model_is_refused_before_serving(tiny_model_path, tmp_path) -> None:
+    import subprocess
+    import sys
+
+    for extra in (["--learn", "--stride", "1"], ["--learn-to", str(tmp_path / "no" / "such" / "m.flexmodel")]):
+        proc = subprocess.run([sys.executable, "-m", "flexstate_service.serve", "--model", str(tiny_model_path),
+                               "--listen", "tcp/127.0.0.1:0", *extra], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and ("--stride 1" in lines[0] or "does not exist" in lines[0]), lines

@@ -110,3 +110,31 @@ def test_paths_in_a_config_file_are_relative_to_its_folder(tmp_path, monkeypatch
     path.write_text(f'model = "{tmp_path / "abs.flexmodel"}"\n')
     assert load_config(path).model == str(tmp_path / "abs.flexmodel")
     assert load_config(path, model="here.flexmodel").model == "here.flexmodel"
+
+
+def test_learning_keys_from_toml_and_flags(tmp_path) -> None:
+    path = tmp_path / "serve.toml"
+    path.write_text('learn_to = "out/learnt.flexmodel"\nlearn_actions = ["success", "failure"]\nrefit_every = 5\n')
+    cfg = load_config(path)
+    assert cfg.learn is True                                   # learn_to implies learn
+    assert cfg.learn_to == str(tmp_path / "out" / "learnt.flexmodel")   # beside the file
+    assert cfg.learn_actions == ("success", "failure") and cfg.refit_every == 5
+    assert load_config(None, learn_actions="a, b").learn_actions == ("a", "b")
+    assert load_config(None).learn is False and load_config(None).refit_every == 10
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("refit_every = -1", "refit_every=-1"),
+    ('refit_every = "often"', "refit_every"),
+    ("learn = 1", "learn=1"),
+    ("learn_actions = []", "learn_actions"),
+    ('learn_actions = [""]', "learn_actions"),
+    ("learn_keep = 0", "learn_keep=0"),
+    ("learn_keep_mb = 0", "learn_keep_mb"),
+    ("outcome_wait_s = 0", "outcome_wait_s"),
+])
+def test_bad_learning_values_are_named(tmp_path, text: str, needle: str) -> None:
+    path = tmp_path / "serve.toml"
+    path.write_text(text + "\n")
+    with pytest.raises(ConfigError, match=needle):
+        load_config(path)
