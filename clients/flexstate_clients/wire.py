@@ -48,6 +48,11 @@ Additions the daemon makes (version 1, additive; readers ignore fields they do n
   ``"source_end"`` (a file pass ended), ``"shutdown"`` (SIGINT/SIGTERM). A final decision of an
   episode with no processed frame has ``action``, ``probability`` and ``frame`` = null,
   ``posterior`` = {} and ``n_processed`` = 0.
+- status also carries ``learning``: ``{enabled: false}``, or with ``serve --learn`` the
+  learner's counts (``outcomes``, ``learnt``, ``rejected`` and ``rejected_reasons``,
+  ``expired``, ``refits``, ``written``, ``training_episodes`` and ``online_episodes`` per
+  action, ``held_actions``, ``learnt_model_id``, ``learnt_from``, ...); ``model_id`` and
+  ``actions`` are those of the model serving now (it changes between episodes as it learns).
 - status also carries ``counters.pending`` (frames taken in, not yet accounted) and
   ``counters.bad_reasons`` ({reason: count}). ``received == processed + decimated + dropped +
   bad + outside_episode + pending`` holds in every status answer; with no frames in flight
