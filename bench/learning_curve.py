@@ -10,8 +10,8 @@ with ``feedback=True``), as a robot cell would: a fold, its outcome, the next fo
 daemon has taken the outcome in (its learner idle: a refit, which runs in the background,
 finished). Each episode's decision is the daemon's, made by the model it had learnt from
 the episodes before it. Beside it, offline: ``FlexMethodModel.fit`` (what ``flexstate train``
-runs) on the same first n episodes at every n where the daemon refitted, scoring the same
-next episodes. Plotted: final-decision accuracy over blocks of 10 episodes against the number
+runs) on the same first n episodes at every n where the daemon's served model changed (a
+refit swapped in), scoring the same next episodes. Plotted: final-decision accuracy over blocks of 10 episodes against the number
 of episodes seen.
 
 The new-action case (on the dev set): the same start (2 success + 2 failure), then a third
@@ -104,7 +104,8 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
                                  >= i + 1 and st["learning"]["idle"], 300)
                 out.append({"name": name, "label": label, "final": seq["final_decision"],
                             "first": seq["decision"], "first_kind": seq["decision_kind"],
-                            "model_id": before["model_id"], "fitted_on": sum(before["learning"]["training_episodes"][a]
+                            "model_id": seq["model_id"] or before["model_id"], "rejected": rep["rejected"],
+                            "fitted_on": sum(before["learning"]["training_episodes"][a]
                                                                              for a in before["actions"]),
                             "refits": st["learning"]["refits"], "last_refit_s": st["learning"]["last_refit_s"],
                             "latency_p99_ms": rep["latency_ms"]["p99"], "dropped": rep["dropped"],
@@ -186,9 +187,9 @@ def curve(name: str, ds_root: Path, tmp: Path, seed: int, new_action: bool = Fal
     save_model(m0, m0_path)
     print(f"{name}: {len(plan)} episodes, initial model {m0.model_id} on 2 + 2", flush=True)
     daemon = daemon_run(m0_path, plan[4:], tmp, load)
-    # The offline models at the daemon's refit points (and at the start).
-    points = sorted({4 + 0} | {4 + k for k in range(REFIT_EVERY, len(plan) - 4 + 1, REFIT_EVERY)})
-    points = [p for p in points if p < len(plan)]
+    # The offline models where the daemon's served model changed (a refit swapped in: the
+    # episodes before it were all learnt, the runs wait for the learner), and at the start.
+    points = [4] + [4 + i for i in range(1, len(daemon)) if daemon[i]["model_id"] != daemon[i - 1]["model_id"]]
     offline = offline_curve([p for p, _, _ in plan], strided, cfg, points, labels)
     per = [{**d, "offline_right": offline.get(4 + i)} for i, d in enumerate(daemon)]
     seen = list(range(4, 4 + len(per)))
@@ -243,7 +244,7 @@ def write_section(results: dict[str, Any], out: Path) -> None:
              f"of every further episode (`serve --learn --refit-every {REFIT_EVERY}`, `replay --feedback`, "
              "one episode at a time at 1 kHz, the next once the outcome is taken in); each episode is "
              "decided by the model learnt from the episodes before it. Offline: `FlexMethodModel.fit` "
-             "on the same first n episodes at each of the daemon's refit points, on the same next "
+             "on the same first n episodes wherever the daemon's served model changed (a refit swapped in), on the same next "
              f"episodes. Final decisions right, per block of {BLOCK} episodes:", "",
              f"![learning curve]({out.relative_to(ROOT / 'docs').as_posix()}/learning_curve.png)", ""]
     for name in [k for k in results if not k.startswith("_")]:
@@ -263,7 +264,11 @@ def write_section(results: dict[str, Any], out: Path) -> None:
                          "(a spawned process at nice 19, the import included); the replay's capture->belief "
                          f"p99 per episode at most {max(d['latency_p99_ms'] or 0 for d in r['per_episode']):.1f} ms, "
                          f"frames dropped {sum(d['dropped'] for d in r['per_episode'])}, every frame accounted: "
-                         f"{all(d['accounted'] for d in r['per_episode'])}.")
+                         f"{all(d['accounted'] for d in r['per_episode'])}; frames counted outside their episode "
+                         f"(a start that reached the daemon more than 50 ms after the first frames: the episode "
+                         f"is scored and learnt without them) "
+                         f"{sum(d.get('rejected', 0) for d in r['per_episode'])} in "
+                         f"{sum(1 for d in r['per_episode'] if d.get('rejected'))} episodes.")
             lines.append("")
         if "reverse" in r:
             rv = r["reverse"]

@@ -580,6 +580,7 @@ def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sen
             "decision_probability": first.get("probability") if first else None,
             "final_decision": final.get("action") if final else None,
             "final_frame": _frame_in_sequence(final),
+            "model_id": (final or first or {}).get("model_id"),
             "correct": (first.get("action") == rec.seq.label)
             if first and rec.seq.label is not None else None,
         })
