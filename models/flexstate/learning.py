@@ -84,20 +84,11 @@ class TrainingSet:
         return sum(e.nbytes for e in self.episodes)
 
     # -- the model file ---------------------------------------------------------------
-    def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        """(header, arrays): arrays ``train.<name>`` concatenated over the episodes and
-        ``train.lengths`` (N,); the header holds labels and online flags."""
-        header = {"labels": self.labels(), "online": [bool(e.online) for e in self.episodes]}
-        arrays: dict[str, np.ndarray] = {"train.lengths": np.array([e.n_frames for e in self.episodes],
-                                                                    dtype=np.int64)}
-        if self.episodes:
-            for name in self.episodes[0].arrays:
-                arrays[f"train.{name}"] = np.concatenate([e.arrays[name] for e in self.episodes])
-        return header, arrays
-
     def array_parts(self) -> tuple[dict[str, Any], dict[str, tuple[tuple[int, ...], list[np.ndarray]]]]:
-        """What ``to_arrays`` gives, without concatenating: per array its shape and the
-        per-episode parts, in order (the model file writes them one after the other)."""
+        """(header, parts): the header holds labels and online flags; ``parts`` per array
+        ``train.<name>`` (concatenated over the episodes, in order) its shape and the
+        per-episode pieces, and ``train.lengths`` (N,). The model file writes the pieces one
+        after the other, never concatenated."""
         header = {"labels": self.labels(), "online": [bool(e.online) for e in self.episodes]}
         lengths = np.array([e.n_frames for e in self.episodes], dtype=np.int64)
         parts: dict[str, tuple[tuple[int, ...], list[np.ndarray]]] = {"train.lengths": (lengths.shape, [lengths])}
@@ -110,8 +101,9 @@ class TrainingSet:
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray],
                     expected: dict[str, tuple[int, ...]]) -> TrainingSet:
-        """Inverse of ``to_arrays``; ``expected`` gives each array's trailing shape (``()``
-        for a flag per frame). Raises ValueError naming what does not fit."""
+        """From the arrays ``array_parts`` describes, as loaded; ``expected`` gives each
+        array's trailing shape (``()`` for a flag per frame). Raises ValueError naming what
+        does not fit."""
         labels, online = header.get("labels"), header.get("online")
         lengths = arrays.get("train.lengths")
         if not isinstance(labels, list) or not isinstance(online, list) or lengths is None:

@@ -66,11 +66,10 @@ def _le(a: np.ndarray) -> np.ndarray:
 
 
 def _enc(a: np.ndarray | list[np.ndarray], shape: tuple[int, ...] | None = None) -> dict[str, Any]:
-    parts = [_le(p) for p in a] if isinstance(a, list) else [_le(a)]
-    name = parts[0].dtype.name if parts else "float64"
-    if isinstance(a, list):
-        name = np.asarray(a[0]).dtype.name if a else name
-    return {"dtype": name, "shape": list(shape if shape is not None else parts[0].shape), "data": _Blob(parts)}
+    """An array (or the pieces of one of ``shape``, in order) as the file stores it."""
+    parts = [_le(p) for p in (a if isinstance(a, list) else [a])]
+    return {"dtype": parts[0].dtype.name, "shape": list(shape if shape is not None else parts[0].shape),
+            "data": _Blob(parts)}
 
 
 def _dec(d: Any, name: str) -> np.ndarray:
@@ -134,7 +133,7 @@ def _document(model: Method) -> dict[str, Any]:
         header, parts = training.array_parts()
         doc_body["training"] = header
         for name, (shape, arrs) in parts.items():
-            encoded[name] = _enc(arrs, shape) if arrs else _enc(np.zeros(shape))
+            encoded[name] = _enc(arrs, shape)
     doc_body["arrays"] = encoded
     return doc_body
 
