@@ -128,6 +128,7 @@ class Learner:
         self._pending: dict[str, tuple[str, float]] = {}          # outcome waiting: label, since
         self._queue: deque[tuple[str, str, dict[str, Any]]] = deque()
         self._next: Method | None = None                          # for the pipeline's next episode
+        self._next_id = model.model_id
         self._since_refit = 0
         self._refit_running = False
         self._refit_started = 0.0
@@ -174,13 +175,15 @@ class Learner:
                 self._record_bytes -= n
                 self.counters.expired += 1
 
-    def take_model(self) -> Method | None:
-        """The newest learnt model, once (None: keep the one in use)."""
+    def take_model(self) -> tuple[Method, str] | None:
+        """The newest learnt model and its model_id (hashed on the learner's thread, not
+        here), once; None: keep the one in use."""
         with self._lock:
             m, self._next = self._next, None
-            if m is not None:
-                self._served_id = m.model_id
-            return m
+            if m is None:
+                return None
+            self._served_id = self._next_id
+            return m, self._next_id
 
     # -- Zenoh's thread --------------------------------------------------------------------
     def offer_wire(self, payload: bytes) -> None:
@@ -349,13 +352,14 @@ class Learner:
     def _publish(self, model: Method, learnt: int = 0) -> None:
         """Offer ``model`` to the pipeline and write it to --learn-to."""
         counts = episode_counts(model.meta, getattr(model, "training", None))
+        model_id = model.model_id
         with self._lock:
-            self._next = model
+            self._next, self._next_id = model, model_id
             self.counters.learnt += learnt
             self._status_counts = counts
             self._status_actions = tuple(model.actions)
             self._lineage = (model.meta.get("learnt_from"), len(model.meta.get("lineage") or []))
-            self._learnt_id = model.model_id
+            self._learnt_id = model_id
         if self.learn_to is None:
             return
         from flexstate.persist import save_model

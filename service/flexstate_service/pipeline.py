@@ -329,9 +329,10 @@ class Pipeline:
         if learner is None:
             reader = self.model.new_episode(self.seed)
         else:
-            new = learner.take_model()
-            if new is not None:         # between episodes: the learnt model takes over here
-                self.model, self.model_id, self.actions = new, new.model_id, list(new.actions)
+            taken = learner.take_model()
+            if taken is not None:       # between episodes: the learnt model takes over here
+                self.model, self.model_id = taken
+                self.actions = list(self.model.actions)
                 self.swaps += 1
             reader = self.model.new_episode(self.seed, record=True)
             learner.episode_opened(episode_id)
