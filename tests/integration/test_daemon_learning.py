@@ -271,8 +271,13 @@ def test_a_refit_is_swapped_in_between_episodes_while_frames_flow(daemon_factory
                 break
             action = ("widen", "heighten")[k % 2]
             ep = f"r-{k}"
+            # The start first, frames once it is applied: on a loaded machine a start can reach
+            # the daemon after the 50 ms its first frames wait for it (they are then counted
+            # outside_episode, a limit of its own, README); this test is about the swaps.
+            s.put(d.keys.episode, wire.episode_msg("start", ep, time.time_ns(), action), **BLOCK)
+            d.wait_status(s, lambda st, ep=ep: (st["episode"] or {}).get("id") == ep)
             send_sequence(s, d.keys, ellipse_sequence(action, N_FRAMES, seed=1000 + k), ep, label=action,
-                          seq0=100 * k, publisher=pub, period_s=0.002)
+                          seq0=100 * k, publisher=pub, period_s=0.002, start=False)
             episodes.append(ep)
             tell(s, d.keys, ep, action)
             if learning(d.status(s))["refits"] >= 1:
