@@ -157,3 +157,14 @@ def test_a_model_without_its_training_episodes_does_not_refit_from_fewer(flex):
     for frames, label in new:
         learnt = learnt.learn(_record(learnt, frames), label)
     assert learnt.refit() is None      # 4 on-line episodes, the read-out was fitted on 12
+
+
+def test_training_keeps_every_episode_and_the_file_carries_them(tmp_path, paper, flex):
+    model, _ = paper
+    assert model.training.counts() == {a: 3 for a in ACTIONS} and model.training.counts(online_only=True) == {}
+    assert model.meta["fitted_episodes"] == 6
+    fm = flex[0]
+    loaded = load_model(save_model(fm, tmp_path / "f.flexmodel"))
+    assert loaded.training.counts() == {a: 6 for a in MOTIONS}
+    for a, b in zip(loaded.training.episodes, fm.training.episodes, strict=True):
+        np.testing.assert_array_equal(a.arrays["numbers"], b.arrays["numbers"])
