@@ -516,7 +516,7 @@ class ViewSession:
             session.declare_subscriber(wire.Keys.any_cam(prefix, "episode"),
                                        by_key(wire.check_episode_msg, state.on_episode)),
             session.declare_subscriber(wire.Keys.any_cam(prefix, "outcome"),
-                                       by_key(getattr(wire, "check_outcome", check_outcome), state.on_outcome)),
+                                       by_key(wire.check_outcome, state.on_outcome)),
         ]
         self.entities.append(ext.declare_advanced_subscriber(
             session, wire.Keys.any_cam(prefix, "decision"), handler("decision"),
@@ -555,20 +555,6 @@ class ViewSession:
         self.poller.join(timeout=3.0)
         for e in self.entities:
             e.undeclare()
-
-
-def check_outcome(data: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """``{v, episode, label, t_ns?}`` (the on-line learning's outcome message). The view uses
-    ``wire.check_outcome`` where the wire module has it; this is the same check until then."""
-    msg = wire.unpack(data, "flexstate.outcome.v1")
-    ep = msg.get("episode")
-    if not isinstance(ep, str) or not ep or len(ep) > 256:
-        raise wire.WireError(f"outcome: episode={ep!r} must be a non-empty string of at most 256 characters")
-    wire.check_label(msg.get("label"))
-    t = msg.get("t_ns")
-    if t is not None and not (isinstance(t, int) and not isinstance(t, bool) and 0 <= t < 2**63):
-        raise wire.WireError(f"outcome: t_ns={t!r} must be an integer in 0..2**63-1 or absent")
-    return msg
 
 
 def _static(name: str) -> bytes:

@@ -150,8 +150,8 @@ def test_labels_from_the_start_and_a_told_outcome_say_right_or_wrong_and_are_tal
         ("e1", "fold_ok", True, "ok/seq3"), ("e2", None, None, None), ("e3", "fold_ok", None, None)]
     assert u["tally"]["early"] == {"right": 1, "wrong": 0, "abstained": 1, "unlabelled": 1}
     # Told outcomes: e2's label arrives after its decision; e1's outcome overrides its start.
-    st.on_outcome("cam0", view.check_outcome(wire.pack({"v": 1, "episode": "e2", "label": "fold_ok"})))
-    st.on_outcome("cam0", view.check_outcome(wire.pack({"v": 1, "episode": "e1", "label": "fold_fail", "t_ns": 9})))
+    st.on_outcome("cam0", wire.check_outcome(wire.pack({"v": 1, "episode": "e2", "label": "fold_ok"})))
+    st.on_outcome("cam0", wire.check_outcome(wire.pack({"v": 1, "episode": "e1", "label": "fold_fail", "t_ns": 9})))
     u = st.update_since(cur)["cams"]["cam0"]
     assert [(r["label"], r["label_from"], r["correct"]) for r in u["decisions"]] == [
         ("fold_fail", "outcome", False), ("fold_ok", "outcome", False), ("fold_ok", "decision", None)]
@@ -165,7 +165,7 @@ def test_labels_from_the_start_and_a_told_outcome_say_right_or_wrong_and_are_tal
     for bad in ({"v": 1, "episode": "", "label": "x"}, {"v": 1, "episode": "e", "label": 3},
                 {"v": 1, "episode": "e", "label": "x", "t_ns": -1}, {"v": 2, "episode": "e", "label": "x"}):
         with pytest.raises(wire.WireError):
-            view.check_outcome(wire.pack(bad))
+            wire.check_outcome(wire.pack(bad))
 
 
 def test_the_preview_mask_reaches_the_page_bit_packed() -> None:
