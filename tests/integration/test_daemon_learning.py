@@ -348,7 +348,7 @@ def test_replay_feedback_teaches_the_daemon_every_sequence(daemon_factory, tmp_p
     import subprocess
     import sys
 
-    from synthetic import write_video
+    from synth import write_video
 
     root = tmp_path / "data"
     plan = [("heighten", 1201), ("widen", 1202), ("heighten", 1203), ("widen", 1204)]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from motion_synth import MOTIONS, make_motion
 
 from flexstate.classify import fit_model, hard_states
 from flexstate.config import FlexConfig, preset
@@ -16,7 +15,7 @@ from flexstate.flexmethod import FlexMethodModel
 from flexstate.hmm import transition_counts, transition_matrix
 from flexstate.persist import load_model, model_bytes, model_from_bytes, save_model
 from flexstate.shapemes import shapeme_histograms
-from synth import ACTIONS, make_sequence
+from synth import ACTIONS, MOTIONS, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
                                   features__n_keypoints=40, features__min_edge_points=40)

@@ -2,7 +2,7 @@
 daemon, ``classify``, ``evaluate`` and the model file rely on, checked the same way for all.
 
 Methods: ``paper`` (classify.fit_model on tests/synth.py shapes) and ``flex``
-(FlexMethodModel.fit on tests/motion_synth.py moving squares), both with tiny configs.
+(FlexMethodModel.fit on tests/synth.py moving squares), both with tiny configs.
 Estimators: ShapemeCodebook, StateSpace, TimeReadout.
 """
 
