@@ -227,11 +227,14 @@ class TimeReadout:
         return _smooth(q, self.smooth)
 
     def _calibration(self, S: np.ndarray, ok: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Per-time calibration a (T,) of accumulated evidence (N, T, A)."""
+        """Per-time calibration a (T,) of accumulated evidence (N, T, A). No price here: the
+        weights already chose which times count, and the evidence of the other folds' weights
+        is less sharp than in-sample evidence (dev set, evaluate's 20 splits: with the price,
+        4 splits calibrated to a = 0 everywhere and answered 0.5 for every episode)."""
         a = np.zeros(S.shape[1])
         for t in range(S.shape[1]):
             if ok[:, t].sum() >= 2:
-                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]])
         return _smooth(a, self.smooth)
 
     def _penalty(self, n: int) -> float:
@@ -297,7 +300,11 @@ class TimeReadout:
         # The evidence stops where the out-of-fold beliefs were best: later times that make
         # them worse (dev set: held-out accuracy of one time 0.93 at frame 240, 0.75 after
         # 300, the accumulated belief falling with it) add nothing; the belief then holds.
-        loss = np.array([-np.log(P[ok[:, t], t, y[ok[:, t]]] + 1e-12).mean() if ok[:, t].sum() >= 2
+        # Judged by the Brier score, not the log loss: a few confident errors out of fold make
+        # the log loss of a belief right 85 % of the time worse than 0.5's (dev set, evaluate's
+        # 20 splits: 7 stopped at the start and stayed at 0.5), the Brier score stays bounded.
+        onehot = np.eye(A)[y]
+        loss = np.array([((P[ok[:, t], t] - onehot[ok[:, t]]) ** 2).sum(1).mean() if ok[:, t].sum() >= 2
                          else np.inf for t in range(T)])
         self.stop_ = int(np.argmin(_smooth(np.where(np.isfinite(loss), loss, np.nanmax(loss[np.isfinite(loss)])),
                                            self.smooth)))
