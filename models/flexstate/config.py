@@ -220,9 +220,7 @@ class FlexConfig:
 
 
 FLEX_PRESETS: dict[str, FlexConfig] = {
-    # half=4: each time's regression pools +-12 source frames (dev set, 20 splits: final 0.92,
-    # early precision 0.93, right by frame 264 0.64; half=2: 0.92 / 0.91 / 0.52; 6: 0.84).
-    "dynamic": FlexConfig(stride=3, half=4),
+    "dynamic": FlexConfig(stride=3),
     "static": FlexConfig(stride=5),
 }
 

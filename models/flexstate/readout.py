@@ -218,24 +218,20 @@ class TimeReadout:
             b[t0:t0 + self.fit_every] = icpt
         return mu, sd, W, b, nsd
 
-    def _temperatures(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Per-time weights q (T,) from out-of-fold logits (N, T, A)."""
-        q = np.zeros(L.shape[1])
-        for t in range(L.shape[1]):
+    def _weights(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-time weights q (T,) and calibration a (T,) from out-of-fold logits (N, T, A)."""
+        T = L.shape[1]
+        q = np.zeros(T)
+        for t in range(T):
             if ok[:, t].sum() >= 2:
                 q[t] = _best_temperature(L[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
-        return _smooth(q, self.smooth)
-
-    def _calibration(self, S: np.ndarray, ok: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Per-time calibration a (T,) of accumulated evidence (N, T, A). No price here: the
-        weights already chose which times count, and the evidence of the other folds' weights
-        is less sharp than in-sample evidence (dev set, evaluate's 20 splits: with the price,
-        4 splits calibrated to a = 0 everywhere and answered 0.5 for every episode)."""
-        a = np.zeros(S.shape[1])
-        for t in range(S.shape[1]):
+        q = _smooth(q, self.smooth)
+        S = np.cumsum(np.nan_to_num(L) * q[None, :, None], 1)
+        a = np.zeros(T)
+        for t in range(T):
             if ok[:, t].sum() >= 2:
-                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]])
-        return _smooth(a, self.smooth)
+                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+        return q, _smooth(a, self.smooth)
 
     def _penalty(self, n: int) -> float:
         """evidence_penalty x the BIC price of one parameter, but never more than half of what
@@ -271,22 +267,7 @@ class TimeReadout:
                 li, ni = li[:T], ni[:T]         # a fold's time axis may run longer than the whole's
                 L[i, :len(li)], nov[i, :len(ni)] = li, ni
         ok = ~np.isnan(L[:, :, 0])
-        # Weights and calibration are fitted on out-of-fold logits, so the beliefs the
-        # calibration and the stopping rule are judged on must not have seen their own
-        # episodes either: fold f's evidence is weighted with the q of the other folds, and
-        # calibrated with their a (measured on the dev set, 20 splits: with q and a fitted on
-        # every episode the early rule claimed 0.99 and was right 0.88 of the time).
-        qf = np.stack([self._temperatures(L[folds != f], ok[folds != f], y[folds != f])
-                       for f in range(n_folds)])
-        # Stability selection: a time adds evidence only if most of the fold-wise fits find
-        # it worth something too.
-        keep = (qf > 0).sum(0) >= n_folds / 2 if self.stable else np.ones(T, bool)
-        self.q_ = self._temperatures(L, ok, y) * keep
-        qf = qf * keep
-        S = np.cumsum(np.nan_to_num(L) * qf[folds][:, :, None], 1)
-        self.a_ = self._calibration(S, ok, y)
-        af = np.stack([self._calibration(S[folds != f], ok[folds != f], y[folds != f])
-                       for f in range(n_folds)])
+        self.q_, self.a_ = self._weights(L, ok, y)
         # Novelty: running mean of the score; threshold = margin x its median out of fold (the
         # largest is a poor anchor with a few dozen episodes: one odd training episode, or the
         # harsher fits of small folds, moved it by 2x on the synthetic sets), capped at half
@@ -295,22 +276,17 @@ class TimeReadout:
         run[~ok] = np.nan
         self.novelty_threshold_ = np.clip(self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth),
                                           1.0, NCLIP ** 2 / 2)   # >= 1: the score of a typical frame
-        # What the stopping rule is chosen on: the out-of-fold beliefs.
-        P = np.exp(_log_softmax(af[folds][:, :, None] * S))
-        # The evidence stops where the out-of-fold beliefs were best: later times that make
-        # them worse (dev set: held-out accuracy of one time 0.93 at frame 240, 0.75 after
-        # 300, the accumulated belief falling with it) add nothing; the belief then holds.
-        # Judged by the Brier score, not the log loss: a few confident errors out of fold make
-        # the log loss of a belief right 85 % of the time worse than 0.5's (dev set, evaluate's
-        # 20 splits: 7 stopped at the start and stayed at 0.5), the Brier score stays bounded.
-        onehot = np.eye(A)[y]
-        loss = np.array([((P[ok[:, t], t] - onehot[ok[:, t]]) ** 2).sum(1).mean() if ok[:, t].sum() >= 2
-                         else np.inf for t in range(T)])
-        self.stop_ = int(np.argmin(_smooth(np.where(np.isfinite(loss), loss, np.nanmax(loss[np.isfinite(loss)])),
-                                           self.smooth)))
-        self.q_[self.stop_ + 1:] = 0.0
-        self.a_[self.stop_ + 1:] = self.a_[self.stop_]
-        P[:, self.stop_ + 1:] = P[:, self.stop_:self.stop_ + 1]
+        # Stability selection: a time adds evidence only if most of the fold-wise fits (on
+        # the other folds' out-of-fold logits) find it worth something too.
+        votes = np.zeros(T)
+        for f in range(n_folds):
+            other = folds != f
+            votes += self._weights(L[other], ok[other], y[other])[0] > 0
+        if self.stable:
+            self.q_ = self.q_ * (votes >= n_folds / 2)
+        # What the stopping rule is chosen on: the out-of-fold logits, weighted and calibrated.
+        S = np.cumsum(np.nan_to_num(L) * self.q_[None, :, None], 1)
+        P = np.exp(_log_softmax(self.a_[None, :, None] * S))
         P[~ok] = np.nan
         # No belief beyond what N training episodes can show: every action keeps at least
         # 1 / (A (N + 2)) (Laplace), so "1.000" is never claimed from 24 episodes.
