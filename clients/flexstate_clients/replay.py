@@ -30,6 +30,9 @@ Latency: ``latency_ms`` is capture -> belief received by this client (end to end
 host clock); ``daemon_latency_ms`` is capture -> belief published, from the belief's own
 ``t_publish_ns``. Across hosts only the second is meaningful unless the clocks are synced.
 
+The report (rows, totals, table, ``--check``) is built in :mod:`.replay_report` from what
+this loop sent and collected; its names are re-exported here.
+
 OpenCV (to read videos) is imported only inside :func:`run`, through ``flexstate.data``.
 """
 
@@ -39,7 +42,6 @@ import argparse
 import array
 import collections
 import json
-import math
 import os
 import sys
 import threading
@@ -62,7 +64,17 @@ from ._session import (
     query_one,
     wait_matching,
 )
-from ._view import Style, format_decision, format_table
+from ._view import Style, format_decision
+from .replay_report import (
+    EpisodeRecord,
+    IntervalHistogram,
+    Received,
+    build_report,
+    check_report,
+    latency_histogram,
+    percentiles,
+    report_table,
+)
 
 __all__ = [
     "HELP",
@@ -166,72 +178,6 @@ class Pacer:
         return now
 
 
-def percentiles(values_ms: Sequence[float]) -> dict[str, float | int | None]:
-    """p50/p99/max/mean (ms) and the count; None when there are no values."""
-    import numpy as np
-
-    if not len(values_ms):
-        return {"p50": None, "p99": None, "max": None, "mean": None, "n": 0}
-    a = np.asarray(values_ms, dtype=np.float64)
-    p50, p99 = np.percentile(a, [50, 99])
-    return {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
-            "max": round(float(a.max()), 4), "mean": round(float(a.mean()), 4), "n": int(a.size)}
-
-
-# Latency histogram buckets (ms, upper edges; the last bucket is everything above 1000 ms).
-HISTOGRAM_EDGES_MS = (0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
-
-
-def latency_histogram(values_ms: Sequence[float]) -> dict[str, list[float] | list[int]]:
-    """Counts per bucket: ``counts[i]`` = values in (edges[i-1], edges[i]], the last one > 1 s."""
-    import numpy as np
-
-    a = np.asarray(values_ms, dtype=np.float64)
-    idx = np.searchsorted(np.asarray(HISTOGRAM_EDGES_MS), a, side="left")
-    counts = np.bincount(idx, minlength=len(HISTOGRAM_EDGES_MS) + 1)
-    return {"edges_ms": list(HISTOGRAM_EDGES_MS), "counts": [int(c) for c in counts]}
-
-
-class IntervalHistogram:
-    """Frame intervals (ns) counted in log-spaced bins: constant memory and time per frame
-    (a list of every interval took 40 MB per million frames), percentiles within 1 % (a bin's
-    upper edge), the count, mean and maximum exact."""
-
-    RATIO = 1.01            # bin width: 1 %
-    FLOOR_NS = 1_000        # everything up to 1 us in the first bin
-    BINS = 2100             # 1 us * 1.01**2100 > 1000 s: the last bin holds anything longer
-
-    def __init__(self) -> None:
-        self.counts = array.array("q", bytes(8 * self.BINS))
-        self.n = 0
-        self.total_ns = 0
-        self.max_ns = 0
-        self._log_ratio = math.log(self.RATIO)
-
-    def add(self, ns: int) -> None:
-        i = 0 if ns <= self.FLOOR_NS else min(self.BINS - 1, math.ceil(math.log(ns / self.FLOOR_NS) / self._log_ratio))
-        self.counts[i] += 1
-        self.n += 1
-        self.total_ns += ns
-        self.max_ns = max(self.max_ns, ns)
-
-    def _quantile_ns(self, q: float) -> float:
-        rank, seen = max(1, math.ceil(q * self.n)), 0
-        for i, c in enumerate(self.counts):
-            seen += c
-            if seen >= rank:
-                return min(self.FLOOR_NS * self.RATIO ** i, self.max_ns)
-        return float(self.max_ns)
-
-    def summary_ms(self) -> dict[str, float | int | None]:
-        """What ``percentiles`` gives for a list: p50/p99/max/mean (ms) and the count."""
-        if not self.n:
-            return {"p50": None, "p99": None, "max": None, "mean": None, "n": 0}
-        return {"p50": round(self._quantile_ns(0.5) / 1e6, 4), "p99": round(self._quantile_ns(0.99) / 1e6, 4),
-                "max": round(self.max_ns / 1e6, 4), "mean": round(self.total_ns / self.n / 1e6, 4),
-                "n": self.n}
-
-
 def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> list[ReplaySequence]:
     """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), a single
     video file or frame folder, or a flat folder of them (``DATA/<sequence>``); the label of
@@ -313,6 +259,12 @@ class _Inbox:
             self.new_decisions.append(msg)
             self.changed.notify_all()
 
+    def received(self) -> Received:
+        """A copy of what arrived so far, for the report."""
+        with self.lock:
+            return Received(dict(self.beliefs_per_episode), self.e2e_ms.tolist(), self.at_daemon_ms.tolist(),
+                            self.n_beliefs, self.other_beliefs, self.undecodable, list(self.decisions))
+
     def wait_decision(self, episode: str, kind: str, timeout: float,
                       show: Callable[[], None]) -> bool:
         deadline = time.monotonic() + timeout
@@ -325,24 +277,6 @@ class _Inbox:
                 if remaining <= 0:
                     return False
                 self.changed.wait(min(remaining, 0.05))
-
-
-@dataclass
-class _EpisodeRecord:
-    seq: ReplaySequence
-    episode: str
-    frames: int = 0
-    first_seq: int = 0
-    shape: tuple[int, int] = (0, 0)
-
-
-def _frame_in_sequence(decision: dict[str, Any] | None) -> int | None:
-    """The decision's frame counted from the sequence's first frame: the daemon numbers
-    frames by seq and says where the episode began (``first_frame``)."""
-    if decision is None or not isinstance(decision.get("frame"), int):
-        return None
-    first = decision.get("first_frame")
-    return decision["frame"] - first if isinstance(first, int) else decision["frame"]
 
 
 def _counters(status: dict[str, Any]) -> dict[str, int]:
@@ -420,7 +354,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     def finished(delta: dict[str, int]) -> int:
         return sum(delta.get(k, 0) for k in _OUTCOMES)
 
-    records: list[_EpisodeRecord] = []
+    records: list[EpisodeRecord] = []
     intervals = IntervalHistogram()     # between consecutive frames of a sequence
     try:
         wait_matching(frames_pub, opts.connect_timeout,
@@ -449,7 +383,7 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                 h, w = (int(x) for x in frames.shape[1:])
                 # Ids that sort as the dataset does (0, 1, ..., 10, not 0, 1, 10, 11); the
                 # start also tells the sequence's own name (a recorder names its video by it).
-                rec = _EpisodeRecord(sequence, f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
+                rec = EpisodeRecord(sequence, f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
                                      f"{index:0{len(str(len(sequences) - 1))}d}", len(payloads),
                                      next_seq, (h, w))
                 records.append(rec)
@@ -514,8 +448,9 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
         if outcome_pub is not None:
             outcome_pub.undeclare()
 
-    report = _build_report(records, inbox, run_id, sent, send_ns / 1e9, delta, status_before, opts,
-                           intervals)
+    report = build_report(records, inbox.received(), run_id=run_id, sent=sent, send_s=send_ns / 1e9,
+                          delta=delta, status=status_before, target_hz=opts.effective_rate,
+                          intervals=intervals)
     if opts.feedback:
         report["outcomes_sent"] = outcomes_sent
         report["learning"] = _learning_delta(status_before, status, outcomes_sent, opts.settle, log)
@@ -544,144 +479,6 @@ def _learning_delta(before: dict[str, Any], status: Callable[[], dict[str, Any]]
             "rejected_reasons": {k: v for k, v in reasons.items() if v},
             "model_id": a.get("learnt_model_id"), "refits": int(a.get("refits", 0)) - int(b.get("refits", 0)),
             "training_episodes": a.get("training_episodes"), "online_episodes": a.get("online_episodes")}
-
-
-def _build_report(records: list[_EpisodeRecord], inbox: _Inbox, run_id: str, sent: int,
-                  send_s: float, delta: dict[str, int], status: dict[str, Any],
-                  opts: ReplayOptions, intervals: IntervalHistogram) -> dict[str, Any]:
-    with inbox.lock:
-        per_episode = dict(inbox.beliefs_per_episode)
-        e2e, at_daemon = inbox.e2e_ms.tolist(), inbox.at_daemon_ms.tolist()
-        n_beliefs, other, undecodable = inbox.n_beliefs, inbox.other_beliefs, inbox.undecodable
-        received_decisions = list(inbox.decisions)
-
-    decisions: dict[tuple[str, str], dict[str, Any]] = {}
-    for d in received_decisions:
-        decisions.setdefault((str(d.get("episode")), str(d.get("kind"))), d)
-
-    seqs = []
-    for rec in records:
-        early = decisions.get((rec.episode, "early"))
-        final = decisions.get((rec.episode, "final"))
-        first = early or final
-        seqs.append({
-            "path": rec.seq.path,
-            "name": rec.seq.name,
-            "label": rec.seq.label,
-            "episode": rec.episode,
-            "frames": rec.frames,
-            "first_seq": rec.first_seq,
-            "shape": list(rec.shape),
-            "beliefs": per_episode.get(rec.episode, 0),
-            "decision": first.get("action") if first else None,
-            "decision_kind": first.get("kind") if first else None,
-            "decision_frame": _frame_in_sequence(first),
-            "decision_source_frame": first.get("frame") if first else None,
-            "decision_probability": first.get("probability") if first else None,
-            "final_decision": final.get("action") if final else None,
-            "final_frame": _frame_in_sequence(final),
-            "model_id": (final or first or {}).get("model_id"),
-            "correct": (first.get("action") == rec.seq.label)
-            if first and rec.seq.label is not None else None,
-        })
-
-    achieved = 1e9 * intervals.n / intervals.total_ns if intervals.total_ns else None
-    rejected = delta.get("bad", 0) + delta.get("outside_episode", 0)
-    processed, decimated, dropped = (delta.get(k, 0) for k in ("processed", "decimated", "dropped"))
-    labelled = [s for s in seqs if s["label"] is not None]
-
-    def acc(key: str) -> float | None:
-        if not labelled:
-            return None
-        return round(sum(1 for s in labelled if s[key] == s["label"]) / len(labelled), 4)
-
-    return {
-        "sent": sent,
-        "beliefs_received": n_beliefs,
-        "processed": processed,
-        "decimated": decimated,
-        "dropped": dropped,
-        "rejected": rejected,
-        "received": delta.get("received", 0),
-        "lost_in_transit": sent - delta.get("received", 0),
-        "accounted": sent == processed + decimated + dropped + rejected,
-        "latency_ms": percentiles(e2e),
-        "latency_histogram": latency_histogram(e2e),
-        "daemon_latency_ms": percentiles(at_daemon),
-        "rate": {
-            "target_hz": opts.effective_rate or None,
-            "achieved_hz": round(achieved, 3) if achieved else None,
-            "interval_ms": intervals.summary_ms(),
-            "send_s": round(send_s, 3),
-        },
-        "sequences": seqs,
-        "decisions_received": len([d for d in received_decisions
-                                   if str(d.get("episode", "")).startswith(run_id)]),
-        "accuracy": acc("decision"),
-        "final_accuracy": acc("final_decision"),
-        "counters_delta": dict(sorted(delta.items())),
-        "beliefs_other": other,
-        "undecodable": undecodable,
-        "seq": "global: 0.. over the whole run, across episodes and loops",
-        "run_id": run_id,
-        "daemon": {k: status.get(k) for k in ("cam", "model_id", "actions", "source")},
-    }
-
-
-# Rows of the per-sequence table in the text report; a long --loop run has thousands.
-TABLE_ROWS = 40
-
-
-def report_table(report: dict[str, Any], max_rows: int = TABLE_ROWS) -> str:
-    """The report as text: a summary block and one row per sequence (the first ``max_rows``;
-    every sequence is in the JSON report)."""
-    lat, dlat, rate = report["latency_ms"], report["daemon_latency_ms"], report["rate"]
-    hist = report["latency_histogram"]
-
-    def ms(v: Any) -> str:
-        return "-" if v is None else f"{v:.3f}"
-
-    lines = [
-        f"frames sent        {report['sent']}   (daemon received {report['received']})",
-        f"  processed        {report['processed']}",
-        f"  decimated        {report['decimated']}",
-        f"  dropped          {report['dropped']}",
-        f"  rejected         {report['rejected']}",
-        f"  accounted        {'yes' if report['accounted'] else 'NO'}",
-        f"beliefs received   {report['beliefs_received']}",
-        f"rate               target {rate['target_hz'] or 'max'} Hz, achieved "
-        f"{rate['achieved_hz'] if rate['achieved_hz'] is not None else '-'} Hz "
-        f"(interval p99 {ms(rate['interval_ms']['p99'])} ms)",
-        f"latency capture->belief received   p50 {ms(lat['p50'])}  p99 {ms(lat['p99'])}  "
-        f"max {ms(lat['max'])} ms",
-        f"latency capture->belief published  p50 {ms(dlat['p50'])}  p99 {ms(dlat['p99'])}  "
-        f"max {ms(dlat['max'])} ms",
-        "latency histogram  " + "  ".join(
-            f"{'<=' if i < len(hist['edges_ms']) else '>'}{hist['edges_ms'][min(i, len(hist['edges_ms']) - 1)]:g}ms:{c}"
-            for i, c in enumerate(hist["counts"]) if c),
-        "",
-    ]
-    rows = [[s["name"], s["label"], s["frames"], s["beliefs"], s["decision"], s["decision_kind"],
-             s["decision_frame"], s["final_decision"],
-             "-" if s["correct"] is None else ("yes" if s["correct"] else "no")]
-            for s in report["sequences"][:max_rows]]
-    lines.append(format_table(["sequence", "label", "frames", "beliefs", "decision", "kind",
-                               "at frame", "final", "right"], rows))
-    if len(report["sequences"]) > max_rows:
-        lines.append(f"... and {len(report['sequences']) - max_rows} more sequences "
-                     "(all of them in --report FILE / --json)")
-    if report["accuracy"] is not None:
-        lines.append(f"\naccuracy {report['accuracy']:.3f} (first decision), "
-                     f"{report['final_accuracy']:.3f} (final)")
-    learning = report.get("learning")
-    if learning is not None:
-        if learning.get("enabled"):
-            lines.append(f"outcomes sent {report['outcomes_sent']}: learnt {learning['learnt']}, rejected "
-                         f"{learning['rejected']} {learning['rejected_reasons'] or ''}, refits {learning['refits']}; "
-                         f"model now {learning['model_id']}")
-        else:
-            lines.append(f"outcomes sent {report['outcomes_sent']}: the daemon does not learn (no `serve --learn`)")
-    return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -715,20 +512,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="exit 1 unless every frame is accounted for, every sequence got a "
                              "final decision and every processed frame a belief")
     add_client_arguments(parser)
-
-
-def check_report(report: dict[str, Any]) -> list[str]:
-    """What a clean run promises, as a list of failures (empty: all good)."""
-    problems = []
-    if not report["accounted"]:
-        problems.append("sent != processed + decimated + dropped + rejected")
-    if report["beliefs_received"] != report["processed"]:
-        problems.append(f"{report['beliefs_received']} beliefs for {report['processed']} "
-                        "processed frames")
-    missing = [s["name"] for s in report["sequences"] if s["final_decision"] is None]
-    if missing:
-        problems.append(f"no final decision for {', '.join(missing)}")
-    return problems
 
 
 def run(args: argparse.Namespace) -> int:
