@@ -286,12 +286,61 @@ def _counters(status: dict[str, Any]) -> dict[str, int]:
     return {k: int(v) for k, v in c.items() if isinstance(v, int)}
 
 
-def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
+class _Camera:
+    """One camera's side of a run: its publishers and subscribers, what came back from its
+    daemon, and the daemon's counters before the run."""
+
+    def __init__(self, session: Any, keys: wire.Keys, run_id: str, feedback: bool) -> None:
+        import zenoh
+        from zenoh import ext
+
+        self.keys = keys
+        self.inbox = _Inbox(run_id)
+        self.sent = 0
+        self.outcomes_sent = 0
+        self.status_before: dict[str, Any] = {}
+        self.before: dict[str, int] = {}
+        self.delta: dict[str, int] = {}
+        # Decisions travel with congestion control DROP: an advanced subscriber with recovery
+        # gets a lost one again from the daemon's cache. Beliefs are only counted: a lost
+        # belief shows as beliefs_received < processed.
+        self.subs = [session.declare_subscriber(keys.belief, self.inbox.on_belief),
+                     ext.declare_advanced_subscriber(session, keys.decision, self.inbox.on_decision,
+                                                     recovery=ext.RecoveryConfig(heartbeat=True))]
+        # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
+        # achieved rate shows it. Frames and episode messages travel on different keys, whose
+        # relative order Zenoh does not keep: the daemon orders them by the sender's clock, so
+        # both are stamped with this process's time.time_ns().
+        self.frames_pub = session.declare_publisher(
+            keys.frames, encoding=encoding(wire.SCHEMA_FRAME, "application/octet-stream"),
+            congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        self.episode_pub = session.declare_publisher(
+            keys.episode, encoding=encoding(wire.SCHEMA_EPISODE),
+            congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        # --feedback: the robot controller's part, the outcome of each sequence after its end.
+        self.outcome_pub = session.declare_publisher(
+            keys.outcome, encoding=encoding(wire.SCHEMA_OUTCOME),
+            congestion_control=zenoh.CongestionControl.BLOCK) if feedback else None
+
+    def undeclare(self) -> None:
+        for entity in [*self.subs, self.frames_pub, self.episode_pub, self.outcome_pub]:
+            if entity is not None:
+                entity.undeclare()
+
+    def delta_of(self, st: dict[str, Any]) -> dict[str, int]:
+        after = _counters(st)
+        return {k: after.get(k, 0) - self.before.get(k, 0) for k in set(after) | set(self.before)}
+
+
+def replay(session: Any, keys: wire.Keys | Sequence[wire.Keys], sequences: Sequence[ReplaySequence],
            opts: ReplayOptions, *, load: Callable[[str], Any],
            on_decision: Callable[[dict[str, Any]], None] | None = None,
            log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Replay ``sequences`` through ``session``; return the report (a JSON-able dict).
 
+    ``keys``: one camera's keys, or several: every sequence then goes to each camera at once
+    (the same frames, one schedule at ``opts.rate``, an episode per camera), and the report
+    has a row per camera and sequence and totals per camera and overall.
     ``load(path)`` returns the frames of one sequence as a (T, H, W) uint8 array.
     """
     import numpy as np
@@ -299,54 +348,30 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
 
     log = log or (lambda _msg: None)
     run_id = f"replay-{os.getpid():x}{os.urandom(3).hex()}"
-    inbox = _Inbox(run_id)
-    from zenoh import ext
-
-    # Decisions travel with congestion control DROP: an advanced subscriber with recovery
-    # gets a lost one again from the daemon's cache. Beliefs are only counted: a lost
-    # belief shows as beliefs_received < processed.
-    subs = [session.declare_subscriber(keys.belief, inbox.on_belief),
-            ext.declare_advanced_subscriber(session, keys.decision, inbox.on_decision,
-                                            recovery=ext.RecoveryConfig(heartbeat=True))]
-    # BLOCK: a frame is never dropped on the way; if the daemon cannot take them, the
-    # achieved rate shows it. Frames and episode messages travel on different keys, whose
-    # relative order Zenoh does not keep: the daemon orders them by the sender's clock, so
-    # both are stamped with this process's time.time_ns().
-    frames_pub = session.declare_publisher(
-        keys.frames, encoding=encoding(wire.SCHEMA_FRAME, "application/octet-stream"),
-        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    episode_pub = session.declare_publisher(
-        keys.episode, encoding=encoding(wire.SCHEMA_EPISODE),
-        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    # --feedback: the robot controller's part, the outcome of each sequence after its end.
-    outcome_pub = session.declare_publisher(
-        keys.outcome, encoding=encoding(wire.SCHEMA_OUTCOME),
-        congestion_control=zenoh.CongestionControl.BLOCK) if opts.feedback else None
-    outcomes_sent = 0
+    all_keys = [keys] if isinstance(keys, wire.Keys) else list(keys)
+    if not all_keys or len({k.cam for k in all_keys}) != len(all_keys):
+        raise FlexstateError(f"cameras {[k.cam for k in all_keys]}: give each camera once")
+    cams: list[_Camera] = []
 
     def show() -> None:
-        while inbox.new_decisions:
-            msg = inbox.new_decisions.popleft()
-            if on_decision is not None and str(msg.get("episode", "")).startswith(run_id):
-                on_decision(msg)
+        for cam in cams:
+            while cam.inbox.new_decisions:
+                msg = cam.inbox.new_decisions.popleft()
+                if on_decision is not None and str(msg.get("episode", "")).startswith(run_id):
+                    on_decision(msg)
 
-    def status() -> dict[str, Any]:
-        return query_one(session, keys.status, opts.connect_timeout, wire.SCHEMA_STATUS, opts.where)
+    def status(cam: _Camera) -> dict[str, Any]:
+        return query_one(session, cam.keys.status, opts.connect_timeout, wire.SCHEMA_STATUS, opts.where)
 
-    def delta_of(st: dict[str, Any]) -> dict[str, int]:
-        after = _counters(st)
-        return {k: after.get(k, 0) - before.get(k, 0) for k in set(after) | set(before)}
-
-    def wait_status(pred: Callable[[dict[str, Any], dict[str, int]], bool], timeout: float,
+    def wait_status(cam: _Camera, pred: Callable[[dict[str, int]], bool], timeout: float,
                     what: str) -> dict[str, int]:
         deadline = time.monotonic() + timeout
         while True:
-            st = status()
-            delta = delta_of(st)
-            if pred(st, delta):
+            delta = cam.delta_of(status(cam))
+            if pred(delta):
                 return delta
             if time.monotonic() >= deadline:
-                log(f"{what}: not seen within {timeout:g} s; going on")
+                log(f"{cam.keys.cam}: {what}: not seen within {timeout:g} s; going on")
                 return delta
             show()
             time.sleep(0.002)
@@ -357,11 +382,14 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
     records: list[EpisodeRecord] = []
     intervals = IntervalHistogram()     # between consecutive frames of a sequence
     try:
-        wait_matching(frames_pub, opts.connect_timeout,
-                      f"no daemon listens for frames (looked at {opts.where or 'the endpoints'})")
-        wait_matching(episode_pub, opts.connect_timeout, "the daemon takes no episode messages")
-        status_before = status()
-        before = _counters(status_before)
+        for k in all_keys:
+            cams.append(_Camera(session, k, run_id, opts.feedback))
+        for cam in cams:
+            wait_matching(cam.frames_pub, opts.connect_timeout,
+                          f"no daemon listens for frames (looked at {opts.where or 'the endpoints'})")
+            wait_matching(cam.episode_pub, opts.connect_timeout, "the daemon takes no episode messages")
+            cam.status_before = status(cam)
+            cam.before = _counters(cam.status_before)
 
         cache: dict[str, Any] = {}
         cached_bytes = 0
@@ -383,12 +411,15 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                 h, w = (int(x) for x in frames.shape[1:])
                 # Ids that sort as the dataset does (0, 1, ..., 10, not 0, 1, 10, 11); the
                 # start also tells the sequence's own name (a recorder names its video by it).
-                rec = EpisodeRecord(sequence, f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
-                                     f"{index:0{len(str(len(sequences) - 1))}d}", len(payloads),
-                                     next_seq, (h, w))
-                records.append(rec)
-                episode_pub.put(wire.episode_msg("start", rec.episode, time.time_ns(),
-                                                 sequence.label, sequence.name.rsplit("/", 1)[-1]))
+                # Every camera gets the same id: the same sequence, one episode per camera.
+                episode = (f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
+                           f"{index:0{len(str(len(sequences) - 1))}d}")
+                for cam in cams:
+                    records.append(EpisodeRecord(sequence, episode, len(payloads), next_seq, (h, w),
+                                                 cam=cam.keys.cam))
+                    cam.episode_pub.put(wire.episode_msg("start", episode, time.time_ns(),
+                                                         sequence.label, sequence.name.rsplit("/", 1)[-1]))
+                frame_pubs = [cam.frames_pub for cam in cams]
                 pacer = Pacer(opts.effective_rate, spin_ns=int(opts.spin_us * 1000))
                 first = last = 0
                 # A short switch interval lets the belief callbacks take the GIL from the
@@ -398,63 +429,91 @@ def replay(session: Any, keys: wire.Keys, sequences: Sequence[ReplaySequence],
                     pacer.start()
                     for payload in payloads:
                         released = pacer.wait()
-                        frames_pub.put(payload, attachment=wire.frame_meta(
-                            next_seq, time.time_ns(), h, w))
+                        # Each camera's frame stamped as it goes out: the capture of that camera.
+                        for pub in frame_pubs:
+                            pub.put(payload, attachment=wire.frame_meta(next_seq, time.time_ns(), h, w))
                         next_seq += 1
                         if last:
                             intervals.add(released - last)
                         else:
                             first = released
                         last = released
-                        if inbox.new_decisions:
+                        if any(cam.inbox.new_decisions for cam in cams):
                             show()
                     send_ns += last - first
                 finally:
                     sys.setswitchinterval(old_switch)
-                episode_pub.put(wire.episode_msg("end", rec.episode, time.time_ns(),
-                                                 sequence.label))
-                if outcome_pub is not None and sequence.label is not None:
-                    outcome_pub.put(wire.outcome_msg(rec.episode, sequence.label, time.time_ns()))
-                    outcomes_sent += 1
+                for cam in cams:
+                    cam.episode_pub.put(wire.episode_msg("end", episode, time.time_ns(), sequence.label))
+                    if cam.outcome_pub is not None and sequence.label is not None:
+                        cam.outcome_pub.put(wire.outcome_msg(episode, sequence.label, time.time_ns()))
+                        cam.outcomes_sent += 1
                 show()
-        sent = next_seq
+        for cam in cams:
+            cam.sent = next_seq     # every camera got every frame
         # The daemon applies an end once it knows no earlier frame is still on the way, so
         # the final decisions come a little after the last frame.
+        by_cam = {cam.keys.cam: cam for cam in cams}
         missing = [rec for rec in records
-                   if not inbox.wait_decision(rec.episode, "final", opts.settle, show)]
-        if missing:
+                   if not by_cam[rec.cam].inbox.wait_decision(rec.episode, "final", opts.settle, show)]
+        for cam in cams:
+            lost = [rec for rec in missing if rec.cam == cam.keys.cam]
+            if not lost:
+                continue
             # Last resort: the daemon's decision queryable keeps the recent ones.
-            for reply in session.get(keys.decision, consolidation=zenoh.ConsolidationMode.NONE,
+            for reply in session.get(cam.keys.decision, consolidation=zenoh.ConsolidationMode.NONE,
                                      timeout=opts.settle):
                 if reply.ok is not None:
-                    inbox.on_decision(reply.ok)
-            for rec in missing:
-                if not inbox.wait_decision(rec.episode, "final", 0.0, show):
-                    log(f"no final decision for {rec.episode} ({rec.seq.path}) "
+                    cam.inbox.on_decision(reply.ok)
+            for rec in lost:
+                if not cam.inbox.wait_decision(rec.episode, "final", 0.0, show):
+                    log(f"no final decision for {rec.episode} on {cam.keys.cam} ({rec.seq.path}) "
                         f"within {opts.settle:g} s")
-        # Let the daemon finish: its counters must cover every frame sent.
-        delta = wait_status(lambda st, d: d.get("received", 0) >= sent and finished(d) >= sent,
-                            opts.settle, "the daemon's counters for every frame sent")
+        for cam in cams:
+            # Let the daemon finish: its counters must cover every frame sent.
+            cam.delta = wait_status(
+                cam, lambda d, n=cam.sent: d.get("received", 0) >= n and finished(d) >= n,
+                opts.settle, "the daemon's counters for every frame sent")
         # Beliefs of the last frames may still be on the way.
         deadline = time.monotonic() + 1.0
-        while inbox.n_beliefs < delta.get("processed", 0) and time.monotonic() < deadline:
+        while (any(cam.inbox.n_beliefs < cam.delta.get("processed", 0) for cam in cams)
+               and time.monotonic() < deadline):
             time.sleep(0.01)
         show()
     finally:
-        for s_ in subs:
-            s_.undeclare()
-        frames_pub.undeclare()
-        episode_pub.undeclare()
-        if outcome_pub is not None:
-            outcome_pub.undeclare()
+        for cam in cams:
+            cam.undeclare()
 
-    report = build_report(records, inbox.received(), run_id=run_id, sent=sent, send_s=send_ns / 1e9,
-                          delta=delta, status=status_before, target_hz=opts.effective_rate,
-                          intervals=intervals)
+    report = build_report(records, {cam.keys.cam: cam.inbox.received() for cam in cams}, run_id=run_id,
+                          sent={cam.keys.cam: cam.sent for cam in cams}, send_s=send_ns / 1e9,
+                          delta={cam.keys.cam: cam.delta for cam in cams},
+                          status={cam.keys.cam: cam.status_before for cam in cams},
+                          target_hz=opts.effective_rate, intervals=intervals)
     if opts.feedback:
-        report["outcomes_sent"] = outcomes_sent
-        report["learning"] = _learning_delta(status_before, status, outcomes_sent, opts.settle, log)
+        learning = {cam.keys.cam: _learning_delta(cam.status_before, lambda c=cam: status(c),
+                                                  cam.outcomes_sent, opts.settle, log)
+                    for cam in cams}
+        for cam in cams:
+            report["cams"][cam.keys.cam]["outcomes_sent"] = cam.outcomes_sent
+            report["cams"][cam.keys.cam]["learning"] = learning[cam.keys.cam]
+        report["outcomes_sent"] = sum(cam.outcomes_sent for cam in cams)
+        report["learning"] = _learning_total(list(learning.values()))
     return report
+
+
+def _learning_total(per_cam: list[dict[str, Any]]) -> dict[str, Any]:
+    """The learning of every camera together (one camera: its own)."""
+    if len(per_cam) == 1:
+        return per_cam[0]
+    enabled = [x for x in per_cam if x.get("enabled")]
+    if not enabled:
+        return {"enabled": False}
+    reasons: collections.Counter[str] = collections.Counter()
+    for x in enabled:
+        reasons.update(x["rejected_reasons"])
+    models = {x["model_id"] for x in enabled}
+    return {"enabled": True, **{k: sum(x[k] for x in enabled) for k in ("learnt", "rejected", "refits")},
+            "rejected_reasons": dict(reasons), "model_id": models.pop() if len(models) == 1 else None}
 
 
 def _learning_delta(before: dict[str, Any], status: Callable[[], dict[str, Any]], sent: int,
@@ -511,7 +570,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true",
                         help="exit 1 unless every frame is accounted for, every sequence got a "
                              "final decision and every processed frame a belief")
+    parser.add_argument("--cams", default=None, metavar="CAM,CAM,...",
+                        help="send every sequence to each of these cameras at once, each at --rate "
+                             "(instead of --cam); the report has a row per camera and sequence")
     add_client_arguments(parser)
+
+
+def _camera_keys(args: argparse.Namespace) -> list[wire.Keys]:
+    """The cameras to send to: ``--cams`` (comma-separated, each once) or ``--cam``."""
+    if args.cams is None:
+        return [keys_from_args(args)]
+    if args.cam != wire.DEFAULT_CAM:
+        raise FlexstateError("--cam and --cams: give one of them")
+    names = [c.strip() for c in args.cams.split(",")]
+    if not all(names) or len(set(names)) != len(names):
+        raise FlexstateError(f"--cams={args.cams}: camera ids separated by commas, each once")
+    try:
+        return [wire.Keys(args.prefix, c) for c in names]
+    except wire.WireError as exc:
+        raise FlexstateError(f"--cams: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -521,7 +598,7 @@ def run(args: argparse.Namespace) -> int:
     opts = ReplayOptions(rate=args.rate, speed=args.speed, loop=args.loop, settle=args.settle,
                          spin_us=args.spin_us, feedback=args.feedback,
                          connect_timeout=args.connect_timeout, where=describe_endpoints(args))
-    keys = keys_from_args(args)
+    keys = _camera_keys(args)
     if args.label is not None:
         try:
             wire.check_label(args.label)

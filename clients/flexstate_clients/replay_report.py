@@ -33,13 +33,14 @@ __all__ = [
 
 @dataclass
 class EpisodeRecord:
-    """One episode sent: its sequence (``path``, ``name``, ``label``), id, and what was sent."""
+    """One episode sent: its sequence (``path``, ``name``, ``label``), id, what was sent, to which camera."""
 
     seq: Any
     episode: str
     frames: int = 0
     first_seq: int = 0
     shape: tuple[int, int] = (0, 0)
+    cam: str = ""
 
 
 @dataclass
@@ -130,51 +131,40 @@ def frame_in_sequence(decision: dict[str, Any] | None) -> int | None:
     return decision["frame"] - first if isinstance(first, int) else decision["frame"]
 
 
-def build_report(records: Sequence[EpisodeRecord], received: Received, *, run_id: str, sent: int,
-                 send_s: float, delta: dict[str, int], status: dict[str, Any], target_hz: float,
-                 intervals: IntervalHistogram) -> dict[str, Any]:
-    """The report of one run (a JSON-able dict): ``records`` the episodes sent, ``received``
-    what came back, ``delta`` the daemon's counters over the run, ``status`` its status
-    before the run."""
-    per_episode = received.beliefs_per_episode
-    e2e, at_daemon = received.e2e_ms, received.at_daemon_ms
-    n_beliefs, other, undecodable = received.n_beliefs, received.other_beliefs, received.undecodable
-    received_decisions = received.decisions
+def _row(rec: EpisodeRecord, decisions: dict[tuple[str, str], dict[str, Any]],
+         per_episode: dict[str, int]) -> dict[str, Any]:
+    early = decisions.get((rec.episode, "early"))
+    final = decisions.get((rec.episode, "final"))
+    first = early or final
+    return {
+        "path": rec.seq.path,
+        "name": rec.seq.name,
+        "label": rec.seq.label,
+        "episode": rec.episode,
+        "cam": rec.cam,
+        "frames": rec.frames,
+        "first_seq": rec.first_seq,
+        "shape": list(rec.shape),
+        "beliefs": per_episode.get(rec.episode, 0),
+        "decision": first.get("action") if first else None,
+        "decision_kind": first.get("kind") if first else None,
+        "decision_frame": frame_in_sequence(first),
+        "decision_source_frame": first.get("frame") if first else None,
+        "decision_probability": first.get("probability") if first else None,
+        "final_decision": final.get("action") if final else None,
+        "final_frame": frame_in_sequence(final),
+        "model_id": (final or first or {}).get("model_id"),
+        "correct": (first.get("action") == rec.seq.label)
+        if first and rec.seq.label is not None else None,
+    }
 
-    decisions: dict[tuple[str, str], dict[str, Any]] = {}
-    for d in received_decisions:
-        decisions.setdefault((str(d.get("episode")), str(d.get("kind"))), d)
 
-    seqs = []
-    for rec in records:
-        early = decisions.get((rec.episode, "early"))
-        final = decisions.get((rec.episode, "final"))
-        first = early or final
-        seqs.append({
-            "path": rec.seq.path,
-            "name": rec.seq.name,
-            "label": rec.seq.label,
-            "episode": rec.episode,
-            "frames": rec.frames,
-            "first_seq": rec.first_seq,
-            "shape": list(rec.shape),
-            "beliefs": per_episode.get(rec.episode, 0),
-            "decision": first.get("action") if first else None,
-            "decision_kind": first.get("kind") if first else None,
-            "decision_frame": frame_in_sequence(first),
-            "decision_source_frame": first.get("frame") if first else None,
-            "decision_probability": first.get("probability") if first else None,
-            "final_decision": final.get("action") if final else None,
-            "final_frame": frame_in_sequence(final),
-            "model_id": (final or first or {}).get("model_id"),
-            "correct": (first.get("action") == rec.seq.label)
-            if first and rec.seq.label is not None else None,
-        })
-
-    achieved = 1e9 * intervals.n / intervals.total_ns if intervals.total_ns else None
+def _totals(rows: list[dict[str, Any]], sent: int, received: Received, delta: dict[str, int],
+            run_id: str) -> dict[str, Any]:
+    """The frame accounting, latencies and accuracies of ``rows`` (one camera's or all)."""
     rejected = delta.get("bad", 0) + delta.get("outside_episode", 0)
     processed, decimated, dropped = (delta.get(k, 0) for k in ("processed", "decimated", "dropped"))
-    labelled = [s for s in seqs if s["label"] is not None]
+    labelled = [s for s in rows if s["label"] is not None]
 
     def acc(key: str) -> float | None:
         if not labelled:
@@ -183,7 +173,7 @@ def build_report(records: Sequence[EpisodeRecord], received: Received, *, run_id
 
     return {
         "sent": sent,
-        "beliefs_received": n_beliefs,
+        "beliefs_received": received.n_beliefs,
         "processed": processed,
         "decimated": decimated,
         "dropped": dropped,
@@ -191,26 +181,71 @@ def build_report(records: Sequence[EpisodeRecord], received: Received, *, run_id
         "received": delta.get("received", 0),
         "lost_in_transit": sent - delta.get("received", 0),
         "accounted": sent == processed + decimated + dropped + rejected,
-        "latency_ms": percentiles(e2e),
-        "latency_histogram": latency_histogram(e2e),
-        "daemon_latency_ms": percentiles(at_daemon),
-        "rate": {
+        "latency_ms": percentiles(received.e2e_ms),
+        "latency_histogram": latency_histogram(received.e2e_ms),
+        "daemon_latency_ms": percentiles(received.at_daemon_ms),
+        "decisions_received": len([d for d in received.decisions
+                                   if str(d.get("episode", "")).startswith(run_id)]),
+        "accuracy": acc("decision"),
+        "final_accuracy": acc("final_decision"),
+        "counters_delta": dict(sorted(delta.items())),
+        "beliefs_other": received.other_beliefs,
+        "undecodable": received.undecodable,
+    }
+
+
+def build_report(records: Sequence[EpisodeRecord], received: dict[str, Received], *, run_id: str,
+                 sent: dict[str, int], send_s: float, delta: dict[str, dict[str, int]],
+                 status: dict[str, dict[str, Any]], target_hz: float,
+                 intervals: IntervalHistogram) -> dict[str, Any]:
+    """The report of one run (a JSON-able dict), per camera (dicts keyed by camera id, in the
+    order the cameras were given): ``records`` the episodes sent (in order, each with its
+    camera), ``received`` what came back, ``sent`` the frames sent, ``delta`` the daemon's
+    counters over the run, ``status`` its status before the run.
+
+    One row per camera and sequence; the totals (``sent``, ``processed``, ...) are the sums
+    over the cameras, each camera's own in ``cams``; ``accounted`` holds for every camera."""
+    cams = list(received)
+    decisions: dict[str, dict[tuple[str, str], dict[str, Any]]] = {cam: {} for cam in cams}
+    for cam in cams:
+        for d in received[cam].decisions:
+            decisions[cam].setdefault((str(d.get("episode")), str(d.get("kind"))), d)
+    rows = [_row(rec, decisions[rec.cam], received[rec.cam].beliefs_per_episode) for rec in records]
+    cam_totals = {cam: {**_totals([r for r in rows if r["cam"] == cam], sent[cam], received[cam], delta[cam],
+                                  run_id),
+                        "daemon": {k: status[cam].get(k) for k in ("cam", "model_id", "actions", "source")}}
+                  for cam in cams}
+
+    everything = Received(
+        n_beliefs=sum(received[c].n_beliefs for c in cams),
+        other_beliefs=sum(received[c].other_beliefs for c in cams),
+        undecodable=sum(received[c].undecodable for c in cams),
+        e2e_ms=[v for c in cams for v in received[c].e2e_ms],
+        at_daemon_ms=[v for c in cams for v in received[c].at_daemon_ms],
+        decisions=[d for c in cams for d in received[c].decisions])
+    summed: dict[str, int] = {}
+    for c in cams:
+        for k, v in delta[c].items():
+            summed[k] = summed.get(k, 0) + v
+    total = _totals(rows, sum(sent.values()), everything, summed, run_id)
+    total["accounted"] = total["accounted"] and all(t["accounted"] for t in cam_totals.values())
+    achieved = 1e9 * intervals.n / intervals.total_ns if intervals.total_ns else None
+    order = ("sent", "beliefs_received", "processed", "decimated", "dropped", "rejected", "received",
+             "lost_in_transit", "accounted", "latency_ms", "latency_histogram", "daemon_latency_ms")
+    return {
+        **{k: total[k] for k in order},
+        "rate": {   # one schedule: every camera at this rate
             "target_hz": target_hz or None,
             "achieved_hz": round(achieved, 3) if achieved else None,
             "interval_ms": intervals.summary_ms(),
             "send_s": round(send_s, 3),
         },
-        "sequences": seqs,
-        "decisions_received": len([d for d in received_decisions
-                                   if str(d.get("episode", "")).startswith(run_id)]),
-        "accuracy": acc("decision"),
-        "final_accuracy": acc("final_decision"),
-        "counters_delta": dict(sorted(delta.items())),
-        "beliefs_other": other,
-        "undecodable": undecodable,
+        "sequences": rows,
+        **{k: v for k, v in total.items() if k not in order},
         "seq": "global: 0.. over the whole run, across episodes and loops",
         "run_id": run_id,
-        "daemon": {k: status.get(k) for k in ("cam", "model_id", "actions", "source")},
+        "daemon": cam_totals[cams[0]]["daemon"],
+        "cams": cam_totals,
     }
 
 
@@ -247,14 +282,22 @@ def report_table(report: dict[str, Any], max_rows: int = TABLE_ROWS) -> str:
             for i, c in enumerate(hist["counts"]) if c),
         "",
     ]
-    rows = [[s["name"], s["label"], s["frames"], s["beliefs"], s["decision"], s["decision_kind"],
-             s["decision_frame"], s["final_decision"],
+    cams = report.get("cams") or {}
+    several = len(cams) > 1
+    if several:   # each camera's own accounting; the lines above are their sums
+        lines[-1:-1] = [f"camera {cam:<11} sent {t['sent']}, processed {t['processed']}, decimated "
+                        f"{t['decimated']}, dropped {t['dropped']}, rejected {t['rejected']}, accounted "
+                        f"{'yes' if t['accounted'] else 'NO'}; beliefs {t['beliefs_received']}, "
+                        f"latency p99 {ms(t['latency_ms']['p99'])} ms"
+                        for cam, t in cams.items()]
+    rows = [[s["name"], *([s["cam"]] if several else []), s["label"], s["frames"], s["beliefs"],
+             s["decision"], s["decision_kind"], s["decision_frame"], s["final_decision"],
              "-" if s["correct"] is None else ("yes" if s["correct"] else "no")]
             for s in report["sequences"][:max_rows]]
-    lines.append(format_table(["sequence", "label", "frames", "beliefs", "decision", "kind",
-                               "at frame", "final", "right"], rows))
+    lines.append(format_table(["sequence", *(["cam"] if several else []), "label", "frames", "beliefs",
+                               "decision", "kind", "at frame", "final", "right"], rows))
     if len(report["sequences"]) > max_rows:
-        lines.append(f"... and {len(report['sequences']) - max_rows} more sequences "
+        lines.append(f"... and {len(report['sequences']) - max_rows} more {'rows' if several else 'sequences'} "
                      "(all of them in --report FILE / --json)")
     if report["accuracy"] is not None:
         lines.append(f"\naccuracy {report['accuracy']:.3f} (first decision), "
@@ -271,14 +314,20 @@ def report_table(report: dict[str, Any], max_rows: int = TABLE_ROWS) -> str:
 
 
 def check_report(report: dict[str, Any]) -> list[str]:
-    """What a clean run promises, as a list of failures (empty: all good)."""
+    """What a clean run promises, as a list of failures (empty: all good); with several
+    cameras, for each of them (their sums could hide one camera's loss behind another's)."""
+    cams = report.get("cams") or {}
+    several = len(cams) > 1
+    scopes = [(f"{cam}: ", t) for cam, t in cams.items()] if several else [("", report)]
     problems = []
-    if not report["accounted"]:
-        problems.append("sent != processed + decimated + dropped + rejected")
-    if report["beliefs_received"] != report["processed"]:
-        problems.append(f"{report['beliefs_received']} beliefs for {report['processed']} "
-                        "processed frames")
-    missing = [s["name"] for s in report["sequences"] if s["final_decision"] is None]
+    for where, t in scopes:
+        if not t["accounted"]:
+            problems.append(f"{where}sent != processed + decimated + dropped + rejected")
+        if t["beliefs_received"] != t["processed"]:
+            problems.append(f"{where}{t['beliefs_received']} beliefs for {t['processed']} "
+                            "processed frames")
+    missing = [f"{s['name']} on {s['cam']}" if several else s["name"]
+               for s in report["sequences"] if s["final_decision"] is None]
     if missing:
         problems.append(f"no final decision for {', '.join(missing)}")
     return problems
