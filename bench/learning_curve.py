@@ -52,16 +52,14 @@ def order(ds, seed: int) -> list:
 
 
 def start_daemon(model: Path, tmp: Path, refit_every: int) -> tuple[subprocess.Popen, str, str, Path]:
+    from flexstate_clients._daemon_proc import DaemonProcess
     from flexstate_clients.zenoh_args import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     prefix = f"lc{uuid.uuid4().hex[:6]}"
     log = tmp / f"daemon-{prefix}.log"
-    cmd = [sys.executable, "-m", "flexstate_service.serve", "--model", str(model), "--learn",
-           "--refit-every", str(refit_every), "--listen", endpoint, "--prefix", prefix, "--preview-hz", "0"]
-    with open(log, "wb") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = DaemonProcess(["--model", str(model), "--learn", "--refit-every", str(refit_every), "--listen", endpoint,
+                          "--prefix", prefix, "--preview-hz", "0"], log).proc
     return proc, endpoint, prefix, log
 
 
@@ -86,6 +84,7 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
     import zenoh
 
     from flexstate_clients import wire
+    from flexstate_clients._daemon_proc import stop_process
     from flexstate_clients.replay import ReplayOptions, ReplaySequence, replay
     from flexstate_clients.zenoh_args import zenoh_config
 
@@ -113,8 +112,7 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
                 print(f"  {i + 1:3d} {name:28s} {label:9s} final={seq['final_decision']} "
                       f"refits={st['learning']['refits']}", flush=True)
     finally:
-        proc.terminate()
-        proc.wait(30)
+        stop_process(proc, timeout=30)
     out_log = log.read_text(errors="replace")
     refit_s = [float(m) for m in re.findall(r"event=refitted .*?seconds=([0-9.]+)", out_log)]
     for r in out:

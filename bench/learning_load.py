@@ -36,17 +36,16 @@ def run(model: Path, data: Path, loop: int, learn: bool, tmp: Path) -> dict[str,
     import zenoh
 
     from flexstate_clients import wire
+    from flexstate_clients._daemon_proc import DaemonProcess
     from flexstate_clients.zenoh_args import free_port, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     prefix = f"ll{uuid.uuid4().hex[:6]}"
     extra = ["--learn-to", str(tmp / "learnt.flexmodel"), "--refit-every", "10"] if learn else []
-    log = open(tmp / f"daemon-{'learn' if learn else 'fixed'}.log", "wb")
-    daemon = subprocess.Popen([sys.executable, "-m", "flexstate_service.serve", "--model", str(model),
-                               "--listen", endpoint, "--prefix", prefix, "--busy-poll", *extra],
-                              stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    daemon = DaemonProcess(["--model", str(model), "--listen", endpoint, "--prefix", prefix, "--busy-poll", *extra],
+                           tmp / f"daemon-{'learn' if learn else 'fixed'}.log")
     try:
-        time.sleep(3)
+        daemon.wait_ready_with(["-e", endpoint], wire.Keys(prefix, "cam0"), 60.0)
         report = tmp / f"report-{'learn' if learn else 'fixed'}.json"
         cpu0 = _cpu_s(daemon.pid)
         t0 = time.perf_counter()
@@ -63,9 +62,7 @@ def run(model: Path, data: Path, loop: int, learn: bool, tmp: Path) -> dict[str,
             st = next(wire.check_status(x.ok.payload.to_bytes()) for x in s.get(wire.Keys(prefix, "cam0").status,
                                                                                  timeout=5) if x.ok is not None)
     finally:
-        daemon.terminate()
-        daemon.wait(30)
-        log.close()
+        daemon.stop(timeout=30)
     lr = st.get("learning") or {}
     return {"learn": learn, "sent": r["sent"], "processed": r["processed"], "decimated": r["decimated"],
             "dropped": r["dropped"], "rejected": r["rejected"], "accounted": r["accounted"],

@@ -42,7 +42,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -540,24 +539,23 @@ def _proc_rss_mb(pid: int) -> float:
 
 
 def _serve(model_path: Path, endpoint: str, prefix: str, stride: int, busy_poll: bool,
-           log) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
-         "--listen", endpoint, "--prefix", prefix, "--cam", "cam0",
-         "--stride", str(stride), "--log-level", "warning",
-         *(["--busy-poll"] if busy_poll else [])],
-        stdout=log, stderr=subprocess.STDOUT)
+           log_path: Path) -> Any:
+    """``flexstate serve`` on ``endpoint``, returned once its status answers."""
+    from flexstate_clients import wire
+    from flexstate_clients._daemon_proc import DaemonProcess
+
+    daemon = DaemonProcess(["--model", str(model_path), "--listen", endpoint, "--prefix", prefix,
+                            "--cam", "cam0", "--stride", str(stride), "--log-level", "warning",
+                            *(["--busy-poll"] if busy_poll else [])], log_path)
+    daemon.wait_ready_with(["-e", endpoint], wire.Keys(prefix, "cam0"), 60.0)
+    return daemon
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def _stop(proc: Any) -> None:
     """SIGTERM (the daemon's and the recorder's clean stop), then kill after 15 s."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    from flexstate_clients._daemon_proc import stop_process
+
+    stop_process(getattr(proc, "proc", proc), timeout=15)
 
 
 def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
@@ -591,13 +589,12 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
         for stride, busy_poll in runs:
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             prefix = f"bench{uuid.uuid4().hex[:6]}"
-            log = open(tmp_path / f"daemon-{stride}-{int(busy_poll)}.log", "wb")
-            daemon = _serve(model_path, endpoint, prefix, stride, busy_poll, log)
+            daemon = _serve(model_path, endpoint, prefix, stride, busy_poll,
+                            tmp_path / f"daemon-{stride}-{int(busy_poll)}.log")
             tag = f"{stride}{'-busy' if busy_poll else ''}"
             report_path = tmp_path / f"report-{tag}.json"
             replay_out = open(tmp_path / f"replay-{tag}.log", "w")
             try:
-                time.sleep(2.0)                       # imports and model load; replay waits too
                 rss0, cpu0, t0 = _proc_rss_mb(daemon.pid), _proc_cpu(daemon.pid), time.perf_counter()
                 ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 replay = subprocess.Popen(
@@ -624,7 +621,6 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                     raise RuntimeError(f"replay failed ({replay.returncode}): {tail.strip()}")
             finally:
                 _stop(daemon)
-                log.close()
                 replay_out.close()
             r = json.loads(report_path.read_text())
             lat, dlat = r["latency_ms"], r["daemon_latency_ms"]
@@ -712,8 +708,8 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         prefix = f"bench{uuid.uuid4().hex[:6]}"
         out, report_path = tmp_path / "recorded", tmp_path / "report.json"
-        logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("daemon", "record", "replay")}
-        daemon = _serve(model_path, endpoint, prefix, 3, False, logs["daemon"])
+        logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("record", "replay")}
+        daemon = _serve(model_path, endpoint, prefix, 3, False, tmp_path / "daemon.log")
         rec = subprocess.Popen(
             [sys.executable, "-m", "flexstate_service.cli", "record", "-o", str(out),
              "--episodes", str(2 * seconds), "-e", endpoint, "--prefix", prefix, "--cam", "cam0"],

@@ -243,14 +243,16 @@ class Soak:
         raise RuntimeError("the router did not listen")
 
     def start_daemon(self) -> None:
-        cmd = [sys.executable, "-m", "flexstate_service.serve", "--prefix", PREFIX, "--cam", self.cam,
+        from flexstate_clients._daemon_proc import DaemonProcess
+
+        cmd = ["--prefix", PREFIX, "--cam", self.cam,
                "--zenoh-config", str(self.keys_dir / "daemon.json5"), "--decision-history", "4096",
                "--preview-hz", "0"]
         if self.args.model:
             cmd += ["--model", str(self.args.model)]
         if self.args.stride:
             cmd += ["--stride", str(self.args.stride)]
-        self.daemon = subprocess.Popen(cmd, stdout=self._log("daemon"), stderr=subprocess.STDOUT)
+        self.daemon = DaemonProcess(cmd, self.tmp / "daemon.log").proc
         self.daemons.append({"pid": self.daemon.pid, "t_start": time.time(), "rss": []})
 
     def start_sender(self) -> None:
@@ -567,16 +569,9 @@ def _row_line(r: dict[str, Any]) -> str:
 
 
 def _stop(p: subprocess.Popen | None) -> int:
-    if p is None:
-        return 0
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-    return p.returncode
+    from flexstate_clients._daemon_proc import stop_process
+
+    return 0 if p is None else stop_process(p, timeout=20)
 
 
 def make_frames(args: argparse.Namespace) -> np.ndarray:

@@ -80,13 +80,9 @@ def wait_port(proc: subprocess.Popen, port: int, log: Path, timeout: float = 60.
 
 
 def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    from flexstate_clients._daemon_proc import stop_process
+
+    stop_process(proc, timeout=15)
 
 
 # -- 1. ping-pong -------------------------------------------------------------------------------
@@ -186,15 +182,16 @@ def ping_round(conf, prefix: str, n: int, router_pid: int) -> dict[str, Any]:
 # -- 2. the daemon end to end -------------------------------------------------------------------
 def daemon_round(kind: str, zargs: list[str], zargs_replay: list[str], data: Path, seconds: int,
                  router_pid: int, tmp: Path) -> dict[str, Any]:
+    from flexstate_clients._daemon_proc import DaemonProcess
+    from flexstate_clients.wire import Keys
+
     # The access rules name one prefix; a camera id of its own per round keeps rounds apart.
     prefix, cam = "benchp", f"c{uuid.uuid4().hex[:6]}"
-    log = open(tmp / f"daemon-{kind}-{cam}.log", "wb")
-    daemon = subprocess.Popen([sys.executable, "-m", "flexstate_service.serve", "--prefix", prefix,
-                               "--cam", cam, "--stride", "1", "--busy-poll", *zargs],
-                              stdout=log, stderr=subprocess.STDOUT)
+    daemon = DaemonProcess(["--prefix", prefix, "--cam", cam, "--stride", "1", "--busy-poll", *zargs],
+                           tmp / f"daemon-{kind}-{cam}.log")
     report = tmp / f"report-{kind}-{cam}.json"
     try:
-        time.sleep(3.0)
+        daemon.wait_ready_with(zargs_replay, Keys(prefix, cam), 60.0)
         cpu0, rcpu0, t0 = proc_cpu_s(daemon.pid), proc_cpu_s(router_pid), time.perf_counter()
         replay = subprocess.run(
             [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "--prefix", prefix,
@@ -204,7 +201,7 @@ def daemon_round(kind: str, zargs: list[str], zargs_replay: list[str], data: Pat
         wall = time.perf_counter() - t0
         cpu, rcpu = proc_cpu_s(daemon.pid) - cpu0, proc_cpu_s(router_pid) - rcpu0
     finally:
-        stop(daemon)
+        daemon.stop(timeout=15)
     if replay.returncode != 0 or not report.exists():
         tail = (tmp / f"replay-{kind}-{cam}.log").read_text(errors="replace")[-1500:]
         raise RuntimeError(f"replay failed ({replay.returncode}): {tail}")

@@ -13,7 +13,7 @@ free loopback port, and a client session that talks to it.
 
 from __future__ import annotations
 
-import os
+import json
 import signal
 import subprocess
 import sys
@@ -34,14 +34,45 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "service"))
 from synthetic import ACTIONS, SHAPE, TINY_CONFIG, train_tiny_model  # noqa: E402
 
 from flexstate_clients import wire  # noqa: E402
+from flexstate_clients._daemon_proc import DaemonProcess, DaemonStartError, stop_process  # noqa: E402
 from flexstate_clients.wire import Keys  # noqa: E402
 from flexstate_clients.zenoh_args import free_port  # noqa: E402
 from synth import ellipse_sequence  # noqa: E402
 
-__all__ = ["free_port", "client_conf", "DaemonProc", "start_daemon", "send_sequence", "Collector",
-           "ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence", "train_tiny_model"]
+__all__ = ["free_port", "free_endpoint", "client_conf", "peer_config", "wait_until", "DaemonProc", "start_daemon",
+           "stop_process", "send_sequence", "Collector", "ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence",
+           "train_tiny_model"]
 
 STARTUP_TIMEOUT_S = 30.0
+
+
+def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port nobody listens on right now."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def peer_config(listen: str | None = None, connect: str | None = None) -> Any:
+    """A peer session's config on explicit endpoints, multicast scouting off (a test's own
+    publisher or subscriber, no daemon)."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    return conf
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float = 5.0, what: str = "condition") -> None:
+    """Poll ``predicate`` every 10 ms; AssertionError naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
 
 
 def client_conf(endpoint: str) -> Any:
@@ -94,47 +125,26 @@ class DaemonProc:
         return stop_process(self.proc, sig, timeout)
 
 
-def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
-    """Signal ``proc``, wait up to ``timeout`` s, kill it if it is still there; its exit code."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
-
-
 def start_daemon(tmp_path: Path, model_path: Path, *args: str, cam: str = "cam0",
                  prefix: str | None = None, wait: bool = True, endpoint: str | None = None) -> DaemonProc:
     """Start ``flexstate serve`` as a subprocess listening on a free loopback port (or on
     ``endpoint``: a daemon coming back where it was); wait until its status queryable answers."""
     import zenoh
 
-    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    endpoint = endpoint or free_endpoint()
     port = endpoint.rsplit(":", 1)[1]
     prefix = prefix or f"fst{uuid.uuid4().hex[:8]}"
     log_path = tmp_path / f"daemon-{port}-{uuid.uuid4().hex[:6]}.log"   # one per start
-    cmd = [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path),
-           "--cam", cam, "--prefix", prefix, "--listen", endpoint, *args]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env)
-    d = DaemonProc(proc, endpoint, prefix, cam, Path(model_path), log_path)
-    if not wait:
-        return d
-    t_end = time.monotonic() + STARTUP_TIMEOUT_S
-    with zenoh.open(client_conf(endpoint)) as s:
-        while time.monotonic() < t_end:
-            if proc.poll() is not None:
-                raise AssertionError(f"daemon exited with {proc.returncode}:\n{d.log()[-3000:]}")
-            replies = [r for r in s.get(d.keys.status, timeout=0.5) if r.ok is not None]
-            if replies:
-                return d
-            time.sleep(0.1)
-    d.stop()
-    raise AssertionError(f"daemon did not answer status within {STARTUP_TIMEOUT_S} s:\n{d.log()[-3000:]}")
+    proc = DaemonProcess(["--model", str(model_path), "--cam", cam, "--prefix", prefix, "--listen", endpoint,
+                          *args], log_path)
+    d = DaemonProc(proc.proc, endpoint, prefix, cam, Path(model_path), log_path)
+    if wait:
+        with zenoh.open(client_conf(endpoint)) as s:
+            try:
+                proc.wait_ready(s, d.keys, STARTUP_TIMEOUT_S, endpoint)
+            except DaemonStartError as exc:
+                raise AssertionError(f"{str(exc).splitlines()[0]}\n{d.log()[-3000:]}") from None
+    return d
 
 
 def send_sequence(session: Any, keys: Keys, frames: np.ndarray, episode: str, *, label: str | None = None,
@@ -211,3 +221,43 @@ class Collector:
     def beliefs_of(self, episode: str) -> list[dict[str, Any]]:
         with self._lock:
             return [b for b in self.beliefs if b["episode"] == episode]
+
+
+class SenderTap:
+    """What a sender (``flexstate replay``, a camera) put on a camera's ``frames`` and
+    ``episode`` keys, seen by a subscriber of the test's own: each frame's metadata with the
+    CRC of its pixels, and every episode message in order. The daemon's side is in its
+    counters; this is the other end of the link."""
+
+    def __init__(self, session: Any, keys: Keys) -> None:
+        import zlib
+
+        import zenoh
+
+        self.frames: list[dict[str, Any]] = []
+        self.control: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+
+        def on_frame(sample: Any) -> None:
+            payload = sample.payload.to_bytes()
+            att = sample.attachment.to_bytes() if sample.attachment is not None else None
+            meta = wire.check_frame_meta(att, len(payload))
+            with self._lock:
+                self.frames.append({**meta, "crc": zlib.crc32(payload)})
+
+        def on_episode(sample: Any) -> None:
+            with self._lock:
+                self.control.append(wire.check_episode_msg(sample.payload.to_bytes()))
+
+        # Direct callbacks: one Zenoh thread per key, so the order within a key is kept.
+        self.subs = [session.declare_subscriber(keys.frames, zenoh.handlers.Callback(on_frame, indirect=False)),
+                     session.declare_subscriber(keys.episode, zenoh.handlers.Callback(on_episode, indirect=False))]
+
+    def wait_frames(self, n: int, timeout: float = 10.0) -> list[dict[str, Any]]:
+        wait_until(lambda: len(self.frames) >= n, timeout, f"{n} frames at the tap")
+        with self._lock:
+            return list(self.frames)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()

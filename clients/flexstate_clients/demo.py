@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from typing import Any
 from flexstate.errors import FlexstateError
 
 from . import wire
+from ._daemon_proc import PYTHON, DaemonProcess
 from ._session import NoAnswerError, decode, query_one
 from ._view import Style, format_belief, format_decision, format_table
 from .zenoh_args import DEFAULT_ENDPOINT, free_port, port_is_free
@@ -40,10 +40,6 @@ HELP = "start the daemon, replay freshly simulated sequences to it and show the 
 
 STARTUP_TIMEOUT_S = 60.0   # loading a model and opening the session; generous for slow disks
 STOP_TIMEOUT_S = 5.0
-# The helpers run as ``python -P -m ...``: without -P, ``-m`` puts the working directory first
-# on sys.path, and a folder there named ``flexstate`` (a checkout, a dataset) shadows the
-# package (ImportError: cannot import name '__version__').
-_PYTHON = (sys.executable, "-P")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,51 +85,6 @@ def pick_endpoint(endpoint: str) -> tuple[str, bool]:
     return f"tcp/{host}:{free_port(host)}", True
 
 
-class DaemonProcess:
-    """``flexstate serve`` as a child process; its log goes to a file, shown on failure."""
-
-    def __init__(self, model: Path, endpoint: str, prefix: str, cam: str, log_path: Path) -> None:
-        self.endpoint = endpoint
-        self.log_path = log_path
-        cmd = [*_PYTHON, "-m", "flexstate_service.serve", "--model", str(model),
-               "--listen", endpoint, "--prefix", prefix, "--cam", cam]
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(log_path, "wb") as log:
-            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-
-    def log_tail(self, n: int = 20) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n:])
-
-    def wait_ready(self, session: Any, keys: wire.Keys, timeout: float) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while True:
-            if self.proc.poll() is not None:
-                raise FlexstateError(f"the daemon exited with code {self.proc.returncode} while "
-                                     f"starting:\n{self.log_tail()}")
-            try:
-                return query_one(session, keys.status, 0.5, wire.SCHEMA_STATUS, self.endpoint)
-            except NoAnswerError:
-                if time.monotonic() >= deadline:
-                    self.stop()
-                    raise FlexstateError(f"the daemon did not answer within {timeout:g} s:\n"
-                                         f"{self.log_tail()}") from None
-
-    def stop(self) -> int | None:
-        """SIGTERM, then SIGKILL if it does not finish in time; the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(STOP_TIMEOUT_S)
-        return self.proc.returncode
-
-
 def _model_path(arg: str | None) -> Path:
     if arg is not None:
         path = Path(arg)
@@ -154,7 +105,7 @@ def _simulate(n: int, out: Path, seed: int, frames: int | None = None) -> None:
         raise FlexstateError(f"--sequences={n}: must be at least 1")
     counts = {a: n // len(ACTIONS) + (i < n % len(ACTIONS)) for i, a in enumerate(ACTIONS)}
     per_class = ",".join(f"{a}={k}" for a, k in counts.items() if k)
-    cmd = [*_PYTHON, "-m", "flexstate_service.cli", "simulate", "dynamic",
+    cmd = [*PYTHON, "-m", "flexstate_service.cli", "simulate", "dynamic",
            "--per-class", per_class, "-o", str(out), "--seed", str(seed)]
     if frames is not None:
         cmd += ["--frames", str(frames)]
@@ -251,10 +202,11 @@ def run(args: argparse.Namespace) -> int:
         endpoint, moved = pick_endpoint(args.endpoint)
         if moved:
             say(f"{args.endpoint} is taken (another daemon?); using {endpoint}")
-        daemon = DaemonProcess(model, endpoint, args.prefix, args.cam, tmpdir / "daemon.log")
+        daemon = DaemonProcess(["--model", str(model), "--listen", endpoint, "--prefix", args.prefix,
+                                "--cam", args.cam], tmpdir / "daemon.log")
         try:
             with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as session:
-                status = daemon.wait_ready(session, keys, STARTUP_TIMEOUT_S)
+                status = daemon.wait_ready(session, keys, STARTUP_TIMEOUT_S, endpoint)
                 say(f"daemon up on {endpoint} (pid {daemon.proc.pid}), model {model.name} "
                     f"({status.get('model_id')}), actions {', '.join(status.get('actions', []))}")
                 say(f"replaying {len(sequences)} sequences at {args.rate * args.speed:g} frames/s; "
@@ -285,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
                     except KeyboardInterrupt:
                         pass
         finally:
-            code = daemon.stop()
+            code = daemon.stop(timeout=STOP_TIMEOUT_S)
         if code not in (0, None):
             raise FlexstateError(f"the daemon exited with code {code}:\n{daemon.log_tail()}")
     return 0

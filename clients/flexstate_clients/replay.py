@@ -467,7 +467,8 @@ def replay(session: Any, keys: wire.Keys | Sequence[wire.Keys], sequences: Seque
                     cam.inbox.on_decision(reply.ok)
             for rec in lost:
                 if not cam.inbox.wait_decision(rec.episode, "final", 0.0, show):
-                    log(f"no final decision for {rec.episode} on {cam.keys.cam} ({rec.seq.path}) "
+                    where = f" on {cam.keys.cam}" if len(cams) > 1 else ""
+                    log(f"no final decision for {rec.episode}{where} ({rec.seq.path}) "
                         f"within {opts.settle:g} s")
         for cam in cams:
             # Let the daemon finish: its counters must cover every frame sent.

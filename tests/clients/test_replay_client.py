@@ -1,4 +1,7 @@
-"""``flexstate replay``: frames over Zenoh at a paced rate, episodes, and an honest report."""
+"""``flexstate replay``: frames over Zenoh at a paced rate, episodes, and an honest report.
+Against the real daemon (tiny model, stride 2); what the replay put on the wire is seen by a
+subscriber of the test's own (``SenderTap``), what the daemon made of it by its counters and
+its published decisions."""
 
 from __future__ import annotations
 
@@ -9,21 +12,33 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from standin_daemon import StandInDaemon, free_endpoint
+import zenoh
+from daemon_helpers import (
+    Collector,
+    DaemonProc,
+    SenderTap,
+    free_endpoint,
+    peer_config,
+    start_daemon,
+)
 
 from flexstate.data import find_dataset, read_frames
 from flexstate.errors import FlexstateError
 from flexstate_clients.replay import Pacer, check_report, find_sequences, report_table
 from flexstate_service.cli import main
-from synth import ACTIONS, write_dataset, write_video
+from synth import ELLIPSE_ACTIONS as ACTIONS
+from synth import ellipse_sequence, write_video
 
 N_FRAMES = 30
+SEEDS = {("heighten", 0): 301, ("heighten", 1): 302, ("widen", 0): 303, ("widen", 1): 304}
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    return write_dataset(tmp_path_factory.mktemp("replay") / "data", n_per_action=2,
-                         n_frames=N_FRAMES, size=48, seed=3)
+    root = tmp_path_factory.mktemp("replay") / "data"
+    for (action, i), seed in SEEDS.items():
+        write_video(root / action / f"seq{i:02d}.avi", ellipse_sequence(action, N_FRAMES, seed=seed))
+    return root
 
 
 def _replay(argv: list[str], capsys) -> tuple[int, str, str]:
@@ -32,57 +47,112 @@ def _replay(argv: list[str], capsys) -> tuple[int, str, str]:
     return rc, out.out, out.err
 
 
-def test_replay_sends_every_frame_in_episodes_and_accounts_for_it(dataset: Path, tmp_path: Path,
+class _Watch:
+    """The test's own session beside the daemon: a tap on what the replay sends and a
+    collector of what the daemon publishes. It listens on an endpoint of its own, which the
+    replay is pointed at too (``targets``), so it sees the frames from the first one."""
+
+    def __init__(self, daemon: DaemonProc) -> None:
+        self.daemon = daemon
+        self.endpoint = free_endpoint()
+        self.session = zenoh.open(peer_config(listen=self.endpoint, connect=daemon.endpoint))
+        self.tap = SenderTap(self.session, daemon.keys)
+        self.col = Collector()
+        self.subs = self.col.subscribe(self.session, daemon.keys)
+        daemon.status(self.session)    # the daemon's queryable reached through this link
+
+    def targets(self) -> list[str]:
+        return ["-e", self.daemon.endpoint, "-e", self.endpoint, "--prefix", self.daemon.prefix,
+                "--cam", self.daemon.cam]
+
+    def close(self) -> None:
+        self.tap.close()
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def replay_daemon(tmp_path_factory, tiny_model_path: Path):
+    """One daemon for this module's runs (a start costs seconds): every run has episodes of
+    its own, and the tests compare the daemon's counters over their run."""
+    d = start_daemon(tmp_path_factory.mktemp("replay-daemon"), tiny_model_path)
+    yield d
+    d.stop()
+
+
+@pytest.fixture
+def watch(replay_daemon: DaemonProc):
+    w = _Watch(replay_daemon)
+    yield w
+    w.close()
+
+
+def test_replay_sends_every_frame_in_episodes_and_accounts_for_it(dataset: Path, tmp_path: Path, watch,
                                                                  capsys) -> None:
-    endpoint = free_endpoint()
+    # One more sequence the daemon must reject frame by frame: the wrong frame size.
+    data = tmp_path / "data"
+    for ref in find_dataset(dataset).sequences:
+        (data / ref.action).mkdir(parents=True, exist_ok=True)
+        (data / ref.action / ref.path.name).write_bytes(ref.path.read_bytes())
+    small = write_video(data / "widen" / "small.avi", np.full((7, 48, 48), 90, np.uint8))
     report_file = tmp_path / "report.json"
-    with StandInDaemon(endpoint, actions=ACTIONS, stride=2, decide_at=4, reject_every=7) as daemon:
-        rc, out, err = _replay([str(dataset), "-e", endpoint, "--report", str(report_file),
-                                "--json", "--check"], capsys)
-        counters = dict(daemon.counters)
-        frames, control, decisions = list(daemon.frames), list(daemon.control), list(daemon.decisions)
+    before = watch.daemon.status(watch.session)["counters"]
+    rc, out, err = _replay([str(data), *watch.targets(), "--report", str(report_file), "--json"], capsys)
     assert rc == 0, err
     report = json.loads(out)
     assert json.loads(report_file.read_text()) == report
-
-    refs = find_dataset(dataset).sequences
+    refs = find_dataset(data).sequences
     videos = [read_frames(r.path) for r in refs]
     total = sum(len(v) for v in videos)
-    assert report["sent"] == total == counters["received"]
+    frames = watch.tap.wait_frames(total)
+    after = watch.daemon.status(watch.session)["counters"]
+    # The daemon's counters over this run.
+    counters = {k: after[k] - before[k] for k in after if isinstance(after[k], int)}
+    counters["bad_reasons"] = {k: v - before["bad_reasons"].get(k, 0) for k, v in after["bad_reasons"].items()
+                               if v - before["bad_reasons"].get(k, 0)}
+
+    assert report["sent"] == total == counters["received"] == len(frames)
     # Every frame is accounted for, by the daemon's own counters.
     assert report["processed"] == counters["processed"] > 0
     assert report["decimated"] == counters["decimated"] > 0
-    assert report["rejected"] == counters["bad"] + counters["outside_episode"] > 0
+    assert report["rejected"] == counters["bad"] + counters["outside_episode"] == len(small_frames := read_frames(small))
+    assert counters["bad_reasons"] == {"size": len(small_frames)}
     assert report["dropped"] == 0 and report["accounted"] is True
     assert report["sent"] == (report["processed"] + report["decimated"] + report["dropped"]
                               + report["rejected"])
-    assert report["beliefs_received"] == counters["processed"]
+    assert report["beliefs_received"] == counters["processed"] == len(watch.col.beliefs)
+    # The sequence the daemon scored nothing of is the one --check names.
+    assert check_report(report) == ["no final decision for widen/small"]
 
     # One episode per sequence, start before end, the label from the folder.
+    control = list(watch.tap.control)
     episodes = [c["episode"] for c in control[::2]]
     assert len(set(episodes)) == len(refs)
     assert [(c["kind"], c["episode"], c.get("label")) for c in control] == [
         (k, ep, r.action) for ep, r in zip(episodes, refs, strict=True) for k in ("start", "end")]
     assert counters["outside_episode"] == 0
     # seq counts source frames over the whole run; the pixels are the video's, row-major.
-    accepted = {f["seq"]: f for f in frames}
-    assert sorted(accepted) == [s for s in range(total) if (s + 1) % 7]
-    expected = [(ep, zlib.crc32(f.tobytes()))
-                for ep, video in zip(episodes, videos, strict=True) for f in video]
-    for seq, f in accepted.items():
-        assert (f["episode"], f["crc"]) == expected[seq]
-        assert f["shape"] == [48, 48] and f["dtype"] == "uint8"
+    assert [f["seq"] for f in frames] == list(range(total))
+    expected = [(zlib.crc32(f.tobytes()), list(f.shape)) for video in videos for f in video]
+    assert [(f["crc"], f["shape"]) for f in frames] == expected
+    assert all(f["dtype"] == "uint8" for f in frames)
 
     # Each sequence: the decision the daemon published, against its label.
-    by_ep = {(d["episode"], d["kind"]): d for d in decisions}
-    for s, ref, ep in zip(report["sequences"], refs, episodes, strict=True):
+    by_ep = {(d["episode"], d["kind"]): d for d in watch.col.decisions}
+    scored = [(s, ref, ep) for s, ref, ep in zip(report["sequences"], refs, episodes, strict=True)
+              if ref.path != small]
+    assert len(scored) == len(SEEDS)
+    for s, ref, ep in scored:
         early, final = by_ep[(ep, "early")], by_ep[(ep, "final")]
-        assert (s["path"], s["label"], s["episode"]) == (str(ref.path), ref.action, ep)
-        assert (s["decision"], s["decision_frame"], s["decision_kind"]) == (
-            early["action"], early["frame"], "early")
-        assert s["final_decision"] == final["action"]
+        assert (s["path"], s["label"], s["episode"], s["cam"]) == (str(ref.path), ref.action, ep, "cam0")
+        assert (s["decision"], s["decision_kind"], s["decision_source_frame"]) == (
+            early["action"], "early", early["frame"])
+        assert s["decision_frame"] == early["frame"] - early["first_frame"]
+        assert s["final_decision"] == final["action"] and s["final_frame"] == final["frame"] - final["first_frame"]
+        assert s["beliefs"] == len(watch.col.beliefs_of(ep)) == len(range(0, N_FRAMES, 2))
         assert s["correct"] is (early["action"] == ref.action)
-    right = sum(s["correct"] for s in report["sequences"])
+    right = sum(bool(s["correct"]) for s in report["sequences"])
     assert report["accuracy"] == right / len(refs)
 
     lat = report["latency_ms"]
@@ -92,16 +162,16 @@ def test_replay_sends_every_frame_in_episodes_and_accounts_for_it(dataset: Path,
     assert report["rate"]["target_hz"] == 1000.0 and report["rate"]["achieved_hz"] > 0
 
 
-def test_the_table_and_live_decisions(dataset: Path, tmp_path: Path, capsys) -> None:
-    endpoint = free_endpoint()
-    with StandInDaemon(endpoint, actions=ACTIONS, decide_at=3):
-        rc, out, err = _replay([str(dataset), "-e", endpoint, "--report", str(tmp_path / "r.json")],
-                               capsys)
+def test_the_table_and_live_decisions(dataset: Path, tmp_path: Path, watch, capsys) -> None:
+    rc, out, err = _replay([str(dataset), *watch.targets(), "--report", str(tmp_path / "r.json")], capsys)
     assert rc == 0
     assert f"frames sent        {4 * N_FRAMES}" in out and "accounted        yes" in out
     assert "latency capture->belief received" in out
     rows = [line for line in out.splitlines() if line.startswith(ACTIONS)]
     assert len(rows) == 4 and all(f" {N_FRAMES} " in r for r in rows)
+    # Every decision the daemon published is shown live, once.
+    kinds = [d["kind"] for d in watch.col.decisions]
+    assert kinds.count("early") == 4 and kinds.count("final") == 4
     assert err.count("EARLY decision") == 4 and err.count("FINAL decision") == 4
     assert "more sequences" not in out
     # A long --loop run has thousands of sequences: the table shows the first ones only.
@@ -110,47 +180,63 @@ def test_the_table_and_live_decisions(dataset: Path, tmp_path: Path, capsys) -> 
     assert "... and 1 more sequences" in short
 
 
-def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, capsys) -> None:
-    video = write_video(tmp_path / "one.avi", np.full((60, 16, 16), 90, np.uint8), 30.0)
-    endpoint = free_endpoint()
-    with StandInDaemon(endpoint) as daemon:
-        rc, out, _ = _replay([str(video), "--label", "fold_ok", "--rate", "400", "-e", endpoint,
-                              "--json"], capsys)
-        stamps = [f["t_capture_ns"] for f in daemon.frames]
+def test_pacing_never_runs_ahead_of_the_rate(tmp_path: Path, watch, capsys) -> None:
+    video = write_video(tmp_path / "one.avi", ellipse_sequence("widen", 60, seed=5))
+    rc, out, _ = _replay([str(video), "--label", "widen", "--rate", "400", *watch.targets(), "--json"], capsys)
     assert rc == 0
     report = json.loads(out)
-    assert report["sequences"][0]["label"] == "fold_ok" and report["sent"] == 60
-    # 60 frames at 400 Hz span at least 59 periods of 2.5 ms (measured at the receiver).
+    stamps = [f["t_capture_ns"] for f in watch.tap.wait_frames(60)]
+    assert report["sequences"][0]["label"] == "widen" and report["sent"] == 60
+    # 60 frames at 400 Hz span at least 59 periods of 2.5 ms (the stamps the frames carry).
     assert (stamps[-1] - stamps[0]) / 1e6 >= 59 * 2.5 - 0.5
     assert report["rate"]["achieved_hz"] <= 400 * 1.01
 
 
-def test_speed_and_loop(tmp_path: Path, capsys) -> None:
-    video = write_video(tmp_path / "one.avi", np.full((10, 16, 16), 90, np.uint8), 30.0)
-    endpoint = free_endpoint()
-    with StandInDaemon(endpoint) as daemon:
-        rc, out, _ = _replay([str(video), "--rate", "100", "--speed", "4", "--loop", "3",
-                              "-e", endpoint, "--json"], capsys)
-        seqs = [f["seq"] for f in daemon.frames]
-        episodes = {c["episode"] for c in daemon.control}
+def test_speed_and_loop(tmp_path: Path, watch, capsys) -> None:
+    video = write_video(tmp_path / "one.avi", ellipse_sequence("widen", 10, seed=6))
+    rc, out, _ = _replay([str(video), "--rate", "100", "--speed", "4", "--loop", "3", *watch.targets(),
+                          "--json"], capsys)
     report = json.loads(out)
+    seqs = [f["seq"] for f in watch.tap.wait_frames(30)]
+    episodes = {c["episode"] for c in watch.tap.control}
     assert rc == 0 and report["sent"] == 30 and seqs == list(range(30))
     assert len(episodes) == 3 and len(report["sequences"]) == 3
     assert report["rate"]["target_hz"] == 400.0
 
 
-def test_lost_final_decisions_are_fetched_from_the_decision_queryable(dataset: Path, capsys) -> None:
-    endpoint = free_endpoint()
-    with StandInDaemon(endpoint, actions=ACTIONS, finals_by_query_only=True) as daemon:
-        rc, out, err = _replay([str(dataset), "-e", endpoint, "--json", "--check", "--settle", "0.5"],
-                               capsys)
-        finals = {d["episode"]: d["action"] for d in daemon.decisions if d["kind"] == "final"}
+def _lossy_link(prefix: str, *, fallback: bool) -> list[str]:
+    """``--cfg`` for the replay's own session: Zenoh's access control drops every decision
+    published to it and its recovery queries to the daemon's cache (a link that loses them),
+    and with ``fallback=False`` also its queries to the decision queryable."""
+    deny = [{"id": "live", "messages": ["put"], "flows": ["ingress"], "permission": "deny",
+             "key_exprs": [f"{prefix}/cam0/decision"]},
+            {"id": "recovery", "messages": ["query"], "flows": ["egress"], "permission": "deny",
+             "key_exprs": [f"{prefix}/cam0/decision/@adv/**"]}]
+    if not fallback:
+        deny.append({"id": "fallback", "messages": ["query"], "flows": ["egress"], "permission": "deny",
+                     "key_exprs": [f"{prefix}/cam0/decision"]})
+    acl = {"enabled": True, "default_permission": "allow", "rules": deny,
+           "subjects": [{"id": "loopback", "interfaces": ["lo"]}],
+           "policies": [{"rules": [r["id"] for r in deny], "subjects": ["loopback"]}]}
+    return ["--cfg", "access_control:" + json.dumps(acl)]
+
+
+def test_lost_final_decisions_are_fetched_from_the_decision_queryable(dataset: Path, watch, capsys) -> None:
+    rc, out, err = _replay([str(dataset), *watch.targets(), "--json", "--check", "--settle", "0.5",
+                            "--quiet", *_lossy_link(watch.daemon.prefix, fallback=True)], capsys)
     assert rc == 0, err
     report = json.loads(out)
+    finals = {d["episode"]: d["action"] for d in watch.col.decisions if d["kind"] == "final"}
     assert len(finals) == len(report["sequences"]) == 4
     assert {s["episode"]: s["final_decision"] for s in report["sequences"]} == finals
     assert report["decisions_received"] == 8   # each early and final once, no duplicates
     assert "no final decision" not in err
+    # The same link without the queryable: nothing else brought them.
+    rc, out, err = _replay([str(dataset / "widen" / "seq00.avi"), *watch.targets(), "--json", "--check",
+                            "--settle", "0.5", "--quiet", *_lossy_link(watch.daemon.prefix, fallback=False)],
+                           capsys)
+    assert rc == 1 and "no final decision for" in err
+    assert json.loads(out)["decisions_received"] == 0
 
 
 def test_no_daemon_is_exit_3_not_a_hang(tmp_path: Path, capsys) -> None:
@@ -261,22 +347,20 @@ def test_a_decision_brought_twice_is_kept_once_at_any_count() -> None:
     assert not inbox.wait_decision("replay-x-19999", "early", 0.0, lambda: None)
 
 
-def test_a_flat_folder_of_videos_replays_with_its_label(tmp_path: Path, capsys) -> None:
+def test_a_flat_folder_of_videos_replays_with_its_label(tmp_path: Path, watch, capsys) -> None:
     # `replay DIR --label L` refused DIR/<video>.avi ("no action folders").
     flat = tmp_path / "flat"
     for i in range(2):
-        write_video(flat / f"take{i}.avi", np.full((6, 8, 8), 40 * (i + 1), np.uint8), 100.0)
+        write_video(flat / f"take{i}.avi", ellipse_sequence("widen", 6, seed=40 + i))
     (flat / "notes.txt").write_text("not a sequence: ignored")
-    seqs = find_sequences(flat, "fold_ok")
-    assert [(Path(s.path).name, s.label, s.name) for s in seqs] == [("take0.avi", "fold_ok", "take0"),
-                                                                    ("take1.avi", "fold_ok", "take1")]
-    endpoint = free_endpoint()
-    with StandInDaemon(endpoint, actions=ACTIONS) as daemon:
-        rc, out, err = _replay([str(flat), "--label", "fold_ok", "-e", endpoint, "--json", "--quiet",
-                                "--rate", "0", "--check"], capsys)
-        assert rc == 0, err
-        starts = [m for m in daemon.control if m["kind"] == "start"]
+    seqs = find_sequences(flat, "widen")
+    assert [(Path(s.path).name, s.label, s.name) for s in seqs] == [("take0.avi", "widen", "take0"),
+                                                                    ("take1.avi", "widen", "take1")]
+    rc, out, err = _replay([str(flat), "--label", "widen", *watch.targets(), "--json", "--quiet",
+                            "--rate", "0", "--check"], capsys)
+    assert rc == 0, err
+    starts = [m for m in watch.tap.control if m["kind"] == "start"]
     report = json.loads(out)
-    assert report["sent"] == 12 and [s["label"] for s in report["sequences"]] == ["fold_ok"] * 2
+    assert report["sent"] == 12 and [s["label"] for s in report["sequences"]] == ["widen"] * 2
     # The start tells the sequence's own name (what `flexstate record` names the video by).
-    assert [(m["label"], m["name"]) for m in starts] == [("fold_ok", "take0"), ("fold_ok", "take1")]
+    assert [(m["label"], m["name"]) for m in starts] == [("widen", "take0"), ("widen", "take1")]

@@ -19,6 +19,7 @@ from typing import Any
 from daemon_helpers import stop_process
 
 from flexstate_clients import wire
+from flexstate_clients._daemon_proc import DaemonProcess
 from flexstate_clients.wire import Keys
 
 __all__ = ["RouterProc", "SecuredDaemon", "start_router", "start_daemon_with", "status_of", "wait_status", "load_json5",
@@ -64,10 +65,8 @@ def start_router(tmp_path: Path, *args: str, host: str = "127.0.0.1", port: int,
                  env: dict[str, str] | None = None) -> RouterProc:
     """``flexstate router ARGS`` as a subprocess; returns once its port accepts connections."""
     log_path = tmp_path / f"router-{port}-{uuid.uuid4().hex[:6]}.log"
-    cmd = [sys.executable, "-m", "flexstate_service.router", *args]
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
+    proc = DaemonProcess(list(args), log_path, env=dict(os.environ, **(env or {})),
+                         module="flexstate_service.router").proc
     r = RouterProc(proc, host, port, log_path)
     t_end = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < t_end:
@@ -118,9 +117,6 @@ def start_daemon_with(tmp_path: Path, model_path: Path, zenoh_config: Path, *arg
     """``flexstate serve --zenoh-config FILE`` as a subprocess (not waited for: ask its status
     through the router with ``wait_status``)."""
     log_path = tmp_path / f"daemon-{cam}-{uuid.uuid4().hex[:6]}.log"
-    cmd = [sys.executable, "-m", "flexstate_service.serve", "--model", str(model_path), "--cam", cam,
-           "--prefix", prefix, "--zenoh-config", str(zenoh_config), *args]
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    return SecuredDaemon(proc, Keys(prefix, cam), log_path)
+    proc = DaemonProcess(["--model", str(model_path), "--cam", cam, "--prefix", prefix,
+                          "--zenoh-config", str(zenoh_config), *args], log_path)
+    return SecuredDaemon(proc.proc, Keys(prefix, cam), log_path)
