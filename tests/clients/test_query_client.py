@@ -10,8 +10,7 @@ import sys
 import numpy as np
 import pytest
 import zenoh
-from daemon_helpers import Collector, DaemonProc, send_sequence
-from standin_daemon import free_endpoint, peer_config
+from daemon_helpers import Collector, DaemonProc, free_endpoint, peer_config, send_sequence
 
 from flexstate.persist import load_model
 from flexstate_clients import wire

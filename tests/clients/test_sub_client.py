@@ -1,16 +1,14 @@
-"""``flexstate sub``: the live view of beliefs and decisions, text and JSON lines. Against the
-real daemon (tiny model) where the test can say what it must show; the text view's bars are
-checked against the stand-in, whose posteriors are known frame by frame."""
+"""``flexstate sub``: the live view of beliefs and decisions, text and JSON lines, against the
+real daemon (tiny model): what the view shows is checked against what the daemon published,
+as a subscriber of the test's own received it."""
 
 from __future__ import annotations
 
 import json
+import re
 import threading
 
-import numpy as np
-import zenoh
-from daemon_helpers import Collector, DaemonProc, send_sequence
-from standin_daemon import StandInDaemon, peer_config, send_episode, wait_until
+from daemon_helpers import Collector, DaemonProc, send_sequence, wait_until
 
 from flexstate_clients import wire
 from flexstate_service.cli import main
@@ -24,17 +22,16 @@ def _run_sub(argv: list[str]) -> tuple[threading.Thread, list[int]]:
     return t, rc
 
 
-def _frames(values: list[int]) -> np.ndarray:
-    return np.stack([np.full((6, 10), v, np.uint8) for v in values])
-
-
-def _sub_is_listening(session, daemon: DaemonProc) -> None:
-    """Wait until the view's belief subscriber is known on the daemon's side of the link (no
-    other belief subscriber in ``session`` yet: the probe would match it)."""
-    probe = session.declare_publisher(daemon.keys.belief)
+def _sub_is_listening(session, daemon: DaemonProc, key: str | None = None) -> None:
+    """Wait until the view's subscriber of ``key`` (beliefs) is known on the daemon's side of
+    the link (no other subscriber of it in ``session`` yet: the probe would match it)."""
+    probe = session.declare_publisher(key or daemon.keys.belief)
     wait_until(lambda: probe.matching_status.matching, timeout=20, what="the view's subscriber")
     probe.undeclare()
     daemon.status(session)   # and the daemon's subscribers known on ours before frames go
+
+
+_ANSI = re.compile(r"\033\[[0-9;]*m")
 
 
 def test_json_lines_carry_every_belief_and_both_decisions(daemon: DaemonProc, capsys) -> None:
@@ -62,38 +59,56 @@ def test_json_lines_carry_every_belief_and_both_decisions(daemon: DaemonProc, ca
     assert decisions == [{"topic": "decision", **d} for d in col.decisions]
 
 
-def test_text_view_draws_bars_and_highlights_decisions(standin: StandInDaemon, capsys) -> None:
-    t, rc = _run_sub(["-e", standin.endpoint, "--max-rate", "0", "--count", "2", "--color",
-                      "--duration", "20"])
-    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
-    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
-        send_episode(cam, standin.keys, "ep-text", _frames([255, 0, 0, 0, 0, 0]), label="fold_fail")
-        t.join(20)
+def test_text_view_draws_bars_and_highlights_decisions(daemon: DaemonProc, capsys) -> None:
+    t, rc = _run_sub(["-e", daemon.endpoint, "--prefix", daemon.prefix, "--max-rate", "0", "--count", "2",
+                      "--color", "--duration", "30"])
+    col = Collector()
+    with daemon.session() as s:
+        _sub_is_listening(s, daemon)
+        subs = col.subscribe(s, daemon.keys)
+        daemon.status(s)
+        send_sequence(s, daemon.keys, ellipse_sequence("heighten", 24, seed=502), "ep-text", label="widen")
+        t.join(30)
+        assert col.wait_final("ep-text") is not None
+        for sub in subs:
+            sub.undeclare()
     assert rc == [0]
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
+    beliefs = col.beliefs_of("ep-text")
     belief_lines = [x for x in lines if "ep-text frame " in x]
-    assert len(belief_lines) == 6
-    assert "fold_ok ██████████ 1.00" in belief_lines[0]
-    assert "fold_fail ██████████ 1.00" in belief_lines[-1]
+    assert len(belief_lines) == len(beliefs) == 12          # 24 frames at stride 2
+    # Each line: every action's posterior as a 10-cell bar of eighths and as a number.
+    for line, b in zip(belief_lines, beliefs, strict=True):
+        plain = _ANSI.sub("", line)
+        assert f"frame {b['frame']:>6}" in plain
+        for name, p in zip(b["actions"], b["posterior"], strict=True):
+            drawn, shown = re.search(rf"{name} (\S+) (\d\.\d\d)", plain).groups()
+            assert len(drawn) == 10 and drawn.count("█") == round(p * 80) // 8, (line, p)
+            assert shown == f"{p:4.2f}"
+        best = b["actions"][max(range(len(b["posterior"])), key=b["posterior"].__getitem__)]
+        assert re.search(rf"\033\[1m{best} ", line)            # the most probable in bold
+    assert "heighten ██████████ 1.00" in belief_lines[-1]     # the episode ends sure of it
     decision_lines = [x for x in lines if "decision" in x]
     assert len(decision_lines) == 2
     assert "EARLY decision" in decision_lines[0] and "FINAL decision" in decision_lines[1]
     assert all("\033[1;30;43m" in x for x in decision_lines)   # highlighted
-    assert all("label fold_fail" in x for x in decision_lines)
-    assert "6 beliefs, 2 decisions" in captured.err
+    assert all("label widen" in x and "wrong" in x for x in decision_lines)
+    assert f"{len(beliefs)} beliefs, 2 decisions" in captured.err
 
 
-def test_text_view_throttles_beliefs_but_never_decisions(standin: StandInDaemon, capsys) -> None:
-    t, rc = _run_sub(["-e", standin.endpoint, "--max-rate", "1", "--count", "2", "--no-color",
-                      "--duration", "20"])
-    wait_until(lambda: standin.belief_pub.matching_status.matching, what="the view's subscriber")
-    with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
-        send_episode(cam, standin.keys, "ep-fast", _frames([100] * 40))
-        t.join(20)
+def test_text_view_throttles_beliefs_but_never_decisions(daemon: DaemonProc, capsys) -> None:
+    t, rc = _run_sub(["-e", daemon.endpoint, "--prefix", daemon.prefix, "--max-rate", "1", "--count", "2",
+                      "--no-color", "--duration", "30"])
+    with daemon.session() as s:
+        _sub_is_listening(s, daemon)
+        send_sequence(s, daemon.keys, ellipse_sequence("widen", 80, seed=503), "ep-fast")
+        t.join(30)
+        published = daemon.status(s)["counters"]["published"]
     assert rc == [0]
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
+    assert published == 40
     assert len([x for x in lines if "ep-fast frame " in x]) < 5     # 40 beliefs in well under 1 s
     assert len([x for x in lines if "decision" in x]) == 2
     assert "40 beliefs, 2 decisions" in captured.err
@@ -156,10 +171,9 @@ def test_a_belief_with_a_bytes_key_is_skipped_not_fatal(daemon: DaemonProc, caps
     assert [m["seq"] for m in shown if m["topic"] == "belief"][:3] == [0, 2, 4]
 
 
-def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(standin: StandInDaemon) -> None:
-    """The README's minimal subscriber, as written (aimed at the stand-in): it prints a
+def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(daemon: DaemonProc) -> None:
+    """The README's minimal subscriber, as written (aimed at the daemon): it prints a
     decision, and Ctrl-C ends it with exit 0, no traceback (it ended in KeyboardInterrupt)."""
-    import re
     import signal
     import subprocess
     import sys
@@ -168,21 +182,18 @@ def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(standin: StandInDa
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     tail = readme[readme.index("A minimal subscriber of your own"):]
     code = re.search(r"```python\n(.*?)```", tail, re.S).group(1)
-    assert code.count("tcp/127.0.0.1:7447") == 1
-    code = code.replace("tcp/127.0.0.1:7447", standin.endpoint)
+    assert code.count("tcp/127.0.0.1:7447") == 1 and code.count('"flexstate", "cam0"') == 1
+    code = code.replace("tcp/127.0.0.1:7447", daemon.endpoint).replace('"flexstate", "cam0"',
+                                                                        f'"{daemon.prefix}", "cam0"')
     proc = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        wait_until(lambda: standin.decision_pub is not None and proc.poll() is None, what="the example")
-        first = ""
-        with zenoh.open(peer_config(connect=standin.endpoint)) as cam:
-            for i in range(20):                       # until the example (still starting) sees one
-                send_episode(cam, standin.keys, f"ep-readme-{i}", _frames([200] * 6), label="fold_ok")
-                wait_until(lambda n=2 * (i + 1): standin.counters["decisions"] >= n, what="the decisions")
-                first = proc.stdout.readline() if _readable(proc) else ""
-                if first:
-                    break
-        assert first.startswith("ep-readme-"), proc.stderr.read() if proc.poll() is not None else first
+        with daemon.session() as s:
+            # Its subscriber known here, so the decisions reach it: then one episode does.
+            _sub_is_listening(s, daemon, daemon.keys.decision)
+            send_sequence(s, daemon.keys, ellipse_sequence("widen", 24, seed=504), "ep-readme", label="widen")
+            first = proc.stdout.readline() if _readable(proc, 20) else ""
+        assert first.startswith("ep-readme "), proc.stderr.read() if proc.poll() is not None else first
         proc.send_signal(signal.SIGINT)
         assert proc.wait(20) == 0
         assert "Traceback" not in proc.stderr.read()

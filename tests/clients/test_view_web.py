@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from standin_daemon import peer_config
+from daemon_helpers import peer_config
 
 from flexstate.config import FeatureConfig
 from flexstate_clients import view, wire
