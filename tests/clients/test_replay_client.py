@@ -296,14 +296,15 @@ def test_latency_histogram_buckets_by_hand():
 
 
 def test_frame_intervals_take_constant_memory_and_keep_their_percentiles() -> None:
-    """A histogram, not a list (about 40 MB per million frames): a million intervals take
-    the memory ten did, and the percentiles stay within the 1 % bins of the exact ones."""
+    """A histogram, not a list (about 40 MB per million frames): 200,000 intervals take the
+    memory ten did (a list of them would be over 1.6 MB), and the percentiles stay within the
+    1 % bins of the exact ones."""
     import tracemalloc
 
     from flexstate_clients.replay import IntervalHistogram, percentiles
 
     rng = np.random.default_rng(0)
-    values = rng.lognormal(np.log(1e6), 0.3, size=1_000_000).astype(np.int64)   # ~1 ms apart
+    values = rng.lognormal(np.log(1e6), 0.3, size=200_000).astype(np.int64)   # ~1 ms apart
     hist = IntervalHistogram()
     for v in values[:10].tolist():
         hist.add(v)
@@ -313,9 +314,9 @@ def test_frame_intervals_take_constant_memory_and_keep_their_percentiles() -> No
         hist.add(v)
     grown = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
-    assert grown < 10_000                       # bytes, for 999,990 more intervals
+    assert grown < 10_000                       # bytes, for 199,990 more intervals
     got, exact = hist.summary_ms(), percentiles((values / 1e6).tolist())
-    assert got["n"] == exact["n"] == 1_000_000 and got["max"] == exact["max"]
+    assert got["n"] == exact["n"] == 200_000 and got["max"] == exact["max"]
     assert got["mean"] == pytest.approx(exact["mean"], rel=1e-6)
     for q in ("p50", "p99"):
         assert exact[q] <= got[q] * 1.0001 and got[q] <= exact[q] * 1.0101

@@ -76,7 +76,7 @@ def test_huge_attachments_do_not_freeze_the_pipeline_or_delay_sigterm(daemon_fac
         d.status(s)
         flood = _flooder(d, "huge", n=30_000_000)   # 30 MB attachments
         try:
-            time.sleep(0.5)
+            d.wait_status(s, lambda st: st["counters"]["bad"] > 0)   # the flood reaches the daemon
             # A 100 Hz camera beside the flood: every frame is scored while it goes on.
             send_sequence(s, d.keys, frames, "cam", label="widen", period_s=0.01)
             final = col.wait_final("cam", timeout=10)
@@ -109,7 +109,7 @@ def test_a_flood_of_tiny_frames_does_not_crowd_out_the_camera(daemon_factory) ->
         # losing a camera frame (at 80k/s it lost 1 in 100; before the size check 23).
         flood = _flooder(d, "tiny", rate=30_000)
         try:
-            time.sleep(0.5)
+            d.wait_status(s, lambda st: st["counters"]["bad"] > 0)   # the flood reaches the daemon
             send_sequence(s, d.keys, frames, "cam", label="heighten", period_s=0.01)
             final = col.wait_final("cam", timeout=10)
             st = d.status(s)

@@ -90,7 +90,7 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
     import sys
     import threading
 
-    from daemon_helpers import send_sequence
+    from daemon_helpers import send_sequence, wait_until
 
     code = _aimed_at(_python_block("A minimal subscriber of your own"), daemon)
     # The example loops over the subscriber for ever: a process of its own, stopped at the end.
@@ -100,14 +100,22 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
     threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
     try:
         with daemon.session() as s:
+            # The example's subscriber known on this side of the link (a probe matches it) ...
+            probe = s.declare_publisher(daemon.keys.decision)
+            wait_until(lambda: probe.matching_status.matching or proc.poll() is not None, 30,
+                       "the example's subscriber")
+            probe.undeclare()
             daemon.status(s)
-            t_end = time.monotonic() + 20
-            while time.monotonic() < t_end and not any(" None " not in x for x in lines) \
-                    and proc.poll() is None:
-                # Episodes until one decision reaches the example (it may still be starting).
+            for _ in range(3):
+                # ... then an episode's decisions reach it (another episode if they did not).
                 send_sequence(s, daemon.keys, ellipse_sequence("heighten", 30, seed=22),
                               f"sub-{time.time_ns()}", label="heighten")
-                time.sleep(0.5)
+                t_end = time.monotonic() + 10
+                while time.monotonic() < t_end and not any(" None " not in x for x in lines) \
+                        and proc.poll() is None:
+                    time.sleep(0.02)
+                if any(" None " not in x for x in lines) or proc.poll() is not None:
+                    break
     finally:
         proc.kill()
         proc.wait(10)
