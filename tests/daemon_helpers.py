@@ -39,7 +39,7 @@ from flexstate_clients.wire import Keys  # noqa: E402
 from flexstate_clients.zenoh_args import free_port  # noqa: E402
 from synth import ellipse_sequence  # noqa: E402
 
-__all__ = ["free_port", "free_endpoint", "client_conf", "peer_config", "wait_until", "DaemonProc", "start_daemon",
+__all__ = ["free_port", "free_endpoint", "client_conf", "peer_config", "wait_until", "interruptible", "DaemonProc", "start_daemon",
            "stop_process", "send_sequence", "Collector", "ACTIONS", "SHAPE", "TINY_CONFIG", "ellipse_sequence",
            "train_tiny_model"]
 
@@ -73,6 +73,13 @@ def wait_until(predicate: Callable[[], Any], timeout: float = 5.0, what: str = "
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.01)
+
+
+def interruptible() -> None:
+    """``preexec_fn`` for a child a test will Ctrl-C (SIGINT): the signal at its default, so
+    Python gives the child its KeyboardInterrupt, whatever this run inherited (a test run
+    started in the background of a shell ignores SIGINT, and so would its children)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def client_conf(endpoint: str) -> Any:

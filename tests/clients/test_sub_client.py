@@ -8,7 +8,7 @@ import json
 import re
 import threading
 
-from daemon_helpers import Collector, DaemonProc, send_sequence, wait_until
+from daemon_helpers import Collector, DaemonProc, interruptible, send_sequence, wait_until
 
 from flexstate_clients import wire
 from flexstate_service.cli import main
@@ -186,7 +186,7 @@ def test_the_readme_subscriber_example_ends_cleanly_on_ctrl_c(daemon: DaemonProc
     code = code.replace("tcp/127.0.0.1:7447", daemon.endpoint).replace('"flexstate", "cam0"',
                                                                         f'"{daemon.prefix}", "cam0"')
     proc = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=interruptible)
     try:
         with daemon.session() as s:
             # Its subscriber known here, so the decisions reach it: then one episode does.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import socket
@@ -11,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from daemon_helpers import interruptible
 
 from flexstate_clients.zenoh_args import free_port
 from synth import ellipse_sequence, write_video
@@ -76,7 +78,10 @@ def test_keep_running_serves_until_ctrl_c(tiny_model_path: Path, tmp_path: Path)
     demo = subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", "demo", "--model",
                              str(tiny_model_path), "--data", str(data.parent), "--endpoint",
                              f"tcp/127.0.0.1:{port}", "--keep-running", "--belief-rate", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # Ctrl-C-able whatever this run inherited; a group of its own, so a
+                            # demo that must be killed takes its daemon with it.
+                            preexec_fn=interruptible, process_group=0)
     try:
         lines = []
         for line in demo.stdout:  # until the demo says the daemon keeps serving
@@ -92,7 +97,7 @@ def test_keep_running_serves_until_ctrl_c(tiny_model_path: Path, tmp_path: Path)
         assert demo.wait(30) == 0
     finally:
         if demo.poll() is None:
-            demo.kill()
+            os.killpg(demo.pid, signal.SIGKILL)
             demo.wait(10)
     assert _nobody_listens(port)
 
