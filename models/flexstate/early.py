@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.classify import SequenceFeatures, fit_from_features
+from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
+from flexstate.classify import FlexModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.readout import clopper_pearson, velocity_features
@@ -271,7 +272,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             numbers: dict[str, list[np.ndarray]], features: Sequence[SequenceFeatures],
             frame_numbers: Sequence[np.ndarray], repeats: int = 20, train_per_class: int = 6,
             seed: int = 0, deadline_frame: int | None = None, deadline_fraction: float | None = None,
-            thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False,
+            thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False, backoff: bool = True,
             progress: Callable[[int], None] | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
@@ -280,6 +281,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     frame_numbers : source frame number of every processed frame of every sequence
     deadline_frame / deadline_fraction : "right by the deadline" = by that source frame / by
         that fraction of the sequence's source frames (at most one; neither: the end)
+    backoff : where a split's silhouette read-out gains no evidence, read its test sequences
+        with the paper's model final-only, as ``flexstate train`` does (flexstate.backoff)
     cut_training : cut the flex method's training sequences of each split to the shortest of
         them (a workaround: ``TimeReadout.fit`` fails on sequences of unequal length when one
         is shorter than its time axis, as on the static simulator; test sequences are not cut)
@@ -321,22 +324,21 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         cut = min(len(numbers[next(iter(numbers))][i]) for i in train) if cut_training else None
         flex = FlexMethodModel.fit_from_numbers({p: [s[i][:cut] for i in train] for p, s in numbers.items()},
                                                 y[train], fcfg, actions=actions)
-        estimates.append({"split": rep, "polarity": flex.polarity, **flex.meta.get("estimates", {})})
-        for i in test:
-            fn = np.asarray(frame_numbers[i])
-            trace, blocked, dec, fin = _run_flex(flex, numbers[flex.polarity][i], fn)
-            records["flex"].append(_record(rep, i, y[i], fin.action_index, dec, trace, blocked, fn))
         # paper, at its preset (R, Q)
         pcfg = paper_config.replace(seed=paper_config.seed + rep)
         paper = fit_from_features([features[i] for i in train], [labels[i] for i in train], pcfg,
                                   actions=actions)
-        for i in test:
-            res = paper.classify_features(features[i])
-            fn = np.asarray(features[i].frame_numbers)
-            d = res.decision
-            dec_t = None if d is None else int(np.flatnonzero(fn == d.frame)[0])
-            records["paper"].append(_record(rep, i, y[i], actions.index(res.action), d, res.trace,
-                                            np.zeros(len(fn), bool), fn, dec_t))
+        backed_off = backoff and carries_nothing(flex)
+        estimates.append({"split": rep, "polarity": flex.polarity, "backoff": backed_off,
+                          **flex.meta.get("estimates", {})})
+        if backed_off:      # what `flexstate train` serves then (flexstate.backoff)
+            records["flex"] += _paper_records(final_only(paper, BACKOFF_REASON), rep, test, y, features, actions)
+        else:
+            for i in test:
+                fn = np.asarray(frame_numbers[i])
+                trace, blocked, dec, fin = _run_flex(flex, numbers[flex.polarity][i], fn)
+                records["flex"].append(_record(rep, i, y[i], fin.action_index, dec, trace, blocked, fn))
+        records["paper"] += _paper_records(paper, rep, test, y, features, actions)
         if progress:
             progress(1)
     if deadline_frame is not None:
@@ -350,6 +352,10 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     flex_rule = (f"calibrated belief >= a threshold chosen per split by cross-validation for precision "
                  f"{flex_config.target_precision:.2f} (chosen: "
                  f"{_describe_thresholds(thr)}), held {flex_config.k} frames")
+    n_back = sum(bool(e.get("backoff")) for e in estimates)
+    if n_back:
+        flex_rule += (f"; backed off to the paper's HMM, final decisions only, on {n_back} of {repeats} splits "
+                      "(no time of the silhouette read-out gained evidence)")
     summaries = {
         "flex": summarise("flex", records["flex"], actions, k=flex_config.k, min_frames=flex_config.min_frames,
                           rule=flex_rule, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
@@ -367,8 +373,20 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                                       "n_components": paper_config.n_components,
                                       "n_keypoints": paper_config.features.n_keypoints,
                                       "n_shapemes": paper_config.n_shapemes},
-                            "seed": seed, "cut_training": cut_training},
+                            "seed": seed, "cut_training": cut_training, "backoff": backoff},
                       records=records)
+
+
+def _paper_records(paper: FlexModel, rep: int, test: Sequence[int], y: np.ndarray,
+                   features: Sequence[SequenceFeatures], actions: Sequence[str]) -> list[EpisodeRecord]:
+    out = []
+    for i in test:
+        res = paper.classify_features(features[i])
+        fn = np.asarray(features[i].frame_numbers)
+        d = res.decision
+        dec_t = None if d is None else int(np.flatnonzero(fn == d.frame)[0])
+        out.append(_record(rep, i, y[i], actions.index(res.action), d, res.trace, np.zeros(len(fn), bool), fn, dec_t))
+    return out
 
 
 def _describe_thresholds(thr: Sequence[float | None]) -> str:

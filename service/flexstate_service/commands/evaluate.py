@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--method flex: cut the flex method's training sequences of each split to the "
                         "shortest (a workaround: its read-out fails on unequal lengths, e.g. the static "
                         "simulator)")
+    p.add_argument("--no-backoff", action="store_true",
+                   help="flex: keep the silhouette read-out on splits where it gains no evidence "
+                        "(default: back off to the paper's HMM there, final decisions only, as train does)")
     p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     p.add_argument("--title", default=None, help="title of the markdown report")
 
@@ -155,7 +158,7 @@ def _run_flex(args: argparse.Namespace) -> int:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,
                     seed=pcfg.seed, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
-                    cut_training=args.cut_training, progress=bar.update)
+                    cut_training=args.cut_training, backoff=not args.no_backoff, progress=bar.update)
     c.meta["data"] = str(args.data)
     c.meta["preset"] = args.preset
     paths = write_comparison(c, args.out, title=args.title or f"flexstate's method beside the paper's on {args.data}")

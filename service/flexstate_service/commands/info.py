@@ -39,7 +39,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"  model   : stride={cfg['stride']} K={cfg['n_shapemes']} Q={cfg['n_components']} "
           f"R={cfg['n_states']} pseudo_count={cfg['pseudo_count']}")
     d = cfg["decision"]
-    print(f"  decision: posterior >= {d['threshold']} for {d['k']} frames, after {d['min_frames']}")
+    if meta.get("backoff"):
+        print(f"  back-off: trained as flex; {meta['backoff']}")
+        print("  decision: final only (no early decision)")
+    else:
+        print(f"  decision: posterior >= {d['threshold']} for {d['k']} frames, after {d['min_frames']}")
     _print_learning(header)
     for key in ("data", "counts", "n_frames", "n_shape_contexts", "frame_shape", "trained_at",
                 "train_accuracy", "train_seconds", "libraries"):

@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL",
                    help="model file to write (e.g. model.flexmodel)")
     add_model_flags(p)
+    p.add_argument("--no-backoff", action="store_true",
+                   help="flex: keep the silhouette read-out even where it gains no evidence out of fold "
+                        "(default: back off to the paper's shape HMM there, final decisions only)")
     p.add_argument("--json", action="store_true", help="print the training summary as JSON")
 
 
@@ -84,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _train_flex(args: argparse.Namespace, ds):
+    from flexstate.backoff import carries_nothing
     from flexstate.flexmethod import FlexMethodModel
     from flexstate_service.commands._common import flex_config_from_args, progress_bar
 
@@ -103,7 +107,40 @@ def _train_flex(args: argparse.Namespace, ds):
                 f"(95% CI {est['precision_low']:.2f}-{est['precision_high']:.2f}, {est['right']}/{est['n_fired']} "
                 f"out of fold), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
     lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule]
-    return model, {"estimates": est, "polarity": model.polarity, "_lines": lines}
+    summary = {"estimates": est, "polarity": model.polarity, "backoff": None}
+    if not args.no_backoff and carries_nothing(model):
+        paper, why = _backoff(args, ds, frames, meta)
+        if paper is None:
+            lines.append(f"back-off: not possible ({why}); the silhouette read-out answers, at 1/A throughout")
+        else:
+            model = paper
+            summary["backoff"] = model.meta["backoff"]
+            lines = [f"back-off: {model.meta['backoff']}",
+                     f"  (paper M={model.config.features.n_keypoints} K={model.config.n_shapemes} "
+                     f"R={model.config.n_states} Q={model.config.n_components}; --no-backoff keeps the "
+                     "silhouette read-out)"]
+    return model, {**summary, "_lines": lines}
+
+
+def _backoff(args: argparse.Namespace, ds, frames, meta: dict):
+    """The paper's shape HMM on the same frames, final decisions only (flexstate.backoff), or
+    (None, why) where the frames have too few edges for it."""
+    import numpy as np
+
+    from flexstate.backoff import BACKOFF_REASON, final_only
+    from flexstate.classify import extract_features, fit_from_features
+    from flexstate_service.commands._common import progress_bar
+
+    pcfg = config_from_args(args)
+    numbers = [np.arange(len(f)) * pcfg.stride for f in frames]
+    with progress_bar(len(frames), "shape contexts (back-off)") as bar:
+        feats = extract_features(frames, pcfg, frame_numbers=numbers, progress=bar.update)
+    n_valid = sum(int((~f.missing).sum()) for f in feats)
+    if n_valid * pcfg.features.n_keypoints < pcfg.n_shapemes or n_valid < max(pcfg.n_states, pcfg.n_components + 1):
+        return None, (f"only {n_valid} frames with at least {pcfg.features.min_edge_points} edge points "
+                      "for the paper's shape contexts")
+    paper = fit_from_features(feats, ds.labels(), pcfg, actions=ds.actions, meta=dict(meta))
+    return final_only(paper, BACKOFF_REASON), None
 
 
 def _train_paper(args: argparse.Namespace, ds):

@@ -1,0 +1,55 @@
+"""The flex method's back-off: when the silhouettes carry nothing, the shapes answer.
+
+The silhouette read-out (``flexstate.readout``) prices every time's evidence out of fold; where
+no time gains anything (every weight ``q_t`` is 0) its belief stays at 1/A for the whole
+episode and its final answer is a tie broken by the action's name. Then ``flexstate train``
+(method flex) fits the paper's shape HMM on the same episodes and serves that instead, with
+its final decision only: the paper's early rule (``p >= 0.9 for 5 frames``) was right 54-57 %
+of the time on the same data, so no early decision is made (abstaining is flex's answer
+when nothing it can measure says more).
+
+Measured (docs/results.md, "back-off"; 20 splits, final balanced accuracy): static simulator
+5 + 5 training 0.52 -> 0.57 (the back-off chosen on 9 of 20 splits; the paper alone 0.60),
+a new static draw 10 + 10 0.50 -> 0.56 (19 of 20; paper 0.56); the dev set and simulator v3
+never back off (0 of 20: 0.90 and 0.94 unchanged).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from flexstate.config import DecisionConfig
+
+if TYPE_CHECKING:
+    from flexstate.classify import FlexModel
+    from flexstate.flexmethod import FlexMethodModel
+
+__all__ = ["BACKOFF_REASON", "NEVER", "carries_nothing", "final_only"]
+
+NEVER = 2**31 - 1     # min_frames of a rule that never fires early
+BACKOFF_REASON = ("the silhouette read-out gained no evidence out of fold at any time; the paper's shape "
+                  "HMM answers, final decisions only")
+
+
+def carries_nothing(model: FlexMethodModel) -> bool:
+    """True when no time of the read-out gained evidence out of fold (every q_t is 0)."""
+    return not bool(np.any(np.asarray(model.readout.q_) > 0))
+
+
+def final_only(paper: FlexModel, reason: str) -> FlexModel:
+    """The paper model with its early rule switched off (final decisions only) and
+    ``meta["backoff"]`` saying why; ``paper`` is unchanged.
+
+    >>> NEVER > 10**9
+    True
+    """
+    from flexstate.classify import FlexModel
+
+    d = paper.config.decision
+    config = paper.config.replace(decision=DecisionConfig(threshold=1.0, k=d.k, min_frames=NEVER))
+    meta = {**paper.meta, "backoff": reason}
+    return FlexModel(config=config, actions=paper.actions, shapemes=paper.shapemes,
+                     state_space=paper.state_space, startprob=paper.startprob, transmat=paper.transmat,
+                     counts=paper.counts, meta=meta, training=paper.training)
