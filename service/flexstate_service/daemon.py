@@ -48,19 +48,13 @@ from flexstate.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
+from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.learning import Learner
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.preview import with_preview
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import (
-    CameraSource,
-    ControlInbox,
-    FileSource,
-    Ingest,
-    IngestCounters,
-    SourceStatus,
-)
+from flexstate_service.sources import CameraSource, FileSource, Source, SourceStatus
 
 __all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
 
@@ -153,7 +147,7 @@ class Daemon:
         self.t_start = time.monotonic()
         self.source_spec = cfg.source_spec
         self.source_status = SourceStatus(str(self.source_spec), state="running")
-        self.source: FileSource | CameraSource | None = None
+        self.source: Source | None = None
         self.sink: ZenohSink | None = None
         self.pipeline: Pipeline | None = None
         self.zenoh_effective: dict[str, Any] = {}   # set from the session's config (_zenoh_conf)

@@ -2,7 +2,7 @@
 
 One thread runs ``Pipeline.run_once`` in a loop. It walks the frames waiting in the ring in
 order and, for each: applies the episode events due before it (control messages by the
-sender's clock, see ``sources.ControlEvent``; frames that arrive while no episode is open wait
+sender's clock, see ``ingest.ControlEvent``; frames that arrive while no episode is open wait
 ``control_grace_s`` for a start still on its way), rejects a seq that
 does not increase (bad), counts it outside_episode when no episode is open, decimated when
 ``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
@@ -35,9 +35,9 @@ import numpy as np
 
 from flexstate.method import EpisodeReader, Method
 from flexstate_clients import wire
+from flexstate_service.ingest import ControlEvent, ControlInbox, IngestCounters
 from flexstate_service.logs import RateLimitedLog
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import ControlEvent, ControlInbox, IngestCounters
 
 __all__ = ["Sink", "PipelineCounters", "Episode", "Pipeline", "MotionDetector"]
 

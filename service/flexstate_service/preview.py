@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from flexstate_clients import wire
+from flexstate_service.ingest import Ingest, IngestCounters
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import Ingest, IngestCounters
 
 __all__ = ["PreviewEncoder", "PreviewTap", "PreviewIngest", "with_preview", "PREVIEW_SIDE", "JPEG_QUALITY",
            "pack_mask", "unpack_mask", "preview_features"]

@@ -1,272 +1,40 @@
-"""Frame sources and the producer side of the FrameRing.
+"""Frame sources: where frames come from when they do not come over Zenoh.
 
-- ``Ingest``: validates every frame where it enters (shape, dtype, wire metadata), counts it
-  (received, bad by reason) and pushes it into the ring. Frames of another shape or type than
-  the daemon's are rejected, never resized: a silent resize would feed the model a picture it
-  was not trained on.
-- ``ControlInbox``: episode start/end messages, validated, stamped with the ring position at
-  which they arrived, so the pipeline applies them in order with the frames around them.
-- ``FileSource`` (video file or frame folder, at its own rate, a multiple of it, or as fast
-  as the pipeline takes frames), ``CameraSource`` (OpenCV index or URL). Each runs in its
-  own thread; a failure is logged and retried with exponential back-off, never fatal. Zenoh
-  frames need no thread: the pipeline thread pulls them from the subscriber's channel and
-  calls ``Ingest.offer_wire`` (daemon.py).
+A ``Source`` (the small interface, after lerobot's ``cameras/camera.py``) reads frames from
+somewhere in a thread of its own and offers them to an ``Ingest`` (ingest.py: the checks
+and the counters), and the episodes it makes itself to a ``ControlInbox``: ``start()``,
+``join(timeout)``, ``status`` (what ``status.source`` reports) and ``finished`` (set once it
+has run out). An implementation writes ``run()``: read until ``stop`` is set or the source
+is exhausted, reporting each failure through ``_failed`` (logged, retried with exponential
+back-off, never fatal).
 
-Ring overflow: live sources (camera, Zenoh, a file at a real-time pace) drop the newest
-frame when the ring is full (counted in ``dropped``); a file read at ``pace="max"`` waits
-for space instead, since nothing is lost by reading a file later.
+- ``FileSource``: a video file or frame folder, at its own rate, a multiple of it, or as fast
+  as the pipeline takes frames (``pace="max"``: waits for ring space instead of dropping).
+- ``CameraSource``: an OpenCV camera (index or URL).
+
+Zenoh frames need no Source: the pipeline thread pulls them from the subscriber's channel
+(daemon.py).
 """
 
 from __future__ import annotations
 
+import abc
 import logging
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Sized
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flexstate_clients.wire import (
-    MAX_ATTACHMENT_BYTES,
-    WireError,
-    check_episode_msg,
-    check_frame_meta,
-)
+from flexstate_service.ingest import ControlInbox, Ingest
 from flexstate_service.logs import RateLimitedLog, event
-from flexstate_service.ring import FrameRing
 
-__all__ = ["MAX_ATTACHMENT_BYTES", "IngestCounters", "Ingest", "ControlEvent", "ControlInbox", "SourceStatus", "Backoff",
-           "FileSource", "CameraSource", "to_grey"]
+__all__ = ["Source", "SourceStatus", "Backoff", "FileSource", "CameraSource", "to_grey"]
 
 _rl = RateLimitedLog()
-
-# The pipeline's bound on a sender's clock (Pipeline control_max_wait_s): a frame that
-# arrived this long after an episode message comes after it whatever its stamp.
-CONTROL_MAX_WAIT_NS = 500_000_000
-
-
-@dataclass
-class IngestCounters:
-    """Producer-side counts (written by the one producer thread at a time)."""
-
-    received: int = 0
-    seq_gaps: int = 0      # Zenoh frames: seq numbers skipped within an episode (Ingest._count_seq)
-    bad: dict[str, int] = field(default_factory=dict)
-    control_rejected: int = 0
-    control_received: int = 0
-    # Not a count: the Ingest that counts ``seq_gaps`` into these counters, told by the
-    # ControlInbox sharing them of every episode message it takes in (seq_gaps are per episode).
-    seq_runs: Ingest | None = field(default=None, repr=False, compare=False)
-
-    def bad_total(self) -> int:
-        return sum(self.bad.values())
-
-
-class Ingest:
-    """The one door into the ring. Thread-safe for several producers (a source thread and
-    the pipeline thread pulling Zenoh frames could both offer), through a lock that is
-    uncontended when frames come from one source; the ring itself stays lock-free between
-    producer and consumer. ``clock`` stamps each frame's arrival: monotonic, since the waits
-    measured from it must not stall when the host's wall clock steps back."""
-
-    def __init__(self, ring: FrameRing, counters: IngestCounters,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
-        self.ring = ring
-        self.counters = counters
-        self.shape = ring.shape
-        self._frame_bytes = ring.shape[0] * ring.shape[1]   # uint8 pixels
-        self.clock = clock
-        self._lock = threading.Lock()
-        # seq_gaps, per run: the frames since the last episode start (a publisher may restart
-        # its numbering at every start). _recent: this run's frames of the last
-        # CONTROL_MAX_WAIT_NS (seq, t_capture_ns, arrival, gap counted, seq before).
-        self._last_wire_seq: int | None = None
-        self._run_episode: str | None = None    # the episode whose start began the run, open
-        self._run_t_ns: int | None = None       # its start's stamp
-        self._run_arrival = 0
-        self._prev_last_seq: int | None = None  # the run before, for its late frames
-        self._recent: deque[tuple[int, int, int, int, int | None]] = deque(maxlen=4096)
-        counters.seq_runs = self
-
-    def _bad(self, reason: str, **fields: Any) -> bool:
-        c = self.counters
-        c.bad[reason] = c.bad.get(reason, 0) + 1
-        _rl(logging.WARNING, "frame_rejected", reason, **fields)
-        return False
-
-    def offer_frame(self, frame: np.ndarray, seq: int, t_capture_ns: int,
-                    wait_while_full: threading.Event | None = None) -> bool:
-        """A decoded frame from a camera or file. With ``wait_while_full`` (a stop event) the
-        call waits for ring space until the event is set, instead of dropping."""
-        with self._lock:
-            self.counters.received += 1
-            if frame.dtype != np.uint8:
-                return self._bad("dtype", seq=seq, dtype=str(frame.dtype))
-            if frame.shape != self.shape:
-                return self._bad("shape", seq=seq, shape=list(frame.shape), expected=list(self.shape))
-            if wait_while_full is not None:
-                while self.ring.full() and not wait_while_full.is_set():
-                    time.sleep(0.0005)
-            return self.ring.try_push(frame, seq, t_capture_ns, self.clock())
-
-    def offer_wire(self, payload: Sized, attachment: Sized | None) -> bool:
-        """A frame sample from Zenoh: raw pixels + msgpack metadata (wire.check_frame_meta).
-
-        ``payload`` and ``attachment`` are bytes or ``zenoh.ZBytes`` (anything with ``len``
-        and ``to_bytes``): sizes are checked first, on the sample as it came, and only what
-        can be a frame of this camera is copied and decoded. A payload of another size than
-        H*W is no frame of ours, and an attachment over ``MAX_ATTACHMENT_BYTES`` is no frame
-        metadata: decoding a 60 MB msgpack attachment first held the GIL for seconds and
-        froze the pipeline (issue 12)."""
-        t_rx = self.clock()
-        with self._lock:
-            self.counters.received += 1
-            n = len(payload)
-            if n == 0:
-                return self._bad("empty", bytes=0)
-            if n != self._frame_bytes:
-                return self._bad("size", bytes=n, expected=self._frame_bytes)
-            if attachment is not None and len(attachment) > MAX_ATTACHMENT_BYTES:
-                return self._bad("attachment_size", bytes=len(attachment), limit=MAX_ATTACHMENT_BYTES)
-            if not isinstance(payload, bytes | bytearray | memoryview):
-                payload = payload.to_bytes()  # type: ignore[attr-defined]
-            if attachment is not None and not isinstance(attachment, bytes | bytearray | memoryview):
-                attachment = attachment.to_bytes()  # type: ignore[attr-defined]
-            try:
-                meta = check_frame_meta(attachment, n)  # type: ignore[arg-type]
-            except WireError as exc:
-                return self._bad("wire", error=str(exc))
-            seq = meta["seq"]
-            if tuple(meta["shape"]) != self.shape:
-                return self._bad("shape", seq=seq, shape=meta["shape"], expected=list(self.shape))
-            # Counted once the frame passed every check (a rejected frame's seq says nothing),
-            # before the push (a frame dropped on a full ring reached us: no hole).
-            self._count_seq(seq, meta["t_capture_ns"], t_rx)
-            return self.ring.try_push_bytes(payload, seq, meta["t_capture_ns"], t_rx)  # type: ignore[arg-type]
-
-    def _count_seq(self, seq: int, t: int, t_rx: int) -> None:
-        """Frames that never got here (lost by the sender, on the way, or in Zenoh's queue
-        when the pipeline stalled) show as holes in the sender's numbering, counted per run:
-        the frames after one episode start, ordered with it as the pipeline does (by the
-        sender's clock, bounded by arrival), since a publisher may restart its numbering at
-        every start. Within a run only a seq above the last counts; one that is not (a
-        duplicate, out of order, a numbering restarted without a start) is a frame the
-        pipeline rejects (``seq``) and moves nothing. A start that arrives after frames
-        stamped after it (Zenoh does not order the two keys) takes their holes back: they
-        were counted against the run before."""
-        if (self._run_t_ns is not None and t < self._run_t_ns
-                and t_rx - self._run_arrival < CONTROL_MAX_WAIT_NS):
-            prev = self._prev_last_seq          # a late frame of the run before the start
-            if prev is None or seq > prev:
-                self.counters.seq_gaps += 0 if prev is None else seq - prev - 1
-                self._prev_last_seq = seq
-            return
-        last = self._last_wire_seq
-        if last is None or seq > last:
-            gap = 0 if last is None else seq - last - 1
-            self.counters.seq_gaps += gap
-            self._last_wire_seq = seq
-            recent = self._recent
-            while recent and t_rx - recent[0][2] >= CONTROL_MAX_WAIT_NS:
-                recent.popleft()
-            recent.append((seq, t, t_rx, gap, last))
-
-    def episode_mark(self, kind: str, episode: str, t_ns: int | None, arrival: int) -> None:
-        """An episode message ControlInbox took in (its thread)."""
-        with self._lock:
-            self._mark(kind, episode, t_ns, arrival)
-
-    def _mark(self, kind: str, episode: str, t_ns: int | None, arrival: int) -> None:
-        """A start begins a new run (unless the pipeline will refuse it: the open episode's
-        start again, not stamped later)."""
-        if kind == "end":
-            if episode == self._run_episode:
-                self._run_episode = None
-            return
-        if episode == self._run_episode and (t_ns is None or self._run_t_ns is None or t_ns <= self._run_t_ns):
-            return
-        # This run's frames that arrived shortly before the start but are stamped after it
-        # are the new run's first frames.
-        moved, kept = [], []
-        for r in self._recent if t_ns is not None else ():
-            (moved if r[1] >= t_ns and arrival - r[2] < CONTROL_MAX_WAIT_NS else kept).append(r)
-        self.counters.seq_gaps -= sum(r[3] for r in moved)
-        self._prev_last_seq = (kept[-1][0] if kept else moved[0][4]) if moved else self._last_wire_seq
-        self._recent.clear()
-        self._last_wire_seq = None
-        self._run_episode, self._run_t_ns, self._run_arrival = episode, t_ns, arrival
-        for seq, t, t_rx, _gap, _before in moved:
-            last = self._last_wire_seq
-            gap = 0 if last is None else seq - last - 1
-            self.counters.seq_gaps += gap
-            self._last_wire_seq = seq
-            self._recent.append((seq, t, t_rx, gap, last))
-
-
-@dataclass(frozen=True)
-class ControlEvent:
-    """An episode start/end waiting to be applied between two frames.
-
-    With ``t_ns`` (a control message's send time) it applies before the first frame captured
-    at or after ``t_ns``: Zenoh does not keep the order between samples of different keys
-    (measured here: an ``end`` put after 40 frames is delivered before some of them), so the
-    sender's clock, shared by its frames and its control messages, orders them. Without
-    ``t_ns`` (events a source makes itself) it applies before ring index ``position``.
-    """
-
-    position: int          # ring write count when the event arrived
-    kind: str              # "start" | "end"
-    episode: str
-    label: str | None = None
-    origin: str = "control"  # "control" (a message), "source" (a file pass / camera stream)
-    t_ns: int | None = None
-    arrival_ns: int = 0      # time.monotonic_ns() on arrival (waits; compared with frames' arrivals)
-
-
-class ControlInbox:
-    """Bounded FIFO of episode events, written by the control callback (or a source), read
-    by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
-
-    def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
-        self.ring = ring
-        self.counters = counters
-        self.capacity = capacity
-        self.clock = clock   # arrival stamps, on the same monotonic clock as Ingest's
-        self.events: deque[ControlEvent] = deque()
-
-    def offer_wire(self, payload: bytes) -> bool:
-        self.counters.control_received += 1
-        try:
-            msg = check_episode_msg(payload)
-        except WireError as exc:
-            return self.reject("invalid", error=str(exc))
-        t_ns = msg.get("t_ns")
-        t_ns = t_ns if isinstance(t_ns, int) and not isinstance(t_ns, bool) else None
-        arrival = self.clock()
-        if not self.offer(msg["kind"], msg["episode"], msg.get("label"), t_ns=t_ns, arrival_ns=arrival):
-            return False
-        runs = self.counters.seq_runs   # Ingest's seq_gaps: the Zenoh frames' runs begin at starts
-        if runs is not None:
-            runs.episode_mark(msg["kind"], msg["episode"], t_ns, arrival)
-        return True
-
-    def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control",
-              t_ns: int | None = None, arrival_ns: int | None = None) -> bool:
-        if len(self.events) >= self.capacity:
-            return self.reject("inbox_full", episode=episode)
-        self.events.append(ControlEvent(self.ring.write_count, kind, episode, label, origin, t_ns,
-                                        self.clock() if arrival_ns is None else arrival_ns))
-        return True
-
-    def reject(self, reason: str, **fields: Any) -> bool:
-        self.counters.control_rejected += 1
-        _rl(logging.WARNING, "control_rejected", reason, **fields)
-        return False
 
 
 class Backoff:
@@ -312,8 +80,11 @@ def to_grey(img: np.ndarray) -> np.ndarray:
     return img
 
 
-class _SourceThread:
-    """A source running in a daemon thread until ``stop`` is set or it runs out."""
+class Source(abc.ABC):
+    """A source running in a daemon thread until ``stop`` is set or it runs out.
+
+    The daemon uses ``start``, ``join``, ``status`` and ``finished``; a new source writes
+    ``run`` (and names itself in ``config.parse_source`` and ``Daemon._start_source``)."""
 
     def __init__(self, spec: str, ingest: Ingest, inbox: ControlInbox, stop: threading.Event, *,
                  retry_initial_s: float = 0.5, retry_max_s: float = 10.0) -> None:
@@ -339,8 +110,10 @@ class _SourceThread:
                 self.status.state = "stopped"
             self.finished.set()
 
+    @abc.abstractmethod
     def run(self) -> None:
-        raise NotImplementedError
+        """Offer frames to ``self.ingest`` until ``self.stop`` is set or the source runs
+        out; a failure goes to ``_failed`` (back-off) and the reading goes on."""
 
     def _failed(self, error: str) -> None:
         """Report a failure and wait out the back-off (returns early on stop)."""
@@ -353,7 +126,7 @@ class _SourceThread:
         self.stop.wait(delay)
 
 
-class FileSource(_SourceThread):
+class FileSource(Source):
     """Frames of a video file or frame folder, ``loop`` passes (0 = forever).
 
     Frame numbers (seq) count the file's frames: pass p, frame i -> p * n_frames + i, so
@@ -429,7 +202,7 @@ class FileSource(_SourceThread):
             event(logging.INFO, "source_done", source=self.status.spec, passes=p, frames=self.status.frames)
 
 
-class CameraSource(_SourceThread):
+class CameraSource(Source):
     """An OpenCV camera (``cv2.VideoCapture(index_or_url)``), reopened with back-off when it
     fails to open or stops delivering frames. ``capture_factory`` stands in for
     ``cv2.VideoCapture`` (tests feed it from a video file: a camera is hardware).
@@ -483,4 +256,3 @@ class CameraSource(_SourceThread):
             if not self.stop.is_set():
                 self._failed(f"camera {self.target!r} stopped delivering frames")
         # The stream episode, if any, is closed by the pipeline at shutdown.
-

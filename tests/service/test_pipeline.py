@@ -11,9 +11,9 @@ import pytest
 from synthetic import SHAPE, train_tiny_flex_model, train_tiny_model
 
 from flexstate_clients import wire
+from flexstate_service.ingest import ControlInbox, IngestCounters
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import ControlInbox, IngestCounters
 from synth import ellipse_sequence
 
 
@@ -318,7 +318,7 @@ def advance(ms):
 
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import ControlInbox, Ingest, IngestCounters
+from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 
 class Sink:
     beliefs = []

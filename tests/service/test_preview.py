@@ -16,6 +16,7 @@ from flexstate.features import frame_key_points
 from flexstate.method import episode_overlay
 from flexstate_clients import wire
 from flexstate_clients.zenoh_args import free_port, zenoh_config
+from flexstate_service.ingest import Ingest, IngestCounters
 from flexstate_service.preview import (
     PreviewEncoder,
     PreviewIngest,
@@ -25,7 +26,6 @@ from flexstate_service.preview import (
     with_preview,
 )
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import Ingest, IngestCounters
 
 CFG = FeatureConfig(n_keypoints=64, min_edge_points=16)
 

@@ -14,15 +14,9 @@ import numpy as np
 from synthetic import SHAPE
 
 from flexstate_clients import wire
+from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import (
-    Backoff,
-    CameraSource,
-    ControlInbox,
-    FileSource,
-    Ingest,
-    IngestCounters,
-)
+from flexstate_service.sources import Backoff, CameraSource, FileSource
 from synth import ellipse_sequence, write_video
 
 

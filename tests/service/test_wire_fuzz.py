@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from synthetic import SHAPE
 
 from flexstate_clients.record import Recorder
+from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import ControlInbox, Ingest, IngestCounters
 
 H, W = SHAPE
 scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**63), max_value=2**64 - 1),
