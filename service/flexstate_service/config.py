@@ -4,7 +4,7 @@ TOML layout (every key optional; names as the fields below)::
 
     model = "models/dynamic.flexmodel"
     source = "zenoh"            # or "camera:0", "camera:rtsp://...", "file:clip.avi"
-    cam = "cam0"
+    cam = "cam0"               # or several served by one process: ["cam0", "cam1"] or "cam0,cam1"
     stride = 3
     episodes = "control"        # "control" | "source" | "motion"
 
@@ -91,6 +91,7 @@ def parse_shape(value: str | list[int] | tuple[int, ...] | None) -> tuple[int, i
     return (int(value[0]), int(value[1]))
 
 
+MAX_CAMS = 64               # cameras in one process: each has its ring (ring_capacity frames)
 MAX_RING_CAPACITY = 65_536   # 4 GiB of 256x256 frames: more is a typo, not a plan
 
 
@@ -116,7 +117,7 @@ class ServiceConfig:
 
     model: str | None = None            # None: the shipped default (flexstate.zoo)
     source: str = "zenoh"
-    cam: str = DEFAULT_CAM
+    cam: str = DEFAULT_CAM              # one camera id, or several: "cam0,cam1" (a TOML list becomes this)
     prefix: str = DEFAULT_PREFIX
     stride: int | None = None           # None: the model's training stride
     batch: int = 8                      # B: most frames per feature-extraction call (see README)
@@ -160,11 +161,24 @@ class ServiceConfig:
         # down) passed here before and failed in the middle of serving (issue 12).
         for name, test, what in _FIELD_TYPES:
             check(test(getattr(self, name)), name, what)
-        parse_source(self.source)  # a bad --source fails here, not when the daemon starts
+        spec = parse_source(self.source)  # a bad --source fails here, not when the daemon starts
+        cams = self.cam if isinstance(self.cam, str) else ",".join(self.cam)
+        object.__setattr__(self, "cam", cams)
+        names = cams.split(",")
         try:
-            Keys(self.prefix, self.cam)
+            for name in names:
+                Keys(self.prefix, name)
         except WireError as exc:
-            raise ConfigError(str(exc)) from None
+            raise ConfigError(str(exc) if len(names) == 1 else f"cam={cams!r}: {exc}") from None
+        check(len(set(names)) == len(names), "cam", "names a camera twice")
+        check(len(names) <= MAX_CAMS, "cam", f"at most {MAX_CAMS} cameras in one process")
+        if len(names) > 1:
+            # One file or OpenCV camera is one camera; several come over Zenoh.
+            check(spec.kind == "zenoh", "cam", f"several cameras need source 'zenoh' (source={self.source!r} "
+                  "is one camera): run one daemon per file or OpenCV camera")
+            # One model in memory, learnt from one camera's outcomes: not designed yet.
+            check(not (self.learn or self.learn_to is not None), "cam",
+                  "on-line learning (learn, learn_to) serves one camera: run one daemon per camera to learn")
         check(self.stride is None or (isinstance(self.stride, int) and self.stride >= 1), "stride", "must be >= 1")
         check(1 <= self.batch <= 4096, "batch", "must be in 1..4096")
         check(1 <= self.ring_capacity <= MAX_RING_CAPACITY, "ring_capacity", f"must be in 1..{MAX_RING_CAPACITY}")
@@ -207,6 +221,11 @@ class ServiceConfig:
                 if isinstance(v, str) or not all(isinstance(e, str) for e in v):
                     raise ConfigError(f"{name}={v!r}: must be a list of endpoint strings")
                 object.__setattr__(self, name, tuple(v))
+
+    @property
+    def cams(self) -> tuple[str, ...]:
+        """The camera ids this process serves (``cam`` split at its commas)."""
+        return tuple(self.cam.split(","))
 
     @property
     def source_spec(self) -> SourceSpec:
@@ -256,7 +275,8 @@ _INT, _NUM, _STR = "must be an integer", "must be a finite number", "must be a n
 _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("model", _optional(_is_str), _STR),
     ("source", _is_str, _STR),
-    ("cam", _is_str, _STR),
+    ("cam", lambda x: _is_str(x) or (isinstance(x, list | tuple) and len(x) > 0 and all(map(_is_str, x))),
+     "must be a camera id, ids separated by commas, or a non-empty list of ids"),
     ("prefix", _is_str, _STR),
     ("stride", _optional(_is_int), _INT),
     ("batch", _is_int, _INT),

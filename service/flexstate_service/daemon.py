@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.errors import ConfigError, FlexstateError
+from flexstate.errors import FlexstateError
 from flexstate.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
@@ -56,7 +56,7 @@ from flexstate_service.preview import with_preview
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import CameraSource, FileSource, Source, SourceStatus
 
-__all__ = ["ZenohSink", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
+__all__ = ["ZenohSink", "ServedCamera", "Daemon", "zenoh_message", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
@@ -125,33 +125,50 @@ class ZenohSink:
             pub.undeclare()
 
 
+class ServedCamera:
+    """What one camera has in the daemon: its keys, ring, ingest and control inbox, counters,
+    preview tap, and (once the session is open) its sink, pipeline, frame subscriber and
+    Zenoh entities. The model, the warm-up and the session are the daemon's, shared."""
+
+    def __init__(self, cfg: ServiceConfig, cam: str, model: Method, frame_shape: tuple[int, int]) -> None:
+        self.cam = cam
+        self.keys = Keys(cfg.prefix, cam)
+        self.ring = FrameRing(cfg.ring_capacity, frame_shape)
+        self.ingest_counters = IngestCounters()
+        ingest = Ingest(self.ring, self.ingest_counters)
+        # The live view's frames: a tap on the ingest, encoded on a thread of its own (preview.py).
+        self.ingest, self.preview = with_preview(ingest, model, cam, cfg.preview_hz)
+        self.inbox = ControlInbox(self.ring, self.ingest_counters)
+        self.source_status = SourceStatus(str(cfg.source_spec), state="running")
+        self.sink: ZenohSink | None = None
+        self.pipeline: Pipeline | None = None
+        self.frames_sub: Any = None
+        self.entities: list[Any] = []
+
+
 class Daemon:
-    """``flexstate serve``: build everything from a ServiceConfig and a loaded model."""
+    """``flexstate serve``: build everything from a ServiceConfig and a loaded model; ``run``
+    it with a ready ``zenoh.Config``. One ``ServedCamera`` per camera id in ``cfg.cams``."""
+
+    # One pipeline thread for every camera, round-robin (the default: docs/performance.md,
+    # "Many cameras"); True gives each camera a pipeline thread of its own, for measuring.
+    thread_per_camera = False
 
     def __init__(self, cfg: ServiceConfig, model: Method, model_path: str | Path) -> None:
         self.cfg = cfg
         self.model = model
         self.model_path = str(model_path)
-        self.keys = Keys(cfg.prefix, cfg.cam)
         shape = cfg.frame_shape or tuple(model.meta.get("frame_shape") or DEFAULT_FRAME_SHAPE)
         self.frame_shape = (int(shape[0]), int(shape[1]))
         self.stride = cfg.stride or model.stride
         self.seed = cfg.seed if cfg.seed is not None else model.seed
-        self.ring = FrameRing(cfg.ring_capacity, self.frame_shape)
-        self.ingest_counters = IngestCounters()
-        self.ingest = Ingest(self.ring, self.ingest_counters)
-        # The live view's frames: a tap on the ingest, encoded on a thread of its own (preview.py).
-        self.ingest, self.preview = with_preview(self.ingest, model, cfg.cam, cfg.preview_hz)
-        self.inbox = ControlInbox(self.ring, self.ingest_counters)
+        self.cameras = [ServedCamera(cfg, cam, model, self.frame_shape) for cam in cfg.cams]
         self.stop = threading.Event()
         self.t_start = time.monotonic()
         self.source_spec = cfg.source_spec
-        self.source_status = SourceStatus(str(self.source_spec), state="running")
-        self.source: Source | None = None
-        self.sink: ZenohSink | None = None
-        self.pipeline: Pipeline | None = None
-        self.zenoh_effective: dict[str, Any] = {}   # set from the session's config (_zenoh_conf)
-        self.learner: Learner | None = None
+        self.source: Source | None = None       # file or OpenCV camera: one camera only (config)
+        self.zenoh_effective: dict[str, Any] = {}   # set from the session's config in run()
+        self.learner: Learner | None = None     # one camera only (config)
         if cfg.learn:
             self.learner = Learner(model, learn_to=cfg.learn_to, refit_every=cfg.refit_every,
                                    learn_actions=cfg.learn_actions, keep_episodes=cfg.learn_keep,
@@ -159,66 +176,44 @@ class Daemon:
                                    outcome_wait_s=cfg.outcome_wait_s)
 
     # -- status ---------------------------------------------------------------------------
-    def resolved_config(self) -> dict[str, Any]:
+    def resolved_config(self, cam: ServedCamera) -> dict[str, Any]:
         d = self.cfg.to_dict()
         d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
                  seed=self.seed, episodes=self.cfg.episode_mode, **self.zenoh_effective)
         # What the model says of its own decisions (flex: cross-validated on its training data).
-        model = self.pipeline.model if self.pipeline is not None else self.model
+        model = cam.pipeline.model if cam.pipeline is not None else self.model
         d.update(method=model.method, estimates=model.meta.get("estimates"))
         return d
 
-    def status(self) -> dict[str, Any]:
-        assert self.pipeline is not None
-        counters = self.pipeline.counter_snapshot()
-        ep = self.pipeline.episode
-        src = self.source.status if self.source is not None else self.source_status
+    def status(self, cam: ServedCamera) -> dict[str, Any]:
+        """One camera's status: its counters, episode, source and ring (no aggregate)."""
+        pipe = cam.pipeline
+        assert pipe is not None
+        counters = pipe.counter_snapshot()
+        ep = pipe.episode
+        src = self.source.status if self.source is not None else cam.source_status
         if self.source is None:
-            src.frames = self.ingest_counters.received  # Zenoh frames: what the subscriber got
-        served = self.pipeline.model
+            src.frames = cam.ingest_counters.received  # Zenoh frames: what the subscriber got
+        served = pipe.model
         extra: dict[str, Any] = {"learning": {"enabled": False} if self.learner is None
                                  else self.learner.status()}
         return wire.status_msg(
-            cam=self.cfg.cam, uptime_s=time.monotonic() - self.t_start, model_id=self.pipeline.model_id,
-            actions=served.actions, config=self.resolved_config(), source=src.to_dict(),
+            cam=cam.cam, uptime_s=time.monotonic() - self.t_start, model_id=pipe.model_id,
+            actions=served.actions, config=self.resolved_config(cam), source=src.to_dict(),
             episode=None if ep is None else ep.summary(), counters=counters,
-            ring={"capacity": self.ring.capacity, "pending": self.ring.pending()},
-            publish_errors=0 if self.sink is None else self.sink.publish_errors,
-            processed_per_s=self.pipeline.processed_per_s(),
-            advanced_decisions=bool(self.sink and self.sink.advanced), **extra)
+            ring={"capacity": cam.ring.capacity, "pending": cam.ring.pending()},
+            publish_errors=0 if cam.sink is None else cam.sink.publish_errors,
+            processed_per_s=pipe.processed_per_s(),
+            advanced_decisions=bool(cam.sink and cam.sink.advanced), **extra)
 
     # -- the run --------------------------------------------------------------------------
-    def _zenoh_conf(self, args: Any) -> Any:
-        import zenoh
-
-        from flexstate_clients.zenoh_args import zenoh_config
-
-        cfg = self.cfg
-        over = {
-            "mode": getattr(args, "mode", None) or cfg.zenoh_mode,
-            "connect": getattr(args, "connect", None) or (list(cfg.zenoh_connect) if cfg.zenoh_connect else None),
-            "listen": getattr(args, "listen", None) or (list(cfg.zenoh_listen) if cfg.zenoh_listen else None),
-            "zenoh_config": getattr(args, "zenoh_config", None) or cfg.zenoh_config,
-        }
-        try:
-            conf = zenoh_config(args, role="server", **over)
-            conf.insert_json5("timestamping/enabled", "true")  # the AdvancedPublisher's cache needs it
-            # What the session will really use (flags, file, defaults), for status.
-            self.zenoh_effective = {
-                "zenoh_mode": json.loads(conf.get_json("mode")),
-                "zenoh_connect": json.loads(conf.get_json("connect/endpoints")),
-                "zenoh_listen": json.loads(conf.get_json("listen/endpoints")),
-                "zenoh_config": over["zenoh_config"]}
-        except (zenoh.ZError, ValueError) as exc:
-            raise ConfigError(f"Zenoh configuration: {_zenoh_message(exc)}") from None
-        return conf
-
     def warm_up(self) -> float:
         """Run the whole per-frame path once on a synthetic frame before serving.
 
         The first call of each stage pays one-off costs (allocator growth, lazy imports, JIT
         compilation when numba is installed): measured up to 78 ms, which a 1 kHz sender
-        would otherwise see as a stall on its first frames. Returns the seconds it took."""
+        would otherwise see as a stall on its first frames. Returns the seconds it took.
+        Once for every camera: they share the model and its compiled kernels."""
         import cv2
 
         from flexstate import accel
@@ -236,12 +231,15 @@ class Daemon:
         reader.final(len(missing))
         return time.perf_counter() - t0
 
-    def run(self, args: Any = None) -> int:
+    def run(self, conf: Any) -> int:
+        """Serve until ``stop`` is set. ``conf``: the ``zenoh.Config`` to open the session
+        with (serve.py builds it from the flags and the TOML file); the daemon adds
+        ``timestamping/enabled``, which its decision publishers' cache needs."""
         import zenoh
 
-        cfg, keys = self.cfg, self.keys
         from flexstate import accel
 
+        cfg = self.cfg
         single_thread_pools()
         event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
         # Everything made so far (modules, the model, tables) lives as long as the process:
@@ -249,116 +247,146 @@ class Daemon:
         # 54 ms per full collection before, which every frame in flight waited out).
         gc.collect()
         gc.freeze()
-        conf = self._zenoh_conf(args)
         try:
+            conf.insert_json5("timestamping/enabled", "true")
+            # What the session will really use (flags, file, defaults), for status.
+            self.zenoh_effective = {
+                "zenoh_mode": json.loads(conf.get_json("mode")),
+                "zenoh_connect": json.loads(conf.get_json("connect/endpoints")),
+                "zenoh_listen": json.loads(conf.get_json("listen/endpoints")),
+                "zenoh_config": cfg.zenoh_config}
             opened = zenoh.open(conf)
         except zenoh.ZError as exc:   # a port in use, an endpoint that does not parse: one line
             ep = self.zenoh_effective
             raise FlexstateError(f"cannot open the Zenoh session (listen {ep.get('zenoh_listen')}, connect "
-                                 f"{ep.get('zenoh_connect')}): {_zenoh_message(exc)}") from None
+                                 f"{ep.get('zenoh_connect')}): {zenoh_message(exc)}") from None
         with opened as session:
-            self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
-            self.pipeline = pipe = Pipeline(
-                self.model, self.ring, self.inbox, self.ingest_counters, sink, cam=cfg.cam,
-                stride=self.stride, batch=cfg.batch, seed=self.seed, episode_mode=cfg.episode_mode,
-                motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
-                still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames,
-                learner=self.learner)
-            status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
-
-            def on_status(query: Any) -> None:
-                query.reply(keys.status, wire.pack(self.status()), encoding=status_enc)
-
-            def on_belief(query: Any) -> None:
-                latest = sink.latest_belief
-                if latest is not None:
-                    query.reply(keys.belief, latest, encoding=sink.belief_encoding)
-
-            def on_decision(query: Any) -> None:
-                for packed in list(sink.recent):
-                    query.reply(keys.decision, packed, encoding=sink.decision_encoding)
-
-            entities = [
-                session.declare_queryable(keys.status, on_status),
-                session.declare_queryable(keys.belief, on_belief),
-                session.declare_queryable(keys.decision, on_decision),
-                session.declare_subscriber(keys.episode, lambda s: self.inbox.offer_wire(s.payload.to_bytes())),
-            ]
-            learner = self.learner
-            if learner is not None:
-                # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
-                entities.append(session.declare_subscriber(
-                    keys.outcome, lambda s: learner.offer_wire(s.payload.to_bytes())))
-                learner.start()
-            frames_sub = None
-            if self.source_spec.kind == "zenoh":
-                # Pulled by the pipeline thread (``_pull_frames``), not pushed by a callback:
-                # a callback runs on a Zenoh thread that must take the GIL from the pipeline
-                # for every frame, and those hand-overs cost more than the frames' own Python
-                # work (measured at 1000 Hz: the pipeline's CPU per frame and the latency
-                # tail both fell with pulling). Zenoh's thread only queues the sample.
-                frames_sub = session.declare_subscriber(
-                    keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
-            token = session.liveliness().declare_token(keys.alive)
-            if self.preview is not None:
-                self.preview.start(session, keys, reader=lambda: getattr(pipe.episode, "reader", None))
+            tokens = [self._declare(session, cam) for cam in self.cameras]
+            if self.learner is not None:
+                self.learner.start()
             self._start_source()
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,
                   learn=cfg.learn, learn_to=cfg.learn_to,
                   frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,
-                  advanced_decisions=sink.advanced)
+                  advanced_decisions=all(c.sink is not None and c.sink.advanced for c in self.cameras))
             try:
-                self._loop(pipe, frames_sub)
+                self._serve()
             finally:
                 # Stop intake first, then score what is waiting, then say the final word.
-                if frames_sub is not None:
-                    # What Zenoh queued is scored in the drain (a last pull, bounded too).
-                    self._pull_frames(frames_sub, budget_s=DRAIN_S / 5)
-                    frames_sub.undeclare()
+                n = len(self.cameras)
+                for cam in self.cameras:
+                    if cam.frames_sub is not None:
+                        # What Zenoh queued is scored in the drain (a last pull, bounded too).
+                        self._pull_frames(cam, budget_s=DRAIN_S / 5 / n)
+                        cam.frames_sub.undeclare()
                 if self.source is not None:
                     self.stop.set()
                     self.source.join(timeout=0.5)
-                pipe.drain(DRAIN_S)
+                for cam in self.cameras:
+                    pipe = cam.pipeline
+                    assert pipe is not None
+                    pipe.drain(DRAIN_S / n)
                 if self.learner is not None:
                     self.learner.stop()
-                rate = pipe.processed_per_s()
-                event(logging.INFO, "stopped", processed_per_s=None if rate is None else round(rate, 1),
-                      **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
-                if self.preview is not None:
-                    self.preview.stop()
-                token.undeclare()
-                for e in entities:
-                    e.undeclare()
-                sink.undeclare()
+                for cam in self.cameras:
+                    pipe = cam.pipeline
+                    assert pipe is not None and cam.sink is not None
+                    rate = pipe.processed_per_s()
+                    event(logging.INFO, "stopped", cam=cam.cam,
+                          processed_per_s=None if rate is None else round(rate, 1),
+                          **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
+                    if cam.preview is not None:
+                        cam.preview.stop()
+                for token in tokens:
+                    token.undeclare()
+                for cam in self.cameras:
+                    for e in cam.entities:
+                        e.undeclare()
+                    assert cam.sink is not None
+                    cam.sink.undeclare()
         return 0
+
+    def _declare(self, session: Any, cam: ServedCamera) -> Any:
+        """One camera's sink, pipeline and Zenoh entities on its own keys; returns its
+        liveliness token (declared last: the camera is up once every entity is)."""
+        import zenoh
+
+        cfg, keys = self.cfg, cam.keys
+        cam.sink = sink = ZenohSink(session, keys, cfg.decision_history)
+        cam.pipeline = pipe = Pipeline(
+            self.model, cam.ring, cam.inbox, cam.ingest_counters, sink, cam=cam.cam,
+            stride=self.stride, batch=cfg.batch, seed=self.seed, episode_mode=cfg.episode_mode,
+            motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
+            still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames,
+            learner=self.learner)
+        status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
+
+        def on_status(query: Any) -> None:
+            query.reply(keys.status, wire.pack(self.status(cam)), encoding=status_enc)
+
+        def on_belief(query: Any) -> None:
+            latest = sink.latest_belief
+            if latest is not None:
+                query.reply(keys.belief, latest, encoding=sink.belief_encoding)
+
+        def on_decision(query: Any) -> None:
+            for packed in list(sink.recent):
+                query.reply(keys.decision, packed, encoding=sink.decision_encoding)
+
+        inbox = cam.inbox
+        cam.entities = [
+            session.declare_queryable(keys.status, on_status),
+            session.declare_queryable(keys.belief, on_belief),
+            session.declare_queryable(keys.decision, on_decision),
+            session.declare_subscriber(keys.episode, lambda s: inbox.offer_wire(s.payload.to_bytes())),
+        ]
+        learner = self.learner
+        if learner is not None:
+            # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
+            cam.entities.append(session.declare_subscriber(
+                keys.outcome, lambda s: learner.offer_wire(s.payload.to_bytes())))
+        if self.source_spec.kind == "zenoh":
+            # Pulled by the pipeline thread (``_pull_frames``), not pushed by a callback:
+            # a callback runs on a Zenoh thread that must take the GIL from the pipeline
+            # for every frame, and those hand-overs cost more than the frames' own Python
+            # work (measured at 1000 Hz: the pipeline's CPU per frame and the latency
+            # tail both fell with pulling). Zenoh's thread only queues the sample.
+            cam.frames_sub = session.declare_subscriber(
+                keys.frames, zenoh.handlers.RingChannel(max(cam.ring.capacity, 64)))
+        if cam.preview is not None:
+            cam.preview.start(session, keys, reader=lambda: getattr(pipe.episode, "reader", None))
+        return session.liveliness().declare_token(keys.alive)
 
     def _start_source(self) -> None:
         cfg, spec = self.cfg, self.source_spec
+        if spec.kind == "zenoh":
+            return
+        (cam,) = self.cameras   # a file or an OpenCV camera is one camera (ServiceConfig checks)
         per_source = cfg.episode_mode == "source"
         kw = {"retry_initial_s": cfg.retry_initial_s, "retry_max_s": cfg.retry_max_s}
         if spec.kind == "file":
-            self.source = FileSource(str(spec.target), self.ingest, self.inbox, self.stop, pace=cfg.pace,
+            self.source = FileSource(str(spec.target), cam.ingest, cam.inbox, self.stop, pace=cfg.pace,
                                      fps=cfg.fps, loop=cfg.loop, episode_per_pass=per_source, **kw)
-        elif spec.kind == "camera":
+        else:
             assert spec.target is not None
-            self.source = CameraSource(spec.target, self.ingest, self.inbox, self.stop,
+            self.source = CameraSource(spec.target, cam.ingest, cam.inbox, self.stop,
                                        episode_per_stream=per_source, **kw)
-        if self.source is not None:
-            self.source.start()
+        self.source.start()
 
-    def _pull_frames(self, frames_sub: Any, budget_s: float = PULL_BUDGET_S,
+    def _pull_frames(self, cam: ServedCamera, budget_s: float = PULL_BUDGET_S,
                      stop: threading.Event | None = None) -> None:
-        """Move the frames Zenoh has queued into the ring (validated and counted by Ingest;
-        a full ring drops the newest, counted). The channel holds ``ring_capacity`` samples
-        and drops its oldest beyond that; it only fills when this thread stalls for that
-        long, and such frames show as holes in the sender's numbering (``seq_gaps``).
+        """Move the frames Zenoh has queued for ``cam`` into its ring (validated and counted
+        by Ingest; a full ring drops the newest, counted). The channel holds
+        ``ring_capacity`` samples and drops its oldest beyond that; it only fills when this
+        thread stalls for that long, and such frames show as holes in the sender's numbering
+        (``seq_gaps``).
 
         One pull moves frames for at most ``budget_s`` and ends when ``stop`` is set: a
         sender that fills the channel as fast as we empty it must not keep the pipeline (or
-        SIGTERM) waiting. The samples go to Ingest as Zenoh gave them (ZBytes): it checks
-        their sizes before anything is copied or decoded."""
-        offer = self.ingest.offer_wire
+        the other cameras, or SIGTERM) waiting. The samples go to Ingest as Zenoh gave them
+        (ZBytes): it checks their sizes before anything is copied or decoded."""
+        frames_sub, offer = cam.frames_sub, cam.ingest.offer_wire
         t_end = time.monotonic() + budget_s
         n = 0
         while (sample := frames_sub.try_recv()) is not None:
@@ -367,26 +395,47 @@ class Daemon:
             if n % 16 == 0 and (time.monotonic() >= t_end or (stop is not None and stop.is_set())):
                 return
 
-    def _loop(self, pipe: Pipeline, frames_sub: Any = None) -> None:
-        idle = 0
+    def _serve(self) -> None:
         if self.cfg.busy_poll:
             sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
-        while not self.stop.is_set():
-            if frames_sub is not None:
-                self._pull_frames(frames_sub, stop=self.stop)
-            if pipe.run_once():
+        if not self.thread_per_camera or len(self.cameras) == 1:
+            self._loop(self.cameras)
+            return
+        threads = [threading.Thread(target=self._loop, args=([cam],), name=f"pipeline:{cam.cam}", daemon=True)
+                   for cam in self.cameras]
+        for t in threads:
+            t.start()
+        self.stop.wait()
+        for t in threads:
+            t.join()
+
+    def _loop(self, cameras: list[ServedCamera]) -> None:
+        """Round-robin over ``cameras`` until ``stop``: each camera's Zenoh frames pulled into
+        its ring, then at most one batch of its frames scored (``Pipeline.run_once``), so a
+        busy camera delays the others by one batch at most."""
+        idle = 0
+        stop, busy_poll = self.stop, self.cfg.busy_poll
+        steps = [(cam, cam.pipeline.run_once) for cam in cameras if cam.pipeline is not None]
+        while not stop.is_set():
+            worked = False
+            for cam, run_once in steps:
+                if cam.frames_sub is not None:
+                    self._pull_frames(cam, stop=stop)
+                if run_once():
+                    worked = True
+            if worked:
                 idle = 0
                 continue
             src = self.source
             if (self.cfg.exit_when_done and src is not None and src.finished.is_set()
-                    and self.ring.pending() == 0 and not self.inbox.events):
+                    and cameras[0].ring.pending() == 0 and not cameras[0].inbox.events):
                 event(logging.INFO, "source_finished_exiting", source=str(self.source_spec))
                 return
-            if self.cfg.busy_poll:
+            if busy_poll:
                 # Spin without sleeping: a sleep, even sleep(0), hands the core to whoever
                 # waits and it comes back cold (measured: the features took 438 us a frame
                 # after a 0.7 ms sleep, 336 us after a spin). The episode callback and the
-                # queryables get the GIL through the switch interval (set short in _loop).
+                # queryables get the GIL through the switch interval (set short in _serve).
                 continue
             # Poll with a short, growing sleep: no lock or condition variable on the hot
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
@@ -394,7 +443,7 @@ class Daemon:
             time.sleep(0.00005 * idle)
 
 
-def _zenoh_message(exc: Exception) -> str:
+def zenoh_message(exc: Exception) -> str:
     """A ZError's text without the Rust source locations it carries."""
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
 

@@ -8,10 +8,16 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from flexstate_clients.zenoh_args import add_zenoh_arguments
 
-__all__ = ["HELP", "add_arguments", "run", "main"]
+if TYPE_CHECKING:
+    import zenoh
+
+    from flexstate_service.config import ServiceConfig
+
+__all__ = ["HELP", "add_arguments", "zenoh_session_config", "run", "main"]
 
 HELP = "run the streaming daemon: frames in, beliefs and early decisions out over Zenoh"
 
@@ -23,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="model file (default: the shipped 'dynamic' model)")
     a("--source", default=None, metavar="SRC",
       help="zenoh (frames on <prefix>/<cam>/frames; default), camera:INDEX_OR_URL or file:PATH")
-    a("--cam", default=None, help="camera id, one key chunk (default cam0)")
+    a("--cam", default=None, metavar="ID[,ID...]",
+      help="camera id, one key chunk (default cam0); several separated by commas (cam0,cam1) are "
+           "served by this one process, each on its own keys (Zenoh frames only)")
     a("--prefix", default=None, help="key prefix (default flexstate)")
     a("--stride", type=int, default=None, metavar="N",
       help="process every N-th frame of an episode (default: the model's training stride)")
@@ -72,6 +80,36 @@ _FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_cap
                 "refit_every", "learn_actions", "learn_keep")
 
 
+def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = None) -> zenoh.Config:
+    """The daemon's ``zenoh.Config``: the standard Zenoh flags in ``args`` (``--mode``,
+    ``--connect``, ``--listen``, ``--zenoh-config``, ``--cfg``) over the TOML file's
+    ``[zenoh]`` table in ``cfg``; with neither, it listens on the default loopback endpoint.
+    Built here, at the edge, and handed to ``Daemon.run`` (zenoh-python's
+    ``examples/common/common.py``)."""
+    import zenoh
+
+    from flexstate.errors import ConfigError
+    from flexstate_clients.zenoh_args import zenoh_config
+    from flexstate_service.daemon import zenoh_message
+
+    try:
+        return zenoh_config(args, role="server", mode=cfg.zenoh_mode,
+                            connect=list(cfg.zenoh_connect) if cfg.zenoh_connect else None,
+                            listen=list(cfg.zenoh_listen) if cfg.zenoh_listen else None,
+                            zenoh_config=cfg.zenoh_config)
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError(f"Zenoh configuration: {zenoh_message(exc)}") from None
+
+
+def _with_zenoh_flags(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceConfig:
+    """The standard Zenoh flags override the file's [zenoh] table (status.config shows them)."""
+    return cfg.replace(
+        zenoh_mode=getattr(args, "mode", None) or cfg.zenoh_mode,
+        zenoh_connect=getattr(args, "connect", None) or cfg.zenoh_connect,
+        zenoh_listen=getattr(args, "listen", None) or cfg.zenoh_listen,
+        zenoh_config=getattr(args, "zenoh_config", None) or cfg.zenoh_config)
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -81,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from flexstate_service.daemon import Daemon, install_signal_handlers
     from flexstate_service.logs import setup_logging
 
-    cfg = load_config(args.config, **{f: getattr(args, f, None) for f in _FLAG_FIELDS})
+    cfg = _with_zenoh_flags(load_config(args.config, **{f: getattr(args, f, None) for f in _FLAG_FIELDS}), args)
     setup_logging(cfg.log_level, cfg.log_format)
     spec = cfg.source_spec
     if spec.kind == "file" and not Path(str(spec.target)).exists():
@@ -109,9 +147,10 @@ def run(args: argparse.Namespace) -> int:
             from flexstate.errors import ConfigError
 
             raise ConfigError(f"--learn-to {cfg.learn_to}: folder {out.parent} does not exist")
+    conf = zenoh_session_config(cfg, args)
     daemon = Daemon(cfg, model, model_path)
     install_signal_handlers(daemon.stop)
-    return daemon.run(args)
+    return daemon.run(conf)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
