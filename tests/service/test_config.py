@@ -138,3 +138,32 @@ def test_bad_learning_values_are_named(tmp_path, text: str, needle: str) -> None
     path.write_text(text + "\n")
     with pytest.raises(ConfigError, match=needle):
         load_config(path)
+
+
+def test_several_cameras_from_toml_list_string_or_flag(tmp_path) -> None:
+    p = tmp_path / "multi.toml"
+    p.write_text('cam = ["cam0", "left"]\n')
+    cfg = load_config(p)
+    assert cfg.cams == ("cam0", "left") and cfg.cam == "cam0,left"   # status.config shows the string
+    p.write_text('cam = "cam0,left,right"\n')
+    assert load_config(p).cams == ("cam0", "left", "right")
+    assert load_config(p, cam="solo").cams == ("solo",)              # the flag wins, as for every key
+    assert ServiceConfig().cams == ("cam0",)
+
+
+@pytest.mark.parametrize("kw, needle", [
+    (dict(cam="a,a"), "names a camera twice"),
+    (dict(cam="a,,b"), "non-empty"),
+    (dict(cam="a,b/c"), "one key chunk"),
+    (dict(cam=[]), "non-empty list of ids"),
+    (dict(cam=["a", 3]), "non-empty list of ids"),
+    (dict(cam=",".join(f"c{i}" for i in range(65))), "at most 64"),
+    (dict(cam="a,b", source="file:clip.avi"), "several cameras need source 'zenoh'"),
+    (dict(cam="a,b", source="camera:0"), "several cameras need source 'zenoh'"),
+    (dict(cam="a,b", learn=True), "on-line learning"),
+    (dict(cam="a,b", learn_to="x.flexmodel"), "on-line learning"),
+])
+def test_bad_camera_lists_are_named(kw, needle: str) -> None:
+    with pytest.raises(ConfigError, match="cam=") as info:
+        ServiceConfig(**kw)
+    assert needle in str(info.value)
