@@ -1,0 +1,401 @@
+"""Many cameras in one daemon: ``flexstate serve --cam cam0,...`` fed at 1000 Hz per camera.
+
+    python bench/multicam.py [--cams 1,2,4] [--strides 3,1] [--seconds 20]
+                             [--threads off|on|both] [--busy-poll off|on|both] [--out FILE]
+
+Each run starts one daemon serving N cameras (the shipped ``dynamic`` model, 256x256) and N
+``flexstate replay`` processes, one per camera (``--cam camK``), each sending the same two
+simulated 1000 fps sequences in a loop at 1000 Hz. Per camera it reads the replay's report:
+every frame accounted for (``sent = processed + decimated + dropped + rejected +
+lost_in_transit``), every sequence given a final decision, capture -> belief latency (p50,
+p99, max, as the replay client receives the beliefs). Per run: the daemon's CPU (cores, from
+/proc), the replays' CPU, the daemon's resident set idle (every camera declared, no frame
+yet) and at the end, and the machine's load average before and after (other jobs share the
+machine: the load says how much).
+
+``--threads on`` runs the daemon with one pipeline thread per camera
+(``Daemon.thread_per_camera``, the alternative measured against the default: one pipeline
+thread round-robin over the cameras). ``--idle-rss 1,2,4,8`` (default) measures the resident
+set of an idle daemon with that many cameras, and with every camera's ring written once
+(what a camera costs once it has run: its ring is preallocated but its pages are only
+touched by frames).
+
+Results: JSON with every run (``--out``, default bench/results/multicam.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+SEQ_FRAMES = 384        # one simulated dynamic sequence at 1000 fps
+
+
+def _proc_cpu(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _proc_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def _daemon_cmd(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
+                thread_per_camera: bool, extra: list[str] = ()) -> list[str]:
+    flags = ["serve", "--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams),
+             "--stride", str(stride), "--log-level", "warning", *(["--busy-poll"] if busy_poll else []), *extra]
+    # The class attribute is the measurement's switch, not a user setting.
+    code = ("import sys\nfrom flexstate_service.daemon import Daemon\n"
+            f"Daemon.thread_per_camera = {thread_per_camera!r}\n"
+            "from flexstate_service.cli import main\n"
+            f"sys.exit(main({flags!r}))\n")
+    return [sys.executable, "-c", code]
+
+
+def _wait_serving(endpoint: str, prefix: str, cams: list[str], proc: subprocess.Popen, timeout: float = 60) -> None:
+    import zenoh
+
+    from flexstate_clients.wire import Keys
+    from flexstate_clients.zenoh_args import zenoh_config
+
+    t_end = time.monotonic() + timeout
+    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+        left = set(cams)
+        while left and time.monotonic() < t_end:
+            if proc.poll() is not None:
+                raise RuntimeError(f"daemon exited with {proc.returncode}")
+            for cam in sorted(left):
+                if any(r.ok is not None for r in s.get(Keys(prefix, cam).status, timeout=0.5)):
+                    left.discard(cam)
+            time.sleep(0.1)
+        if left:
+            raise RuntimeError(f"cameras {sorted(left)} did not answer status")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
+            thread_per_camera: bool, sender: str = "one", daemon_args: tuple[str, ...] = ()) -> dict[str, Any]:
+    from flexstate_clients.zenoh_args import free_port
+
+    cams = [f"cam{k}" for k in range(n_cams)]
+    endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"mc{uuid.uuid4().hex[:6]}"
+    tag = (f"{n_cams}cams-s{stride}{'-busy' if busy_poll else ''}{'-threads' if thread_per_camera else ''}"
+           f"{'-replays' if sender != 'one' else ''}")
+    loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
+    load0 = _load()
+    with open(tmp / f"daemon-{tag}.log", "wb") as log:
+        daemon = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, stride, busy_poll, thread_per_camera,
+                                              list(daemon_args)),
+                                  stdout=log, stderr=subprocess.STDOUT)
+    replays: list[subprocess.Popen] = []
+    try:
+        _wait_serving(endpoint, prefix, cams, daemon)
+        time.sleep(1.0)
+        rss_idle, cpu0 = _proc_rss_mb(daemon.pid), _proc_cpu(daemon.pid)
+        t0 = time.monotonic()
+        if sender == "one":
+            with open(tmp / f"sender-{tag}.log", "w") as out:
+                replays.append(subprocess.Popen(
+                    [sys.executable, str(Path(__file__).resolve()), "_send", endpoint, prefix, ",".join(cams),
+                     str(data), str(loops), "1000", str(tmp / f"report-{tag}.json")],
+                    stdout=out, stderr=subprocess.STDOUT))
+        else:
+            for cam in cams:
+                with open(tmp / f"replay-{tag}-{cam}.log", "w") as out:
+                    replays.append(subprocess.Popen(
+                        [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "-e", endpoint,
+                         "--prefix", prefix, "--cam", cam, "--rate", "1000", "--loop", str(loops),
+                         "--report", str(tmp / f"report-{tag}-{cam}.json"), "--quiet",
+                         "--connect-timeout", "30", "--settle", "5"],
+                        stdout=out, stderr=subprocess.STDOUT))
+        rss = [rss_idle]
+        last_cpu: dict[int, float] = {}    # the senders' CPU, read while they live
+        while any(r.poll() is None for r in replays):
+            time.sleep(1.0)
+            if daemon.poll() is None:
+                rss.append(_proc_rss_mb(daemon.pid))
+            for r in replays:
+                if r.poll() is None:
+                    last_cpu[r.pid] = _proc_cpu(r.pid)
+        wall = time.monotonic() - t0
+        cpu_daemon = _proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+        replay_cpu = sum(last_cpu.values())
+    finally:
+        for r in replays:
+            _stop(r)
+        _stop(daemon)
+    for r in replays:
+        if r.returncode != 0:
+            logs = sorted(tmp.glob(f"*-{tag}*.log"))
+            raise RuntimeError(f"sender failed ({r.returncode}): "
+                               + " | ".join(x.read_text(errors="replace")[-800:] for x in logs))
+    per_cam = []
+    if sender == "one":
+        per_cam = json.loads((tmp / f"report-{tag}.json").read_text())["cams"]
+    else:
+        for cam in cams:
+            rep = json.loads((tmp / f"report-{tag}-{cam}.json").read_text())
+            seqs = rep["sequences"]
+            per_cam.append({
+                "cam": cam, "sent": rep["sent"], "processed": rep["processed"], "decimated": rep["decimated"],
+                "dropped": rep["dropped"], "rejected": rep["rejected"], "lost_in_transit": rep["lost_in_transit"],
+                "beliefs_received": rep["beliefs_received"],
+                "episodes": len(seqs), "decided": sum(x["final_decision"] is not None for x in seqs),
+                "latency_ms": rep["latency_ms"], "daemon_latency_ms": rep["daemon_latency_ms"],
+                "achieved_hz": rep["rate"]["achieved_hz"], "send_s": rep["rate"]["send_s"]})
+    for c in per_cam:
+        c["adds_up"] = c["sent"] == (c["processed"] + c["decimated"] + c["dropped"] + c["rejected"]
+                                     + c["lost_in_transit"])
+    send_s = max(c["send_s"] for c in per_cam)
+    p99 = max(c["latency_ms"]["p99"] or float("nan") for c in per_cam)
+    row = {
+        "cams": n_cams, "stride": stride, "busy_poll": busy_poll,
+        "pipeline": "thread per camera" if thread_per_camera else "one thread, round-robin",
+        "sender": "one process for every camera" if sender == "one" else "flexstate replay per camera",
+        "daemon_args": list(daemon_args), "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
+        "sent": sum(c["sent"] for c in per_cam), "dropped": sum(c["dropped"] for c in per_cam),
+        "lost_in_transit": sum(c["lost_in_transit"] for c in per_cam),
+        "all_decided": all(c["decided"] == c["episodes"] for c in per_cam),
+        "all_add_up": all(c["adds_up"] for c in per_cam),
+        "p99_ms_worst_cam": p99, "p50_ms_worst_cam": max(c["latency_ms"]["p50"] or float("nan") for c in per_cam),
+        "max_ms_worst_cam": max(c["latency_ms"]["max"] or float("nan") for c in per_cam),
+        "daemon_cpu_cores": round(cpu_daemon / send_s, 3), "sender_cpu_cores": round(replay_cpu / send_s, 3),
+        "daemon_rss_mb_idle": round(rss_idle, 1), "daemon_rss_mb_end": round(rss[-1], 1),
+        "daemon_rss_mb_max": round(max(rss), 1), "load_before": load0, "load_after": _load(),
+        "per_cam": per_cam,
+    }
+    print(f"{tag:28s} sent {row['sent']:7d} dropped {row['dropped']:5d} lost {row['lost_in_transit']:4d} "
+          f"decided {'all' if row['all_decided'] else 'NOT all'} p50 {row['p50_ms_worst_cam']:.2f} "
+          f"p99 {p99:.2f} max {row['max_ms_worst_cam']:.1f} ms, daemon {row['daemon_cpu_cores']:.2f} cores, "
+          f"senders {row['sender_cpu_cores']:.2f}, rss {row['daemon_rss_mb_idle']:.0f}->{row['daemon_rss_mb_end']:.0f}"
+          f" MB, load {load0} -> {row['load_after']}", flush=True)
+    return row
+
+
+def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
+    """The resident set of a daemon serving N cameras: idle, and after each camera's ring has
+    been filled once (a burst of ring_capacity frames at --rate 0, the ring then full)."""
+    import numpy as np
+    import zenoh
+
+    from flexstate_clients import wire
+    from flexstate_clients.wire import Keys
+    from flexstate_clients.zenoh_args import free_port, zenoh_config
+
+    rows = []
+    for n in counts:
+        cams = [f"cam{k}" for k in range(n)]
+        endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"rss{uuid.uuid4().hex[:6]}"
+        with open(tmp / f"daemon-rss-{n}.log", "wb") as log:
+            d = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, 3, False, False, ["--preview-hz", "0"]),
+                                 stdout=log, stderr=subprocess.STDOUT)
+        try:
+            _wait_serving(endpoint, prefix, cams, d)
+            time.sleep(1.0)
+            idle = _proc_rss_mb(d.pid)
+            # Touch every ring slot: frames inside an episode, sent faster than they are scored
+            # would drop; BLOCK keeps every one, the rings fill and drain.
+            frame = np.random.default_rng(0).integers(0, 255, (256, 256), np.uint8)
+            with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+                for cam in cams:
+                    k = Keys(prefix, cam)
+                    pub = s.declare_publisher(k.frames, congestion_control=zenoh.CongestionControl.BLOCK)
+                    while not pub.matching_status.matching:
+                        time.sleep(0.01)
+                    s.put(k.episode, wire.episode_msg("start", "fill", time.time_ns()))
+                    time.sleep(0.1)
+                    for i in range(600):
+                        pub.put(frame.tobytes(), attachment=wire.frame_meta(i, time.time_ns(), 256, 256))
+                    s.put(k.episode, wire.episode_msg("end", "fill", time.time_ns()))
+                    pub.undeclare()
+                time.sleep(3.0)
+            used = _proc_rss_mb(d.pid)
+        finally:
+            _stop(d)
+        rows.append({"cams": n, "rss_mb_idle": round(idle, 1), "rss_mb_after_frames": round(used, 1)})
+        print(f"rss {n} cameras: idle {idle:.0f} MB, after frames {used:.0f} MB", flush=True)
+    base = rows[0]
+    for r in rows[1:]:
+        extra = r["cams"] - base["cams"]
+        r["mb_per_extra_cam_idle"] = round((r["rss_mb_idle"] - base["rss_mb_idle"]) / extra, 1)
+        r["mb_per_extra_cam_after_frames"] = round((r["rss_mb_after_frames"] - base["rss_mb_after_frames"]) / extra, 1)
+    return rows
+
+
+# -- one sender for every camera ---------------------------------------------------------------
+def send_all(endpoint: str, prefix: str, cams: list[str], data: Path, loops: int, rate: float,
+             report: Path, settle_s: float = 10.0) -> None:
+    """One process playing N cameras: every tick (1/rate s) one frame to each camera (the
+    same frame, its own seq and capture stamp), each sequence wrapped in an episode on each
+    camera; beliefs and decisions received per camera; the daemon's per-camera counters
+    read before and after. What ``flexstate replay`` does for one camera, with one clock
+    and one session for all of them (N replay processes cost ~0.4 core each here)."""
+    import msgpack
+    import numpy as np
+    import zenoh
+
+    from flexstate.data import read_frames
+    from flexstate_clients import wire
+    from flexstate_clients.wire import Keys
+    from flexstate_clients.zenoh_args import zenoh_config
+
+    seqs = [(p.parent.name, p.stem, read_frames(p)) for p in sorted(data.glob("*/*.avi"))]
+    keys = {cam: Keys(prefix, cam) for cam in cams}
+    n_total = loops * sum(len(f) for _, _, f in seqs)
+    lat = {cam: np.zeros(n_total, np.int64) for cam in cams}
+    n_lat = dict.fromkeys(cams, 0)
+    finals: dict[str, set[str]] = {cam: set() for cam in cams}
+
+    def on_belief(cam: str):
+        arr = lat[cam]
+
+        def cb(sample: Any) -> None:
+            t = time.time_ns()
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            i = n_lat[cam]
+            if i < len(arr):
+                arr[i] = t - m["t_capture_ns"]
+                n_lat[cam] = i + 1
+        return cb
+
+    def on_decision(cam: str):
+        def cb(sample: Any) -> None:
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            if m["kind"] == "final":
+                finals[cam].add(m["episode"])
+        return cb
+
+    def status(s: Any, cam: str) -> dict[str, Any]:
+        for r in s.get(keys[cam].status, timeout=5):
+            if r.ok is not None:
+                return wire.check_status(r.ok.payload.to_bytes())["counters"]
+        raise RuntimeError(f"no status from {cam}")
+
+    block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+        subs = [s.declare_subscriber(keys[c].belief, on_belief(c)) for c in cams]
+        subs += [s.declare_subscriber(keys[c].decision, on_decision(c)) for c in cams]
+        fpub = {c: s.declare_publisher(keys[c].frames, **block) for c in cams}
+        epub = {c: s.declare_publisher(keys[c].episode, **block) for c in cams}
+        while not all(p.matching_status.matching for p in [*fpub.values(), *epub.values()]):
+            time.sleep(0.01)
+        before = {c: status(s, c) for c in cams}
+        episodes = []
+        seq, period_ns = 0, int(1e9 / rate)
+        t0 = time.perf_counter_ns()
+        n = 0
+        for loop in range(loops):
+            for label, name, frames in seqs:
+                ep = f"{name}-{loop}"
+                episodes.append(ep)
+                for c in cams:
+                    epub[c].put(wire.episode_msg("start", ep, time.time_ns(), label))
+                h, w = frames.shape[1:]
+                for f in frames:
+                    due = t0 + n * period_ns
+                    while (delay := due - time.perf_counter_ns()) > 0:
+                        time.sleep(delay / 1e9)
+                    payload = f.tobytes()
+                    for c in cams:
+                        fpub[c].put(payload, attachment=wire.frame_meta(seq, time.time_ns(), h, w))
+                    seq += 1
+                    n += 1
+                for c in cams:
+                    epub[c].put(wire.episode_msg("end", ep, time.time_ns(), label))
+        send_s = (time.perf_counter_ns() - t0) / 1e9
+        t_end = time.monotonic() + settle_s
+        while time.monotonic() < t_end and not all(len(finals[c]) >= len(episodes) for c in cams):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        after = {c: status(s, c) for c in cams}
+        for sub in subs:
+            sub.undeclare()
+    rows = []
+    for c in cams:
+        d = {k: after[c][k] - before[c][k] for k in ("received", "processed", "decimated", "dropped", "bad",
+                                                    "outside_episode", "pending")}
+        ms = lat[c][: n_lat[c]] / 1e6
+        p50, p99 = (round(float(x), 4) for x in np.percentile(ms, [50, 99])) if len(ms) else (None, None)
+        rows.append({"cam": c, "sent": n, "processed": d["processed"], "decimated": d["decimated"],
+                     "dropped": d["dropped"], "rejected": d["bad"] + d["outside_episode"],
+                     "pending": d["pending"], "lost_in_transit": n - d["received"],
+                     "beliefs_received": int(n_lat[c]), "episodes": len(episodes),
+                     "decided": len(finals[c] & set(episodes)),
+                     "latency_ms": {"p50": p50, "p99": p99, "max": round(float(ms.max()), 4) if len(ms) else None,
+                                    "n": int(len(ms))}, "send_s": round(send_s, 3),
+                     "achieved_hz": round(n / send_s, 2)})
+    report.write_text(json.dumps({"cams": rows}, indent=1) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cams", default="1,2,4", help="camera counts to run (default 1,2,4)")
+    p.add_argument("--strides", default="3", help="strides to run (default 3, the model's)")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds of sending per run (default 20)")
+    p.add_argument("--threads", choices=["off", "on", "both"], default="off",
+                   help="one pipeline thread per camera instead of the round-robin one")
+    p.add_argument("--busy-poll", choices=["off", "on", "both"], default="off")
+    p.add_argument("--idle-rss", default="1,2,4,8", help="camera counts for the memory rows ('' = none)")
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "multicam.json")
+    p.add_argument("--sender", choices=["one", "replay"], default="one",
+                   help="one sender process for every camera (default) or a flexstate replay per camera")
+    p.add_argument("--daemon-args", default="", help="more serve flags, e.g. '--preview-hz 0'")
+    if argv is None and sys.argv[1:2] == ["_send"]:   # the sender subprocess
+        a = sys.argv[2:]
+        send_all(a[0], a[1], a[2].split(","), Path(a[3]), int(a[4]), float(a[5]), Path(a[6]))
+        return 0
+    args = p.parse_args(argv)
+    pick = {"off": [False], "on": [True], "both": [False, True]}
+    with tempfile.TemporaryDirectory(prefix="flexstate-multicam-") as t:
+        tmp = Path(t)
+        data = tmp / "data"
+        subprocess.run([sys.executable, "-m", "flexstate_service.cli", "simulate", "dynamic", "-n", "2",
+                        "-o", str(data), "--seed", "11"], check=True, stdout=subprocess.DEVNULL)
+        runs = []
+        for stride in (int(x) for x in args.strides.split(",")):
+            for n in (int(x) for x in args.cams.split(",")):
+                for busy in pick[args.busy_poll]:
+                    for threads in pick[args.threads]:
+                        if threads and n == 1:
+                            continue
+                        runs.append(run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
+                                            tuple(args.daemon_args.split())))
+        memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []
+    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                       "processor": platform.processor()},
+           "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "runs": runs, "memory": memory}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
