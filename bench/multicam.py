@@ -101,19 +101,21 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
-            thread_per_camera: bool, sender: str = "one", daemon_args: tuple[str, ...] = ()) -> dict[str, Any]:
+            thread_per_camera: bool, sender: str = "one", daemon_args: tuple[str, ...] = (),
+            nice: int = 0) -> dict[str, Any]:
     from flexstate_clients.zenoh_args import free_port
 
     cams = [f"cam{k}" for k in range(n_cams)]
     endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"mc{uuid.uuid4().hex[:6]}"
-    tag = (f"{n_cams}cams-s{stride}{'-busy' if busy_poll else ''}{'-threads' if thread_per_camera else ''}"
+    tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if thread_per_camera else ''}"
            f"{'-replays' if sender != 'one' else ''}")
     loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
     load0 = _load()
     with open(tmp / f"daemon-{tag}.log", "wb") as log:
         daemon = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, stride, busy_poll, thread_per_camera,
                                               list(daemon_args)),
-                                  stdout=log, stderr=subprocess.STDOUT)
+                                  stdout=log, stderr=subprocess.STDOUT,
+                                  preexec_fn=(lambda: os.nice(nice)) if nice else None)
     replays: list[subprocess.Popen] = []
     try:
         _wait_serving(endpoint, prefix, cams, daemon)
@@ -179,7 +181,7 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         "cams": n_cams, "stride": stride, "busy_poll": busy_poll,
         "pipeline": "thread per camera" if thread_per_camera else "one thread, round-robin",
         "sender": "one process for every camera" if sender == "one" else "flexstate replay per camera",
-        "daemon_args": list(daemon_args), "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
+        "daemon_args": list(daemon_args), "daemon_nice": nice, "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
         "sent": sum(c["sent"] for c in per_cam), "dropped": sum(c["dropped"] for c in per_cam),
         "lost_in_transit": sum(c["lost_in_transit"] for c in per_cam),
         "all_decided": all(c["decided"] == c["episodes"] for c in per_cam),
@@ -366,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "multicam.json")
     p.add_argument("--sender", choices=["one", "replay"], default="one",
                    help="one sender process for every camera (default) or a flexstate replay per camera")
+    p.add_argument("--daemon-nice", type=int, default=0, metavar="N",
+                   help="start the daemon at this nice increment (negative: ahead of the machine's other jobs)")
     p.add_argument("--daemon-args", default="", help="more serve flags, e.g. '--preview-hz 0'")
     if argv is None and sys.argv[1:2] == ["_send"]:   # the sender subprocess
         a = sys.argv[2:]
@@ -386,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
                         if threads and n == 1:
                             continue
                         runs.append(run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
-                                            tuple(args.daemon_args.split())))
+                                            tuple(args.daemon_args.split()), args.daemon_nice))
         memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "processor": platform.processor()},

@@ -23,22 +23,26 @@ HELP = "run the streaming daemon: frames in, beliefs and early decisions out ove
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    # Every default is None so the TOML file (--config) shows through where a flag is absent.
+    # Every default is None so the TOML file (--config) shows through where a flag is absent;
+    # the defaults the help names are ServiceConfig's own (written once, in config.py).
+    from flexstate_service.config import ServiceConfig
+
+    d = ServiceConfig()
     a = parser.add_argument
     a("--model", default=None, metavar="FILE",
       help="model file (default: the shipped 'dynamic' model)")
     a("--source", default=None, metavar="SRC",
       help="zenoh (frames on <prefix>/<cam>/frames; default), camera:INDEX_OR_URL or file:PATH")
     a("--cam", default=None, metavar="ID[,ID...]",
-      help="camera id, one key chunk (default cam0); several separated by commas (cam0,cam1) are "
+      help=f"camera id, one key chunk (default {d.cam}); several separated by commas (cam0,cam1) are "
            "served by this one process, each on its own keys (Zenoh frames only)")
-    a("--prefix", default=None, help="key prefix (default flexstate)")
+    a("--prefix", default=None, help=f"key prefix (default {d.prefix})")
     a("--stride", type=int, default=None, metavar="N",
       help="process every N-th frame of an episode (default: the model's training stride)")
     a("--config", default=None, metavar="FILE.toml", help="TOML configuration; flags override it")
-    a("--batch", type=int, default=None, metavar="B", help="most frames per feature batch (default 8)")
+    a("--batch", type=int, default=None, metavar="B", help=f"most frames per feature batch (default {d.batch})")
     a("--ring", dest="ring_capacity", type=int, default=None, metavar="SLOTS",
-      help="frame ring capacity (default 512)")
+      help=f"frame ring capacity (default {d.ring_capacity})")
     a("--busy-poll", action="store_const", const=True, default=None,
       help="wait for the next frame by polling without sleeping: keeps a core busy (and its "
            "caches warm) for a shorter capture->belief time; for a core of its own")
@@ -46,38 +50,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="frame size the daemon accepts (default: the model's training frames, else 256x256)")
     a("--pace", default=None, help="file source: native (default), max, or a multiple such as 2")
     a("--fps", type=float, default=None, help="file source: rate of a frame folder")
-    a("--loop", type=int, default=None, help="file source: passes over the file, 0 = forever (default 1)")
+    a("--loop", type=int, default=None, help=f"file source: passes over the file, 0 = forever (default {d.loop})")
     a("--exit-when-done", action="store_const", const=True, default=None,
       help="file source: exit after the last pass is scored")
     a("--episodes", default=None, choices=["auto", "control", "source", "motion"],
       help="what delimits an episode: control messages, each file pass / the camera stream, "
            "or motion (default auto: control for zenoh, source otherwise)")
     a("--max-episode-frames", type=int, default=None, metavar="N",
-      help="end an episode after N source frames (default 0 = never)")
+      help=f"end an episode after N source frames (default {d.max_episode_frames} = never)")
     a("--decision-history", type=int, default=None, metavar="N",
-      help="recent decisions kept for late subscribers (default 64)")
+      help=f"recent decisions kept for late subscribers (default {d.decision_history})")
     a("--preview-hz", type=float, default=None, metavar="HZ",
-      help="preview images a second on <prefix>/<cam>/preview for `flexstate view` (default 15; 0 = off)")
+      help=f"preview images a second on <prefix>/<cam>/preview for `flexstate view` (default {d.preview_hz:g}; 0 = off)")
     a("--seed", type=int, default=None, help="key-point sampling seed (default: the model's)")
     a("--learn", action="store_const", const=True, default=None,
       help="on-line learning: fold the outcomes told on <prefix>/<cam>/outcome into the live model")
     a("--learn-to", default=None, metavar="FILE",
       help="learn, and write every new version of the model to FILE atomically (serve FILE to go on)")
     a("--refit-every", type=int, default=None, metavar="N",
-      help="refit the whole model in the background after every N learnt episodes (default 10; 0 = never)")
+      help=f"refit the whole model in the background after every N learnt episodes (default {d.refit_every}; 0 = never)")
     a("--learn-actions", default=None, metavar="A,B,...",
       help="the labels an outcome may carry (default: any; a new one starts a new action)")
     a("--learn-keep", type=int, default=None, metavar="N",
-      help="ended episodes kept for an outcome still to come (default 256, at most learn_keep_mb MB)")
+      help=f"ended episodes kept for an outcome still to come (default {d.learn_keep}, at most learn_keep_mb MB)")
     a("--log-level", default=None, choices=["debug", "info", "warning", "error"])
-    a("--log-format", default=None, choices=["kv", "json"], help="log lines on stderr (default kv)")
+    a("--log-format", default=None, choices=["kv", "json"], help=f"log lines on stderr (default {d.log_format})")
     add_zenoh_arguments(parser)
 
 
-_FLAG_FIELDS = ("model", "source", "cam", "prefix", "stride", "batch", "ring_capacity", "busy_poll", "frame_shape",
-                "pace", "fps", "loop", "exit_when_done", "episodes", "max_episode_frames",
-                "decision_history", "preview_hz", "seed", "log_level", "log_format", "learn", "learn_to",
-                "refit_every", "learn_actions", "learn_keep")
+def _flag_values(args: argparse.Namespace) -> dict[str, object]:
+    """The parsed flags that set a ServiceConfig field (a flag's dest is the field's name)."""
+    import dataclasses
+
+    from flexstate_service.config import ServiceConfig
+
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig) if hasattr(args, f.name)}
 
 
 def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = None) -> zenoh.Config:
@@ -102,12 +109,12 @@ def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = N
 
 
 def _with_zenoh_flags(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceConfig:
-    """The standard Zenoh flags override the file's [zenoh] table (status.config shows them)."""
+    """The standard Zenoh flags override the file's [zenoh] table (status.config shows them);
+    ``--zenoh-config`` is a field's own flag already (``_flag_values``)."""
     return cfg.replace(
         zenoh_mode=getattr(args, "mode", None) or cfg.zenoh_mode,
         zenoh_connect=getattr(args, "connect", None) or cfg.zenoh_connect,
-        zenoh_listen=getattr(args, "listen", None) or cfg.zenoh_listen,
-        zenoh_config=getattr(args, "zenoh_config", None) or cfg.zenoh_config)
+        zenoh_listen=getattr(args, "listen", None) or cfg.zenoh_listen)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     from flexstate_service.daemon import Daemon, install_signal_handlers
     from flexstate_service.logs import setup_logging
 
-    cfg = _with_zenoh_flags(load_config(args.config, **{f: getattr(args, f, None) for f in _FLAG_FIELDS}), args)
+    cfg = _with_zenoh_flags(load_config(args.config, **_flag_values(args)), args)
     setup_logging(cfg.log_level, cfg.log_format)
     spec = cfg.source_spec
     if spec.kind == "file" and not Path(str(spec.target)).exists():
