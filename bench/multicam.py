@@ -13,9 +13,9 @@ p99, max, as the replay client receives the beliefs). Per run: the daemon's CPU 
 yet) and at the end, and the machine's load average before and after (other jobs share the
 machine: the load says how much).
 
-``--threads on`` runs the daemon with one pipeline thread per camera
-(``Daemon.thread_per_camera``, the alternative measured against the default: one pipeline
-thread round-robin over the cameras). ``--idle-rss 1,2,4,8`` (default) measures the resident
+By default the daemon chooses how its cameras share the pipeline (a thread per camera;
+one thread round-robin over them with ``--busy-poll``); ``--threads on|off|both`` forces
+one way or runs both (``Daemon.thread_per_camera``), to measure one against the other. ``--idle-rss 1,2,4,8`` (default) measures the resident
 set of an idle daemon with that many cameras, and with every camera's ring written once
 (what a camera costs once it has run: its ring is preallocated but its pages are only
 touched by frames).
@@ -59,7 +59,7 @@ def _load() -> list[float]:
 
 
 def _daemon_cmd(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
-                thread_per_camera: bool, extra: list[str] = ()) -> list[str]:
+                thread_per_camera: bool | None, extra: list[str] = ()) -> list[str]:
     flags = ["serve", "--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams),
              "--stride", str(stride), "--log-level", "warning", *(["--busy-poll"] if busy_poll else []), *extra]
     # The class attribute is the measurement's switch, not a user setting.
@@ -101,13 +101,14 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
-            thread_per_camera: bool, sender: str = "one", daemon_args: tuple[str, ...] = (),
+            thread_per_camera: bool | None, sender: str = "one", daemon_args: tuple[str, ...] = (),
             nice: int = 0) -> dict[str, Any]:
     from flexstate_clients.zenoh_args import free_port
 
     cams = [f"cam{k}" for k in range(n_cams)]
     endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"mc{uuid.uuid4().hex[:6]}"
-    tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if thread_per_camera else ''}"
+    threads = (not busy_poll if thread_per_camera is None else thread_per_camera) and n_cams > 1
+    tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if threads else ''}"
            f"{'-replays' if sender != 'one' else ''}")
     loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
     load0 = _load()
@@ -179,7 +180,8 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     p99 = max(c["latency_ms"]["p99"] or float("nan") for c in per_cam)
     row = {
         "cams": n_cams, "stride": stride, "busy_poll": busy_poll,
-        "pipeline": "thread per camera" if thread_per_camera else "one thread, round-robin",
+        "pipeline": "thread per camera" if threads else "one thread, round-robin",
+        "pipeline_chosen_by": "daemon" if thread_per_camera is None else "bench",
         "sender": "one process for every camera" if sender == "one" else "flexstate replay per camera",
         "daemon_args": list(daemon_args), "daemon_nice": nice, "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
         "sent": sum(c["sent"] for c in per_cam), "dropped": sum(c["dropped"] for c in per_cam),
@@ -361,8 +363,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cams", default="1,2,4", help="camera counts to run (default 1,2,4)")
     p.add_argument("--strides", default="3", help="strides to run (default 3, the model's)")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of sending per run (default 20)")
-    p.add_argument("--threads", choices=["off", "on", "both"], default="off",
-                   help="one pipeline thread per camera instead of the round-robin one")
+    p.add_argument("--threads", choices=["auto", "off", "on", "both"], default="auto",
+                   help="auto: the daemon's choice (a pipeline thread per camera, round-robin with "
+                        "--busy-poll); on/off force a thread per camera or one round-robin thread")
     p.add_argument("--busy-poll", choices=["off", "on", "both"], default="off")
     p.add_argument("--idle-rss", default="1,2,4,8", help="camera counts for the memory rows ('' = none)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "multicam.json")
@@ -376,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         send_all(a[0], a[1], a[2].split(","), Path(a[3]), int(a[4]), float(a[5]), Path(a[6]))
         return 0
     args = p.parse_args(argv)
-    pick = {"off": [False], "on": [True], "both": [False, True]}
+    pick = {"auto": [None], "off": [False], "on": [True], "both": [False, True]}
     with tempfile.TemporaryDirectory(prefix="flexstate-multicam-") as t:
         tmp = Path(t)
         data = tmp / "data"
@@ -388,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
                 for busy in pick[args.busy_poll]:
                     for threads in pick[args.threads]:
                         if threads and n == 1:
-                            continue
+                            continue   # one camera: one pipeline thread either way
                         runs.append(run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
                                             tuple(args.daemon_args.split()), args.daemon_nice))
         memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []

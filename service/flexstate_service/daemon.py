@@ -150,9 +150,10 @@ class Daemon:
     """``flexstate serve``: build everything from a ServiceConfig and a loaded model; ``run``
     it with a ready ``zenoh.Config``. One ``ServedCamera`` per camera id in ``cfg.cams``."""
 
-    # One pipeline thread for every camera, round-robin (the default: docs/performance.md,
-    # "Many cameras"); True gives each camera a pipeline thread of its own, for measuring.
-    thread_per_camera = False
+    # Several cameras: a pipeline thread per camera, or one thread round-robin over them with
+    # --busy-poll (one spinning thread, not one a camera). None = that choice; True/False
+    # force one way (bench/multicam.py measures both; docs/performance.md, "Many cameras").
+    thread_per_camera: bool | None = None
 
     def __init__(self, cfg: ServiceConfig, model: Method, model_path: str | Path) -> None:
         self.cfg = cfg
@@ -398,7 +399,10 @@ class Daemon:
     def _serve(self) -> None:
         if self.cfg.busy_poll:
             sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
-        if not self.thread_per_camera or len(self.cameras) == 1:
+        threads = self.thread_per_camera
+        if threads is None:
+            threads = not self.cfg.busy_poll
+        if not threads or len(self.cameras) == 1:
             self._loop(self.cameras)
             return
         threads = [threading.Thread(target=self._loop, args=([cam],), name=f"pipeline:{cam.cam}", daemon=True)

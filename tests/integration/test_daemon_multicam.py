@@ -31,6 +31,13 @@ def two_cam_daemon(daemon_factory):
     return daemon_factory("--cam", ",".join(CAMS))
 
 
+@pytest.fixture(params=[(), ("--busy-poll",)], ids=["thread-per-camera", "round-robin"])
+def either_daemon(request, daemon_factory):
+    """Both ways the cameras share the pipeline: a thread each (the default), one thread
+    round-robin over them (with --busy-poll)."""
+    return daemon_factory("--cam", ",".join(CAMS), *request.param)
+
+
 def _status(session, keys: Keys) -> dict:
     for reply in session.get(keys.status, timeout=3):
         if reply.ok is not None:
@@ -38,17 +45,22 @@ def _status(session, keys: Keys) -> dict:
     raise AssertionError(f"no status from {keys.status}")
 
 
-def _wait_idle(session, keys: Keys, timeout: float = 10.0) -> dict:
+def _wait_idle(session, keys: Keys, received: int | None = None, timeout: float = 10.0) -> dict:
+    """Status once nothing is pending (and, given ``received``, that many frames came)."""
+    def busy(st: dict) -> bool:
+        c = st["counters"]
+        return bool(c["pending"]) or (received is not None and c["received"] < received)
+
     t_end = time.monotonic() + timeout
     st = _status(session, keys)
-    while st["counters"]["pending"] and time.monotonic() < t_end:
+    while busy(st) and time.monotonic() < t_end:
         time.sleep(0.05)
         st = _status(session, keys)
     return st
 
 
-def test_two_cameras_in_one_process_each_on_its_own_keys(two_cam_daemon) -> None:
-    daemon = two_cam_daemon
+def test_two_cameras_in_one_process_each_on_its_own_keys(either_daemon) -> None:
+    daemon = either_daemon
     model = load_model(daemon.model_path)
     keys = {cam: Keys(daemon.prefix, cam) for cam in CAMS}
     # Both cameras see the same first episode (their answers must be equal: no shared state),
@@ -88,7 +100,7 @@ def test_two_cameras_in_one_process_each_on_its_own_keys(two_cam_daemon) -> None
         for cam in CAMS:
             for ep, _, _ in plan[cam]:
                 assert cols[cam].wait_final(ep) is not None, daemon.log()[-3000:]
-        st = {cam: _wait_idle(s, keys[cam]) for cam in CAMS}
+        st = {cam: _wait_idle(s, keys[cam], sent[cam]) for cam in CAMS}
         for sub in subs:
             sub.undeclare()
 
@@ -116,9 +128,12 @@ def test_two_cameras_in_one_process_each_on_its_own_keys(two_cam_daemon) -> None
     # cam1's bad frames are cam1's alone.
     assert st["cam1"]["counters"]["bad_reasons"] == {"size": 1, "wire": 1}
     assert st["cam0"]["counters"]["bad"] == 0 and st["cam0"]["counters"]["bad_reasons"] == {}
-    # The same episode on both cameras: the same beliefs, frame for frame.
+    # The same episode on both cameras: the same beliefs, frame for frame (to rounding: how
+    # frames fall into batches depends on when they came, and BLAS may sum a batch of 3 and
+    # one of 8 in another order).
     same = [[b["posterior"] for b in cols[cam].beliefs_of("same")] for cam in CAMS]
-    assert same[0] == same[1]
+    assert len(same[0]) == len(same[1]) == n_proc
+    np.testing.assert_allclose(same[0], same[1], rtol=1e-12, atol=1e-15)
     assert st["cam0"]["config"]["cam"] == "cam0,cam1"
 
 
@@ -141,8 +156,8 @@ def test_sigterm_ends_every_cameras_open_episode(two_cam_daemon) -> None:
                 pub.put(f.tobytes(), attachment=wire.frame_meta(i, time.time_ns(), *f.shape))
             pub.undeclare()
         for cam in CAMS:
-            st = _wait_idle(s, keys[cam])
-            assert st["episode"]["id"] == f"open-{cam}" and st["counters"]["received"] == len(frames)
+            st = _wait_idle(s, keys[cam], len(frames))
+            assert st["episode"] is not None and st["episode"]["id"] == f"open-{cam}" and st["counters"]["received"] == len(frames)
         assert daemon.stop() == 0
         for cam in CAMS:
             final = cols[cam].wait_final(f"open-{cam}", timeout=5)
