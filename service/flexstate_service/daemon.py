@@ -1,7 +1,7 @@
-"""The daemon: one Zenoh session, the source, the ring, the pipeline, and the Zenoh I/O.
+"""The daemon: one Zenoh session, the source, the cameras' rings and pipelines, the Zenoh I/O.
 
-Threads, not processes. The pipeline runs in the main thread and also pulls the Zenoh
-frames: Zenoh's own thread queues each sample in a bounded channel without the GIL, and the
+Threads, not processes. The pipeline (with one camera it runs in the main thread) also
+pulls the Zenoh frames: Zenoh's own thread queues each sample in a bounded channel without the GIL, and the
 pipeline moves them into the ring (validated, counted) between batches, so no thread has to
 take the GIL from the pipeline once a frame. Zenoh's threads run the episode callback and
 the queryables (rare); a file or camera source has one reader thread feeding the ring.
@@ -12,7 +12,27 @@ OpenCV run one thread each (``single_thread_pools``). A worker process would nee
 little gain while Zenoh and the sender already use the second core. Numbers:
 docs/performance.md.
 
-Zenoh entities (``Keys(prefix, cam)``):
+Several cameras (``--cam cam0,cam1,...``): one ``ServedCamera`` each (keys, ring, ingest,
+inbox, pipeline, sink, queryables, token, preview), one model, one session, one warm-up.
+How they share the cores, measured with bench/multicam.py (docs/performance.md, "Many
+cameras"; the machine shared with other jobs, load 3-7 on its 2 cores):
+- a pipeline thread per camera (the default): each pulls and scores its own camera, as the
+  single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
+  reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
+  cores: lower latency than one thread in every paired run (4 cameras at the model's
+  stride: p50 1.4-1.5 against 1.6-2.1 ms), for ~0.1 core more.
+- one thread round-robin over the cameras (with ``--busy-poll``): a batch of each camera in
+  turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
+  cameras and dropped 5x the frames of the one spinning round-robin thread.
+- not worker processes: each would load the model (~265 MB resident, against ~34 MB for an
+  extra camera here, its ring) and need ``spawn`` and a shared-memory ring per camera; the
+  work per frame is small enough that two threads already fill the two cores.
+- not one feature batch across cameras: a method's episode reader keeps per-episode state
+  (flex: the episode's background masks), so evidence is per episode by the ``Method``
+  interface; batching across episodes would need a new interface for a per-call overhead
+  that is not where the time goes.
+
+Zenoh entities, per camera (``Keys(prefix, cam)``):
 - subscriber ``frames`` (Zenoh source only), a RingChannel pulled by the pipeline -> Ingest.offer_wire
 - subscriber ``episode`` (always) -> ControlInbox.offer_wire
 - publisher ``belief``: congestion control DROP, so a slow subscriber never stalls us
@@ -405,13 +425,25 @@ class Daemon:
         if not threads or len(self.cameras) == 1:
             self._loop(self.cameras)
             return
-        threads = [threading.Thread(target=self._loop, args=([cam],), name=f"pipeline:{cam.cam}", daemon=True)
+        failures: list[BaseException] = []
+
+        def serve_one(cam: ServedCamera) -> None:
+            try:
+                self._loop([cam])
+            except BaseException as exc:
+                # As with one thread: a pipeline that fails stops the daemon (after the drain).
+                failures.append(exc)
+                self.stop.set()
+
+        threads = [threading.Thread(target=serve_one, args=(cam,), name=f"pipeline:{cam.cam}", daemon=True)
                    for cam in self.cameras]
         for t in threads:
             t.start()
         self.stop.wait()
         for t in threads:
             t.join()
+        if failures:
+            raise failures[0]
 
     def _loop(self, cameras: list[ServedCamera]) -> None:
         """Round-robin over ``cameras`` until ``stop``: each camera's Zenoh frames pulled into
