@@ -19,11 +19,13 @@ cameras"; the machine shared with other jobs, load 3-7 on its 2 cores):
 - a pipeline thread per camera (the default): each pulls and scores its own camera, as the
   single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
   reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
-  cores: lower latency than one thread in every paired run (4 cameras at the model's
-  stride: p50 1.4-1.5 against 1.6-2.1 ms), for ~0.1 core more.
+  cores: at the model's stride a lower p50 than one thread in every paired run (4 cameras:
+  1.4-1.5 against 1.6-2.9 ms) and no drop in 4 of 4 runs (one thread: 2 of 4 dropped), for
+  0.02-0.25 core more.
 - one thread round-robin over the cameras (with ``--busy-poll``): a batch of each camera in
   turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
-  cameras and dropped 5x the frames of the one spinning round-robin thread.
+  cameras and dropped 5x the frames of the one spinning round-robin thread; at every frame
+  of 3 cameras (CPU-bound) one thread also dropped fewer than a thread each.
 - not worker processes: each would load the model (~265 MB resident, against ~34 MB for an
   extra camera here, its ring) and need ``spawn`` and a shared-memory ring per camera; the
   work per frame is small enough that two threads already fill the two cores.
