@@ -316,7 +316,8 @@ class Daemon:
                     pipe = cam.pipeline
                     assert pipe is not None and cam.sink is not None
                     rate = pipe.processed_per_s()
-                    event(logging.INFO, "stopped", cam=cam.cam,
+                    # With one camera the line is as it always was; with several it names its camera.
+                    event(logging.INFO, "stopped", **({"cam": cam.cam} if n > 1 else {}),
                           processed_per_s=None if rate is None else round(rate, 1),
                           **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
                     if cam.preview is not None:

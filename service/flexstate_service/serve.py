@@ -79,12 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _flag_values(args: argparse.Namespace) -> dict[str, object]:
-    """The parsed flags that set a ServiceConfig field (a flag's dest is the field's name)."""
+    """The parsed flags that set a ServiceConfig field (a flag's dest is the field's name);
+    the Zenoh fields, which the file sets in its [zenoh] table, come in ``_with_zenoh_flags``."""
     import dataclasses
 
     from flexstate_service.config import ServiceConfig
 
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig) if hasattr(args, f.name)}
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(ServiceConfig)
+            if hasattr(args, f.name) and not f.name.startswith("zenoh_")}
 
 
 def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = None) -> zenoh.Config:
@@ -109,12 +111,12 @@ def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = N
 
 
 def _with_zenoh_flags(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceConfig:
-    """The standard Zenoh flags override the file's [zenoh] table (status.config shows them);
-    ``--zenoh-config`` is a field's own flag already (``_flag_values``)."""
+    """The standard Zenoh flags override the file's [zenoh] table (status.config shows them)."""
     return cfg.replace(
         zenoh_mode=getattr(args, "mode", None) or cfg.zenoh_mode,
         zenoh_connect=getattr(args, "connect", None) or cfg.zenoh_connect,
-        zenoh_listen=getattr(args, "listen", None) or cfg.zenoh_listen)
+        zenoh_listen=getattr(args, "listen", None) or cfg.zenoh_listen,
+        zenoh_config=getattr(args, "zenoh_config", None) or cfg.zenoh_config)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -44,3 +44,16 @@ def test_flags_override_the_files_zenoh_table() -> None:
 def test_a_bad_cfg_entry_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="--cfg"):
         zenoh_session_config(ServiceConfig(), _args("--cfg", "mode:not-json5{"))
+
+
+def test_a_zenoh_config_file_flag_reaches_the_config(tmp_path) -> None:
+    """--zenoh-config is a Zenoh flag, not a TOML key: it goes through the [zenoh] fields."""
+    from flexstate_service.config import load_config
+    from flexstate_service.serve import _flag_values
+
+    zc = tmp_path / "z.json5"
+    zc.write_text('{mode: "peer", listen: {endpoints: ["tcp/127.0.0.1:7011"]}, scouting: {multicast: {enabled: false}}}')
+    args = _args("--zenoh-config", str(zc))
+    cfg = _with_zenoh_flags(load_config(None, **_flag_values(args)), args)
+    assert cfg.zenoh_config == str(zc)
+    assert _endpoints(zenoh_session_config(cfg, args), "listen") == ["tcp/127.0.0.1:7011"]
