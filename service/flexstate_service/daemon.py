@@ -19,9 +19,9 @@ cameras"; the machine shared with other jobs, load 3-7 on its 2 cores):
 - a pipeline thread per camera (the default): each pulls and scores its own camera, as the
   single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
   reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
-  cores: at the model's stride a lower p50 than one thread in every paired run (4 cameras:
-  1.4-1.5 against 1.6-2.9 ms) and no drop in 4 of 4 runs (one thread: 2 of 4 dropped), for
-  0.02-0.25 core more.
+  cores: at the model's stride no drop in 5 of 5 runs with 4 cameras (one thread: 2 of 5
+  dropped) and a lower p50 in 4 of 5 paired runs (1.4-1.5 against 1.6-2.9 ms), for
+  0.02-0.25 core more; the tails were the machine's other jobs' either way.
 - one thread round-robin over the cameras (with ``--busy-poll``): a batch of each camera in
   turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
   cameras and dropped 5x the frames of the one spinning round-robin thread; at every frame
