@@ -1,8 +1,8 @@
 """The daemon: one Zenoh session, the source, the cameras' rings and pipelines, the Zenoh I/O.
 
 Threads, not processes. The pipeline (with one camera it runs in the main thread) also
-pulls the Zenoh frames: Zenoh's own thread queues each sample in a bounded channel without the GIL, and the
-pipeline moves them into the ring (validated, counted) between batches, so no thread has to
+pulls the Zenoh frames: Zenoh's own thread queues each sample in a bounded channel without
+the GIL, and the pipeline moves them into the ring (validated, counted) between batches, so no thread has to
 take the GIL from the pipeline once a frame. Zenoh's threads run the episode callback and
 the queryables (rare); a file or camera source has one reader thread feeding the ring.
 Measured on this 2-core machine (256x256 frames, the dynamic preset, M=128, numba): a frame
@@ -15,7 +15,7 @@ docs/performance.md.
 Several cameras (``--cam cam0,cam1,...``): one ``ServedCamera`` each (keys, ring, ingest,
 inbox, pipeline, sink, queryables, token, preview), one model, one session, one warm-up.
 How they share the cores, measured with bench/multicam.py (docs/performance.md, "Many
-cameras"; the machine shared with other jobs, load 3-7 on its 2 cores):
+cameras"; the machine shared with other jobs, load 2-8 on its 2 cores):
 - a pipeline thread per camera (the default): each pulls and scores its own camera, as the
   single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
   reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
@@ -26,9 +26,11 @@ cameras"; the machine shared with other jobs, load 3-7 on its 2 cores):
   turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
   cameras and dropped 5x the frames of the one spinning round-robin thread; at every frame
   of 3 cameras (CPU-bound) one thread also dropped fewer than a thread each.
-- not worker processes: each would load the model (~265 MB resident, against ~34 MB for an
-  extra camera here, its ring) and need ``spawn`` and a shared-memory ring per camera; the
-  work per frame is small enough that two threads already fill the two cores.
+- not worker processes (not measured): each would load the model and the libraries again
+  (~265 MB resident a process, against ~34 MB for an extra camera here, its ring) and need
+  ``spawn`` and a shared-memory ring per camera, to win back only the Python part of a
+  frame's work from the GIL: the OpenCV and numpy part already runs beside the other
+  threads.
 - not one feature batch across cameras: a method's episode reader keeps per-episode state
   (flex: the episode's background masks), so evidence is per episode by the ``Method``
   interface; batching across episodes would need a new interface for a per-call overhead
