@@ -19,8 +19,8 @@ cameras"; the machine shared with other jobs, load 2-8 on its 2 cores):
 - a pipeline thread per camera (the default): each pulls and scores its own camera, as the
   single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
   reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
-  cores: at the model's stride no drop in 5 of 5 runs with 4 cameras (one thread: 2 of 5
-  dropped) and a lower p50 in 4 of 5 paired runs (1.4-1.5 against 1.6-2.9 ms), for
+  cores: at the model's stride no drop in 6 of 6 runs with 4 cameras (one thread: 3 of 6
+  dropped) and a lower p50 in 5 of 6 paired runs (1.4-1.7 against 1.6-2.9 ms), for
   0.02-0.25 core more; the tails were the machine's other jobs' either way.
 - one thread round-robin over the cameras (with ``--busy-poll``): a batch of each camera in
   turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
