@@ -10,7 +10,7 @@ when nothing it can measure says more).
 
 Measured (docs/results.md, "back-off"; 20 splits, final balanced accuracy): static simulator
 5 + 5 training 0.52 -> 0.57 (the back-off chosen on 9 of 20 splits; the paper alone 0.60),
-a new static draw 10 + 10 0.50 -> 0.56 (19 of 20; paper 0.56); the dev set and simulator v3
+a new static draw 10 + 10 0.49 -> 0.55 (19 of 20; paper 0.56); the dev set and simulator v3
 never back off (0 of 20: 0.90 and 0.94 unchanged).
 """
 
