@@ -44,13 +44,19 @@ def main(name: str, work: Path) -> None:
                      f"{meta['n_frames']} frames at stride {cfg['stride']}, frames {meta['frame_shape'][0]}×{meta['frame_shape'][1]};")
     else:
         f = cfg["features"]
+        rule = ("final decisions only" if meta.get("backoff") else
+                f"early decision: posterior ≥ {cfg['decision']['threshold']} for "
+                f"{cfg['decision']['k']} frames after {cfg['decision']['min_frames']}")
         config_lines = [
             f"The paper's method: stride {cfg['stride']}, M = {f['n_keypoints']}, {f['n_r']}×{f['n_theta']} bins, "
             f"K = {cfg['n_shapemes']}, Q = {cfg['n_components']}, R = {cfg['n_states']}, pseudo-count "
-            f"{cfg['pseudo_count']}; early decision: posterior ≥ {cfg['decision']['threshold']} for "
-            f"{cfg['decision']['k']} frames after {cfg['decision']['min_frames']}."]
-        data_line = (f"- training: {meta['n_sequences']} sequences, {meta['n_frames']} frames at stride {cfg['stride']}, "
-                     f"{meta.get('n_shape_contexts')} shape contexts;")
+            f"{cfg['pseudo_count']}; {rule}."]
+        if meta.get("backoff"):
+            config_lines += ["", f"Trained as flexstate's method (the default), which backed off to this: {meta['backoff']} "
+                             "(`flexstate.backoff`)."]
+        contexts = f", {meta['n_shape_contexts']} shape contexts" if "n_shape_contexts" in meta else ""
+        data_line = (f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
+                     f"{meta['n_frames']} frames at stride {cfg['stride']}{contexts};")
     lines = [
         f"# `{name}` — shipped default model", "",
         f"Model id `{train['model_id']}`, method `{h.get('method', 'paper')}`, {model.stat().st_size // 1024} KiB, "

@@ -4,7 +4,8 @@ classify a freshly simulated sequence of their own scenario."""
 import numpy as np
 import pytest
 
-from flexstate.config import flex_preset
+from flexstate.backoff import BACKOFF_REASON, NEVER
+from flexstate.config import flex_preset, preset
 from flexstate.persist import load_model
 from flexstate.sim import dynamic, static
 from flexstate.zoo import available, default_model_path
@@ -17,14 +18,24 @@ def test_both_scenarios_are_shipped_with_cards():
         assert "Measured accuracy" in card and "bench/make_zoo.sh" in card
 
 
-@pytest.mark.parametrize("name", ["dynamic", "static"])
-def test_shipped_model_has_the_preset(name):
-    model = load_model(default_model_path(name))
+def test_shipped_dynamic_model_is_flex_at_its_preset():
+    model = load_model(default_model_path("dynamic"))
     assert model.method == "flex"
-    assert model.config == flex_preset(name).replace(polarity=model.config.polarity)
+    assert model.config == flex_preset("dynamic").replace(polarity=model.config.polarity)
     assert model.meta["frame_shape"] == [256, 256]
     est = model.meta["estimates"]
     assert est["target_precision"] == 0.9 and 0.0 <= est["fired"] <= 1.0
+
+
+def test_shipped_static_model_is_the_back_off_train_gave():
+    """On its simulated training data no time of the flex read-out gained evidence, so
+    `flexstate train --preset static` backed off to the paper's HMM, final decisions only."""
+    model = load_model(default_model_path("static"))
+    assert model.method == "paper" and model.meta["backoff"] == BACKOFF_REASON
+    paper = preset("static")
+    assert model.config.replace(decision=paper.decision) == paper
+    assert model.config.decision.min_frames == NEVER
+    assert model.meta["frame_shape"] == [256, 256]
 
 
 def test_dynamic_model_classifies_a_fresh_simulation():
