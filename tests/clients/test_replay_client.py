@@ -365,3 +365,20 @@ def test_a_flat_folder_of_videos_replays_with_its_label(tmp_path: Path, watch, c
     assert report["sent"] == 12 and [s["label"] for s in report["sequences"]] == ["widen"] * 2
     # The start tells the sequence's own name (what `flexstate record` names the video by).
     assert [(m["label"], m["name"]) for m in starts] == [("widen", "take0"), ("widen", "take1")]
+
+
+def test_a_dataset_with_an_image_beside_its_action_folders_is_a_dataset(tmp_path: Path) -> None:
+    # The dev set has preview.png beside success/ and failure/: it was replayed as one frame.
+    import cv2
+
+    root = tmp_path / "data"
+    for action in ("widen", "heighten"):
+        write_video(root / action / "seq0.avi", ellipse_sequence(action, 6, seed=1))
+    cv2.imwrite(str(root / "preview.png"), np.zeros((8, 8), np.uint8))
+    seqs = find_sequences(root)
+    assert sorted((s.label, s.name) for s in seqs) == [("heighten", "heighten/seq0"), ("widen", "widen/seq0")]
+    frames = tmp_path / "frames"          # a frame folder is still one sequence
+    frames.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(frames / f"{i:03d}.png"), np.zeros((8, 8), np.uint8))
+    assert [s.name for s in find_sequences(frames, "x")] == ["frames"]
