@@ -103,8 +103,8 @@ class FlexEpisode:
         self._novel_run = self._novel_run + 1 if (novelty > 1.0 and n >= rule.min_frames) else 0
         self._novel = self._novel or self._novel_run >= rule.k
         fired = None
+        a = int(p.argmax())
         if self.decision is None and not self._novel:
-            a = int(np.argmax(p))
             if p[a] >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
                 self._streak = self._streak + 1 if a == self._leader else 1
                 self._leader = a
@@ -113,7 +113,7 @@ class FlexEpisode:
             if n >= rule.min_frames and self._streak >= rule.k:
                 fired = self.decision = Decision(a, m.actions[a], float(p[a]), int(frame), "early")
         self._last = OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
-                                state_posterior=p, map_state=int(np.argmax(p)), novel=self._novel,
+                                state_posterior=p, map_state=a, novel=self._novel,
                                 fired=fired)
         return self._last
 

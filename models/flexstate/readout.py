@@ -309,17 +309,33 @@ class TimeReadout:
         Returns the calibrated action posterior (A,) and the episode's novelty ratio
         (running score / threshold; > 1 is novel). Past the training horizon the evidence
         stays as it was and the last time's calibration holds."""
-        t = min(state.t, len(self.mu_) - 1)
-        if x is not None and state.t < len(self.mu_):
+        # Ufuncs with out= instead of np.clip and temporaries: np.clip's Python wrapper cost
+        # more than the arithmetic (measured, FlexEpisode.step: 33 -> 25 us). The same results
+        # bit for bit: clip is max then min, the operations keep their order, and a time with
+        # q = 0 adds exactly 0.
+        T = len(self.mu_)
+        t = min(state.t, T - 1)
+        if x is not None and state.t < T:
             dev = x - self.mu_[t]
-            state.evidence += self.q_[t] * (self.W_[t] @ np.clip(dev / self.sd_[t], -ZCLIP, ZCLIP) + self.b_[t])
-            zn = np.clip(dev / self.nsd_[t], -NCLIP, NCLIP)
+            q = float(self.q_[t])
+            if q != 0.0:
+                z = np.divide(dev, self.sd_[t])
+                np.maximum(z, -ZCLIP, out=z)
+                np.minimum(z, ZCLIP, out=z)
+                state.evidence += q * (self.W_[t] @ z + self.b_[t])
+            zn = np.divide(dev, self.nsd_[t], out=dev)
+            np.maximum(zn, -NCLIP, out=zn)
+            np.minimum(zn, NCLIP, out=zn)
             state.novelty_sum += float(zn @ zn) / len(zn)
         state.t += 1
         logits = self.a_[t] * state.evidence
-        p = np.exp(logits - logits.max())
-        p = self.floor_ + (1.0 - len(p) * self.floor_) * p / p.sum()
-        novelty = state.novelty_sum / min(state.t, len(self.mu_)) / self.novelty_threshold_[t]
+        logits -= logits.max()
+        p = np.exp(logits, out=logits)
+        total = p.sum()
+        p *= 1.0 - len(p) * self.floor_
+        p /= total
+        p += self.floor_
+        novelty = state.novelty_sum / min(state.t, T) / self.novelty_threshold_[t]
         return p, novelty
 
     def to_arrays(self) -> dict[str, np.ndarray]:
