@@ -24,12 +24,12 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from procstat import children_cpu_s, cpu_s
+
 
 def _cpu_s(pid: int) -> tuple[float, float]:
-    """(own, children's waited-for) CPU seconds of a process from /proc."""
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    tick = os.sysconf("SC_CLK_TCK")
-    return (int(f[11]) + int(f[12])) / tick, (int(f[13]) + int(f[14])) / tick
+    """(own, children's waited-for) CPU seconds of a process."""
+    return cpu_s(pid), children_cpu_s(pid)
 
 
 def run(model: Path, data: Path, loop: int, learn: bool, tmp: Path) -> dict[str, Any]:

@@ -38,20 +38,10 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from procstat import cpu_s, rss_mb
+
 REPO = Path(__file__).resolve().parent.parent
 SEQ_FRAMES = 384        # one simulated dynamic sequence at 1000 fps
-
-
-def _proc_cpu(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _proc_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def _load() -> list[float]:
@@ -121,7 +111,7 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     try:
         _wait_serving(endpoint, prefix, cams, daemon)
         time.sleep(1.0)
-        rss_idle, cpu0 = _proc_rss_mb(daemon.pid), _proc_cpu(daemon.pid)
+        rss_idle, cpu0 = rss_mb(daemon.pid), cpu_s(daemon.pid)
         t0 = time.monotonic()
         if sender == "one":
             with open(tmp / f"sender-{tag}.log", "w") as out:
@@ -143,12 +133,12 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         while any(r.poll() is None for r in replays):
             time.sleep(1.0)
             if daemon.poll() is None:
-                rss.append(_proc_rss_mb(daemon.pid))
+                rss.append(rss_mb(daemon.pid))
             for r in replays:
                 if r.poll() is None:
-                    last_cpu[r.pid] = _proc_cpu(r.pid)
+                    last_cpu[r.pid] = cpu_s(r.pid)
         wall = time.monotonic() - t0
-        cpu_daemon = _proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+        cpu_daemon = cpu_s(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
         replay_cpu = sum(last_cpu.values())
     finally:
         for r in replays:
@@ -223,7 +213,7 @@ def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
         try:
             _wait_serving(endpoint, prefix, cams, d)
             time.sleep(1.0)
-            idle = _proc_rss_mb(d.pid)
+            idle = rss_mb(d.pid)
             # Touch every ring slot: frames inside an episode, sent faster than they are scored
             # would drop; BLOCK keeps every one, the rings fill and drain.
             frame = np.random.default_rng(0).integers(0, 255, (256, 256), np.uint8)
@@ -240,7 +230,7 @@ def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
                     s.put(k.episode, wire.episode_msg("end", "fill", time.time_ns()))
                     pub.undeclare()
                 time.sleep(3.0)
-            used = _proc_rss_mb(d.pid)
+            used = rss_mb(d.pid)
         finally:
             _stop(d)
         rows.append({"cams": n, "rss_mb_idle": round(idle, 1), "rss_mb_after_frames": round(used, 1)})

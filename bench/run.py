@@ -58,6 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from frames import ACTIONS, cloth_frames, cloth_sequence, write_dataset  # noqa: E402
 from plain import plain_frame_log_emission  # noqa: E402
+from procstat import cpu_s, rss_mb  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -525,19 +526,6 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
             internal_seconds=summary["seconds"])
 
 
-def _proc_cpu(pid: int) -> float:
-    """CPU seconds (user + system) a process has used, from /proc."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _proc_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def _serve(model_path: Path, endpoint: str, prefix: str, stride: int, busy_poll: bool,
            log_path: Path) -> Any:
     """``flexstate serve`` on ``endpoint``, returned once its status answers."""
@@ -595,7 +583,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
             report_path = tmp_path / f"report-{tag}.json"
             replay_out = open(tmp_path / f"replay-{tag}.log", "w")
             try:
-                rss0, cpu0, t0 = _proc_rss_mb(daemon.pid), _proc_cpu(daemon.pid), time.perf_counter()
+                rss0, cpu0, t0 = rss_mb(daemon.pid), cpu_s(daemon.pid), time.perf_counter()
                 ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 replay = subprocess.Popen(
                     [sys.executable, "-m", "flexstate_service.cli", "replay", str(data),
@@ -609,10 +597,10 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
                 while replay.poll() is None:
                     time.sleep(1.0)
                     if daemon.poll() is None:
-                        rss.append(_proc_rss_mb(daemon.pid))
+                        rss.append(rss_mb(daemon.pid))
                 replay.wait()
                 wall = time.perf_counter() - t0
-                cpu_daemon = _proc_cpu(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+                cpu_daemon = cpu_s(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
                 ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpu_replay = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
                 if replay.returncode != 0 or not report_path.exists():
@@ -723,14 +711,14 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
                         raise RuntimeError("the recorder did not come up: "
                                            + (tmp_path / "record.log").read_text(errors="replace")[-2000:])
                     time.sleep(0.2)
-            cpu_d0, cpu_r0 = _proc_cpu(daemon.pid), _proc_cpu(rec.pid)
+            cpu_d0, cpu_r0 = cpu_s(daemon.pid), cpu_s(rec.pid)
             replay = subprocess.run(
                 [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "-e", endpoint,
                  "--prefix", prefix, "--cam", "cam0", "--rate", "1000", "--loop", str(seconds),
                  "--report", str(report_path), "--quiet", "--connect-timeout", "30", "--settle", "5"],
                 stdout=logs["replay"], stderr=subprocess.STDOUT)
-            cpu_d = _proc_cpu(daemon.pid) - cpu_d0
-            cpu_r = _proc_cpu(rec.pid) - cpu_r0
+            cpu_d = cpu_s(daemon.pid) - cpu_d0
+            cpu_r = cpu_s(rec.pid) - cpu_r0
             rec.wait(60)
             if replay.returncode != 0 or rec.returncode != 0:
                 raise RuntimeError(f"replay {replay.returncode}, record {rec.returncode}: "

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import mmap
 import os
 import platform
@@ -57,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from procstat import rss_mb
 
 REPO = Path(__file__).resolve().parents[1]
 FAULTS = ("steady", "subscribers", "slow_subscriber", "camera_kill", "router_kill", "daemon_kill")
@@ -174,16 +176,6 @@ def subscriber_main(conf_path: str, cam: str, stay_s: float, slow_ms: float, out
 
 
 # -- the orchestrator -------------------------------------------------------------------------------
-def proc_rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
-
-
 def machine() -> dict[str, Any]:
     from importlib.metadata import version
 
@@ -328,8 +320,8 @@ class Soak:
         while not self._stop.wait(1.0):
             d = self.daemons[-1] if self.daemons else None
             if d is not None and self.daemon is not None and self.daemon.pid == d["pid"]:
-                rss = proc_rss_mb(d["pid"])
-                if rss is not None:
+                rss = rss_mb(d["pid"])
+                if not math.isnan(rss):
                     d["rss"].append((round(time.time() - d["t_start"], 1), round(rss, 1)))
 
     def pause_sender(self) -> None:

@@ -33,17 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from procstat import cpu_s
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def proc_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
-
 
 def machine() -> dict[str, Any]:
     from importlib.metadata import version
@@ -156,7 +149,7 @@ def ping_round(conf, prefix: str, n: int, router_pid: int) -> dict[str, Any]:
         for i in range(50):
             pub.put(frame, attachment=(10**6 + i).to_bytes(8, "little"))
             time.sleep(0.001)
-        cpu0 = proc_cpu_s(router_pid)
+        cpu0 = cpu_s(router_pid)
         t0 = time.perf_counter()
         next_t = t0
         lost = 0
@@ -172,7 +165,7 @@ def ping_round(conf, prefix: str, n: int, router_pid: int) -> dict[str, Any]:
                 lost += 1
             next_t += 0.001
         wall = time.perf_counter() - t0
-        cpu = proc_cpu_s(router_pid) - cpu0
+        cpu = cpu_s(router_pid) - cpu0
     ms = rtt[~np.isnan(rtt)] * 1e3
     return {"n": n, "answered": int(ms.size), "lost": lost, "rtt_ms_p50": float(np.median(ms)),
             "rtt_ms_p99": float(np.percentile(ms, 99)), "rtt_ms_mean": float(ms.mean()),
@@ -192,14 +185,14 @@ def daemon_round(kind: str, zargs: list[str], zargs_replay: list[str], data: Pat
     report = tmp / f"report-{kind}-{cam}.json"
     try:
         daemon.wait_ready_with(zargs_replay, Keys(prefix, cam), 60.0)
-        cpu0, rcpu0, t0 = proc_cpu_s(daemon.pid), proc_cpu_s(router_pid), time.perf_counter()
+        cpu0, rcpu0, t0 = cpu_s(daemon.pid), cpu_s(router_pid), time.perf_counter()
         replay = subprocess.run(
             [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "--prefix", prefix,
              "--cam", cam, "--rate", "1000", "--loop", str(seconds), "--report", str(report),
              "--quiet", "--connect-timeout", "60", "--settle", "3", *zargs_replay],
             stdout=open(tmp / f"replay-{kind}-{cam}.log", "w"), stderr=subprocess.STDOUT)
         wall = time.perf_counter() - t0
-        cpu, rcpu = proc_cpu_s(daemon.pid) - cpu0, proc_cpu_s(router_pid) - rcpu0
+        cpu, rcpu = cpu_s(daemon.pid) - cpu0, cpu_s(router_pid) - rcpu0
     finally:
         daemon.stop(timeout=15)
     if replay.returncode != 0 or not report.exists():
