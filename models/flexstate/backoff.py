@@ -16,6 +16,7 @@ never back off (0 of 20: 0.90 and 0.94 unchanged).
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,11 +46,8 @@ def final_only(paper: FlexModel, reason: str) -> FlexModel:
     >>> NEVER > 10**9
     True
     """
-    from flexstate.classify import FlexModel
-
     d = paper.config.decision
-    config = paper.config.replace(decision=DecisionConfig(threshold=1.0, k=d.k, min_frames=NEVER))
-    meta = {**paper.meta, "backoff": reason}
-    return FlexModel(config=config, actions=paper.actions, shapemes=paper.shapemes,
-                     state_space=paper.state_space, startprob=paper.startprob, transmat=paper.transmat,
-                     counts=paper.counts, meta=meta, training=paper.training)
+    out = copy.copy(paper)        # the fitted arrays are shared, never written
+    out.config = paper.config.replace(decision=DecisionConfig(threshold=1.0, k=d.k, min_frames=NEVER))
+    out.meta = {**paper.meta, "backoff": reason}
+    return out

@@ -135,12 +135,20 @@ def _backoff(args: argparse.Namespace, ds, frames, meta: dict):
     numbers = [np.arange(len(f)) * pcfg.stride for f in frames]
     with progress_bar(len(frames), "shape contexts (back-off)") as bar:
         feats = extract_features(frames, pcfg, frame_numbers=numbers, progress=bar.update)
-    n_valid = sum(int((~f.missing).sum()) for f in feats)
-    if n_valid * pcfg.features.n_keypoints < pcfg.n_shapemes or n_valid < max(pcfg.n_states, pcfg.n_components + 1):
-        return None, (f"only {n_valid} frames with at least {pcfg.features.min_edge_points} edge points "
-                      "for the paper's shape contexts")
+    why = _too_few_edges(feats, pcfg)
+    if why is not None:
+        return None, why
     paper = fit_from_features(feats, ds.labels(), pcfg, actions=ds.actions, meta=dict(meta))
     return final_only(paper, BACKOFF_REASON), None
+
+
+def _too_few_edges(feats, cfg) -> str | None:
+    """Why the paper's pipeline cannot be fitted on these shape contexts (too few frames with
+    enough edge points for its codebook, PCA and states), or None."""
+    n_valid = sum(int((~f.missing).sum()) for f in feats)
+    if n_valid * cfg.features.n_keypoints < cfg.n_shapemes or n_valid < max(cfg.n_states, cfg.n_components + 1):
+        return f"only {n_valid} frames with at least {cfg.features.min_edge_points} edge points"
+    return None
 
 
 def _train_paper(args: argparse.Namespace, ds):
@@ -153,10 +161,10 @@ def _train_paper(args: argparse.Namespace, ds):
     frames, numbers = load_sequences([s.path for s in ds.sequences], cfg.stride)
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, cfg, frame_numbers=numbers, progress=bar.update)
+    why = _too_few_edges(feats, cfg)
+    if why is not None:
+        raise DatasetError(f"{args.data}: {why}; check the videos show the object")
     n_valid = sum(int((~f.missing).sum()) for f in feats)
-    if n_valid < max(cfg.n_states, cfg.n_components + 1):
-        raise DatasetError(f"{args.data}: only {n_valid} frames with at least "
-                           f"{cfg.features.min_edge_points} edge points; check the videos show the object")
     meta = _meta(args, ds, frames)
     meta.update({"n_missing_frames": int(sum(int(f.missing.sum()) for f in feats)),
                  "n_shape_contexts": n_valid * cfg.features.n_keypoints})
