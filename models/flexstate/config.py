@@ -174,6 +174,8 @@ class FlexConfig:
     polarity: str = "auto"          # object brighter ("bright") or darker ("dark") than its
                                     # background; "auto": chosen by cross-validation
     mask_threshold: float = 12.0    # grey levels an object pixel differs by
+    lags: tuple[int, ...] = (4, 12)  # each frame's numbers also as their change over these
+                                    # many processed frames (velocities; (4,) before 2026-12-23)
     C: float = 1.0                  # inverse L2 penalty of the per-time logistic regressions
     half: int = 2                   # frames each side pooled into one time's regression
     fit_every: int = 4              # a regression every fit_every frames (the weights hold between)
@@ -191,6 +193,10 @@ class FlexConfig:
         _check(self.polarity in ("auto", "bright", "dark"), "polarity", self.polarity,
                "must be 'auto', 'bright' or 'dark'")
         _check(0 < self.mask_threshold < 255, "mask_threshold", self.mask_threshold, "must be in (0, 255)")
+        _check(isinstance(self.lags, tuple) and len(self.lags) >= 1
+               and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in self.lags)
+               and len(set(self.lags)) == len(self.lags), "lags", self.lags,
+               "must be distinct integers >= 1")
         _check(self.C > 0, "C", self.C, "must be > 0")
         _check(self.half >= 0, "half", self.half, "must be >= 0")
         _check(self.fit_every >= 1, "fit_every", self.fit_every, "must be >= 1")
@@ -213,6 +219,8 @@ class FlexConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FlexConfig:
+        # Files written before `lags` existed used one lag of 4.
+        d = {**d, "lags": tuple(d.get("lags", (4,)))} if isinstance(d, dict) else d
         try:
             return cls(**d)
         except TypeError as exc:

@@ -129,7 +129,7 @@ def flex_numbers(sequences: Sequence[np.ndarray], config: FlexConfig,
     out: dict[str, list[np.ndarray]] = {p: [] for p in polarities}
     for s in sequences:
         for p in polarities:
-            out[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold)))
+            out[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold), config.lags))
         if progress:
             progress(1)
     return out
@@ -141,7 +141,7 @@ def _run_flex(model: FlexMethodModel, numbers: np.ndarray, frame_numbers: np.nda
     """One sequence through FlexEpisode.step, as the daemon runs it (the per-frame numbers
     are the tracker's; the episode forms the velocities itself)."""
     reader = model.new_episode()
-    d = numbers.shape[1] // 2                    # velocity_features doubled the width
+    d = numbers.shape[1] // (1 + len(model.config.lags))   # the numbers, then their velocities
     T = len(numbers)
     trace = np.empty((T, len(model.actions)))
     blocked = np.zeros(T, bool)

@@ -35,15 +35,15 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
-from flexstate.readout import LAG, StoppingRule, TimeReadout, velocity_features
+from flexstate.readout import StoppingRule, TimeReadout, velocity_features
 from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
 
 __all__ = ["FlexMethodModel", "FlexEpisode"]
 
 
 class FlexEpisode:
-    """One episode: the tracker's causal background, the last LAG frames' numbers (for the
-    velocities), the read-out's accumulated evidence, the stopping rule's streak."""
+    """One episode: the tracker's causal background, the last frames' numbers (for the
+    velocities over the config's lags), the read-out's accumulated evidence, the stopping rule's streak."""
 
     def __init__(self, model: FlexMethodModel, record: bool = False) -> None:
         self.model = model
@@ -53,6 +53,8 @@ class FlexEpisode:
         self.tracker = SilhouetteTracker(polarity=model.polarity, threshold=model.config.mask_threshold)
         self.state = model.readout.new_state()
         self._history: list[np.ndarray] = []
+        self._lags = model.config.lags
+        self._max_lag = max(self._lags)
         self.decision: Decision | None = None
         self._streak = 0
         self._leader = -1
@@ -85,10 +87,12 @@ class FlexEpisode:
         x = None
         if evidence is not None:
             h = self._history
-            prev = h[0] if len(h) >= LAG else (h[0] if h else evidence)
-            x = np.concatenate([evidence, evidence - prev])
+            # As velocity_features: the frame `lag` steps back, the episode's first before it.
+            first = h[0] if h else evidence
+            x = np.concatenate([evidence] + [evidence - (h[-lag] if len(h) >= lag else first)
+                                             for lag in self._lags])
             h.append(evidence)
-            if len(h) > LAG:
+            if len(h) > self._max_lag:
                 h.pop(0)
             rec = self._rec
             if rec is not None and len(rec) <= MAX_RECORD_FRAMES:
@@ -103,15 +107,17 @@ class FlexEpisode:
         self._novel_run = self._novel_run + 1 if (novelty > 1.0 and n >= rule.min_frames) else 0
         self._novel = self._novel or self._novel_run >= rule.k
         fired = None
-        a = int(p.argmax())
+        pl = p.tolist()
+        top = max(pl)
+        a = pl.index(top)
         if self.decision is None and not self._novel:
-            if p[a] >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
+            if top >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
                 self._streak = self._streak + 1 if a == self._leader else 1
                 self._leader = a
             else:
                 self._streak, self._leader = 0, -1
             if n >= rule.min_frames and self._streak >= rule.k:
-                fired = self.decision = Decision(a, m.actions[a], float(p[a]), int(frame), "early")
+                fired = self.decision = Decision(a, m.actions[a], top, int(frame), "early")
         self._last = OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
                                 state_posterior=p, map_state=a, novel=self._novel,
                                 fired=fired)
@@ -128,7 +134,7 @@ class FlexEpisode:
         return {"change": change, self.tracker.polarity: obj}
 
     def learning_data(self) -> dict[str, np.ndarray] | None:
-        """``{"numbers": (T, 32)}``: this episode's read-out input at each step of the model's
+        """``{"numbers": (T, d)}``: this episode's read-out input at each step of the model's
         clock; None when not recording, empty, or longer than MAX_RECORD_FRAMES."""
         if not self._rec or len(self._rec) > MAX_RECORD_FRAMES:
             return None
@@ -282,7 +288,7 @@ class FlexMethodModel(MethodBase):
         for s in sequences:
             s = check_frames(s, None, "training sequence")
             for p in polarities:
-                numbers[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold)))
+                numbers[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold), config.lags))
             if progress:
                 progress(1)
         return cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta)

@@ -29,6 +29,7 @@ matrix-vector products (bench/run.py, ``readout step``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,14 +41,17 @@ ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bo
 MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions
 NOVELTY_FLOOR = 0.25          # novelty's spread floor, as a share of the whole-episode spread
 NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
-LAG = 4                       # velocities over LAG processed frames
 _TEMPS = np.r_[0.0, np.geomspace(0.01, 2.0, 40)]
 
 
-def velocity_features(f: np.ndarray) -> np.ndarray:
-    """(T, d) per-frame numbers -> (T, 2d): the numbers and their change over LAG frames."""
-    prev = np.concatenate([np.repeat(f[:1], LAG, 0), f[:-LAG]], 0)[: len(f)]
-    return np.concatenate([f, f - prev], 1)
+def velocity_features(f: np.ndarray, lags: tuple[int, ...]) -> np.ndarray:
+    """(T, d) per-frame numbers -> (T, (1 + len(lags)) d): the numbers and their change over
+    each lag (processed frames; the episode's first frame stands in before it)."""
+    parts = [f]
+    for lag in lags:
+        prev = np.concatenate([np.repeat(f[:1], lag, 0), f[:-lag]], 0)[: len(f)]
+        parts.append(f - prev)
+    return np.concatenate(parts, 1)
 
 
 def fold_ids(y: np.ndarray, n_folds: int, seed: int) -> np.ndarray:
@@ -294,6 +298,7 @@ class TimeReadout:
         P = self.floor_ + (1.0 - A * self.floor_) * P
         self.oof_proba_ = P
         self.oof_novelty_ = run
+        self._prepare()
         return self
 
     # -- the online step ----------------------------------------------------------------
@@ -304,38 +309,44 @@ class TimeReadout:
     def new_state(self) -> ReadoutState:
         return ReadoutState(0, np.zeros(self.n_actions), 0.0)
 
+    def _prepare(self) -> None:
+        """Per-time rows as Python objects for ``step``: a list index and Python floats cost
+        less than numpy's view and scalar creation (measured: 16.8 -> 9.9 us a step)."""
+        self._rows = list(zip(self.mu_, self.sd_, self.nsd_, self.W_, self.b_, self.q_.tolist(),
+                              self.a_.tolist(), self.novelty_threshold_.tolist(), strict=True))
+
     def step(self, state: ReadoutState, x: np.ndarray | None) -> tuple[np.ndarray, float]:
         """Advance by one processed frame with features ``x`` (d,), None when missing.
         Returns the calibrated action posterior (A,) and the episode's novelty ratio
         (running score / threshold; > 1 is novel). Past the training horizon the evidence
         stays as it was and the last time's calibration holds."""
-        # Ufuncs with out= instead of np.clip and temporaries: np.clip's Python wrapper cost
-        # more than the arithmetic (measured, FlexEpisode.step: 33 -> 25 us). The same results
-        # bit for bit: clip is max then min, the operations keep their order, and a time with
-        # q = 0 adds exactly 0.
-        T = len(self.mu_)
+        # Ufuncs with out= instead of np.clip and temporaries, and the A-way softmax in
+        # Python floats: the wrappers cost more than the arithmetic here. A time with q = 0
+        # adds exactly 0.
+        rows = self._rows
+        T = len(rows)
         t = min(state.t, T - 1)
+        mu, sd, nsd, W, b, q, a, thr = rows[t]
         if x is not None and state.t < T:
-            dev = x - self.mu_[t]
-            q = float(self.q_[t])
+            dev = x - mu
             if q != 0.0:
-                z = np.divide(dev, self.sd_[t])
+                z = np.divide(dev, sd)
                 np.maximum(z, -ZCLIP, out=z)
                 np.minimum(z, ZCLIP, out=z)
-                state.evidence += q * (self.W_[t] @ z + self.b_[t])
-            zn = np.divide(dev, self.nsd_[t], out=dev)
+                state.evidence += q * (W @ z + b)
+            zn = np.divide(dev, nsd, out=dev)
             np.maximum(zn, -NCLIP, out=zn)
             np.minimum(zn, NCLIP, out=zn)
             state.novelty_sum += float(zn @ zn) / len(zn)
         state.t += 1
-        logits = self.a_[t] * state.evidence
-        logits -= logits.max()
-        p = np.exp(logits, out=logits)
-        total = p.sum()
-        p *= 1.0 - len(p) * self.floor_
-        p /= total
-        p += self.floor_
-        novelty = state.novelty_sum / min(state.t, T) / self.novelty_threshold_[t]
+        logits = [a * e for e in state.evidence.tolist()]
+        top = max(logits)
+        ex = [math.exp(v - top) for v in logits]
+        total = sum(ex)
+        floor = self.floor_
+        keep = 1.0 - len(ex) * floor
+        p = np.array([e * keep / total + floor for e in ex])
+        novelty = state.novelty_sum / min(state.t, T) / thr
         return p, novelty
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -358,6 +369,7 @@ class TimeReadout:
         for name, shape in expected.items():
             if arrays[name].shape != shape:
                 raise ValueError(f"array {name!r} has shape {arrays[name].shape}, expected {shape}")
+        r._prepare()
         return r
 
 

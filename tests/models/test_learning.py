@@ -121,7 +121,7 @@ def test_flex_records_what_fit_takes_and_a_refit_equals_an_offline_fit(flex):
     learnt = model
     for frames, label in new:
         data = _record(learnt, frames)
-        want = velocity_features(sequence_silhouettes(frames, model.polarity, FLEX.mask_threshold))
+        want = velocity_features(sequence_silhouettes(frames, model.polarity, FLEX.mask_threshold), FLEX.lags)
         np.testing.assert_array_equal(data["numbers"], want)
         learnt = learnt.learn(data, label)
         assert learnt.model_id == model.model_id        # nothing served changes before a refit

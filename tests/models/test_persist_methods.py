@@ -85,6 +85,28 @@ def test_a_format_2_file_without_training_episodes_still_loads(tmp_path, paper, 
         assert loaded.training is None and loaded.model_id == model.model_id
 
 
+def test_a_flex_file_from_before_lags_loads_with_its_one_lag(tmp_path):
+    """Files written before ``FlexConfig.lags`` existed had velocities over 4 frames only
+    (32 read-out inputs): they load as lags (4,) and classify as they did."""
+    rng = np.random.default_rng(1)
+    seqs = [make_motion(a, rng, 24) for a in MOTIONS for _ in range(6)]
+    cfg = FlexConfig(stride=1, n_folds=3, min_frames=4, evidence_penalty=1.0, lags=(4,))
+    model = FlexMethodModel.fit(seqs, [a for a in MOTIONS for _ in range(6)], cfg)
+    assert model.readout.mu_.shape[1] == 32
+    path = save_model(model, tmp_path / "old.flexmodel")
+
+    def drop_lags(body):
+        del body["header"]["config"]["lags"]
+        del body["config"]["lags"]
+
+    _rewrite(path, drop_lags)
+    loaded = load_model(path)
+    assert loaded.config.lags == (4,) and loaded.model_id == model.model_id
+    test = make_motion(MOTIONS[0], rng, 24)
+    a, b = model.classify_frames(test), loaded.classify_frames(test)
+    assert a.posterior == b.posterior and np.array_equal(a.trace, b.trace)
+
+
 @pytest.mark.parametrize("name, shape, match", [
     ("q", lambda s: s + [1], r"array 'q' has shape"),            # same values, wrong shape
     ("W", lambda s: [s[0] + 1] + s[1:], r"array 'W' holds"),     # fewer values than the shape
