@@ -276,7 +276,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             progress: Callable[[int], None] | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
-    numbers : per polarity, (T_i, 2d) silhouette numbers with velocities (``flex_numbers``)
+    numbers : per polarity, (T_i, (1 + len(lags)) d) silhouette numbers with velocities (``flex_numbers``)
     features : the paper's shape contexts (``classify.extract_features``)
     frame_numbers : source frame number of every processed frame of every sequence
     deadline_frame / deadline_fraction : "right by the deadline" = by that source frame / by

@@ -7,7 +7,7 @@ own learning needs, never frames:
 - ``paper``: the shapeme histograms (T, K) and missing flags (T,) of the processed frames;
   an outcome adds the episode's transition counts under the model's state space, and a refit
   fits PCA + GMM and recounts everything from these (the shapeme codebook is kept);
-- ``flex``: the silhouette numbers with velocities (T, 32) of the model's polarity, what
+- ``flex``: the silhouette numbers with velocities (T, 16 (1 + len(lags))) of the model's polarity, what
   ``FlexMethodModel.fit_from_numbers`` takes; learning is a refit (a discriminative
   read-out has no counts to add to).
 

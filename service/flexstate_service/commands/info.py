@@ -84,7 +84,8 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
           f"sha256 {header['sha256'][:16]}…)")
     print(f"  actions : {', '.join(header['actions'])}")
     print(f"  features: silhouettes of a {model.polarity}-object mask and a change mask "
-          f"(threshold {cfg['mask_threshold']}), with velocities; stride {cfg['stride']}")
+          f"(threshold {cfg['mask_threshold']}), with velocities over "
+          f"{' and '.join(str(lag) for lag in model.config.lags)} processed frames; stride {cfg['stride']}")
     print(f"  read-out: per-time regressions over {model.readout.horizon} processed frames, "
           f"cross-validated evidence weights and calibration")
     est = meta.get("estimates") or {}
