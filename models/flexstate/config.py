@@ -219,13 +219,14 @@ class FlexConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FlexConfig:
-        # Files written before `lags` existed used one lag of 4.
-        d = {**d, "lags": tuple(d.get("lags", (4,)))} if isinstance(d, dict) else d
         try:
-            return cls(**d)
+            # Files written before `lags` existed used one lag of 4.
+            return cls(**{**d, "lags": tuple(d.get("lags", LEGACY_LAGS))})
         except TypeError as exc:
             raise ConfigError(f"unknown or missing configuration field: {exc}") from exc
 
+
+LEGACY_LAGS = (4,)     # FlexConfig.lags of every flex model file written before the field existed
 
 FLEX_PRESETS: dict[str, FlexConfig] = {
     "dynamic": FlexConfig(stride=3),

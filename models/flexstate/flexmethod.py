@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.config import FlexConfig
+from flexstate.config import LEGACY_LAGS, FlexConfig
 from flexstate.errors import DatasetError
 from flexstate.learning import (
     MAX_RECORD_FRAMES,
@@ -193,7 +193,10 @@ class FlexMethodModel(MethodBase):
     def model_id(self) -> str:
         h = hashlib.sha256()
         h.update(b"flex\0")
-        h.update(repr(sorted(self.config.to_dict().items())).encode())
+        cfg = self.config.to_dict()
+        if cfg["lags"] == LEGACY_LAGS:      # a model of before `lags` keeps the id it had
+            del cfg["lags"]
+        h.update(repr(sorted(cfg.items())).encode())
         h.update("\0".join(self.actions).encode())
         h.update(self.polarity.encode())
         h.update(repr((self.rule.threshold, self.rule.k, self.rule.min_frames)).encode())

@@ -102,6 +102,19 @@ def test_a_flex_file_from_before_lags_loads_with_its_one_lag(tmp_path):
     _rewrite(path, drop_lags)
     loaded = load_model(path)
     assert loaded.config.lags == (4,) and loaded.model_id == model.model_id
+    # ... and the id the code of before `lags` gave it (its recipe, config without the field):
+    # learnt models name their parent by it.
+    h = hashlib.sha256()
+    h.update(b"flex\0")
+    h.update(repr(sorted((k, v) for k, v in cfg.to_dict().items() if k != "lags")).encode())
+    h.update("\0".join(model.actions).encode())
+    h.update(model.polarity.encode())
+    h.update(repr((model.rule.threshold, model.rule.k, model.rule.min_frames)).encode())
+    for arr in model.readout.to_arrays().values():
+        h.update(np.ascontiguousarray(arr).tobytes())
+    assert loaded.model_id == h.hexdigest()[:12]
+    assert FlexMethodModel(config=cfg.replace(lags=(4, 12)), actions=model.actions, polarity=model.polarity,
+                           readout=model.readout, rule=model.rule).model_id != loaded.model_id
     test = make_motion(MOTIONS[0], rng, 24)
     a, b = model.classify_frames(test), loaded.classify_frames(test)
     assert a.posterior == b.posterior and np.array_equal(a.trace, b.trace)

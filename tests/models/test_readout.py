@@ -116,3 +116,14 @@ def test_stopping_rule_first_decision():
     assert StoppingRule(0.9, k=3, min_frames=1).first_decision(p) == (5, 1)
     assert StoppingRule(0.9, k=2, min_frames=7).first_decision(p) == (6, 1)
     assert StoppingRule(2.0).first_decision(p) is None
+
+
+def test_velocity_features_by_hand():
+    """Each lag's change against the frame that many steps back, the first frame before it."""
+    from flexstate.readout import velocity_features
+
+    f = np.array([[0.0], [1.0], [3.0], [6.0], [10.0]])
+    v = velocity_features(f, (1, 3))
+    np.testing.assert_array_equal(v[:, 0], [0, 1, 3, 6, 10])
+    np.testing.assert_array_equal(v[:, 1], [0, 1, 2, 3, 4])        # f_t - f_{t-1}
+    np.testing.assert_array_equal(v[:, 2], [0, 1, 3, 6, 9])        # f_t - f_{t-3}, f_0 before t = 3
