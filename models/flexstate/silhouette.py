@@ -17,7 +17,7 @@ own frames:
 
 Of each mask: area, centroid (x, y), spread (x, y), log elongation and orientation (two
 components), from its image moments: 8 numbers, so ``N_FEATURES = 16`` per frame. Cost
-measured on one core (bench/run.py, ``silhouette``): about 25 us a 256 x 256 frame.
+measured on one core: ``bench/run.py --only flex`` (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -27,11 +27,27 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["SIZE", "N_PER_MASK", "POLARITIES", "SilhouetteTracker", "mask_moments", "sequence_silhouettes"]
+__all__ = ["SIZE", "N_PER_MASK", "POLARITIES", "SilhouetteTracker", "mask_moments", "reduce_frame", "sequence_silhouettes"]
 
-SIZE = 64            # frames are reduced to SIZE x SIZE (INTER_AREA) before masking
+SIZE = 64            # frames are reduced to SIZE x SIZE (means, ``reduce_frame``) before masking
 N_PER_MASK = 8
 POLARITIES = ("bright", "dark")
+
+
+def reduce_frame(frame: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 -> (SIZE, SIZE) uint8 means (INTER_AREA), by exact halvings first.
+
+    OpenCV's INTER_AREA has a fast path for a factor of 2 and none for 4: 256 -> 64 in one
+    call took 57 us here, 256 -> 128 -> 64 takes 11 + 3 us. The result is the same 4 x 4
+    means up to one grey level of double rounding (``tests/models/test_silhouette.py``
+    checks both against a plain numpy mean).
+    """
+    h, w = frame.shape[:2]
+    # only where every step is an integer factor (OpenCV's fractional area weights differ)
+    while h >= 4 * SIZE and w >= 4 * SIZE and h % (2 * SIZE) == 0 and w % (2 * SIZE) == 0:
+        h, w = h // 2, w // 2
+        frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+    return cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
 
 
 def mask_moments(mask: np.ndarray) -> np.ndarray:
@@ -93,7 +109,7 @@ class SilhouetteTracker:
         self._extreme: np.ndarray | None = None
 
     def _small(self, frame: np.ndarray) -> np.ndarray:
-        return cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+        return reduce_frame(frame)
 
     def update(self, frames: np.ndarray) -> np.ndarray:
         out = np.empty((len(frames), 2 * N_PER_MASK))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -10,6 +11,7 @@ from flexstate.silhouette import (
     SIZE,
     SilhouetteTracker,
     mask_moments,
+    reduce_frame,
     sequence_silhouettes,
 )
 from synth import texture
@@ -40,6 +42,23 @@ def test_mask_moments_match_brute_force(seed):
         u, v = (xx - rng.uniform(20, 44)) * c + (yy - rng.uniform(20, 44)) * s, -(xx - 32) * s + (yy - 32) * c
         mask[(u / rng.uniform(4, 15)) ** 2 + (v / rng.uniform(2, 8)) ** 2 <= 1] = 1
     np.testing.assert_allclose(mask_moments(mask), _brute(mask), rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("shape", [(256, 256), (512, 384), (480, 640), (100, 90)])
+def test_reduce_frame_is_the_block_mean_within_one_grey_level(shape):
+    rng = np.random.default_rng(sum(shape))
+    frame = rng.integers(0, 256, shape, dtype=np.uint8)
+    small = reduce_frame(frame)
+    assert small.shape == (SIZE, SIZE) and small.dtype == np.uint8
+    h, w = shape
+    # halvings are exact box means and area weights are linear: OpenCV's one-call area means
+    area = cv2.resize(frame, (SIZE, SIZE), interpolation=cv2.INTER_AREA).astype(np.int16)
+    assert np.abs(small - area).max() <= 1
+    if h % (2 * SIZE) or w % (2 * SIZE):      # no halving: exactly OpenCV's
+        assert np.array_equal(small, area)
+    if h % SIZE == 0 and w % SIZE == 0:        # plain numpy: the mean of each block
+        want = frame.reshape(SIZE, h // SIZE, SIZE, w // SIZE).astype(np.float64).mean(axis=(1, 3))
+        assert np.abs(small - want).max() <= 1.0
 
 
 def test_empty_mask_gives_area_zero_and_the_centre():
