@@ -39,6 +39,7 @@ def main() -> None:
     ap.add_argument("--preset", choices=["dynamic", "static"], required=True)
     ap.add_argument("--seeds", type=int, default=20, help="split seeds 1..N (default 20)")
     ap.add_argument("--lags", type=int, nargs="+", default=None, help="FlexConfig.lags (default: the preset's)")
+    ap.add_argument("--only", type=int, nargs="+", default=None, help="only these split seeds")
     a = ap.parse_args()
     cfg = flex_preset(a.preset)
     if a.lags:
@@ -49,7 +50,7 @@ def main() -> None:
     raw = {f: {p: sequence_silhouettes(read_frames(f, cfg.stride), p, cfg.mask_threshold) for p in POLARITIES}
            for fs in files.values() for f in fs}
     runs = []
-    for seed in range(1, a.seeds + 1):
+    for seed in a.only or range(1, a.seeds + 1):
         rng = random.Random(seed)
         train, test = [], []
         for act in actions:
@@ -78,11 +79,12 @@ def main() -> None:
                 by[c] += ep.decision.action == act and ep.decision.frame <= limit
         run = {"seed": seed, "balanced_accuracy": round(float((hit / n).mean()), 4), "decided": fired,
                "right": right, "right_by_deadline_balanced": round(float((by / n).mean()), 4),
-               "backoff": carries_nothing(model), "n_test": len(test)}
+               "backoff": carries_nothing(model), "n_test": len(test), "polarity": model.polarity,
+               "rule": [model.rule.threshold, model.rule.min_frames * cfg.stride]}
         runs.append(run)
         print(json.dumps(run), flush=True)
     fired = sum(r["decided"] for r in runs)
-    print(json.dumps({"seeds": a.seeds, "lags": list(cfg.lags),
+    print(json.dumps({"seeds": len(runs), "lags": list(cfg.lags),
                       "balanced_accuracy": round(float(np.mean([r["balanced_accuracy"] for r in runs])), 3),
                       "lowest": min(r["balanced_accuracy"] for r in runs),
                       "early_precision": round(sum(r["right"] for r in runs) / max(fired, 1), 3),

@@ -181,6 +181,8 @@ class FlexConfig:
     fit_every: int = 4              # a regression every fit_every frames (the weights hold between)
     smooth: int = 5                 # moving average (frames) over the per-time parameters
     n_folds: int = 6                # cross-validation folds for weights, calibration, rule
+    cv_repeats: int = 5             # ... repeated over this many fold assignments (1 before
+                                    # 2026-12-23: one assignment's luck moved early precision 0.89-0.92)
     evidence_penalty: float = 6.0   # nats (x 0.5 log N) a time must gain to add evidence
     novelty_margin: float = 4.0     # novel: running feature deviation > margin x its training median
     target_precision: float = 0.9   # early decisions must be right this often (cross-validated)
@@ -202,6 +204,8 @@ class FlexConfig:
         _check(self.fit_every >= 1, "fit_every", self.fit_every, "must be >= 1")
         _check(self.smooth >= 1, "smooth", self.smooth, "must be >= 1")
         _check(self.n_folds >= 2, "n_folds", self.n_folds, "must be >= 2")
+        _check(isinstance(self.cv_repeats, int) and not isinstance(self.cv_repeats, bool) and self.cv_repeats >= 1,
+               "cv_repeats", self.cv_repeats, "must be an integer >= 1")
         _check(self.evidence_penalty >= 0, "evidence_penalty", self.evidence_penalty, "must be >= 0")
         _check(self.novelty_margin > 0, "novelty_margin", self.novelty_margin, "must be > 0")
         _check(0.5 <= self.target_precision < 1, "target_precision", self.target_precision,
@@ -220,13 +224,16 @@ class FlexConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FlexConfig:
         try:
-            # Files written before `lags` existed used one lag of 4.
-            return cls(**{**d, "lags": tuple(d.get("lags", LEGACY_LAGS))})
+            # Files written before a field existed used its LEGACY value.
+            d = {**LEGACY, **d}
+            return cls(**{**d, "lags": tuple(d["lags"])})
         except TypeError as exc:
             raise ConfigError(f"unknown or missing configuration field: {exc}") from exc
 
 
-LEGACY_LAGS = (4,)     # FlexConfig.lags of every flex model file written before the field existed
+# FlexConfig fields added after the first flex model files, and the value those files used
+# (a model that has it keeps the model id it had: flexmethod.FlexMethodModel.model_id).
+LEGACY: dict[str, Any] = {"lags": (4,), "cv_repeats": 1}
 
 FLEX_PRESETS: dict[str, FlexConfig] = {
     "dynamic": FlexConfig(stride=3),

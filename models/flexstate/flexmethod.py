@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.config import LEGACY_LAGS, FlexConfig
+from flexstate.config import LEGACY, FlexConfig
 from flexstate.errors import DatasetError
 from flexstate.learning import (
     MAX_RECORD_FRAMES,
@@ -194,8 +194,9 @@ class FlexMethodModel(MethodBase):
         h = hashlib.sha256()
         h.update(b"flex\0")
         cfg = self.config.to_dict()
-        if cfg["lags"] == LEGACY_LAGS:      # a model of before `lags` keeps the id it had
-            del cfg["lags"]
+        for name, old in LEGACY.items():    # a model of before a field keeps the id it had
+            if cfg[name] == old:
+                del cfg[name]
         h.update(repr(sorted(cfg.items())).encode())
         h.update("\0".join(self.actions).encode())
         h.update(self.polarity.encode())
@@ -309,18 +310,19 @@ class FlexMethodModel(MethodBase):
             r = TimeReadout(n_actions=len(actions), C=config.C, half=config.half,
                             fit_every=config.fit_every, smooth=config.smooth, n_folds=config.n_folds,
                             evidence_penalty=config.evidence_penalty,
-                            novelty_margin=config.novelty_margin, seed=config.seed).fit(seqs, y)
+                            novelty_margin=config.novelty_margin, seed=config.seed,
+                            n_repeats=config.cv_repeats).fit(seqs, y)
             P = r.oof_proba_
             ok = ~np.isnan(P[:, :, 0])
-            idx = np.broadcast_to(y[:, None], ok.shape)
+            idx = np.broadcast_to(r.oof_y_[:, None], ok.shape)
             ll = float(-np.log(np.clip(np.take_along_axis(np.nan_to_num(P), idx[..., None], 2)[..., 0],
                                        1e-12, 1))[ok].mean())
             if best is None or ll < best[0]:
                 best = (ll, pol, r)
         assert best is not None
         _, pol, readout = best
-        rule, est = StoppingRule.choose(readout.oof_proba_, y, config.target_precision, k=config.k,
-                                        min_frames=config.min_frames)
+        rule, est = StoppingRule.choose(readout.oof_proba_, readout.oof_y_, config.target_precision, k=config.k,
+                                        min_frames=config.min_frames, repeats=config.cv_repeats)
         meta = dict(meta or {})
         est = {k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in est.items()}
         est["target_precision"] = config.target_precision

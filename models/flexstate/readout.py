@@ -97,7 +97,8 @@ def _best_temperature(logits: np.ndarray, y: np.ndarray, penalty: float = 0.0) -
     0 (the logits say nothing) unless it gains more than ``penalty`` nats over the uniform
     belief (a BIC-like price of one fitted parameter: a time whose out-of-fold logits agree
     with the labels by chance must not add to the evidence)."""
-    losses = np.array([-_log_softmax(t * logits)[np.arange(len(y)), y].sum() for t in _TEMPS])
+    z = _TEMPS[:, None, None] * logits[None]            # every temperature at once: (K, n, A)
+    losses = -_log_softmax(z)[:, np.arange(len(y)), y].sum(1)
     best = int(np.argmin(losses))
     return float(_TEMPS[best]) if losses[0] - losses[best] > penalty else 0.0
 
@@ -175,7 +176,7 @@ class TimeReadout:
     def __init__(self, *, n_actions: int, C: float = 1.0, half: int = 2, fit_every: int = 4,
                  smooth: int = 5, n_folds: int = 6, min_sequences: int | None = None,
                  novelty_margin: float = 4.0, evidence_penalty: float = 6.0, stable: bool = True,
-                 seed: int = 0) -> None:
+                 seed: int = 0, n_repeats: int = 1) -> None:
         self.n_actions = n_actions
         self.C = C
         self.half = half
@@ -187,6 +188,7 @@ class TimeReadout:
         self.evidence_penalty = evidence_penalty
         self.stable = stable
         self.seed = seed
+        self.n_repeats = n_repeats
 
     # -- the parts fitted on one set of sequences ---------------------------------------
     def _fit_core(self, seqs: list[np.ndarray], y: np.ndarray
@@ -222,22 +224,25 @@ class TimeReadout:
             b[t0:t0 + self.fit_every] = icpt
         return mu, sd, W, b, nsd
 
-    def _weights(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-time weights q (T,) and calibration a (T,) from out-of-fold logits (N, T, A)."""
+    def _weights(self, L: np.ndarray, ok: np.ndarray, y: np.ndarray, repeats: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-time weights q (T,) and calibration a (T,) from out-of-fold logits (N, T, A);
+        ``repeats`` fold assignments stacked (R N rows: losses R times one assignment's, so
+        the price is too)."""
         T = L.shape[1]
         q = np.zeros(T)
         for t in range(T):
             if ok[:, t].sum() >= 2:
-                q[t] = _best_temperature(L[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+                q[t] = _best_temperature(L[ok[:, t], t], y[ok[:, t]], repeats * self._penalty(ok[:, t].sum() / repeats))
         q = _smooth(q, self.smooth)
         S = np.cumsum(np.nan_to_num(L) * q[None, :, None], 1)
         a = np.zeros(T)
         for t in range(T):
             if ok[:, t].sum() >= 2:
-                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]], self._penalty(ok[:, t].sum()))
+                a[t] = _best_temperature(S[ok[:, t], t], y[ok[:, t]], repeats * self._penalty(ok[:, t].sum() / repeats))
         return q, _smooth(a, self.smooth)
 
-    def _penalty(self, n: int) -> float:
+    def _penalty(self, n: float) -> float:
         """evidence_penalty x the BIC price of one parameter, but never more than half of what
         a time can gain at most (n log A nats: every episode right for sure): with few
         training episodes the full price would silence every time (measured: 12 episodes,
@@ -257,21 +262,28 @@ class TimeReadout:
         y = np.asarray(y, int)
         A = self.n_actions
         n_folds = int(max(2, min(self.n_folds, np.bincount(y, minlength=A).min())))
-        folds = fold_ids(y, n_folds, self.seed)
+        R = int(self.n_repeats)
         self.mu_, self.sd_, self.W_, self.b_, self.nsd_ = self._fit_core(seqs, y)
         T = len(self.mu_)
-        # Out-of-fold logits and novelty scores of every training sequence.
-        L = np.full((len(seqs), T, A), np.nan)
-        nov = np.full((len(seqs), T), np.nan)
-        for f in range(n_folds):
-            tr = np.flatnonzero(folds != f)
-            core = self._fit_core([seqs[i] for i in tr], y[tr])
-            for i in np.flatnonzero(folds == f):
-                li, ni = self._logits(seqs[i], *core)
-                li, ni = li[:T], ni[:T]         # a fold's time axis may run longer than the whole's
-                L[i, :len(li)], nov[i, :len(ni)] = li, ni
+        # Out-of-fold logits and novelty scores of every training sequence, for each of R
+        # fold assignments (repeated k-fold): with two dozen episodes one assignment's luck
+        # decides which times count (dev set, 20 splits: early precision 0.89-0.92 over
+        # five assignments); R of them stacked, R N rows, average it out.
+        N = len(seqs)
+        L = np.full((R * N, T, A), np.nan)
+        nov = np.full((R * N, T), np.nan)
+        assignments = [fold_ids(y, n_folds, self.seed + r) for r in range(R)]
+        for r, folds in enumerate(assignments):
+            for f in range(n_folds):
+                tr = np.flatnonzero(folds != f)
+                core = self._fit_core([seqs[i] for i in tr], y[tr])
+                for i in np.flatnonzero(folds == f):
+                    li, ni = self._logits(seqs[i], *core)
+                    li, ni = li[:T], ni[:T]         # a fold's time axis may run longer than the whole's
+                    L[r * N + i, :len(li)], nov[r * N + i, :len(ni)] = li, ni
         ok = ~np.isnan(L[:, :, 0])
-        self.q_, self.a_ = self._weights(L, ok, y)
+        yy = np.tile(y, R)
+        self.q_, self.a_ = self._weights(L, ok, yy, R)
         # Novelty: running mean of the score; threshold = margin x its median out of fold (the
         # largest is a poor anchor with a few dozen episodes: one odd training episode, or the
         # harsher fits of small folds, moved it by 2x on the synthetic sets), capped at half
@@ -283,11 +295,13 @@ class TimeReadout:
         # Stability selection: a time adds evidence only if most of the fold-wise fits (on
         # the other folds' out-of-fold logits) find it worth something too.
         votes = np.zeros(T)
-        for f in range(n_folds):
-            other = folds != f
-            votes += self._weights(L[other], ok[other], y[other])[0] > 0
+        for r, folds in enumerate(assignments):
+            rows = slice(r * N, (r + 1) * N)
+            for f in range(n_folds):
+                other = folds != f
+                votes += self._weights(L[rows][other], ok[rows][other], y[other])[0] > 0
         if self.stable:
-            self.q_ = self.q_ * (votes >= n_folds / 2)
+            self.q_ = self.q_ * (votes >= R * n_folds / 2)
         # What the stopping rule is chosen on: the out-of-fold logits, weighted and calibrated.
         S = np.cumsum(np.nan_to_num(L) * self.q_[None, :, None], 1)
         P = np.exp(_log_softmax(self.a_[None, :, None] * S))
@@ -296,7 +310,8 @@ class TimeReadout:
         # 1 / (A (N + 2)) (Laplace), so "1.000" is never claimed from 24 episodes.
         self.floor_ = 1.0 / (A * (len(seqs) + 2))
         P = self.floor_ + (1.0 - A * self.floor_) * P
-        self.oof_proba_ = P
+        self.oof_proba_ = P            # (R N, T, A): assignment r's episode i at row r N + i
+        self.oof_y_ = yy
         self.oof_novelty_ = run
         self._prepare()
         return self
@@ -373,6 +388,32 @@ class TimeReadout:
         return r
 
 
+def _streaks(proba: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """For beliefs (N, T, A): how many frames in a row each episode's leader has held
+    ``>= threshold`` (N, T), and the leader (N, T); what ``StoppingRule.first_decision``
+    counts, for every episode at once (a NaN frame, past an episode's end, breaks a streak)."""
+    N, T, _ = proba.shape
+    lead = np.argmax(np.nan_to_num(proba, nan=-1.0), 2)
+    above = np.take_along_axis(proba, lead[..., None], 2)[..., 0] >= threshold
+    streak = np.zeros((N, T), int)
+    run, prev = np.zeros(N, int), np.full(N, -1)
+    for t in range(T):
+        now = above[:, t]
+        run = np.where(now, np.where(lead[:, t] == prev, run + 1, 1), 0)
+        prev = np.where(now, lead[:, t], -1)
+        streak[:, t] = run
+    return streak, lead
+
+
+def _first(streak: np.ndarray, lead: np.ndarray, k: int, min_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode the first time (or -1) a streak of ``k`` stands at or after ``min_frames``
+    frames, and the action then."""
+    ok = streak >= k
+    ok[:, :max(min_frames - 1, 0)] = False
+    t = np.where(ok.any(1), np.argmax(ok, 1), -1)
+    return t, lead[np.arange(len(t)), np.maximum(t, 0)]
+
+
 @dataclass(frozen=True)
 class StoppingRule:
     """Fire when the calibrated belief holds >= threshold for k frames, not before
@@ -400,43 +441,43 @@ class StoppingRule:
 
     @classmethod
     def choose(cls, proba: np.ndarray, y: np.ndarray, target: float, *, k: int = 3,
-               min_frames: int = 10) -> tuple[StoppingRule, dict[str, float]]:
+               min_frames: int = 10, repeats: int = 1) -> tuple[StoppingRule, dict[str, float]]:
         """The rule (threshold, earliest frame) chosen on cross-validated beliefs (N, T, A):
         the threshold is never below the target (a calibrated belief of p is right with
         probability p; lower thresholds that looked right on the training episodes were not
         on new ones: dev set, 0.6 chosen, 0.59 right before frame 150); among the pairs whose decisions are right with Laplace-corrected precision
         (right + 1) / (fired + 2) >= target, the one with the most right decisions, each
         worth more the earlier it comes (1 - t/T); none at all (threshold 2: only the final
-        decision) when no pair qualifies."""
+        decision) when no pair qualifies. ``repeats``: the rows are that many cross-validations
+        of the same episodes stacked; counts are per episode (divided by it)."""
         N, T = proba.shape[:2]
         lengths = np.sum(~np.isnan(proba[:, :, 0]), 1)
         best: tuple[float, StoppingRule, dict[str, float]] | None = None
         starts = sorted({min_frames, *range(min_frames, T, max(1, T // 16))})
+        thresholds = [float(round(v, 4)) for v in np.r_[np.arange(target, 0.99, 0.01), 0.99, 0.995]]
+        streaks = {thr: _streaks(proba, thr) for thr in thresholds}
         for t_min in starts:
-            for thr in np.r_[np.arange(target, 0.99, 0.01), 0.99, 0.995]:
-                rule = cls(float(round(thr, 4)), k, int(t_min))
-                fired = right = 0
-                value = 0.0
-                when = []
-                for i in range(N):
-                    d = rule.first_decision(proba[i])
-                    if d is None:
-                        continue
-                    fired += 1
-                    frac = (d[0] + 1) / lengths[i]
-                    when.append(frac)
-                    if d[1] == y[i]:
-                        right += 1
-                        value += 1.0 - frac
-                if fired < MIN_FIRED or (right + 1) / (fired + 2) < target:
+            for thr in thresholds:
+                rule = cls(thr, k, int(t_min))
+                streak, lead = streaks[thr]
+                when_t, action = _first(streak, lead, k, int(t_min))
+                decided = np.flatnonzero(when_t >= 0)
+                fired = len(decided)
+                frac = (when_t[decided] + 1) / lengths[decided]
+                hit = action[decided] == y[decided]
+                right = int(hit.sum())
+                value = sum((1.0 - frac[hit]).tolist())      # in episode order, as a loop adds
+                f, r = fired / repeats, right / repeats
+                if f < MIN_FIRED or (r + 1) / (f + 2) < target:
                     continue
                 if best is None or value > best[0] + 1e-12:
-                    lo, hi = clopper_pearson(right, fired)
+                    lo, hi = clopper_pearson(round(r), round(f))
                     best = (value, rule, {"precision": right / fired, "precision_low": lo,
-                                          "precision_high": hi, "fired": fired / N, "right": right,
-                                          "n_fired": fired, "earliness": float(np.mean(when)), "n": N})
+                                          "precision_high": hi, "fired": fired / N, "right": round(r, 1),
+                                          "n_fired": round(f, 1), "earliness": float(np.mean(frac)),
+                                          "n": N // repeats, "repeats": repeats})
         if best is None:
             return cls(2.0, k, min_frames), {"precision": float("nan"), "fired": 0.0, "n_fired": 0,
-                                             "right": 0, "earliness": 1.0, "n": N,
+                                             "right": 0, "earliness": 1.0, "n": N // repeats, "repeats": repeats,
                                              "precision_low": 0.0, "precision_high": 1.0}
         return best[1], best[2]

@@ -86,35 +86,38 @@ def test_a_format_2_file_without_training_episodes_still_loads(tmp_path, paper, 
 
 
 def test_a_flex_file_from_before_lags_loads_with_its_one_lag(tmp_path):
-    """Files written before ``FlexConfig.lags`` existed had velocities over 4 frames only
-    (32 read-out inputs): they load as lags (4,) and classify as they did."""
+    """Files written before ``FlexConfig.lags`` and ``cv_repeats`` existed had velocities over
+    4 frames only (32 read-out inputs) and one cross-validation: they load as lags (4,),
+    cv_repeats 1, and classify as they did."""
     rng = np.random.default_rng(1)
     seqs = [make_motion(a, rng, 24) for a in MOTIONS for _ in range(6)]
-    cfg = FlexConfig(stride=1, n_folds=3, min_frames=4, evidence_penalty=1.0, lags=(4,))
+    cfg = FlexConfig(stride=1, n_folds=3, min_frames=4, evidence_penalty=1.0, lags=(4,), cv_repeats=1)
     model = FlexMethodModel.fit(seqs, [a for a in MOTIONS for _ in range(6)], cfg)
     assert model.readout.mu_.shape[1] == 32
     path = save_model(model, tmp_path / "old.flexmodel")
 
     def drop_lags(body):
-        del body["header"]["config"]["lags"]
-        del body["config"]["lags"]
+        for field in ("lags", "cv_repeats"):
+            del body["header"]["config"][field]
+            del body["config"][field]
 
     _rewrite(path, drop_lags)
     loaded = load_model(path)
-    assert loaded.config.lags == (4,) and loaded.model_id == model.model_id
-    # ... and the id the code of before `lags` gave it (its recipe, config without the field):
+    assert loaded.config.lags == (4,) and loaded.config.cv_repeats == 1 and loaded.model_id == model.model_id
+    # ... and the id the code of before `lags` gave it (its recipe, config without the fields):
     # learnt models name their parent by it.
     h = hashlib.sha256()
     h.update(b"flex\0")
-    h.update(repr(sorted((k, v) for k, v in cfg.to_dict().items() if k != "lags")).encode())
+    h.update(repr(sorted((k, v) for k, v in cfg.to_dict().items() if k not in ("lags", "cv_repeats"))).encode())
     h.update("\0".join(model.actions).encode())
     h.update(model.polarity.encode())
     h.update(repr((model.rule.threshold, model.rule.k, model.rule.min_frames)).encode())
     for arr in model.readout.to_arrays().values():
         h.update(np.ascontiguousarray(arr).tobytes())
     assert loaded.model_id == h.hexdigest()[:12]
-    assert FlexMethodModel(config=cfg.replace(lags=(4, 12)), actions=model.actions, polarity=model.polarity,
-                           readout=model.readout, rule=model.rule).model_id != loaded.model_id
+    for other in (cfg.replace(lags=(4, 12)), cfg.replace(cv_repeats=5)):
+        assert FlexMethodModel(config=other, actions=model.actions, polarity=model.polarity,
+                               readout=model.readout, rule=model.rule).model_id != loaded.model_id
     test = make_motion(MOTIONS[0], rng, 24)
     a, b = model.classify_frames(test), loaded.classify_frames(test)
     assert a.posterior == b.posterior and np.array_equal(a.trace, b.trace)

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from sklearn.linear_model import LogisticRegression
 
-from flexstate.readout import StoppingRule, TimeReadout, clopper_pearson, fit_logistic
+from flexstate.readout import (
+    StoppingRule,
+    TimeReadout,
+    _first,
+    _streaks,
+    clopper_pearson,
+    fit_logistic,
+)
 
 T, D = 40, 4
 
@@ -116,6 +123,41 @@ def test_stopping_rule_first_decision():
     assert StoppingRule(0.9, k=3, min_frames=1).first_decision(p) == (5, 1)
     assert StoppingRule(0.9, k=2, min_frames=7).first_decision(p) == (6, 1)
     assert StoppingRule(2.0).first_decision(p) is None
+
+
+def test_vectorised_first_decisions_equal_the_per_episode_rule():
+    rng = np.random.default_rng(7)
+    p0 = np.clip(0.5 + np.cumsum(rng.normal(0, 0.08, (60, 30)), 1), 0, 1)
+    P = np.stack([p0, 1 - p0], 2)
+    P[::7, 22:] = np.nan                      # some episodes end early
+    for thr in (0.6, 0.9, 0.97):
+        streak, lead = _streaks(P, thr)
+        for k, m in ((1, 1), (3, 10), (5, 4)):
+            t, a = _first(streak, lead, k, m)
+            for i in range(len(P)):
+                d = StoppingRule(thr, k, m).first_decision(P[i])
+                assert (t[i], a[i]) == ((-1, a[i]) if d is None else d)
+
+
+def test_repeated_cross_validation_stacks_assignments_and_counts_episodes():
+    rng = np.random.default_rng(2)
+    seqs, y = _sequences(rng, 36, signal=1.0, t0=15)
+    one = TimeReadout(n_actions=2, n_repeats=1).fit(seqs, y)
+    five = TimeReadout(n_actions=2, n_repeats=5).fit(seqs, y)
+    assert five.oof_proba_.shape == (5 * 36,) + one.oof_proba_.shape[1:]
+    np.testing.assert_array_equal(five.oof_y_, np.tile(y, 5))
+    rule, est = StoppingRule.choose(five.oof_proba_, five.oof_y_, 0.9, min_frames=4, repeats=5)
+    assert est["n"] == 36 and est["n_fired"] <= 36 and rule.threshold <= 1
+    assert est["precision"] >= 0.9 - 1e-9
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, 2.0, "5"])
+def test_cv_repeats_must_be_a_positive_integer(bad):
+    from flexstate.config import FlexConfig
+    from flexstate.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cv_repeats"):
+        FlexConfig(cv_repeats=bad)
 
 
 def test_velocity_features_by_hand():

@@ -7,7 +7,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["add_model_flags", "config_from_args", "flex_config_from_args", "load_sequences", "progress_bar"]
+__all__ = ["add_model_flags", "config_from_args", "flex_config_from_args", "load_sequences", "per_cv", "progress_bar"]
+
+
+def per_cv(estimates: dict) -> str:
+    """How the counts of a repeated cross-validation read (they are means over its repeats)."""
+    r = int(estimates.get("repeats") or 1)
+    return f", a mean over {r} cross-validations" if r > 1 else ""
 
 
 def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:

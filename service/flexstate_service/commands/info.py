@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from flexstate_service.commands._common import per_cv
+
 HELP = "show what a model file holds (config, actions, training metadata, arrays)"
 
 
@@ -95,7 +97,7 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
     else:
         print(f"  decision: belief >= {est['threshold']:.2f} for {model.rule.k} frames after {model.rule.min_frames}; "
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
-              f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}), fires on {est['fired']:.0%}, "
+              f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}{per_cv(est)}), fires on {est['fired']:.0%}, "
               f"at {est['earliness']:.0%} of a sequence on average")
     _print_learning(header)
     for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):

@@ -9,7 +9,12 @@ import os
 import time
 from pathlib import Path
 
-from flexstate_service.commands._common import add_model_flags, config_from_args, load_sequences
+from flexstate_service.commands._common import (
+    add_model_flags,
+    config_from_args,
+    load_sequences,
+    per_cv,
+)
 
 HELP = "train a model from a folder of labelled videos (DATA/<action>/<sequence>)"
 
@@ -105,7 +110,7 @@ def _train_flex(args: argparse.Namespace, ds):
         rule = (f"early decisions: belief >= {est['threshold']:.2f} for {model.rule.k} frames, after "
                 f"{model.rule.min_frames}; estimated precision {est['precision']:.2f} "
                 f"(95% CI {est['precision_low']:.2f}-{est['precision_high']:.2f}, {est['right']}/{est['n_fired']} "
-                f"out of fold), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
+                f"out of fold{per_cv(est)}), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
     lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule]
     summary = {"estimates": est, "polarity": model.polarity, "backoff": None}
     if not args.no_backoff and carries_nothing(model):
