@@ -126,3 +126,15 @@ def test_bad_dataset_folders_give_one_clear_error(tmp_path, model):
     assert p.returncode == 2 and "not a flexstate model" in p.stderr
     p = flexstate("evaluate", tmp_path, "--train-per-class", "6", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_a_closed_pipe_ends_quietly():
+    """`flexstate info MODEL | head -1`: the reader leaves early; no traceback, exit 141."""
+    from flexstate.zoo import default_model_path
+
+    proc = subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", "info", str(default_model_path("dynamic"))],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()                    # before the child has written anything
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 141, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
