@@ -29,10 +29,11 @@ def main(name: str, work: Path) -> None:
     est = meta.get("estimates") or {}
     if h.get("method") == "flex":
         config_lines = [
-            f"flexstate's own method (`--method flex`): silhouette numbers of a {cfg.get('polarity')} "
-            f"object mask (chosen: {train.get('polarity')}) and a change mask, threshold {cfg['mask_threshold']}, "
-            f"with velocities; a per-time calibrated read-out; stride {cfg['stride']}; early decisions for "
-            f"a target precision of {cfg['target_precision']}.",
+            f"flexstate's own method (`--method flex`): silhouette numbers of an object mask (polarity "
+            f"{cfg.get('polarity')}, chosen: {train.get('polarity')}) and a change mask, threshold {cfg['mask_threshold']}, "
+            f"with velocities over {' and '.join(map(str, cfg.get('lags', [4])))} processed frames; a per-time "
+            f"calibrated read-out, cross-validated over {cfg.get('cv_repeats', 1)} fold assignment(s); stride "
+            f"{cfg['stride']}; early decisions for a target precision of {cfg['target_precision']}.",
             "", "Cross-validated on its training data (what `flexstate info` and `status` report): "
             + (f"early decisions at belief ≥ {est['threshold']:.2f}, estimated precision "
                f"{est['precision']:.2f} (95 % CI {est['precision_low']:.2f}-{est['precision_high']:.2f}), "
