@@ -38,7 +38,7 @@ from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
 from flexstate.classify import FlexModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
 from flexstate.flexmethod import FlexMethodModel
-from flexstate.readout import clopper_pearson, velocity_features
+from flexstate.readout import clopper_pearson, first_decision, first_decisions, velocity_features
 from flexstate.silhouette import POLARITIES, sequence_silhouettes
 
 __all__ = ["EpisodeRecord", "MethodSummary", "Comparison", "flex_numbers", "compare",
@@ -152,28 +152,6 @@ def _run_flex(model: FlexMethodModel, numbers: np.ndarray, frame_numbers: np.nda
     return trace, blocked, reader.decision, reader.final(int(frame_numbers[-1]))
 
 
-def first_decision(trace: np.ndarray, threshold: float, k: int, min_frames: int,
-                   blocked: np.ndarray | None = None) -> tuple[int, int] | None:
-    """(processed index, action) of the first time the argmax belief holds ``>= threshold``
-    for ``k`` consecutive frames, not before ``min_frames`` processed frames, never where
-    ``blocked`` (the rule of both methods' episode readers); None if it never does."""
-    best = trace.argmax(1)
-    top = trace[np.arange(len(trace)), best]
-    streak, leader = 0, -1
-    for t in range(len(trace)):
-        if blocked is not None and blocked[t]:
-            return None                           # novel is for good: no decision after it
-        a = int(best[t])
-        if top[t] >= threshold:
-            streak = streak + 1 if a == leader else 1
-            leader = a
-        else:
-            streak, leader = 0, -1
-        if t + 1 >= min_frames and streak >= k:
-            return t, a
-    return None
-
-
 def _balanced_accuracy(pred: np.ndarray, truth: np.ndarray, n_actions: int) -> float:
     rec = [float((pred[truth == a] == a).mean()) for a in range(n_actions) if (truth == a).any()]
     return float(np.mean(rec))
@@ -189,19 +167,23 @@ def tradeoff(records: Sequence[EpisodeRecord], k: int, min_frames: int,
     """Per threshold: the share decided early, the accuracy of the decisions (undecided
     sequences decided at the end, by the final answer) and the mean earliness."""
     out: dict[str, list[float]] = {"threshold": [], "decided": [], "accuracy": [], "earliness": [], "hm": []}
+    # All traces at once, NaN past each one's end (which breaks a streak, as an end does).
+    T = max(len(r.trace) for r in records)
+    proba = np.full((len(records), T, records[0].trace.shape[1]), np.nan)
+    blocked = np.zeros((len(records), T), bool)
+    for i, r in enumerate(records):
+        proba[i, :len(r.trace)] = r.trace
+        blocked[i, :len(r.blocked)] = r.blocked
+    final = np.array([r.final for r in records])
+    truth = np.array([r.truth for r in records])
+    n_frames = np.array([r.n_frames for r in records], float)
     for thr in thresholds:
-        right = fired = 0
-        when = []
-        for r in records:
-            d = first_decision(r.trace, float(thr), k, min_frames, r.blocked)
-            if d is None:
-                right += r.final == r.truth
-                when.append(1.0)
-            else:
-                fired += 1
-                right += d[1] == r.truth
-                when.append((d[0] + 1) / r.n_frames)
+        t, a = first_decisions(proba, float(thr), k, min_frames, blocked)
+        fired = t >= 0
+        right = int(np.where(fired, a == truth, final == truth).sum())
+        when = np.where(fired, (t + 1) / n_frames, 1.0)
         acc, e = right / len(records), float(np.mean(when))
+        fired = int(fired.sum())
         for key, v in (("threshold", float(thr)), ("decided", fired / len(records)), ("accuracy", acc),
                        ("earliness", e), ("hm", _hm(acc, e))):
             out[key].append(round(v, 6))

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "velocity_features", "fold_ids",
-           "clopper_pearson"]
+           "clopper_pearson", "first_decision", "first_decisions"]
 
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
 MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions
@@ -390,8 +390,9 @@ class TimeReadout:
 
 def _streaks(proba: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """For beliefs (N, T, A): how many frames in a row each episode's leader has held
-    ``>= threshold`` (N, T), and the leader (N, T); what ``StoppingRule.first_decision``
-    counts, for every episode at once (a NaN frame, past an episode's end, breaks a streak)."""
+    ``>= threshold`` (N, T), and the leader (N, T), for every episode at once (a NaN frame,
+    past an episode's end, breaks a streak). The stopping rule's one implementation, with
+    ``_first``; the daemon's online step (``FlexEpisode.step``) counts the same streak."""
     N, T, _ = proba.shape
     lead = np.argmax(np.nan_to_num(proba, nan=-1.0), 2)
     above = np.take_along_axis(proba, lead[..., None], 2)[..., 0] >= threshold
@@ -405,13 +406,34 @@ def _streaks(proba: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarra
     return streak, lead
 
 
-def _first(streak: np.ndarray, lead: np.ndarray, k: int, min_frames: int) -> tuple[np.ndarray, np.ndarray]:
+def _first(streak: np.ndarray, lead: np.ndarray, k: int, min_frames: int,
+           blocked: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per episode the first time (or -1) a streak of ``k`` stands at or after ``min_frames``
-    frames, and the action then."""
+    frames, never at or after a ``blocked`` frame (N, T; novel is for good), and the action
+    then."""
     ok = streak >= k
     ok[:, :max(min_frames - 1, 0)] = False
+    if blocked is not None:
+        ok &= ~np.logical_or.accumulate(blocked, axis=1)
     t = np.where(ok.any(1), np.argmax(ok, 1), -1)
     return t, lead[np.arange(len(t)), np.maximum(t, 0)]
+
+
+def first_decisions(proba: np.ndarray, threshold: float, k: int, min_frames: int,
+                    blocked: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For belief traces (N, T, A) (NaN past an episode's end): per episode the first time
+    index (-1: never) the argmax belief holds ``>= threshold`` for ``k`` consecutive frames,
+    not before ``min_frames`` frames, never at or after a ``blocked`` frame (N, T), and the
+    action then."""
+    return _first(*_streaks(proba, threshold), k, min_frames, blocked)
+
+
+def first_decision(trace: np.ndarray, threshold: float, k: int, min_frames: int,
+                   blocked: np.ndarray | None = None) -> tuple[int, int] | None:
+    """``first_decisions`` of one (T, A) trace: (time index, action), or None."""
+    t, a = first_decisions(np.asarray(trace, float)[None], threshold, k, min_frames,
+                           None if blocked is None else np.asarray(blocked, bool)[None])
+    return None if t[0] < 0 else (int(t[0]), int(a[0]))
 
 
 @dataclass(frozen=True)
@@ -423,21 +445,9 @@ class StoppingRule:
     k: int = 3
     min_frames: int = 10
 
-    def first_decision(self, proba: np.ndarray, novelty: np.ndarray | None = None) -> tuple[int, int] | None:
+    def first_decision(self, proba: np.ndarray) -> tuple[int, int] | None:
         """(time index, action) of the first decision on a (T, A) belief trace, or None."""
-        streak, leader = 0, -1
-        for t, p in enumerate(proba):
-            if np.isnan(p[0]):
-                break
-            a = int(np.argmax(p))
-            if p[a] >= self.threshold and (novelty is None or novelty[t] <= 1.0):
-                streak = streak + 1 if a == leader else 1
-                leader = a
-            else:
-                streak, leader = 0, -1
-            if t + 1 >= self.min_frames and streak >= self.k:
-                return t, a
-        return None
+        return first_decision(proba, self.threshold, self.k, self.min_frames)
 
     @classmethod
     def choose(cls, proba: np.ndarray, y: np.ndarray, target: float, *, k: int = 3,

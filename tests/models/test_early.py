@@ -9,7 +9,15 @@ import pytest
 
 from flexstate.classify import extract_features
 from flexstate.config import FlexConfig, ModelConfig
-from flexstate.early import THRESHOLDS, _run_flex, compare, first_decision, flex_numbers
+from flexstate.early import (
+    THRESHOLDS,
+    EpisodeRecord,
+    _run_flex,
+    compare,
+    first_decision,
+    flex_numbers,
+    tradeoff,
+)
 from flexstate.flexmethod import FlexMethodModel
 from synth import make_sequence, write_dataset
 
@@ -81,6 +89,33 @@ def test_tradeoff_is_monotone_in_the_threshold(comparison):
         assert all(a <= b + 1e-9 for a, b in zip(tr["earliness"][:-1], tr["earliness"][1:], strict=True))
         for acc, e, hm in zip(tr["accuracy"], tr["earliness"], tr["hm"], strict=True):
             assert 0 <= acc <= 1 and 0 < e <= 1 and 0 <= hm <= 1
+
+
+def test_tradeoff_of_all_records_at_once_equals_one_record_at_a_time():
+    """Records of different lengths, some blocked (novel): the padded batch gives what each
+    trace's own first decision gives."""
+    rng = np.random.default_rng(4)
+    records = []
+    for i in range(40):
+        T = int(rng.integers(8, 30))
+        p0 = np.clip(0.5 + np.cumsum(rng.normal(0, 0.1, T)), 0, 1)
+        blocked = np.zeros(T, bool)
+        if i % 6 == 0:
+            blocked[T // 2:] = True
+        records.append(EpisodeRecord(split=0, index=i, truth=i % 2, final=int(rng.integers(0, 2)), early_t=None,
+                                     early_frame=None, early_action=None, early_probability=None, n_frames=T,
+                                     n_source=T, trace=np.stack([p0, 1 - p0], 1), blocked=blocked,
+                                     frame_numbers=np.arange(T)))
+    thresholds = [0.55, 0.7, 0.9]
+    got = tradeoff(records, 3, 4, thresholds)
+    for j, thr in enumerate(thresholds):
+        ds = [first_decision(r.trace, thr, 3, 4, r.blocked) for r in records]
+        right = sum((r.final if d is None else d[1]) == r.truth for r, d in zip(records, ds, strict=True))
+        when = [1.0 if d is None else (d[0] + 1) / r.n_frames for r, d in zip(records, ds, strict=True)]
+        assert got["decided"][j] == pytest.approx(sum(d is not None for d in ds) / 40)
+        assert got["accuracy"][j] == pytest.approx(right / 40)
+        assert got["earliness"][j] == pytest.approx(np.mean(when), abs=1e-6)
+    assert 0 < got["decided"][0] < 1       # some fire, some do not
 
 
 def test_first_decision_rule():

@@ -12,6 +12,7 @@ from flexstate.readout import (
     _first,
     _streaks,
     clopper_pearson,
+    first_decision,
     fit_logistic,
 )
 
@@ -125,26 +126,48 @@ def test_stopping_rule_first_decision():
     assert StoppingRule(2.0).first_decision(p) is None
 
 
-def test_vectorised_first_decisions_equal_the_per_episode_rule():
+def _first_by_loop(p, thr, k, m, blocked=None):
+    """The stopping rule frame by frame, as FlexEpisode.step runs it (the reference)."""
+    streak, leader = 0, -1
+    for t in range(len(p)):
+        if np.isnan(p[t, 0]) or (blocked is not None and blocked[t]):
+            return None
+        a = int(np.argmax(p[t]))
+        if p[t, a] >= thr:
+            streak, leader = (streak + 1 if a == leader else 1), a
+        else:
+            streak, leader = 0, -1
+        if t + 1 >= m and streak >= k:
+            return t, a
+    return None
+
+
+def test_vectorised_first_decisions_equal_the_frame_by_frame_rule():
     rng = np.random.default_rng(7)
     p0 = np.clip(0.5 + np.cumsum(rng.normal(0, 0.08, (60, 30)), 1), 0, 1)
     P = np.stack([p0, 1 - p0], 2)
     P[::7, 22:] = np.nan                      # some episodes end early
+    blocked = np.zeros((60, 30), bool)
+    blocked[1::5, 12:] = True                 # novel from frame 12 on
+    n_some = 0
     for thr in (0.6, 0.9, 0.97):
         streak, lead = _streaks(P, thr)
         for k, m in ((1, 1), (3, 10), (5, 4)):
-            t, a = _first(streak, lead, k, m)
-            for i in range(len(P)):
-                d = StoppingRule(thr, k, m).first_decision(P[i])
-                assert (t[i], a[i]) == ((-1, a[i]) if d is None else d)
+            for blk in (None, blocked):
+                t, a = _first(streak, lead, k, m, blk)
+                for i in range(len(P)):
+                    want = _first_by_loop(P[i], thr, k, m, None if blk is None else blk[i])
+                    assert (t[i], a[i]) == ((-1, a[i]) if want is None else want)
+                    assert first_decision(P[i], thr, k, m, None if blk is None else blk[i]) == want
+                    n_some += want is not None
+    assert n_some > 100       # the traces do fire, often
 
 
 def test_repeated_cross_validation_stacks_assignments_and_counts_episodes():
     rng = np.random.default_rng(2)
     seqs, y = _sequences(rng, 36, signal=1.0, t0=15)
-    one = TimeReadout(n_actions=2, n_repeats=1).fit(seqs, y)
     five = TimeReadout(n_actions=2, n_repeats=5).fit(seqs, y)
-    assert five.oof_proba_.shape == (5 * 36,) + one.oof_proba_.shape[1:]
+    assert five.oof_proba_.shape == (5 * 36, five.horizon, 2)
     np.testing.assert_array_equal(five.oof_y_, np.tile(y, 5))
     rule, est = StoppingRule.choose(five.oof_proba_, five.oof_y_, 0.9, min_frames=4, repeats=5)
     assert est["n"] == 36 and est["n_fired"] <= 36 and rule.threshold <= 1
