@@ -38,7 +38,8 @@ __all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "veloc
            "clopper_pearson", "first_decision", "first_decisions"]
 
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
-MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions
+MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions ...
+CREDIBILITY = 0.8             # ... and on enough that a perfect record shows the target this credibly
 NOVELTY_FLOOR = 0.25          # novelty's spread floor, as a share of the whole-episode spread
 NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
 _TEMPS = np.r_[0.0, np.geomspace(0.01, 2.0, 40)]
@@ -388,6 +389,25 @@ class TimeReadout:
         return r
 
 
+def min_decisions(target: float) -> int:
+    """The fewest cross-validated decisions a stopping rule is chosen on: MIN_FIRED, or the
+    fewest n for which n right of n shows precision >= ``target`` with probability
+    CREDIBILITY (uniform prior: P = 1 - target^(n+1)), whichever is more: 15 at 0.9, 31 at
+    0.95. Fewer, all right, were not right on new episodes (CLI protocol, 20 splits: 10
+    static training episodes at 10 of 10 out of fold, 40-47 % right on test; 12 of
+    simulator v3 at 12 of 12, 87.5 %); the dev set's 24 are unaffected.
+
+    >>> min_decisions(0.9), min_decisions(0.95), min_decisions(0.6)
+    (15, 31, 10)
+    """
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"target {target} must be in (0, 1)")
+    n = math.ceil(math.log(1.0 - CREDIBILITY) / math.log(target)) - 1
+    while target ** (n + 1) > 1.0 - CREDIBILITY:      # float rounding at the boundary
+        n += 1
+    return max(MIN_FIRED, n)
+
+
 def _streaks(proba: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """For beliefs (N, T, A): how many frames in a row each episode's leader has held
     ``>= threshold`` (N, T), and the leader (N, T), for every episode at once (a NaN frame,
@@ -455,14 +475,16 @@ class StoppingRule:
         """The rule (threshold, earliest frame) chosen on cross-validated beliefs (N, T, A):
         the threshold is never below the target (a calibrated belief of p is right with
         probability p; lower thresholds that looked right on the training episodes were not
-        on new ones: dev set, 0.6 chosen, 0.59 right before frame 150); among the pairs whose decisions are right with Laplace-corrected precision
-        (right + 1) / (fired + 2) >= target, the one with the most right decisions, each
+        on new ones: dev set, 0.6 chosen, 0.59 right before frame 150); among the pairs that
+        fire on at least ``min_decisions(target)`` episodes and whose decisions are right with
+        Laplace-corrected precision (right + 1) / (fired + 2) >= target, the one with the most right decisions, each
         worth more the earlier it comes (1 - t/T); none at all (threshold 2: only the final
         decision) when no pair qualifies. ``repeats``: the rows are that many cross-validations
         of the same episodes stacked; counts are per episode (divided by it)."""
         N, T = proba.shape[:2]
         lengths = np.sum(~np.isnan(proba[:, :, 0]), 1)
         best: tuple[float, StoppingRule, dict[str, float]] | None = None
+        need = min_decisions(target)
         starts = sorted({min_frames, *range(min_frames, T, max(1, T // 16))})
         thresholds = [float(round(v, 4)) for v in np.r_[np.arange(target, 0.99, 0.01), 0.99, 0.995]]
         streaks = {thr: _streaks(proba, thr) for thr in thresholds}
@@ -478,16 +500,16 @@ class StoppingRule:
                 right = int(hit.sum())
                 value = sum((1.0 - frac[hit]).tolist())      # in episode order, as a loop adds
                 f, r = fired / repeats, right / repeats
-                if f < MIN_FIRED or (r + 1) / (f + 2) < target:
+                if f < need or (r + 1) / (f + 2) < target:
                     continue
                 if best is None or value > best[0] + 1e-12:
                     lo, hi = clopper_pearson(round(r), round(f))
                     best = (value, rule, {"precision": right / fired, "precision_low": lo,
                                           "precision_high": hi, "fired": fired / N, "right": round(r, 1),
                                           "n_fired": round(f, 1), "earliness": float(np.mean(frac)),
-                                          "n": N // repeats, "repeats": repeats})
+                                          "n": N // repeats, "repeats": repeats, "min_decisions": need})
         if best is None:
             return cls(2.0, k, min_frames), {"precision": float("nan"), "fired": 0.0, "n_fired": 0,
                                              "right": 0, "earliness": 1.0, "n": N // repeats, "repeats": repeats,
-                                             "precision_low": 0.0, "precision_high": 1.0}
+                                             "precision_low": 0.0, "precision_high": 1.0, "min_decisions": need}
         return best[1], best[2]

@@ -75,7 +75,13 @@ def test_train_keeps_flex_where_the_paper_cannot_be_fitted(tmp_path):
         write_video(data / ("a", "b")[i % 2] / f"seq{i:02d}.avi", frames, 30.0)
     out = flexstate("train", data, "-o", tmp_path / "m.flexmodel", "--stride", "1")
     assert "back-off: not possible" in out.stdout and "edge points" in out.stdout
-    assert load_model(tmp_path / "m.flexmodel").method == "flex"
+    model = load_model(tmp_path / "m.flexmodel")
+    assert model.method == "flex"
+    # 12 training episodes cannot show an early rule's precision of 0.9 (it takes 15): train
+    # and info say so instead of a rule's estimate, and the model decides at the end only.
+    why = "a rule needs at least 15 cross-validated decisions to show precision 0.90, and there are 12"
+    assert why in out.stdout and model.rule.threshold > 1
+    assert why in flexstate("info", tmp_path / "m.flexmodel").stdout
 
 
 def test_train_backs_off_where_the_silhouettes_carry_nothing(tmp_path):

@@ -14,6 +14,7 @@ from flexstate.readout import (
     clopper_pearson,
     first_decision,
     fit_logistic,
+    min_decisions,
 )
 
 T, D = 40, 4
@@ -172,6 +173,40 @@ def test_repeated_cross_validation_stacks_assignments_and_counts_episodes():
     rule, est = StoppingRule.choose(five.oof_proba_, five.oof_y_, 0.9, min_frames=4, repeats=5)
     assert est["n"] == 36 and est["n_fired"] <= 36 and rule.threshold <= 1
     assert est["precision"] >= 0.9 - 1e-9
+
+
+@pytest.mark.parametrize("target", [0.5, 0.6, 0.8, 0.85, 0.9, 0.93, 0.95, 0.99])
+def test_min_decisions_is_the_fewest_perfect_record_that_shows_the_target(target):
+    from scipy.stats import beta
+
+    n = min_decisions(target)
+    # brute force: the smallest n whose n-of-n record puts >= 80 % posterior mass above the
+    # target (uniform prior: Beta(n + 1, 1)), never below the floor of 10
+    brute = next(m for m in range(10_000) if beta.sf(target, m + 1, 1) >= 0.8)
+    assert n == max(10, brute)
+    assert (min_decisions(0.9), min_decisions(0.95)) == (15, 31)
+
+
+@pytest.mark.parametrize("bad", [0.0, 1.0, 1.5, -0.1])
+def test_min_decisions_refuses_a_target_outside_0_1(bad):
+    with pytest.raises(ValueError, match="target"):
+        min_decisions(bad)
+
+
+def test_a_perfect_record_on_too_few_episodes_chooses_no_rule():
+    # A signal so clear that every out-of-fold belief is right: with 12 training episodes
+    # (fewer than min_decisions(0.9) = 15) no rule is chosen, with 16 one is.
+    rng = np.random.default_rng(4)
+    for n, fires in ((12, False), (16, True)):
+        seqs, y = _sequences(rng, n, signal=4.0, t0=5)
+        r = TimeReadout(n_actions=2, n_folds=4).fit(seqs, y)
+        P = r.oof_proba_
+        assert np.all(P[:, -1].argmax(1) == y), "the record must be perfect for this test"
+        rule, est = StoppingRule.choose(P, y, 0.9, min_frames=4)
+        assert est["min_decisions"] == 15 and est["n"] == n
+        assert (rule.threshold <= 1) is fires, (n, rule, est)
+        if fires:
+            assert est["n_fired"] >= 15 and est["precision"] == 1.0
 
 
 @pytest.mark.parametrize("bad", [0, -1, True, 2.0, "5"])

@@ -54,8 +54,10 @@ def train_tiny_model(path: str | Path | None = None, config: ModelConfig = TINY_
 
 
 def train_tiny_flex_model(path: str | Path | None = None, config: FlexConfig = TINY_FLEX) -> FlexMethodModel:
-    """The same data, flexstate's own method; saved to ``path`` if given."""
-    seqs, labels = train_sequences(n_per_action=6)
+    """The same data, flexstate's own method; saved to ``path`` if given. Eight episodes an
+    action: an early rule needs 16 (``readout.min_decisions(0.9)`` = 15 cross-validated
+    decisions)."""
+    seqs, labels = train_sequences(n_per_action=8)
     model = FlexMethodModel.fit([s[:: config.stride] for s in seqs], labels, config,
                                 meta={"frame_shape": list(SHAPE)})
     if path is not None:

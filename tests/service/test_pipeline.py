@@ -88,6 +88,7 @@ def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
     """The daemon's path (batched evidence, one step a frame) gives flexstate's own method
     exactly what ``classify`` gives, early and final decisions included."""
     model = train_tiny_flex_model()
+    n_early = 0
     for action, seed in (("widen", 31), ("heighten", 32)):
         frames = ellipse_sequence(action, 40, seed=seed)
         rig = Rig(model, batch=batch, stride=model.stride)
@@ -106,6 +107,8 @@ def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
         else:
             assert [(d["action"], d["frame"]) for d in early] == [(want.decision.action, want.decision.frame)]
             assert early[0]["probability"] == pytest.approx(want.decision.probability)
+            n_early += 1
+    assert n_early >= 1, "the early path must be exercised"
 
 
 def test_flex_at_every_frame_keeps_the_models_clock() -> None:

@@ -16,6 +16,15 @@ def per_cv(estimates: dict) -> str:
     return f", a mean over {r} cross-validations" if r > 1 else ""
 
 
+def no_rule_reason(estimates: dict, target: float) -> str:
+    """Why a flex model makes no early decision, in the words train and info print."""
+    need, n = estimates.get("min_decisions"), estimates.get("n")
+    if need is not None and n is not None and n < need:
+        return (f"a rule needs at least {need} cross-validated decisions to show precision {float(target):.2f}, "
+                f"and there are {n} training episodes")
+    return f"no rule reached precision {float(target):.2f} out of fold on at least {need or 10} episodes"
+
+
 def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
     """--method, --preset and the methods' parameters; a flag given overrides the preset."""
     if method:

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from flexstate_service.commands._common import per_cv
+from flexstate_service.commands._common import no_rule_reason, per_cv
 
 HELP = "show what a model file holds (config, actions, training metadata, arrays)"
 
@@ -92,8 +92,7 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
           f"cross-validated evidence weights and calibration")
     est = meta.get("estimates") or {}
     if est.get("threshold") is None:
-        print(f"  decision: no early decisions (none reached precision {cfg['target_precision']} out of fold); "
-              "final decision only")
+        print(f"  decision: no early decisions ({no_rule_reason(est, cfg['target_precision'])}); final decision only")
     else:
         print(f"  decision: belief >= {est['threshold']:.2f} for {model.rule.k} frames after {model.rule.min_frames}; "
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"

@@ -94,7 +94,11 @@ def run(args: argparse.Namespace) -> int:
 def _train_flex(args: argparse.Namespace, ds):
     from flexstate.backoff import carries_nothing
     from flexstate.flexmethod import FlexMethodModel
-    from flexstate_service.commands._common import flex_config_from_args, progress_bar
+    from flexstate_service.commands._common import (
+        flex_config_from_args,
+        no_rule_reason,
+        progress_bar,
+    )
 
     cfg = flex_config_from_args(args)
     frames, _ = load_sequences([s.path for s in ds.sequences], cfg.stride)
@@ -104,8 +108,7 @@ def _train_flex(args: argparse.Namespace, ds):
                                     progress=bar.update)
     est = model.meta["estimates"]
     if est.get("threshold") is None:
-        rule = (f"early decisions: none (no rule reached precision {cfg.target_precision:.2f} out of fold); "
-                "only the final decision is made")
+        rule = f"early decisions: none ({no_rule_reason(est, cfg.target_precision)}); only the final decision is made"
     else:
         rule = (f"early decisions: belief >= {est['threshold']:.2f} for {model.rule.k} frames, after "
                 f"{model.rule.min_frames}; estimated precision {est['precision']:.2f} "
