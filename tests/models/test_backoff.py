@@ -79,7 +79,8 @@ def test_train_keeps_flex_where_the_paper_cannot_be_fitted(tmp_path):
     assert model.method == "flex"
     # 12 training episodes cannot show an early rule's precision of 0.9 (it takes 15): train
     # and info say so instead of a rule's estimate, and the model decides at the end only.
-    why = "a rule needs at least 15 cross-validated decisions to show precision 0.90, and there are 12"
+    why = ("a rule needs at least 15 cross-validated decisions to show precision 0.90, and there are 12 "
+           "training episodes; train on 15 or more, or lower --target-precision to 0.88")
     assert why in out.stdout and model.rule.threshold > 1
     assert why in flexstate("info", tmp_path / "m.flexmodel").stdout
 
