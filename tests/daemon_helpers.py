@@ -83,10 +83,14 @@ def interruptible() -> None:
 
 
 def client_conf(endpoint: str) -> Any:
-    """A peer session that connects to ``endpoint`` only (multicast scouting off)."""
+    """A peer session that connects to ``endpoint`` only (multicast scouting off), retrying
+    every 50-200 ms while the daemon is still starting: Zenoh's default backoff (1, 2, 4 s)
+    connected most fixtures at 7 s, where a daemon listens after 2.5-4 s."""
     from flexstate_clients.zenoh_args import zenoh_config
 
-    return zenoh_config(None, role="client", connect=[endpoint])
+    conf = zenoh_config(None, role="client", connect=[endpoint])
+    conf.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 1.5}')
+    return conf
 
 
 @dataclass
