@@ -402,8 +402,8 @@ def min_decisions(target: float) -> int:
     """
     if not 0.0 < target < 1.0:
         raise ValueError(f"target {target} must be in (0, 1)")
-    n = math.ceil(math.log(1.0 - CREDIBILITY) / math.log(target)) - 1
-    while target ** (n + 1) > 1.0 - CREDIBILITY:      # float rounding at the boundary
+    n = 0
+    while target ** (n + 1) > 1.0 - CREDIBILITY:     # counted, not solved: no rounding at the boundary
         n += 1
     return max(MIN_FIRED, n)
 

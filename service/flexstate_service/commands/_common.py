@@ -18,17 +18,17 @@ def per_cv(estimates: dict) -> str:
 
 def no_rule_reason(estimates: dict, target: float) -> str:
     """Why a flex model makes no early decision, in the words train and info print."""
+    from flexstate.readout import MIN_FIRED, min_decisions
+
     need, n = estimates.get("min_decisions"), estimates.get("n")
     if need is not None and n is not None and n < need:
-        from flexstate.readout import min_decisions
-
         # the highest target (two decimals, >= 0.5 as the flag allows) these episodes can show
         lower = next((t / 100 for t in range(int(float(target) * 100) - 1, 49, -1)
                       if min_decisions(t / 100) <= n), None)
         hint = f"; train on {need} or more, or lower --target-precision to {lower:.2f}" if lower else ""
         return (f"a rule needs at least {need} cross-validated decisions to show precision {float(target):.2f}, "
                 f"and there are {n} training episodes{hint}")
-    return f"no rule reached precision {float(target):.2f} out of fold on at least {need or 10} episodes"
+    return f"no rule reached precision {float(target):.2f} out of fold on at least {need or MIN_FIRED} episodes"
 
 
 def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
