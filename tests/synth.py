@@ -14,6 +14,11 @@
   frame). The background is a fixed smooth texture per episode, so a method must see the
   object, not the room.
 - ``cloth_frames``: filled smooth blobs with fold lines and noise (the fast paths' frames).
+- ``make_folds``: the fold-event reader's still scene: a light sheet on a textured table,
+  folded strip by strip by an arm that reaches in through the bottom border, pauses between
+  folds at a random pace. ``good``: five folds with the largest last; ``bad``: the largest
+  third (the top fold too early); options for a fold undone and redone and a flap that settles
+  with no arm in view.
 
 ``write_video`` writes any of them as a lossless video file.
 """
@@ -27,7 +32,7 @@ import numpy as np
 
 from flexstate.data import write_video as _write_video
 
-__all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "make_sequence",
+__all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "FOLD_ACTIONS", "make_folds", "make_sequence",
            "write_dataset", "ellipse_sequence", "texture", "square_path", "make_motion",
            "make_novel", "cloth_frames", "write_video"]
 
@@ -169,3 +174,76 @@ def cloth_frames(n: int, size: int, seed: int) -> np.ndarray:
         img += rng.normal(0, 3, img.shape).astype(np.float32)
         out[t] = np.clip(img, 0, 255).astype(np.uint8)
     return out
+
+
+# -- a sheet folded strip by strip on a table ------------------------------------------------
+FOLD_ACTIONS = ("bad", "good")
+_STRIPS = ((14, 18), (46, 50), (18, 24), (40, 46), (24, 40))   # columns of each fold's flap, largest last
+
+
+def make_folds(action: str, rng: np.random.Generator, size: int = 64, noise: float = 2.0,
+               order: tuple[int, ...] | None = None, redo: int | None = None, unaided: int | None = None,
+               pace: float = 1.0) -> np.ndarray:
+    """(T, size, size) uint8 frames: a sheet (rows 12-44, columns 14-50 at 64) folded in five
+    strips, each by an arm (a dark bar from the bottom border) that reaches in, darkens the
+    strip step by step (the flap laid over), withdraws, and pauses. ``order``: the strips'
+    order (default: ``good`` the largest last, ``bad`` the largest third); ``redo``: that fold
+    is half done, undone and done again; ``unaided``: after that fold the strip goes on
+    changing after the arm has left (a flap settling by itself); ``pace`` scales every duration."""
+    k = size / 64
+    bg = texture(rng, size, 60, 110).astype(np.float32)
+    sheet = bg.copy()
+    r0, r1 = int(12 * k), int(44 * k)
+    sheet[r0:r1, int(14 * k):int(50 * k)] = 175.0
+    if order is None:
+        order = (0, 1, 2, 3, 4) if action == "good" else (0, 1, 4, 2, 3)
+    frames: list[np.ndarray] = []
+
+    def d(lo, hi):
+        return max(int(round(rng.integers(lo, hi + 1) * pace)), 1)
+
+    def emit(img, arm_col=None, arm_top=None):
+        f = img.copy()
+        if arm_col is not None:
+            f[int(arm_top):, max(arm_col - int(4 * k), 0):arm_col + int(4 * k)] = 45.0      # an arm 8 cells wide
+        frames.append(f)
+
+    for _ in range(d(12, 18)):
+        emit(sheet)
+    for j, s in enumerate(order):
+        c0, c1 = int(_STRIPS[s][0] * k), int(_STRIPS[s][1] * k)
+        col, top = (c0 + c1) // 2, r0 + (r1 - r0) // 2
+        before = sheet.copy()
+        after = sheet.copy()
+        after[r0:r1, c0:c1] = 100.0
+        n_reach = d(3, 5)
+        for i in range(n_reach):
+            emit(sheet, col, size - (size - top) * (i + 1) / n_reach)
+        path = [0.5, 0.0, 1.0] if redo == j else [1.0]
+        level = 0.0
+        for goal in path:
+            n = d(8, 14)
+            for i in range(n):
+                a = level + (goal - level) * (i + 1) / n
+                sheet = before + a * (after - before)
+                emit(sheet, int(c0 + (c1 - c0) * (1 - a)), top)      # the hand carries the flap over
+            level = goal
+        n_rel = d(3, 5)
+        for i in range(n_rel):
+            emit(sheet, c0, top + (size - top) * (i + 1) / n_rel)
+        for _ in range(d(8, 16)):
+            emit(sheet)
+        if unaided == j:        # the flap settles further with no arm in view
+            settled = sheet.copy()
+            settled[r0:r1, c0:c1] = 60.0
+            n = d(3, 4)
+            for i in range(n):
+                emit(sheet + (settled - sheet) * (i + 1) / n)
+            sheet = settled
+            for _ in range(d(8, 12)):
+                emit(sheet)
+    for _ in range(d(12, 18)):
+        emit(sheet)
+    gain = 1.0 + 0.02 * np.sin(np.arange(len(frames)) / 7.0)      # lamp flicker
+    out = np.stack(frames) * gain[:, None, None]
+    return np.clip(out + rng.normal(0, noise, out.shape), 0, 255).astype(np.uint8)

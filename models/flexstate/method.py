@@ -2,12 +2,15 @@
 
 The daemon's pipeline, ``classify``, ``evaluate`` and the model file use a model only
 through these members, so they never need to know which method is inside (as scikit-learn's
-estimators share ``fit``/``predict``). Two methods implement it:
+estimators share ``fit``/``predict``). Three methods implement it:
 
 - ``paper`` (``flexstate.classify.FlexModel``): the paper's pipeline, kept exactly;
 - ``flex`` (``flexstate.flexmethod.FlexMethodModel``): flexstate's own (object masks,
   silhouette numbers, a calibrated read-out over time, early decisions with a stated
-  precision, novelty).
+  precision, novelty);
+- ``events`` (``flexstate.eventmethod.EventMethodModel``): flex's reader of the course of
+  folds on a still scene, which ``flexstate train --preset static`` serves where it wins out
+  of fold (``flexstate.events``).
 
 A new method: a class with these members, registered in ``METHODS`` and in
 ``flexstate.persist`` (its ``to_arrays``/``from_arrays``), and run through the contract
@@ -185,25 +188,29 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
             novel = step.novel
     assert step is not None
     final = reader.final(int(frame_numbers[-1]))
-    a = int(np.argmax(step.posterior))
+    # A method that answers only at the end (events) has its belief then, not at the last
+    # step; the trace stays what was believed frame by frame (what the daemon published).
+    end = getattr(reader, "final_step", None) or step
+    a = int(np.argmax(end.posterior))
     return ClassifyResult(
         action=final.action if final is not None else actions[a],
-        posterior={n: float(p) for n, p in zip(actions, step.posterior, strict=True)},
-        log_likelihood=step.log_likelihood, decision=reader.decision, trace=trace,
+        posterior={n: float(p) for n, p in zip(actions, end.posterior, strict=True)},
+        log_likelihood=end.log_likelihood, decision=reader.decision, trace=trace,
         frame_numbers=np.asarray(frame_numbers), final=final, novel=novel)
 
 
 def _registry() -> dict[str, type]:
     from flexstate.classify import FlexModel
+    from flexstate.eventmethod import EventMethodModel
     from flexstate.flexmethod import FlexMethodModel
 
-    return {"paper": FlexModel, "flex": FlexMethodModel}
+    return {"paper": FlexModel, "flex": FlexMethodModel, "events": EventMethodModel}
 
 
 class _Methods:
     """``METHODS[name]`` -> the model class (imported on first use: no import circle)."""
 
-    names = ("flex", "paper")
+    names = ("flex", "paper")      # what --method offers; "events" is what train --preset static may serve
 
     def __getitem__(self, name: str) -> type:
         from flexstate.errors import ConfigError

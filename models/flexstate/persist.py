@@ -1,8 +1,9 @@
 """The model file: one msgpack document, data only (never pickle), with a checksum.
 
 Layout: an outer msgpack map ``{magic, format_version, sha256, body}`` where ``body`` is the
-msgpack bytes of ``{method, config, actions, meta, arrays}`` (``method``: "paper" or "flex",
-and for "flex" a ``header`` with its config, polarity and stopping rule) and ``sha256`` its
+msgpack bytes of ``{method, config, actions, meta, arrays}`` (``method``: "paper", "flex" or
+"events", and for "flex" a ``header`` with its config, polarity and stopping rule, for
+"events" one with its config) and ``sha256`` its
 digest. Format version 1 (no ``method``: always the paper's) still loads. Arrays are
 ``{dtype, shape, data}`` with little-endian raw bytes. Loading checks the magic, the version,
 the digest, then every array's dtype and shape against the config, and fails with one
@@ -28,6 +29,7 @@ import numpy as np
 from flexstate.classify import FlexModel
 from flexstate.config import ModelConfig
 from flexstate.errors import FlexstateError, ModelFileError
+from flexstate.eventmethod import EventMethodModel
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.learning import TrainingSet
 from flexstate.method import Method
@@ -113,7 +115,7 @@ def _pieces(value: Any, out: list[bytes | memoryview]) -> None:
 
 def _document(model: Method) -> dict[str, Any]:
     doc_body: dict[str, Any] = {"method": model.method, "actions": list(model.actions), "meta": model.meta}
-    if isinstance(model, FlexMethodModel):
+    if isinstance(model, (FlexMethodModel, EventMethodModel)):
         header, arrays = model.to_arrays()
         doc_body["header"] = header
         doc_body["config"] = header["config"]
@@ -250,14 +252,15 @@ def _training(body: dict[str, Any], arr: dict[str, np.ndarray], model: Any) -> N
 def _load(path: Path, raw: bytes | None) -> Method:
     body = _outer(path, raw)["body"]
     method = body.get("method", "paper")
-    if method not in ("paper", "flex"):
+    if method not in ("paper", "flex", "events"):
         raise ModelFileError(f"{path}: model method {method!r} is unknown to this flexstate (it knows "
-                             "'paper' and 'flex'); update flexstate or retrain the model")
-    if method == "flex":
+                             "'paper', 'flex' and 'events'); update flexstate or retrain the model")
+    if method in ("flex", "events"):
+        cls = FlexMethodModel if method == "flex" else EventMethodModel
         try:
             actions = [str(a) for a in body["actions"]]
             arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
-            model = FlexMethodModel.from_arrays(body["header"], arr, actions, body.get("meta") or {})
+            model = cls.from_arrays(body["header"], arr, actions, body.get("meta") or {})
             _training(body, arr, model)
             return model
         except FlexstateError as exc:

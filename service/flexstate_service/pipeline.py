@@ -357,7 +357,9 @@ class Pipeline:
             self._decide(ep, "final", reason, None, None, None, None, None)
         else:
             # An episode unlike every training episode ends with action "unknown", reason "novel".
-            self._decide(ep, "final", "novel" if final.reason == "novel" else reason, step.posterior,
+            # A method that answers only at the end (events) has its belief then.
+            end = getattr(ep.reader, "final_step", None) or step
+            self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.posterior,
                          final.action, final.probability, ep.last_seq, ep.last_t_capture_ns)
 
     def _decide(self, ep: Episode, kind: str, reason: str, posterior: np.ndarray | None, action: str | None,

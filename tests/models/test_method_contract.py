@@ -1,8 +1,9 @@
 """One contract suite over every method and estimator (as river's ``checks/``): what the
 daemon, ``classify``, ``evaluate`` and the model file rely on, checked the same way for all.
 
-Methods: ``paper`` (classify.fit_model on tests/synth.py shapes) and ``flex``
-(FlexMethodModel.fit on tests/synth.py moving squares), both with tiny configs.
+Methods: ``paper`` (classify.fit_model on tests/synth.py shapes), ``flex``
+(FlexMethodModel.fit on tests/synth.py moving squares), both with tiny configs, and ``events``
+(EventMethodModel.fit on tests/synth.py fold scenes).
 Estimators: ShapemeCodebook, StateSpace, TimeReadout.
 """
 
@@ -16,13 +17,14 @@ import pytest
 from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
 from flexstate.errors import DatasetError
+from flexstate.eventmethod import EventMethodModel
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.method import METHODS, EpisodeReader, Method, run_episode
 from flexstate.persist import load_model, read_header, save_model
 from flexstate.readout import TimeReadout
 from flexstate.shapemes import ShapemeCodebook
 from flexstate.states import StateSpace
-from synth import ACTIONS, MOTIONS, make_motion, make_sequence
+from synth import ACTIONS, FOLD_ACTIONS, MOTIONS, make_folds, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
                                   features__n_keypoints=40, features__min_edge_points=40)
@@ -46,9 +48,18 @@ def _flex_data(seed: int):
     return train, labels, test
 
 
+def _events_data(seed: int):
+    rng = np.random.default_rng(seed)
+    train = [make_folds(a, rng) for a in FOLD_ACTIONS for _ in range(6)]
+    labels = [a for a in FOLD_ACTIONS for _ in range(6)]
+    test = [make_folds(a, rng) for a in FOLD_ACTIONS for _ in range(2)]
+    return train, labels, test
+
+
 SPECS = {
     "paper": (_paper_data, lambda seqs, labels: fit_model(seqs, labels, PAPER)),
     "flex": (_flex_data, lambda seqs, labels: FlexMethodModel.fit(seqs, labels, FLEX)),
+    "events": (_events_data, lambda seqs, labels: EventMethodModel.fit(seqs, labels)),
 }
 _CACHE: dict[str, tuple] = {}
 
@@ -170,9 +181,18 @@ def test_an_answer_does_not_depend_on_what_was_classified_before(fitted):
 
 
 def test_some_early_decisions_fire(fitted):
-    """The decision equalities above are only worth something if decisions fire."""
-    _, model, _, _, test, _ = fitted
-    assert any(model.classify_frames(f).decision is not None for f in test)
+    """The decision equalities above are only worth something if decisions fire. The
+    events method never decides early (its numbers need the whole course): its final
+    decision carries the answer's precision out of fold, and its belief is 1/A until then."""
+    name, model, _, _, test, _ = fitted
+    results = [model.classify_frames(f) for f in test]
+    if name == "events":
+        assert all(r.decision is None for r in results)
+        assert all(r.final.probability == model.readout.precision_[r.final.action_index] for r in results)
+        assert all(np.all(r.trace == 0.5) for r in results)
+        assert all(max(r.posterior.values()) > 0.5 for r in results)
+        return
+    assert any(r.decision is not None for r in results)
 
 
 @pytest.mark.parametrize("bad, match", [

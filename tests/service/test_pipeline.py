@@ -111,6 +111,34 @@ def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
     assert n_early >= 1, "the early path must be exercised"
 
 
+@pytest.mark.parametrize("batch", [1, 16])
+def test_events_method_final_decisions_match_classify(batch: int) -> None:
+    """The fold-event method in the daemon's path: a belief of 1/A on every frame, no early
+    decision, and at the episode's end the decision and belief ``classify`` gives."""
+    from flexstate.eventmethod import EventMethodModel
+    from synth import FOLD_ACTIONS, make_folds
+
+    rng = np.random.default_rng(5)
+    model = EventMethodModel.fit([make_folds(a, rng) for a in FOLD_ACTIONS for _ in range(5)],
+                                 [a for a in FOLD_ACTIONS for _ in range(5)])
+    for action in FOLD_ACTIONS:
+        frames = make_folds(action, rng)
+        rig = Rig(model, batch=batch, capacity=512)
+        rig.inbox.offer("start", "e", action)
+        rig.push(frames)
+        rig.inbox.offer("end", "e")
+        rig.run()
+        want = model.classify_frames(frames)
+        assert len(rig.sink.beliefs) == len(frames)
+        assert all(b["posterior"] == [0.5, 0.5] for b in rig.sink.beliefs)
+        assert [d["kind"] for d in rig.sink.decisions] == ["final"]
+        (final,) = rig.sink.finals()
+        assert final["action"] == want.action == action and final["model_id"] == model.model_id
+        assert final["probability"] == pytest.approx(want.final.probability)
+        assert final["posterior"] == pytest.approx(want.posterior)
+        rig.counters_add_up()
+
+
 def test_flex_at_every_frame_keeps_the_models_clock() -> None:
     """A daemon processing every frame (stride 1) with a model trained at stride 2 steps the
     read-out on the model's clock: a new belief every second frame, the same one between, the

@@ -1,0 +1,201 @@
+"""The fold-event method (``method: "events"`` in a model file): what ``flexstate train
+--preset static`` serves where the course of the folds tells the actions apart out of fold
+(``flexstate.events``). It reads every frame (stride 1), keeps the episode's frames at 64 x 64
+(4 KiB a frame, at most MAX_EVENT_FRAMES), and answers at the episode's end: the event
+numbers need the whole course. Until then its belief is 1/A and it makes no early decision.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from flexstate.config import FlexConfig
+from flexstate.events import N_FEATURES, SIDE, EventReadout, event_features, small_frames
+from flexstate.learning import EpisodeData, TrainingSet, order_actions, with_lineage
+from flexstate.method import (
+    ClassifyResult,
+    Decision,
+    MethodBase,
+    OnlineStep,
+    check_frames,
+    run_episode,
+)
+
+__all__ = ["EventMethodModel", "EventEpisode", "MAX_EVENT_FRAMES"]
+
+MAX_EVENT_FRAMES = 36_000     # 20 min at 30 frames/s (144 MiB); later frames are not kept
+
+
+class EventEpisode:
+    """One episode: its frames at 64 x 64 until the end, then the event numbers' answer."""
+
+    def __init__(self, model: EventMethodModel, record: bool = False) -> None:
+        self.model = model
+        self._record = record
+        self._frames: list[np.ndarray] = []
+        self.dropped = 0           # frames past MAX_EVENT_FRAMES
+        self.decision: Decision | None = None      # never early
+        A = len(model.actions)
+        self._step = OnlineStep(np.zeros(A), np.full(A, 1.0 / A), np.full(A, 1.0 / A), 0)
+        self._features: np.ndarray | None = None
+        self.final_step: OnlineStep | None = None   # the belief at the end (run_episode reports it)
+
+    def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return small_frames(frames), np.zeros(len(frames), dtype=bool)
+
+    def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
+        if evidence is not None:
+            if len(self._frames) < MAX_EVENT_FRAMES:
+                self._frames.append(np.asarray(evidence, dtype=np.uint8))
+                self._features = None
+            else:
+                self.dropped += 1
+        return self._step
+
+    def features(self) -> np.ndarray:
+        if self._features is None:
+            self._features = event_features(np.stack(self._frames) if self._frames
+                                            else np.zeros((0, SIDE, SIDE), np.uint8))
+        return self._features
+
+    def learning_data(self) -> dict[str, np.ndarray] | None:
+        """``{"events": (1, 4)}``: this episode's event numbers; None when not recording or empty."""
+        if not self._record or not self._frames:
+            return None
+        return {"events": self.features()[None, :]}
+
+    def final(self, frame: int | None) -> Decision | None:
+        if not self._frames:
+            return None
+        m = self.model
+        p = m.readout.predict_proba(self.features())
+        a = int(np.argmax(p))
+        self.final_step = OnlineStep(np.log(np.clip(p, 1e-12, 1)), p, p, a)
+        return Decision(a, m.actions[a], float(m.readout.precision_[a]), int(frame or 0), "final")
+
+
+class EventMethodModel(MethodBase):
+    """The fitted fold-event method.
+
+    >>> X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5]])
+    >>> m = EventMethodModel.fit_from_features(X, np.array([0, 0, 0, 1, 1, 1]), actions=("good", "bad"))
+    >>> m.method, m.stride, m.meta["estimates"]["loo_balanced_accuracy"]
+    ('events', 1, 1.0)
+    """
+
+    method = "events"
+    MIN_EPISODES = 2
+
+    def __init__(self, *, config: FlexConfig, actions: Sequence[str], readout: EventReadout,
+                 meta: dict[str, Any] | None = None, training: TrainingSet | None = None) -> None:
+        self.config = config
+        self.actions = tuple(actions)
+        self.readout = readout
+        self.meta = dict(meta or {})
+        self.training = training
+
+    @property
+    def model_id(self) -> str:
+        h = hashlib.sha256()
+        h.update(b"events\0")
+        h.update("\0".join(self.actions).encode())
+        for a in self.readout.to_arrays().values():
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:12]
+
+    def new_episode(self, seed: int | None = None, record: bool = False) -> EventEpisode:
+        return EventEpisode(self, record)
+
+    def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
+                        rng: Any = None) -> ClassifyResult:
+        frames = check_frames(frames, self.frame_shape)
+        if frame_numbers is None:
+            frame_numbers = np.arange(len(frames))
+        return run_episode(self.new_episode(), frames, np.asarray(frame_numbers), self.actions)
+
+    # -- fitting -------------------------------------------------------------------------
+    @classmethod
+    def fit_from_features(cls, X: np.ndarray, y: np.ndarray, *, actions: Sequence[str],
+                          meta: dict[str, Any] | None = None, online: Sequence[bool] | None = None,
+                          config: FlexConfig | None = None) -> EventMethodModel:
+        X = np.asarray(X, dtype=np.float64).reshape(len(y), N_FEATURES)
+        readout = EventReadout().fit(X, y, len(actions))
+        meta = dict(meta or {})
+        meta["estimates"] = {"loo_balanced_accuracy": readout.loo_balanced_accuracy_,
+                             "precision_per_action": dict(zip(actions, readout.precision_.round(4).tolist(),
+                                                               strict=True)),
+                             "feature_means": {a: X[np.asarray(y) == c].mean(0).round(3).tolist()
+                                               for c, a in enumerate(actions) if np.any(np.asarray(y) == c)},
+                             "target_precision": None, "threshold": None}
+        meta["fitted_episodes"] = len(y)
+        flags = list(online) if online is not None else [False] * len(y)
+        training = TrainingSet([EpisodeData(actions[int(c)], {"events": X[i:i + 1]}, bool(o))
+                                for i, (c, o) in enumerate(zip(y, flags, strict=True))])
+        cfg = (config or FlexConfig()).replace(stride=1)
+        return cls(config=cfg, actions=actions, readout=readout, meta=meta, training=training)
+
+    @classmethod
+    def fit(cls, sequences: Sequence[np.ndarray], labels: Sequence[str], *,
+            actions: Sequence[str] | None = None, meta: dict[str, Any] | None = None,
+            config: FlexConfig | None = None, progress: Any = None) -> EventMethodModel:
+        """Fit on full-rate frame sequences (T_i, H, W) uint8, one label each."""
+        actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
+        X = []
+        for s in sequences:
+            X.append(event_features(small_frames(check_frames(s, None, "training sequence"))))
+            if progress:
+                progress(1)
+        y = np.array([actions.index(lab) for lab in labels])
+        meta = dict(meta or {})
+        if len(sequences):
+            meta.setdefault("frame_shape", [int(s) for s in np.shape(sequences[0])[1:3]])
+        return cls.fit_from_features(np.array(X), y, actions=actions, meta=meta, config=config)
+
+    # -- on-line learning ------------------------------------------------------------------
+    def training_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"events": (N_FEATURES,)}
+
+    def learn(self, data: dict[str, np.ndarray], label: str) -> EventMethodModel:
+        ep = EpisodeData(label, {"events": np.asarray(data["events"], dtype=np.float64).reshape(1, N_FEATURES)},
+                         online=True)
+        return EventMethodModel(config=self.config, actions=self.actions, readout=self.readout, meta=self.meta,
+                                training=(self.training or TrainingSet()).added(ep))
+
+    def refit_actions(self) -> tuple[str, ...]:
+        if self.training is None:
+            return ()
+        c = self.training.counts()
+        return tuple(a for a in order_actions(self.actions, self.training.labels()) if c.get(a, 0) >= self.MIN_EPISODES)
+
+    def refit(self) -> EventMethodModel | None:
+        actions = self.refit_actions()
+        if len(actions) < 2:
+            return None
+        assert self.training is not None
+        eps = [e for e in self.training.episodes if e.label in actions]
+        X = np.concatenate([e.arrays["events"] for e in eps])
+        y = np.array([actions.index(e.label) for e in eps])
+        model = EventMethodModel.fit_from_features(X, y, actions=actions, meta=self.meta,
+                                                   online=[e.online for e in eps], config=self.config)
+        model.training = self.training
+        model.meta = with_lineage(model.meta, self.model_id)
+        model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
+        return model
+
+    # -- the model file ------------------------------------------------------------------
+    def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        return {"config": self.config.to_dict()}, self.readout.to_arrays()
+
+    @classmethod
+    def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
+                    meta: dict[str, Any]) -> EventMethodModel:
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("train.")}
+        config = FlexConfig.from_dict(header["config"])
+        for name, a in arrays.items():
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"array {name!r} holds non-finite values")
+        return cls(config=config, actions=actions, readout=EventReadout.from_arrays(arrays, len(actions)), meta=meta)
