@@ -37,6 +37,7 @@ import numpy as np
 from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
 from flexstate.classify import FlexModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
+from flexstate.events import CHOOSE_AT, EventReadout
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.readout import clopper_pearson, first_decision, first_decisions, velocity_features
 from flexstate.silhouette import POLARITIES, sequence_silhouettes
@@ -255,7 +256,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             frame_numbers: Sequence[np.ndarray], repeats: int = 20, train_per_class: int = 6,
             seed: int = 0, deadline_frame: int | None = None, deadline_fraction: float | None = None,
             thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False, backoff: bool = True,
-            progress: Callable[[int], None] | None = None) -> Comparison:
+            events: np.ndarray | None = None, progress: Callable[[int], None] | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
     numbers : per polarity, (T_i, (1 + len(lags)) d) silhouette numbers with velocities (``flex_numbers``)
@@ -265,6 +266,10 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         that fraction of the sequence's source frames (at most one; neither: the end)
     backoff : where a split's silhouette read-out gains no evidence, read its test sequences
         with the paper's model final-only, as ``flexstate train`` does (flexstate.backoff)
+    events : (N, 4) fold-event numbers of every sequence at full rate (``flexstate.events``;
+        the static preset): where a split's leave-one-out balanced accuracy reaches CHOOSE_AT,
+        its test sequences are read by the event reader, final decisions only, as ``flexstate
+        train`` serves it
     cut_training : cut the flex method's training sequences of each split to the shortest of
         them (a workaround: ``TimeReadout.fit`` fails on sequences of unequal length when one
         is shorter than its time axis, as on the static simulator; test sequences are not cut)
@@ -310,10 +315,21 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         pcfg = paper_config.replace(seed=paper_config.seed + rep)
         paper = fit_from_features([features[i] for i in train], [labels[i] for i in train], pcfg,
                                   actions=actions)
-        backed_off = backoff and carries_nothing(flex)
+        reader = None
+        if events is not None:
+            reader = EventReadout().fit(events[train], y[train], len(actions))
+            if reader.loo_balanced_accuracy_ < CHOOSE_AT:
+                reader = None
+        backed_off = reader is None and backoff and carries_nothing(flex)
         estimates.append({"split": rep, "polarity": flex.polarity, "backoff": backed_off,
-                          **flex.meta.get("estimates", {})})
-        if backed_off:      # what `flexstate train` serves then (flexstate.backoff)
+                          "events": reader is not None, **flex.meta.get("estimates", {})})
+        if reader is not None:      # what `flexstate train --preset static` serves then
+            for i in test:
+                fn = np.asarray(frame_numbers[i])
+                final = int(np.argmax(reader.predict_proba(events[i])))
+                trace = np.full((len(fn), len(actions)), 1.0 / len(actions))
+                records["flex"].append(_record(rep, i, y[i], final, None, trace, np.zeros(len(fn), bool), fn))
+        elif backed_off:      # what `flexstate train` serves then (flexstate.backoff)
             records["flex"] += _paper_records(final_only(paper, BACKOFF_REASON), rep, test, y, features, actions)
         else:
             for i in test:
@@ -334,6 +350,10 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     flex_rule = (f"calibrated belief >= a threshold chosen per split by cross-validation for precision "
                  f"{flex_config.target_precision:.2f} (chosen: "
                  f"{_describe_thresholds(thr)}), held {flex_config.k} frames")
+    n_events = sum(bool(e.get("events")) for e in estimates)
+    if n_events:
+        flex_rule += (f"; the fold-event reader (final decisions only) on {n_events} of {repeats} splits "
+                      f"(its leave-one-out balanced accuracy >= {CHOOSE_AT})")
     n_back = sum(bool(e.get("backoff")) for e in estimates)
     if n_back:
         flex_rule += (f"; backed off to the paper's HMM, final decisions only, on {n_back} of {repeats} splits "
@@ -355,7 +375,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                                       "n_components": paper_config.n_components,
                                       "n_keypoints": paper_config.features.n_keypoints,
                                       "n_shapemes": paper_config.n_shapemes},
-                            "seed": seed, "cut_training": cut_training, "backoff": backoff},
+                            "seed": seed, "cut_training": cut_training, "backoff": backoff,
+                            "events": events is not None},
                       records=records)
 
 

@@ -158,3 +158,32 @@ def test_cli_evaluate_method_flex_writes_report(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "evaluate", str(data),
                           "--deadline", "soon", "--out", str(out)], capture_output=True, text=True)
     assert bad.returncode == 2 and "--deadline" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_event_numbers_read_the_splits_where_they_win_out_of_fold(data, comparison):
+    """compare(events=...): a split whose event reader reaches CHOOSE_AT out of fold is read
+    by it (final decisions only, its answer the reader's), as train serves it; a split where
+    it does not is read exactly as without event numbers."""
+    seqs, labels, fn = data
+    nums = flex_numbers(seqs, FLEX)
+    feats = extract_features(seqs, PAPER, frame_numbers=fn)
+    y = np.array([lab == "up" for lab in labels], int)     # actions sorted: down 0, up 1
+    rng = np.random.default_rng(3)
+    telling = y[:, None] * np.array([3.0, 1.0, 2.0, 0.5]) + rng.normal(0, 0.01, (len(y), 4))
+    c = compare(labels, flex_config=FLEX, paper_config=PAPER, numbers=nums, features=feats,
+                frame_numbers=fn, repeats=2, train_per_class=3, events=telling)
+    assert all(e["events"] for e in c.methods["flex"].estimates)
+    for r in c.records["flex"]:
+        assert r.early_t is None and r.final == r.truth and np.all(r.trace == 0.5)
+    assert "fold-event reader" in c.methods["flex"].rule and c.meta["events"] is True
+    # numbers that say nothing: the splits not chosen are the comparison without them
+    noise = rng.normal(0, 1, (len(y), 4))
+    c2 = compare(labels, flex_config=FLEX, paper_config=PAPER, numbers=nums, features=feats,
+                 frame_numbers=fn, repeats=2, train_per_class=3, events=noise)
+    kept = [rep for rep, e in enumerate(c2.methods["flex"].estimates) if not e["events"]]
+    assert kept, "with noise for event numbers some split keeps the silhouette read-out"
+    for rep in kept:
+        a = [r for r in c2.records["flex"] if r.split == rep]
+        b = [r for r in comparison.records["flex"] if r.split == rep]
+        assert [(r.index, r.final, r.early_t) for r in a] == [(r.index, r.final, r.early_t) for r in b]
+        assert all(np.array_equal(u.trace, v.trace) for u, v in zip(a, b, strict=True))

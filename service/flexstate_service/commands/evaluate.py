@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-backoff", action="store_true",
                    help="flex: keep the silhouette read-out on splits where it gains no evidence "
                         "(default: back off to the paper's HMM there, final decisions only, as train does)")
+    p.add_argument("--no-events", action="store_true",
+                   help="flex, --preset static: never read a split with the fold-event reader (default: "
+                        "where its leave-one-out balanced accuracy reaches 0.7, as train does)")
     p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder (default ./evaluation)")
     p.add_argument("--title", default=None, help="title of the markdown report")
 
@@ -154,11 +157,19 @@ def _run_flex(args: argparse.Namespace) -> int:
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, pcfg, frame_numbers=numbers, progress=bar.update)
     del frames
+    events = None
+    if args.preset == "static" and not args.no_events:
+        from flexstate.events import features_of
+
+        full, _ = load_sequences([s.path for s in ds.sequences], 1, "reading every frame (fold events)")
+        events = features_of(full)
+        del full
     with progress_bar(args.repeats, "splits", unit="split") as bar:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,
                     seed=pcfg.seed, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
-                    cut_training=args.cut_training, backoff=not args.no_backoff, progress=bar.update)
+                    cut_training=args.cut_training, backoff=not args.no_backoff, events=events,
+                    progress=bar.update)
     c.meta["data"] = str(args.data)
     c.meta["preset"] = args.preset
     paths = write_comparison(c, args.out, title=args.title or f"flexstate's method beside the paper's on {args.data}")

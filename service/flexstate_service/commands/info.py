@@ -31,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     if header["method"] == "flex":
         _print_flex(args, header, model)
         return 0
+    if header["method"] == "events":
+        _print_events(args, header, model)
+        return 0
     cfg = header["config"]
     f = cfg["features"]
     print(f"{args.model}: flexstate model {model.model_id} (format v{header['format_version']}, "
@@ -98,6 +101,27 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
               f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}{per_cv(est)}), fires on {est['fired']:.0%}, "
               f"at {est['earliness']:.0%} of a sequence on average")
+    _print_learning(header)
+    for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
+        if key in meta:
+            print(f"  {key:<16}: {meta[key]}")
+    for name, a in header["arrays"].items():
+        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
+
+
+def _print_events(args: argparse.Namespace, header: dict, model) -> None:
+    meta = header["meta"] or {}
+    est = meta.get("estimates") or {}
+    print(f"{args.model}: flexstate model {model.model_id} (method events, format v{header['format_version']}, "
+          f"sha256 {header['sha256'][:16]}…)")
+    print(f"  actions : {', '.join(header['actions'])}")
+    print("  features: fold events on every frame at 64x64 (folds, where the largest comes, changes with no arm "
+          "at the border, the largest undoing within a fold)")
+    print(f"  read-out: 3 nearest neighbours on {len(model.readout.y_)} training episodes; leave-one-out "
+          f"balanced accuracy {est.get('loo_balanced_accuracy')}")
+    prec = est.get("precision_per_action") or {}
+    print("  decision: final only; its probability is the answer's precision out of fold ("
+          + ", ".join(f"{a} {p:.2f}" for a, p in prec.items()) + ")")
     _print_learning(header)
     for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
         if key in meta:

@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-backoff", action="store_true",
                    help="flex: keep the silhouette read-out even where it gains no evidence out of fold "
                         "(default: back off to the paper's shape HMM there, final decisions only)")
+    p.add_argument("--no-events", action="store_true",
+                   help="flex, --preset static: never serve the fold-event reader (default: serve it where its "
+                        "leave-one-out balanced accuracy on the training episodes reaches 0.7)")
     p.add_argument("--json", action="store_true", help="print the training summary as JSON")
 
 
@@ -115,7 +118,13 @@ def _train_flex(args: argparse.Namespace, ds):
                 f"(95% CI {est['precision_low']:.2f}-{est['precision_high']:.2f}, {est['right']}/{est['n_fired']} "
                 f"out of fold{per_cv(est)}), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
     lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule]
-    summary = {"estimates": est, "polarity": model.polarity, "backoff": None}
+    summary = {"estimates": est, "polarity": model.polarity, "backoff": None, "events": None}
+    if args.preset == "static" and not args.no_events:
+        events, line = _events(args, ds, meta, cfg)
+        summary["events"] = events.meta["estimates"]
+        if events.meta["estimates"]["chosen"]:
+            return events, {**summary, "_lines": [line]}
+        lines.append(line)
     if not args.no_backoff and carries_nothing(model):
         paper, why = _backoff(args, ds, frames, meta)
         if paper is None:
@@ -123,11 +132,35 @@ def _train_flex(args: argparse.Namespace, ds):
         else:
             model = paper
             summary["backoff"] = model.meta["backoff"]
-            lines = [f"back-off: {model.meta['backoff']}",
+            lines = [line for line in lines if line.startswith("fold events:")] + [
+                     f"back-off: {model.meta['backoff']}",
                      f"  (paper M={model.config.features.n_keypoints} K={model.config.n_shapemes} "
                      f"R={model.config.n_states} Q={model.config.n_components}; --no-backoff keeps the "
                      "silhouette read-out)"]
     return model, {**summary, "_lines": lines}
+
+
+def _events(args: argparse.Namespace, ds, meta: dict, cfg):
+    """The fold-event reader fitted on every frame (flexstate.events), and the line that says
+    whether train serves it (its leave-one-out balanced accuracy reaches CHOOSE_AT)."""
+    from flexstate.eventmethod import EventMethodModel
+    from flexstate.events import CHOOSE_AT
+    from flexstate_service.commands._common import progress_bar
+
+    frames, _ = load_sequences([s.path for s in ds.sequences], 1, "reading every frame (fold events)")
+    with progress_bar(len(frames), "fold events") as bar:
+        events = EventMethodModel.fit(frames, ds.labels(), actions=ds.actions, meta=dict(meta, n_frames=int(
+            sum(len(f) for f in frames))), config=cfg, progress=bar.update)
+    est = events.meta["estimates"]
+    est["chosen"] = bool(est["loo_balanced_accuracy"] >= CHOOSE_AT)
+    prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
+    if est["chosen"]:
+        return events, (f"fold events: leave-one-out balanced accuracy {est['loo_balanced_accuracy']:.2f} "
+                        f">= {CHOOSE_AT}: serving the fold-event reader (every frame; final decisions only, "
+                        f"with the precision of the answer out of fold: {prec}); --no-events keeps the "
+                        "silhouette read-out")
+    return events, (f"fold events: leave-one-out balanced accuracy {est['loo_balanced_accuracy']:.2f} "
+                    f"< {CHOOSE_AT}: not served")
 
 
 def _backoff(args: argparse.Namespace, ds, frames, meta: dict):
