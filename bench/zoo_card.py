@@ -43,6 +43,18 @@ def main(name: str, work: Path) -> None:
         ]
         data_line = (f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
                      f"{meta['n_frames']} frames at stride {cfg['stride']}, frames {meta['frame_shape'][0]}×{meta['frame_shape'][1]};")
+    elif h.get("method") == "events":
+        prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
+        config_lines = [
+            "flexstate's fold-event reader (what `flexstate train --preset static` serves where it wins out "
+            "of fold, `flexstate.events`): every frame at 64×64, the hand-free stills between folds, four "
+            "numbers of the course (folds, where the largest comes, changes with no arm at the border, the "
+            "largest undoing within a fold), 3 nearest neighbours; final decisions only.", "",
+            f"Cross-validated on its training data (leave one out, what `flexstate info` reports): balanced "
+            f"accuracy {est['loo_balanced_accuracy']:.2f}; the precision of an answer ({prec}) is the "
+            "probability its decisions carry."]
+        data_line = (f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
+                     f"{meta['n_frames']} frames, every one, frames {meta['frame_shape'][0]}×{meta['frame_shape'][1]};")
     else:
         f = cfg["features"]
         rule = ("final decisions only" if meta.get("backoff") else

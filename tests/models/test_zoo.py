@@ -4,8 +4,7 @@ classify a freshly simulated sequence of their own scenario."""
 import numpy as np
 import pytest
 
-from flexstate.backoff import BACKOFF_REASON, NEVER
-from flexstate.config import flex_preset, preset
+from flexstate.config import flex_preset
 from flexstate.persist import load_model
 from flexstate.sim import dynamic, static
 from flexstate.zoo import available, default_model_path
@@ -27,14 +26,15 @@ def test_shipped_dynamic_model_is_flex_at_its_preset():
     assert est["target_precision"] == 0.9 and 0.0 <= est["fired"] <= 1.0
 
 
-def test_shipped_static_model_is_the_back_off_train_gave():
-    """On its simulated training data no time of the flex read-out gained evidence, so
-    `flexstate train --preset static` backed off to the paper's HMM, final decisions only."""
+def test_shipped_static_model_is_the_event_reader_train_chose():
+    """On its simulated training data (two lab setups) the fold-event reader won out of fold,
+    so `flexstate train --preset static` served it: every frame, final decisions only."""
+    from flexstate.events import CHOOSE_AT
+
     model = load_model(default_model_path("static"))
-    assert model.method == "paper" and model.meta["backoff"] == BACKOFF_REASON
-    paper = preset("static")
-    assert model.config.replace(decision=paper.decision) == paper
-    assert model.config.decision.min_frames == NEVER
+    assert model.method == "events" and model.stride == 1
+    est = model.meta["estimates"]
+    assert est["loo_balanced_accuracy"] >= CHOOSE_AT and model.meta["counts"] == {"bad_fold": 12, "good_fold": 12}
     assert model.meta["frame_shape"] == [256, 256]
 
 
