@@ -34,12 +34,14 @@ it only where it wins out of fold (``CHOOSE_AT``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 
-__all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "EventReadout"]
+__all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout",
+           "features_of", "features_of_videos"]
 
 SIDE = 64             # frames are read at SIDE x SIDE
 BORDER = 4            # cells of the border watched for arms
@@ -228,3 +230,27 @@ class EventReadout:
 def features_of(sequences: Sequence[np.ndarray]) -> np.ndarray:
     """Event numbers of full-size frame sequences, (N, N_FEATURES)."""
     return np.array([event_features(small_frames(s)) for s in sequences]).reshape(len(sequences), N_FEATURES)
+
+
+def features_of_videos(paths: Sequence[Any], progress: Callable[[int], None] | None = None
+                       ) -> tuple[np.ndarray, list[int], tuple[int, int] | None]:
+    """Event numbers of video files read at every frame, one video in memory at a time (at
+    SIDE x SIDE): ((N, N_FEATURES), frames per video, the first video's frame shape)."""
+    from flexstate.data import iter_frames
+    from flexstate.errors import DatasetError
+
+    X, lengths, first = [], [], None
+    for p in paths:
+        small, shape = [], None
+        for img in iter_frames(p, 1):
+            if shape is None:
+                shape = img.shape
+            elif img.shape != shape:
+                raise DatasetError(f"{p}: frame {len(small)} has shape {img.shape}, earlier frames {shape}")
+            small.append(cv2.resize(img, (SIDE, SIDE), interpolation=cv2.INTER_AREA))
+        first = first or (tuple(int(v) for v in shape[:2]) if shape is not None else None)
+        X.append(event_features(np.stack(small) if small else np.zeros((0, SIDE, SIDE), np.uint8)))
+        lengths.append(len(small))
+        if progress:
+            progress(1)
+    return np.array(X).reshape(len(paths), N_FEATURES), lengths, first

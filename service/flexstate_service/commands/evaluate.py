@@ -159,11 +159,10 @@ def _run_flex(args: argparse.Namespace) -> int:
     del frames
     events = None
     if args.preset == "static" and not args.no_events:
-        from flexstate.events import features_of
+        from flexstate.events import features_of_videos
 
-        full, _ = load_sequences([s.path for s in ds.sequences], 1, "reading every frame (fold events)")
-        events = features_of(full)
-        del full
+        with progress_bar(len(ds.sequences), "fold events (every frame)") as bar:
+            events, _, _ = features_of_videos([s.path for s in ds.sequences], progress=bar.update)
     with progress_bar(args.repeats, "splits", unit="split") as bar:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,

@@ -143,14 +143,17 @@ def _train_flex(args: argparse.Namespace, ds):
 def _events(args: argparse.Namespace, ds, meta: dict, cfg):
     """The fold-event reader fitted on every frame (flexstate.events), and the line that says
     whether train serves it (its leave-one-out balanced accuracy reaches CHOOSE_AT)."""
+    import numpy as np
+
     from flexstate.eventmethod import EventMethodModel
-    from flexstate.events import CHOOSE_AT
+    from flexstate.events import CHOOSE_AT, features_of_videos
     from flexstate_service.commands._common import progress_bar
 
-    frames, _ = load_sequences([s.path for s in ds.sequences], 1, "reading every frame (fold events)")
-    with progress_bar(len(frames), "fold events") as bar:
-        events = EventMethodModel.fit(frames, ds.labels(), actions=ds.actions, meta=dict(meta, n_frames=int(
-            sum(len(f) for f in frames))), config=cfg, progress=bar.update)
+    with progress_bar(len(ds.sequences), "fold events (every frame)") as bar:
+        X, lengths, _ = features_of_videos([s.path for s in ds.sequences], progress=bar.update)
+    y = np.array([ds.actions.index(lab) for lab in ds.labels()])
+    events = EventMethodModel.fit_from_features(X, y, actions=ds.actions, config=cfg,
+                                                meta=dict(meta, n_frames=int(sum(lengths))))
     est = events.meta["estimates"]
     est["chosen"] = bool(est["loo_balanced_accuracy"] >= CHOOSE_AT)
     prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
