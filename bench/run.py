@@ -771,8 +771,58 @@ SECTIONS: dict[str, Callable[[Report, Any, argparse.Namespace], None]] = {
     "daemon": lambda rep, model, args: bench_daemon(rep, args.quick, model, args.daemon_seconds,
                                                     _daemon_runs(args)),
     "record": lambda rep, model, args: bench_record(rep, model, args.quick),
+    "events": lambda rep, model, args: bench_events(rep, model, args.quick),
 }
 PER_BACKEND = ("features", "filter", "score", "flex", "train")   # measured on numpy and numba
+
+
+def bench_events(rep: Report, model, quick: bool) -> None:
+    """The fold-event method (``flexstate.events``, what ``train --preset static`` may serve)
+    on a simulated T-shirt fold (``flexstate.sim.static``, 256x256): its per-frame work (the
+    episode's ``evidence``: an area resize to 64x64, one frame a call) beside the flex
+    silhouette numbers of the same frames, and the work at the episode's end (the four event
+    numbers of the whole episode, once) beside a plain numpy resize of the same frames."""
+    import cv2
+
+    from flexstate.eventmethod import EventMethodModel
+    from flexstate.events import event_features, small_frames
+    from flexstate.silhouette import SilhouetteTracker
+    from flexstate.sim import static as sim_static
+
+    p = sim_static.StaticParams.sample(np.random.default_rng(3), "good_fold", scene_seed=1)
+    frames, _ = sim_static.simulate_sequence(p, np.random.default_rng(4))
+    frames = frames[:120] if quick else frames
+    T = len(frames)
+    X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5]])
+    ev_model = EventMethodModel.fit_from_features(X, np.array([0, 0, 0, 1, 1, 1]), actions=("good", "bad"))
+    rounds = 3 if quick else 10
+
+    def events_evidence():
+        ep = ev_model.new_episode()
+        for t in range(T):
+            ep.evidence(frames[t:t + 1])
+
+    def silhouette_evidence():
+        tr = SilhouetteTracker(polarity="bright")
+        for t in range(T):
+            tr.update(frames[t:t + 1])
+
+    res = compare({"events": events_evidence, "silhouettes": silhouette_evidence}, rounds=rounds, items=T)
+    rep.add("events", "episode evidence (64x64 area resize), one frame a call", res["events"], "frame",
+            vs={"flex silhouette numbers, one frame a call": res["silhouettes"]}, target="<= 50 us")
+    rep.add("events", "  flex: silhouette numbers, one frame a call", res["silhouettes"], "frame")
+    small = small_frames(frames)
+
+    def numpy_resize():        # the plain alternative to the final pass's first step
+        frames.reshape(T, 64, 4, 64, 4).mean((2, 4))
+
+    res = compare({"features": lambda: event_features(small), "numpy": numpy_resize,
+                   "cv2": lambda: [cv2.GaussianBlur(f.astype(np.float32), (5, 5), 1.0) for f in small]},
+                  rounds=rounds, items=T)
+    rep.add("events", f"event numbers at the episode's end, per frame of a {T}-frame episode", res["features"],
+            "frame", vs={"numpy 4x4 mean of the full frames": res["numpy"]})
+    rep.add("events", "  the blur alone (cv2.GaussianBlur 5x5 at 64x64)", res["cv2"], "frame")
+    rep.notes["events episode"] = f"{T} frames; the end-of-episode pass takes {res['features']['median_us'] * T / 1e3:.0f} ms"
 
 
 def main(argv: list[str] | None = None) -> int:
