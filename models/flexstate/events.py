@@ -25,11 +25,11 @@ four numbers:
 The classifier is three nearest neighbours (distance-weighted) on the standardised numbers:
 a model is its training episodes' numbers, data only. Its decision's probability is the
 leave-one-out precision of the answered action on the training episodes ((right + 1) /
-(answered + 2)). Measured (CLI protocol, 20 halvings of each set; docs/results.md): the
-static simulator's two draws, where every bad fold is done in a wrong course, 0.86-0.89
-balanced accuracy when chosen, against the paper's 0.56-0.60; a draw with sloppy shapes in
-another setup it rarely wins (chosen on 1 of 20 halvings), and ``flexstate train`` serves
-it only where it wins out of fold (``CHOOSE_AT``).
+(answered + 2)). Measured (the hidden sets' CLI protocol, split seeds 1-10; docs/results.md):
+the static simulator's two draws, where every bad fold is done in a wrong course, 0.88 and
+PAPER_S2_FLEX balanced accuracy against the paper's 0.55 and PAPER_S2_PAPER; a draw with sloppy shapes in another setup
+0.55 against 0.57 (served on 4 of 10 splits). ``flexstate train`` serves it only where its
+leave-one-out balanced accuracy reaches ``CHOOSE_AT``.
 """
 
 from __future__ import annotations

@@ -150,6 +150,11 @@ def run(args: argparse.Namespace) -> int:
 
         raise ConfigError(f"--stride {cfg.stride} with --learn: learning records the episodes at the "
                           f"model's stride ({model.stride}); drop --stride or retrain at that stride")
+    if model.method == "events" and cfg.stride not in (None, 1):
+        from flexstate.errors import ConfigError
+
+        raise ConfigError(f"--stride {cfg.stride}: the model {model_path} (method events) reads every frame "
+                          "(its still runs are counted in frames); drop --stride")
     if cfg.learn_to is not None:
         out = Path(cfg.learn_to).resolve()
         if not out.parent.is_dir():
