@@ -27,7 +27,7 @@ a model is its training episodes' numbers, data only. Its decision's probability
 leave-one-out precision of the answered action on the training episodes ((right + 1) /
 (answered + 2)). Measured (the hidden sets' CLI protocol, split seeds 1-10; docs/results.md):
 the static simulator's two draws, where every bad fold is done in a wrong course, 0.88 and
-PAPER_S2_FLEX balanced accuracy against the paper's 0.55 and PAPER_S2_PAPER; a draw with sloppy shapes in another setup
+0.90 balanced accuracy against the paper's 0.55 and 0.56; a draw with sloppy shapes in another setup
 0.55 against 0.57 (served on 4 of 10 splits). ``flexstate train`` serves it only where its
 leave-one-out balanced accuracy reaches ``CHOOSE_AT``.
 """
@@ -40,10 +40,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from flexstate.silhouette import SIZE, reduce_frame
+
 __all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout",
            "features_of", "features_of_videos"]
 
-SIDE = 64             # frames are read at SIDE x SIDE
+SIDE = SIZE           # frames are read at SIDE x SIDE (64, as the silhouettes)
 BORDER = 4            # cells of the border watched for arms
 N_SEG = 8             # stretches a side
 STILL_K = 1.6         # still: motion energy below STILL_K x the episode's 10th percentile
@@ -63,9 +65,9 @@ NAMES = ("folds", "largest_at", "unaided", "undone")
 
 
 def small_frames(frames: np.ndarray) -> np.ndarray:
-    """(T, H, W) uint8 -> (T, SIDE, SIDE) uint8, area-averaged (what the reader keeps)."""
-    return np.stack([cv2.resize(f, (SIDE, SIDE), interpolation=cv2.INTER_AREA) for f in frames]) \
-        if len(frames) else np.zeros((0, SIDE, SIDE), np.uint8)
+    """(T, H, W) uint8 -> (T, SIDE, SIDE) uint8 area means (what the reader keeps), by the
+    silhouettes' reduction (``silhouette.reduce_frame``: exact halvings first, 3 x faster)."""
+    return np.stack([reduce_frame(f) for f in frames]) if len(frames) else np.zeros((0, SIDE, SIDE), np.uint8)
 
 
 def _border(img: np.ndarray) -> np.ndarray:
@@ -247,7 +249,7 @@ def features_of_videos(paths: Sequence[Any], progress: Callable[[int], None] | N
                 shape = img.shape
             elif img.shape != shape:
                 raise DatasetError(f"{p}: frame {len(small)} has shape {img.shape}, earlier frames {shape}")
-            small.append(cv2.resize(img, (SIDE, SIDE), interpolation=cv2.INTER_AREA))
+            small.append(reduce_frame(img))
         first = first or (tuple(int(v) for v in shape[:2]) if shape is not None else None)
         X.append(event_features(np.stack(small) if small else np.zeros((0, SIDE, SIDE), np.uint8)))
         lengths.append(len(small))

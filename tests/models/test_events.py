@@ -90,12 +90,13 @@ def test_too_short_or_motionless_episodes_give_zeros_not_errors():
     assert event_features(still)[FOLDS] == 0
 
 
-def test_small_frames_area_averages():
-    f = np.zeros((2, 256, 256), np.uint8)
-    f[:, :128] = 200
+def test_small_frames_are_4x4_means():
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, 256, (2, 256, 256), dtype=np.uint8)
     s = small_frames(f)
     assert s.shape == (2, SIDE, SIDE) and s.dtype == np.uint8
-    assert (s[:, :32] == 200).all() and (s[:, 32:] == 0).all()
+    means = f.reshape(2, SIDE, 4, SIDE, 4).mean((2, 4))
+    assert np.abs(s - means).max() <= 1.0      # up to a grey level of double rounding
 
 
 # -- the classifier -----------------------------------------------------------------------
