@@ -2,7 +2,8 @@
 --preset static`` serves where the course of the folds tells the actions apart out of fold
 (``flexstate.events``). It reads every frame (stride 1), keeps the episode's frames at 64 x 64
 (4 KiB a frame, at most MAX_EVENT_FRAMES), and answers at the episode's end: the event
-numbers need the whole course. Until then its belief is 1/A and it makes no early decision.
+numbers need the whole course. Until then its belief is 1/A and it makes no early decision;
+an episode unlike every training episode ends ``unknown`` (reason ``novel``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from flexstate.config import FlexConfig
 from flexstate.events import N_FEATURES, SIDE, EventReadout, event_features, small_frames
 from flexstate.learning import EpisodeData, TrainingSet, order_actions, with_lineage
 from flexstate.method import (
+    UNKNOWN,
     ClassifyResult,
     Decision,
     MethodBase,
@@ -72,9 +74,13 @@ class EventEpisode:
         if not self._frames:
             return None
         m = self.model
-        p = m.readout.predict_proba(self.features())
+        f = self.features()
+        p = m.readout.predict_proba(f)
         a = int(np.argmax(p))
-        self.final_step = OnlineStep(np.log(np.clip(p, 1e-12, 1)), p, p, a)
+        novel = m.readout.is_novel(f)
+        self.final_step = OnlineStep(np.log(np.clip(p, 1e-12, 1)), p, p, a, novel=novel)
+        if novel:      # unlike every training episode: "I don't know"
+            return Decision(-1, UNKNOWN, float(p[a]), int(frame or 0), "novel")
         return Decision(a, m.actions[a], float(m.readout.precision_[a]), int(frame or 0), "final")
 
 

@@ -21,6 +21,8 @@ four numbers:
    border (a flap settling by itself: pressed flat only later); and the largest undoing
    within one fold (the changed region went back towards its old grey values after leaving
    them: a fold lifted, dropped back and done again).
+4. **"I don't know."** An episode whose numbers lie far from every training episode's
+   (``NOVELTY_K``) is novel: its final decision is ``unknown``.
 
 The classifier is three nearest neighbours (distance-weighted) on the standardised numbers:
 a model is its training episodes' numbers, data only. Its decision's probability is the
@@ -55,6 +57,11 @@ CHANGED = 12.0        # grey levels of a changed cell
 FOLD_SHARE = 0.1      # a change is a fold when it covers this share of the largest
 K_NOISE = 5.0         # a border stretch matches within K_NOISE x its noise + 0.5 grey levels
 K_NEIGHBOURS = 3
+# An episode is novel when its standardised numbers lie farther from every training episode
+# than NOVELTY_K x the 95th percentile of the training episodes' leave-one-out nearest
+# distances (at least 0.5): on the static simulator's test episodes 1-2 % are (20 halvings of
+# three sets); an episode with no fold, one fold or eight lies 2.8-3.8 x out.
+NOVELTY_K = 3.0
 # Leave-one-out balanced accuracy at which train serves this reader. With the labels shuffled
 # (no signal; 400 draws from the static simulator's sets) it reaches 0.7 on 11 % of 5 + 5
 # training sets and 6-7 % of 10 + 10; with the real labels on 68-93 % and 100 % (0.75: 3 %
@@ -193,6 +200,10 @@ class EventReadout:
         self.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)
         self.precision_ = np.array([(np.sum((pred == c) & (self.y_ == c)) + 1) / (np.sum(pred == c) + 2)
                                     for c in range(self.n_actions)])
+        D = np.sqrt(((self.X_[:, None] - self.X_[None]) ** 2).sum(-1))
+        np.fill_diagonal(D, np.inf)
+        nearest = D.min(1) if len(y) > 1 else np.zeros(1)
+        self.novelty_ = np.array([NOVELTY_K * max(float(np.quantile(nearest, 0.95)), 0.5)])
         return self
 
     def _proba(self, z: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
@@ -206,9 +217,18 @@ class EventReadout:
     def predict_proba(self, features: np.ndarray) -> np.ndarray:
         return self._proba((np.asarray(features, dtype=np.float64) - self.mu_) / self.sd_)
 
+    def distance(self, features: np.ndarray) -> float:
+        """The standardised distance to the nearest training episode."""
+        z = (np.asarray(features, dtype=np.float64) - self.mu_) / self.sd_
+        return float(np.sqrt(((self.X_ - z) ** 2).sum(1)).min())
+
+    def is_novel(self, features: np.ndarray) -> bool:
+        return self.distance(features) > float(self.novelty_[0])
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"events.X": self.X_, "events.y": self.y_, "events.mu": self.mu_, "events.sd": self.sd_,
-                "events.precision": self.precision_, "events.loo_pred": self.loo_pred_}
+                "events.precision": self.precision_, "events.loo_pred": self.loo_pred_,
+                "events.novelty": self.novelty_}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], n_actions: int) -> EventReadout:
@@ -217,12 +237,13 @@ class EventReadout:
         r.mu_, r.sd_ = np.asarray(arrays["events.mu"], np.float64), np.asarray(arrays["events.sd"], np.float64)
         r.precision_ = np.asarray(arrays["events.precision"], np.float64)
         r.loo_pred_ = np.asarray(arrays["events.loo_pred"], np.int64)
+        r.novelty_ = np.asarray(arrays["events.novelty"], np.float64)
         r.n_actions = int(n_actions)
         n = len(r.y_)
         if r.X_.shape != (n, N_FEATURES) or r.mu_.shape != (N_FEATURES,) or r.sd_.shape != (N_FEATURES,) \
-                or r.precision_.shape != (n_actions,) or r.loo_pred_.shape != (n,):
+                or r.precision_.shape != (n_actions,) or r.loo_pred_.shape != (n,) or r.novelty_.shape != (1,):
             raise ValueError("event read-out arrays have inconsistent shapes")
-        if n < K_NEIGHBOURS or r.y_.min() < 0 or r.y_.max() >= n_actions or np.any(r.sd_ <= 0):
+        if n < K_NEIGHBOURS or r.y_.min() < 0 or r.y_.max() >= n_actions or np.any(r.sd_ <= 0) or r.novelty_[0] <= 0:
             raise ValueError("event read-out arrays are out of range")
         recalls = [float(np.mean(r.loo_pred_[r.y_ == c] == c)) for c in range(n_actions) if np.any(r.y_ == c)]
         r.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)

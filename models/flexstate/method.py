@@ -191,6 +191,7 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
     # A method that answers only at the end (events) has its belief then, not at the last
     # step; the trace stays what was believed frame by frame (what the daemon published).
     end = getattr(reader, "final_step", None) or step
+    novel = novel or end.novel
     a = int(np.argmax(end.posterior))
     return ClassifyResult(
         action=final.action if final is not None else actions[a],

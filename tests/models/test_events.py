@@ -168,3 +168,23 @@ def test_learning_adds_an_episode_and_a_refit_uses_it(tmp_path):
     assert refit.model_id == direct.model_id != model.model_id
     assert refit.meta["refits"] == 1 and refit.meta["lineage"][-1] == model.model_id
     assert model.new_episode().learning_data() is None       # not recording
+
+
+def test_an_episode_unlike_every_training_episode_is_unknown():
+    """Trained on five-fold routines: a table where nothing is folded, or one folded once,
+    ends "unknown" (reason novel); new five-fold routines do not."""
+    from flexstate.eventmethod import EventMethodModel
+    from synth import FOLD_ACTIONS
+
+    rng = np.random.default_rng(8)
+    model = EventMethodModel.fit([make_folds(a, rng) for a in FOLD_ACTIONS for _ in range(6)],
+                                 [a for a in FOLD_ACTIONS for _ in range(6)])
+    assert model.readout.novelty_[0] > 0
+    seen = [model.classify_frames(make_folds(a, rng)) for a in FOLD_ACTIONS for _ in range(2)]
+    assert not any(r.novel for r in seen) and all(r.final.reason == "final" for r in seen)
+    nothing = np.clip(110 + rng.normal(0, 2, (150, SIDE, SIDE)), 0, 255).astype(np.uint8)
+    once = make_folds("good", rng, order=(4,))
+    for frames in (nothing, once):
+        r = model.classify_frames(frames)
+        assert r.novel and r.action == "unknown" and r.final.reason == "novel" and r.final.action_index == -1
+        assert r.decision is None
