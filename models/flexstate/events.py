@@ -60,7 +60,9 @@ K_NEIGHBOURS = 3
 # An episode is novel when its standardised numbers lie farther from every training episode
 # than NOVELTY_K x the 95th percentile of the training episodes' leave-one-out nearest
 # distances (at least 0.5): on the static simulator's test episodes 1-2 % are (20 halvings of
-# three sets); an episode with no fold, one fold or eight lies 2.8-3.8 x out.
+# three sets). Against seed 1's 20 episodes (95th percentile 2.95): numbers of no fold lie
+# 3.8 x out (flagged), of one fold 2.9 x and of eight folds 2.85 x (not flagged at 3): the
+# flag catches gross differences only.
 NOVELTY_K = 3.0
 # Leave-one-out balanced accuracy at which train serves this reader. With the labels shuffled
 # (no signal; 400 draws from the static simulator's sets) it reaches 0.7 on 11 % of 5 + 5

@@ -118,7 +118,8 @@ def _print_events(args: argparse.Namespace, header: dict, model) -> None:
     print("  features: fold events on every frame at 64x64 (folds, where the largest comes, changes with no arm "
           "at the border, the largest undoing within a fold)")
     print(f"  read-out: 3 nearest neighbours on {len(model.readout.y_)} training episodes; leave-one-out "
-          f"balanced accuracy {est.get('loo_balanced_accuracy')}")
+          f"balanced accuracy {est.get('loo_balanced_accuracy')}; novel beyond a standardised distance of "
+          f"{float(model.readout.novelty_[0]):.2f} to the nearest")
     prec = est.get("precision_per_action") or {}
     print("  decision: final only; its probability is the answer's precision out of fold ("
           + ", ".join(f"{a} {p:.2f}" for a, p in prec.items()) + ")")
