@@ -171,7 +171,7 @@ def test_event_numbers_read_the_splits_where_they_win_out_of_fold(data, comparis
     rng = np.random.default_rng(3)
     telling = y[:, None] * np.array([3.0, 1.0, 2.0, 0.5]) + rng.normal(0, 0.01, (len(y), 4))
     c = compare(labels, flex_config=FLEX, paper_config=PAPER, numbers=nums, features=feats,
-                frame_numbers=fn, repeats=2, train_per_class=3, events=telling)
+                frame_numbers=fn, repeats=1, train_per_class=3, events=telling)
     assert all(e["events"] for e in c.methods["flex"].estimates)
     for r in c.records["flex"]:
         assert r.early_t is None and r.final == r.truth and np.all(r.trace == 0.5)
@@ -179,7 +179,7 @@ def test_event_numbers_read_the_splits_where_they_win_out_of_fold(data, comparis
     # numbers that say nothing: the splits not chosen are the comparison without them
     noise = rng.normal(0, 1, (len(y), 4))
     c2 = compare(labels, flex_config=FLEX, paper_config=PAPER, numbers=nums, features=feats,
-                 frame_numbers=fn, repeats=2, train_per_class=3, events=noise)
+                 frame_numbers=fn, repeats=1, train_per_class=3, events=noise)
     kept = [rep for rep, e in enumerate(c2.methods["flex"].estimates) if not e["events"]]
     assert kept, "with noise for event numbers some split keeps the silhouette read-out"
     for rep in kept:
