@@ -87,10 +87,11 @@ class EventEpisode:
 class EventMethodModel(MethodBase):
     """The fitted fold-event method.
 
-    >>> X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5]])
-    >>> m = EventMethodModel.fit_from_features(X, np.array([0, 0, 0, 1, 1, 1]), actions=("good", "bad"))
+    >>> X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [5, 1, 0, .07],
+    ...               [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5], [4, .3, 0, .4]])
+    >>> m = EventMethodModel.fit_from_features(X, np.array([0, 0, 0, 0, 1, 1, 1, 1]), actions=("good", "bad"))
     >>> m.method, m.stride, m.meta["estimates"]["loo_balanced_accuracy"]
-    ('events', 1, 1.0)
+    ('events', 1, 0.75)
     """
 
     method = "events"

@@ -181,10 +181,11 @@ def event_features(small: np.ndarray) -> np.ndarray:
 class EventReadout:
     """Distance-weighted K_NEIGHBOURS nearest neighbours on standardised event numbers.
 
-    >>> X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5]])
-    >>> r = EventReadout().fit(X, np.array([0, 0, 0, 1, 1, 1]), 2)
-    >>> int(np.argmax(r.predict_proba(np.array([5, 1, 0, .07])))), r.loo_balanced_accuracy_
-    (0, 1.0)
+    >>> X = np.array([[5, 1, 0, .05], [5, 1, 0, .08], [5, .9, 0, .06], [5, 1, 0, .07],   # good: alike
+    ...               [4, 0, 0, .6], [5, .5, 1, .1], [5, .5, 0, .5], [4, .3, 0, .4]])   # bad: each its own way
+    >>> r = EventReadout().fit(X, np.array([0, 0, 0, 0, 1, 1, 1, 1]), 2)
+    >>> int(np.argmax(r.predict_proba(np.array([5, 1, 0, .07])))), r.loo_balanced_accuracy_, r.loo_pred_.tolist()
+    (0, 0.75, [0, 0, 0, 0, 1, 0, 0, 1])
     """
 
     def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int) -> EventReadout:
