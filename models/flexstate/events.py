@@ -45,7 +45,7 @@ import numpy as np
 from flexstate.silhouette import SIZE, reduce_frame
 
 __all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout",
-           "features_of", "features_of_videos"]
+           "features_of_videos"]
 
 SIDE = SIZE           # frames are read at SIDE x SIDE (64, as the silhouettes)
 BORDER = 4            # cells of the border watched for arms
@@ -251,11 +251,6 @@ class EventReadout:
         recalls = [float(np.mean(r.loo_pred_[r.y_ == c] == c)) for c in range(n_actions) if np.any(r.y_ == c)]
         r.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)
         return r
-
-
-def features_of(sequences: Sequence[np.ndarray]) -> np.ndarray:
-    """Event numbers of full-size frame sequences, (N, N_FEATURES)."""
-    return np.array([event_features(small_frames(s)) for s in sequences]).reshape(len(sequences), N_FEATURES)
 
 
 def features_of_videos(paths: Sequence[Any], progress: Callable[[int], None] | None = None

@@ -188,3 +188,20 @@ def test_an_episode_unlike_every_training_episode_is_unknown():
         r = model.classify_frames(frames)
         assert r.novel and r.action == "unknown" and r.final.reason == "novel" and r.final.action_index == -1
         assert r.decision is None
+
+
+def test_an_episode_longer_than_the_cap_keeps_its_first_frames_and_counts_the_rest(monkeypatch):
+    import flexstate.eventmethod as em
+
+    rng = np.random.default_rng(9)
+    model = em.EventMethodModel.fit([make_folds(a, rng) for a in ("bad", "good") for _ in range(3)],
+                                    ["bad"] * 3 + ["good"] * 3)
+    frames = make_folds("good", rng)
+    monkeypatch.setattr(em, "MAX_EVENT_FRAMES", 100)
+    reader = model.new_episode()
+    ev, _ = reader.evidence(frames)
+    for t in range(len(frames)):
+        reader.step(ev[t], t)
+    assert reader.dropped == len(frames) - 100
+    np.testing.assert_array_equal(reader.features(), event_features(small_frames(frames[:100])))
+    assert reader.final(len(frames) - 1) is not None
