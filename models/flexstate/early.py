@@ -318,7 +318,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         reader = None
         if events is not None:
             reader = EventReadout().fit(events[train], y[train], len(actions))
-            if reader.loo_balanced_accuracy_ < CHOOSE_AT:
+            if not reader.wins:
                 reader = None
         backed_off = reader is None and backoff and carries_nothing(flex)
         estimates.append({"split": rep, "polarity": flex.polarity, "backoff": backed_off,
@@ -326,7 +326,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         if reader is not None:      # what `flexstate train --preset static` serves then
             for i in test:
                 fn = np.asarray(frame_numbers[i])
-                final = int(np.argmax(reader.predict_proba(events[i])))
+                # as EventEpisode.final: novel -> unknown (-1), else the nearest neighbours' answer
+                final = -1 if reader.is_novel(events[i]) else int(np.argmax(reader.predict_proba(events[i])))
                 trace = np.full((len(fn), len(actions)), 1.0 / len(actions))
                 records["flex"].append(_record(rep, i, y[i], final, None, trace, np.zeros(len(fn), bool), fn))
         elif backed_off:      # what `flexstate train` serves then (flexstate.backoff)

@@ -16,7 +16,7 @@ import numpy as np
 
 from flexstate.config import FlexConfig
 from flexstate.events import N_FEATURES, SIDE, EventReadout, event_features, small_frames
-from flexstate.learning import EpisodeData, TrainingSet, order_actions, with_lineage
+from flexstate.learning import EpisodeData, TrainingSet, refit_actions, with_lineage
 from flexstate.method import (
     UNKNOWN,
     ClassifyResult,
@@ -44,7 +44,7 @@ class EventEpisode:
         A = len(model.actions)
         self._step = OnlineStep(np.zeros(A), np.full(A, 1.0 / A), np.full(A, 1.0 / A), 0)
         self._features: np.ndarray | None = None
-        self.final_step: OnlineStep | None = None   # the belief at the end (run_episode reports it)
+        self.final_step: OnlineStep | None = None   # the belief at the end (method.end_step)
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return small_frames(frames), np.zeros(len(frames), dtype=bool)
@@ -173,10 +173,7 @@ class EventMethodModel(MethodBase):
                                 training=(self.training or TrainingSet()).added(ep))
 
     def refit_actions(self) -> tuple[str, ...]:
-        if self.training is None:
-            return ()
-        c = self.training.counts()
-        return tuple(a for a in order_actions(self.actions, self.training.labels()) if c.get(a, 0) >= self.MIN_EPISODES)
+        return refit_actions(self.actions, self.training, self.MIN_EPISODES)
 
     def refit(self) -> EventMethodModel | None:
         actions = self.refit_actions()

@@ -217,6 +217,12 @@ class EventReadout:
         p = np.bincount(y[near], weights=w, minlength=self.n_actions)
         return p / p.sum()
 
+    @property
+    def wins(self) -> bool:
+        """Whether ``flexstate train`` serves this reader (and ``evaluate`` reads a split with
+        it): its leave-one-out balanced accuracy reaches CHOOSE_AT."""
+        return self.loo_balanced_accuracy_ >= CHOOSE_AT
+
     def predict_proba(self, features: np.ndarray) -> np.ndarray:
         return self._proba((np.asarray(features, dtype=np.float64) - self.mu_) / self.sd_)
 

@@ -23,7 +23,7 @@ from flexstate.learning import (
     EpisodeData,
     TrainingSet,
     fitted_episodes,
-    order_actions,
+    refit_actions,
     with_lineage,
 )
 from flexstate.method import (
@@ -229,11 +229,7 @@ class FlexMethodModel(MethodBase):
     def refit_actions(self) -> tuple[str, ...]:
         """The actions a refit would cover: every kept action with >= MIN_EPISODES episodes
         (a new action is held until it has them), the model's own first."""
-        if self.training is None:
-            return ()
-        c = self.training.counts()
-        return tuple(a for a in order_actions(self.actions, self.training.labels())
-                     if c.get(a, 0) >= self.MIN_EPISODES)
+        return refit_actions(self.actions, self.training, self.MIN_EPISODES)
 
     def refit(self) -> FlexMethodModel | None:
         """The read-out, calibration and stopping rule refitted from every kept episode of the

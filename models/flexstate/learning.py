@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["EpisodeData", "TrainingSet", "LINEAGE_MAX", "MAX_RECORD_FRAMES", "with_lineage", "episode_counts",
-           "fitted_episodes", "order_actions"]
+           "fitted_episodes", "order_actions", "refit_actions"]
 
 LINEAGE_MAX = 64        # ancestors kept in meta["lineage"]; older ones are dropped
 # An episode reader records at most this many processed frames for learning (16 s at 1 kHz
@@ -169,3 +169,12 @@ def order_actions(known: Sequence[str], labels: Iterable[str]) -> tuple[str, ...
         if lab not in out:
             out.append(lab)
     return tuple(out)
+
+
+def refit_actions(actions: Sequence[str], training: TrainingSet | None, min_episodes: int) -> tuple[str, ...]:
+    """The actions a refit would cover: every kept action with >= ``min_episodes`` episodes (a
+    new action is held until it has them), the model's own ``actions`` first."""
+    if training is None:
+        return ()
+    c = training.counts()
+    return tuple(a for a in order_actions(actions, training.labels()) if c.get(a, 0) >= min_episodes)

@@ -25,7 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "METHODS",
-           "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
+           "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step", "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
 MAX_OVERLAY_SIDE = 64     # an overlay mask is at most this many cells on a side
@@ -188,9 +188,7 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
             novel = step.novel
     assert step is not None
     final = reader.final(int(frame_numbers[-1]))
-    # A method that answers only at the end (events) has its belief then, not at the last
-    # step; the trace stays what was believed frame by frame (what the daemon published).
-    end = getattr(reader, "final_step", None) or step
+    end = end_step(reader, step)     # the trace stays what was believed frame by frame
     novel = novel or end.novel
     a = int(np.argmax(end.posterior))
     return ClassifyResult(
@@ -198,6 +196,12 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
         posterior={n: float(p) for n, p in zip(actions, end.posterior, strict=True)},
         log_likelihood=end.log_likelihood, decision=reader.decision, trace=trace,
         frame_numbers=np.asarray(frame_numbers), final=final, novel=novel)
+
+
+def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
+    """The belief at an episode's end, after ``reader.final``: a reader that answers only then
+    (events) sets ``final_step``; for the others it is the ``last`` step's."""
+    return getattr(reader, "final_step", None) or last
 
 
 def _registry() -> dict[str, type]:

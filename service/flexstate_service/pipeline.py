@@ -33,7 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from flexstate.method import EpisodeReader, Method
+from flexstate.method import EpisodeReader, Method, end_step
 from flexstate_clients import wire
 from flexstate_service.ingest import ControlEvent, ControlInbox, IngestCounters
 from flexstate_service.logs import RateLimitedLog
@@ -357,8 +357,7 @@ class Pipeline:
             self._decide(ep, "final", reason, None, None, None, None, None)
         else:
             # An episode unlike every training episode ends with action "unknown", reason "novel".
-            # A method that answers only at the end (events) has its belief then.
-            end = getattr(ep.reader, "final_step", None) or step
+            end = end_step(ep.reader, step)     # events: its belief comes at the end
             self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.posterior,
                          final.action, final.probability, ep.last_seq, ep.last_t_capture_ns)
 

@@ -49,13 +49,8 @@ def run(args: argparse.Namespace) -> int:
         print("  decision: final only (no early decision)")
     else:
         print(f"  decision: posterior >= {d['threshold']} for {d['k']} frames, after {d['min_frames']}")
-    _print_learning(header)
-    for key in ("data", "counts", "n_frames", "n_shape_contexts", "frame_shape", "trained_at",
-                "train_accuracy", "train_seconds", "libraries"):
-        if key in meta:
-            print(f"  {key:<16}: {meta[key]}")
-    for name, a in header["arrays"].items():
-        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
+    _print_tail(header, meta, ("data", "counts", "n_frames", "n_shape_contexts", "frame_shape", "trained_at",
+                               "train_accuracy", "train_seconds", "libraries"))
     return 0
 
 
@@ -83,6 +78,18 @@ def _print_learning(header: dict) -> None:
               f"{header['lineage'][0]}; {header['refits']} refits)")
 
 
+def _print_tail(header: dict, meta: dict, keys: tuple[str, ...] = (
+        "data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries")) -> None:
+    """What every method's info ends with: the episodes learnt from, the training metadata,
+    the arrays."""
+    _print_learning(header)
+    for key in keys:
+        if key in meta:
+            print(f"  {key:<16}: {meta[key]}")
+    for name, a in header["arrays"].items():
+        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
+
+
 def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
     cfg, meta = header["config"], header["meta"] or {}
     print(f"{args.model}: flexstate model {model.model_id} (method flex, format v{header['format_version']}, "
@@ -101,12 +108,7 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
               f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}{per_cv(est)}), fires on {est['fired']:.0%}, "
               f"at {est['earliness']:.0%} of a sequence on average")
-    _print_learning(header)
-    for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
-        if key in meta:
-            print(f"  {key:<16}: {meta[key]}")
-    for name, a in header["arrays"].items():
-        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
+    _print_tail(header, meta)
 
 
 def _print_events(args: argparse.Namespace, header: dict, model) -> None:
@@ -123,9 +125,4 @@ def _print_events(args: argparse.Namespace, header: dict, model) -> None:
     prec = est.get("precision_per_action") or {}
     print("  decision: final only; its probability is the answer's precision out of fold ("
           + ", ".join(f"{a} {p:.2f}" for a, p in prec.items()) + ")")
-    _print_learning(header)
-    for key in ("data", "counts", "n_frames", "frame_shape", "trained_at", "train_seconds", "libraries"):
-        if key in meta:
-            print(f"  {key:<16}: {meta[key]}")
-    for name, a in header["arrays"].items():
-        print(f"  array {name:<18} {a['dtype']} {tuple(a['shape'])}")
+    _print_tail(header, meta)

@@ -155,7 +155,7 @@ def _events(args: argparse.Namespace, ds, meta: dict, cfg):
     events = EventMethodModel.fit_from_features(X, y, actions=ds.actions, config=cfg,
                                                 meta=dict(meta, n_frames=int(sum(lengths))))
     est = events.meta["estimates"]
-    est["chosen"] = bool(est["loo_balanced_accuracy"] >= CHOOSE_AT)
+    est["chosen"] = events.readout.wins
     prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
     if est["chosen"]:
         return events, (f"fold events: leave-one-out balanced accuracy {est['loo_balanced_accuracy']:.2f} "
