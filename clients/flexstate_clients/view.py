@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import argparse
 import base64
+import ipaddress
 import json
 import signal
+import socket
 import sys
 import threading
 import time
@@ -52,6 +54,11 @@ MAX_TRACE = 20_000        # beliefs kept per episode for the plot (a 20 s episod
 DECISIONS_KEPT = 12
 LATENCY_WINDOW_S = 5.0    # p99 over the beliefs of the last few seconds
 EPISODES_KEPT = 5_000     # per camera: labels, names and decisions of this many episodes (the tally)
+MAX_CAMS = 64             # cameras this view keeps (each costs its traces and tally): --max-cams
+FORGET_S = 600.0          # a camera offline and silent this long leaves the page
+MAX_CONNECTIONS = 64      # HTTP connections (a thread each) at once; more are answered 503
+MAX_STREAMS = 16          # of them event streams (open pages)
+IDLE_TIMEOUT_S = 10.0     # a connection silent this long is closed (a page's stream writes every 10 s)
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                 "/index.html": ("index.html", "text/html; charset=utf-8"),
                 "/view.js": ("view.js", "text/javascript; charset=utf-8"),
@@ -68,6 +75,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="show this camera (repeatable; default: every camera found alive)")
     parser.add_argument("--status-period", type=float, default=STATUS_PERIOD_S, metavar="S",
                         help=f"seconds between status queries (default {STATUS_PERIOD_S:g})")
+    parser.add_argument("--allow-host", action="append", default=None, metavar="NAME",
+                        help="a host name the page is reached by, besides the --http host, this "
+                             "machine's name, localhost and IP addresses (repeatable): requests for "
+                             "other names are refused (DNS rebinding)")
+    parser.add_argument("--max-cams", type=int, default=MAX_CAMS, metavar="N",
+                        help=f"most cameras the view keeps (default {MAX_CAMS}); beyond it an offline one "
+                             "is forgotten to make room, and one offline and silent for "
+                             f"{FORGET_S:g} s leaves the page anyway")
     add_zenoh_arguments(parser)
 
 
@@ -171,6 +186,10 @@ class Camera:
     outcomes_received: int = 0
     counts: dict[str, dict[str, int]] = field(default_factory=lambda: {
         k: {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0} for k in ("early", "final")})
+    # Shown once a daemon said something of it (alive, a belief, a status...): episode and
+    # outcome messages are sent *to* a daemon by anyone and make no camera on the page.
+    shown: bool = False
+    last_heard: float = 0.0
 
     def _count(self, f: EpisodeFacts, sign: int) -> None:
         for kind in ("early", "final"):
@@ -213,24 +232,63 @@ class LiveState:
     """Everything the page shows, fed from Zenoh's threads, read by the HTTP threads."""
 
     def __init__(self, prefix: str, cams: list[str] | None = None,
-                 clock: Any = time.monotonic, wall: Any = time.time) -> None:
+                 clock: Any = time.monotonic, wall: Any = time.time, max_cams: int = MAX_CAMS,
+                 forget_s: float = FORGET_S) -> None:
         self.prefix = prefix
         self.only = set(cams) if cams else None
-        self.cams: dict[str, Camera] = {c: Camera(c) for c in cams or []}
+        self.cams: dict[str, Camera] = {c: Camera(c, shown=True) for c in cams or []}
         self.cond = threading.Condition()
         self.rev = 0
         self.bad = 0
+        self.refused_cams = 0      # messages of a camera beyond max_cams (none of them offline to forget)
+        self.unshowable = 0        # camera updates that could not be sent as JSON (dropped, the others sent)
         self.clock = clock
         self.wall = wall
+        self.max_cams = max_cams
+        self.forget_s = forget_s
         self._serial = 0
 
-    def _camera(self, cam: str) -> Camera | None:
+    def _camera(self, cam: str, shown: bool = True) -> Camera | None:
+        """The camera ``cam`` (made if new; None when not shown here or over ``max_cams``).
+        ``shown``: the message came from a daemon (it puts the camera on the page)."""
         if self.only is not None and cam not in self.only:
             return None
         c = self.cams.get(cam)
         if c is None:
+            if self.only is None and len(self.cams) >= self.max_cams and not self._make_room():
+                self.refused_cams += 1
+                return None
             c = self.cams[cam] = Camera(cam)
+        if shown and not c.shown:
+            c.shown = True
+            c.alive_rev += 1     # the page learns of it
+        c.last_heard = self.clock()
         return c
+
+    def _make_room(self) -> bool:
+        """Forget one camera that is not alive: one never heard from a daemon first (a sender's
+        episode messages only), else the longest silent. False when every one is alive."""
+        idle = [c for c in self.cams.values() if not c.alive]
+        if not idle:
+            return False
+        victim = min(idle, key=lambda c: (c.shown, c.last_heard))
+        del self.cams[victim.cam]
+        self._changed()
+        return True
+
+    def forget_silent(self) -> int:
+        """Forget the cameras that are not alive and said nothing for ``forget_s`` (not those
+        given with --cam); returns how many."""
+        with self.cond:
+            if self.only is not None:
+                return 0
+            now = self.clock()
+            gone = [k for k, c in self.cams.items() if not c.alive and now - c.last_heard >= self.forget_s]
+            for k in gone:
+                del self.cams[k]
+            if gone:
+                self._changed()
+            return len(gone)
 
     def _changed(self) -> None:
         self.rev += 1
@@ -239,6 +297,8 @@ class LiveState:
     # -- inputs (Zenoh threads) -----------------------------------------------------------
     def on_alive(self, cam: str, alive: bool) -> None:
         with self.cond:
+            if not alive and cam not in self.cams:
+                return     # a token gone of a camera this view forgot: nothing to show
             c = self._camera(cam)
             if c is None or c.alive == alive:
                 return
@@ -268,6 +328,9 @@ class LiveState:
             else:
                 t.truncated = True
             d = b.get("decision")
+            if d:   # only the fields the check passed: a foreign field may be anything (NaN)
+                d = {"action": d.get("action"), "probability": _finite(d.get("probability")),
+                     "frame": d.get("frame")}
             if d and t.decision_frame is None and isinstance(d.get("frame"), int):
                 t.decision_frame = d["frame"] - t.first_frame
                 t.decision = d.get("action")
@@ -301,7 +364,9 @@ class LiveState:
             facts = c.learn(d["episode"], note)
             label = facts.label
             first = d.get("first_frame")
-            row = {"episode": d["episode"], "kind": d["kind"], "reason": d.get("reason"),
+            reason = d.get("reason")
+            row = {"episode": d["episode"], "kind": d["kind"],
+                   "reason": reason if isinstance(reason, str) else None,
                    "action": d.get("action"), "probability": _finite(d.get("probability")),
                    "frame": d.get("frame"),
                    "frame_in_episode": None if d.get("frame") is None or first is None else d["frame"] - first,
@@ -333,7 +398,7 @@ class LiveState:
     def on_episode(self, cam: str, msg: dict[str, Any]) -> None:
         """A sender's episode ``start``/``end`` (``check_episode_msg``): its label and name."""
         with self.cond:
-            c = self._camera(cam)
+            c = self._camera(cam, shown=False)
             if c is None:
                 return
             def note(f: EpisodeFacts) -> bool:
@@ -348,7 +413,7 @@ class LiveState:
     def on_outcome(self, cam: str, msg: dict[str, Any]) -> None:
         """The told outcome of an episode (``<prefix>/<cam>/outcome``): its true label."""
         with self.cond:
-            c = self._camera(cam)
+            c = self._camera(cam, shown=False)
             if c is None:
                 return
             c.outcomes_received += 1
@@ -423,7 +488,12 @@ class LiveState:
                 return None
             cursor.rev = self.rev
             out: dict[str, Any] = {}
+            gone = [cam for cam in cursor.seen if cam not in self.cams or not self.cams[cam].shown]
+            for cam in gone:
+                del cursor.seen[cam]
             for cam, c in sorted(self.cams.items()):
+                if not c.shown:
+                    continue
                 seen = cursor.seen.setdefault(cam, {})
                 u: dict[str, Any] = {}
                 if seen.get("alive") != c.alive_rev:
@@ -458,15 +528,56 @@ class LiveState:
                             preview=c.preview_rev, status=c.status_rev)
                 if u:
                     out[cam] = u
-            return {"cams": out, "prefix": self.prefix, "bad": self.bad}
+            update: dict[str, Any] = {"cams": out, "prefix": self.prefix, "bad": self.bad}
+            if gone:
+                update["gone"] = gone
+            if self.refused_cams:
+                update["refused_cams"] = self.refused_cams
+            return update
 
     def snapshot(self) -> dict[str, Any]:
         """The whole state as one JSON-able map (``/api/state``)."""
         return self.update_since(Cursor()) or {"cams": {}}
 
+    def to_json(self, update: dict[str, Any]) -> str:
+        """``update`` as JSON text, one camera at a time: a camera whose part cannot be JSON
+        (a value no check foresaw) is left out and counted, the others are sent."""
+        dumps = lambda x: json.dumps(x, separators=(",", ":"), allow_nan=False)  # noqa: E731
+        parts = []
+        for cam, u in update["cams"].items():
+            try:
+                parts.append(f"{dumps(cam)}:{dumps(u)}")
+            except (ValueError, TypeError):
+                with self.cond:
+                    self.unshowable += 1
+        rest = {k: v for k, v in update.items() if k != "cams"}
+        rest["unshowable"] = self.unshowable
+        return '{"cams":{' + ",".join(parts) + "}," + dumps(rest)[1:]
+
     def count_bad(self) -> None:
         with self.cond:
             self.bad += 1
+
+
+def _key_cam(key_expr: Any) -> str | None:
+    """``<prefix>/<cam>/<what>`` -> cam."""
+    parts = str(key_expr).split("/")
+    return parts[-2] if len(parts) >= 2 else None
+
+
+def _apply_checked(state: LiveState, check: Any, sample: Any, apply: Any, *, body_cam: bool) -> bool:
+    """Check a sample and hand it to ``apply(cam, msg)``; False (a bad message) when the check
+    fails, the body's ``cam`` is not the key's, or applying it raises: one camera's bad
+    message must not end the Zenoh thread that serves every camera."""
+    cam = _key_cam(sample.key_expr)
+    try:
+        msg = check(sample.payload.to_bytes())
+        if cam is None or (body_cam and msg["cam"] != cam):
+            return False
+        apply(cam, msg)
+        return True
+    except Exception:  # noqa: BLE001 - counted as bad; the view serves on
+        return False
 
 
 class ViewSession:
@@ -490,25 +601,17 @@ class ViewSession:
             check, apply = checks[what]
 
             def callback(sample: Any) -> None:
-                try:
-                    msg = check(sample.payload.to_bytes())
-                except wire.WireError:
+                # The camera is the key's: a message whose body names another is refused
+                # (any publisher may put on any camera's key).
+                if not _apply_checked(state, check, sample, lambda cam, msg: apply(msg), body_cam=True):
                     state.count_bad()
-                    return
-                apply(msg)
             return callback
 
         def by_key(check: Any, apply: Any):
             """Messages without a ``cam`` field (to the daemon): the camera from the key."""
             def callback(sample: Any) -> None:
-                parts = str(sample.key_expr).split("/")
-                try:
-                    msg = check(sample.payload.to_bytes())
-                except wire.WireError:
+                if not _apply_checked(state, check, sample, apply, body_cam=False):
                     state.count_bad()
-                    return
-                if len(parts) >= 2:
-                    apply(parts[-2], msg)
             return callback
 
         self.entities = [session.declare_subscriber(k, handler(w)) for k, w in keys]
@@ -541,10 +644,10 @@ class ViewSession:
                 for reply in self.session.get(key, timeout=max(0.2, min(self.period_s, 2.0))):
                     if reply.ok is None:
                         continue
-                    try:
-                        self.state.on_status(wire.check_status(reply.ok.payload.to_bytes()))
-                    except wire.WireError:
+                    if not _apply_checked(self.state, wire.check_status, reply.ok,
+                                          lambda cam, msg: self.state.on_status(msg), body_cam=True):
                         self.state.count_bad()
+                self.state.forget_silent()
             except Exception:  # noqa: BLE001 - a closing session; the loop ends with stop
                 if self.stop.is_set():
                     return
@@ -561,15 +664,81 @@ def _static(name: str) -> bytes:
     return resources.files("flexstate_clients").joinpath("static", name).read_bytes()
 
 
+def host_allowed(header: str | None, names: set[str]) -> bool:
+    """Whether a request's ``Host`` header names this view: an IP address (a page reached by
+    its address cannot be a rebinding), ``localhost``, or one of ``names``. A name an
+    attacker's DNS points at this host (DNS rebinding) is none of those."""
+    if header is None:
+        return True          # no browser sends a request without Host; curl and scripts may
+    host = header.strip().lower()
+    if host.startswith("["):
+        host = host[1:].split("]", 1)[0]
+    elif host.count(":") == 1:
+        host = host.split(":", 1)[0]
+    host = host.rstrip(".")
+    if host == "localhost" or host.endswith(".localhost") or host in names:
+        return True
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return False
+
+
+class _BoundedServer(ThreadingHTTPServer):
+    """A thread per connection, at most ``max_connections`` of them: one more is answered 503
+    and closed on the accepting thread (1100 idle connections had made 1015 threads and left
+    the page unreachable)."""
+
+    daemon_threads = True
+    request_queue_size = 128   # listen backlog: a burst of connects is not dropped to a 1 s SYN retry
+
+    def __init__(self, address: tuple[str, int], handler: Any, max_connections: int) -> None:
+        self.slots = threading.BoundedSemaphore(max_connections)
+        super().__init__(address, handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.slots.acquire(blocking=False):
+            body = b"flexstate view: too many connections, try again\n"
+            try:
+                request.setblocking(False)
+                request.send(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+                             b"Retry-After: 1\r\nConnection: close\r\nContent-Length: "
+                             + str(len(body)).encode() + b"\r\n\r\n" + body)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.slots.release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
+
+
 def make_server(state: LiveState, host: str, port: int, *, stopping: threading.Event | None = None,
-                title: str = "flexstate view") -> ThreadingHTTPServer:
-    """The HTTP server of the page (``serve_forever`` it; ``shutdown`` ends it)."""
+                title: str = "flexstate view", allow_hosts: list[str] | None = None,
+                max_connections: int = MAX_CONNECTIONS, max_streams: int = MAX_STREAMS,
+                idle_timeout_s: float = IDLE_TIMEOUT_S) -> ThreadingHTTPServer:
+    """The HTTP server of the page (``serve_forever`` it; ``shutdown`` ends it). It answers
+    requests whose Host is ``host``, ``allow_hosts``, this machine's name, localhost or an IP
+    address (421 otherwise); at most ``max_connections`` at once, ``max_streams`` of them
+    event streams; a connection that sends nothing for ``idle_timeout_s`` is closed."""
     stopping = stopping or threading.Event()
     pages = {path: (_static(name), ctype) for path, (name, ctype) in STATIC_FILES.items()}
+    names = {h.lower().rstrip(".") for h in [host, socket.gethostname(), *(allow_hosts or [])] if h}
+    streams = threading.BoundedSemaphore(max_streams)
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "flexstate-view"
         protocol_version = "HTTP/1.1"
+        timeout = idle_timeout_s     # the socket's: a read (or a write to a page that stopped reading)
 
         def log_message(self, format: str, *args: Any) -> None:   # noqa: A002 - the stdlib's name
             pass   # one line per request would drown the terminal; errors show on the page
@@ -584,13 +753,28 @@ def make_server(state: LiveState, host: str, port: int, *, stopping: threading.E
 
         def do_GET(self) -> None:   # noqa: N802 - the stdlib's name
             path = self.path.split("?", 1)[0]
+            if not host_allowed(self.headers.get("Host"), names):
+                shown = (self.headers.get("Host") or "")[:100]
+                self.close_connection = True
+                self._send(421, (f"flexstate view: Host {shown!r} is not a name this view answers to (it "
+                                 f"answers to {', '.join(sorted(names | {'localhost'}))} and IP addresses; "
+                                 "DNS rebinding guard); start it with --allow-host NAME to add one\n").encode(),
+                           "text/plain; charset=utf-8")
+                return
             if path in pages:
                 body, ctype = pages[path]
                 self._send(200, body, ctype)
             elif path == "/api/state":
-                self._send(200, json.dumps(state.snapshot()).encode(), "application/json")
+                self._send(200, state.to_json(state.snapshot()).encode(), "application/json")
             elif path == "/events":
-                self._events()
+                if not streams.acquire(blocking=False):
+                    self.close_connection = True
+                    self._send(503, b"flexstate view: too many pages open, try again\n", "text/plain; charset=utf-8")
+                    return
+                try:
+                    self._events()
+                finally:
+                    streams.release()
             else:
                 self._send(404, b"not found\n", "text/plain; charset=utf-8")
 
@@ -611,7 +795,7 @@ def make_server(state: LiveState, host: str, port: int, *, stopping: threading.E
                     state.wait(cursor, timeout=1.0)
                     update = state.update_since(cursor)
                     if update is not None:
-                        self.wfile.write(sse_event("update", update))
+                        self.wfile.write(sse_event("update", state.to_json(update)))
                         self.wfile.flush()
                         last_beat = time.monotonic()
                     elif time.monotonic() - last_beat >= HEARTBEAT_S:
@@ -622,9 +806,7 @@ def make_server(state: LiveState, host: str, port: int, *, stopping: threading.E
             except (BrokenPipeError, ConnectionResetError, TimeoutError):
                 return   # the page went away
 
-    server = ThreadingHTTPServer((host, port), Handler)
-    server.daemon_threads = True
-    return server
+    return _BoundedServer((host, port), Handler, max_connections)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -640,10 +822,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.status_period > 0:
         print("flexstate view: error: --status-period must be > 0", file=sys.stderr)
         return 2
-    state = LiveState(args.prefix, cams or None)
+    if args.max_cams < 1:
+        print(f"flexstate view: error: --max-cams {args.max_cams}: must be at least 1", file=sys.stderr)
+        return 2
+    state = LiveState(args.prefix, cams or None, max_cams=args.max_cams)
     stopping = threading.Event()
     try:
-        server = make_server(state, host, port, stopping=stopping)
+        server = make_server(state, host, port, stopping=stopping, allow_hosts=args.allow_host)
     except OSError as exc:
         print(f"flexstate view: error: cannot serve on {host}:{port}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -121,6 +121,7 @@ decisions in either of two ways; both are served by the daemon at all times:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -400,6 +401,16 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
+def _is_finite(x: Any) -> bool:
+    """A number a view can draw and JSON can carry: NaN and +-inf are no probability, time or
+    latency (one NaN in a decision ended every page of the live view, json allow_nan=False)."""
+    return _is_number(x) and math.isfinite(x)
+
+
+def _is_probability(x: Any) -> bool:
+    return _is_finite(x) and 0.0 <= x <= 1.0 + 1e-9
+
+
 def _probabilities(values: Any, what: str) -> None:
     """Numbers in [0, 1]: what the views draw as bars. One comparison chain per value (this
     runs for every belief a client decodes): NaN fails it, a non-number raises TypeError, a
@@ -410,6 +421,14 @@ def _probabilities(values: Any, what: str) -> None:
     except TypeError:
         pass
     raise WireError(f"{what} must hold probabilities in [0, 1], got {values!r}")
+
+
+def _stamps(msg: dict[str, Any], schema: str, *names: str) -> None:
+    """Times (ns since the epoch) the views subtract and draw: int64, never negative."""
+    for name in names:
+        value = msg.get(name)
+        if value is not None and not _is_stamp(value):
+            raise WireError(f"{schema}: {name}={value!r} must be an integer in 0..2**63-1 (nanoseconds)")
 
 
 def _optional(msg: dict[str, Any], schema: str, **tests: Any) -> None:
@@ -424,6 +443,7 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     _need(msg, "belief", cam=str, episode=str, frame=int, seq=int, t_capture_ns=int, t_publish_ns=int,
           missing=bool, map_state=int, state_posterior=list, actions=list, log_likelihood=list,
           posterior=list)
+    _stamps(msg, "belief", "t_capture_ns", "t_publish_ns", "t_receive_ns")
     a = len(msg["actions"])
     if len(msg["posterior"]) != a or len(msg["log_likelihood"]) != a:
         raise WireError(f"belief: {a} actions but {len(msg['posterior'])} posteriors and "
@@ -432,15 +452,16 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise WireError(f"belief: actions={msg['actions']!r} must be strings")
     _probabilities(msg["posterior"], "belief: posterior")
     _probabilities(msg["state_posterior"], "belief: state_posterior")
-    # A log-likelihood may be -inf (a path the model rules out), never NaN.
-    if not all(_is_number(x) and x == x for x in msg["log_likelihood"]):
-        raise WireError(f"belief: log_likelihood={msg['log_likelihood']!r} must be numbers")
+    # A log-likelihood may be -inf (a path the model rules out), never NaN or +inf.
+    if not all(_is_number(x) and x == x and x != math.inf for x in msg["log_likelihood"]):
+        raise WireError(f"belief: log_likelihood={msg['log_likelihood']!r} must be numbers (-inf allowed, "
+                        "not NaN or +inf)")
     decision = msg["decision"]
     if decision is not None:
         if not isinstance(decision, dict):
             raise WireError(f"belief: decision={decision!r} must be null or a map")
         _optional(decision, "belief: decision", action=lambda x: isinstance(x, str),
-                  probability=_is_number, frame=_is_int)
+                  probability=_is_probability, frame=_is_int)
     _optional(msg, "belief", novel=lambda x: isinstance(x, bool), model_id=lambda x: isinstance(x, str))
     return msg
 
@@ -476,13 +497,14 @@ def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
           t_publish_ns=int)
     if msg["kind"] not in ("early", "final"):
         raise WireError(f"decision: kind={msg['kind']!r} must be 'early' or 'final'")
+    _stamps(msg, "decision", "t_publish_ns", "t_capture_ns")
     if msg.get("action") is not None and not isinstance(msg["action"], str):
         raise WireError(f"decision: action={msg['action']!r} must be a string or null")
     posterior = msg["posterior"]
     if not all(isinstance(k, str) for k in posterior):
         raise WireError(f"decision: posterior={posterior!r} must map action names to probabilities")
     _probabilities(list(posterior.values()), "decision: posterior")
-    _optional(msg, "decision", probability=_is_number, latency_ms=_is_number, frame=_is_int,
+    _optional(msg, "decision", probability=_is_probability, latency_ms=_is_finite, frame=_is_int,
               first_frame=_is_int, t_capture_ns=_is_int, label=lambda x: isinstance(x, str),
               model_id=lambda x: isinstance(x, str))
     return msg
@@ -503,6 +525,8 @@ def check_status(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     msg = unpack(data, SCHEMA_STATUS)
     _need(msg, "status", cam=str, uptime_s=(int, float), model_id=str, actions=list, config=dict,
           counters=dict)
+    if not _is_finite(msg["uptime_s"]) or msg["uptime_s"] < 0:
+        raise WireError(f"status: uptime_s={msg['uptime_s']!r} must be a finite number >= 0")
     missing = [c for c in COUNTERS if not _is_int(msg["counters"].get(c))]
     if missing:
         raise WireError(f"status: counters {missing} missing or not integers")
@@ -556,6 +580,7 @@ def check_preview(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     msg = unpack(data, SCHEMA_PREVIEW)
     _need(msg, "preview", cam=str, seq=int, t_capture_ns=int, t_publish_ns=int, format=str,
           image=bytes, size=list, frame_shape=list, points=list)
+    _stamps(msg, "preview", "t_capture_ns", "t_publish_ns")
     if msg["format"] not in PREVIEW_FORMATS:
         raise WireError(f"preview: format={msg['format']!r} must be one of {PREVIEW_FORMATS}")
     if not msg["image"] or len(msg["image"]) > MAX_PREVIEW_BYTES:

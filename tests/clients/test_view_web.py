@@ -240,7 +240,7 @@ def test_the_page_and_its_files_are_served_from_the_package(server) -> None:
 def test_the_event_stream_pushes_what_arrives(server) -> None:
     st, port = server
     sock = socket.create_connection(("127.0.0.1", port), timeout=20)
-    sock.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n")
+    sock.sendall(f"GET /events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAccept: text/event-stream\r\n\r\n".encode())
     buf = b""
 
     def read_until(pred) -> list[tuple[str, str]]:

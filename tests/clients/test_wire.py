@@ -251,3 +251,36 @@ def test_what_passes_a_check_is_json() -> None:
         json.dumps(checked, default=str)
 
     run()
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize("check, msg", [
+    (wire.check_decision, _decision(probability=NAN)),
+    (wire.check_decision, _decision(probability=INF)),
+    (wire.check_decision, _decision(probability=1.5)),
+    (wire.check_decision, _decision(latency_ms=NAN)),
+    (wire.check_decision, _decision(latency_ms=-INF)),
+    (wire.check_decision, _decision(t_capture_ns=-1)),
+    (wire.check_belief, _belief(decision={"action": "a", "probability": NAN, "frame": 1})),
+    (wire.check_belief, _belief(decision={"action": "a", "probability": INF, "frame": 1})),
+    (wire.check_belief, _belief(log_likelihood=[INF, -1.0])),
+    (wire.check_belief, _belief(log_likelihood=[NAN, -1.0])),
+    (wire.check_belief, _belief(posterior=[NAN, 0.3])),
+    (wire.check_belief, _belief(t_capture_ns=-5)),
+    (wire.check_belief, _belief(t_receive_ns=2**63)),
+    (wire.check_status, _status(uptime_s=NAN)),
+    (wire.check_status, _status(uptime_s=INF)),
+    (wire.check_status, _status(uptime_s=-1.0)),
+])
+def test_non_finite_numbers_are_refused_at_the_door(check, msg: dict) -> None:
+    # One NaN probability passed the decision check and then ended every page of the live
+    # view (json allow_nan=False): probabilities, latencies and times are finite or refused.
+    with pytest.raises(wire.WireError):
+        check(wire.pack(msg))
+
+
+def test_minus_infinity_is_still_a_log_likelihood() -> None:
+    # A path the model rules out: -inf is a real log-likelihood and must pass.
+    assert wire.check_belief(wire.pack(_belief(log_likelihood=[-INF, -1.0])))["log_likelihood"][0] == -INF
