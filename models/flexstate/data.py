@@ -17,11 +17,52 @@ from flexstate.errors import DatasetError
 
 __all__ = ["VIDEO_EXTS", "IMAGE_EXTS", "SequenceRef", "Dataset", "find_dataset", "iter_frames",
            "read_frames", "source_fps", "is_sequence", "MAX_VIDEO_FPS", "MIN_VIDEO_FPS", "VideoWriter", "check_video",
-           "write_video"]
+           "write_video", "BadSequence", "SHORT_FRACTION", "frame_size_problem", "typical_frames",
+           "too_short"]
 
 VIDEO_EXTS = (".avi", ".mp4", ".mkv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 _FOURCC = "FFV1"   # lossless: what is written is what read_frames returns
+# A sequence shorter than this fraction of the usual length of the episodes a model learns
+# from (train: the median of the data set; classify: the model's training episodes) is
+# "short": its end is a time the read-outs were never fitted on, a coin toss printed as an answer.
+SHORT_FRACTION = 0.5
+
+
+class BadSequence(DatasetError):
+    """A video or frame folder that cannot be used whole. ``reason``: ``unreadable`` (no
+    frame can be read), ``damaged`` (decoding stops before the end the file declares, or its
+    frames change size), ``too_short`` or ``frame_size``; ``detail`` says what was found."""
+
+    def __init__(self, path: str | os.PathLike, reason: str, detail: str) -> None:
+        self.path, self.reason, self.detail = Path(path), reason, detail
+        super().__init__(f"{path}: {detail}")
+
+
+def frame_size_problem(shape: tuple[int, ...], expected: tuple[int, ...] | None, what: str = "the model's") -> str | None:
+    """The one frame-size rule of train, classify and serve: frames are used at exactly the
+    size the model was trained on, never resized. None when ``shape`` (H, W) fits."""
+    if expected is None or tuple(shape[:2]) == tuple(expected[:2]):
+        return None
+    return (f"frames are {shape[1]}x{shape[0]} (width x height) where {what} are {expected[1]}x{expected[0]}; "
+            "frames are not resized: resize the video, or train a model on frames of this size")
+
+
+def typical_frames(meta: dict, stride: int) -> float | None:
+    """The mean length of a model's training episodes in source frames (None if unknown)."""
+    n, k = meta.get("n_frames"), meta.get("n_sequences")
+    if not n or not k:
+        return None
+    return float(n) / float(k) * max(int(stride), 1)
+
+
+def too_short(n_source_frames: int, usual: float | None) -> str | None:
+    """Why a sequence of ``n_source_frames`` is too short beside episodes ``usual`` frames
+    long (the rule above), or None."""
+    if usual is None or n_source_frames >= SHORT_FRACTION * usual:
+        return None
+    return (f"{n_source_frames} frames, under {SHORT_FRACTION:.0%} of the usual {usual:.0f} "
+            "(the episodes learnt from)")
 
 
 @dataclass(frozen=True)
@@ -37,6 +78,11 @@ class Dataset:
     actions: tuple[str, ...]
     sequences: list[SequenceRef]
     manifest: dict | None = None
+    left_out: tuple = ()            # BadSequence of each sequence a loader left out
+
+    def keeping(self, kept: list[SequenceRef], left_out: list) -> Dataset:
+        """This dataset with only the ``kept`` sequences (the same actions), the rest named."""
+        return Dataset(self.root, self.actions, list(kept), self.manifest, tuple(left_out))
 
     def labels(self) -> list[str]:
         return [s.action for s in self.sequences]
@@ -97,9 +143,12 @@ def _to_grey(img: np.ndarray, where: str) -> np.ndarray:
     return img
 
 
-def iter_frames(path: str | os.PathLike, stride: int = 1) -> Iterator[np.ndarray]:
+def iter_frames(path: str | os.PathLike, stride: int = 1, *, whole: bool = False) -> Iterator[np.ndarray]:
     """Source frames 0, stride, 2*stride, ... of a video file or image folder, grey uint8
-    (H, W). Skipped video frames are only grabbed, not decoded into images."""
+    (H, W). Skipped video frames are only grabbed, not decoded into images. With ``whole``,
+    a video whose decoding stops before the frame count its container declares raises
+    BadSequence ``damaged`` at its end (OpenCV stops silently at a cut or a broken frame:
+    an AVI cut in half reads as a shorter whole)."""
     if stride < 1:
         raise DatasetError(f"stride={stride}: must be >= 1")
     path = Path(path)
@@ -110,14 +159,16 @@ def iter_frames(path: str | os.PathLike, stride: int = 1) -> Iterator[np.ndarray
         for f in files[::stride]:
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
             if img is None:
-                raise DatasetError(f"{f}: unreadable image")
+                raise BadSequence(f, "unreadable", "unreadable image")
             yield _to_grey(img, str(f))
         return
     if not path.is_file():
         raise DatasetError(f"{path}: no such video file or frame folder")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
-        raise DatasetError(f"{path}: OpenCV cannot open this video (unsupported codec or not a video)")
+        raise BadSequence(path, "unreadable", "OpenCV cannot open this video (damaged, not a video, "
+                                              "or a codec this OpenCV lacks)")
+    declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
     n = 0
     try:
         i = 0
@@ -135,16 +186,22 @@ def iter_frames(path: str | os.PathLike, stride: int = 1) -> Iterator[np.ndarray
     finally:
         cap.release()
     if n == 0:
-        raise DatasetError(f"{path}: video has no readable frames")
+        raise BadSequence(path, "unreadable", "video has no readable frames")
+    # An AVI's index is exact; other containers may estimate their count from the duration.
+    slack = 0 if path.suffix.lower() == ".avi" else max(1, declared // 100)
+    if whole and declared > 0 and i < declared - slack:
+        raise BadSequence(path, "damaged", f"the video holds {declared} frames but decoding stops "
+                                           f"after {i} (cut short or damaged)")
 
 
-def read_frames(path: str | os.PathLike, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
-    """Source frames 0, stride, 2*stride, ... as (T, H, W) uint8."""
+def read_frames(path: str | os.PathLike, stride: int = 1, max_frames: int | None = None, *,
+                whole: bool = False) -> np.ndarray:
+    """Source frames 0, stride, 2*stride, ... as (T, H, W) uint8 (``whole``: as iter_frames)."""
     frames: list[np.ndarray] = []
-    for img in iter_frames(path, stride):
+    for img in iter_frames(path, stride, whole=whole):
         if frames and img.shape != frames[0].shape:
-            raise DatasetError(f"{path}: frame {len(frames) * stride} has shape {img.shape}, "
-                               f"earlier frames {frames[0].shape}")
+            raise BadSequence(path, "damaged", f"frame {len(frames) * stride} has shape {img.shape}, "
+                                               f"earlier frames {frames[0].shape}")
         frames.append(img)
         if max_frames is not None and len(frames) >= max_frames:
             break

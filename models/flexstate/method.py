@@ -148,8 +148,10 @@ def check_frames(frames: Any, frame_shape: tuple[int, int] | None, where: str = 
     if a.ndim != 3:
         raise DatasetError(f"{where}: shape {a.shape}, need (T, H, W) grey frames (one frame: frames[None])")
     if frame_shape is not None and tuple(a.shape[1:]) != tuple(frame_shape):
-        raise DatasetError(f"{where}: frames are {a.shape[2]}x{a.shape[1]}, the model was trained on "
-                           f"{frame_shape[1]}x{frame_shape[0]}; resize them or train a model on this size")
+        from flexstate.data import frame_size_problem  # the one frame-size rule's words
+
+        why = frame_size_problem(a.shape[1:], frame_shape, "the model's training frames")
+        raise DatasetError(f"{where}: {why}")
     return a
 
 

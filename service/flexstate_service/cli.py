@@ -93,7 +93,22 @@ def set_backend_from_env() -> None:
                           "install the 'fast' extra or choose numpy") from None
 
 
+def quiet_opencv() -> None:
+    """OpenCV's own WARN lines (a camera index that does not open) and FFmpeg's decoder
+    chatter (a damaged frame) reach stderr beside flexstate's line that names the same
+    problem; flexstate says it once. Set before OpenCV first logs (environment: the user's
+    own settings win)."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")     # AV_LOG_QUIET
+    if "cv2" in sys.modules:       # imported already (in-process use): its level too
+        try:
+            sys.modules["cv2"].utils.logging.setLogLevel(sys.modules["cv2"].utils.logging.LOG_LEVEL_ERROR)
+        except AttributeError:
+            pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    quiet_opencv()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

@@ -119,6 +119,21 @@ def _with_zenoh_flags(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceCo
         zenoh_config=getattr(args, "zenoh_config", None) or cfg.zenoh_config)
 
 
+def _named(args: argparse.Namespace, field: str, value: object) -> str:
+    """How the user set ``field``: its flag where one was given, else the config file's key."""
+    flag = f"--{field.replace('_', '-')}"
+    if getattr(args, field, None) is None and getattr(args, "config", None):
+        return f"{args.config}: {field} = {value!r}"
+    return f"{flag} {value}"
+
+
+def _drop(args: argparse.Namespace, field: str) -> str:
+    """What to do to unset ``field``: drop its flag, or its key from the config file."""
+    if getattr(args, field, None) is None and getattr(args, "config", None):
+        return f"remove {field} from {args.config}"
+    return f"drop --{field.replace('_', '-')}"
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -145,16 +160,26 @@ def run(args: argparse.Namespace) -> int:
         if not model_path.is_file():
             raise ModelFileError(f"--model {model_path}: no such file (train one with `flexstate train`)")
     model = load_model(model_path)
+    if cfg.frame_shape is not None and model.frame_shape is not None and cfg.frame_shape != model.frame_shape:
+        from flexstate.errors import ConfigError
+
+        h, w = cfg.frame_shape
+        mh, mw = model.frame_shape
+        # The one frame-size rule (flexstate.data.frame_size_problem): never resized, so
+        # every frame of this size would be rejected; say it now, not in the counters.
+        raise ConfigError(f"{_named(args, 'frame_shape', f'{h}x{w}')}: the model {model_path} was trained on "
+                          f"{mh}x{mw} (HxW) frames and frames are not resized; {_drop(args, 'frame_shape')} (the model's "
+                          f"size is the default) or train a model on {h}x{w} frames")
     if cfg.learn and cfg.stride is not None and cfg.stride != model.stride:
         from flexstate.errors import ConfigError
 
-        raise ConfigError(f"--stride {cfg.stride} with --learn: learning records the episodes at the "
-                          f"model's stride ({model.stride}); drop --stride or retrain at that stride")
+        raise ConfigError(f"{_named(args, 'stride', cfg.stride)} with learning on: learning records the episodes "
+                          f"at the model's stride ({model.stride}); {_drop(args, 'stride')} or retrain at that stride")
     if model.method == "events" and cfg.stride not in (None, 1):
         from flexstate.errors import ConfigError
 
-        raise ConfigError(f"--stride {cfg.stride}: the model {model_path} (method events) reads every frame "
-                          "(its still runs are counted in frames); drop --stride")
+        raise ConfigError(f"{_named(args, 'stride', cfg.stride)}: the model {model_path} (method events) reads "
+                          f"every frame (its still runs are counted in frames); {_drop(args, 'stride')}")
     if cfg.learn_to is not None:
         out = Path(cfg.learn_to).resolve()
         if not out.parent.is_dir():

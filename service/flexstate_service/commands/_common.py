@@ -7,7 +7,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["add_model_flags", "config_from_args", "flex_config_from_args", "load_sequences", "per_cv", "progress_bar"]
+__all__ = ["add_model_flags", "config_from_args", "flex_config_from_args", "load_sequences", "load_dataset",
+           "per_cv", "progress_bar", "say_path"]
+
+
+def say_path(path: object, exc: BaseException) -> str:
+    """``path: message``, the path once: most of flexstate's errors already begin with it."""
+    msg = str(exc)
+    return msg if msg.startswith(str(path)) else f"{path}: {msg}"
 
 
 def per_cv(estimates: dict) -> str:
@@ -111,3 +118,65 @@ def load_sequences(paths: Sequence[Path], stride: int, desc: str = "reading"):
             numbers.append(np.arange(len(f)) * stride)
             bar.update(1)
     return frames, numbers
+
+
+MIN_PER_ACTION = 2      # what every method needs of each action to be fitted
+
+
+def load_dataset(ds, stride: int, command: str = "train", desc: str = "reading"):
+    """Strided frames of every sequence of ``ds`` that can be used, the others named and left
+    out, one line each on stderr: unreadable, damaged (decoding stops before the declared
+    end), of another frame size than most of the set (the model's size), or short (under
+    SHORT_FRACTION of the set's median length). Returns (the dataset of the kept sequences,
+    with ``left_out`` filled, their frames, their frame numbers); DatasetError naming the
+    counts when fewer than MIN_PER_ACTION of an action remain."""
+    from collections import Counter
+
+    import numpy as np
+
+    from flexstate.data import BadSequence, frame_size_problem, read_frames, too_short
+    from flexstate.errors import DatasetError
+
+    got: list[tuple] = []          # (ref, frames) read whole
+    bad: list[BadSequence] = []
+    with progress_bar(len(ds.sequences), desc) as bar:
+        for ref in ds.sequences:
+            try:
+                got.append((ref, read_frames(ref.path, stride, whole=True)))
+            except BadSequence as exc:
+                bad.append(exc)
+            except DatasetError as exc:     # e.g. a pixel type OpenCV reads but grey cannot hold
+                msg = str(exc)
+                bad.append(BadSequence(ref.path, "unreadable", msg.removeprefix(f"{ref.path}: ")))
+            bar.update(1)
+    if got:
+        # The set's size is its most common one (ties: the first read); the rest is left out.
+        shape = Counter(f.shape[1:] for _, f in got).most_common(1)[0][0]
+        kept = []
+        for ref, f in got:
+            why = frame_size_problem(f.shape[1:], shape, "most of this data set's")
+            if why:
+                bad.append(BadSequence(ref.path, "frame_size", why))
+            else:
+                kept.append((ref, f))
+        median = float(np.median([len(f) * stride for _, f in kept])) if kept else None
+        got = []
+        for ref, f in kept:
+            why = too_short(len(f) * stride, median)
+            if why:
+                bad.append(BadSequence(ref.path, "too_short", why.replace("the episodes learnt from",
+                                                                          "this data set's median")))
+            else:
+                got.append((ref, f))
+    order = {ref.path: i for i, ref in enumerate(ds.sequences)}
+    bad.sort(key=lambda b: order.get(b.path, 0))
+    for b in bad:
+        print(f"flexstate {command}: left out {b.path}: {b.reason}: {b.detail}", file=sys.stderr, flush=True)
+    kept_ds = ds.keeping([ref for ref, _ in got], bad)
+    counts = kept_ds.counts()
+    if bad and min(counts.values()) < MIN_PER_ACTION:
+        raise DatasetError(f"{ds.root}: {len(bad)} of {len(ds.sequences)} sequences left out (named above); "
+                           f"too few remain ({', '.join(f'{a} {n}' for a, n in counts.items())}): every action "
+                           f"needs at least {MIN_PER_ACTION}; replace or re-record the ones left out")
+    frames = [f for _, f in got]
+    return kept_ds, frames, [np.arange(len(f)) * stride for f in frames]

@@ -3,7 +3,10 @@ video or frame folder.
 
 Each file is read and classified on its own (its answer is the same alone, in any batch and
 in the daemon); a file that cannot be read or does not fit the model is reported on stderr
-and skipped, the others are answered, and the exit status is 1 if any file failed.
+and skipped, the others are answered, and the exit status is 1 if any file failed. A video
+that is damaged (decoding stops before its declared end) or too short beside the model's
+training episodes is answered ``unknown`` with that reason: what is left of it would be a
+coin toss printed as an answer.
 """
 
 from __future__ import annotations
@@ -46,10 +49,16 @@ def _expand(paths: list[Path]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flexstate.data import read_frames
+    from flexstate.data import (
+        BadSequence,
+        frame_size_problem,
+        read_frames,
+        too_short,
+        typical_frames,
+    )
     from flexstate.errors import ConfigError, FlexstateError
     from flexstate.persist import load_model
-    from flexstate_service.commands._common import progress_bar
+    from flexstate_service.commands._common import progress_bar, say_path
 
     model = load_model(args.model)
     stride = args.stride if args.stride is not None else model.stride
@@ -57,21 +66,53 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--stride {stride}: must be >= 1")
     paths = _expand(list(args.paths))
     width = max(len(str(p)) for p in paths)
+    usual = typical_frames(model.meta, model.stride)
     failed = 0
     with progress_bar(len(paths), "classifying") as bar:
         for path in paths:
             bar.update(1)
             try:
-                frames = read_frames(path, stride)
+                frames = read_frames(path, stride, whole=True)
+                wrong = frame_size_problem(frames.shape[1:], model.frame_shape, "the model's training frames")
+                if wrong:
+                    raise BadSequence(path, "frame_size", wrong)
+                short = too_short(len(frames) * stride, usual)
+                if short:
+                    raise BadSequence(path, "too_short", short)
                 res = model.classify_frames(frames, frame_numbers=_numbers(len(frames), stride))
+            except BadSequence as exc:
+                if exc.reason not in UNKNOWN_REASONS:
+                    failed += 1
+                    print(f"flexstate classify: {say_path(path, exc)}", file=sys.stderr, flush=True)
+                    continue
+                _print_unknown(args, model, path, exc, stride, width)
+                continue
             except (FlexstateError, ValueError, OSError) as exc:
                 failed += 1
-                print(f"flexstate classify: {path}: {exc}", file=sys.stderr, flush=True)
+                print(f"flexstate classify: {say_path(path, exc)}", file=sys.stderr, flush=True)
                 continue
             _print(args, model, path, res, len(frames), stride, width)
     if failed:
         print(f"flexstate classify: {failed} of {len(paths)} inputs failed", file=sys.stderr)
     return 1 if failed else 0
+
+
+UNKNOWN_REASONS = ("damaged", "too_short")   # answered unknown; an unreadable file is an error
+
+
+def _print_unknown(args, model, path, bad, stride, width) -> None:
+    """The answer to a video with too little of it to read: unknown, and why."""
+    from flexstate.method import UNKNOWN
+
+    if args.json:
+        print(json.dumps({
+            "path": str(path), "action": UNKNOWN, "reason": bad.reason, "detail": bad.detail,
+            "posterior": None, "probability": None, "decision_frame": None, "decision_action": None,
+            "decision_probability": None, "novel": False, "log_likelihood": None, "processed": 0,
+            "stride": stride, "method": model.method, "model_id": model.model_id,
+        }), flush=True)
+        return
+    print(f"{str(path):<{width}}  {UNKNOWN:<12} {bad.reason}: {bad.detail}", flush=True)
 
 
 def _numbers(n: int, stride: int):
@@ -84,7 +125,7 @@ def _print(args, model, path, res, n, stride, width) -> None:
     d, fin = res.decision, res.final
     if args.json:
         print(json.dumps({
-            "path": str(path), "action": res.action, "posterior": res.posterior,
+            "path": str(path), "action": res.action, "reason": None, "posterior": res.posterior,
             "probability": fin.probability if fin else None,
             "decision_frame": d.frame if d else None,
             "decision_action": d.action if d else None,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flexstate_service.commands._common import add_model_flags, config_from_args, load_sequences
+from flexstate_service.commands._common import add_model_flags, config_from_args, load_dataset
 
 HELP = ("evaluate on a dataset with the paper's repeated random splits: --method flex (default) compares "
         "flexstate's method with the paper's on the same splits (early decisions, accuracy vs earliness); "
@@ -80,13 +80,12 @@ def run(args: argparse.Namespace) -> int:
     grid = [(r, q) for r in (Rs or [cfg.n_states]) for q in (Qs or [cfg.n_components])]
     for r, q in grid:
         cfg.replace(n_states=r, n_components=q)   # validates each grid point up front
-    ds = find_dataset(args.data)
+    ds, frames, numbers = load_dataset(find_dataset(args.data), cfg.stride, "evaluate")
     counts = ds.counts()
     short = {a: n for a, n in counts.items() if n <= args.train_per_class}
     if short:
         raise DatasetError(f"{args.data}: actions {short} have no sequence left for testing with "
                            f"--train-per-class {args.train_per_class}")
-    frames, numbers = load_sequences([s.path for s in ds.sequences], cfg.stride)
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, cfg, frame_numbers=numbers, progress=bar.update)
     del frames
@@ -146,12 +145,11 @@ def _run_flex(args: argparse.Namespace) -> int:
     if args.train_per_class < 2:
         raise ConfigError(f"--train-per-class {args.train_per_class}: the flex method needs at least 2")
     deadline_frame, deadline_fraction = _deadline(args.deadline, args.preset)
-    ds = find_dataset(args.data)
+    ds, frames, numbers = load_dataset(find_dataset(args.data), fcfg.stride, "evaluate")
     short = {a: n for a, n in ds.counts().items() if n <= args.train_per_class}
     if short:
         raise DatasetError(f"{args.data}: actions {short} have no sequence left for testing with "
                            f"--train-per-class {args.train_per_class}")
-    frames, numbers = load_sequences([s.path for s in ds.sequences], fcfg.stride)
     with progress_bar(len(frames), "silhouettes") as bar:
         nums = flex_numbers(frames, fcfg, progress=bar.update)
     with progress_bar(len(frames), "shape contexts") as bar:
@@ -159,10 +157,10 @@ def _run_flex(args: argparse.Namespace) -> int:
     del frames
     events = None
     if args.preset == "static" and not args.no_events:
-        from flexstate.events import features_of_videos
+        from flexstate.eventmethod import still_features_of_videos
 
-        with progress_bar(len(ds.sequences), "fold events (every frame)") as bar:
-            events, _, _ = features_of_videos([s.path for s in ds.sequences], progress=bar.update)
+        with progress_bar(len(ds.sequences), "still-scene readers (every frame)") as bar:
+            events, _ = still_features_of_videos([s.path for s in ds.sequences], progress=bar.update)
     with progress_bar(args.repeats, "splits", unit="split") as bar:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,

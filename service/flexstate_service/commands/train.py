@@ -12,7 +12,7 @@ from pathlib import Path
 from flexstate_service.commands._common import (
     add_model_flags,
     config_from_args,
-    load_sequences,
+    load_dataset,
     per_cv,
 )
 
@@ -58,9 +58,8 @@ def _meta(args: argparse.Namespace, ds, frames) -> dict:
         "trained_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "libraries": library_versions(),
     }
-    shapes = {f.shape[1:] for f in frames}
-    if len(shapes) > 1:
-        meta["frame_shapes"] = sorted([list(s) for s in shapes])
+    if ds.left_out:      # one frame size: the loader left the others out, named
+        meta["left_out"] = {str(b.path): b.reason for b in ds.left_out}
     return meta
 
 
@@ -76,11 +75,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         model, summary = _train_paper(args, ds)
     lines = summary.pop("_lines")
+    ds = summary.pop("_ds")        # the sequences kept: the left-out ones named
     model.meta["train_seconds"] = round(time.perf_counter() - t0, 3)
     save_model(model, args.output)
     summary.update({"model": str(args.output), "model_id": model.model_id, "method": model.method,
                     "actions": list(ds.actions), "counts": ds.counts(), "stride": model.stride,
                     "frames": model.meta["n_frames"],
+                    "left_out": [{"path": str(b.path), "reason": b.reason, "detail": b.detail}
+                                 for b in ds.left_out],
                     "seconds": model.meta["train_seconds"]})
     if args.json:
         print(json.dumps(summary))
@@ -88,6 +90,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {args.output} (model {model.model_id}, method {model.method})")
     print(f"  actions: {', '.join(f'{a} ({n})' for a, n in ds.counts().items())}")
     print(f"  frames: {model.meta['n_frames']} at stride {model.stride}")
+    if ds.left_out:
+        from collections import Counter
+
+        why = Counter(b.reason for b in ds.left_out)
+        print(f"  left out: {len(ds.left_out)} of {len(ds.left_out) + len(ds.sequences)} sequences "
+              f"({', '.join(f'{n} {r}' for r, n in sorted(why.items()))}; named above)")
     for line in lines:
         print(f"  {line}")
     print(f"  {model.meta['train_seconds']:.1f} s")
@@ -104,7 +112,7 @@ def _train_flex(args: argparse.Namespace, ds):
     )
 
     cfg = flex_config_from_args(args)
-    frames, _ = load_sequences([s.path for s in ds.sequences], cfg.stride)
+    ds, frames, _ = load_dataset(ds, cfg.stride)
     meta = _meta(args, ds, frames)
     with progress_bar(len(frames), "silhouettes") as bar:
         model = FlexMethodModel.fit(frames, ds.labels(), cfg, actions=ds.actions, meta=meta,
@@ -123,7 +131,7 @@ def _train_flex(args: argparse.Namespace, ds):
         events, line = _events(args, ds, meta, cfg)
         summary["events"] = events.meta["estimates"]
         if events.meta["estimates"]["chosen"]:
-            return events, {**summary, "_lines": [line]}
+            return events, {**summary, "_lines": [line], "_ds": ds}
         lines.append(line)
     if not args.no_backoff and carries_nothing(model):
         paper, why = _backoff(args, ds, frames, meta)
@@ -137,7 +145,7 @@ def _train_flex(args: argparse.Namespace, ds):
                      f"  (paper M={model.config.features.n_keypoints} K={model.config.n_shapemes} "
                      f"R={model.config.n_states} Q={model.config.n_components}; --no-backoff keeps the "
                      "silhouette read-out)"]
-    return model, {**summary, "_lines": lines}
+    return model, {**summary, "_lines": lines, "_ds": ds}
 
 
 def _events(args: argparse.Namespace, ds, meta: dict, cfg):
@@ -201,8 +209,8 @@ def _train_paper(args: argparse.Namespace, ds):
     from flexstate_service.commands._common import progress_bar
 
     cfg = config_from_args(args)
+    ds, frames, numbers = load_dataset(ds, cfg.stride)
     labels = ds.labels()
-    frames, numbers = load_sequences([s.path for s in ds.sequences], cfg.stride)
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, cfg, frame_numbers=numbers, progress=bar.update)
     why = _too_few_edges(feats, cfg)
@@ -220,4 +228,4 @@ def _train_paper(args: argparse.Namespace, ds):
              f"M={cfg.features.n_keypoints} K={cfg.n_shapemes} R={cfg.n_states} Q={cfg.n_components}"
              f"  training accuracy (on the training set): {model.meta['train_accuracy']:.2f}"]
     return model, {"frames": meta["n_frames"], "shape_contexts": meta["n_shape_contexts"],
-                   "train_accuracy": model.meta["train_accuracy"], "_lines": lines}
+                   "train_accuracy": model.meta["train_accuracy"], "_lines": lines, "_ds": ds}
