@@ -34,7 +34,7 @@ from flexstate.data import write_video as _write_video
 
 __all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "FOLD_ACTIONS", "make_folds", "make_sequence",
            "write_dataset", "ellipse_sequence", "texture", "square_path", "make_motion",
-           "make_novel", "cloth_frames", "write_video"]
+           "make_novel", "cloth_frames", "write_video", "SHIRT_ACTIONS", "make_shirt_folds"]
 
 ACTIONS = ("square_to_tri", "tri_to_square")
 ELLIPSE_ACTIONS = ("heighten", "widen")
@@ -246,4 +246,75 @@ def make_folds(action: str, rng: np.random.Generator, size: int = 64, noise: flo
         emit(sheet)
     gain = 1.0 + 0.02 * np.sin(np.arange(len(frames)) / 7.0)      # lamp flicker
     out = np.stack(frames) * gain[:, None, None]
+    return np.clip(out + rng.normal(0, noise, out.shape), 0, 255).astype(np.uint8)
+
+
+# -- a shirt that folds by itself (no arm in view) -------------------------------------------
+SHIRT_ACTIONS = ("bad", "good")
+
+
+def make_shirt_folds(action: str, rng: np.random.Generator, size: int = 64, noise: float = 2.0,
+                     order: tuple[str, ...] | None = None, stop: dict[str, float] | None = None,
+                     angle: float = 0.0, scale: float = 1.0, gain: float = 1.0, pace: float = 1.0) -> np.ndarray:
+    """(T, size, size) uint8 frames: a light T-shirt (a body with two sleeves) on a textured
+    table, seen from above, folding by itself with no arm in view: the left side in, the right
+    side in, then the top down, each flap turning about its fold line (its projection shrinks
+    by cos of the angle; the turned flap shows a darker back), with pauses at a random pace.
+    ``good``: that order, every fold to 180 deg; ``bad``: the top fold first (``order``
+    overrides); ``stop``: a fold's final angle in degrees (an incomplete fold stands up at 100-145).
+    ``angle`` (deg), ``scale``, ``gain``: the whole scene turned, nearer, brighter."""
+    k = size / 64
+    table = texture(rng, size, 50, 95).astype(np.float32)
+    shirt = np.zeros((size, size), np.uint8)
+    cv2.rectangle(shirt, (int(22 * k), int(18 * k)), (int(42 * k), int(50 * k)), 1, -1)
+    for pts in ([(22, 18), (13, 27), (17, 31), (22, 26)], [(42, 18), (51, 27), (47, 31), (42, 26)]):
+        cv2.fillPoly(shirt, [(np.array(pts) * k).astype(np.int32)], 1)
+    if order is None:
+        order = ("left", "right", "top") if action == "good" else ("top", "left", "right")
+    stop = dict(stop or {})
+    lines = {"left": 28 * k, "right": 36 * k, "top": 32 * k}
+    front = np.where(shirt > 0, 185.0, 0.0).astype(np.float32)
+
+    def fold(img: np.ndarray, m: np.ndarray, side: str, theta: float) -> tuple[np.ndarray, np.ndarray]:
+        """The shirt (grey, mask) with the part beyond ``side``'s line turned by theta."""
+        c = float(np.cos(theta))
+        c = float(np.copysign(max(abs(c), 0.05), c))     # edge-on: a thin sliver, not a singular map
+        x0 = lines[side]
+        yy, xx = np.mgrid[:size, :size]
+        beyond = {"left": xx < x0, "right": xx > x0, "top": yy < x0}[side]
+        flap = (m > 0) & beyond
+        rest_img, rest = np.where(flap, 0.0, img), np.where(flap, 0, m)
+        # a point d beyond the line lands at d cos(theta) from it (the far side past 90 deg)
+        if side == "top":
+            M = np.array([[1, 0, 0], [0, c, x0 * (1 - c)]], np.float32)
+        else:
+            M = np.array([[c, 0, x0 * (1 - c)], [0, 1, 0]], np.float32)
+        # a flap turned past 90 deg shows its back (darker), a tilted one is shaded by its tilt
+        shade = 185.0 - 40.0 * abs(np.sin(theta)) if theta < np.pi / 2 else 150.0 - 20.0 * abs(np.sin(theta))
+        f_img = np.where(flap, shade, 0.0).astype(np.float32)
+        moved = cv2.warpAffine(f_img, M, (size, size), flags=cv2.INTER_NEAREST)
+        mmask = cv2.warpAffine(flap.astype(np.uint8), M, (size, size), flags=cv2.INTER_NEAREST)
+        out_img = np.where(mmask > 0, moved, rest_img)
+        return out_img, np.maximum(rest, mmask)
+
+    def d(lo: int, hi: int) -> int:
+        return max(int(round(rng.integers(lo, hi + 1) * pace)), 1)
+
+    img, m = front.copy(), shirt.copy()
+    states: list[tuple[np.ndarray, np.ndarray]] = [(img, m)] * d(14, 20)
+    for side in order:
+        end = np.deg2rad(stop.get(side, 178.0))
+        n = d(14, 22)
+        for i in range(n):
+            states.append(fold(img, m, side, end * (i + 1) / n))
+        img, m = states[-1]
+        states += [(img, m)] * d(12, 30)
+    states += [(img, m)] * d(30, 45)
+    rot = cv2.getRotationMatrix2D((size / 2, size / 2), angle, scale)
+    frames = []
+    for g, mm in states:
+        g2 = cv2.warpAffine(g, rot, (size, size), flags=cv2.INTER_LINEAR)
+        m2 = cv2.warpAffine(mm.astype(np.float32), rot, (size, size), flags=cv2.INTER_LINEAR)
+        frames.append(np.where(m2 > 0.5, g2 / np.maximum(m2, 1e-3), table))
+    out = np.stack(frames) * gain * (1.0 + 0.02 * np.sin(np.arange(len(frames)) / 7.0))[:, None, None]
     return np.clip(out + rng.normal(0, noise, out.shape), 0, 255).astype(np.uint8)

@@ -37,7 +37,8 @@ import numpy as np
 from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
 from flexstate.classify import FlexModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
-from flexstate.events import CHOOSE_AT, EventReadout
+from flexstate.eventmethod import best_reader
+from flexstate.events import CHOOSE_AT
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.readout import clopper_pearson, first_decision, first_decisions, velocity_features
 from flexstate.silhouette import POLARITIES, sequence_silhouettes
@@ -256,7 +257,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             frame_numbers: Sequence[np.ndarray], repeats: int = 20, train_per_class: int = 6,
             seed: int = 0, deadline_frame: int | None = None, deadline_fraction: float | None = None,
             thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False, backoff: bool = True,
-            events: np.ndarray | None = None, progress: Callable[[int], None] | None = None) -> Comparison:
+            events: np.ndarray | dict[str, np.ndarray] | None = None,
+            progress: Callable[[int], None] | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
     numbers : per polarity, (T_i, (1 + len(lags)) d) silhouette numbers with velocities (``flex_numbers``)
@@ -266,16 +268,17 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         that fraction of the sequence's source frames (at most one; neither: the end)
     backoff : where a split's silhouette read-out gains no evidence, read its test sequences
         with the paper's model final-only, as ``flexstate train`` does (flexstate.backoff)
-    events : (N, 4) fold-event numbers of every sequence at full rate (``flexstate.events``;
-        the static preset): where a split's leave-one-out balanced accuracy reaches CHOOSE_AT,
-        its test sequences are read by the event reader, final decisions only, as ``flexstate
-        train`` serves it
+    events : the still-scene readers' numbers of every sequence at full rate, {reader: (N, n)}
+        (``flexstate.eventmethod.READERS``; an (N, 4) array: the fold events alone): the static
+        preset. Where a split's better reader (``best_reader``) reaches CHOOSE_AT out of fold,
+        its test sequences are read by it, final decisions only, as ``flexstate train`` serves it
     cut_training : cut the flex method's training sequences of each split to the shortest of
         them (a workaround: ``TimeReadout.fit`` fails on sequences of unequal length when one
         is shorter than its time axis, as on the static simulator; test sequences are not cut)
     """
     if deadline_frame is not None and deadline_fraction is not None:
         raise ValueError("give deadline_frame or deadline_fraction, not both")
+    still = None if events is None else (dict(events) if isinstance(events, dict) else {"events": events})
     labels = list(labels)
     actions = sorted(set(labels))
     if len(actions) < 2:
@@ -316,18 +319,20 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         paper = fit_from_features([features[i] for i in train], [labels[i] for i in train], pcfg,
                                   actions=actions)
         reader = None
-        if events is not None:
-            reader = EventReadout().fit(events[train], y[train], len(actions))
+        kind = None
+        if still is not None:       # as `train --preset static`: the better still-scene reader, if it wins
+            kind, reader, _ = best_reader({k: X[train] for k, X in still.items()}, y[train], len(actions))
             if not reader.wins:
-                reader = None
+                reader = kind = None
         backed_off = reader is None and backoff and carries_nothing(flex)
         estimates.append({"split": rep, "polarity": flex.polarity, "backoff": backed_off,
-                          "events": reader is not None, **flex.meta.get("estimates", {})})
+                          "events": reader is not None, "still_reader": kind, **flex.meta.get("estimates", {})})
         if reader is not None:      # what `flexstate train --preset static` serves then
             for i in test:
                 fn = np.asarray(frame_numbers[i])
                 # as EventEpisode.final: novel -> unknown (-1), else the nearest neighbours' answer
-                final = -1 if reader.is_novel(events[i]) else int(np.argmax(reader.predict_proba(events[i])))
+                x = still[kind][i]
+                final = -1 if reader.is_novel(x) else int(np.argmax(reader.predict_proba(x)))
                 trace = np.full((len(fn), len(actions)), 1.0 / len(actions))
                 records["flex"].append(_record(rep, i, y[i], final, None, trace, np.zeros(len(fn), bool), fn))
         elif backed_off:      # what `flexstate train` serves then (flexstate.backoff)

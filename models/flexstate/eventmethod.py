@@ -16,6 +16,7 @@ import numpy as np
 
 from flexstate.config import FlexConfig
 from flexstate.events import N_FEATURES, SIDE, EventReadout, event_features, small_frames
+from flexstate.foldshape import N_SHAPE, ShapeReadout, shape_features
 from flexstate.learning import EpisodeData, TrainingSet, refit_actions, with_lineage
 from flexstate.method import (
     UNKNOWN,
@@ -27,9 +28,55 @@ from flexstate.method import (
     run_episode,
 )
 
-__all__ = ["EventMethodModel", "EventEpisode", "MAX_EVENT_FRAMES"]
+__all__ = ["EventMethodModel", "EventEpisode", "MAX_EVENT_FRAMES", "READERS", "best_reader",
+           "still_features_of_videos"]
 
 MAX_EVENT_FRAMES = 36_000     # 20 min at 30 frames/s (144 MiB); later frames are not kept
+
+# The still-scene readers, by name: (read-out class, numbers of an episode's 64 x 64 frames,
+# how many). "events": the course of folds seen through the arms at the border
+# (flexstate.events); "shape": the folded result against the flat object (flexstate.foldshape).
+READERS: dict[str, tuple[Any, Any, int]] = {
+    "events": (EventReadout, event_features, N_FEATURES),
+    "shape": (ShapeReadout, shape_features, N_SHAPE),
+}
+
+
+def best_reader(numbers: dict[str, np.ndarray], y: np.ndarray, n_actions: int) -> tuple[str, Any, dict[str, float]]:
+    """The reader with the highest leave-one-out balanced accuracy on the training episodes
+    (the first named on a tie: the fold events), its fitted read-out, and every candidate's
+    estimate. What ``train --preset static`` serves and ``evaluate`` reads a split with."""
+    fitted = {kind: READERS[kind][0]().fit(X, y, n_actions) for kind, X in numbers.items()}
+    loo = {kind: float(r.loo_balanced_accuracy_) for kind, r in fitted.items()}
+    kind = max(loo, key=lambda k: (loo[k], -list(loo).index(k)))
+    return kind, fitted[kind], loo
+
+
+def still_features_of_videos(paths: Sequence[Any], progress: Any = None, kinds: Sequence[str] = tuple(READERS)
+                             ) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Every reader's numbers of video files read at every frame, one video in memory at a
+    time (at 64 x 64): ({kind: (N, n)}, frames per video)."""
+    from flexstate.data import iter_frames
+    from flexstate.errors import DatasetError
+    from flexstate.silhouette import reduce_frame
+
+    out: dict[str, list[np.ndarray]] = {k: [] for k in kinds}
+    lengths = []
+    for p in paths:
+        small, shape = [], None
+        for img in iter_frames(p, 1):
+            if shape is None:
+                shape = img.shape
+            elif img.shape != shape:
+                raise DatasetError(f"{p}: frame {len(small)} has shape {img.shape}, earlier frames {shape}")
+            small.append(reduce_frame(img))
+        s = np.stack(small) if small else np.zeros((0, SIDE, SIDE), np.uint8)
+        for k in kinds:
+            out[k].append(READERS[k][1](s))
+        lengths.append(len(small))
+        if progress:
+            progress(1)
+    return {k: np.array(v).reshape(len(paths), READERS[k][2]) for k, v in out.items()}, lengths
 
 
 class EventEpisode:
@@ -60,15 +107,16 @@ class EventEpisode:
 
     def features(self) -> np.ndarray:
         if self._features is None:
-            self._features = event_features(np.stack(self._frames) if self._frames
-                                            else np.zeros((0, SIDE, SIDE), np.uint8))
+            self._features = READERS[self.model.reader][1](np.stack(self._frames) if self._frames
+                                                           else np.zeros((0, SIDE, SIDE), np.uint8))
         return self._features
 
     def learning_data(self) -> dict[str, np.ndarray] | None:
-        """``{"events": (1, 4)}``: this episode's event numbers; None when not recording or empty."""
+        """``{reader: (1, n)}``: this episode's numbers (``{"events": (1, 4)}`` for the fold
+        events); None when not recording or empty."""
         if not self._record or not self._frames:
             return None
-        return {"events": self.features()[None, :]}
+        return {self.model.reader: self.features()[None, :]}
 
     def final(self, frame: int | None) -> Decision | None:
         if not self._frames:
@@ -97,18 +145,28 @@ class EventMethodModel(MethodBase):
     method = "events"
     MIN_EPISODES = 2
 
-    def __init__(self, *, config: FlexConfig, actions: Sequence[str], readout: EventReadout,
-                 meta: dict[str, Any] | None = None, training: TrainingSet | None = None) -> None:
+    def __init__(self, *, config: FlexConfig, actions: Sequence[str], readout: EventReadout | ShapeReadout,
+                 meta: dict[str, Any] | None = None, training: TrainingSet | None = None,
+                 reader: str = "events") -> None:
+        if reader not in READERS:
+            raise ValueError(f"reader {reader!r} is not one of {sorted(READERS)}")
         self.config = config
         self.actions = tuple(actions)
         self.readout = readout
         self.meta = dict(meta or {})
         self.training = training
+        self.reader = reader        # which still-scene reader (READERS)
+
+    @property
+    def n_numbers(self) -> int:
+        return READERS[self.reader][2]
 
     @property
     def model_id(self) -> str:
         h = hashlib.sha256()
         h.update(b"events\0")
+        if self.reader != "events":     # the fold events' ids stay what they were
+            h.update(self.reader.encode() + b"\0")
         h.update("\0".join(self.actions).encode())
         for a in self.readout.to_arrays().values():
             h.update(np.ascontiguousarray(a).tobytes())
@@ -128,11 +186,16 @@ class EventMethodModel(MethodBase):
     @classmethod
     def fit_from_features(cls, X: np.ndarray, y: np.ndarray, *, actions: Sequence[str],
                           meta: dict[str, Any] | None = None, online: Sequence[bool] | None = None,
-                          config: FlexConfig | None = None) -> EventMethodModel:
-        X = np.asarray(X, dtype=np.float64).reshape(len(y), N_FEATURES)
-        readout = EventReadout().fit(X, y, len(actions))
+                          config: FlexConfig | None = None, reader: str = "events",
+                          readout: EventReadout | ShapeReadout | None = None) -> EventMethodModel:
+        """Fit ``reader``'s read-out on its numbers ``X`` (N, n) (or take one already fitted on
+        them, ``readout``: ``best_reader``'s)."""
+        if reader not in READERS:
+            raise ValueError(f"reader {reader!r} is not one of {sorted(READERS)}")
+        X = np.asarray(X, dtype=np.float64).reshape(len(y), READERS[reader][2])
+        readout = readout if readout is not None else READERS[reader][0]().fit(X, y, len(actions))
         meta = dict(meta or {})
-        meta["estimates"] = {"loo_balanced_accuracy": readout.loo_balanced_accuracy_,
+        meta["estimates"] = {"reader": reader, "loo_balanced_accuracy": readout.loo_balanced_accuracy_,
                              "precision_per_action": dict(zip(actions, readout.precision_.round(4).tolist(),
                                                                strict=True)),
                              "feature_means": {a: X[np.asarray(y) == c].mean(0).round(3).tolist()
@@ -140,37 +203,57 @@ class EventMethodModel(MethodBase):
                              "target_precision": None, "threshold": None}
         meta["fitted_episodes"] = len(y)
         flags = list(online) if online is not None else [False] * len(y)
-        training = TrainingSet([EpisodeData(actions[int(c)], {"events": X[i:i + 1]}, bool(o))
+        training = TrainingSet([EpisodeData(actions[int(c)], {reader: X[i:i + 1]}, bool(o))
                                 for i, (c, o) in enumerate(zip(y, flags, strict=True))])
         cfg = (config or FlexConfig()).replace(stride=1)
-        return cls(config=cfg, actions=actions, readout=readout, meta=meta, training=training)
+        return cls(config=cfg, actions=actions, readout=readout, meta=meta, training=training, reader=reader)
 
     @classmethod
     def fit(cls, sequences: Sequence[np.ndarray], labels: Sequence[str], *,
             actions: Sequence[str] | None = None, meta: dict[str, Any] | None = None,
-            config: FlexConfig | None = None, progress: Any = None) -> EventMethodModel:
-        """Fit on full-rate frame sequences (T_i, H, W) uint8, one label each."""
+            config: FlexConfig | None = None, progress: Any = None,
+            reader: str | None = "events") -> EventMethodModel:
+        """Fit on full-rate frame sequences (T_i, H, W) uint8, one label each, with ``reader``
+        (None: the one that wins out of fold, ``best_reader``)."""
         actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
-        X = []
+        kinds = tuple(READERS) if reader is None else (reader,)
+        numbers: dict[str, list[np.ndarray]] = {k: [] for k in kinds}
         for s in sequences:
-            X.append(event_features(small_frames(check_frames(s, None, "training sequence"))))
+            small = small_frames(check_frames(s, None, "training sequence"))
+            for k in kinds:
+                numbers[k].append(READERS[k][1](small))
             if progress:
                 progress(1)
         y = np.array([actions.index(lab) for lab in labels])
         meta = dict(meta or {})
         if len(sequences):
             meta.setdefault("frame_shape", [int(s) for s in np.shape(sequences[0])[1:3]])
-        return cls.fit_from_features(np.array(X), y, actions=actions, meta=meta, config=config)
+        X = {k: np.array(v) for k, v in numbers.items()}
+        if reader is None:
+            return cls.fit_best(X, y, actions=actions, meta=meta, config=config)
+        return cls.fit_from_features(X[reader], y, actions=actions, meta=meta, config=config, reader=reader)
+
+    @classmethod
+    def fit_best(cls, numbers: dict[str, np.ndarray], y: np.ndarray, *, actions: Sequence[str],
+                 meta: dict[str, Any] | None = None, config: FlexConfig | None = None) -> EventMethodModel:
+        """The model of the reader that wins out of fold (``best_reader``) on every reader's
+        numbers; its estimates name each candidate's leave-one-out balanced accuracy."""
+        y = np.asarray(y)
+        kind, readout, loo = best_reader(numbers, y, len(actions))
+        model = cls.fit_from_features(numbers[kind], y, actions=actions, meta=meta, config=config,
+                                      reader=kind, readout=readout)
+        model.meta["estimates"]["candidates"] = loo
+        return model
 
     # -- on-line learning ------------------------------------------------------------------
     def training_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {"events": (N_FEATURES,)}
+        return {self.reader: (self.n_numbers,)}
 
     def learn(self, data: dict[str, np.ndarray], label: str) -> EventMethodModel:
-        ep = EpisodeData(label, {"events": np.asarray(data["events"], dtype=np.float64).reshape(1, N_FEATURES)},
-                         online=True)
+        x = np.asarray(data[self.reader], dtype=np.float64).reshape(1, self.n_numbers)
+        ep = EpisodeData(label, {self.reader: x}, online=True)
         return EventMethodModel(config=self.config, actions=self.actions, readout=self.readout, meta=self.meta,
-                                training=(self.training or TrainingSet()).added(ep))
+                                training=(self.training or TrainingSet()).added(ep), reader=self.reader)
 
     def refit_actions(self) -> tuple[str, ...]:
         return refit_actions(self.actions, self.training, self.MIN_EPISODES)
@@ -181,10 +264,11 @@ class EventMethodModel(MethodBase):
             return None
         assert self.training is not None
         eps = [e for e in self.training.episodes if e.label in actions]
-        X = np.concatenate([e.arrays["events"] for e in eps])
+        X = np.concatenate([e.arrays[self.reader] for e in eps])
         y = np.array([actions.index(e.label) for e in eps])
         model = EventMethodModel.fit_from_features(X, y, actions=actions, meta=self.meta,
-                                                   online=[e.online for e in eps], config=self.config)
+                                                   online=[e.online for e in eps], config=self.config,
+                                                   reader=self.reader)
         model.training = self.training
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
@@ -192,7 +276,10 @@ class EventMethodModel(MethodBase):
 
     # -- the model file ------------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        return {"config": self.config.to_dict()}, self.readout.to_arrays()
+        header: dict[str, Any] = {"config": self.config.to_dict()}
+        if self.reader != "events":     # absent: the fold events (files written before the shape reader)
+            header["reader"] = self.reader
+        return header, self.readout.to_arrays()
 
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
@@ -202,4 +289,8 @@ class EventMethodModel(MethodBase):
         for name, a in arrays.items():
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"array {name!r} holds non-finite values")
-        return cls(config=config, actions=actions, readout=EventReadout.from_arrays(arrays, len(actions)), meta=meta)
+        reader = header.get("reader", "events")
+        if reader not in READERS:
+            raise ValueError(f"still-scene reader {reader!r} is unknown (known: {sorted(READERS)})")
+        readout = READERS[reader][0].from_arrays(arrays, len(actions))
+        return cls(config=config, actions=actions, readout=readout, meta=meta, reader=reader)

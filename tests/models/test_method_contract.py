@@ -24,7 +24,16 @@ from flexstate.persist import load_model, read_header, save_model
 from flexstate.readout import TimeReadout
 from flexstate.shapemes import ShapemeCodebook
 from flexstate.states import StateSpace
-from synth import ACTIONS, FOLD_ACTIONS, MOTIONS, make_folds, make_motion, make_sequence
+from synth import (
+    ACTIONS,
+    FOLD_ACTIONS,
+    MOTIONS,
+    SHIRT_ACTIONS,
+    make_folds,
+    make_motion,
+    make_sequence,
+    make_shirt_folds,
+)
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
                                   features__n_keypoints=40, features__min_edge_points=40)
@@ -56,10 +65,20 @@ def _events_data(seed: int):
     return train, labels, test
 
 
+def _shirt_data(seed: int):
+    rng = np.random.default_rng(seed)
+    train = [make_shirt_folds(a, rng) for a in SHIRT_ACTIONS for _ in range(4)]
+    labels = [a for a in SHIRT_ACTIONS for _ in range(4)]
+    test = [make_shirt_folds(a, rng) for a in SHIRT_ACTIONS for _ in range(2)]
+    return train, labels, test
+
+
+# A registered method under each of its forms (the still-scene method with either reader).
 SPECS = {
     "paper": (_paper_data, lambda seqs, labels: fit_model(seqs, labels, PAPER)),
     "flex": (_flex_data, lambda seqs, labels: FlexMethodModel.fit(seqs, labels, FLEX)),
     "events": (_events_data, lambda seqs, labels: EventMethodModel.fit(seqs, labels)),
+    "events:shape": (_shirt_data, lambda seqs, labels: EventMethodModel.fit(seqs, labels, reader="shape")),
 }
 _CACHE: dict[str, tuple] = {}
 
@@ -94,8 +113,8 @@ def _close_decision(a, b):
 # -- methods ------------------------------------------------------------------------------
 def test_is_a_method_with_an_episode_reader(fitted):
     name, model, train, labels, test, _ = fitted
-    assert isinstance(model, Method) and model.method == name
-    assert METHODS[name] is type(model)
+    assert isinstance(model, Method) and model.method == name.split(":")[0]
+    assert METHODS[model.method] is type(model)
     assert model.actions == tuple(sorted(set(labels)))
     assert model.frame_shape == train[0].shape[1:] and model.stride == 1 and model.seed == 0
     assert isinstance(model.model_id, str) and len(model.model_id) == 12
@@ -133,7 +152,7 @@ def test_classifies_held_out_sequences_better_than_chance(fitted):
 def test_save_load_gives_the_same_answers(fitted, tmp_path):
     name, model, _, _, test, _ = fitted
     path = save_model(model, tmp_path / f"{name}.flexmodel")
-    assert read_header(path)["method"] == name
+    assert read_header(path)["method"] == model.method
     loaded = load_model(path)
     assert type(loaded) is type(model) and loaded.model_id == model.model_id
     assert loaded.actions == model.actions and loaded.frame_shape == model.frame_shape
@@ -186,7 +205,7 @@ def test_some_early_decisions_fire(fitted):
     decision carries the answer's precision out of fold, and its belief is 1/A until then."""
     name, model, _, _, test, _ = fitted
     results = [model.classify_frames(f) for f in test]
-    if name == "events":
+    if model.method == "events":
         assert all(r.decision is None for r in results)
         assert all(r.final.probability == model.readout.precision_[r.final.action_index] for r in results)
         assert all(np.all(r.trace == 0.5) for r in results)

@@ -28,8 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="flex: keep the silhouette read-out even where it gains no evidence out of fold "
                         "(default: back off to the paper's shape HMM there, final decisions only)")
     p.add_argument("--no-events", action="store_true",
-                   help="flex, --preset static: never serve the fold-event reader (default: serve it where its "
-                        "leave-one-out balanced accuracy on the training episodes reaches 0.7)")
+                   help="flex, --preset static: never serve a still-scene reader (the fold events or the folded "
+                        "shape; default: serve the better of them where its leave-one-out balanced accuracy on "
+                        "the training episodes reaches 0.7)")
     p.add_argument("--json", action="store_true", help="print the training summary as JSON")
 
 
@@ -153,24 +154,26 @@ def _events(args: argparse.Namespace, ds, meta: dict, cfg):
     whether train serves it (its leave-one-out balanced accuracy reaches CHOOSE_AT)."""
     import numpy as np
 
-    from flexstate.eventmethod import EventMethodModel
-    from flexstate.events import CHOOSE_AT, features_of_videos
+    from flexstate.eventmethod import EventMethodModel, still_features_of_videos
+    from flexstate.events import CHOOSE_AT
     from flexstate_service.commands._common import progress_bar
 
-    with progress_bar(len(ds.sequences), "fold events (every frame)") as bar:
-        X, lengths, _ = features_of_videos([s.path for s in ds.sequences], progress=bar.update)
+    with progress_bar(len(ds.sequences), "still-scene readers (every frame)") as bar:
+        numbers, lengths = still_features_of_videos([s.path for s in ds.sequences], progress=bar.update)
     y = np.array([ds.actions.index(lab) for lab in ds.labels()])
-    events = EventMethodModel.fit_from_features(X, y, actions=ds.actions, config=cfg,
-                                                meta=dict(meta, n_frames=int(sum(lengths))))
+    events = EventMethodModel.fit_best(numbers, y, actions=ds.actions, config=cfg,
+                                       meta=dict(meta, n_frames=int(sum(lengths))))
     est = events.meta["estimates"]
     est["chosen"] = events.readout.wins
     prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
+    cands = ", ".join(f"{k} {v:.2f}" for k, v in est["candidates"].items())
+    name = {"events": "the fold-event reader", "shape": "the folded-shape reader"}[events.reader]
     if est["chosen"]:
-        return events, (f"fold events: leave-one-out balanced accuracy {est['loo_balanced_accuracy']:.2f} "
-                        f">= {CHOOSE_AT}: serving the fold-event reader (every frame; final decisions only, "
-                        f"with the precision of the answer out of fold: {prec}); --no-events keeps the "
+        return events, (f"still-scene readers: leave-one-out balanced accuracy {cands}; serving {name} "
+                        f"({est['loo_balanced_accuracy']:.2f} >= {CHOOSE_AT}; every frame; final decisions "
+                        f"only, with the precision of the answer out of fold: {prec}); --no-events keeps the "
                         "silhouette read-out")
-    return events, (f"fold events: leave-one-out balanced accuracy {est['loo_balanced_accuracy']:.2f} "
+    return events, (f"still-scene readers: leave-one-out balanced accuracy {cands}; the best "
                     f"< {CHOOSE_AT}: not served")
 
 
