@@ -127,3 +127,26 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
     assert scored, rows
     for _, _, action, probability, frame in scored:
         assert action in ("heighten", "widen") and 0 <= float(probability) <= 1 and int(frame) >= 0
+
+
+def test_the_toml_example_as_pasted_starts_the_daemon(tmp_path) -> None:
+    """The README's TOML file as pasted, with a model of stride 3 (the shipped one) as its
+    my.flexmodel: before, its `stride = 1` beside `learn = true` was refused at start. Only
+    the endpoint is the test's (a flag over the file's 0.0.0.0:7447)."""
+    import shutil
+
+    from daemon_helpers import start_daemon
+
+    from flexstate.zoo import default_model_path
+
+    block = re.search(r"```toml\n(.*?)```", README, re.S).group(1)
+    (tmp_path / "serve.toml").write_text(block)
+    shutil.copy(default_model_path("dynamic"), tmp_path / "my.flexmodel")
+    d = start_daemon(tmp_path, tmp_path / "my.flexmodel", "--config", str(tmp_path / "serve.toml"))
+    try:
+        with d.session() as s:
+            st = d.status(s)
+        assert st["config"]["learn"] is True and st["config"]["stride"] == 3
+        assert st["config"]["learn_to"] == str(tmp_path / "learnt.flexmodel")
+    finally:
+        assert d.stop() == 0, d.log()[-2000:]
