@@ -95,11 +95,27 @@ def _image_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS)
 
 
+def _holds_sequences(folder: Path) -> bool:
+    """Videos, frame folders or action folders inside: a dataset or a folder of sequences,
+    whatever images lie beside them (``simulate --preview`` writes a preview.png there)."""
+    exts = VIDEO_EXTS + IMAGE_EXTS
+    for q in folder.iterdir():
+        if q.name.startswith("."):
+            continue
+        if q.is_file() and q.suffix.lower() in VIDEO_EXTS:
+            return True
+        if q.is_dir() and any(r.suffix.lower() in exts or r.is_dir() for r in q.iterdir()):
+            return True
+    return False
+
+
 def is_sequence(path: Path) -> bool:
+    """The one rule of train, evaluate, classify and replay: a video file, or a folder of
+    images that holds no sequences of its own (then it is a dataset or a folder of videos)."""
     path = Path(path)
     if path.is_file():
         return path.suffix.lower() in VIDEO_EXTS
-    return path.is_dir() and bool(_image_files(path))
+    return path.is_dir() and bool(_image_files(path)) and not _holds_sequences(path)
 
 
 def find_dataset(root: str | os.PathLike, *, min_actions: int = 2) -> Dataset:

@@ -135,6 +135,8 @@ class ServiceConfig:
     max_episode_frames: int = 0         # any mode: end an episode after this many source frames; 0 = off
     decision_history: int = 64          # recent decisions kept for late joiners
     preview_hz: float = 15.0            # <prefix>/<cam>/preview images a second for the live view; 0 = off
+    status_interval_ms: float = 25.0    # a status answer is rebuilt at most this often (a snapshot between)
+    status_max_hz: float = 100.0        # status answers a second per camera, at most; more go unanswered
     retry_initial_s: float = 0.5        # source back-off: first wait ...
     retry_max_s: float = 10.0           # ... doubling up to this
     seed: int | None = None             # key-point sampling seed per episode; None: the model's
@@ -211,6 +213,8 @@ class ServiceConfig:
         check(self.max_episode_frames >= 0, "max_episode_frames", "must be >= 0 (0 = off)")
         check(1 <= self.decision_history <= 10_000, "decision_history", "must be in 1..10000")
         check(0 <= self.preview_hz <= 1000, "preview_hz", "must be in 0..1000 (0 = off)")
+        check(0 <= self.status_interval_ms <= 60_000, "status_interval_ms", "must be in 0..60000")
+        check(1 <= self.status_max_hz <= 100_000, "status_max_hz", "must be in 1..100000")
         check(0 < self.retry_initial_s <= self.retry_max_s, "retry_initial_s", "must be in (0, retry_max_s]")
         check(self.log_level in LOG_LEVELS, "log_level", f"choose one of {LOG_LEVELS}")
         check(self.log_format in LOG_FORMATS, "log_format", f"choose one of {LOG_FORMATS}")
@@ -294,6 +298,8 @@ _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("max_episode_frames", _is_int, _INT),
     ("decision_history", _is_int, _INT),
     ("preview_hz", _is_number, _NUM),
+    ("status_interval_ms", _is_number, _NUM),
+    ("status_max_hz", _is_number, _NUM),
     ("retry_initial_s", _is_number, _NUM),
     ("retry_max_s", _is_number, _NUM),
     ("seed", _optional(_is_int), "must be an integer in 0..2**63-1"),

@@ -79,12 +79,14 @@ from flexstate_service.pipeline import Pipeline
 from flexstate_service.preview import with_preview
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import CameraSource, FileSource, Source, SourceStatus
+from flexstate_service.throttle import StatusThrottle
 
 __all__ = ["ZenohSink", "ServedCamera", "Daemon", "zenoh_message", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
 PULL_BUDGET_S = 0.002  # one pull from the Zenoh channel moves frames for at most this long
+LIVELINESS_CHECK_S = 1.0  # at start: how long the daemons already on the network have to say they serve a camera
 _rl = RateLimitedLog()
 
 
@@ -134,7 +136,7 @@ class ZenohSink:
             self.belief_pub.put(packed)
         except self._zerror as exc:
             self.publish_errors += 1
-            _rl(logging.WARNING, "publish_failed", "belief", error=str(exc))
+            _rl(logging.WARNING, "publish_failed", "belief", error=str(exc), cam=self.keys.cam)
 
     def decision(self, msg: dict[str, Any], packed: bytes) -> None:
         self.recent.append(packed)
@@ -142,7 +144,7 @@ class ZenohSink:
             self.decision_pub.put(packed)
         except self._zerror as exc:
             self.publish_errors += 1
-            _rl(logging.WARNING, "publish_failed", "decision", error=str(exc))
+            _rl(logging.WARNING, "publish_failed", "decision", error=str(exc), cam=self.keys.cam)
 
     def undeclare(self) -> None:
         for pub in (self.belief_pub, self.decision_pub):
@@ -163,11 +165,14 @@ class ServedCamera:
         # The live view's frames: a tap on the ingest, encoded on a thread of its own (preview.py).
         self.ingest, self.preview = with_preview(ingest, model, cam, cfg.preview_hz)
         self.inbox = ControlInbox(self.ring, self.ingest_counters)
+        self.ingest.cam = self.inbox.cam = cam    # their log lines name the camera
+
         self.source_status = SourceStatus(str(cfg.source_spec), state="running")
         self.sink: ZenohSink | None = None
         self.pipeline: Pipeline | None = None
         self.frames_sub: Any = None
         self.entities: list[Any] = []
+        self.status_throttle: StatusThrottle | None = None
 
 
 class Daemon:
@@ -229,7 +234,10 @@ class Daemon:
             ring={"capacity": cam.ring.capacity, "pending": cam.ring.pending()},
             publish_errors=0 if cam.sink is None else cam.sink.publish_errors,
             processed_per_s=pipe.processed_per_s(),
-            advanced_decisions=bool(cam.sink and cam.sink.advanced), **extra)
+            advanced_decisions=bool(cam.sink and cam.sink.advanced),
+            status_queries=None if cam.status_throttle is None else {
+                "answered": cam.status_throttle.answered, "refused": cam.status_throttle.refused},
+            **extra)
 
     # -- the run --------------------------------------------------------------------------
     def warm_up(self) -> float:
@@ -286,6 +294,7 @@ class Daemon:
             raise FlexstateError(f"cannot open the Zenoh session (listen {ep.get('zenoh_listen')}, connect "
                                  f"{ep.get('zenoh_connect')}): {zenoh_message(exc)}") from None
         with opened as session:
+            self._refuse_served_cameras(session)
             tokens = [self._declare(session, cam) for cam in self.cameras]
             if self.learner is not None:
                 self.learner.start()
@@ -333,6 +342,19 @@ class Daemon:
                     cam.sink.undeclare()
         return 0
 
+    def _refuse_served_cameras(self, session: Any) -> None:
+        """Refuse to serve a camera another daemon serves (its ``alive`` token is up): two
+        daemons on one camera doubled its beliefs and mixed two models' decisions."""
+        alive = Keys.any_cam(self.cfg.prefix, "alive")
+        ours = {cam.keys.alive: cam.cam for cam in self.cameras}
+        taken = sorted({ours[str(r.ok.key_expr)] for r in session.liveliness().get(alive, timeout=LIVELINESS_CHECK_S)
+                        if r.ok is not None and str(r.ok.key_expr) in ours})
+        if taken:
+            names = ", ".join(f"{self.cfg.prefix}/{c}" for c in taken)
+            raise FlexstateError(f"{names}: another daemon already serves {'it' if len(taken) == 1 else 'them'} "
+                                 "(its liveliness token is up); stop it, or serve another --cam or --prefix "
+                                 "(a daemon that just died keeps its token until its Zenoh lease ends, ~10 s)")
+
     def _declare(self, session: Any, cam: ServedCamera) -> Any:
         """One camera's sink, pipeline and Zenoh entities on its own keys; returns its
         liveliness token (declared last: the camera is up once every entity is)."""
@@ -348,8 +370,15 @@ class Daemon:
             learner=self.learner)
         status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
 
+        # Built at most every status_interval_ms, answered at most status_max_hz a second:
+        # any reader may ask, and a flood of queries must not take the pipeline's GIL.
+        cam.status_throttle = throttle = StatusThrottle(
+            lambda: wire.pack(self.status(cam)), cfg.status_interval_ms / 1000.0, cfg.status_max_hz)
+
         def on_status(query: Any) -> None:
-            query.reply(keys.status, wire.pack(self.status(cam)), encoding=status_enc)
+            packed = throttle.answer()
+            if packed is not None:
+                query.reply(keys.status, packed, encoding=status_enc)
 
         def on_belief(query: Any) -> None:
             latest = sink.latest_belief

@@ -69,6 +69,8 @@ class Ingest:
     producer and consumer. ``clock`` stamps each frame's arrival: monotonic, since the waits
     measured from it must not stall when the host's wall clock steps back."""
 
+    cam: str | None = None    # named in its log lines (the daemon sets it; limited per camera)
+
     def __init__(self, ring: FrameRing, counters: IngestCounters,
                  clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.ring = ring
@@ -91,7 +93,7 @@ class Ingest:
     def _bad(self, reason: str, **fields: Any) -> bool:
         c = self.counters
         c.bad[reason] = c.bad.get(reason, 0) + 1
-        _rl(logging.WARNING, "frame_rejected", reason, **fields)
+        _rl(logging.WARNING, "frame_rejected", reason, **fields, cam=self.cam)
         return False
 
     def offer_frame(self, frame: np.ndarray, seq: int, t_capture_ns: int,
@@ -227,6 +229,8 @@ class ControlInbox:
     """Bounded FIFO of episode events, written by the control callback (or a source), read
     by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
 
+    cam: str | None = None    # named in its log lines (the daemon sets it)
+
     def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024,
                  clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.ring = ring
@@ -261,5 +265,5 @@ class ControlInbox:
 
     def reject(self, reason: str, **fields: Any) -> bool:
         self.counters.control_rejected += 1
-        _rl(logging.WARNING, "control_rejected", reason, **fields)
+        _rl(logging.WARNING, "control_rejected", reason, **fields, cam=self.cam)
         return False

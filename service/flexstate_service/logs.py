@@ -2,6 +2,7 @@
 
 A flood of bad frames must not become a flood of log lines: ``RateLimitedLog`` writes the
 first few of each kind, then at most one line per interval saying how many were suppressed.
+A line with a ``cam`` field is limited per camera: one camera's flood does not mute another's.
 """
 
 from __future__ import annotations
@@ -59,24 +60,29 @@ def event(level: int, name: str, **fields: Any) -> None:
 
 
 class RateLimitedLog:
-    """Per-kind limiter: ``burst`` lines at once, then one per ``interval_s`` with a count."""
+    """Per-kind (and per-camera) limiter: ``burst`` lines at once, then one per ``interval_s``
+    with a count."""
 
     def __init__(self, burst: int = 5, interval_s: float = 1.0) -> None:
         self.burst = burst
         self.interval_s = interval_s
-        self._state: dict[str, list[float]] = {}  # kind -> [tokens, last_time, suppressed]
+        # (cam, kind) -> [tokens, last_time, suppressed]; cameras are a config's few (<= 64)
+        self._state: dict[tuple[Any, str], list[float]] = {}
 
     def __call__(self, level: int, name: str, kind: str, **fields: Any) -> None:
         """Log ``name`` with ``kind=kind`` among its fields, limited per kind."""
         self.limited(level, name, kind, kind=kind, **fields)
 
     def limited(self, level: int, name: str, key: str, **fields: Any) -> None:
-        """Log ``name`` with ``fields`` as they are, limited per ``key``; the first line after
-        a suppression says how many were left out (``suppressed``)."""
+        """Log ``name`` with ``fields`` as they are, limited per ``key`` and per ``cam`` field;
+        the first line after a suppression says how many were left out (``suppressed``)."""
         now = time.monotonic()
-        st = self._state.get(key)
+        if "cam" in fields and fields["cam"] is None:
+            del fields["cam"]        # an Ingest outside a daemon (tests, the recorder) names none
+        k = (fields.get("cam"), key)
+        st = self._state.get(k)
         if st is None:
-            st = self._state[key] = [float(self.burst), now, 0.0]
+            st = self._state[k] = [float(self.burst), now, 0.0]
         if now - st[1] >= self.interval_s:
             st[0], st[1] = float(self.burst), now
         if st[0] >= 1:

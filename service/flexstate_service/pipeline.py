@@ -235,7 +235,7 @@ class Pipeline:
         c = self.counters
         if self.last_seq is not None and seq <= self.last_seq:
             c.bad_seq += 1
-            _rl(logging.WARNING, "frame_rejected", "seq", seq=seq, last_seq=self.last_seq)
+            _rl(logging.WARNING, "frame_rejected", "seq", seq=seq, last_seq=self.last_seq, cam=self.cam)
             return
         self.last_seq = seq
         ep = self.episode
@@ -268,7 +268,7 @@ class Pipeline:
         except Exception as exc:  # noqa: BLE001 - a frame the core cannot take must not end the service
             c.bad_model += n
             _rl(logging.ERROR, "features_failed", "model_error", episode=ep.id, frames=n,
-                first_seq=int(self._batch_seq[0]), error=f"{type(exc).__name__}: {exc}")
+                first_seq=int(self._batch_seq[0]), error=f"{type(exc).__name__}: {exc}", cam=self.cam)
             return
         for j in range(n):
             miss = bool(missing[j])
@@ -322,7 +322,7 @@ class Pipeline:
 
     def _reject(self, reason: str, **fields: Any) -> None:
         self.counters.control_rejected += 1
-        _rl(logging.WARNING, "control_rejected", reason, **fields)
+        _rl(logging.WARNING, "control_rejected", reason, **fields, cam=self.cam)
 
     def _open(self, episode_id: str, label: str | None, origin: str, t_ns: int | None = None) -> None:
         learner = self.learner
@@ -340,7 +340,7 @@ class Pipeline:
         self.last_seq = None  # a publisher may restart seq at 0 for every sequence
         self.counters.episodes += 1
         _episode_log.limited(logging.INFO, "episode_start", "episode_start", episode=episode_id,
-                             origin=origin, label=label)
+                             origin=origin, label=label, cam=self.cam)
 
     def _close(self, reason: str) -> None:
         """End the open episode with a final decision (flush first)."""
@@ -374,7 +374,7 @@ class Pipeline:
         _episode_log.limited(logging.INFO, "decision", "decision", episode=ep.id, kind=kind, reason=reason,
                              action=action, probability=None if probability is None else round(probability, 4),
                              frame=frame, n_processed=ep.n_processed, label=ep.label,
-                             latency_ms=msg["latency_ms"])
+                             latency_ms=msg["latency_ms"], cam=self.cam)
 
     def _motion_change(self, frame: np.ndarray) -> Callable[[], None] | None:
         """In motion mode: the episode change this frame causes, if any (applied by the caller)."""

@@ -62,6 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help=f"recent decisions kept for late subscribers (default {d.decision_history})")
     a("--preview-hz", type=float, default=None, metavar="HZ",
       help=f"preview images a second on <prefix>/<cam>/preview for `flexstate view` (default {d.preview_hz:g}; 0 = off)")
+    a("--status-interval-ms", type=float, default=None, metavar="MS",
+      help=f"a status answer is rebuilt at most every MS ms, a snapshot between (default {d.status_interval_ms:g})")
+    a("--status-max-hz", type=float, default=None, metavar="HZ",
+      help=f"most status answers a second per camera; queries beyond go unanswered (default {d.status_max_hz:g})")
     a("--seed", type=int, default=None, help="key-point sampling seed (default: the model's)")
     a("--learn", action="store_const", const=True, default=None,
       help="on-line learning: fold the outcomes told on <prefix>/<cam>/outcome into the live model")

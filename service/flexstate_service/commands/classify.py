@@ -32,11 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _expand(paths: list[Path]) -> list[Path]:
     """A folder that holds videos (not frames) stands for its videos; a dataset folder
     (DATA/<action>/<video>) for all of them."""
-    from flexstate.data import _image_files, is_sequence
+    from flexstate.data import is_sequence
 
     out: list[Path] = []
     for p in paths:
-        if p.is_dir() and not _image_files(p):
+        if p.is_dir() and not is_sequence(p):    # images beside videos (a preview.png): not frames
             inner = sorted(q for q in p.iterdir() if is_sequence(q) and q.is_file())
             if not inner:   # a dataset folder DATA/<action>/<video>: its videos
                 inner = sorted(q for d in sorted(p.iterdir()) if d.is_dir()
