@@ -117,10 +117,19 @@ def _print_events(args: argparse.Namespace, header: dict, model) -> None:
     print(f"{args.model}: flexstate model {model.model_id} (method events, format v{header['format_version']}, "
           f"sha256 {header['sha256'][:16]}…)")
     print(f"  actions : {', '.join(header['actions'])}")
-    print("  features: fold events on every frame at 64x64 (folds, where the largest comes, changes with no arm "
-          "at the border, the largest undoing within a fold)")
-    print(f"  read-out: 3 nearest neighbours on {len(model.readout.y_)} training episodes; leave-one-out "
-          f"balanced accuracy {est.get('loo_balanced_accuracy')}; novel beyond a standardised distance of "
+    if model.reader == "shape":
+        print("  features: the folded shape on every frame at 64x64 (the final outline against the flat object: "
+              "size, extent, place, symmetry, solidity, edge angle; the folds and which came last; shading)")
+        classifier = "one diagonal Gaussian per action"
+    else:
+        print("  features: fold events on every frame at 64x64 (folds, where the largest comes, changes with no "
+              "arm at the border, the largest undoing within a fold)")
+        classifier = "3 nearest neighbours"
+    cands = est.get("candidates")
+    chosen = (" (chosen over " + ", ".join(f"{k} {v:.2f}" for k, v in cands.items() if k != model.reader) + ")"
+              if cands and len(cands) > 1 else "")
+    print(f"  read-out: {classifier} on {len(model.readout.y_)} training episodes; leave-one-out "
+          f"balanced accuracy {est.get('loo_balanced_accuracy')}{chosen}; novel beyond a standardised distance of "
           f"{float(model.readout.novelty_[0]):.2f} to the nearest")
     prec = est.get("precision_per_action") or {}
     print("  decision: final only; its probability is the answer's precision out of fold ("
