@@ -386,6 +386,7 @@ def replay(session: Any, keys: wire.Keys | Sequence[wire.Keys], sequences: Seque
 
     records: list[EpisodeRecord] = []
     intervals = IntervalHistogram()     # between consecutive frames of a sequence
+    interrupted = False
     try:
         for k in all_keys:
             cams.append(_Camera(session, k, run_id, opts.feedback))
@@ -401,59 +402,75 @@ def replay(session: Any, keys: wire.Keys | Sequence[wire.Keys], sequences: Seque
         next_seq = 0
         send_ns = 0
         old_switch = sys.getswitchinterval()
-        for n_pass in range(opts.loop):
-            for index, sequence in enumerate(sequences):
-                frames = cache.get(sequence.path)
-                if frames is None:
-                    frames = np.ascontiguousarray(load(sequence.path))
-                    if frames.ndim != 3 or frames.dtype != np.uint8 or not len(frames):
-                        raise FlexstateError(f"{sequence.path}: expected grey uint8 frames "
-                                             f"(T, H, W), got {frames.dtype} {frames.shape}")
-                    if opts.loop > 1 and cached_bytes + frames.nbytes <= _CACHE_BYTES:
-                        cache[sequence.path] = frames
-                        cached_bytes += frames.nbytes
-                payloads = [f.tobytes() for f in frames]
-                h, w = (int(x) for x in frames.shape[1:])
-                # Ids that sort as the dataset does (0, 1, ..., 10, not 0, 1, 10, 11); the
-                # start also tells the sequence's own name (a recorder names its video by it).
-                # Every camera gets the same id: the same sequence, one episode per camera.
-                episode = (f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
-                           f"{index:0{len(str(len(sequences) - 1))}d}")
+        # Ctrl-C while sending: the open episode is ended where it was cut and the report
+        # covers what was sent (a second Ctrl-C during the settle quits without one).
+        open_episode: str | None = None
+        try:
+            for n_pass in range(opts.loop):
+                for index, sequence in enumerate(sequences):
+                    frames = cache.get(sequence.path)
+                    if frames is None:
+                        frames = np.ascontiguousarray(load(sequence.path))
+                        if frames.ndim != 3 or frames.dtype != np.uint8 or not len(frames):
+                            raise FlexstateError(f"{sequence.path}: expected grey uint8 frames "
+                                                 f"(T, H, W), got {frames.dtype} {frames.shape}")
+                        if opts.loop > 1 and cached_bytes + frames.nbytes <= _CACHE_BYTES:
+                            cache[sequence.path] = frames
+                            cached_bytes += frames.nbytes
+                    payloads = [f.tobytes() for f in frames]
+                    h, w = (int(x) for x in frames.shape[1:])
+                    # Ids that sort as the dataset does (0, 1, ..., 10, not 0, 1, 10, 11); the
+                    # start also tells the sequence's own name (a recorder names its video by it).
+                    # Every camera gets the same id: the same sequence, one episode per camera.
+                    episode = (f"{run_id}-{n_pass:0{len(str(opts.loop - 1))}d}-"
+                               f"{index:0{len(str(len(sequences) - 1))}d}")
+                    open_episode = episode
+                    for cam in cams:
+                        records.append(EpisodeRecord(sequence, episode, len(payloads), next_seq, (h, w),
+                                                     cam=cam.keys.cam))
+                        cam.episode_pub.put(wire.episode_msg("start", episode, time.time_ns(),
+                                                             sequence.label, sequence.name.rsplit("/", 1)[-1]))
+                    frame_pubs = [cam.frames_pub for cam in cams]
+                    pacer = Pacer(opts.effective_rate, spin_ns=int(opts.spin_us * 1000))
+                    first = last = 0
+                    # A short switch interval lets the belief callbacks take the GIL from the
+                    # pacer (when it spins) within 0.2 ms, so their arrival stamps stay honest.
+                    sys.setswitchinterval(2e-4)
+                    try:
+                        pacer.start()
+                        for payload in payloads:
+                            released = pacer.wait()
+                            # Each camera's frame stamped as it goes out: the capture of that camera.
+                            for pub in frame_pubs:
+                                pub.put(payload, attachment=wire.frame_meta(next_seq, time.time_ns(), h, w))
+                            next_seq += 1
+                            if last:
+                                intervals.add(released - last)
+                            else:
+                                first = released
+                            last = released
+                            if any(cam.inbox.new_decisions for cam in cams):
+                                show()
+                        send_ns += last - first
+                    finally:
+                        sys.setswitchinterval(old_switch)
+                    for cam in cams:
+                        cam.episode_pub.put(wire.episode_msg("end", episode, time.time_ns(), sequence.label))
+                        if cam.outcome_pub is not None and sequence.label is not None:
+                            cam.outcome_pub.put(wire.outcome_msg(episode, sequence.label, time.time_ns()))
+                            cam.outcomes_sent += 1
+                    open_episode = None
+                    show()
+        except KeyboardInterrupt:
+            interrupted = True
+            log("interrupted: ending the open episode and reporting what was sent "
+                "(Ctrl-C again to quit without the report)")
+            for rec in records:
+                if rec.episode == open_episode:
+                    rec.frames = next_seq - rec.first_seq
+            if open_episode is not None:
                 for cam in cams:
-                    records.append(EpisodeRecord(sequence, episode, len(payloads), next_seq, (h, w),
-                                                 cam=cam.keys.cam))
-                    cam.episode_pub.put(wire.episode_msg("start", episode, time.time_ns(),
-                                                         sequence.label, sequence.name.rsplit("/", 1)[-1]))
-                frame_pubs = [cam.frames_pub for cam in cams]
-                pacer = Pacer(opts.effective_rate, spin_ns=int(opts.spin_us * 1000))
-                first = last = 0
-                # A short switch interval lets the belief callbacks take the GIL from the
-                # pacer (when it spins) within 0.2 ms, so their arrival stamps stay honest.
-                sys.setswitchinterval(2e-4)
-                try:
-                    pacer.start()
-                    for payload in payloads:
-                        released = pacer.wait()
-                        # Each camera's frame stamped as it goes out: the capture of that camera.
-                        for pub in frame_pubs:
-                            pub.put(payload, attachment=wire.frame_meta(next_seq, time.time_ns(), h, w))
-                        next_seq += 1
-                        if last:
-                            intervals.add(released - last)
-                        else:
-                            first = released
-                        last = released
-                        if any(cam.inbox.new_decisions for cam in cams):
-                            show()
-                    send_ns += last - first
-                finally:
-                    sys.setswitchinterval(old_switch)
-                for cam in cams:
-                    cam.episode_pub.put(wire.episode_msg("end", episode, time.time_ns(), sequence.label))
-                    if cam.outcome_pub is not None and sequence.label is not None:
-                        cam.outcome_pub.put(wire.outcome_msg(episode, sequence.label, time.time_ns()))
-                        cam.outcomes_sent += 1
-                show()
+                    cam.episode_pub.put(wire.episode_msg("end", open_episode, time.time_ns()))
         for cam in cams:
             cam.sent = next_seq     # every camera got every frame
         # The daemon applies an end once it knows no earlier frame is still on the way, so
@@ -495,6 +512,7 @@ def replay(session: Any, keys: wire.Keys | Sequence[wire.Keys], sequences: Seque
                           delta={cam.keys.cam: cam.delta for cam in cams},
                           status={cam.keys.cam: cam.status_before for cam in cams},
                           target_hz=opts.effective_rate, intervals=intervals)
+    report["interrupted"] = interrupted
     if opts.feedback:
         learning = {cam.keys.cam: _learning_delta(cam.status_before, lambda c=cam: status(c),
                                                   cam.outcomes_sent, opts.settle, log)
@@ -632,6 +650,10 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2) if args.json else report_table(report))
+    if report["interrupted"]:
+        log(f"interrupted after {report['sent']} frames of {len(report['sequences'])} episode(s)"
+            + (f"; the partial report is in {args.report}" if args.report else ""))
+        return 130
     if args.check:
         problems = check_report(report)
         for p in problems:

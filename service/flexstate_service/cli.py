@@ -122,6 +122,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"flexstate {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        # Ctrl-C: said, not a silent exit (a command that has more to say says it itself).
+        print(f"flexstate {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader went away (`flexstate info MODEL | head`): not an error of ours. Point

@@ -65,6 +65,17 @@ def _meta(args: argparse.Namespace, ds, frames) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        # The model file is written atomically at the end: an interrupted train leaves none.
+        print(f"flexstate train: interrupted; no model written ({args.output} unchanged)", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
     from flexstate.data import find_dataset
     from flexstate.persist import save_model
 
