@@ -65,6 +65,14 @@ STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                 "/view.css": ("view.css", "text/css; charset=utf-8")}
 
 
+# The tab's icon, here rather than in static/ (the package data lists html, js and css): a
+# browser asks for /favicon.ico on every page load, and a 404 there was the page's one error.
+FAVICON = (b'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 32 32"><rect width="32" height="32" '
+           b'rx="6" fill="#1b1f27"/><path d="M4 24 L11 14 L17 19 L28 6" fill="none" stroke="#5aa9e6" '
+           b'stroke-width="3" stroke-linecap="round" stroke-linejoin="round"/>'
+           b'<circle cx="28" cy="6" r="3" fill="#f2c14e"/></svg>')
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
                         help=f"where the page is served (default {DEFAULT_HTTP}; bind another "
@@ -106,6 +114,14 @@ def sse_event(event: str, data: Any, event_id: int | None = None) -> bytes:
 
 def _finite(x: float | None, nd: int = 4) -> float | None:
     return None if x is None or x != x or x in (float("inf"), float("-inf")) else round(float(x), nd)
+
+
+def _reasons(x: Any) -> dict[str, int]:
+    """``counters.bad_reasons`` as the page shows it: {reason: count}, integers only, a few."""
+    if not isinstance(x, dict):
+        return {}
+    good = [(k, v) for k, v in x.items() if isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)]
+    return dict(sorted(good, key=lambda kv: -kv[1])[:8])
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -247,6 +263,10 @@ class LiveState:
         self.max_cams = max_cams
         self.forget_s = forget_s
         self._serial = 0
+        # Whether this view's Zenoh session reaches anyone (a router or a peer): the page's
+        # "connected" must not show when only the page's own link to this server is up.
+        self.zenoh_linked: bool | None = None
+        self.endpoints = ""
 
     def _camera(self, cam: str, shown: bool = True) -> Camera | None:
         """The camera ``cam`` (made if new; None when not shown here or over ``max_cams``).
@@ -461,6 +481,7 @@ class LiveState:
                         # when that daemon started, by this host's clock: a restart shows as a change
                         "started_ms": round(1e3 * (self.wall() - st["uptime_s"])),
                         "counters": {n: k.get(n) for n in (*wire.COUNTERS, "pending", "seq_gaps")},
+                        "bad_reasons": _reasons(k.get("bad_reasons")),
                         "rates": rates, "p50_ms": _finite(_percentile(lat, 50), 2),
                         "p99_ms": _finite(_percentile(lat, 99), 2), "latency_n": len(lat),
                         "source": (st.get("source") or {}).get("state"),
@@ -528,7 +549,8 @@ class LiveState:
                             preview=c.preview_rev, status=c.status_rev)
                 if u:
                     out[cam] = u
-            update: dict[str, Any] = {"cams": out, "prefix": self.prefix, "bad": self.bad}
+            update: dict[str, Any] = {"cams": out, "prefix": self.prefix, "bad": self.bad,
+                                      "zenoh": {"linked": self.zenoh_linked, "endpoints": self.endpoints}}
             if gone:
                 update["gone"] = gone
             if self.refused_cams:
@@ -557,6 +579,13 @@ class LiveState:
     def count_bad(self) -> None:
         with self.cond:
             self.bad += 1
+
+    def on_link(self, linked: bool) -> None:
+        """Whether the Zenoh session has a router or a peer to talk to now."""
+        with self.cond:
+            if linked != self.zenoh_linked:
+                self.zenoh_linked = linked
+                self._changed()
 
 
 def _key_cam(key_expr: Any) -> str | None:
@@ -648,6 +677,8 @@ class ViewSession:
                                           lambda cam, msg: self.state.on_status(msg), body_cam=True):
                         self.state.count_bad()
                 self.state.forget_silent()
+                info = self.session.info
+                self.state.on_link(bool(list(info.routers_zid()) or list(info.peers_zid())))
             except Exception:  # noqa: BLE001 - a closing session; the loop ends with stop
                 if self.stop.is_set():
                     return
@@ -732,6 +763,7 @@ def make_server(state: LiveState, host: str, port: int, *, stopping: threading.E
     event streams; a connection that sends nothing for ``idle_timeout_s`` is closed."""
     stopping = stopping or threading.Event()
     pages = {path: (_static(name), ctype) for path, (name, ctype) in STATIC_FILES.items()}
+    pages["/favicon.ico"] = pages["/favicon.svg"] = (FAVICON, "image/svg+xml")
     names = {h.lower().rstrip(".") for h in [host, socket.gethostname(), *(allow_hosts or [])] if h}
     streams = threading.BoundedSemaphore(max_streams)
 
@@ -826,6 +858,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"flexstate view: error: --max-cams {args.max_cams}: must be at least 1", file=sys.stderr)
         return 2
     state = LiveState(args.prefix, cams or None, max_cams=args.max_cams)
+    state.endpoints = describe_endpoints(args)
     stopping = threading.Event()
     try:
         server = make_server(state, host, port, stopping=stopping, allow_hosts=args.allow_host)

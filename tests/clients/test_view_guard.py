@@ -78,8 +78,13 @@ def test_one_cameras_nan_never_blinds_the_others_over_zenoh_and_http(served) -> 
     with zenoh.open(peer_config(listen=endpoint)) as pub, zenoh.open(peer_config(connect=endpoint)) as sub:
         vs = view.ViewSession(sub, st, period_s=5.0)
         try:
+            def arrived() -> bool:
+                bad = st.cams.get("bad")
+                return ("good" in st.cams and st.bad > 0 and bad is not None and bad.belief is not None
+                        and len(bad.decisions) > 0)
+
             t_end = time.monotonic() + 20
-            while time.monotonic() < t_end and "good" not in st.cams:
+            while time.monotonic() < t_end and not arrived():
                 # A NaN probability, a foreign field NaN inside a belief's decision, a
                 # non-string reason: the first is refused, the others pass and are cleaned.
                 pub.put(bad_key.decision, wire.pack({**decision("e1", "early", "fold_ok", None), "cam": "bad",

@@ -5,17 +5,22 @@
 const COLORS = ["#5aa9e6", "#f2a65a", "#7bd389", "#e56b6f", "#b388eb", "#f2e26b", "#4ecdc4", "#ff8fab"];
 // The method's mask layers over the frame (flex: "change" against the episode's first frame,
 // "bright"/"dark" against the running extreme), translucent.
-const MASK_COLORS = { change: [0, 200, 255], bright: [110, 240, 80], dark: [110, 240, 80] };
+// Maps, not plain objects: a layer named "constructor" or "__proto__" must not find
+// Object.prototype's members (it broke the whole update).
+const MASK_COLORS = new Map([["change", [0, 200, 255]], ["bright", [110, 240, 80]], ["dark", [110, 240, 80]]]);
 const MASK_FALLBACK = [[0, 200, 255], [110, 240, 80], [190, 120, 255], [255, 170, 60]];
 const MASK_ALPHA = 0.55;
-const MASK_TEXT = { change: "changed since the episode's first frame", bright: "brighter than the running minimum",
-                    dark: "darker than the running maximum" };
+const MASK_TEXT = new Map([["change", "changed since the episode's first frame"],
+                           ["bright", "brighter than the running minimum"], ["dark", "darker than the running maximum"]]);
 const cams = new Map();       // cam id -> {model, el}
 let dirty = new Set();
 let lastEvent = 0;
+let streamOpen = false;       // the page's own link to this view's server
+let zenoh = null;             // {linked, endpoints}: the view's link to the daemons
 
 function $(root, sel) { return root.querySelector(sel); }
 function fmt(x, nd = 3) { return x === null || x === undefined ? "–" : Number(x).toFixed(nd); }
+function esc(s) { return String(s).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`); }
 function fmtInt(x) { return x === null || x === undefined ? "–" : Number(x).toLocaleString("en-US"); }
 function fmtUptime(s) {
   if (s === null || s === undefined) return "–";
@@ -58,7 +63,21 @@ function mergeTrace(old, u) {
 }
 
 function applyUpdate(msg) {
+  if (msg.zenoh) { zenoh = msg.zenoh; showConnection(); }
+  for (const id of msg.gone || []) {   // forgotten by the view (offline and silent, or room for another)
+    const cam = cams.get(id);
+    if (cam) { cam.el.remove(); cams.delete(id); dirty.delete(id); }
+  }
+  if (!cams.size) document.getElementById("empty").classList.remove("hidden");
   for (const [id, u] of Object.entries(msg.cams || {})) {
+    // One camera's update that fails here must not cost the others theirs.
+    try { applyCamera(id, u); } catch (err) { console.error("camera", id, err); }
+  }
+  schedule();
+}
+
+function applyCamera(id, u) {
+  {
     const cam = cams.get(id) || newCamera(id);
     const m = cam.model;
     if ("alive" in u) m.alive = u.alive;
@@ -83,10 +102,9 @@ function applyUpdate(msg) {
     }
     dirty.add(id);
   }
-  schedule();
 }
 
-function maskColor(name, i) { return MASK_COLORS[name] || MASK_FALLBACK[i % MASK_FALLBACK.length]; }
+function maskColor(name, i) { return MASK_COLORS.get(name) || MASK_FALLBACK[i % MASK_FALLBACK.length]; }
 
 // {size: [h, w], layers: [...], bits: base64}: one bit a cell, layer after layer, row-major,
 // most significant bit first (numpy's packbits). -> an offscreen canvas of h x w cells.
@@ -124,7 +142,11 @@ function schedule() {
     scheduled = false;
     const todo = dirty;
     dirty = new Set();
-    for (const id of todo) render(cams.get(id));
+    for (const id of todo) {
+      const cam = cams.get(id);
+      if (!cam) continue;
+      try { render(cam); } catch (err) { console.error("render", id, err); }
+    }
     updateTitle();
   });
 }
@@ -144,7 +166,8 @@ function render(cam) {
   $(el, ".label").textContent = label || "–";
   $(el, ".seqname").textContent = (t && t.episode === episode && t.name) || "–";
   $(el, ".model").textContent = st ? st.model_id.slice(0, 12) : "–";
-  $(el, ".source").textContent = st ? (st.source || "–") : "–";
+  // An offline camera's last status is history: its source is not "running" now.
+  $(el, ".source").textContent = !m.alive ? (st ? "daemon offline" : "–") : st ? (st.source || "–") : "–";
   $(el, ".uptime").textContent = st ? fmtUptime(st.uptime_s) : "–";
   if (st) {
     el.dataset.started = String(Math.round(st.started_ms / 1000));   // seconds: jitter of the clocks stays below
@@ -214,7 +237,7 @@ function renderFrame(el, m) {
       const [r, gg, b] = maskColor(name, i);
       span.innerHTML = `<span class="sw" style="background:rgb(${r},${gg},${b})"></span> `;
       span.append(`${name} ${(100 * m.mask.counts[i] / cells).toFixed(0)}%`);
-      span.title = MASK_TEXT[name] || name;
+      span.title = MASK_TEXT.get(name) || name;
       return span;
     }), `(${m.mask.size[1]}×${m.mask.size[0]} mask)`);
     legend.classList.remove("dim");
@@ -344,7 +367,10 @@ function renderBelief(el, m) {
   const b = m.belief;
   const t = m.trace && b && m.trace.episode === b.episode ? m.trace : null;
   $(el, ".frame-no").textContent = b ? (t ? `${b.frame - t.first_frame} (seq ${b.frame})` : b.frame) : "–";
-  $(el, ".map-state").textContent = b ? `${b.map_state} of ${b.n_states}` : "–";
+  // flex: its states are the actions (the posterior); paper: the HMM's hidden states.
+  const names = stateNames(m, b);
+  $(el, ".map-state").textContent = b ? (names[b.map_state] !== undefined && names.isActions
+    ? `${names[b.map_state]} (state ${b.map_state} of ${b.n_states})` : `state ${b.map_state} of ${b.n_states}`) : "–";
   $(el, ".missing").classList.toggle("hidden", !(b && b.missing));
   const c = $(el, ".states-canvas");
   const g = c.getContext("2d");
@@ -357,8 +383,9 @@ function renderBelief(el, m) {
       g.fillStyle = i === b.map_state ? "#f2c14e" : "#4a5466";
       g.fillRect(i * bw + 1, c.height - 11 - hh, bw - 2, hh);
       g.fillStyle = "#8a93a3";
-      if (n <= 20) g.fillText(String(i), i * bw + bw / 2, c.height);
+      if (n <= 20) g.fillText(fitText(g, names[i], bw - 2), i * bw + bw / 2, c.height);
     });
+    c.setAttribute("aria-label", "states: " + b.state_posterior.map((p, i) => `${names[i]} ${fmt(p, 2)}`).join(", "));
   }
   const box = $(el, ".decided");
   const d = b && b.decision;
@@ -378,6 +405,23 @@ function renderBelief(el, m) {
   }
 }
 
+// A bar's label: the action's name where the states are the actions, else s0, s1, ...
+function stateNames(m, b) {
+  const n = b ? b.state_posterior.length : 0;
+  const method = m.status && m.status.method;
+  const isActions = n > 0 && n === m.actions.length && method !== "paper";
+  const names = Array.from({ length: n }, (_, i) => isActions ? String(m.actions[i]) : `s${i}`);
+  names.isActions = isActions;
+  return names;
+}
+
+function fitText(g, text, width) {
+  if (g.measureText(text).width <= width) return text;
+  let t = text;
+  while (t.length > 1 && g.measureText(t + "…").width > width) t = t.slice(0, -1);
+  return t + "…";
+}
+
 const COUNTER_ROWS = [["received", true], ["processed", true], ["decimated", false], ["dropped", true],
   ["bad", true], ["outside_episode", false], ["pending", false], ["seq_gaps", false],
   ["episodes", false], ["decisions", false]];
@@ -390,7 +434,11 @@ function renderStatus(el, m) {
     const v = st.counters[name];
     const r = rated && st.rates && st.rates[name] !== undefined ? `${fmt(st.rates[name], 1)}/s` : "";
     const alert = (name === "dropped" || name === "bad") && v > 0 ? "alert" : "";
-    return `<tr class="${alert}"><td>${name}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>`;
+    // Why frames were rejected (size, shape, seq, ...): "bad 768" alone said nothing.
+    const why = name === "bad" && v > 0 && st.bad_reasons
+      ? Object.entries(st.bad_reasons).map(([k, n]) => `${esc(k)} ${fmtInt(n)}`).join(", ") : "";
+    return `<tr class="${alert}"><td>${name}</td><td class="n">${fmtInt(v)}</td><td class="r">${r}</td></tr>` +
+      (why ? `<tr class="${alert} reasons"><td colspan="3">rejected: ${why}</td></tr>` : "");
   });
   rows.push(`<tr><td>capture→publish p99</td><td class="n">${fmt(st.p99_ms, 2)} ms</td><td class="r">p50 ${fmt(st.p50_ms, 2)}</td></tr>`);
   body.innerHTML = rows.join("");
@@ -444,20 +492,31 @@ function renderDecisions(el, m) {
   body.replaceChildren(...rows);
 }
 
-function connect() {
+// "connected" only when both links are up: the page to this server, and this server's
+// Zenoh session to a router or a daemon (a dead endpoint showed "connected" before).
+function showConnection() {
   const conn = document.getElementById("conn");
+  if (!streamOpen) { conn.textContent = "view server unreachable, retrying…"; conn.className = "badge off"; }
+  else if (zenoh && zenoh.linked === false) {
+    conn.textContent = `no Zenoh link${zenoh.endpoints ? " (" + zenoh.endpoints + ")" : ""}: nothing reachable, retrying…`;
+    conn.className = "badge off";
+  } else if (!zenoh || zenoh.linked === null) { conn.textContent = "connecting to Zenoh…"; conn.className = "badge off"; }
+  else { conn.textContent = "connected"; conn.className = "badge on"; }
+}
+
+function connect() {
   const es = new EventSource("/events");
   es.addEventListener("hello", (e) => {
     const h = JSON.parse(e.data);
     document.getElementById("prefix").textContent = "prefix " + h.prefix;
-    conn.textContent = "connected"; conn.className = "badge on";
+    streamOpen = true; showConnection();
   });
   es.addEventListener("update", (e) => {
     lastEvent = performance.now();
     applyUpdate(JSON.parse(e.data));
   });
-  es.onopen = () => { conn.textContent = "connected"; conn.className = "badge on"; };
-  es.onerror = () => { conn.textContent = "view server unreachable, retrying…"; conn.className = "badge off"; };
+  es.onopen = () => { streamOpen = true; showConnection(); };
+  es.onerror = () => { streamOpen = false; showConnection(); };
 }
 
 setInterval(() => {
