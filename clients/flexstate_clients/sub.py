@@ -15,11 +15,19 @@ import argparse
 import json
 import queue
 import sys
+import threading
 import time
 from typing import Any, TextIO
 
 from . import wire
-from ._session import NoAnswerError, add_client_arguments, decode, key_for, open_session
+from ._session import (
+    NoAnswerError,
+    add_client_arguments,
+    decode,
+    describe_endpoints,
+    key_for,
+    open_session,
+)
 from ._view import Style, format_belief, format_decision
 
 __all__ = ["HELP", "add_arguments", "run", "View"]
@@ -34,6 +42,7 @@ DECISION_SLOTS = 256
 SHOW_BAD = 5
 # After the --count-th decision, keep showing what arrives for this long.
 GRACE_S = 0.2
+EXIT_NO_DAEMON = 3      # as when the session cannot be opened (and as replay and query)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="exit after S seconds")
     parser.add_argument("--no-history", action="store_true",
                         help="do not ask for decisions published before the view started")
+    parser.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
+                        help="say so when no daemon is alive there after S seconds (default: 5); the view "
+                             "goes on waiting, and exits 3 if none ever was")
     color = parser.add_mutually_exclusive_group()
     color.add_argument("--color", dest="color", action="store_true", default=None,
                        help="colour even when the output is not a terminal")
@@ -105,6 +117,7 @@ class View:
 
 
 def run(args: argparse.Namespace) -> int:
+    import zenoh
     from zenoh import ext
 
     max_rate = args.max_rate if args.max_rate is not None else (0.0 if args.json else 20.0)
@@ -138,8 +151,19 @@ def run(args: argparse.Namespace) -> int:
         session = open_session(args)
     except NoAnswerError as exc:
         print(f"flexstate sub: error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_NO_DAEMON
     with session:
+        # A daemon announces itself with its liveliness token: with none there (a wrong -e,
+        # --prefix or --cam) the view would wait in silence and end with "0 beliefs".
+        alive = threading.Event()
+
+        def on_alive(sample: Any) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.set()
+
+        alive_sub = session.liveliness().declare_subscriber(key_for(args, "alive"), on_alive, history=True)
+        warn_at = time.monotonic() + args.connect_timeout
+        warned = False
         history = None if args.no_history else ext.HistoryConfig(detect_late_publishers=True)
         # Decisions travel with congestion control DROP; the recovery fetches a lost one
         # again from the daemon's cache (it announces its last sample with heartbeats).
@@ -150,6 +174,12 @@ def run(args: argparse.Namespace) -> int:
             subs.append(session.declare_subscriber(key_for(args, "belief"), handover("belief")))
         try:
             while deadline is None or time.monotonic() < deadline:
+                if not warned and not alive.is_set() and time.monotonic() >= warn_at:
+                    warned = True
+                    print(f"flexstate sub: no daemon alive on {key_for(args, 'alive')} after "
+                          f"{args.connect_timeout:g} s (looked at {describe_endpoints(args)}); is `flexstate "
+                          "serve` running there with the same --prefix and --cam? (still listening)",
+                          file=sys.stderr, flush=True)
                 timeout = 0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic()))
                 try:
                     topic, payload = inbox.get(timeout=timeout)
@@ -175,10 +205,13 @@ def run(args: argparse.Namespace) -> int:
         finally:
             for s in subs:
                 s.undeclare()
+            alive_sub.undeclare()
+    nobody = not alive.is_set() and not view.beliefs and not view.decisions
     if not args.json:
         n_skipped = skipped["belief"] + skipped["decision"]
         extra = f", {n_skipped} skipped (the view fell behind)" if n_skipped else ""
         extra += f", {bad} undecodable" if bad else ""
+        extra += f"; no daemon was alive at {describe_endpoints(args)}" if nobody else ""
         print(f"flexstate sub: {view.beliefs} beliefs, {view.decisions} decisions{extra}",
               file=sys.stderr)
-    return 0
+    return EXIT_NO_DAEMON if nobody else 0

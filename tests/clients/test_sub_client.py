@@ -207,3 +207,22 @@ def _readable(proc, timeout: float = 0.5) -> bool:
     import select
 
     return bool(select.select([proc.stdout], [], [], timeout)[0])
+
+
+def test_a_wrong_endpoint_is_said_not_a_silent_zero_beliefs(daemon: DaemonProc, capsys) -> None:
+    """Before: `sub -e` where no daemon listens waited in silence and exited 0, "0 beliefs".
+    Now it says no daemon is alive there (and goes on listening), and exits 3; the right
+    endpoint, with nothing published, is not warned about."""
+    from daemon_helpers import free_endpoint
+
+    nowhere = free_endpoint()
+    rc = main(["sub", "-e", nowhere, "--prefix", daemon.prefix, "--duration", "1.5", "--connect-timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert f"no daemon alive on {daemon.prefix}/cam0/alive after 0.5 s (looked at {nowhere})" in err
+    assert "is `flexstate serve` running there" in err and f"no daemon was alive at {nowhere}" in err
+
+    rc = main(["sub", "-e", daemon.endpoint, "--prefix", daemon.prefix, "--duration", "1.5",
+               "--connect-timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 0 and "no daemon" not in err, err
