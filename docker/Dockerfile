@@ -6,14 +6,15 @@ FROM python:3.11-slim
 WORKDIR /app
 COPY . /app
 
-# The same install commands as the README.
-RUN python3 -m venv .venv && .venv/bin/pip install --no-cache-dir -e '.[dev]'
+# What serving needs, with the compiled kernels: not the [dev] extra (test tools, a browser
+# driver) and not an editable install.
+RUN python3 -m venv .venv && .venv/bin/pip install --no-cache-dir '.[fast]'
 
 ENV PATH="/app/.venv/bin:${PATH}" \
     PYTHONUNBUFFERED=1
 
-# 7447: the Zenoh endpoint when the daemon runs in peer mode and listens itself (compose.yaml
-# runs it as a client of the router instead, with --zenoh-config).
-EXPOSE 7447
 ENTRYPOINT ["flexstate"]
-CMD ["serve", "--listen", "tcp/0.0.0.0:7447"]
+# Secure by default: a client of the router over mutual TLS with the daemon's role config
+# (mount it: compose.yaml does). Without it the command says the file is missing; it never
+# listens unauthenticated on the container's interfaces.
+CMD ["serve", "--zenoh-config", "/keys/daemon.json5"]

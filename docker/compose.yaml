@@ -3,9 +3,12 @@
 # deployment). Make the keys first, naming the router as the containers reach it:
 #   flexstate keys docker/keys --router tls/router:7447
 #   docker compose -f docker/compose.yaml up --build
-# The replay's report lands in docker/out/report.json. docker/keys/ is mounted read-only and
-# never copied into the image (Dockerfile.dockerignore). Not run on the development machines
-# (no Docker engine there); the same configs are tested with `flexstate router` instead.
+# The replay's report lands in docker/out/report.json. Each container gets its own role's
+# configuration only (the file holds the role's certificate, key and the CA's certificate),
+# read-only; ca.key and the other roles' keys are mounted nowhere, and docker/keys/ is never
+# copied into the image (Dockerfile.dockerignore). Not run on the development machines (no
+# Docker engine there); the same configs are tested with `flexstate router` instead, and
+# this file's mounts by tests/service/test_docker.py.
 services:
   router:
     # The upstream router, with the configuration `flexstate router` uses. Keep its version
@@ -14,7 +17,7 @@ services:
     restart: unless-stopped
     command: ["-c", "/keys/router.json5"]
     volumes:
-      - ./keys:/keys:ro
+      - ./keys/router.json5:/keys/router.json5:ro
     ports:
       - "7447:7447"
 
@@ -25,7 +28,7 @@ services:
     image: flexstate
     command: ["serve", "--zenoh-config", "/keys/daemon.json5"]
     volumes:
-      - ./keys:/keys:ro
+      - ./keys/daemon.json5:/keys/daemon.json5:ro
     depends_on:
       - router
     restart: unless-stopped
@@ -43,5 +46,5 @@ services:
         flexstate replay /tmp/data --zenoh-config /keys/replay.json5
         --connect-timeout 120 --report /out/report.json
     volumes:
-      - ./keys:/keys:ro
+      - ./keys/replay.json5:/keys/replay.json5:ro
       - ./out:/out
