@@ -34,7 +34,7 @@ from flexstate.data import write_video as _write_video
 
 __all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "FOLD_ACTIONS", "make_folds", "make_sequence",
            "write_dataset", "ellipse_sequence", "texture", "square_path", "make_motion",
-           "make_novel", "cloth_frames", "write_video", "SHIRT_ACTIONS", "make_shirt_folds"]
+           "make_novel", "cloth_frames", "write_video", "SHIRT_ACTIONS", "make_shirt_folds", "lab_scene"]
 
 ACTIONS = ("square_to_tri", "tri_to_square")
 ELLIPSE_ACTIONS = ("heighten", "widen")
@@ -318,3 +318,27 @@ def make_shirt_folds(action: str, rng: np.random.Generator, size: int = 64, nois
         frames.append(np.where(m2 > 0.5, g2 / np.maximum(m2, 1e-3), table))
     out = np.stack(frames) * gain * (1.0 + 0.02 * np.sin(np.arange(len(frames)) / 7.0))[:, None, None]
     return np.clip(out + rng.normal(0, noise, out.shape), 0, 255).astype(np.uint8)
+
+
+# -- a lab scene, one thing at a time ---------------------------------------------------------
+def lab_scene(rng: np.random.Generator, n_frames: int = 2, size: int = 128, *, room: float = 60.0,
+              cloth: float = 190.0, distance: float = 1.0, dx: float = 0.0, dy: float = 0.0,
+              backdrop: int = 0, relief: float = 20.0, noise: float = 2.0) -> np.ndarray:
+    """(n_frames, size, size) uint8: a cloth at rest hanging in a lab, before anything moves
+    (what ``flexstate.scene`` reads). The lab's settings, each shifted alone by a test:
+    ``room`` and ``cloth`` the grey levels of the room and the lit cloth (brightness),
+    ``distance`` the camera's distance (the cloth's size and its offset from the centre scale
+    by 1 / distance), ``dx``/``dy`` the camera's pose (where the cloth sits, fractions of the
+    side), ``backdrop``/``relief`` the background's texture seed and amplitude. Per episode
+    only the camera shakes (a pixel) and the sensor noise differs."""
+    bg = texture(np.random.default_rng([backdrop, 0xBAC]), size, 0, 255).astype(np.float32)
+    bg = room + relief * (bg / 255.0 - 0.5)
+    w, h = 0.26 * size / distance, 0.34 * size / distance
+    cx = size * (0.5 + (dx + 0.02) / distance) + rng.uniform(-1, 1)
+    cy = size * (0.5 + (dy + 0.05) / distance) + rng.uniform(-1, 1)
+    f = bg.copy()
+    f[int(round(cy - h / 2)):int(round(cy + h / 2)), int(round(cx - w / 2)):int(round(cx + w / 2))] = cloth
+    out = np.empty((n_frames, size, size), np.uint8)
+    for i in range(n_frames):
+        out[i] = np.clip(f + rng.normal(0, noise, f.shape), 0, 255).astype(np.uint8)
+    return out

@@ -47,6 +47,9 @@ Additions the daemon makes (version 1, additive; readers ignore fields they do n
 
 - belief also carries ``t_receive_ns`` (when the daemon took the frame in) and
   ``n_processed`` (processed frames of this episode, this one included).
+- belief and the final decision also carry ``unknown_reason`` = ``"novel_scene"`` when the
+  episode's first frames showed a scene unlike every scene the model knows: no early decision
+  comes (the belief's ``novel`` is true), the final answer still does.
 - decision also carries ``first_frame`` (source frame number of the episode's first frame,
   so ``frame - first_frame`` is the frame within the sequence) and ``reason``: why it was
   published: ``"early"`` for the early rule; for a final one ``"end"`` (an end message),
@@ -364,10 +367,11 @@ def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: in
                missing: bool, map_state: int, state_posterior: Any, actions: Any, log_likelihood: Any,
                posterior: Any, decision: dict[str, Any] | None = None, t_receive_ns: int | None = None,
                n_processed: int | None = None, novel: bool | None = None,
-               model_id: str | None = None) -> dict[str, Any]:
+               model_id: str | None = None, unknown_reason: str | None = None) -> dict[str, Any]:
     """The belief after one processed frame (a dict; ``pack`` it to send). ``novel``: the
     episode so far is unlike every training episode (flex method); ``model_id``: the model
-    that made it."""
+    that made it; ``unknown_reason``: why this episode gets no early decision
+    (``"novel_scene"``: its first frames show a scene unlike every known one)."""
     msg: dict[str, Any] = {
         "v": VERSION, "cam": cam, "episode": episode, "frame": int(frame), "seq": int(seq),
         "t_capture_ns": int(t_capture_ns), "t_publish_ns": int(t_publish_ns), "missing": bool(missing),
@@ -383,6 +387,8 @@ def belief_msg(*, cam: str, episode: str, frame: int, seq: int, t_capture_ns: in
         msg["novel"] = bool(novel)
     if model_id is not None:
         msg["model_id"] = str(model_id)
+    if unknown_reason is not None:
+        msg["unknown_reason"] = str(unknown_reason)
     return msg
 
 
@@ -462,15 +468,18 @@ def check_belief(data: bytes | bytearray | memoryview) -> dict[str, Any]:
             raise WireError(f"belief: decision={decision!r} must be null or a map")
         _optional(decision, "belief: decision", action=lambda x: isinstance(x, str),
                   probability=_is_probability, frame=_is_int)
-    _optional(msg, "belief", novel=lambda x: isinstance(x, bool), model_id=lambda x: isinstance(x, str))
+    _optional(msg, "belief", novel=lambda x: isinstance(x, bool), model_id=lambda x: isinstance(x, str),
+              unknown_reason=lambda x: isinstance(x, str))
     return msg
 
 
 def decision_msg(*, cam: str, episode: str, kind: str, action: str | None, probability: float | None,
                  posterior: dict[str, float], frame: int | None, first_frame: int | None, n_processed: int,
                  t_capture_ns: int | None, t_publish_ns: int, reason: str,
-                 label: str | None = None, model_id: str | None = None) -> dict[str, Any]:
-    """An early or final decision. ``latency_ms`` is computed here (publish - capture)."""
+                 label: str | None = None, model_id: str | None = None,
+                 unknown_reason: str | None = None) -> dict[str, Any]:
+    """An early or final decision. ``latency_ms`` is computed here (publish - capture).
+    ``unknown_reason``: why the episode got no early decision (``"novel_scene"``)."""
     if kind not in ("early", "final"):
         raise WireError(f"decision: kind={kind!r} must be 'early' or 'final'")
     latency = None if t_capture_ns is None else (int(t_publish_ns) - int(t_capture_ns)) / 1e6
@@ -488,6 +497,8 @@ def decision_msg(*, cam: str, episode: str, kind: str, action: str | None, proba
         msg["label"] = str(label)
     if model_id is not None:
         msg["model_id"] = str(model_id)
+    if unknown_reason is not None:
+        msg["unknown_reason"] = str(unknown_reason)
     return msg
 
 
@@ -506,7 +517,7 @@ def check_decision(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     _probabilities(list(posterior.values()), "decision: posterior")
     _optional(msg, "decision", probability=_is_probability, latency_ms=_is_finite, frame=_is_int,
               first_frame=_is_int, t_capture_ns=_is_int, label=lambda x: isinstance(x, str),
-              model_id=lambda x: isinstance(x, str))
+              model_id=lambda x: isinstance(x, str), unknown_reason=lambda x: isinstance(x, str))
     return msg
 
 

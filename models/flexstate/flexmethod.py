@@ -36,9 +36,13 @@ from flexstate.method import (
     run_episode,
 )
 from flexstate.readout import StoppingRule, TimeReadout, velocity_features
+from flexstate.scene import N_FEATURES as N_SCENE
+from flexstate.scene import SceneModel, first_frames_features, scene_features
 from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
 
-__all__ = ["FlexMethodModel", "FlexEpisode"]
+__all__ = ["FlexMethodModel", "FlexEpisode", "NOVEL_SCENE"]
+
+NOVEL_SCENE = "novel_scene"   # why an episode gets no early decision: its scene is unlike every known one
 
 
 class FlexEpisode:
@@ -63,9 +67,29 @@ class FlexEpisode:
         self._novel_run = 0
         self._first_frame: int | None = None
         self._last: OnlineStep | None = None
+        # The scene of the episode's first frame (``flexstate.scene``), and why no early
+        # decision can come (NOVEL_SCENE), both known once the first frame is in.
+        self.scene: np.ndarray | None = None
+        self.unknown_reason: str | None = None
+        self._known_scenes = model.scene
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.tracker.update(frames), np.zeros(len(frames), dtype=bool)
+        out = self.tracker.update(frames)
+        if self.scene is None and len(frames):
+            # The tracker's reference is the episode's first frame reduced: the scene is
+            # decided there, once, before the object moves and long before min_frames.
+            first = self.tracker._first
+            assert first is not None
+            self.see_scene(scene_features(first))
+        return out, np.zeros(len(frames), dtype=bool)
+
+    def see_scene(self, features: np.ndarray) -> None:
+        """This episode's scene (N_SCENE,) features; novel against the model's known scenes
+        means no early decision (``unknown_reason`` NOVEL_SCENE). ``evidence`` calls it on
+        the first frame; a reader stepped on precomputed numbers (evaluation) calls it itself."""
+        self.scene = np.asarray(features, dtype=np.float64)
+        known = self._known_scenes
+        self.unknown_reason = NOVEL_SCENE if known is not None and known.is_novel(self.scene) else None
 
     def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
         """One processed frame. The read-out's clock is the model's training stride in source
@@ -80,7 +104,7 @@ class FlexEpisode:
         t_idx, off = divmod(int(frame) - self._first_frame, m.stride)
         if self._last is not None and (off or t_idx < self.state.t):
             return OnlineStep(self._last.log_likelihood, self._last.posterior, self._last.state_posterior,
-                              self._last.map_state, self._novel, None)
+                              self._last.map_state, self._novel or self._scene_novel, None, self.unknown_reason)
         gap = t_idx - self.state.t
         if t_idx > self.state.t:
             self.state.t = t_idx          # frames of the model's clock that never came
@@ -110,7 +134,7 @@ class FlexEpisode:
         pl = p.tolist()
         top = max(pl)
         a = pl.index(top)
-        if self.decision is None and not self._novel:
+        if self.decision is None and not self._novel and not self._scene_novel:
             if top >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
                 self._streak = self._streak + 1 if a == self._leader else 1
                 self._leader = a
@@ -119,9 +143,13 @@ class FlexEpisode:
             if n >= rule.min_frames and self._streak >= rule.k:
                 fired = self.decision = Decision(a, m.actions[a], top, int(frame), "early")
         self._last = OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
-                                state_posterior=p, map_state=a, novel=self._novel,
-                                fired=fired)
+                                state_posterior=p, map_state=a, novel=self._novel or self._scene_novel,
+                                fired=fired, unknown_reason=self.unknown_reason)
         return self._last
+
+    @property
+    def _scene_novel(self) -> bool:
+        return self.unknown_reason == NOVEL_SCENE
 
     def overlay(self, frame: np.ndarray) -> dict[str, np.ndarray] | None:
         """The two object masks (64 x 64) ``frame`` gives against this episode's background so
@@ -134,11 +162,15 @@ class FlexEpisode:
         return {"change": change, self.tracker.polarity: obj}
 
     def learning_data(self) -> dict[str, np.ndarray] | None:
-        """``{"numbers": (T, d)}``: this episode's read-out input at each step of the model's
-        clock; None when not recording, empty, or longer than MAX_RECORD_FRAMES."""
+        """``{"numbers": (T, d), "scene": (N_SCENE,)}``: this episode's read-out input at each
+        step of the model's clock and its scene; None when not recording, empty, or longer
+        than MAX_RECORD_FRAMES."""
         if not self._rec or len(self._rec) > MAX_RECORD_FRAMES:
             return None
-        return {"numbers": np.stack(self._rec)}
+        out = {"numbers": np.stack(self._rec)}
+        if self.scene is not None:
+            out["scene"] = self.scene.copy()
+        return out
 
     def final(self, frame: int | None) -> Decision | None:
         if self.state.t == 0:
@@ -156,7 +188,10 @@ class FlexMethodModel(MethodBase):
     ----------
     config : FlexConfig; actions : A names; polarity : the mask polarity chosen;
     readout : fitted TimeReadout; rule : StoppingRule; meta : training metadata, with
-    ``estimates`` (the cross-validated precision and earliness of the early decisions).
+    ``estimates`` (the cross-validated precision and earliness of the early decisions);
+    scene : the known scenes (``flexstate.scene.SceneModel``), or None (a model file of
+    before them: it never says novel_scene); scene_pending : (P, N_SCENE) scenes of episodes
+    learnt on-line, known from the next ``refit`` on (with the read-out that learnt them).
 
     Example
     -------
@@ -179,7 +214,8 @@ class FlexMethodModel(MethodBase):
 
     def __init__(self, *, config: FlexConfig, actions: Sequence[str], polarity: str,
                  readout: TimeReadout, rule: StoppingRule, meta: dict[str, Any] | None = None,
-                 training: TrainingSet | None = None) -> None:
+                 training: TrainingSet | None = None, scene: SceneModel | None = None,
+                 scene_pending: np.ndarray | None = None) -> None:
         self.config = config
         self.actions = tuple(actions)
         self.polarity = polarity
@@ -187,6 +223,9 @@ class FlexMethodModel(MethodBase):
         self.rule = rule
         self.meta = dict(meta or {})
         self.training = training     # the episodes it was fitted on and learnt from, or None
+        self.scene = scene
+        self.scene_pending = (np.zeros((0, N_SCENE)) if scene_pending is None
+                              else np.asarray(scene_pending, dtype=np.float64).reshape(-1, N_SCENE))
 
     # -- the Method interface -----------------------------------------------------------
     @property
@@ -203,6 +242,8 @@ class FlexMethodModel(MethodBase):
         h.update(repr((self.rule.threshold, self.rule.k, self.rule.min_frames)).encode())
         for a in self.readout.to_arrays().values():
             h.update(np.ascontiguousarray(a).tobytes())
+        if self.scene is not None:      # a model of before scenes keeps the id it had
+            h.update(np.ascontiguousarray(self.scene.X_).tobytes())
         return h.hexdigest()[:12]
 
     def new_episode(self, seed: int | None = None, record: bool = False) -> FlexEpisode:
@@ -223,8 +264,14 @@ class FlexMethodModel(MethodBase):
         the same (same ``model_id``) until ``refit``. This model is unchanged."""
         ep = EpisodeData(label, {"numbers": np.asarray(data["numbers"], dtype=np.float64)}, online=True)
         training = (self.training or TrainingSet()).added(ep)
+        pending = self.scene_pending
+        if self.scene is not None and data.get("scene") is not None:
+            row = np.asarray(data["scene"], dtype=np.float64).reshape(1, N_SCENE)
+            if np.all(np.isfinite(row)):
+                pending = np.concatenate([pending, row])
         return FlexMethodModel(config=self.config, actions=self.actions, polarity=self.polarity,
-                               readout=self.readout, rule=self.rule, meta=self.meta, training=training)
+                               readout=self.readout, rule=self.rule, meta=self.meta, training=training,
+                               scene=self.scene, scene_pending=pending)
 
     def refit_actions(self) -> tuple[str, ...]:
         """The actions a refit would cover: every kept action with >= MIN_EPISODES episodes
@@ -252,6 +299,9 @@ class FlexMethodModel(MethodBase):
         # Every kept episode stays, in the order told (episodes of actions still held wait for
         # a later refit; the order decides the folds of the next one, as it does offline).
         model.training = self.training
+        # The scenes told on-line become known with the read-out refitted on their episodes.
+        if self.scene is not None:
+            model.scene = self.scene.added(self.scene_pending) if len(self.scene_pending) else self.scene
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model
@@ -285,22 +335,26 @@ class FlexMethodModel(MethodBase):
             meta.setdefault("frame_shape", [int(s) for s in np.shape(sequences[0])[1:3]])
         polarities = POLARITIES if config.polarity == "auto" else (config.polarity,)
         numbers: dict[str, list[np.ndarray]] = {p: [] for p in polarities}
+        scenes = []
         for s in sequences:
             s = check_frames(s, None, "training sequence")
             for p in polarities:
                 numbers[p].append(velocity_features(sequence_silhouettes(s, p, config.mask_threshold), config.lags))
+            scenes.append(first_frames_features(s))
             if progress:
                 progress(1)
-        return cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta)
+        return cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta, scenes=np.array(scenes))
 
     @classmethod
     def fit_from_numbers(cls, numbers: dict[str, list[np.ndarray]], y: np.ndarray, config: FlexConfig,
                          *, actions: Sequence[str], meta: dict[str, Any] | None = None,
-                         online: Sequence[bool] | None = None) -> FlexMethodModel:
+                         online: Sequence[bool] | None = None,
+                         scenes: np.ndarray | None = None) -> FlexMethodModel:
         """Fit from per-polarity silhouette numbers with velocities (the evaluation protocol
         computes those once per sequence and refits only this per split). The model keeps
         the chosen polarity's numbers (``training``) to go on learning; ``online`` flags the
-        episodes learnt while serving."""
+        episodes learnt while serving; ``scenes`` (N, N_SCENE), the episodes' scene features,
+        become the known scenes (None: no scene check)."""
         best = None
         for pol, seqs in numbers.items():
             r = TimeReadout(n_actions=len(actions), C=config.C, half=config.half,
@@ -331,15 +385,20 @@ class FlexMethodModel(MethodBase):
                                             bool(o))
                                 for seq, c, o in zip(numbers[pol], y, flags, strict=True)])
         meta["fitted_episodes"] = len(y)
+        scene = SceneModel().fit(scenes) if scenes is not None and len(scenes) else None
         return cls(config=config, actions=actions, polarity=pol, readout=readout, rule=rule, meta=meta,
-                   training=training)
+                   training=training, scene=scene)
 
     # -- the model file -----------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         header = {"config": self.config.to_dict(), "polarity": self.polarity,
                   "rule": {"threshold": self.rule.threshold, "k": self.rule.k,
                            "min_frames": self.rule.min_frames}}
-        return header, self.readout.to_arrays()
+        arrays = self.readout.to_arrays()
+        if self.scene is not None:
+            arrays.update(self.scene.to_arrays())
+            arrays["scene.pending"] = self.scene_pending
+        return header, arrays
 
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
@@ -356,4 +415,9 @@ class FlexMethodModel(MethodBase):
         for name, a in arrays.items():
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"array {name!r} holds non-finite values")
-        return cls(config=config, actions=actions, polarity=polarity, readout=readout, rule=rule, meta=meta)
+        scene = SceneModel.from_arrays(arrays)      # None in a file of before scenes
+        pending = arrays.get("scene.pending")
+        if pending is not None and (pending.ndim != 2 or pending.shape[1] != N_SCENE):
+            raise ValueError(f"array 'scene.pending' has shape {pending.shape}, need (P, {N_SCENE})")
+        return cls(config=config, actions=actions, polarity=polarity, readout=readout, rule=rule, meta=meta,
+                   scene=scene, scene_pending=pending)

@@ -50,6 +50,8 @@ class OnlineStep:
     state_posterior : (R,) over the method's states; map_state its argmax
     novel : the episode so far is unlike every training episode
     fired : the early decision made at this frame, if one was
+    unknown_reason : why no early decision can come, if known ("novel_scene": the scene of
+        the first frames is unlike every known one; the final answer still comes)
     """
 
     log_likelihood: np.ndarray
@@ -58,6 +60,7 @@ class OnlineStep:
     map_state: int
     novel: bool = False
     fired: Decision | None = None
+    unknown_reason: str | None = None
 
 
 @dataclass
@@ -70,6 +73,7 @@ class ClassifyResult:
     frame_numbers: np.ndarray = field(repr=False)
     final: Decision | None = None           # the decision at the end (always made)
     novel: bool = False
+    unknown_reason: str | None = None       # why no early decision could come ("novel_scene")
 
 
 @runtime_checkable
@@ -197,7 +201,8 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
         action=final.action if final is not None else actions[a],
         posterior={n: float(p) for n, p in zip(actions, end.posterior, strict=True)},
         log_likelihood=end.log_likelihood, decision=reader.decision, trace=trace,
-        frame_numbers=np.asarray(frame_numbers), final=final, novel=novel)
+        frame_numbers=np.asarray(frame_numbers), final=final, novel=novel,
+        unknown_reason=end.unknown_reason)
 
 
 def end_step(reader: Any, last: OnlineStep) -> OnlineStep:

@@ -89,9 +89,14 @@ class Episode:
     start_t_ns: int | None = None    # the start message's t_ns (the sender's clock), if stamped
 
     def summary(self) -> dict[str, Any]:
+        why = getattr(self.reader, "unknown_reason", None)
         return {"id": self.id, "label": self.label, "origin": self.origin, "first_frame": self.first_seq,
                 "frames": self.n_frames, "n_processed": self.n_processed,
-                "decision": None if self.reader.decision is None else self.reader.decision.action}
+                # "unknown" with unknown_reason "novel_scene": the first frames showed a scene
+                # unlike every known one, so no early decision will come
+                "decision": (self.reader.decision.action if self.reader.decision is not None
+                             else "unknown" if why else None),
+                "unknown_reason": why}
 
 
 class MotionDetector:
@@ -290,7 +295,8 @@ class Pipeline:
                 state_posterior=step.state_posterior, actions=self.actions,
                 log_likelihood=step.log_likelihood, posterior=step.posterior,
                 decision=None if d is None else {"action": d.action, "probability": d.probability, "frame": d.frame},
-                t_receive_ns=t_rx, n_processed=ep.n_processed, novel=step.novel, model_id=self.model_id)
+                t_receive_ns=t_rx, n_processed=ep.n_processed, novel=step.novel, model_id=self.model_id,
+                unknown_reason=step.unknown_reason)
             self.sink.belief(belief, wire.pack(belief))
             c.published += 1
             if fired is not None:
@@ -359,16 +365,18 @@ class Pipeline:
             # An episode unlike every training episode ends with action "unknown", reason "novel".
             end = end_step(ep.reader, step)     # events: its belief comes at the end
             self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.posterior,
-                         final.action, final.probability, ep.last_seq, ep.last_t_capture_ns)
+                         final.action, final.probability, ep.last_seq, ep.last_t_capture_ns,
+                         getattr(ep.reader, "unknown_reason", None))
 
     def _decide(self, ep: Episode, kind: str, reason: str, posterior: np.ndarray | None, action: str | None,
-                probability: float | None, frame: int | None, t_capture_ns: int | None) -> None:
+                probability: float | None, frame: int | None, t_capture_ns: int | None,
+                unknown_reason: str | None = None) -> None:
         post = {} if posterior is None else dict(zip(self.actions, (float(p) for p in posterior), strict=True))
         msg = wire.decision_msg(cam=self.cam, episode=ep.id, kind=kind, action=action, probability=probability,
                                 posterior=post, frame=frame, first_frame=ep.first_seq,
                                 n_processed=ep.n_processed, t_capture_ns=t_capture_ns,
                                 t_publish_ns=self.clock(), reason=reason, label=ep.label,
-                                model_id=self.model_id)
+                                model_id=self.model_id, unknown_reason=unknown_reason)
         self.sink.decision(msg, wire.pack(msg))
         self.counters.decisions += 1
         _episode_log.limited(logging.INFO, "decision", "decision", episode=ep.id, kind=kind, reason=reason,

@@ -40,7 +40,14 @@ def test_fresh_episodes_of_the_trained_actions_are_not_flagged(model):
 def test_the_reader_flags_online_and_decides_nothing_after(model):
     """The daemon's path: novel shows in the step, no early decision on a novel episode."""
     frames = make_novel(np.random.default_rng(3), 30)
-    reader = model.new_episode()
+    # Its scene is novel from the first frame (a bright room, flexstate.scene): that flag is
+    # tested in test_scene.py; here the read-out's own novelty, without the scene check.
+    assert model.new_episode().evidence(frames[:1]) is not None
+    scene, model.scene = model.scene, None
+    try:
+        reader = model.new_episode()
+    finally:
+        model.scene = scene
     ev, _ = reader.evidence(frames)
     steps = [reader.step(e, t) for t, e in enumerate(ev)]
     first = next((t for t, s in enumerate(steps) if s.novel), None)

@@ -94,6 +94,7 @@ def test_a_flex_file_from_before_lags_loads_with_its_one_lag(tmp_path):
     cfg = FlexConfig(stride=1, n_folds=3, min_frames=4, evidence_penalty=1.0, lags=(4,), cv_repeats=1)
     model = FlexMethodModel.fit(seqs, [a for a in MOTIONS for _ in range(6)], cfg)
     assert model.readout.mu_.shape[1] == 32
+    model.scene = None      # nor did a file of then know scenes
     path = save_model(model, tmp_path / "old.flexmodel")
 
     def drop_lags(body):

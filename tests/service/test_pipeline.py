@@ -176,7 +176,11 @@ def test_a_novel_episode_ends_unknown(model) -> None:
     rig.run()
     (final,) = rig.sink.finals()
     assert final["action"] == "unknown" and final["reason"] == "novel"
-    assert rig.sink.beliefs[-1]["novel"] is True and rig.sink.beliefs[0]["novel"] is False
+    assert rig.sink.beliefs[-1]["novel"] is True
+    # Its scene (a dark frame, the object at the top) is unlike the ellipses' too: flagged from
+    # the first belief on, with the reason, which the final decision repeats.
+    assert rig.sink.beliefs[0]["novel"] is True and rig.sink.beliefs[0]["unknown_reason"] == "novel_scene"
+    assert final["unknown_reason"] == "novel_scene"
 
 
 def test_control_events_are_ordered_by_sender_time(model) -> None:

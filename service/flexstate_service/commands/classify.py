@@ -131,12 +131,15 @@ def _print(args, model, path, res, n, stride, width) -> None:
             "decision_action": d.action if d else None,
             "decision_probability": d.probability if d else None,
             "novel": bool(res.novel),
+            # no early decision could come, and why ("novel_scene": a scene unlike every known one)
+            "early": "unknown" if res.unknown_reason else None, "unknown_reason": res.unknown_reason,
             "log_likelihood": {a: float(v) for a, v in zip(model.actions, res.log_likelihood, strict=True)},
             "processed": n, "stride": stride, "method": model.method, "model_id": model.model_id,
         }), flush=True)
         return
     post = "  ".join(f"{a}={p:.3f}" for a, p in res.posterior.items())
     early = (f"early: {d.action} at frame {d.frame} (p={d.probability:.2f})" if d
-             else "early: no decision")
-    novel = "  NOVEL (unlike every training episode)" if res.novel else ""
+             else f"early: unknown ({res.unknown_reason})" if res.unknown_reason else "early: no decision")
+    novel = ("  NOVEL (unlike every training episode)" if res.novel and not res.unknown_reason
+             else "  (a scene unlike every training scene: no early decision)" if res.unknown_reason else "")
     print(f"{str(path):<{width}}  {res.action:<12} {post}   {early}{novel}", flush=True)
