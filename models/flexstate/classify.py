@@ -201,11 +201,20 @@ class FlexModel(MethodBase):
         """Hard states (T,) of a recorded episode under this model's state space (-1 missing)."""
         return hard_states(self.state_space, data["sh"], np.asarray(data["missing"], bool))
 
-    def learn(self, data: dict[str, np.ndarray], label: str) -> FlexModel:
+    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> FlexModel:
         """A new model: this one plus the transition counts of one told episode, counted as
         offline training counts them (``transition_counts`` of its hard states under the
         state space, held fixed). A label the model does not know starts a new action from
-        this episode (uniform start, its counts, the pseudo-count). This model is unchanged."""
+        this episode (uniform start, its counts, the pseudo-count). This model is unchanged.
+        A ``suspect`` outcome (the serving model contradicted it, ``learning.is_suspect``) is
+        kept, not counted: only a refit, which the gate judges, can learn it."""
+        if suspect:
+            kept = EpisodeData(label, {"sh": np.asarray(data["sh"]), "missing": np.asarray(data["missing"], bool)},
+                               online=True, suspect=True, fitted=False)
+            return FlexModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
+                             state_space=self.state_space, startprob=self.startprob, transmat=self.transmat,
+                             counts=self.counts, meta=self.meta,
+                             training=(self.training or TrainingSet()).added(kept))
         states = self.episode_states(data)
         R = self.n_states
         add = transition_counts([states], R)
@@ -233,16 +242,45 @@ class FlexModel(MethodBase):
         when the model keeps fewer episodes than it was fitted on (a model file written
         before episodes were kept: a refit on its on-line episodes alone would forget)."""
         t = self.training
-        if t is None or len(t) < max(1, fitted_episodes(self.meta)):
+        # Only a file that keeps no offline episode can forget by refitting.
+        if t is None or not len(t) or (all(e.online for e in t.episodes) and len(t) < fitted_episodes(self.meta)):
             return None
         labels = t.labels()
         model = fit_from_histograms(t.arrays_of("sh"), t.arrays_of("missing"), labels, self.config,
                                     shapemes=self.shapemes, actions=order_actions(self.actions, labels),
                                     meta=self.meta, online=[e.online for e in t.episodes])
-        model.training = t          # the same episodes, in the same order
+        model.training = t.with_fitted([True] * len(t))     # the same episodes, in the same order
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model
+
+    def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
+        """The final answer and its posterior on a recorded episode's shapeme histograms."""
+        reader = PaperEpisode(self)
+        ev = self.log_emissions_from_sh(np.asarray(data["sh"]))
+        missing = np.asarray(data["missing"], bool)
+        for j, m in enumerate(missing):
+            reader.step(None if m else ev[j], j)
+        d = reader.final(len(missing))
+        return (None, 0.0) if d is None else (d.action, float(d.probability))
+
+    def cv_fit(self, training: TrainingSet) -> FlexModel:
+        """The counts (the supervised part) from ``training`` alone, for the gate's
+        cross-validation; the state space (fitted without labels) is held."""
+        R = self.n_states
+        states = [self.episode_states(e.arrays) for e in training.episodes]
+        labels = training.labels()
+        counts = np.zeros((len(self.actions), R, R))
+        startprob = np.full((len(self.actions), R), 1.0 / R)
+        for a, name in enumerate(self.actions):
+            seqs = [s for s, lab in zip(states, labels, strict=True) if lab == name]
+            if seqs:
+                counts[a] = transition_counts(seqs, R)
+                startprob[a] = start_distribution(seqs, R, learned=self.config.learned_prior,
+                                                  pseudo_count=self.config.pseudo_count)
+        return FlexModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
+                         state_space=self.state_space, startprob=startprob,
+                         transmat=transition_matrix(counts, self.config.pseudo_count), counts=counts, meta={})
 
     @property
     def model_id(self) -> str:

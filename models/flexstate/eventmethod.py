@@ -249,9 +249,9 @@ class EventMethodModel(MethodBase):
     def training_shapes(self) -> dict[str, tuple[int, ...]]:
         return {self.reader: (self.n_numbers,)}
 
-    def learn(self, data: dict[str, np.ndarray], label: str) -> EventMethodModel:
+    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> EventMethodModel:
         x = np.asarray(data[self.reader], dtype=np.float64).reshape(1, self.n_numbers)
-        ep = EpisodeData(label, {self.reader: x}, online=True)
+        ep = EpisodeData(label, {self.reader: x}, online=True, suspect=suspect, fitted=False)
         return EventMethodModel(config=self.config, actions=self.actions, readout=self.readout, meta=self.meta,
                                 training=(self.training or TrainingSet()).added(ep), reader=self.reader)
 
@@ -269,10 +269,29 @@ class EventMethodModel(MethodBase):
         model = EventMethodModel.fit_from_features(X, y, actions=actions, meta=self.meta,
                                                    online=[e.online for e in eps], config=self.config,
                                                    reader=self.reader)
-        model.training = self.training
+        model.training = self.training.with_fitted([e.label in actions for e in self.training.episodes])
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model
+
+    def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
+        """The final answer (None: novel) and its precision on an episode's event numbers."""
+        f = np.asarray(data[self.reader], dtype=np.float64).reshape(self.n_numbers)
+        p = self.readout.predict_proba(f)
+        a = int(np.argmax(p))
+        if self.readout.is_novel(f):
+            return None, float(p[a])
+        return self.actions[a], float(self.readout.precision_[a])
+
+    def cv_fit(self, training: TrainingSet) -> EventMethodModel:
+        """The nearest-neighbour read-out on ``training`` alone (the gate's cross-validation)."""
+        actions = refit_actions(self.actions, training, self.MIN_EPISODES)
+        if len(actions) < 2:
+            raise ValueError(f"a fold keeps fewer than two actions with {self.MIN_EPISODES} episodes")
+        eps = [e for e in training.episodes if e.label in actions]
+        X = np.concatenate([e.arrays[self.reader] for e in eps])
+        y = np.array([actions.index(e.label) for e in eps])
+        return EventMethodModel.fit_from_features(X, y, actions=actions, config=self.config, reader=self.reader)
 
     # -- the model file ------------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

@@ -258,11 +258,13 @@ class FlexMethodModel(MethodBase):
         d = self.readout.mu_.shape[1] if self.readout is not None else 32
         return {"numbers": (d,)}
 
-    def learn(self, data: dict[str, np.ndarray], label: str) -> FlexMethodModel:
+    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> FlexMethodModel:
         """A new model that keeps one more told episode. The read-out is discriminative (a
         logistic regression per time): nothing to add by counting, so the served read-out is
-        the same (same ``model_id``) until ``refit``. This model is unchanged."""
-        ep = EpisodeData(label, {"numbers": np.asarray(data["numbers"], dtype=np.float64)}, online=True)
+        the same (same ``model_id``) until ``refit``. This model is unchanged. ``suspect``
+        flags an outcome the serving model contradicted (``learning.is_suspect``)."""
+        ep = EpisodeData(label, {"numbers": np.asarray(data["numbers"], dtype=np.float64)}, online=True,
+                         suspect=suspect, fitted=False)
         training = (self.training or TrainingSet()).added(ep)
         pending = self.scene_pending
         if self.scene is not None and data.get("scene") is not None:
@@ -290,21 +292,49 @@ class FlexMethodModel(MethodBase):
             return None
         assert self.training is not None
         eps = [e for e in self.training.episodes if e.label in actions]
-        if len(eps) < fitted_episodes(self.meta):
+        # Only a file that keeps no offline episode can forget by refitting (with offline
+        # ones kept, a capped on-line set is no reason to stop learning).
+        if all(e.online for e in eps) and len(eps) < fitted_episodes(self.meta):
             return None
         y = np.array([actions.index(e.label) for e in eps])
         model = FlexMethodModel.fit_from_numbers({self.polarity: [e.arrays["numbers"] for e in eps]}, y,
                                                  self.config, actions=actions, meta=self.meta,
                                                  online=[e.online for e in eps])
         # Every kept episode stays, in the order told (episodes of actions still held wait for
-        # a later refit; the order decides the folds of the next one, as it does offline).
-        model.training = self.training
+        # a later refit; the order decides the folds of the next one, as it does offline),
+        # flagged with whether this read-out was fitted on it.
+        model.training = self.training.with_fitted([e.label in actions for e in self.training.episodes])
         # The scenes told on-line become known with the read-out refitted on their episodes.
         if self.scene is not None:
             model.scene = self.scene.added(self.scene_pending) if len(self.scene_pending) else self.scene
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model
+
+    def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
+        """The final answer (None: unknown) and its probability on a recorded episode's
+        numbers, as the episode reader gives it (the raw numbers are each row's first
+        columns; the velocities are recomputed)."""
+        numbers = np.asarray(data["numbers"], dtype=np.float64)
+        d0 = numbers.shape[1] // (1 + len(self.config.lags))
+        reader = FlexEpisode(self)
+        for t, row in enumerate(numbers):
+            reader.step(row[:d0], t * self.stride)
+        d = reader.final(len(numbers))
+        if d is None or d.action == UNKNOWN:
+            return None, 0.0 if d is None else float(d.probability)
+        return d.action, float(d.probability)
+
+    def cv_fit(self, training: TrainingSet) -> FlexMethodModel:
+        """The read-out fitted on ``training`` alone, for the gate's cross-validation (one
+        fold assignment: the gate compares two fittings, the served model keeps five)."""
+        actions = refit_actions(self.actions, training, self.MIN_EPISODES)
+        if len(actions) < 2:
+            raise DatasetError(f"a fold keeps fewer than two actions with {self.MIN_EPISODES} episodes")
+        eps = [e for e in training.episodes if e.label in actions]
+        y = np.array([actions.index(e.label) for e in eps])
+        return FlexMethodModel.fit_from_numbers({self.polarity: [e.arrays["numbers"] for e in eps]}, y,
+                                                self.config.replace(cv_repeats=1), actions=actions)
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None,
                         rng: Any = None) -> ClassifyResult:
