@@ -143,9 +143,15 @@ class ServiceConfig:
     learn: bool = False                 # fold told outcomes (<prefix>/<cam>/outcome) into the live model
     learn_to: str | None = None         # ... and write every new version to this file (implies learn)
     refit_every: int = 10               # refit the whole model after this many learnt episodes; 0 = never
-    learn_actions: tuple[str, ...] | None = None  # the labels an outcome may carry; None: any
-    learn_keep: int = 256               # ended episodes kept for an outcome still to come ...
+    learn_actions: tuple[str, ...] | None = None  # the labels an outcome may carry; None: the model's actions
+    learn_keep: int = 256               # told episodes kept per action to learn from (the newest; trained ones always)
+    learn_hold: int = 256               # ended episodes held for an outcome still to come ...
     learn_keep_mb: float = 64.0         # ... and at most this many MB of them
+    learn_waiting: int = 4096           # outcomes waiting for their episode (open or not yet seen), at most
+    learn_write_every: int = 16         # --learn-to written after this many learnt outcomes ...
+    learn_write_s: float = 10.0         # ... or this many seconds after the first unwritten one (and at stop)
+    learn_versions: int = 5             # numbered versions kept beside --learn-to (FILE.versions/vN.flexmodel)
+    learn_gate_tolerance: float = 0.05  # a refit is served if its accuracy is at least the serving model's minus this
     outcome_wait_s: float = 30.0        # an outcome for an open episode waits this long for its end
     log_level: str = "info"
     log_format: str = "kv"
@@ -187,6 +193,12 @@ class ServiceConfig:
         check(self.seed is None or 0 <= self.seed < 2**63, "seed", "must be an integer in 0..2**63-1")
         check(self.refit_every >= 0, "refit_every", "must be >= 0 (0 = never)")
         check(1 <= self.learn_keep <= 100_000, "learn_keep", "must be in 1..100000")
+        check(1 <= self.learn_hold <= 100_000, "learn_hold", "must be in 1..100000")
+        check(1 <= self.learn_waiting <= 1_000_000, "learn_waiting", "must be in 1..1000000")
+        check(1 <= self.learn_write_every <= 1_000_000, "learn_write_every", "must be in 1..1000000")
+        check(0 < self.learn_write_s <= 86_400, "learn_write_s", "must be in (0, 86400]")
+        check(1 <= self.learn_versions <= 1000, "learn_versions", "must be in 1..1000")
+        check(0 <= self.learn_gate_tolerance <= 1, "learn_gate_tolerance", "must be in [0, 1]")
         check(0 < self.learn_keep_mb <= 65_536, "learn_keep_mb", "must be in (0, 65536]")
         check(self.outcome_wait_s > 0, "outcome_wait_s", "must be > 0")
         if self.learn_actions is not None:
@@ -308,6 +320,12 @@ _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("refit_every", _is_int, _INT),
     ("learn_actions", lambda x: x is None or isinstance(x, str | list | tuple), "must be a list of labels"),
     ("learn_keep", _is_int, _INT),
+    ("learn_hold", _is_int, _INT),
+    ("learn_waiting", _is_int, _INT),
+    ("learn_write_every", _is_int, _INT),
+    ("learn_write_s", _is_number, _NUM),
+    ("learn_versions", _is_int, _INT),
+    ("learn_gate_tolerance", _is_number, _NUM),
     ("learn_keep_mb", _is_number, _NUM),
     ("outcome_wait_s", _is_number, _NUM),
     ("log_level", lambda x: isinstance(x, str), "must be a string"),

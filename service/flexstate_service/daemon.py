@@ -199,11 +199,14 @@ class Daemon:
         self.source: Source | None = None       # file or OpenCV camera: one camera only (config)
         self.zenoh_effective: dict[str, Any] = {}   # set from the session's config in run()
         self.learner: Learner | None = None     # one camera only (config)
+        self.cert_watch: Any = None             # security.CertificateWatch of the session's TLS certificates
         if cfg.learn:
-            self.learner = Learner(model, learn_to=cfg.learn_to, refit_every=cfg.refit_every,
-                                   learn_actions=cfg.learn_actions, keep_episodes=cfg.learn_keep,
-                                   keep_bytes=int(cfg.learn_keep_mb * (1 << 20)),
-                                   outcome_wait_s=cfg.outcome_wait_s)
+            self.learner = Learner(model, learn_to=cfg.learn_to, model_path=model_path, refit_every=cfg.refit_every,
+                                   learn_actions=cfg.learn_actions, keep_per_action=cfg.learn_keep,
+                                   hold_episodes=cfg.learn_hold, hold_bytes=int(cfg.learn_keep_mb * (1 << 20)),
+                                   outcome_wait_s=cfg.outcome_wait_s, max_waiting=cfg.learn_waiting,
+                                   write_every=cfg.learn_write_every, write_s=cfg.learn_write_s,
+                                   keep_versions=cfg.learn_versions, gate_tolerance=cfg.learn_gate_tolerance)
 
     # -- status ---------------------------------------------------------------------------
     def resolved_config(self, cam: ServedCamera) -> dict[str, Any]:

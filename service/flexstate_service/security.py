@@ -84,7 +84,9 @@ def role_rights(prefix: str) -> dict[str, dict[str, list[str]]]:
                    "token": alive + adv},
         "camera": camera,
         "controller": controller,
-        "viewer": reader,
+        # The live view's tally counts told outcomes and names sequences: it reads the
+        # episode and outcome messages too (never publishes them).
+        "viewer": {**reader, "subscribe": reader["subscribe"] + _keys(prefix, "episode", "outcome")},
         "replay": _union(camera, reader, controller),
     }
     return rights

@@ -74,9 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--refit-every", type=int, default=None, metavar="N",
       help=f"refit the whole model in the background after every N learnt episodes (default {d.refit_every}; 0 = never)")
     a("--learn-actions", default=None, metavar="A,B,...",
-      help="the labels an outcome may carry (default: any; a new one starts a new action)")
+      help="the labels an outcome may carry (default: the model's actions; a new one named here starts a new action)")
     a("--learn-keep", type=int, default=None, metavar="N",
-      help=f"ended episodes kept for an outcome still to come (default {d.learn_keep}, at most learn_keep_mb MB)")
+      help=f"told episodes kept per action to learn from, the newest (default {d.learn_keep}; trained ones always kept)")
+    a("--learn-hold", type=int, default=None, metavar="N",
+      help=f"ended episodes held for an outcome still to come (default {d.learn_hold}, at most learn_keep_mb MB)")
     a("--log-level", default=None, choices=["debug", "info", "warning", "error"])
     a("--log-format", default=None, choices=["kv", "json"], help=f"log lines on stderr (default {d.log_format})")
     add_zenoh_arguments(parser)

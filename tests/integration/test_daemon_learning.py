@@ -45,10 +45,17 @@ def learning(st: dict) -> dict:
     return st["learning"]
 
 
+def every_write(tmp_path) -> tuple[str, str]:
+    """Flags for a daemon that writes --learn-to after every learnt outcome (batches of 1)."""
+    conf = tmp_path / "write-every.toml"
+    conf.write_text("learn_write_every = 1\n")
+    return "--config", str(conf)
+
+
 def test_told_outcomes_are_learnt_counted_written_and_equal_offline_counts(daemon_factory, tmp_path,
                                                                             tiny_model_path) -> None:
     out = tmp_path / "learnt.flexmodel"
-    d = daemon_factory("--learn-to", str(out), "--refit-every", "0")
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "0", *every_write(tmp_path))
     model = load_model(tiny_model_path)
     plan = [("ep-0", "widen", 601), ("ep-1", "heighten", 602), ("ep-2", "widen", 603), ("ep-3", "heighten", 604)]
     col = Collector()
@@ -97,7 +104,7 @@ def test_told_outcomes_are_learnt_counted_written_and_equal_offline_counts(daemo
 
 def test_a_restarted_daemon_goes_on_from_the_learnt_file(daemon_factory, tmp_path) -> None:
     out = tmp_path / "learnt.flexmodel"
-    d = daemon_factory("--learn-to", str(out), "--refit-every", "0")
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "0", *every_write(tmp_path))
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
@@ -108,7 +115,7 @@ def test_a_restarted_daemon_goes_on_from_the_learnt_file(daemon_factory, tmp_pat
         st = d.wait_status(s, lambda st: learning(st)["written"] == 1)
         first_id = learning(st)["learnt_model_id"]
     assert d.stop() == 0
-    d2 = daemon_factory("--learn-to", str(out), "--refit-every", "0", model_path=out)
+    d2 = daemon_factory("--learn-to", str(out), "--refit-every", "0", *every_write(tmp_path), model_path=out)
     col2 = Collector()
     with d2.session() as s:
         col2.subscribe(s, d2.keys)
@@ -143,7 +150,7 @@ def test_every_bad_outcome_is_rejected_by_reason_and_changes_nothing(daemon_fact
     conf = tmp_path / "serve.toml"
     conf.write_text("outcome_wait_s = 1.0\n")
     d = daemon_factory("--learn-to", str(out), "--refit-every", "0", "--learn-actions", "widen,heighten",
-                       "--learn-keep", "1", "--config", str(conf))
+                       "--learn-hold", "1", "--config", str(conf))
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
@@ -157,7 +164,7 @@ def test_every_bad_outcome_is_rejected_by_reason_and_changes_nothing(daemon_fact
                       seq0=300)
         d.wait_status(s, lambda st: (st["episode"] or {}).get("id") == "open")
         tell(s, d.keys, "never-seen", "widen")                 # unknown_episode (after its grace)
-        tell(s, d.keys, "old", "widen")                        # no_longer_held (--learn-keep 1)
+        tell(s, d.keys, "old", "widen")                        # no_longer_held (--learn-hold 1)
         tell(s, d.keys, "kept", "")                            # wire: empty label
         tell(s, d.keys, "kept", "w" * 257)                     # wire: over-long label
         tell(s, d.keys, "kept", 5)                             # wire: not a string
@@ -183,7 +190,7 @@ def test_every_bad_outcome_is_rejected_by_reason_and_changes_nothing(daemon_fact
 
 
 def test_a_new_label_starts_a_new_action(daemon_factory) -> None:
-    d = daemon_factory("--learn", "--refit-every", "0")
+    d = daemon_factory("--learn", "--refit-every", "0", "--learn-actions", "heighten,widen,stretch")
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
@@ -209,7 +216,7 @@ def test_the_written_file_is_always_whole_and_a_sigkill_leaves_a_loadable_versio
     the new one). The kill lands at a random point of a run of writes: it tests the rename,
     not one chosen byte."""
     out = tmp_path / "learnt.flexmodel"
-    d = daemon_factory("--learn-to", str(out), "--refit-every", "0")
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "0", *every_write(tmp_path))
     col = Collector()
     reads, ids = 0, set()
     with d.session() as s:
@@ -320,14 +327,18 @@ def test_a_refit_is_swapped_in_between_episodes_while_frames_flow(daemon_factory
 
 def test_flex_holds_a_new_action_until_its_second_episode(daemon_factory, tmp_path) -> None:
     model_path = _flex_model(tmp_path)
-    d = daemon_factory("--learn", "--refit-every", "100", model_path=model_path)
+    d = daemon_factory("--learn", "--refit-every", "100", "--learn-actions", "heighten,widen,stretch",
+                       model_path=model_path)
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
         d.status(s)
         for k in range(2):
             ep = f"h-{k}"
-            send_sequence(s, d.keys, ellipse_sequence("widen", N_FRAMES, seed=1100 + k), ep, seq0=100 * k)
+            # A motion of its own (a tall ellipse going round): the gate lets a new action
+            # in when it does not cost the trained ones their accuracy.
+            send_sequence(s, d.keys, ellipse_sequence("heighten", N_FRAMES, seed=1100 + k)[::-1].copy(), ep,
+                          seq0=100 * k)
             assert col.wait_final(ep) is not None
             tell(s, d.keys, ep, "stretch")
             st = d.wait_status(s, lambda st, k=k: learning(st)["learnt"] == k + 1)
@@ -356,7 +367,7 @@ def test_replay_feedback_teaches_the_daemon_every_sequence(daemon_factory, tmp_p
         (root / action).mkdir(parents=True, exist_ok=True)
         write_video(root / action / f"seq{i}.avi", ellipse_sequence(action, N_FRAMES, seed=seed))
     out = tmp_path / "learnt.flexmodel"
-    d = daemon_factory("--learn-to", str(out), "--refit-every", "0")
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "0", *every_write(tmp_path))
     report_path = tmp_path / "report.json"
     proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
                            "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report_path),

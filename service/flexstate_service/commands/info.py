@@ -22,6 +22,7 @@ def run(args: argparse.Namespace) -> int:
     header = read_header(args.model)
     model = load_model(args.model)   # validates every array, not only the checksum
     header["model_id"] = model.model_id
+    header["path"] = str(args.model)
     meta = header["meta"] or {}
     header["estimates"] = meta.get("estimates")
     _learning(header, model, meta)
@@ -65,6 +66,38 @@ def _learning(header: dict, model, meta: dict) -> None:
     header["learnt_from"] = meta.get("learnt_from")
     header["lineage"] = list(meta.get("lineage") or [])
     header["refits"] = int(meta.get("refits", 0))
+    # What the served read-out (or counts) was fitted on, of what is kept, and the gate's word.
+    header["kept_episodes"] = None if training is None else len(training)
+    header["fitted_on"] = None if training is None else training.n_fitted()
+    header["suspect_episodes"] = None if training is None else sum(e.suspect for e in training.episodes)
+    header["version"] = meta.get("version")
+    header["gate"] = meta.get("gate")
+    header["refits_refused"] = int(meta.get("refits_refused", 0))
+    header["last_refused"] = meta.get("last_refused")
+    header["refit_pending"] = bool(meta.get("refit_pending"))
+    header["versions"] = _versions(Path(header.get("path") or ""))
+
+
+def _versions(path: Path) -> list[dict]:
+    """The numbered versions and refused refits kept beside a learnt file (``serve --learn-to``)."""
+    from flexstate.errors import ModelFileError
+    from flexstate.persist import read_header
+    from flexstate_service.learning import Versions
+
+    v = Versions(path)
+    out = []
+    for kind in ("v", "refused-"):
+        for n, p in v.numbered(kind):
+            try:
+                meta = read_header(p)["meta"] or {}
+            except ModelFileError as exc:
+                out.append({"version": n, "refused": kind != "v", "path": str(p), "error": str(exc)})
+                continue
+            g = meta.get("gate") if kind == "v" else None
+            out.append({"version": n, "refused": kind != "v", "path": str(p),
+                        "model_id": (g or {}).get("model_id"), "learnt_from": meta.get("learnt_from"),
+                        "refits": int(meta.get("refits", 0)), "gate": g})
+    return out
 
 
 def _print_learning(header: dict) -> None:
@@ -76,6 +109,33 @@ def _print_learning(header: dict) -> None:
     if header["learnt_from"]:
         print(f"  learnt from: {header['learnt_from']} ({len(header['lineage'])} versions back to "
               f"{header['lineage'][0]}; {header['refits']} refits)")
+    if header["kept_episodes"] is not None:
+        print(f"  read-out fitted on {header['fitted_on']} of {header['kept_episodes']} kept episodes"
+              f" ({header['suspect_episodes']} told outcomes suspect)")
+    g = header["gate"]
+    if g:
+        print(f"  gate    : {_gate_line(g)}")
+    if header["refits_refused"]:
+        last = header["last_refused"] or {}
+        print(f"  refits refused: {header['refits_refused']} (last: {_gate_line(last)}"
+              + (f"; kept aside in {last['kept_aside']}" if last.get("kept_aside") else "") + ")")
+    if header["refit_pending"]:
+        print("  refit pending: the daemon stopped before its refit was done; the next `serve --learn` refits first")
+    for v in header["versions"]:
+        name = f"{'refused' if v['refused'] else 'version'} {v['version']}"
+        if "error" in v:
+            print(f"  {name:<16}: {v['path']} ({v['error']})")
+            continue
+        gate = f"; {_gate_line(v['gate'])}" if v.get("gate") else ""
+        print(f"  {name:<16}: {v['path']} (learnt from {v['learnt_from'] or '-'}, {v['refits']} refits{gate})")
+
+
+def _gate_line(g: dict) -> str:
+    if g.get("current") is None:
+        return f"passed: {g.get('reason')}"
+    return (f"{'passed' if g.get('passed') else 'refused'}, candidate {g['candidate']:.2f} against serving "
+            f"{g['current']:.2f} ({g['candidate_right']} and {g['current_right']} of {g['n']} right: "
+            f"{g['n_trusted']} trained, {g['n_told']} told; {g['n_suspect']} suspect left out)")
 
 
 def _print_tail(header: dict, meta: dict, keys: tuple[str, ...] = (
