@@ -240,6 +240,7 @@ class Daemon:
             advanced_decisions=bool(cam.sink and cam.sink.advanced),
             status_queries=None if cam.status_throttle is None else {
                 "answered": cam.status_throttle.answered, "refused": cam.status_throttle.refused},
+            certificates=None if self.cert_watch is None else self.cert_watch.summary(),
             **extra)
 
     # -- the run --------------------------------------------------------------------------

@@ -79,6 +79,11 @@ def run(args: argparse.Namespace) -> int:
     zenoh.init_log_from_env_or("error")
     conf = router_conf(args)
     stop = threading.Event()
+    from flexstate_service.security import CertificateWatch
+
+    certs = CertificateWatch.of(conf)
+    certs.check()          # expired: one line saying which and how to renew
+    certs.start(stop)      # daily, and at each expiry: a warning or an error line
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()

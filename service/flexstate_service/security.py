@@ -37,11 +37,15 @@ from flexstate.errors import ConfigError, FlexstateError
 
 __all__ = ["ROLES", "CLIENT_ROLES", "TlsEndpoint", "parse_tls_endpoint", "common_name", "role_rights",
            "access_control", "router_config", "client_config", "KeyPair", "make_ca", "issue",
-           "write_deployment"]
+           "write_deployment", "renew_role", "CertExpiry", "certificates_of", "expiry_problems",
+           "CertificateWatch"]
 
 ROLES = ("router", "daemon", "camera", "controller", "viewer", "replay")
 CLIENT_ROLES = ROLES[1:]
 DEFAULT_DAYS = 365
+# The CA outlives the roles' certificates by years: a role is renewed with `keys --renew`
+# against the same CA, so no other config changes (they expired the same second before).
+DEFAULT_CA_DAYS = 3650
 
 # Per direction, what a node may send (ingress at the router) and receive (egress to it) for
 # each kind of use of a key expression.
@@ -340,7 +344,7 @@ def _json5(doc: dict[str, Any], header: str) -> bytes:
 
 
 def write_deployment(out: Path, router: str, *, hosts: Iterable[str] = (), days: int = DEFAULT_DAYS,
-                     prefix: str = "flexstate", force: bool = False) -> list[Path]:
+                     prefix: str = "flexstate", force: bool = False, ca_days: int | None = None) -> list[Path]:
     """Write the CA, a certificate and key per role and one Zenoh configuration per role
     into ``out``; returns the files written. Keys and configurations (they hold the keys)
     are 0600."""
@@ -358,9 +362,12 @@ def write_deployment(out: Path, router: str, *, hosts: Iterable[str] = (), days:
         raise FlexstateError(f"{out}: not empty (keys already there?); give an empty or new "
                              f"directory, or --force to replace the files flexstate keys writes "
                              f"(every certificate then changes: copy the new configs everywhere)")
+    ca_days = max(DEFAULT_CA_DAYS, 2 * days) if ca_days is None else ca_days
+    if ca_days <= days:
+        raise ConfigError(f"--ca-days {ca_days}: the CA must outlive the roles' certificates (--days {days})")
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    ca = make_ca(days)
+    ca = make_ca(ca_days)
     written: list[Path] = []
 
     def put(name: str, data: bytes, secret: bool) -> None:
@@ -383,3 +390,194 @@ def write_deployment(out: Path, router: str, *, hosts: Iterable[str] = (), days:
                       f"of the router at {endpoint}. Holds its private key: keep it 0600.")
         put(f"{role}.json5", _json5(doc, header), secret=True)
     return written
+
+
+def _read_json5(path: Path) -> tuple[str, dict[str, Any]]:
+    """A config ``write_deployment`` wrote: its ``//`` header line and the JSON after it."""
+    lines = path.read_text().splitlines()
+    header = "\n".join(ln for ln in lines if ln.lstrip().startswith("//"))
+    try:
+        return header, json.loads("\n".join(ln for ln in lines if not ln.lstrip().startswith("//")))
+    except ValueError as exc:
+        raise FlexstateError(f"{path}: not a config `flexstate keys` wrote ({exc}); make a new "
+                             "deployment with `flexstate keys DIR --force`") from None
+
+
+def renew_role(out: Path, role: str, days: int = DEFAULT_DAYS) -> tuple[list[Path], KeyPair]:
+    """A new certificate and key for ``role`` from the CA in ``out`` (``ca.pem``, ``ca.key``),
+    written over ``role.pem``, ``role.key`` and into ``role.json5`` (the rest of that config,
+    and every other role's, unchanged). Returns the files written and the new pair."""
+    from cryptography import x509
+
+    common_name(role)   # a known role
+    ca_files = [out / "ca.pem", out / "ca.key"]
+    missing = [p.name for p in ca_files if not p.is_file()]
+    if missing:
+        raise FlexstateError(f"{out}: no {' or '.join(missing)}; renewing needs the CA that signed the "
+                             "deployment (ca.key kept offline: bring it back for the renewal)")
+    cfg_path = out / f"{role}.json5"
+    if not cfg_path.is_file():
+        raise FlexstateError(f"{cfg_path}: no such file; `flexstate keys DIR --router ...` writes one per role")
+    ca = KeyPair(ca_files[1].read_bytes(), ca_files[0].read_bytes())
+    ca_cert = x509.load_pem_x509_certificate(ca.cert_pem)
+    if ca_cert.not_valid_after_utc <= dt.datetime.now(dt.UTC) + dt.timedelta(days=1):
+        raise FlexstateError(f"{out}/ca.pem: the CA itself expires on {ca_cert.not_valid_after_utc:%Y-%m-%d}; "
+                             "make a new deployment with `flexstate keys DIR --force`")
+    header, doc = _read_json5(cfg_path)
+    hosts: list[str] = []
+    if role == "router":
+        try:
+            old = x509.load_pem_x509_certificate((out / "router.pem").read_bytes())
+            san = old.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            hosts = [*san.get_values_for_type(x509.DNSName), *map(str, san.get_values_for_type(x509.IPAddress))]
+        except (OSError, ValueError, x509.ExtensionNotFound):
+            hosts = [parse_tls_endpoint(doc["listen"]["endpoints"][0]).host]
+    pair = issue(ca, role, days, hosts)
+    tls = doc.get("transport", {}).get("link", {}).get("tls", {})
+    side = "listen" if role == "router" else "connect"
+    if f"{side}_certificate_base64" not in tls:
+        raise FlexstateError(f"{cfg_path}: has no inline {side} certificate; not a config `flexstate keys` wrote")
+    tls[f"{side}_certificate_base64"] = _b64(pair.cert_pem)
+    tls[f"{side}_private_key_base64"] = _b64(pair.key_pem)
+    tls["root_ca_certificate_base64"] = _b64(ca.cert_pem)
+    written = []
+    for name, data, secret in ((f"{role}.pem", pair.cert_pem, False), (f"{role}.key", pair.key_pem, True),
+                               (f"{role}.json5", (header + "\n" + json.dumps(doc, indent=2) + "\n").encode(), True)):
+        _write(out / name, data, secret)
+        written.append(out / name)
+    return written, pair
+
+
+# -- certificate expiry: said before it bites -----------------------------------------------
+EXPIRY_WARN_DAYS = 30
+CHECK_EVERY_S = 24 * 3600.0
+_TLS_CERTS = (("connect_certificate", "this role's certificate"), ("listen_certificate", "this role's certificate"),
+              ("root_ca_certificate", "the CA certificate"))
+
+
+@dataclass(frozen=True)
+class CertExpiry:
+    what: str                # "this role's certificate" or "the CA certificate"
+    subject: str             # its common name
+    not_after: dt.datetime
+
+    def days_left(self, now: dt.datetime) -> float:
+        return (self.not_after - now).total_seconds() / 86400.0
+
+
+def certificates_of(conf: Any) -> list[CertExpiry]:
+    """The certificates a ``zenoh.Config`` presents or trusts (inline base64 or file paths
+    under ``transport/link/tls``), with their expiry; none when it has no TLS."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    out: list[CertExpiry] = []
+    for key, what in _TLS_CERTS:
+        pems: list[bytes] = []
+        for suffix, read in (("_base64", lambda v: base64.b64decode(v)), ("", lambda v: Path(v).read_bytes())):
+            try:
+                value = json.loads(conf.get_json(f"transport/link/tls/{key}{suffix}") or "null")
+                if value:
+                    pems.append(read(value))
+            except Exception:  # noqa: BLE001 - absent or unreadable: Zenoh says so itself
+                continue
+        for pem in pems:
+            try:
+                cert = x509.load_pem_x509_certificate(pem)
+            except ValueError:
+                continue
+            cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+            out.append(CertExpiry(what, cn[0].value if cn else "?", cert.not_valid_after_utc))
+    return out
+
+
+def expiry_problems(certs: Sequence[CertExpiry], now: dt.datetime | None = None,
+                    warn_days: float = EXPIRY_WARN_DAYS) -> list[tuple[str, str]]:
+    """(``"error"`` or ``"warning"``, text) for each certificate expired or expiring within
+    ``warn_days``; the text says how to renew."""
+    now = now or dt.datetime.now(dt.UTC)
+    out = []
+    for c in certs:
+        left = c.days_left(now)
+        how = ("make a new deployment with `flexstate keys DIR --force` (every config changes)"
+               if c.what == "the CA certificate" else
+               f"renew it with `flexstate keys DIR --renew {c.subject.removeprefix('flexstate-')}`")
+        when = c.not_after.strftime("%Y-%m-%d %H:%M UTC")
+        if left <= 0:
+            out.append(("error", f"{c.what} ({c.subject}) expired on {when}: the router refuses this link; {how}"))
+        elif left <= warn_days:
+            out.append(("warning", f"{c.what} ({c.subject}) expires on {when}, in {left:.0f} days; {how}"))
+    return out
+
+
+class CertificateWatch:
+    """The expiry of a process's certificates: ``check()`` at start (raises FlexstateError when
+    one has expired, logs a warning within ``warn_days``), then ``start(stop)`` checks again
+    every day and at the moment one expires (an expired link is closed by Zenoh, and the
+    process would otherwise go quiet without a word). ``summary()`` for status."""
+
+    def __init__(self, certs: Sequence[CertExpiry], clock: Any = None, warn_days: float = EXPIRY_WARN_DAYS) -> None:
+        self.certs = list(certs)
+        self.clock = clock or (lambda: dt.datetime.now(dt.UTC))
+        self.warn_days = warn_days
+        self.thread: Any = None
+
+    @classmethod
+    def of(cls, conf: Any) -> CertificateWatch:
+        try:
+            return cls(certificates_of(conf))
+        except ImportError:      # no `cryptography`: nothing to read the certificates with
+            return cls([])
+
+    def problems(self) -> list[tuple[str, str]]:
+        return expiry_problems(self.certs, self.clock(), self.warn_days)
+
+    def log(self, found: list[tuple[str, str]] | None = None) -> list[tuple[str, str]]:
+        import logging
+
+        from flexstate_service.logs import event
+
+        found = self.problems() if found is None else found
+        for level, text in found:
+            event(logging.ERROR if level == "error" else logging.WARNING,
+                  "certificate_expired" if level == "error" else "certificate_expiring", detail=text)
+        return found
+
+    def check(self) -> None:
+        """At start: a FlexstateError naming the expired certificate (Zenoh would say only
+        "Unable to connect"; the command prints it as its one line), a warning line for one
+        that expires soon."""
+        found = self.problems()
+        errors = [text for level, text in found if level == "error"]
+        if errors:
+            raise FlexstateError(errors[0])
+        self.log(found)
+
+    def summary(self) -> list[dict[str, Any]]:
+        now = self.clock()
+        return [{"what": c.what, "subject": c.subject, "not_after": c.not_after.isoformat(),
+                 "days_left": round(c.days_left(now), 1), "expired": c.days_left(now) <= 0} for c in self.certs]
+
+    def _next_wait(self) -> float:
+        now = self.clock()
+        waits = [CHECK_EVERY_S]
+        for c in self.certs:
+            for mark in (c.not_after - dt.timedelta(days=self.warn_days), c.not_after):
+                s = (mark - now).total_seconds()
+                if s > 0:
+                    waits.append(s + 1.0)
+        return min(waits)
+
+    def start(self, stop: Any) -> None:
+        """Check daily and at each expiry until ``stop`` (a threading.Event) is set."""
+        import threading
+
+        if not self.certs:
+            return
+
+        def loop() -> None:
+            while not stop.wait(self._next_wait()):
+                self.log()
+
+        self.thread = threading.Thread(target=loop, name="certificate-watch", daemon=True)
+        self.thread.start()

@@ -193,7 +193,14 @@ def run(args: argparse.Namespace) -> int:
 
             raise ConfigError(f"--learn-to {cfg.learn_to}: folder {out.parent} does not exist")
     conf = zenoh_session_config(cfg, args)
+    from flexstate_service.security import CertificateWatch
+
+    # An expired certificate: said here in one line (Zenoh says only "Unable to connect").
+    certs = CertificateWatch.of(conf)
+    certs.check()
     daemon = Daemon(cfg, model, model_path)
+    daemon.cert_watch = certs
+    certs.start(daemon.stop)       # daily, and the moment one expires: a line, and status says it
     install_signal_handlers(daemon.stop)
     return daemon.run(conf)
 

@@ -229,3 +229,37 @@ def test_the_router_refuses_a_client_config_and_a_taken_port(deployment: Deploym
     err = taken.stderr.strip().splitlines()[-1]
     assert err.startswith("flexstate router: error: cannot start the router:") and "in use" in err
     assert ".rs:" not in err
+
+
+def test_a_renewed_role_gets_through_and_a_router_near_expiry_warns(deployment: Deployment, tmp_path: Path) -> None:
+    import shutil
+
+    d = deployment
+    keys = tmp_path / "keys"
+    shutil.copytree(d.dir, keys)
+    renewed = flexstate_cli("keys", str(keys), "--renew", "camera", "--renew", "router", "--days", "3")
+    assert renewed.returncode == 0, renewed.stderr
+    assert (keys / "camera.pem").read_bytes() != (d.dir / "camera.pem").read_bytes()
+    # The renewed camera, same CA: its frames reach the daemon through the running router.
+    before = _counters(d)
+    with zenoh.open(zenoh.Config.from_file(str(keys / "camera.json5"))) as cam:
+        time.sleep(0.3)
+        send_sequence(cam, d.keys, _frames(7), "renewed-ep", label="widen", period_s=0.001)
+        t_end = time.monotonic() + 15
+        while time.monotonic() < t_end and _counters(d)["received"] - before["received"] < N_FRAMES:
+            time.sleep(0.1)
+    assert _counters(d)["received"] - before["received"] == N_FRAMES
+    # A router whose certificate expires in 3 days says so when it starts, and how to renew.
+    port = free_port()
+    r = start_router(tmp_path, "--zenoh-config", str(keys / "router.json5"), "-l", f"tls/127.0.0.1:{port}", port=port)
+    try:
+        warned = [ln for ln in r.log().splitlines() if "certificate_expiring" in ln]
+    finally:
+        assert r.stop() == 0
+    assert len(warned) == 1 and "level=warning" in warned[0] and "in 3 days" in warned[0], r.log()
+    assert "--renew router" in warned[0]
+    # The daemon's status tells how long its certificates last.
+    with zenoh.open(d.conf("controller")) as s:
+        certs = wait_status(s, d.keys, timeout=10)["certificates"]
+    assert sorted(c["what"] for c in certs) == ["the CA certificate", "this role's certificate"]
+    assert all(not c["expired"] and c["days_left"] > 300 for c in certs)

@@ -3,6 +3,8 @@ configs parsed by Zenoh itself); the rules at work: tests/integration/test_secur
 
 from __future__ import annotations
 
+import base64
+import datetime as dt
 import json
 import stat
 from pathlib import Path
@@ -12,7 +14,7 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from flexstate.errors import ConfigError
+from flexstate.errors import ConfigError, FlexstateError
 from flexstate_service.cli import main
 from flexstate_service.security import (
     CLIENT_ROLES,
@@ -165,3 +167,114 @@ def test_the_access_rules_give_each_role_what_the_issue_says() -> None:
     assert "p/**" in _allowed(acl, "controller", "ingress", "query")
     assert _allowed(acl, "camera", "ingress", "query") == []
     assert set(role_rights("p")) == set(CLIENT_ROLES)
+
+
+# -- expiry and renewal -------------------------------------------------------------------
+def _reissue(out: Path, role: str, not_before: dt.datetime, not_after: dt.datetime) -> None:
+    """Put a certificate for ``role`` with the given validity into its config (the CA's key
+    signs it), as a deployment looks when that day comes."""
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    ca_key = serialization.load_pem_private_key((out / "ca.key").read_bytes(), password=None)
+    ca = _cert(out / "ca.pem")
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name(role))]))
+            .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(not_before).not_valid_after(not_after).sign(ca_key, hashes.SHA256()))
+    pem = cert.public_bytes(serialization.Encoding.PEM)
+    doc = _json5(out / f"{role}.json5")
+    side = "listen" if role == "router" else "connect"
+    doc["transport"]["link"]["tls"][f"{side}_certificate_base64"] = base64.b64encode(pem).decode()
+    (out / f"{role}.json5").write_text(json.dumps(doc))
+
+
+def test_the_ca_outlives_the_roles_certificates(tmp_path: Path) -> None:
+    # They expired the same second: renewing a role meant a new CA and every config anew.
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447", "--days", "30") == 0
+    ca = _cert(out / "ca.pem")
+    assert (ca.not_valid_after_utc - ca.not_valid_before_utc).days >= 3649
+    assert all((_cert(out / f"{r}.pem").not_valid_after_utc - ca.not_valid_before_utc).days <= 31 for r in ROLES)
+    assert _keys(tmp_path / "k2", "--router", "tls/127.0.0.1:7447", "--days", "30", "--ca-days", "20") == 2
+
+
+def test_renew_gives_one_role_a_new_certificate_from_the_same_ca(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/router.lab:7447", "--host", "10.0.0.2", "--days", "2") == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert _keys(out, "--renew", "daemon", "--renew", "router", "--days", "400") == 0
+    said = capsys.readouterr().out
+    assert "renewed daemon (CN flexstate-daemon), valid until" in said and "renewed router" in said
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    changed = sorted(n for n in after if after[n] != before[n])
+    assert changed == sorted(f"{r}.{x}" for r in ("daemon", "router") for x in ("pem", "key", "json5"))
+    ca = _cert(out / "ca.pem")
+    for role in ("daemon", "router"):
+        cert = _cert(out / f"{role}.pem")
+        cert.verify_directly_issued_by(ca)
+        assert (cert.not_valid_after_utc - cert.not_valid_before_utc).days >= 399
+        conf = zenoh.Config.from_file(str(out / f"{role}.json5"))        # Zenoh reads it
+        side = "listen" if role == "router" else "connect"
+        inline = json.loads(conf.get_json(f"transport/link/tls/{side}_certificate_base64"))
+        assert base64.b64decode(inline) == (out / f"{role}.pem").read_bytes()
+    san = _cert(out / "router.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["router.lab"]
+    assert _json5(out / "daemon.json5")["connect"] == _json5(out / "camera.json5")["connect"]
+    assert (out / "daemon.json5").read_text().startswith("// flexstate keys: role daemon")
+
+
+def test_renew_without_the_ca_key_says_what_it_needs(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447") == 0
+    (out / "ca.key").unlink()
+    capsys.readouterr()
+    assert _keys(out, "--renew", "camera") == 2
+    err = capsys.readouterr().err
+    assert "no ca.key" in err and "bring it back" in err and err.count("\n") == 1
+    assert main(["keys", str(tmp_path / "x")]) == 2
+    assert "--router ENDPOINT is needed" in capsys.readouterr().err
+
+
+def test_the_watch_warns_within_30_days_errs_once_expired_and_wakes_at_expiry(tmp_path: Path) -> None:
+    from flexstate_service.security import CertificateWatch, certificates_of
+
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447", "--days", "40") == 0
+    certs = certificates_of(zenoh.Config.from_file(str(out / "camera.json5")))
+    assert sorted(c.what for c in certs) == ["the CA certificate", "this role's certificate"]
+    role = next(c for c in certs if c.what == "this role's certificate")
+    now = [role.not_after - dt.timedelta(days=35)]
+    watch = CertificateWatch(certs, clock=lambda: now[0])
+    assert watch.problems() == []
+    assert 4.9 * 86400 < watch._next_wait() <= 86400.0 or watch._next_wait() == 86400.0
+    now[0] = role.not_after - dt.timedelta(days=10)
+    (level, text), = watch.problems()
+    assert level == "warning" and "in 10 days" in text and "--renew camera" in text
+    assert watch._next_wait() == 86400.0
+    now[0] = role.not_after - dt.timedelta(hours=2)
+    assert 7000 < watch._next_wait() < 7300          # wakes when it expires, not a day later
+    now[0] = role.not_after + dt.timedelta(seconds=5)
+    (level, text), = watch.problems()
+    assert level == "error" and "expired on" in text
+    assert [s["expired"] for s in watch.summary() if s["what"] == "this role's certificate"] == [True]
+    with pytest.raises(FlexstateError, match="expired on .* --renew camera"):
+        watch.check()
+
+
+def test_serve_with_an_expired_certificate_says_so_in_one_line(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447") == 0
+    now = dt.datetime.now(dt.UTC)
+    _reissue(out, "daemon", now - dt.timedelta(days=30), now - dt.timedelta(days=1))
+    r = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "serve", "--zenoh-config",
+                        str(out / "daemon.json5")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    (line,) = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert "this role's certificate (flexstate-daemon) expired on" in line and "--renew daemon" in line
+    assert "Unable to connect" not in r.stderr
