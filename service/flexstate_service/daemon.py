@@ -277,13 +277,6 @@ class Daemon:
         from flexstate import accel
 
         cfg = self.cfg
-        single_thread_pools()
-        event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
-        # Everything made so far (modules, the model, tables) lives as long as the process:
-        # out of the collector's way, a full collection no longer walks it (measured: up to
-        # 54 ms per full collection before, which every frame in flight waited out).
-        gc.collect()
-        gc.freeze()
         try:
             conf.insert_json5("timestamping/enabled", "true")
             # What the session will really use (flags, file, defaults), for status.
@@ -299,11 +292,21 @@ class Daemon:
                                  f"{ep.get('zenoh_connect')}): {zenoh_message(exc)}") from None
         with opened as session:
             self._refuse_served_cameras(session)
+            # Warmed up once the session is open: a port in use is said before any warm-up.
+            single_thread_pools()
+            event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
+            # Everything made so far (modules, the model, tables) lives as long as the process:
+            # out of the collector's way, a full collection no longer walks it (measured: up to
+            # 54 ms per full collection before, which every frame in flight waited out).
+            gc.collect()
+            gc.freeze()
             tokens = [self._declare(session, cam) for cam in self.cameras]
             if self.learner is not None:
                 self.learner.start()
             self._start_source()
+            ep = self.zenoh_effective
             event(logging.INFO, "serving", cam=cfg.cam, prefix=cfg.prefix, source=str(self.source_spec),
+                  **{k: ",".join(ep[f"zenoh_{k}"]) for k in ("listen", "connect") if ep.get(f"zenoh_{k}")},
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,
                   learn=cfg.learn, learn_to=cfg.learn_to,
                   frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,

@@ -27,8 +27,10 @@ def test_flags_override_the_preset():
     assert c.pseudo_count == 0 and c.learned_prior is True
 
 
-@pytest.mark.parametrize("argv, field", [(["--stride", "0"], "stride"), (["-Q", "40"], "n_components"),
-                                         (["--pseudo-count", "-1"], "pseudo_count")])
-def test_bad_values_name_the_field(argv, field):
-    with pytest.raises(ConfigError, match=field):
+@pytest.mark.parametrize("argv, flag", [(["--stride", "0"], "--stride 0: "), (["-Q", "40"], "--components/-Q 40: "),
+                                        (["--pseudo-count", "-1"], "--pseudo-count -1.0: ")])
+def test_bad_values_name_the_flag_as_typed(argv, flag):
+    # The user typed a flag: the error names it, not the config field behind it.
+    with pytest.raises(ConfigError) as err:
         _cfg(*argv)
+    assert str(err.value).startswith(flag) and "=" not in str(err.value).split(":")[0]

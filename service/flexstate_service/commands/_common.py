@@ -63,6 +63,29 @@ def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
     p.add_argument("--seed", type=int, help="random seed (key-point starts, k-means, GMM)")
 
 
+# A config field's name -> the flag that sets it, for errors in the words the user typed.
+FLAG_OF = {"stride": "--stride", "seed": "--seed", "target_precision": "--target-precision",
+           "n_shapemes": "--shapemes/-K", "n_states": "--states/-R", "n_components": "--components/-Q",
+           "n_keypoints": "--keypoints/-M", "min_edge_points": "--keypoints/-M",
+           "pseudo_count": "--pseudo-count", "learned_prior": "--learned-prior"}
+
+
+def _replaced(cfg, changes: dict):
+    """``cfg.replace(**changes)``; a value it refuses is named by its flag, not its field
+    (``--target-precision 1.5: must be in [0.5, 1)``, not ``target_precision=1.5: ...``)."""
+    from flexstate.errors import ConfigError
+
+    try:
+        return cfg.replace(**changes)
+    except ConfigError as exc:
+        msg = str(exc)
+        field, sep, rest = msg.partition("=")
+        if sep and field in FLAG_OF:
+            value, _, why = rest.partition(": ")
+            raise ConfigError(f"{FLAG_OF[field]} {value}: {why}") from None
+        raise
+
+
 def flex_config_from_args(args: argparse.Namespace):
     from flexstate.config import flex_preset
     from flexstate.errors import ConfigError
@@ -76,7 +99,7 @@ def flex_config_from_args(args: argparse.Namespace):
     changes = {k: getattr(args, f) for f, k in (("stride", "stride"), ("seed", "seed"),
                                                 ("target_precision", "target_precision"))
                if getattr(args, f, None) is not None}
-    return cfg.replace(**changes) if changes else cfg
+    return _replaced(cfg, changes) if changes else cfg
 
 
 def config_from_args(args: argparse.Namespace):
@@ -94,7 +117,7 @@ def config_from_args(args: argparse.Namespace):
         # The missing-frame threshold follows M: fewer edge pixels than key points is no shape.
         changes["features__n_keypoints"] = args.keypoints
         changes["features__min_edge_points"] = args.keypoints
-    return cfg.replace(**changes) if changes else cfg
+    return _replaced(cfg, changes) if changes else cfg
 
 
 def progress_bar(total: int, desc: str, unit: str = "seq"):

@@ -78,8 +78,11 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from flexstate.data import find_dataset
     from flexstate.persist import save_model
+    from flexstate_service.commands._common import flex_config_from_args
 
     _check_output(args.output)
+    # The flags' values checked before any video is read (each path builds its config again).
+    flex_config_from_args(args) if args.method == "flex" else config_from_args(args)
     ds = find_dataset(args.data)
     t0 = time.perf_counter()
     if args.method == "flex":
