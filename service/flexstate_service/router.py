@@ -63,6 +63,27 @@ def router_conf(args: argparse.Namespace):
         raise ConfigError(_reason(exc)) from None
 
 
+def _why_not(conf) -> str:
+    """The likely cause of a router that does not start: a listen host that does not resolve
+    here (a name for the clients, e.g. router.lab, may not be this host's), else a port taken
+    or a certificate unreadable."""
+    import re
+    import socket
+
+    for ep in json.loads(conf.get_json("listen/endpoints") or "[]"):
+        m = re.match(r"^[a-z0-9-]+/(?:\[(?P<ip6>[^\]]+)\]|(?P<host>[^:/\[\]]+)):(?P<port>\d+)", str(ep))
+        host = m and (m["ip6"] or m["host"])
+        if not host:
+            continue
+        try:
+            socket.getaddrinfo(host, int(m["port"]))
+        except (OSError, UnicodeError):
+            return (f"the name {host} of the listen endpoint {ep} does not resolve on this host: listen on "
+                    f"an address of it, e.g. -l {str(ep).split('/')[0]}/0.0.0.0:{m['port']}, or add {host} "
+                    "to /etc/hosts; the clients keep the name")
+    return "is the port taken, or a certificate file unreadable?"
+
+
 def _reason(exc: BaseException) -> str:
     return str(exc).split(" at /")[0].strip()   # drop Zenoh's source location
 
@@ -79,8 +100,9 @@ def run(args: argparse.Namespace) -> int:
     zenoh.init_log_from_env_or("error")
     conf = router_conf(args)
     stop = threading.Event()
-    from flexstate_service.security import CertificateWatch
+    from flexstate_service.security import CertificateWatch, check_role_config
 
+    check_role_config(conf, args.zenoh_config, "router", "router")
     certs = CertificateWatch.of(conf)
     certs.check()          # expired: one line saying which and how to renew
     certs.start(stop)      # daily, and at each expiry: a warning or an error line
@@ -93,8 +115,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise FlexstateError(f"cannot start the router: {_reason(exc)} (is the port taken, or a "
-                             "certificate file unreadable?)") from None
+        raise FlexstateError(f"cannot start the router: {_reason(exc)} ({_why_not(conf)})") from None
     with session:
         listen = json.loads(conf.get_json("listen/endpoints") or "[]")
         acl = json.loads(conf.get_json("access_control/enabled") or "false")

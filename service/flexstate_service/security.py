@@ -581,3 +581,56 @@ class CertificateWatch:
 
         self.thread = threading.Thread(target=loop, name="certificate-watch", daemon=True)
         self.thread.start()
+
+
+def config_role(conf: Any) -> str | None:
+    """The role whose certificate a ``zenoh.Config`` presents (``flexstate-<role>``), if any."""
+    try:
+        certs = certificates_of(conf)
+    except ImportError:
+        return None
+    for c in certs:
+        if c.what == "this role's certificate" and c.subject.startswith("flexstate-"):
+            role = c.subject.removeprefix("flexstate-")
+            return role if role in ROLES else None
+    return None
+
+
+def check_role_config(conf: Any, path: str | None, command: str, role: str) -> None:
+    """ConfigError when the ``--zenoh-config`` file is another role's (``serve`` with the
+    router's config was taken, then did what a router does; a viewer's is refused by the
+    router's rules, silently): say whose it is and which file to use."""
+    if not path:
+        return
+    mode = json.loads(conf.get_json("mode") or "null")
+    if role != "router" and mode == "router":
+        raise ConfigError(f"--zenoh-config {path}: a router-mode configuration, not a {role}'s (for a "
+                          f"deployment made by `flexstate keys`, use its {role}.json5; the router runs "
+                          "with `flexstate router --zenoh-config router.json5`)")
+    found = config_role(conf)
+    if found is not None and found != role:
+        raise ConfigError(f"--zenoh-config {path}: the {found}'s configuration (certificate CN "
+                          f"{common_name(found)}); the router's rules let only the {role} do what "
+                          f"`flexstate {command}` does: use the deployment's {role}.json5")
+
+
+_VERBS = {"publish": "publish", "subscribe": "receive", "get": "ask for", "answer": "answer for",
+          "token": "declare", "watch": "watch"}
+
+
+def role_lacks(conf: Any, prefix: str, use: str, what: str) -> str | None:
+    """What a client command can say before it runs into the router's rules in silence (a
+    ``record`` that records nothing, a ``replay`` that finds "no daemon"): None when the
+    config's role may ``use`` (``publish``, ``subscribe``, ...) ``<prefix>/*/<what>``, or has
+    no flexstate certificate; else one sentence naming the role and the roles that may."""
+    role = config_role(conf)
+    if role is None or role == "router":
+        return None
+    rights = role_rights(prefix)
+    key = f"{prefix}/*/{what}"
+    if key in rights.get(role, {}).get(use, []):
+        return None
+    able = [r for r, uses in rights.items() if key in uses.get(use, [])]
+    who = f"only the {' and '.join(able)} may" if able else "no role may"
+    return (f"this is the {role}'s configuration (certificate CN {common_name(role)}): the router's rules "
+            f"do not let it {_VERBS.get(use, use)} {what} ({who})")

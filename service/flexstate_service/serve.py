@@ -193,8 +193,9 @@ def run(args: argparse.Namespace) -> int:
 
             raise ConfigError(f"--learn-to {cfg.learn_to}: folder {out.parent} does not exist")
     conf = zenoh_session_config(cfg, args)
-    from flexstate_service.security import CertificateWatch
+    from flexstate_service.security import CertificateWatch, check_role_config
 
+    check_role_config(conf, cfg.zenoh_config, "serve", "daemon")    # not the router's, nor a viewer's
     # An expired certificate: said here in one line (Zenoh says only "Unable to connect").
     certs = CertificateWatch.of(conf)
     certs.check()

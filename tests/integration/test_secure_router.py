@@ -263,3 +263,27 @@ def test_a_renewed_role_gets_through_and_a_router_near_expiry_warns(deployment: 
         certs = wait_status(s, d.keys, timeout=10)["certificates"]
     assert sorted(c["what"] for c in certs) == ["the CA certificate", "this role's certificate"]
     assert all(not c["expired"] and c["days_left"] > 300 for c in certs)
+
+
+def test_the_wrong_roles_config_and_an_unresolvable_listen_name_are_said(deployment: Deployment,
+                                                                         tmp_path: Path) -> None:
+    d = deployment
+    # serve took the router's config (and then routed); a viewer's let it serve nothing.
+    for role, says in (("router", "a router-mode configuration, not a daemon's"),
+                       ("viewer", "the viewer's configuration (certificate CN flexstate-viewer)")):
+        r = flexstate_cli("serve", "--zenoh-config", str(d.dir / f"{role}.json5"), "--prefix", "fsecure",
+                          "--cam", "other")
+        assert r.returncode == 2, r.stderr
+        (line,) = r.stderr.strip().splitlines()
+        assert says in line and "daemon.json5" in line, line
+    r = flexstate_cli("router", "--zenoh-config", str(d.dir / "camera.json5"))
+    assert r.returncode == 2 and "a client-mode configuration" in r.stderr
+    # A name the clients use but this host cannot resolve: said, not "is the port taken".
+    port = free_port()
+    made = flexstate_cli("keys", str(tmp_path / "k"), "--router", f"tls/router.invalid:{port}")
+    assert made.returncode == 0, made.stderr
+    r = flexstate_cli("router", "--zenoh-config", str(tmp_path / "k" / "router.json5"))
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip().splitlines()[-1]
+    assert "the name router.invalid of the listen endpoint" in err and "does not resolve" in err, err
+    assert "port taken" not in err and f"-l tls/0.0.0.0:{port}" in err

@@ -278,3 +278,19 @@ def test_serve_with_an_expired_certificate_says_so_in_one_line(tmp_path: Path) -
     (line,) = [ln for ln in r.stderr.splitlines() if "error" in ln]
     assert "this role's certificate (flexstate-daemon) expired on" in line and "--renew daemon" in line
     assert "Unable to connect" not in r.stderr
+
+
+def test_a_client_can_say_what_its_role_lacks_before_the_router_drops_it(tmp_path: Path) -> None:
+    from flexstate_service.security import config_role, role_lacks
+
+    out = tmp_path / "k"
+    assert _keys(out, "--router", "tls/127.0.0.1:7447", "--prefix", "lab") == 0
+    conf = {r: zenoh.Config.from_file(str(out / f"{r}.json5")) for r in ROLES}
+    assert {r: config_role(c) for r, c in conf.items()} == {r: r for r in ROLES}
+    assert role_lacks(conf["viewer"], "lab", "publish", "frames") == (
+        "this is the viewer's configuration (certificate CN flexstate-viewer): the router's rules do not "
+        "let it publish frames (only the camera and replay may)")
+    assert "do not let it receive frames (only the daemon may)" in role_lacks(conf["replay"], "lab", "subscribe", "frames")
+    assert role_lacks(conf["replay"], "lab", "publish", "frames") is None
+    assert role_lacks(conf["camera"], "lab", "publish", "episode") is None
+    assert role_lacks(zenoh.Config(), "lab", "publish", "frames") is None      # no certificate: not ours to say
