@@ -603,11 +603,14 @@ def check_role_config(conf: Any, path: str | None, command: str, role: str) -> N
     if not path:
         return
     mode = json.loads(conf.get_json("mode") or "null")
-    if role != "router" and mode == "router":
+    found = config_role(conf)
+    # A router's own configuration (its certificate, or access rules to enforce); a daemon in
+    # router mode of the user's own making is not refused.
+    guards = json.loads(conf.get_json("access_control/enabled") or "false")
+    if role != "router" and mode == "router" and (found == "router" or guards):
         raise ConfigError(f"--zenoh-config {path}: a router-mode configuration, not a {role}'s (for a "
                           f"deployment made by `flexstate keys`, use its {role}.json5; the router runs "
                           "with `flexstate router --zenoh-config router.json5`)")
-    found = config_role(conf)
     if found is not None and found != role:
         raise ConfigError(f"--zenoh-config {path}: the {found}'s configuration (certificate CN "
                           f"{common_name(found)}); the router's rules let only the {role} do what "
