@@ -823,6 +823,15 @@ def bench_events(rep: Report, model, quick: bool) -> None:
             "frame", vs={"numpy 4x4 mean of the full frames": res["numpy"]})
     rep.add("events", "  the blur alone (cv2.GaussianBlur 5x5 at 64x64)", res["cv2"], "frame")
     rep.notes["events episode"] = f"{T} frames; the end-of-episode pass takes {res['features']['median_us'] * T / 1e3:.0f} ms"
+    # The folded-shape reader (flexstate.foldshape): the same per-frame evidence, its own
+    # end-of-episode pass (masks, the upright angle, plateaus, the outline).
+    from flexstate.foldshape import shape_features
+
+    res = compare({"shape": lambda: shape_features(small), "events": lambda: event_features(small)},
+                  rounds=rounds, items=T)
+    rep.add("events", f"folded-shape numbers at the episode's end, per frame of a {T}-frame episode", res["shape"],
+            "frame", vs={"the fold-event numbers of the same frames": res["events"]})
+    rep.notes["shape episode"] = f"{T} frames; the end-of-episode pass takes {res['shape']['median_us'] * T / 1e3:.0f} ms"
 
 
 def main(argv: list[str] | None = None) -> int:
