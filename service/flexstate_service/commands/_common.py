@@ -47,7 +47,8 @@ def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
                             "'unknown' for novel episodes); paper: the paper's pipeline, exactly")
     p.add_argument("--preset", choices=["dynamic", "static"], default="dynamic",
                    help="dynamic = stride 3 (paper: M=128, K=32, R=13, Q=5); "
-                        "static = stride 5 (paper: M=250, K=32, R=11, Q=7) (default: dynamic)")
+                        "static = stride 5 (paper: M=250, K=32, R=11, Q=7; a still-scene reader train "
+                        "may serve there reads every frame, stride 1) (default: dynamic)")
     p.add_argument("--target-precision", type=float,
                    help="flex: early decisions must be right this often, estimated by cross-validation "
                         "on the training data; it abstains (only the final decision) otherwise (default 0.9)")
@@ -120,6 +121,13 @@ def config_from_args(args: argparse.Namespace):
     return _replaced(cfg, changes) if changes else cfg
 
 
+def stage(text: str, command: str = "train") -> None:
+    """One line on stderr as a long step begins: the bars show on a terminal only, and the
+    fitting after them has none (about 10 s on two dozen episodes), so a pipe, a log or a
+    terminal each sees that work goes on and which."""
+    print(f"flexstate {command}: {text}", file=sys.stderr, flush=True)
+
+
 def progress_bar(total: int, desc: str, unit: str = "seq"):
     from tqdm import tqdm
 
@@ -162,6 +170,7 @@ def load_dataset(ds, stride: int, command: str = "train", desc: str = "reading")
 
     got: list[tuple] = []          # (ref, frames) read whole
     bad: list[BadSequence] = []
+    stage(f"reading {len(ds.sequences)} sequences at stride {stride}", command)
     with progress_bar(len(ds.sequences), desc) as bar:
         for ref in ds.sequences:
             try:

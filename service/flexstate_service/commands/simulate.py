@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
+
+MIN_PER_CLASS = 2       # what train needs of each class (commands._common.MIN_PER_ACTION)
 
 HELP = "simulate a dataset of cloth folds (dynamic: robot, static: T-shirt) into DIR/<action>/"
 
@@ -28,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-tries", type=int, default=None, metavar="K",
                    help="with --per-class: give up after K simulated sequences (default 12 x requested)")
     p.add_argument("--preview", action="store_true", help="also write DIR/preview.png, a contact sheet")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,4 +54,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"{frames} frames in {seconds:.1f} s: {frames / seconds:.0f} frames/s (simulate + render + write)")
     if args.preview:
         print(f"preview: {Path(args.output) / 'preview.png'}")
+    few = {a: c for a, c in manifest["counts"].items() if c < MIN_PER_CLASS}
+    if few and per_class is None:
+        # -n lets the physics label the swings (about a quarter of the dynamic ones succeed):
+        # a small -n can leave a class empty, and train then refuses the data.
+        n = max(MIN_PER_CLASS, max(manifest["counts"].values()) // 2)
+        print(f"flexstate simulate: {counts}: train needs at least {MIN_PER_CLASS} sequences of each class "
+              f"(-n leaves the labels to the simulation); ask for them with --per-class "
+              f"{','.join(f'{a}={n}' for a in manifest['counts'])}", file=sys.stderr)
     return 0

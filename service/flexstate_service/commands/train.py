@@ -104,7 +104,11 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     print(f"wrote {args.output} (model {model.model_id}, method {model.method})")
     print(f"  actions: {', '.join(f'{a} ({n})' for a, n in ds.counts().items())}")
-    print(f"  frames: {model.meta['n_frames']} at stride {model.stride}")
+    asked = args.stride or (config_from_args(args).stride if args.method == "paper" else
+                            flex_config_from_args(args).stride)
+    why = (f" (the {model.method} reader reads every frame; stride {asked} is the preset's for the "
+           "silhouette read-out)" if model.stride != asked else "")
+    print(f"  frames: {model.meta['n_frames']} at stride {model.stride}{why}")
     if ds.left_out:
         from collections import Counter
 
@@ -124,14 +128,25 @@ def _train_flex(args: argparse.Namespace, ds):
         flex_config_from_args,
         no_rule_reason,
         progress_bar,
+        stage,
     )
 
     cfg = flex_config_from_args(args)
     ds, frames, _ = load_dataset(ds, cfg.stride)
     meta = _meta(args, ds, frames)
+    stage(f"silhouettes of {len(frames)} sequences, then the read-out cross-validated over "
+          f"{cfg.cv_repeats} fold assignments")
+    done = [0]
+
+    def progress(n: int) -> None:
+        bar.update(n)
+        done[0] += n
+        if done[0] == len(frames):     # the silent part begins: say so
+            stage("fitting the read-out (cross-validated)")
+
     with progress_bar(len(frames), "silhouettes") as bar:
         model = FlexMethodModel.fit(frames, ds.labels(), cfg, actions=ds.actions, meta=meta,
-                                    progress=bar.update)
+                                    progress=progress)
     est = model.meta["estimates"]
     if est.get("threshold") is None:
         rule = f"early decisions: none ({no_rule_reason(est, cfg.target_precision)}); only the final decision is made"
@@ -223,7 +238,7 @@ def _too_few_edges(feats, cfg) -> str | None:
 def _train_paper(args: argparse.Namespace, ds):
     from flexstate.classify import extract_features, fit_from_features
     from flexstate.errors import DatasetError
-    from flexstate_service.commands._common import progress_bar
+    from flexstate_service.commands._common import progress_bar, stage
 
     cfg = config_from_args(args)
     ds, frames, numbers = load_dataset(ds, cfg.stride)
@@ -237,6 +252,7 @@ def _train_paper(args: argparse.Namespace, ds):
     meta = _meta(args, ds, frames)
     meta.update({"n_missing_frames": int(sum(int(f.missing.sum()) for f in feats)),
                  "n_shape_contexts": n_valid * cfg.features.n_keypoints})
+    stage(f"fitting shapemes (K={cfg.n_shapemes}), states (R={cfg.n_states}) and one HMM per action")
     model = fit_from_features(feats, labels, cfg, actions=ds.actions, meta=meta)
     # Resubstitution accuracy: an optimistic sanity check, not a measure of generalisation.
     correct = sum(model.classify_features(f).action == lab for f, lab in zip(feats, labels, strict=True))
