@@ -120,8 +120,11 @@ class Recorder:
 
     def __init__(self, root: str | Path, *, grace_s: float = GRACE_S, fps: float | None = None,
                  unlabelled: str = "unlabelled", keep_incomplete: bool = False,
-                 source: dict[str, Any] | None = None, say: Any = None) -> None:
+                 source: dict[str, Any] | None = None, say: Any = None,
+                 max_episodes: int | None = None) -> None:
         self.root = Path(root)
+        # --episodes N: at most N kept, whatever the drain at the stop still finishes.
+        self.max_episodes = max_episodes
         self.grace_s = float(grace_s)
         self.fps = fps
         self.unlabelled = unlabelled
@@ -316,6 +319,10 @@ class Recorder:
                 ep.writer.close(check=False)   # deleted anyway
             finally:
                 ep.writer.path.unlink(missing_ok=True)
+                try:   # a label folder this episode made and nothing else filled: train refuses it
+                    ep.writer.path.parent.rmdir()
+                except OSError:
+                    pass   # other videos in it (or not empty for another reason): it stays
         ep.frames.clear()
 
     def _finish(self, ep: _Episode, *, complete: bool) -> None:
@@ -323,7 +330,13 @@ class Recorder:
             self.say(f"episode {ep.id!r}: no frames, nothing written")
             return
         keep = complete or self.keep_incomplete
-        if not ep.failed and not keep:
+        beyond = self.max_episodes is not None and len(self.kept) >= self.max_episodes
+        if beyond and not ep.failed:
+            keep = False
+            self._drop_part(ep)
+            self.say(f"episode {ep.id!r}: beyond the {self.max_episodes} asked for (--episodes), "
+                     f"{ep.n_frames} frames not kept")
+        elif not ep.failed and not keep:
             self._drop_part(ep)
             self.say(f"episode {ep.id!r}: still open at the stop, {ep.n_frames} frames not kept "
                      "(--keep-incomplete keeps them)")
@@ -523,7 +536,7 @@ def run(args: argparse.Namespace) -> int:
         print(text, file=sys.stderr, flush=True)
 
     rec = Recorder(root, grace_s=args.grace, fps=args.fps, unlabelled=args.unlabelled,
-                   keep_incomplete=args.keep_incomplete, say=say,
+                   keep_incomplete=args.keep_incomplete, say=say, max_episodes=args.episodes,
                    source={"frames": keys.frames, "episode": keys.episode})
     # Filled from Zenoh's threads with each sample's arrival time, so that a recorder that
     # falls behind still orders by when things came, not by when it got to them.

@@ -144,13 +144,14 @@ def test_an_episode_open_at_the_stop_is_not_kept_unless_asked(tmp_path: Path) ->
             f.fr(seq, (seq + 1) * MS)
         f.wait(0.1)
         f.rec.close()
-        files = sorted(p.name for p in (root / "a").iterdir())
+        files = sorted(p.name for p in (root / "a").iterdir()) if (root / "a").exists() else []
         manifest = read_recording(root)
         if keep:
             assert files == ["cut.avi"] and len(read_frames(root / "a" / "cut.avi")) == 50
             assert manifest["sequences"][0]["complete"] is False
         else:
-            assert files == [] and manifest["sequences"] == []   # no partial file left behind
+            # No partial file left behind, nor the label folder it made (train refuses an empty one).
+            assert not (root / "a").exists() and manifest["sequences"] == []
             assert manifest["runs"][-1]["counters"]["discarded"] == 50
 
 
@@ -664,3 +665,42 @@ def test_record_over_zenoh_refuses_big_attachments_uncopied(tmp_path: Path) -> N
     assert entry["frames"] == 30 and entry["seq_gaps"] == 10
     assert got["runs"][-1]["counters"]["bad_reasons"] == {"attachment_size": 10}, got["runs"][-1]
     assert np.array_equal(read_frames(out / entry["path"]), np.stack([frame(seq) for seq in kept]))
+
+
+def test_episodes_n_keeps_exactly_n_whatever_the_drain_at_the_stop_finishes(tmp_path: Path) -> None:
+    """`record --episodes 3` stops after the third; the messages and frames still waiting are
+    drained at the stop, which finished a fourth and a fifth (before: 4 or 5 written)."""
+    f = Feed(tmp_path, max_episodes=3)
+    t = 0
+    for e in range(5):
+        f.ep("start", f"e{e}", t * MS, label="a")
+        for _ in range(12):
+            t += 1
+            f.fr(t, t * MS)
+        t += 1
+        f.ep("end", f"e{e}", t * MS)
+        if e == 2:
+            f.wait(0.6)                   # the first three finished: the loop would stop here
+    assert len(f.rec.kept) == 3
+    f.rec.close()                         # the drain: e3 and e4 end too
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == ["e0.avi", "e1.avi", "e2.avi"], names
+    run = read_recording(tmp_path)["runs"][-1]["counters"]
+    assert run["recorded"] == 36 and run["discarded"] == 24
+    assert len(find_dataset(tmp_path, min_actions=1).sequences) == 3
+
+
+def test_an_episode_cut_by_the_stop_leaves_no_empty_label_folder_beside_others(tmp_path: Path) -> None:
+    f = Feed(tmp_path)
+    f.ep("start", "whole", 0, label="a")
+    for seq in range(40):
+        f.fr(seq, (seq + 1) * MS)
+    f.ep("end", "whole", 41 * MS)
+    f.ep("start", "cut", 42 * MS, label="b")      # Ctrl-C in its middle
+    for seq in range(40, 80):
+        f.fr(seq, (seq + 3) * MS)
+    f.wait(0.6)
+    assert (tmp_path / "b").is_dir()               # its video was being written
+    f.rec.close()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["a"]
+    assert find_dataset(tmp_path, min_actions=1).actions == ("a",)   # before: "b: holds no sequence"
