@@ -32,9 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_model_flags(p)
     p.add_argument("--repeats", type=int, default=None,
                    help="random splits (default: 100 with --method paper, as the paper; 20 with --method flex)")
-    p.add_argument("--train-per-class", type=int, default=6,
-                   help="training sequences per action in each split (default 6; the issue-11 protocol on "
-                        "the dev set is 12)")
+    p.add_argument("--train-per-class", type=int, default=None,
+                   help="training sequences per action in each split (default: --method paper 6, as the "
+                        "paper; --method flex as many as an early-decision rule needs at --target-precision, "
+                        "8 at 0.9, if the data leaves a sequence of each action to test)")
     p.add_argument("--deadline", default=None, metavar="FRAME|PCT%",
                    help="--method flex: 'decided right by' this source frame, or this share of each "
                         "sequence (e.g. 75%%) (default: frame 264 for --preset dynamic, 75%% for static)")
@@ -70,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "flex":
         return _run_flex(args)
     cfg = config_from_args(args)
+    if args.train_per_class is None:
+        args.train_per_class = 6
     if args.repeats is None:
         args.repeats = 100
     if args.repeats < 1:
@@ -102,6 +105,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"\n{probe_summary(ev)}")
     print(f"\nwrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def _rule_needs(target: float, n_actions: int) -> tuple[int, int]:
+    """Training episodes a flex rule needs at ``target`` (readout.min_decisions cross-validated
+    decisions, one an episode), and of each action when they are spread evenly."""
+    from flexstate.readout import min_decisions
+
+    total = min_decisions(target)
+    return total, -(-total // n_actions)
 
 
 def _deadline(value: str | None, preset: str) -> tuple[int | None, float | None]:
@@ -142,10 +154,15 @@ def _run_flex(args: argparse.Namespace) -> int:
         args.repeats = 20
     if args.repeats < 1:
         raise ConfigError(f"--repeats {args.repeats}: must be >= 1")
-    if args.train_per_class < 2:
+    if args.train_per_class is not None and args.train_per_class < 2:
         raise ConfigError(f"--train-per-class {args.train_per_class}: the flex method needs at least 2")
     deadline_frame, deadline_fraction = _deadline(args.deadline, args.preset)
     ds, frames, numbers = load_dataset(find_dataset(args.data), fcfg.stride, "evaluate")
+    need_total, need = _rule_needs(fcfg.target_precision, len(ds.actions))
+    if args.train_per_class is None:
+        # Enough training episodes per split for a rule to show its precision (fewer: flex
+        # decides at the end only, and "right by frame 264" reads 0.00 beside the paper's).
+        args.train_per_class = max(2, min(need, min(ds.counts().values()) - 1))
     short = {a: n for a, n in ds.counts().items() if n <= args.train_per_class}
     if short:
         raise DatasetError(f"{args.data}: actions {short} have no sequence left for testing with "
@@ -170,6 +187,13 @@ def _run_flex(args: argparse.Namespace) -> int:
     c.meta["data"] = str(args.data)
     c.meta["preset"] = args.preset
     paths = write_comparison(c, args.out, title=args.title or f"flexstate's method beside the paper's on {args.data}")
+    print(f"{args.repeats} splits, {args.train_per_class} training sequences of each action in each")
     print(comparison_table(c))
+    n_train = args.train_per_class * len(ds.actions)
+    if args.train_per_class < need:
+        print(f"\nflex makes no early decisions here: each split trains on {n_train} episodes, and a rule needs "
+              f"{need_total} ({need} of each action) to show precision {fcfg.target_precision:.2f} "
+              f"out of fold; its early rows are of the final decision only (--train-per-class {need} or more, "
+              "or a lower --target-precision)")
     print(f"\nwrote {', '.join(str(p) for p in paths.values())}")
     return 0
