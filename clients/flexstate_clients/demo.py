@@ -129,14 +129,18 @@ def _nothing_processed(status: dict[str, Any], model: Path) -> str:
 
 def summary_table(report: dict[str, Any]) -> str:
     """Every sequence's decision against its label, then accuracy, rate and latency."""
+    def verdict(action: str | None, label: str | None) -> str:
+        return "-" if action is None or label is None else ("yes" if action == label else "NO")
+
     rows = []
     for s in report["sequences"]:
-        right = "-" if s["correct"] is None else ("yes" if s["correct"] else "NO")
-        early = s["decision"] if s["decision_kind"] == "early" else "-"
-        rows.append([s["name"], s["label"], early, s["decision_frame"] if early != "-" else None,
-                     s["frames"], s["final_decision"], right])
-    lines = [format_table(["sequence", "label", "early decision", "at frame", "of", "final",
-                           "right"], rows), ""]
+        # One "right" for each decision: an early failure and a final success are not one answer.
+        early = s["decision"] if s["decision_kind"] == "early" else None
+        rows.append([s["name"], s["label"], early or "-", s["decision_frame"] if early else None,
+                     s["frames"], verdict(early, s["label"]), s["final_decision"],
+                     verdict(s["final_decision"], s["label"])])
+    lines = [format_table(["sequence", "label", "early decision", "at frame", "of", "right",
+                           "final", "right"], rows), ""]
     labelled = [s for s in report["sequences"] if s["label"] is not None]
     if labelled:
         right = sum(1 for s in labelled if s["correct"])
