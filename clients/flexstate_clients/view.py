@@ -717,19 +717,43 @@ def host_allowed(header: str | None, names: set[str]) -> bool:
 
 
 class _BoundedServer(ThreadingHTTPServer):
-    """A thread per connection, at most ``max_connections`` of them: one more is answered 503
-    and closed on the accepting thread (1100 idle connections had made 1015 threads and left
-    the page unreachable)."""
+    """A thread per connection, at most ``max_connections`` of them (1100 idle connections had
+    made 1015 threads and left the page unreachable). When all are taken, a new connection
+    closes the one that has been waiting longest for a request (an idle one: never a page's
+    event stream or a request being answered) and takes its place; with none idle it is
+    answered 503 and closed on the accepting thread."""
 
     daemon_threads = True
     request_queue_size = 128   # listen backlog: a burst of connects is not dropped to a 1 s SYN retry
 
     def __init__(self, address: tuple[str, int], handler: Any, max_connections: int) -> None:
         self.slots = threading.BoundedSemaphore(max_connections)
+        self.idle: dict[Any, float] = {}     # connections waiting for their next request line
+        self.idle_lock = threading.Lock()
         super().__init__(address, handler)
 
+    def waiting(self, request: Any, idle: bool) -> None:
+        with self.idle_lock:
+            if idle:
+                self.idle[request] = time.monotonic()
+            else:
+                self.idle.pop(request, None)
+
+    def _evict_idle(self) -> bool:
+        """Close the longest-idle connection (its thread's read ends, its slot comes back)."""
+        with self.idle_lock:
+            if not self.idle:
+                return False
+            oldest = min(self.idle, key=self.idle.__getitem__)
+            del self.idle[oldest]
+        try:
+            oldest.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        return True
+
     def process_request(self, request: Any, client_address: Any) -> None:
-        if not self.slots.acquire(blocking=False):
+        if not self.slots.acquire(blocking=False) and not (self._evict_idle() and self.slots.acquire(timeout=1.0)):
             body = b"flexstate view: too many connections, try again\n"
             try:
                 request.setblocking(False)
@@ -750,6 +774,7 @@ class _BoundedServer(ThreadingHTTPServer):
         try:
             super().process_request_thread(request, client_address)
         finally:
+            self.waiting(request, False)
             self.slots.release()
 
 
@@ -774,6 +799,15 @@ def make_server(state: LiveState, host: str, port: int, *, stopping: threading.E
 
         def log_message(self, format: str, *args: Any) -> None:   # noqa: A002 - the stdlib's name
             pass   # one line per request would drown the terminal; errors show on the page
+
+        def handle_one_request(self) -> None:
+            # Idle (evictable) from now until its request line has come.
+            self.server.waiting(self.connection, True)   # type: ignore[attr-defined]
+            super().handle_one_request()
+
+        def parse_request(self) -> bool:
+            self.server.waiting(self.connection, False)  # type: ignore[attr-defined]
+            return super().parse_request()
 
         def _send(self, code: int, body: bytes, ctype: str) -> None:
             self.send_response(code)

@@ -189,27 +189,25 @@ def test_max_cams_is_a_flag_and_checked(capsys: pytest.CaptureFixture[str]) -> N
 
 
 # -- connections --------------------------------------------------------------------------
-def test_idle_connections_are_bounded_and_time_out_and_the_page_is_served(served) -> None:
+def test_idle_connections_are_bounded_and_the_page_is_served_through_them(served) -> None:
     st = view.LiveState("p")
-    port = served(st, max_connections=8, max_streams=2, idle_timeout_s=0.5)
+    port = served(st, max_connections=8, max_streams=2, idle_timeout_s=30.0)
     threads_before = threading.active_count()
     idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(150)]
     try:
-        time.sleep(0.2)
+        time.sleep(0.3)
         assert threading.active_count() <= threads_before + 8     # a thread per admitted connection only
-        # Beyond the bound a connection gets a 503 at once (not a thread, not a hang) ...
-        code, body = get(port, "/")
-        assert code in (200, 503)
-        # ... and once the idle ones time out the page is served again.
-        t_end, code = time.monotonic() + 5, 0
-        while code != 200 and time.monotonic() < t_end:
+        # The page is served at once: a new request takes the place of the longest-idle
+        # connection (not a 503 until the idle ones time out, 30 s here).
+        for _ in range(5):
+            t0 = time.monotonic()
             code, body = get(port, "/")
-            time.sleep(0.05)
-        assert code == 200 and b"view.js" in body
+            assert code == 200 and b"view.js" in body and time.monotonic() - t0 < 2.0
+        assert threading.active_count() <= threads_before + 8
     finally:
         for s in idle:
             s.close()
-    # Pages (event streams) are bounded on their own.
+    # Pages (event streams) are bounded on their own, and never closed to make room.
     streams = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(2)]
     try:
         for s in streams:
@@ -217,6 +215,21 @@ def test_idle_connections_are_bounded_and_time_out_and_the_page_is_served(served
             assert b"200 OK" in s.recv(4096)
         code, body = get(port, "/events")
         assert code == 503 and b"too many pages" in body
+        get(port, "/")                   # a request when no connection is idle ...
+        for s in streams:                # ... closes no page's stream
+            s.settimeout(0.3)
+            try:
+                assert s.recv(65536) != b""
+            except TimeoutError:
+                pass
     finally:
         for s in streams:
             s.close()
+
+
+def test_an_idle_connection_times_out(served) -> None:
+    port = served(view.LiveState("p"), idle_timeout_s=0.3)
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        t0 = time.monotonic()
+        assert s.recv(100) == b""          # closed by the server, having sent nothing
+        assert 0.2 < time.monotonic() - t0 < 3.0
