@@ -1,5 +1,5 @@
 """``flexstate train --preset static`` serves the fold-event reader where it wins out of fold,
-and only there; ``info`` and ``classify`` say what it is and what it answers (real videos,
+and only there (or the folded shape where that wins); ``info`` and ``classify`` say what it is and what it answers (real videos,
 the CLI as a process)."""
 
 from __future__ import annotations
@@ -67,5 +67,33 @@ def test_train_does_not_serve_it_where_it_does_not_win(folds, tmp_path):
         dst.parent.mkdir(parents=True, exist_ok=True)
         dst.symlink_to(src)
     proc = flexstate("train", data, "-o", tmp_path / "m.flexmodel", "--preset", "static")
-    assert "fold events: leave-one-out balanced accuracy" in proc.stdout and "not served" in proc.stdout
+    assert "still-scene readers: leave-one-out balanced accuracy events" in proc.stdout
+    assert "not served" in proc.stdout
     assert load_model(tmp_path / "m.flexmodel").method != "events"
+
+
+def test_with_no_arm_in_view_train_serves_the_folded_shape(tmp_path):
+    """Shirts that fold by themselves (no arm crosses the border): the fold events read
+    nothing, the folded shape wins out of fold and is served; info names it and classify
+    answers new shirts at the end with its stated precision."""
+    from synth import SHIRT_ACTIONS, make_shirt_folds
+
+    rng = np.random.default_rng(21)
+    for split, n in (("train", 5), ("test", 2)):
+        for a in SHIRT_ACTIONS:
+            for i in range(n):
+                frames = make_shirt_folds(a, rng, angle=float(rng.uniform(-20, 20)))
+                write_video(tmp_path / split / a / f"{a}_{i}.avi", frames, 30.0)
+    model_path = tmp_path / "s.flexmodel"
+    proc = flexstate("train", tmp_path / "train", "-o", model_path, "--preset", "static")
+    assert "serving the folded-shape reader" in proc.stdout, proc.stdout
+    model = load_model(model_path)
+    assert model.method == "events" and model.reader == "shape"
+    est = model.meta["estimates"]
+    assert est["candidates"]["shape"] > est["candidates"]["events"]
+    assert "the folded shape" in flexstate("info", model_path).stdout
+    rows = [json.loads(line) for line in
+            flexstate("classify", model_path, tmp_path / "test", "--json").stdout.splitlines()]
+    assert len(rows) == 4 and all(r["decision_frame"] is None for r in rows)
+    assert sum(r["action"] == r["path"].split("/")[-2] for r in rows) >= 3
+    assert all(r["probability"] == pytest.approx(est["precision_per_action"][r["action"]], abs=1e-4) for r in rows)

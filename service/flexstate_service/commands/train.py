@@ -170,7 +170,7 @@ def _train_flex(args: argparse.Namespace, ds):
         else:
             model = paper
             summary["backoff"] = model.meta["backoff"]
-            lines = [line for line in lines if line.startswith("fold events:")] + [
+            lines = [line for line in lines if line.startswith("still-scene readers:")] + [
                      f"back-off: {model.meta['backoff']}",
                      f"  (paper M={model.config.features.n_keypoints} K={model.config.n_shapemes} "
                      f"R={model.config.n_states} Q={model.config.n_components}; --no-backoff keeps the "
