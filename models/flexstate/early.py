@@ -356,10 +356,12 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     flex_rule = (f"calibrated belief >= a threshold chosen per split by cross-validation for precision "
                  f"{flex_config.target_precision:.2f} (chosen: "
                  f"{_describe_thresholds(thr)}), held {flex_config.k} frames")
-    n_events = sum(bool(e.get("events")) for e in estimates)
-    if n_events:
-        flex_rule += (f"; the fold-event reader (final decisions only) on {n_events} of {repeats} splits "
-                      f"(its leave-one-out balanced accuracy >= {CHOOSE_AT})")
+    names = {"events": "the fold-event reader", "shape": "the folded-shape reader"}
+    for kind, name in names.items():
+        n_kind = sum(e.get("still_reader") == kind for e in estimates)
+        if n_kind:
+            flex_rule += (f"; {name} (final decisions only) on {n_kind} of {repeats} splits "
+                          f"(its leave-one-out balanced accuracy >= {CHOOSE_AT}, the better of the two)")
     n_back = sum(bool(e.get("backoff")) for e in estimates)
     if n_back:
         flex_rule += (f"; backed off to the paper's HMM, final decisions only, on {n_back} of {repeats} splits "
