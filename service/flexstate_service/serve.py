@@ -140,6 +140,28 @@ def _drop(args: argparse.Namespace, field: str) -> str:
     return f"drop --{field.replace('_', '-')}"
 
 
+def _config_as_typed(args: argparse.Namespace, load_config) -> ServiceConfig:
+    """The config from the file and the flags; a value it refuses is named where the user set
+    it: its flag (``--stride 0``, ``--ring 0``) or the file's key (``serve.toml: stride = 0``),
+    not the field behind it (``stride=0``, ``ring_capacity=0``)."""
+    from flexstate.errors import ConfigError
+
+    flags = _flag_values(args)
+    try:
+        return load_config(args.config, **flags)
+    except ConfigError as exc:
+        field, sep, rest = str(exc).partition("=")
+        value, _, why = rest.partition(": ")
+        if not sep or not why or field not in flags:
+            raise
+        if flags[field] is not None:      # a flag: its spelling (--ring sets ring_capacity)
+            opt = {"ring_capacity": "--ring"}.get(field, f"--{field.replace('_', '-')}")
+            raise ConfigError(f"{opt} {value}: {why}") from None
+        if args.config:
+            raise ConfigError(f"{args.config}: {field} = {value}: {why}") from None
+        raise
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -149,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     from flexstate_service.daemon import Daemon, install_signal_handlers
     from flexstate_service.logs import setup_logging
 
-    cfg = _with_zenoh_flags(load_config(args.config, **_flag_values(args)), args)
+    cfg = _with_zenoh_flags(_config_as_typed(args, load_config), args)
     setup_logging(cfg.log_level, cfg.log_format)
     spec = cfg.source_spec
     if spec.kind == "file" and not Path(str(spec.target)).exists():
@@ -191,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         if not out.parent.is_dir():
             from flexstate.errors import ConfigError
 
-            raise ConfigError(f"--learn-to {cfg.learn_to}: folder {out.parent} does not exist")
+            raise ConfigError(f"{_named(args, 'learn_to', cfg.learn_to)}: folder {out.parent} does not exist")
     conf = zenoh_session_config(cfg, args)
     from flexstate_service.security import CertificateWatch, check_role_config
 

@@ -34,7 +34,7 @@ def test_a_bad_seed_flag_is_one_line_at_start(tiny_model_path: Path) -> None:
     # Before: accepted, and the daemon died with a ValueError at the first episode.
     rc, lines = _serve(tiny_model_path, "--seed", "-1")
     assert rc == 2
-    assert "seed=-1" in _one_error_line(lines)
+    assert "--seed -1: " in _one_error_line(lines)     # the flag as typed
 
 
 def test_a_bad_value_in_the_config_file_is_one_line_at_start(tiny_model_path: Path, tmp_path: Path) -> None:
@@ -43,7 +43,7 @@ def test_a_bad_value_in_the_config_file_is_one_line_at_start(tiny_model_path: Pa
     rc, lines = _serve(tiny_model_path, "--config", str(toml))
     assert rc == 2
     line = _one_error_line(lines)
-    assert "seed='x'" in line
+    assert f"{toml}: seed = 'x': " in line              # the file's key, not a flag
 
 
 def test_an_events_model_refuses_a_stride_at_start() -> None:

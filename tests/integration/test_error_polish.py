@@ -71,3 +71,20 @@ def test_the_serving_line_names_the_endpoint_and_a_missing_camera_leaks_no_openc
     assert len(serving) == 1 and f"listen={endpoint}" in serving[0], text
     assert "cannot open camera 97" in text
     assert "WARN" not in text and "VIDEOIO" not in text, text       # OpenCV's own lines
+
+
+@pytest.mark.parametrize(("flags", "said"), [
+    (["--stride", "0"], "--stride 0: must be >= 1"),
+    (["--ring", "0"], "--ring 0: must be in 1..65536"),
+])
+def test_serve_names_a_bad_flag_as_typed(capsys, flags, said) -> None:
+    assert main(["serve", *flags]) == 2
+    assert capsys.readouterr().err.strip() == f"flexstate serve: error: {said}"   # before: stride=0, ring_capacity=0
+
+
+def test_serve_names_a_bad_file_value_by_the_files_key(capsys, tmp_path: Path) -> None:
+    toml = tmp_path / "serve.toml"
+    toml.write_text(f'learn_to = "{tmp_path / "absent" / "m.flexmodel"}"\n')
+    assert main(["serve", "--config", str(toml)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"flexstate serve: error: {toml}: learn_to = ") and "--learn-to" not in err   # before: a flag
