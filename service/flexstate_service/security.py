@@ -85,7 +85,9 @@ def role_rights(prefix: str) -> dict[str, dict[str, list[str]]]:
         "daemon": {"subscribe": _keys(prefix, "frames", "episode", "outcome"),
                    "publish": _keys(prefix, "belief", "decision", "preview") + adv,
                    "answer": _keys(prefix, "status", "belief", "decision") + adv,
-                   "token": alive + adv},
+                   "token": alive + adv,
+                   # At start it asks whether another daemon serves its camera already.
+                   "watch": alive},
         "camera": camera,
         "controller": controller,
         # The live view's tally counts told outcomes and names sequences: it reads the

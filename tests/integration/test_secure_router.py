@@ -287,3 +287,14 @@ def test_the_wrong_roles_config_and_an_unresolvable_listen_name_are_said(deploym
     err = r.stderr.strip().splitlines()[-1]
     assert "the name router.invalid of the listen endpoint" in err and "does not resolve" in err, err
     assert "port taken" not in err and f"-l tls/0.0.0.0:{port}" in err
+
+
+def test_a_second_daemon_on_a_served_camera_is_refused_through_the_router(deployment: Deployment,
+                                                                           tiny_model_path: Path) -> None:
+    # The daemon role may see the alive tokens: a second daemon on the camera served refuses.
+    d = deployment
+    r = flexstate_cli("serve", "--model", str(tiny_model_path), "--zenoh-config", str(d.dir / "daemon.json5"),
+                      "--prefix", "fsecure", "--cam", d.keys.cam, "--preview-hz", "0")
+    assert r.returncode == 2, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1 and f"fsecure/{d.keys.cam}: another daemon already serves it" in errors[0]
