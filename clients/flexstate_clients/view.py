@@ -116,6 +116,18 @@ def _finite(x: float | None, nd: int = 4) -> float | None:
     return None if x is None or x != x or x in (float("inf"), float("-inf")) else round(float(x), nd)
 
 
+def _field(m: Any, name: str) -> Any:
+    return m.get(name) if isinstance(m, dict) else None
+
+
+def _str(x: Any) -> str | None:
+    return x if isinstance(x, str) else None
+
+
+def _int(x: Any) -> int | None:
+    return x if isinstance(x, int) and not isinstance(x, bool) else None
+
+
 def _reasons(x: Any) -> dict[str, int]:
     """``counters.bad_reasons`` as the page shows it: {reason: count}, integers only, a few."""
     if not isinstance(x, dict):
@@ -484,14 +496,15 @@ class LiveState:
                         "bad_reasons": _reasons(k.get("bad_reasons")),
                         "rates": rates, "p50_ms": _finite(_percentile(lat, 50), 2),
                         "p99_ms": _finite(_percentile(lat, 99), 2), "latency_n": len(lat),
-                        "source": (st.get("source") or {}).get("state"),
-                        "episode": None if not isinstance(episode, dict) else episode.get("id"),
-                        "label": None if not isinstance(episode, dict) else episode.get("label"),
-                        "stride": (st.get("config") or {}).get("stride"),
-                        "method": (st.get("config") or {}).get("method"),
+                        # Fields the status check does not type: strings and integers only here.
+                        "source": _str(_field(st.get("source"), "state")),
+                        "episode": _str(_field(episode, "id")),
+                        "label": _str(_field(episode, "label")),
+                        "stride": _int(_field(st.get("config"), "stride")),
+                        "method": _str(_field(st.get("config"), "method")),
                         "t": now}
             if isinstance(episode, dict) and isinstance(episode.get("id"), str):
-                if c.learn(episode["id"], lambda f: f.set_label(episode.get("label"), "status")):
+                if c.learn(episode["id"], lambda f: f.set_label(_str(episode.get("label")), "status")):
                     self._relabel(c, episode["id"])
             c.status_rev += 1
             self._changed()

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import zenoh
 from daemon_helpers import peer_config
-from test_view_web import belief, decision, parse_sse
+from test_view_web import belief, decision, parse_sse, status
 
 from flexstate_clients import view, wire
 from flexstate_clients.zenoh_args import free_port
@@ -233,3 +233,17 @@ def test_an_idle_connection_times_out(served) -> None:
         t0 = time.monotonic()
         assert s.recv(100) == b""          # closed by the server, having sent nothing
         assert 0.2 < time.monotonic() - t0 < 3.0
+
+
+def test_status_fields_no_check_types_reach_the_page_as_strings_or_nothing() -> None:
+    st = view.LiveState("p")
+    odd = status(1.0, 3, 2, cam="a") | {"source": {"state": float("nan")}, "config": {"stride": "x", "method": 3},
+                                        "episode": {"id": "e", "label": float("inf")}}
+    odd["counters"]["bad_reasons"] = {"size": float("nan"), "seq": 4}
+    st.on_status(odd)
+    st.on_status(status(1.0, 3, 2, cam="b") | {"source": "not a map", "episode": [1]})
+    out = json.loads(st.to_json(st.snapshot()))
+    a = out["cams"]["a"]["status"]
+    assert (a["source"], a["stride"], a["method"], a["label"], a["episode"]) == (None, None, None, None, "e")
+    assert a["bad_reasons"] == {"seq": 4} and out["unshowable"] == 0
+    assert out["cams"]["b"]["status"]["source"] is None
