@@ -33,3 +33,18 @@ def test_a_frame_shape_unlike_the_models_is_refused_at_start(tiny_model_path: Pa
     rc, lines = _serve(tiny_model_path, "--config", str(toml))
     assert rc == 2 and len(lines) == 1, lines
     assert f"{toml}: frame_shape = '{other}'" in lines[0] and f"remove frame_shape from {toml}" in lines[0]
+
+
+def test_frames_of_another_size_than_the_models_are_counted_rejections_with_the_reason(
+        tiny_model_path: Path, tmp_path: Path) -> None:
+    from synth import ellipse_sequence, write_video
+
+    h, w = ELLIPSE_SHAPE
+    video = write_video(tmp_path / "big.avi", ellipse_sequence("widen", 20, shape=(h + 8, w + 8)))
+    rc, lines = _serve(tiny_model_path, "--source", f"file:{video}", "--pace", "max", "--exit-when-done",
+                       "--preview-hz", "0")
+    assert rc == 0, lines
+    rejected = [line for line in lines if "event=frame_rejected" in line]
+    assert rejected and all('kind=shape' in line and f'expected="[{h}, {w}]"' in line for line in rejected)
+    stopped = next(line for line in lines if "event=stopped" in line)
+    assert " received=20 " in stopped and " bad=20 " in stopped and " processed=0 " in stopped
