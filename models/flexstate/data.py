@@ -70,6 +70,7 @@ class SequenceRef:
     path: Path
     action: str
     name: str
+    scene: str | None = None    # the lab setup it was filmed in, where the data says so
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,12 @@ class Dataset:
 
     def labels(self) -> list[str]:
         return [s.action for s in self.sequences]
+
+    def scenes(self) -> list[str] | None:
+        """Each sequence's scene (``DATA/<scene>/<action>/...`` or a manifest's ``scene``
+        field), or None when the data does not name one for every sequence."""
+        out = [s.scene for s in self.sequences]
+        return None if any(x is None for x in out) else [str(x) for x in out]
 
     def counts(self) -> dict[str, int]:
         return {a: sum(s.action == a for s in self.sequences) for a in self.actions}
@@ -124,7 +131,10 @@ def find_dataset(root: str | os.PathLike, *, min_actions: int = 2) -> Dataset:
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist (expected DATA/<action>/<sequence>)")
     actions, seqs = [], []
-    for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    subs = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if subs and all(_is_scene_folder(s) for s in subs):
+        return _scene_dataset(root, subs, min_actions)
+    for sub in subs:
         found = [SequenceRef(p, sub.name, p.stem)
                  for p in sorted(sub.iterdir()) if not p.name.startswith(".") and is_sequence(p)]
         if not found:
@@ -145,7 +155,42 @@ def find_dataset(root: str | os.PathLike, *, min_actions: int = 2) -> Dataset:
             manifest = json.loads(mpath.read_text())
         except (OSError, ValueError) as exc:
             raise DatasetError(f"{mpath}: unreadable manifest ({exc})") from None
+        seqs = _manifest_scenes(root, seqs, manifest)
     return Dataset(root, tuple(actions), seqs, manifest)
+
+
+def _is_scene_folder(folder: Path) -> bool:
+    """``DATA/<scene>/``: holds no sequence itself, only folders that hold sequences."""
+    inner = [p for p in folder.iterdir() if not p.name.startswith(".")]
+    return (bool(inner) and not any(is_sequence(p) for p in inner)
+            and any(p.is_dir() and any(is_sequence(q) for q in p.iterdir()) for p in inner))
+
+
+def _scene_dataset(root: Path, scenes: list[Path], min_actions: int) -> Dataset:
+    """``DATA/<scene>/<action>/<sequence>``: the actions are the union over the scenes."""
+    seqs = []
+    for scene in scenes:
+        for sub in sorted(p for p in scene.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            seqs.extend(SequenceRef(p, sub.name, p.stem, scene.name)
+                        for p in sorted(sub.iterdir()) if not p.name.startswith(".") and is_sequence(p))
+    actions = tuple(sorted({s.action for s in seqs}))
+    if len(actions) < min_actions:
+        raise DatasetError(f"{root}: scene folders hold only the action(s) {list(actions)}; need at least "
+                           f"{min_actions} (DATA/<scene>/<action>/<sequence>)")
+    return Dataset(root, actions, seqs, None)
+
+
+def _manifest_scenes(root: Path, seqs: list[SequenceRef], manifest: object) -> list[SequenceRef]:
+    """The manifest's ``files: [{file, scene}, ...]`` scene of each sequence it names."""
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, list):
+        return seqs
+    scene = {str(f["file"]): str(f["scene"]) for f in files
+             if isinstance(f, dict) and "file" in f and f.get("scene") is not None}
+    if not scene:
+        return seqs
+    return [SequenceRef(s.path, s.action, s.name, scene.get(s.path.relative_to(root).as_posix()))
+            for s in seqs]
 
 
 def _to_grey(img: np.ndarray, where: str) -> np.ndarray:

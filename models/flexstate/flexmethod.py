@@ -35,12 +35,13 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
-from flexstate.readout import StoppingRule, TimeReadout, velocity_features
+from flexstate.readout import StoppingRule, TimeReadout, clopper_pearson, velocity_features
 from flexstate.scene import N_FEATURES as N_SCENE
 from flexstate.scene import SceneModel, first_frames_features, scene_features
 from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
 
-__all__ = ["FlexMethodModel", "FlexEpisode", "NOVEL_SCENE"]
+__all__ = ["FlexMethodModel", "FlexEpisode", "NOVEL_SCENE", "leave_one_scene_out", "pool_scene_outcomes",
+           "describe_scenes"]
 
 NOVEL_SCENE = "novel_scene"   # why an episode gets no early decision: its scene is unlike every known one
 
@@ -349,8 +350,12 @@ class FlexMethodModel(MethodBase):
     @classmethod
     def fit(cls, sequences: Sequence[np.ndarray], labels: Sequence[str], config: FlexConfig, *,
             actions: Sequence[str] | None = None, meta: dict[str, Any] | None = None,
-            progress: Callable[[int], None] | None = None) -> FlexMethodModel:
-        """Fit on (strided) frame sequences (T_i, H, W) uint8 with one label each."""
+            progress: Callable[[int], None] | None = None,
+            groups: Sequence[str] | None = None) -> FlexMethodModel:
+        """Fit on (strided) frame sequences (T_i, H, W) uint8 with one label each.
+        ``groups``: each sequence's scene (lab setup) where the data names them; the early
+        decisions' precision is then also estimated leaving one scene out
+        (``meta["estimates"]["scenes"]``), else that the estimate holds for one scene."""
         if len(sequences) != len(labels):
             raise ValueError(f"{len(sequences)} sequences but {len(labels)} labels")
         actions = tuple(actions) if actions is not None else tuple(sorted(set(labels)))
@@ -373,7 +378,15 @@ class FlexMethodModel(MethodBase):
             scenes.append(first_frames_features(s))
             if progress:
                 progress(1)
-        return cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta, scenes=np.array(scenes))
+        feats = np.array(scenes)
+        model = cls.fit_from_numbers(numbers, y, config, actions=actions, meta=meta, scenes=feats)
+        if groups is not None and len(set(groups)) > 1:
+            model.meta["estimates"]["scenes"] = leave_one_scene_out(numbers, y, list(groups), feats, config,
+                                                                   actions)
+        else:
+            # One scene (or none named): what was estimated holds for that scene only.
+            model.meta["estimates"]["scenes"] = {"n_scenes": 1, "named": groups is not None}
+        return model
 
     @classmethod
     def fit_from_numbers(cls, numbers: dict[str, list[np.ndarray]], y: np.ndarray, config: FlexConfig,
@@ -451,3 +464,76 @@ class FlexMethodModel(MethodBase):
             raise ValueError(f"array 'scene.pending' has shape {pending.shape}, need (P, {N_SCENE})")
         return cls(config=config, actions=actions, polarity=polarity, readout=readout, rule=rule, meta=meta,
                    scene=scene, scene_pending=pending)
+
+
+def leave_one_scene_out(numbers: dict[str, list[np.ndarray]], y: np.ndarray, groups: Sequence[str],
+                        scenes: np.ndarray, config: FlexConfig, actions: Sequence[str]) -> dict[str, Any]:
+    """The early decisions' precision with each scene (lab setup) left out in turn: fitted on
+    the other scenes' episodes (polarity, read-out, rule and known scenes, as ``train`` fits),
+    then run on the left-out scene's episodes as the reader runs (its scene check included:
+    an episode in a scene unlike the others gets no early decision, which counts as not
+    fired). A scene whose others leave an action with fewer than two episodes is skipped.
+    ``numbers``: per polarity, (T_i, d) numbers with velocities; ``scenes``: (N, N_SCENE)."""
+    g = np.asarray(groups)
+    per = []
+    for name in sorted(set(groups)):
+        test = np.flatnonzero(g == name)
+        train = np.flatnonzero(g != name)
+        counts = np.bincount(y[train], minlength=len(actions))
+        if counts.min() < 2:
+            per.append({"scene": name, "n": len(test), "skipped": "the other scenes hold fewer than two "
+                        f"episodes of {actions[int(np.argmin(counts))]!r}"})
+            continue
+        m = FlexMethodModel.fit_from_numbers({p: [v[i] for i in train] for p, v in numbers.items()}, y[train],
+                                             config, actions=actions, scenes=scenes[train])
+        fired = right = novel = 0
+        for i in test:
+            x = numbers[m.polarity][i]
+            d0 = x.shape[1] // (1 + len(config.lags))     # the numbers; the reader forms the velocities
+            reader = m.new_episode()
+            reader.see_scene(scenes[i])
+            novel += reader.unknown_reason is not None
+            for t in range(len(x)):
+                reader.step(x[t, :d0], t * m.stride)
+                if reader.decision is not None:
+                    break
+            if reader.decision is not None:
+                fired += 1
+                right += reader.decision.action_index == int(y[i])
+        per.append({"scene": name, "n": len(test), "fired": fired, "right": right, "novel_scene": novel})
+    return pool_scene_outcomes(per)
+
+
+def pool_scene_outcomes(per: list[dict[str, Any]]) -> dict[str, Any]:
+    """The left-out scenes' outcomes pooled: precision = right / fired over every scene that
+    was not skipped (with its exact 95 % interval), the share fired, the episodes refused
+    as a novel scene, and the worst scene's precision among those that fired."""
+    done = [p for p in per if "skipped" not in p]
+    n = sum(p["n"] for p in done)
+    fired = sum(p["fired"] for p in done)
+    right = sum(p["right"] for p in done)
+    lo, hi = clopper_pearson(right, fired)
+    worst = [p["right"] / p["fired"] for p in done if p["fired"]]
+    return {"n_scenes": len(per), "left_out": len(done), "n": n, "n_fired": fired, "right": right,
+            "precision": right / fired if fired else None, "precision_low": lo, "precision_high": hi,
+            "fired": fired / n if n else 0.0, "novel_scene": sum(p["novel_scene"] for p in done),
+            "worst_scene_precision": min(worst) if worst else None, "per_scene": per}
+
+
+def describe_scenes(model: FlexMethodModel) -> str:
+    """One line for ``train`` and ``info``: what the precision estimate holds for, across
+    scenes, and the scene check."""
+    est = (model.meta.get("estimates") or {}).get("scenes") or {}
+    known = ("no scene check (a model file of before it)" if model.scene is None else
+             f"{len(model.scene.X_)} known scenes; an episode whose first frame lies beyond "
+             f"{model.scene.threshold_:.2f} of the nearest gets no early decision ({NOVEL_SCENE})")
+    if est.get("n_scenes", 1) <= 1:
+        return ("scenes: the training data is one scene (no DATA/<scene>/<action>/ folders or manifest "
+                f"'scene' field): the estimated precision holds for that scene only; {known}")
+    if not est.get("left_out"):
+        return f"scenes: {est['n_scenes']}, none could be left out (too few episodes per action); {known}"
+    prec = "none fired" if est["precision"] is None else (
+        f"right {est['right']}/{est['n_fired']} ({est['precision']:.2f}, 95% CI {est['precision_low']:.2f}-"
+        f"{est['precision_high']:.2f}; worst scene {est['worst_scene_precision']:.2f})")
+    return (f"scenes: {est['n_scenes']}; leaving one scene out, early decisions {prec}, fired on "
+            f"{est['fired']:.0%}, {est['novel_scene']} of {est['n']} refused as a novel scene; {known}")

@@ -151,6 +151,8 @@ def _print_tail(header: dict, meta: dict, keys: tuple[str, ...] = (
 
 
 def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
+    from flexstate.flexmethod import describe_scenes
+
     cfg, meta = header["config"], header["meta"] or {}
     print(f"{args.model}: flexstate model {model.model_id} (method flex, format v{header['format_version']}, "
           f"sha256 {header['sha256'][:16]}…)")
@@ -168,6 +170,7 @@ def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
               f"estimated precision {est['precision']:.2f} (95% CI {est['precision_low']:.2f}-"
               f"{est['precision_high']:.2f}, {est['right']}/{est['n_fired']}{per_cv(est)}), fires on {est['fired']:.0%}, "
               f"at {est['earliness']:.0%} of a sequence on average")
+    print(f"  {describe_scenes(model)}")
     _print_tail(header, meta)
 
 

@@ -123,7 +123,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _train_flex(args: argparse.Namespace, ds):
     from flexstate.backoff import carries_nothing
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.flexmethod import FlexMethodModel, describe_scenes
     from flexstate_service.commands._common import (
         flex_config_from_args,
         no_rule_reason,
@@ -146,7 +146,7 @@ def _train_flex(args: argparse.Namespace, ds):
 
     with progress_bar(len(frames), "silhouettes") as bar:
         model = FlexMethodModel.fit(frames, ds.labels(), cfg, actions=ds.actions, meta=meta,
-                                    progress=progress)
+                                    progress=progress, groups=ds.scenes())
     est = model.meta["estimates"]
     if est.get("threshold") is None:
         rule = f"early decisions: none ({no_rule_reason(est, cfg.target_precision)}); only the final decision is made"
@@ -155,7 +155,8 @@ def _train_flex(args: argparse.Namespace, ds):
                 f"{model.rule.min_frames}; estimated precision {est['precision']:.2f} "
                 f"(95% CI {est['precision_low']:.2f}-{est['precision_high']:.2f}, {est['right']}/{est['n_fired']} "
                 f"out of fold{per_cv(est)}), fired on {est['fired']:.0%} at {est['earliness']:.0%} of the sequence on average")
-    lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule]
+    lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule,
+             describe_scenes(model)]
     summary = {"estimates": est, "polarity": model.polarity, "backoff": None, "events": None}
     if args.preset == "static" and not args.no_events:
         events, line = _events(args, ds, meta, cfg)
