@@ -187,12 +187,9 @@ def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> li
     root = Path(data)
     if not root.exists():
         raise FlexstateError(f"{root}: no such file or directory")
-    # A folder with action folders is a dataset even if images lie beside them (the dev set's
-    # preview.png made it a one-frame "frame folder").
-    actions_inside = root.is_dir() and any(
-        d.is_dir() and not d.name.startswith(".") and any(is_sequence(q) for q in d.iterdir())
-        for d in root.iterdir())
-    if is_sequence(root) and not actions_inside:
+    # data.is_sequence, the one rule: a folder with sequences inside is a dataset or a folder
+    # of videos even if images lie beside them (the dev set's preview.png).
+    if is_sequence(root):
         return [ReplaySequence(str(root), label, root.stem)]
     if root.is_file():
         raise FlexstateError(f"{root}: not a video (.avi, .mp4, .mkv), a frame folder or a dataset")
