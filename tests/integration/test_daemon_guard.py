@@ -38,7 +38,6 @@ def test_the_throttle_builds_at_most_every_interval_and_answers_at_most_max_hz()
 def test_a_status_flood_is_answered_from_a_snapshot_at_a_bounded_rate(daemon_factory) -> None:
     d = daemon_factory("--status-max-hz", "20", "--status-interval-ms", "500")
     with d.session() as s:
-        time.sleep(1.1)                      # the start-up's queries refilled
         t0 = time.monotonic()
         pending = [s.get(d.keys.status, timeout=0.5) for _ in range(200)]
         replies = [r for h in pending for r in h if r.ok is not None]
@@ -46,33 +45,14 @@ def test_a_status_flood_is_answered_from_a_snapshot_at_a_bounded_rate(daemon_fac
         uptimes = {wire.check_status(r.ok.payload.to_bytes())["uptime_s"] for r in replies}
         assert 1 <= len(replies) <= 20 + 20 * elapsed + 2, (len(replies), elapsed)
         assert len(uptimes) <= 1 + elapsed / 0.5 + 1          # built from a snapshot, not per query
-        time.sleep(1.1)
+        time.sleep(0.6)                      # past the snapshot interval, a token back
         st = d.status(s)
         assert st["status_queries"]["refused"] >= 200 - len(replies) - 2
 
 
-def test_a_second_daemon_on_a_served_camera_refuses_in_one_line(daemon_factory, tmp_path) -> None:
-    first = daemon_factory("--cam", "cam0,cam1")
-    second = start_daemon(tmp_path, first.model_path, "--connect", first.endpoint, cam="cam1",
-                          prefix=first.prefix, wait=False)
-    try:
-        assert second.proc.wait(60) == 2
-    finally:
-        second.stop()
-    lines = [ln for ln in second.log().splitlines() if "error" in ln]
-    assert len(lines) == 1, second.log()
-    assert f"{first.prefix}/cam1: another daemon already serves it" in lines[0]
-    # Another camera under the same prefix is no conflict.
-    third = start_daemon(tmp_path, first.model_path, "--connect", first.endpoint, cam="cam2",
-                         prefix=first.prefix)
-    try:
-        assert third.proc.poll() is None
-    finally:
-        third.stop()
-
-
-def test_each_cameras_log_lines_name_it_and_are_limited_per_camera(daemon_factory) -> None:
+def test_two_cameras_log_apart_and_a_second_daemon_on_one_refuses(daemon_factory, tmp_path) -> None:
     d = daemon_factory("--cam", "cam0,cam1")
+    _second_daemon_refuses(d, tmp_path)
     k0, k1 = Keys(d.prefix, "cam0"), Keys(d.prefix, "cam1")
     h, w = SHAPE
     with zenoh.open(client_conf(d.endpoint)) as s:
@@ -96,6 +76,27 @@ def test_each_cameras_log_lines_name_it_and_are_limited_per_camera(daemon_factor
     rejected0 = [ln for ln in lines if "event=frame_rejected" in ln and "cam=cam0" in ln]
     assert 1 <= len(rejected0) < 50                        # cam0's flood is limited ...
     assert all("cam=" in ln for ln in lines if "event=frame_rejected" in ln or "event=control_rejected" in ln)
+
+
+def _second_daemon_refuses(first, tmp_path) -> None:
+    """A second daemon on a camera served (its alive token up) exits 2 with one line; one on
+    another camera of the prefix serves."""
+    second = start_daemon(tmp_path, first.model_path, "--connect", first.endpoint, cam="cam1",
+                          prefix=first.prefix, wait=False)
+    try:
+        assert second.proc.wait(60) == 2
+    finally:
+        second.stop()
+    lines = [ln for ln in second.log().splitlines() if "error" in ln]
+    assert len(lines) == 1, second.log()
+    assert f"{first.prefix}/cam1: another daemon already serves it" in lines[0]
+    # Another camera under the same prefix is no conflict.
+    third = start_daemon(tmp_path, first.model_path, "--connect", first.endpoint, cam="cam2",
+                         prefix=first.prefix)
+    try:
+        assert third.proc.poll() is None
+    finally:
+        third.stop()
 
 
 def test_the_endpoint_helper_is_free() -> None:
