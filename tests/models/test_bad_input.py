@@ -134,6 +134,7 @@ def test_classify_answers_unknown_for_a_damaged_or_short_video(model, tmp_path, 
     assert rows["damaged.avi"]["action"] == "unknown" and rows["damaged.avi"]["reason"] == "damaged"
     assert rows["short.avi"]["action"] == "unknown" and rows["short.avi"]["reason"] == "too_short"
     assert rows["short.avi"]["posterior"] is None and rows["short.avi"]["decision_action"] is None
+    assert rows["damaged.avi"]["early"] == "unknown" and rows["damaged.avi"]["unknown_reason"] == "damaged"
     assert "8 frames, under 50% of the usual 30" in rows["short.avi"]["detail"]
 
     code, out, err = run(capsys, "classify", model, damaged, short)

@@ -108,7 +108,8 @@ def _print_unknown(args, model, path, bad, stride, width) -> None:
         print(json.dumps({
             "path": str(path), "action": UNKNOWN, "reason": bad.reason, "detail": bad.detail,
             "posterior": None, "probability": None, "decision_frame": None, "decision_action": None,
-            "decision_probability": None, "novel": False, "log_likelihood": None, "processed": 0,
+            "decision_probability": None, "novel": False, "early": UNKNOWN, "unknown_reason": bad.reason,
+            "log_likelihood": None, "processed": 0,
             "stride": stride, "method": model.method, "model_id": model.model_id,
         }), flush=True)
         return
