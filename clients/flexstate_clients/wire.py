@@ -8,6 +8,9 @@ Times are integer nanoseconds since the Unix epoch (``time.time_ns()``); frame n
 the *source's* frames (every camera frame), so they mean the same at any stride. Every map,
 nested ones too, has string keys (msgpack also carries bytes keys, which JSON cannot), and a
 boolean is never an integer or a probability (msgpack has both types; Python's bool is an int).
+Probabilities, latencies and uptimes are finite (NaN and infinities are refused: JSON has
+neither, and the live view must show every camera), times are integers in 0..2**63-1; only a
+log-likelihood may be -inf.
 
 Messages (fields every version-1 message carries):
 
@@ -62,6 +65,10 @@ Additions the daemon makes (version 1, additive; readers ignore fields they do n
   ``expired``, ``refits``, ``written``, ``training_episodes`` and ``online_episodes`` per
   action, ``held_actions``, ``learnt_model_id``, ``learnt_from``, ...); ``model_id`` and
   ``actions`` are those of the model serving now (it changes between episodes as it learns).
+- status also carries ``status_queries``: ``{answered, refused}`` (status is answered from a
+  snapshot rebuilt at most every ``--status-interval-ms``, at most ``--status-max-hz`` times a
+  second; queries beyond get no answer) and ``certificates``: null, or per TLS certificate of
+  the session ``{what, subject, not_after, days_left, expired}``.
 - status also carries ``counters.pending`` (frames taken in, not yet accounted) and
   ``counters.bad_reasons`` ({reason: count}). ``received == processed + decimated + dropped +
   bad + outside_episode + pending`` holds in every status answer; with no frames in flight
