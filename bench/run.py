@@ -497,6 +497,22 @@ def bench_flex(rep: Report, model, quick: bool) -> None:
             vs={"paper filter step + decision rule": res["paper"]}, target="<= 20 us")
     rep.add("flex", "  paper: filter step + decision rule (PaperEpisode.step)", res["paper"], "step")
 
+    # The scene check (flexstate.scene): once an episode, on its first frame's 64x64 reduction
+    # (the tracker's reference), against 48 known scenes: what that first frame pays on top.
+    from flexstate.scene import SceneModel, scene_features
+    from flexstate.silhouette import reduce_frame
+
+    small = reduce_frame(frames[0])
+    known = SceneModel().fit(scene_features(small) + np.random.default_rng(0).normal(0, 0.01, (48, 10)))
+
+    def scene_check():
+        for _ in range(T):
+            known.is_novel(scene_features(small))
+
+    res = compare({"scene": scene_check}, rounds=rounds, items=T)
+    rep.add("flex", "scene check (features + novelty vs 48 scenes), once an episode", res["scene"], "episode",
+            target="<= 50 us")
+
 
 def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
     n_seq, n_proc = (2, 48) if quick else (6, 128)

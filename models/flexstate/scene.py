@@ -42,7 +42,6 @@ N_FEATURES = len(FEATURES)
 TOLERANCE = np.array([0.03, 0.02, 0.03, 0.02, 0.03, 0.03, 0.015, 0.015, 0.01, 0.01])
 MARGIN = 1.5           # the threshold is this times the largest leave-one-out distance ...
 MIN_THRESHOLD = 2.0    # ... and never below two floors in any one number
-_LAPLACE = np.array([[0, 1, 0], [1, -4, 1], [0, 1, 0]], np.float32)
 
 
 def scene_features(small: np.ndarray) -> np.ndarray:
@@ -52,7 +51,9 @@ def scene_features(small: np.ndarray) -> np.ndarray:
     texture (std) and the image's sharpness (mean |Laplacian|); grey values as fractions of 255.
 
     The object at rest is the largest connected part of the smaller of Otsu's two classes (a
-    cloth fills less of the view than the room).
+    cloth fills less of the view than the room; without the connected part, the dev set's
+    darker wall panels joined it and its own scenes spread 4x wider, docs/scene.md). OpenCV
+    reductions with masks throughout (numpy masking cost 30 us of 90).
 
     >>> f = np.full((64, 64), 50, np.uint8); f[20:40, 24:40] = 200
     >>> np.round(scene_features(f)[[2, 3, 4, 5]], 3).tolist()
@@ -60,28 +61,31 @@ def scene_features(small: np.ndarray) -> np.ndarray:
     """
     g = np.ascontiguousarray(small, dtype=np.uint8)
     n = g.shape[0]
-    gf = g.astype(np.float32)
-    mean, std = cv2.meanStdDev(gf)
-    _, bright = cv2.threshold(g, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    if int(bright.sum()) * 2 > bright.size:
-        bright = 1 - bright
-    count, labels, stats, cents = cv2.connectedComponentsWithStats(bright, connectivity=8)
+    mean, std = cv2.meanStdDev(g)
+    _, cls = cv2.threshold(g, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    if cv2.countNonZero(cls) * 2 > cls.size:
+        cls = 1 - cls
+    count, labels = cv2.connectedComponents(cls, connectivity=8, ltype=cv2.CV_16U)
     out = np.zeros(N_FEATURES)
     out[0], out[1] = mean[0, 0] / 255.0, std[0, 0] / 255.0
     out[4:6] = 0.5
     if count > 1:
-        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        obj = labels == k
-        rest = ~obj
-        area = float(obj.mean())
-        ys, xs = np.nonzero(obj)
-        vo, vr = gf[obj], gf[rest]
-        out[2] = (vo.mean() - (vr.mean() if vr.size else vo.mean())) / 255.0
-        out[3] = area
-        out[4], out[5] = cents[k, 0] / n, cents[k, 1] / n
-        out[6], out[7] = xs.std() / n, ys.std() / n
-        out[8] = (vr.std() if vr.size else 0.0) / 255.0
-    out[9] = float(np.abs(cv2.filter2D(gf, -1, _LAPLACE, borderType=cv2.BORDER_REPLICATE)).mean()) / 255.0
+        k = 1 + int(np.argmax(np.bincount(labels.ravel(), minlength=count)[1:]))
+        obj = (labels == k).view(np.uint8)                  # 0/1: moments' fast path
+        mo = cv2.moments(obj)
+        a = mo["m00"]
+        vo = cv2.mean(g, mask=obj)[0]
+        if a < obj.size:
+            rm, rs = cv2.meanStdDev(g, mask=1 - obj)
+        else:
+            rm, rs = np.array([[vo]]), np.zeros((1, 1))
+        out[2] = (vo - rm[0, 0]) / 255.0
+        out[3] = a / obj.size
+        out[4], out[5] = mo["m10"] / a / n, mo["m01"] / a / n
+        out[6], out[7] = np.sqrt(max(mo["mu20"] / a, 0.0)) / n, np.sqrt(max(mo["mu02"] / a, 0.0)) / n
+        out[8] = rs[0, 0] / 255.0
+    lap = cv2.Laplacian(g, cv2.CV_16S, borderType=cv2.BORDER_REPLICATE)
+    out[9] = cv2.mean(cv2.convertScaleAbs(lap))[0] / 255.0
     return out
 
 
