@@ -329,8 +329,8 @@ class LiveState:
     # -- inputs (Zenoh threads) -----------------------------------------------------------
     def on_alive(self, cam: str, alive: bool) -> None:
         with self.cond:
-            if not alive and cam not in self.cams:
-                return     # a token gone of a camera this view forgot: nothing to show
+            if not alive and (cam not in self.cams or not self.cams[cam].shown):
+                return     # a token gone of a camera this view forgot or never showed: nothing to show
             c = self._camera(cam)
             if c is None or c.alive == alive:
                 return

@@ -141,6 +141,8 @@ def test_episode_messages_make_no_camera_and_the_cameras_are_capped() -> None:
         st.on_episode(f"c{i}", {"v": 1, "kind": "start", "episode": "e", "label": "fold_ok"})
         now[0] += 0.001
     assert len(st.cams) <= 4 and st.snapshot()["cams"] == {}
+    st.on_alive(next(iter(st.cams)), False)      # a token gone of a camera never shown: still none
+    assert st.snapshot()["cams"] == {}
     for cam in ("a", "b", "c", "d"):
         st.on_alive(cam, True)
     st.on_belief(belief("e", 1, 0.5, cam="a"))
