@@ -138,11 +138,14 @@ def flex_numbers(sequences: Sequence[np.ndarray], config: FlexConfig,
 
 
 # -- the online readers ---------------------------------------------------------------------
-def _run_flex(model: FlexMethodModel, numbers: np.ndarray, frame_numbers: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, Any, Any]:
+def _run_flex(model: FlexMethodModel, numbers: np.ndarray, frame_numbers: np.ndarray,
+              scene: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, Any, Any]:
     """One sequence through FlexEpisode.step, as the daemon runs it (the per-frame numbers
-    are the tracker's; the episode forms the velocities itself)."""
+    are the tracker's; the episode forms the velocities itself; ``scene``, its first frame's
+    scene features, is checked as the reader checks it)."""
     reader = model.new_episode()
+    if scene is not None:
+        reader.see_scene(scene)
     d = numbers.shape[1] // (1 + len(model.config.lags))   # the numbers, then their velocities
     T = len(numbers)
     trace = np.empty((T, len(model.actions)))
@@ -258,7 +261,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             seed: int = 0, deadline_frame: int | None = None, deadline_fraction: float | None = None,
             thresholds: Sequence[float] = THRESHOLDS, cut_training: bool = False, backoff: bool = True,
             events: np.ndarray | dict[str, np.ndarray] | None = None,
-            progress: Callable[[int], None] | None = None) -> Comparison:
+            progress: Callable[[int], None] | None = None, scenes: np.ndarray | None = None) -> Comparison:
     """Both methods on the same ``repeats`` random splits.
 
     numbers : per polarity, (T_i, (1 + len(lags)) d) silhouette numbers with velocities (``flex_numbers``)
@@ -272,6 +275,9 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         (``flexstate.eventmethod.READERS``; an (N, 4) array: the fold events alone): the static
         preset. Where a split's better reader (``best_reader``) reaches CHOOSE_AT out of fold,
         its test sequences are read by it, final decisions only, as ``flexstate train`` serves it
+    scenes : (N, N_SCENE) each sequence's scene features (``flexstate.scene``): the flex model
+        of a split knows its training scenes and reads a test sequence in a novel one with no
+        early decision, as the served model does (None: no scene check)
     cut_training : cut the flex method's training sequences of each split to the shortest of
         them (a workaround: ``TimeReadout.fit`` fails on sequences of unequal length when one
         is shorter than its time axis, as on the static simulator; test sequences are not cut)
@@ -313,7 +319,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         fcfg = flex_config.replace(seed=flex_config.seed + rep)
         cut = min(len(numbers[next(iter(numbers))][i]) for i in train) if cut_training else None
         flex = FlexMethodModel.fit_from_numbers({p: [s[i][:cut] for i in train] for p, s in numbers.items()},
-                                                y[train], fcfg, actions=actions)
+                                                y[train], fcfg, actions=actions,
+                                                scenes=None if scenes is None else scenes[train])
         # paper, at its preset (R, Q)
         pcfg = paper_config.replace(seed=paper_config.seed + rep)
         paper = fit_from_features([features[i] for i in train], [labels[i] for i in train], pcfg,
@@ -340,7 +347,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
         else:
             for i in test:
                 fn = np.asarray(frame_numbers[i])
-                trace, blocked, dec, fin = _run_flex(flex, numbers[flex.polarity][i], fn)
+                trace, blocked, dec, fin = _run_flex(flex, numbers[flex.polarity][i], fn,
+                                                     None if scenes is None else scenes[i])
                 records["flex"].append(_record(rep, i, y[i], fin.action_index, dec, trace, blocked, fn))
         records["paper"] += _paper_records(paper, rep, test, y, features, actions)
         if progress:

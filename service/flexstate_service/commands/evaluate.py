@@ -137,10 +137,13 @@ def _deadline(value: str | None, preset: str) -> tuple[int | None, float | None]
 
 def _run_flex(args: argparse.Namespace) -> int:
     """flexstate's method beside the paper's (at the preset's R, Q), on the same splits."""
+    import numpy as np
+
     from flexstate.classify import extract_features
     from flexstate.data import find_dataset
     from flexstate.early import compare, comparison_table, flex_numbers, write_comparison
     from flexstate.errors import ConfigError, DatasetError
+    from flexstate.scene import first_frames_features
     from flexstate_service.commands._common import flex_config_from_args, progress_bar
 
     if args.grid:
@@ -169,6 +172,7 @@ def _run_flex(args: argparse.Namespace) -> int:
                            f"--train-per-class {args.train_per_class}")
     with progress_bar(len(frames), "silhouettes") as bar:
         nums = flex_numbers(frames, fcfg, progress=bar.update)
+    scenes = np.array([first_frames_features(f) for f in frames])   # as train: the scene check
     with progress_bar(len(frames), "shape contexts") as bar:
         feats = extract_features(frames, pcfg, frame_numbers=numbers, progress=bar.update)
     del frames
@@ -182,7 +186,7 @@ def _run_flex(args: argparse.Namespace) -> int:
         c = compare(ds.labels(), flex_config=fcfg, paper_config=pcfg, numbers=nums, features=feats,
                     frame_numbers=numbers, repeats=args.repeats, train_per_class=args.train_per_class,
                     seed=pcfg.seed, deadline_frame=deadline_frame, deadline_fraction=deadline_fraction,
-                    cut_training=args.cut_training, backoff=not args.no_backoff, events=events,
+                    cut_training=args.cut_training, backoff=not args.no_backoff, events=events, scenes=scenes,
                     progress=bar.update)
     c.meta["data"] = str(args.data)
     c.meta["preset"] = args.preset
