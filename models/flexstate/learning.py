@@ -343,8 +343,8 @@ def _cv_answers(model: Learnable, evidence: list[EpisodeData], keys: list[str], 
 def gate(current: Learnable, candidate: Learnable, *, tolerance: float = GATE_TOLERANCE,
          folds: int = GATE_FOLDS) -> GateVerdict:
     """Whether ``candidate`` (a refit) may replace ``current`` (the model serving): it passes
-    when its cross-validated accuracy on the evidence is at least ``current``'s minus
-    ``tolerance``.
+    when its cross-validated accuracy on the evidence is not worse than ``current``'s by more
+    than ``tolerance`` (or one episode, whichever is more).
 
     The evidence is what the user trusts, taken from ``candidate.training``: the offline
     episodes (``flexstate train`` fitted on them) and the told outcomes that are not suspect
@@ -353,7 +353,10 @@ def gate(current: Learnable, candidate: Learnable, *, tolerance: float = GATE_TO
     the evidence: an evidence episode a model was fitted on (its ``fitted`` flag) is answered
     by that model's fitting (``cv_fit``) on its own fitted episodes without the fold; one it
     was not fitted on (a told outcome ``current`` never saw) by the model itself. An answer
-    is right when it is the episode's label ("unknown" is not). So a refit fitted on wrong
+    is right when it is the episode's label ("unknown" is not). The candidate passes when it
+    gets no more than max(1, tolerance x n) fewer of the n evidence episodes right than
+    ``current`` (so at least ``current``'s accuracy minus ``tolerance``, and one episode of
+    slack where n is small). So a refit fitted on wrong
     labels loses on the trusted episodes and is refused, while one that learnt another
     setup's honest outcomes keeps its accuracy on the old evidence and gains on the new.
     With no evidence the candidate passes (reason says so).
@@ -384,8 +387,13 @@ def gate(current: Learnable, candidate: Learnable, *, tolerance: float = GATE_TO
     right_cur = sum(a == e.label for a, e in zip(cur, evidence, strict=True))
     right_cand = sum(a == e.label for a, e in zip(cand, evidence, strict=True))
     acc_cur, acc_cand = right_cur / n, right_cand / n
-    passed = acc_cand >= acc_cur - tolerance - 1e-12
+    # One episode of slack at least: with a few dozen episodes one is cross-validation noise,
+    # and an honest refit must not be refused for it.
+    slack = max(1, int(tolerance * n + 1e-9))
+    passed = right_cand >= right_cur - slack
     reason = (f"candidate {right_cand}/{n} right against {right_cur}/{n} "
-              + ("(not worse)" if passed else f"(worse by more than {tolerance:g})"))
+              + ("(not worse)" if right_cand >= right_cur else
+                 f"({right_cur - right_cand} fewer, within {slack})" if passed else
+                 f"(worse by more than {slack} of {n}: {tolerance:g} of the evidence or one episode)"))
     return GateVerdict(passed, round(acc_cur, 4), round(acc_cand, 4), right_cur, right_cand, folds=k,
                        in_sample=in_cur + in_cand, seconds=round(time.monotonic() - t0, 3), reason=reason, **common)
