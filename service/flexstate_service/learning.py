@@ -415,7 +415,12 @@ class Learner:
                 return
             self._maybe_write()
             if self._refit_due():
-                self._refit()
+                try:
+                    self._refit()
+                except Exception as exc:  # noqa: BLE001 - learning goes on with the model serving
+                    with self._lock:
+                        self.counters.refit_failures += 1
+                    event(logging.ERROR, "refit_failed", error=f"{type(exc).__name__}: {exc}")
 
     def _finish(self) -> None:
         """At stop: mark a refit that was running or due as pending, and write."""
