@@ -43,7 +43,7 @@ import numpy as np
 from flexstate.errors import FlexstateError
 
 from . import wire
-from ._session import add_client_arguments, keys_from_args, open_session
+from ._session import add_client_arguments, client_config, keys_from_args, open_session
 
 __all__ = ["HELP", "add_arguments", "run", "Recorder", "read_recording"]
 
@@ -518,12 +518,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_client_arguments(parser)
 
 
+def _check_role(args: argparse.Namespace) -> None:
+    """FlexstateError when the session's certificate is a role the secured router's rules do
+    not let receive frames and episode messages: through the router it would record nothing,
+    in silence."""
+    from flexstate_service.security import role_lacks
+
+    conf = client_config(args)
+    for what in ("frames", "episode"):
+        lack = role_lacks(conf, args.prefix, "subscribe", what)
+        if lack:
+            where = f"--zenoh-config {args.zenoh_config}: " if args.zenoh_config else ""
+            raise FlexstateError(f"{where}{lack}; `flexstate record` has no role of its own in a secured "
+                                 "deployment yet: it records beside the daemon, not through the router")
+
+
 def run(args: argparse.Namespace) -> int:
     if any(v is not None and not (math.isfinite(v) and v > 0)
            for v in (args.episodes, args.duration, args.fps)) or not (
             math.isfinite(args.grace) and args.grace >= 0):
         raise FlexstateError("--episodes, --duration and --fps must be > 0, --grace >= 0")
     keys = keys_from_args(args)
+    _check_role(args)
     root = Path(args.output)
     if root.exists() and not root.is_dir():
         raise FlexstateError(f"{root}: exists and is not a folder")

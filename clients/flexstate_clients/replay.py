@@ -57,6 +57,7 @@ from . import wire
 from ._session import (
     NoAnswerError,
     add_client_arguments,
+    client_config,
     describe_endpoints,
     encoding,
     keys_from_args,
@@ -612,6 +613,22 @@ def _camera_keys(args: argparse.Namespace) -> list[wire.Keys]:
         raise FlexstateError(f"--cams: {exc}") from None
 
 
+def _check_role(args: argparse.Namespace) -> None:
+    """FlexstateError when the session's certificate is a role the secured router's rules do
+    not let do a replay's part (send frames and episodes, read beliefs, decisions and status):
+    through the router it would only find "no daemon listens" after its timeout."""
+    from flexstate_service.security import role_lacks
+
+    conf = client_config(args)
+    needs = [("publish", "frames"), ("publish", "episode"), ("subscribe", "belief"),
+             ("subscribe", "decision"), ("get", "status")] + ([("publish", "outcome")] if args.feedback else [])
+    for use, what in needs:
+        lack = role_lacks(conf, args.prefix, use, what)
+        if lack:
+            where = f"--zenoh-config {args.zenoh_config}: " if args.zenoh_config else ""
+            raise FlexstateError(f"{where}{lack}; `flexstate replay` runs with the deployment's replay.json5")
+
+
 def run(args: argparse.Namespace) -> int:
 
     from flexstate.data import read_frames  # OpenCV comes in here, never at import
@@ -620,6 +637,7 @@ def run(args: argparse.Namespace) -> int:
                          spin_us=args.spin_us, feedback=args.feedback,
                          connect_timeout=args.connect_timeout, where=describe_endpoints(args))
     keys = _camera_keys(args)
+    _check_role(args)
     if args.label is not None:
         try:
             wire.check_label(args.label)
