@@ -61,15 +61,22 @@ def bar(p: float, width: int, style: Style = Style()) -> str:
     return text + "·" * (width - len(text))
 
 
+# Frame numbers, said one way each: a belief's ``frame`` is the source's frame number, equal
+# to its ``seq``, shown as ``seq N``; "frame" means the frame within the episode only (a
+# decision's ``frame - first_frame``), as the view and replay's ``decision_frame`` count it.
+
 def _decision_tag(decision: Any) -> str:
+    """The decision a belief carries: its action and the ``seq`` it was made at (a belief
+    carries no ``first_frame``: the frame within the episode is the decision line's)."""
     if isinstance(decision, dict) and "action" in decision:
-        return f"-> {decision['action']}@{decision.get('frame', '?')}"
+        return f"-> {decision['action']} at seq {decision.get('frame', '?')}"
     return ""
 
 
 def format_belief(msg: dict[str, Any], style: Style = Style(), width: int = 10) -> str:
-    """One line: camera, episode, ``frame N`` (the source's frame number), ``state S`` (the
-    most probable state, ``-`` without evidence), a bar per action, the decision so far."""
+    """One line: camera, episode, ``seq N`` (the source's frame number, the belief's ``seq``
+    and ``frame``), ``state S`` (the most probable state, ``-`` without evidence), a bar per
+    action, the decision so far."""
     actions = list(msg.get("actions") or [])
     posterior = list(msg.get("posterior") or [])
     best = max(range(len(posterior)), key=posterior.__getitem__) if posterior else -1
@@ -78,8 +85,8 @@ def format_belief(msg: dict[str, Any], style: Style = Style(), width: int = 10) 
         cell = f"{name} {bar(p, width, style)} {p:4.2f}"
         parts.append(style.bold(cell) if i == best else cell)
     state = "-" if msg.get("missing") else msg.get("map_state", "?")
-    head = (f"{msg.get('cam', '?')} {msg.get('episode', '?')} frame {msg.get('frame', '?')!s:>6} "
-            f"state {state!s:>3}")
+    seq = msg.get("seq", msg.get("frame", "?"))
+    head = f"{msg.get('cam', '?')} {msg.get('episode', '?')} seq {seq!s:>6} state {state!s:>3}"
     if msg.get("missing"):
         head += style.dim(" (no evidence)")
     tag = _decision_tag(msg.get("decision"))
@@ -97,13 +104,15 @@ def format_decision(msg: dict[str, Any], style: Style = Style()) -> str:
     lat = msg.get("latency_ms")
     lat_s = f", {lat:.2f} ms" if isinstance(lat, int | float) else ""
     frame, first = msg.get("frame"), msg.get("first_frame")
-    # The daemon numbers frames by the source's seq; first_frame says where the episode began.
+    # ``frame`` is the source's frame number (a seq); first_frame says where the episode began.
     if isinstance(frame, int) and isinstance(first, int):
-        where = f"frame {frame - first} (seq {frame})"
+        where = f" at frame {frame - first} of the episode, seq {frame}"
+    elif frame is not None:
+        where = f" at seq {frame}"
     else:
-        where = f"frame {'?' if frame is None else frame}"
+        where = ""      # no frame scored: made at no frame
     text = (f"{kind:<5} decision {msg.get('cam', '?')} {msg.get('episode', '?')}: "
-            f"{action} {prob_s} at {where} "
+            f"{action} {prob_s}{where} "
             f"(after {msg.get('n_processed', '?')} processed{lat_s})")
     line = style.highlight(f" {text} ")
     label = msg.get("label")

@@ -67,7 +67,8 @@ def test_text_view_draws_bars_and_highlights_decisions(daemon: DaemonProc, capsy
         _sub_is_listening(s, daemon)
         subs = col.subscribe(s, daemon.keys)
         daemon.status(s)
-        send_sequence(s, daemon.keys, ellipse_sequence("heighten", 24, seed=502), "ep-text", label="widen")
+        send_sequence(s, daemon.keys, ellipse_sequence("heighten", 24, seed=502), "ep-text", label="widen",
+                      seq0=100)
         t.join(30)
         assert col.wait_final("ep-text") is not None
         for sub in subs:
@@ -76,12 +77,13 @@ def test_text_view_draws_bars_and_highlights_decisions(daemon: DaemonProc, capsy
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
     beliefs = col.beliefs_of("ep-text")
-    belief_lines = [x for x in lines if "ep-text frame " in x]
+    belief_lines = [x for x in lines if "ep-text seq " in x]
     assert len(belief_lines) == len(beliefs) == 12          # 24 frames at stride 2
     # Each line: every action's posterior as a 10-cell bar of eighths and as a number.
     for line, b in zip(belief_lines, beliefs, strict=True):
         plain = _ANSI.sub("", line)
-        assert f"frame {b['frame']:>6}" in plain
+        assert f"seq {b['seq']:>6}" in plain and b["seq"] == b["frame"]
+        assert "frame" not in plain        # the source's frame number is said once, as seq
         for name, p in zip(b["actions"], b["posterior"], strict=True):
             drawn, shown = re.search(rf"{name} (\S+) (\d\.\d\d)", plain).groups()
             assert len(drawn) == 10 and drawn.count("█") == round(p * 80) // 8, (line, p)
@@ -94,6 +96,11 @@ def test_text_view_draws_bars_and_highlights_decisions(daemon: DaemonProc, capsy
     assert "EARLY decision" in decision_lines[0] and "FINAL decision" in decision_lines[1]
     assert all("\033[1;30;43m" in x for x in decision_lines)   # highlighted
     assert all("label widen" in x and "wrong" in x for x in decision_lines)
+    # A decision says its frame within the episode and the seq it was made at, each as such.
+    decisions = [d for d in col.decisions if d["episode"] == "ep-text"]
+    for line, d in zip(decision_lines, sorted(decisions, key=lambda d: d["kind"] != "early"), strict=True):
+        assert d["first_frame"] == 100 and d["frame"] >= 100
+        assert f" at frame {d['frame'] - 100} of the episode, seq {d['frame']} (after" in _ANSI.sub("", line)
     assert f"{len(beliefs)} beliefs, 2 decisions" in captured.err
 
 
@@ -109,7 +116,7 @@ def test_text_view_throttles_beliefs_but_never_decisions(daemon: DaemonProc, cap
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
     assert published == 40
-    assert len([x for x in lines if "ep-fast frame " in x]) < 5     # 40 beliefs in well under 1 s
+    assert len([x for x in lines if "ep-fast seq " in x]) < 5     # 40 beliefs in well under 1 s
     assert len([x for x in lines if "decision" in x]) == 2
     assert "40 beliefs, 2 decisions" in captured.err
 

@@ -26,7 +26,8 @@ def test_belief_line_shows_every_action_and_marks_the_most_probable() -> None:
            "decision": {"action": "fold_fail", "probability": 0.9, "frame": 40}}
     line = format_belief(msg, PLAIN, width=4)
     assert "fold_ok █··· 0.25" in line and "fold_fail ███· 0.75" in line
-    assert "ep1" in line and "42" in line and "-> fold_fail@40" in line
+    assert "ep1" in line and "seq     42" in line and "-> fold_fail at seq 40" in line
+    assert "frame" not in line     # the belief's frame is the source's number, its seq: said once
     coloured = format_belief(msg, Style(color=True), width=4)
     assert "\033[1mfold_fail ███· 0.75\033[0m" in coloured   # the leader in bold
     assert "\033[1mfold_ok" not in coloured
@@ -42,13 +43,13 @@ def test_decision_line_checks_the_label() -> None:
     msg = {"cam": "cam0", "episode": "e", "kind": "early", "action": "fold_ok",
            "probability": 0.93, "frame": 87, "n_processed": 30, "latency_ms": 1.25}
     text = format_decision({**msg, "label": "fold_ok"}, PLAIN)
-    assert "EARLY" in text and "fold_ok p=0.930 at frame 87" in text and "right" in text
+    assert "EARLY" in text and "fold_ok p=0.930 at seq 87 (after" in text and "right" in text
     assert "wrong" in format_decision({**msg, "label": "fold_fail"}, PLAIN)
     assert "label" not in format_decision(msg, PLAIN)
-    # A daemon numbering frames by seq says where the episode began: show both.
-    assert "at frame 7 (seq 87)" in format_decision({**msg, "first_frame": 80}, PLAIN)
+    # With the episode's first frame: the frame within the episode, and the seq it was.
+    assert "at frame 7 of the episode, seq 87 (after" in format_decision({**msg, "first_frame": 80}, PLAIN)
     empty = {**msg, "kind": "final", "action": None, "probability": None, "frame": None}
-    assert "FINAL decision cam0 e: none (no frame scored) p=? at frame ?" in format_decision(empty, PLAIN)
+    assert "FINAL decision cam0 e: none (no frame scored) p=? (after" in format_decision(empty, PLAIN)
 
 
 def test_style_colours_only_terminals() -> None:
@@ -74,5 +75,6 @@ def test_belief_line_labels_its_numbers() -> None:
     # The columns were "f    42 s  3": a reader had to guess what f and s stood for.
     msg = {"cam": "cam0", "episode": "ep1", "frame": 42, "map_state": 3, "missing": False,
            "actions": ["a", "b"], "posterior": [0.5, 0.5]}
-    assert format_belief(msg, PLAIN).startswith("cam0 ep1 frame     42 state   3  ")
+    assert format_belief(msg, PLAIN).startswith("cam0 ep1 seq     42 state   3  ")
+    assert format_belief({**msg, "seq": 42}, PLAIN).startswith("cam0 ep1 seq     42 ")
     assert "state   -" in format_belief({**msg, "missing": True}, PLAIN)

@@ -56,7 +56,7 @@ def test_demo_runs_the_whole_loop_and_cleans_up(tiny_model_path: Path, tmp_path:
     assert used < low or used > high
 
     # Live beliefs (bars per action) and decisions, then one summary row per sequence.
-    assert re.search(r"^cam0 replay-\S+ frame\s+\d+ state .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out
+    assert re.search(r"^cam0 replay-\S+ seq\s+\d+ state .*heighten \S+ [01]\.\d\d \| widen ", out, re.M), out
     assert out.count("EARLY decision") == len(PLAN) and out.count("FINAL decision") == len(PLAN)
     assert out.index("FINAL decision") < out.index("every frame accounted for")
     for i, (action, _) in enumerate(PLAN):
