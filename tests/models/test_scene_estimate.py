@@ -99,3 +99,12 @@ def test_train_and_info_say_what_the_estimate_holds_for(tmp_path):
     out = _flexstate("train", str(tmp_path / "one"), "-o", str(model), "--stride", "1")
     assert "the estimated precision holds for that scene only" in out
     assert "the estimated precision holds for that scene only" in _flexstate("info", str(model))
+    # classify --json of the same motion in a darker room: unknown early, the final answer still
+    dark = (make_motion("up", rng, 24).astype(np.float32) * 0.8).astype(np.uint8)
+    same = make_motion("up", rng, 24)
+    rows = [json.loads(line) for line in _flexstate(
+        "classify", str(model), str(write_video(tmp_path / "dark.avi", dark)),
+        str(write_video(tmp_path / "same.avi", same)), "--json").splitlines()]
+    assert rows[0]["early"] == "unknown" and rows[0]["unknown_reason"] == "novel_scene"
+    assert rows[0]["decision_frame"] is None and rows[0]["action"] in MOTIONS and rows[0]["novel"]
+    assert rows[1]["unknown_reason"] is None and rows[1]["early"] is None
