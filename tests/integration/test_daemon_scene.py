@@ -1,0 +1,67 @@
+"""A new scene through a real daemon: its episodes get no early decision (beliefs and the final
+decision say ``novel_scene``, the final answer still comes); eight honest outcomes told over
+``flexstate replay --feedback`` pass the refit gate and make it a known scene, whose next
+episode decides early again."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+from daemon_helpers import Collector, ellipse_sequence, send_sequence
+
+from flexstate.persist import load_model
+from synth import write_video
+
+N_FRAMES = 40
+
+
+def _setup(frames: np.ndarray) -> np.ndarray:
+    """The same motion filmed in another setup: a grey room, less contrast."""
+    return (frames.astype(np.float32) * 0.7 + 45).astype(np.uint8)
+
+
+def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_factory, tmp_path) -> None:
+    from synthetic import train_tiny_flex_model
+
+    model_path = tmp_path / "tiny-flex.flexmodel"
+    model = train_tiny_flex_model(model_path)
+    out = tmp_path / "learnt.flexmodel"
+    d = daemon_factory("--learn-to", str(out), "--refit-every", "8", model_path=model_path)
+    root = tmp_path / "setup"
+    for i in range(8):
+        action = ("widen", "heighten")[i % 2]
+        (root / action).mkdir(parents=True, exist_ok=True)
+        write_video(root / action / f"s{i}.avi", _setup(ellipse_sequence(action, N_FRAMES, seed=7000 + i)))
+    col = Collector()
+    with d.session() as s:
+        col.subscribe(s, d.keys)
+        report = tmp_path / "report.json"
+        proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
+                               "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
+                               "--connect-timeout", "20", "--settle", "10"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
+        assert json.loads(report.read_text())["learning"]["learnt"] == 8
+        # Before the refit: no early decision in the new setup, the reason on every belief.
+        finals = [x for x in col.decisions if x["kind"] == "final"]
+        assert len(finals) == 8 and all(x["unknown_reason"] == "novel_scene" for x in finals), finals
+        assert all(x["action"] in ("widen", "heighten") for x in finals)
+        assert not [x for x in col.decisions if x["kind"] == "early"]
+        ep = finals[0]["episode"]
+        assert all(b["novel"] and b["unknown_reason"] == "novel_scene" for b in col.beliefs_of(ep))
+        st = d.wait_status(s, lambda st: st["learning"]["refits"] + st["learning"]["refits_refused"] >= 1
+                           and st["learning"]["unwritten"] == 0, timeout=90)
+        assert st["learning"]["refits"] == 1, (st["learning"], d.log()[-3000:])
+        # After it: the setup is known, its next episode decides early.
+        send_sequence(s, d.keys, _setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
+        final = col.wait_final("after", timeout=20)
+        assert final is not None and "unknown_reason" not in final, final
+        early = [x for x in col.decisions if x["kind"] == "early" and x["episode"] == "after"]
+        assert early and early[0]["action"] == "widen", col.decisions[-3:]
+        assert not any(b.get("unknown_reason") for b in col.beliefs_of("after"))
+    assert d.stop() == 0
+    learnt = load_model(out)
+    assert len(learnt.scene.X_) == len(model.scene.X_) + 8 and len(learnt.scene_pending) == 0
