@@ -527,6 +527,9 @@ def describe_scenes(model: FlexMethodModel) -> str:
     known = ("no scene check (a model file of before it)" if model.scene is None else
              f"{len(model.scene.X_)} known scenes; an episode whose first frame lies beyond "
              f"{model.scene.threshold_:.2f} of the nearest gets no early decision ({NOVEL_SCENE})")
+    if not est:
+        return ("scenes: not recorded (a model file of before scenes): its precision was estimated over "
+                f"the episodes it was trained on; {known}")
     if est.get("n_scenes", 1) <= 1:
         return ("scenes: the training data is one scene (no DATA/<scene>/<action>/ folders or manifest "
                 f"'scene' field): the estimated precision holds for that scene only; {known}")
