@@ -4,8 +4,8 @@
 A read-out fitted in one lab reads numbers (where the object is, how large, how it moves, as
 fractions of the image; masks against an absolute grey-level threshold) that another camera
 pose, lens, light or cloth changes: measured, a model trained on one simulator setup and run
-on another fired early on nearly every episode at a stated 0.95-0.98 and was right on a
-third of them, while its per-frame novelty (``flexstate.readout``) saw nothing strange.
+on another (a darker cloth) fired early on 16 of 16 episodes at a stated 0.9 and more and was
+right on 11, while its per-frame novelty (``flexstate.readout``) saw nothing strange.
 
 So the model keeps, for each training episode, ``N_FEATURES`` cheap numbers of the episode's
 first frame (the 64 x 64 reduction the silhouette tracker takes as its reference, before the
@@ -21,7 +21,7 @@ probability at most 1 / (N + 1), the conformal argument, before the margin). Eac
 scaled by the known scenes' spread, never below a floor (``TOLERANCE``): a shift smaller than
 the floor is measurement noise, not another lab.
 
-Pure numpy/OpenCV; one call per episode (``bench/run.py --only scene``).
+Pure numpy/OpenCV; one call per episode, 39 us (``bench/run.py --only flex``).
 """
 
 from __future__ import annotations
