@@ -31,7 +31,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-__all__ = ["FEATURES", "N_FEATURES", "TOLERANCE", "MARGIN", "MIN_THRESHOLD", "scene_features", "SceneModel",
+__all__ = ["FEATURES", "N_FEATURES", "TOLERANCE", "MARGIN", "MIN_THRESHOLD", "MAX_KNOWN", "scene_features", "SceneModel",
            "nearest_distances", "leave_one_out_distances", "first_frames_features"]
 
 FEATURES = ("brightness", "spread", "contrast", "area", "cx", "cy", "sx", "sy", "texture", "sharpness")
@@ -42,6 +42,10 @@ N_FEATURES = len(FEATURES)
 TOLERANCE = np.array([0.03, 0.02, 0.03, 0.02, 0.03, 0.03, 0.015, 0.015, 0.01, 0.01])
 MARGIN = 1.5           # the threshold is this times the largest leave-one-out distance ...
 MIN_THRESHOLD = 2.0    # ... and never below two floors in any one number
+# At most this many known scenes: the first HEAD (the trained ones, as a rule) always stay,
+# then the newest (a daemon that learns for months must not grow its model without bound).
+MAX_KNOWN = 2048
+HEAD = 512
 
 
 def scene_features(small: np.ndarray) -> np.ndarray:
@@ -107,10 +111,17 @@ def nearest_distances(X: np.ndarray, Q: np.ndarray, scale: np.ndarray) -> np.nda
 
 
 def leave_one_out_distances(X: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(N,) each row's standardised distance to its nearest *other* row (inf with one row)."""
-    D = (np.abs(X[:, None, :] - X[None, :, :]) / scale).max(2)
-    np.fill_diagonal(D, np.inf)
-    return D.min(1) if len(X) > 1 else np.full(len(X), np.inf)
+    """(N,) each row's standardised distance to its nearest *other* row (inf with one row).
+    In blocks of rows: memory N x 256 x d, not N x N x d."""
+    out = np.full(len(X), np.inf)
+    if len(X) < 2:
+        return out
+    for lo in range(0, len(X), 256):
+        D = (np.abs(X[lo:lo + 256, None, :] - X[None, :, :]) / scale).max(2)
+        idx = np.arange(lo, min(lo + 256, len(X)))
+        D[idx - lo, idx] = np.inf
+        out[idx] = D.min(1)
+    return out
 
 
 class SceneModel:
@@ -123,7 +134,7 @@ class SceneModel:
     Attributes (after ``fit``)
     --------------------------
     X_ : (N, N_FEATURES) known scenes; scale_ : (N_FEATURES,) max(spread, TOLERANCE);
-    loo_ : (N,) leave-one-out distances; threshold_ : float.
+    loo_ : (N,) leave-one-out distances (not kept in the model file); threshold_ : float.
 
     Example
     -------
@@ -151,9 +162,13 @@ class SceneModel:
         return self
 
     def added(self, rows: Sequence[np.ndarray] | np.ndarray) -> SceneModel:
-        """A new model that also knows ``rows`` (this one is unchanged)."""
+        """A new model that also knows ``rows`` (this one is unchanged); beyond MAX_KNOWN the
+        oldest after the first HEAD are forgotten."""
         R = np.asarray(rows, dtype=np.float64).reshape(-1, N_FEATURES)
-        return SceneModel(margin=self.margin, min_threshold=self.min_threshold).fit(np.concatenate([self.X_, R]))
+        X = np.concatenate([self.X_, R])
+        if len(X) > MAX_KNOWN:
+            X = np.concatenate([X[:HEAD], X[len(X) - (MAX_KNOWN - HEAD):]])
+        return SceneModel(margin=self.margin, min_threshold=self.min_threshold).fit(X)
 
     def distance(self, x: np.ndarray) -> float:
         """The standardised distance of one scene (N_FEATURES,) to its nearest known scene."""
@@ -164,14 +179,21 @@ class SceneModel:
 
     # -- the model file -------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"scene.known": self.X_, "scene.params": np.array([self.margin, self.min_threshold])}
+        """The known scenes, their scale and the threshold as fitted (loading does not refit:
+        a daemon swapping in a refitted model must not spend its frames' time on it)."""
+        return {"scene.known": self.X_, "scene.scale": self.scale_,
+                "scene.params": np.array([self.margin, self.min_threshold, self.threshold_])}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SceneModel | None:
         """The inverse of ``to_arrays``; None for a model file without scene statistics."""
         if "scene.known" not in arrays:
             return None
-        X, p = arrays["scene.known"], arrays.get("scene.params")
-        if X.ndim != 2 or X.shape[1] != N_FEATURES or p is None or p.shape != (2,):
-            raise ValueError(f"scene statistics have shape {X.shape}, need (N, {N_FEATURES}) and two parameters")
-        return cls(margin=float(p[0]), min_threshold=float(p[1])).fit(X)
+        X, scale, p = arrays["scene.known"], arrays.get("scene.scale"), arrays.get("scene.params")
+        if (X.ndim != 2 or X.shape[1] != N_FEATURES or len(X) == 0 or p is None or p.shape != (3,)
+                or scale is None or scale.shape != (N_FEATURES,) or np.any(scale <= 0)):
+            raise ValueError(f"scene statistics have shape {X.shape}, need (N >= 1, {N_FEATURES}), a positive "
+                             f"scale of {N_FEATURES} and three parameters")
+        m = cls(margin=float(p[0]), min_threshold=float(p[1]))
+        m.X_, m.scale_, m.threshold_ = X, scale, float(p[2])
+        return m

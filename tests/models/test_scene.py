@@ -11,6 +11,8 @@ from flexstate.flexmethod import NOVEL_SCENE, FlexMethodModel
 from flexstate.persist import load_model, save_model
 from flexstate.scene import (
     FEATURES,
+    HEAD,
+    MAX_KNOWN,
     N_FEATURES,
     TOLERANCE,
     SceneModel,
@@ -144,3 +146,18 @@ def test_a_model_without_scenes_never_says_novel_scene(flex, tmp_path):
     back = load_model(save_model(flex, tmp_path / "new.flexmodel"))
     np.testing.assert_array_equal(back.scene.X_, flex.scene.X_)
     assert back.model_id == flex.model_id and back.scene.threshold_ == flex.scene.threshold_
+
+
+def test_many_scenes_in_blocks_and_a_bounded_memory():
+    rng = np.random.default_rng(4)
+    X = rng.normal(0, 0.05, (600, N_FEATURES))
+    scale = np.maximum(X.std(0), TOLERANCE)
+    D = (np.abs(X[:, None] - X[None]) / scale).max(2)     # the whole matrix, as a reference
+    np.fill_diagonal(D, np.inf)
+    np.testing.assert_allclose(leave_one_out_distances(X, scale), D.min(1), rtol=1e-12)
+    m = SceneModel().fit(X[:HEAD + 10])
+    told = rng.normal(1.0, 0.05, (MAX_KNOWN, N_FEATURES))
+    grown = m.added(told)                                  # beyond the bound: head and newest stay
+    assert len(grown.X_) == MAX_KNOWN and len(m.X_) == HEAD + 10
+    np.testing.assert_array_equal(grown.X_[:HEAD], X[:HEAD])
+    np.testing.assert_array_equal(grown.X_[HEAD:], told[len(told) - (MAX_KNOWN - HEAD):])
