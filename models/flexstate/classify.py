@@ -254,6 +254,10 @@ class FlexModel(MethodBase):
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
         return model
 
+    def refit_actions(self) -> tuple[str, ...]:
+        """The paper's ``learn`` adds a new action at once (its counts need no minimum)."""
+        return self.actions
+
     def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
         """The final answer and its posterior on a recorded episode's shapeme histograms."""
         reader = PaperEpisode(self)

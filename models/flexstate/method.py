@@ -24,8 +24,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "METHODS",
-           "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step", "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
+__all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "LearningEpisodeReader",
+           "LearningMethod", "METHODS", "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step",
+           "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
 MAX_OVERLAY_SIDE = 64     # an overlay mask is at most this many cells on a side
@@ -120,6 +121,48 @@ class Method(Protocol):
 
     def classify_frames(self, frames: np.ndarray, frame_numbers: np.ndarray | None = None
                         ) -> ClassifyResult: ...
+
+
+@runtime_checkable
+class LearningEpisodeReader(EpisodeReader, Protocol):
+    """An episode reader made with ``record=True``: it keeps what learning needs of it."""
+
+    def learning_data(self) -> dict[str, np.ndarray] | None:
+        """The episode's numbers as the method learns them (``{name: (T, ...)}``), or None
+        when not recording, empty, or too long to keep (``learning.MAX_RECORD_FRAMES``)."""
+
+
+@runtime_checkable
+class LearningMethod(Method, Protocol):
+    """The learning half of the contract: what the daemon's learner, the refit gate and the
+    model file use (every registered method has it; the contract tests check it).
+
+    training : the kept episodes (``learning.TrainingSet``; None for a file written before
+        episodes were kept); learn / refit return new models, this one is never changed.
+    """
+
+    training: Any
+
+    def new_episode(self, seed: int | None = None, record: bool = False) -> EpisodeReader:
+        """With ``record``: a ``LearningEpisodeReader``."""
+
+    def training_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per array of ``learning_data``: its shape after the frame axis."""
+
+    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> LearningMethod:
+        """This model plus one told episode (``suspect``: kept, never counted as evidence)."""
+
+    def refit_actions(self) -> tuple[str, ...]:
+        """The actions a refit would fit now (a new action joins once it has enough episodes)."""
+
+    def refit(self) -> LearningMethod | None:
+        """The model refitted on every kept episode, or None when it cannot be."""
+
+    def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
+        """The final answer (None: unknown) and its probability on a recorded episode."""
+
+    def cv_fit(self, training: Any) -> LearningMethod:
+        """The supervised part fitted on ``training`` alone (the gate's cross-validation)."""
 
 
 class MethodBase:

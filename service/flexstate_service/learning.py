@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from flexstate.learning import GATE_TOLERANCE, episode_counts, episode_key, is_suspect
-from flexstate.method import Method
+from flexstate.method import LearningMethod
 from flexstate_clients.wire import WireError, check_outcome
 from flexstate_service.logs import RateLimitedLog, event
 
@@ -113,10 +113,11 @@ def _refit_child(conn: Any) -> None:
     path, tolerance = conn.recv_bytes().decode().split("\n")
     try:
         current = load_model(path)
-        new = current.refit()  # type: ignore[attr-defined]
+        assert isinstance(current, LearningMethod)
+        new = current.refit()
         out = b""
         if new is not None:
-            verdict = gate(current, new, tolerance=float(tolerance))  # type: ignore[arg-type]
+            verdict = gate(current, new, tolerance=float(tolerance))
             fitted = [bool(e.fitted) for e in new.training.episodes]
             new.training = None
             out = msgpack.packb({"model": model_bytes(new), "verdict": verdict.to_dict(), "fitted": fitted})
@@ -192,7 +193,7 @@ class Versions:
         self._prune("v", self.keep)
         return dst
 
-    def refused(self, model: Method) -> Path:
+    def refused(self, model: LearningMethod) -> Path:
         from flexstate.persist import save_model
 
         self.folder.mkdir(exist_ok=True)
@@ -226,7 +227,7 @@ class Learner:
     ``flexstate.learning.gate``.
     """
 
-    def __init__(self, model: Method, *, learn_to: str | Path | None = None, model_path: str | Path | None = None,
+    def __init__(self, model: LearningMethod, *, learn_to: str | Path | None = None, model_path: str | Path | None = None,
                  refit_every: int = 10, learn_actions: tuple[str, ...] | None = None, keep_per_action: int = 256,
                  hold_episodes: int = 256, hold_bytes: int = 64 << 20, outcome_wait_s: float = 30.0,
                  unknown_grace_s: float = 1.0, max_waiting: int = 4096, write_every: int = 16,
@@ -264,10 +265,10 @@ class Learner:
         self._waiting_unknown: OrderedDict[str, tuple[str, float]] = OrderedDict()
         self._waiting_open: dict[str, tuple[str, float]] = {}
         self._queue: deque[tuple[str, str, dict[str, Any]]] = deque()
-        self._next: Method | None = None                          # for the pipeline's next episode
+        self._next: LearningMethod | None = None                          # for the pipeline's next episode
         self._next_id = model.model_id
-        self._shapes: dict[str, tuple[int, ...]] = model.training_shapes()  # type: ignore[attr-defined]
-        training = getattr(model, "training", None)
+        self._shapes: dict[str, tuple[int, ...]] = model.training_shapes()
+        training = model.training
         self._keys: dict[str, int] = {}
         for e in (training.episodes if training is not None else []):
             self._keys[e.key] = self._keys.get(e.key, 0) + 1
@@ -325,7 +326,7 @@ class Learner:
                 self._record_bytes -= n
                 self.counters.expired += 1
 
-    def take_model(self) -> tuple[Method, str] | None:
+    def take_model(self) -> tuple[LearningMethod, str] | None:
         """The newest learnt model and its model_id (hashed on the learner's thread, not
         here), once; None: keep the one in use."""
         with self._lock:
@@ -446,8 +447,8 @@ class Learner:
                     with self._lock:
                         self._reject("duplicate_content", episode=episode, label=label)
                     continue
-                suspect, answer, prob = is_suspect(self.model, data, label)  # type: ignore[arg-type]
-                model = self.model.learn(data, label, suspect=suspect)  # type: ignore[attr-defined]
+                suspect, answer, prob = is_suspect(self.model, data, label)
+                model = self.model.learn(data, label, suspect=suspect)
                 kept, dropped = model.training.capped(self.keep_per_action)
                 if dropped:
                     model.training = kept
@@ -484,8 +485,7 @@ class Learner:
         if self._since_refit >= self.refit_every:
             return True
         # A new action that just got enough episodes to be fitted joins at once.
-        ready = getattr(self.model, "refit_actions", None)
-        return ready is not None and bool(set(ready()) - set(self.model.actions))
+        return bool(set(self.model.refit_actions()) - set(self.model.actions))
 
     def _refit(self) -> None:
         import shutil
@@ -553,12 +553,12 @@ class Learner:
             return
         self._judged(sent, msgpack.unpackb(result))
 
-    def _judged(self, sent: Method, doc: dict[str, Any]) -> None:
+    def _judged(self, sent: LearningMethod, doc: dict[str, Any]) -> None:
         """Serve a refit the gate passed; keep one it refused aside."""
         from flexstate.persist import model_from_bytes
 
         new = model_from_bytes(doc["model"], "refitted model")
-        new.training = sent.training.with_fitted(doc["fitted"])  # type: ignore[attr-defined]
+        new.training = sent.training.with_fitted(doc["fitted"])
         verdict = doc["verdict"]
         estimates = dict(current=verdict["current"], candidate=verdict["candidate"], n=verdict["n"],
                          n_trusted=verdict["n_trusted"], n_told=verdict["n_told"], n_suspect=verdict["n_suspect"])
@@ -592,7 +592,7 @@ class Learner:
         # The suspect outcomes the refused refit learnt leave the kept set (the file kept
         # aside has them), or every later refit would learn them again; they stay known, so
         # the same content told again is a duplicate.
-        training = sent.training  # type: ignore[attr-defined]
+        training = sent.training
         drop = [e for e in training.episodes if e.online and e.suspect]
         if drop:
             kept.training = type(training)([e for e in training.episodes if not (e.online and e.suspect)])
@@ -616,7 +616,7 @@ class Learner:
             self.model.meta = {k: v for k, v in self.model.meta.items() if k != "refit_pending"}
             self._dirty()
 
-    def _offer(self, model: Method, learnt: int = 0) -> None:
+    def _offer(self, model: LearningMethod, learnt: int = 0) -> None:
         """Offer ``model`` to the pipeline (served from its next episode)."""
         model_id = model.model_id
         with self._lock:
@@ -666,8 +666,8 @@ class Learner:
         with self._lock:
             self.counters.written += 1
 
-    def _set_status_model(self, model: Method) -> None:
-        training = getattr(model, "training", None)
+    def _set_status_model(self, model: LearningMethod) -> None:
+        training = model.training
         counts = episode_counts(model.meta, training)
         st = {"counts": counts, "actions": tuple(model.actions),
               "lineage": (model.meta.get("learnt_from"), len(model.meta.get("lineage") or [])),

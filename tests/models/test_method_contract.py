@@ -19,7 +19,14 @@ from flexstate.config import FlexConfig, preset
 from flexstate.errors import DatasetError
 from flexstate.eventmethod import EventMethodModel
 from flexstate.flexmethod import FlexMethodModel
-from flexstate.method import METHODS, EpisodeReader, Method, run_episode
+from flexstate.method import (
+    METHODS,
+    EpisodeReader,
+    LearningEpisodeReader,
+    LearningMethod,
+    Method,
+    run_episode,
+)
 from flexstate.persist import load_model, read_header, save_model
 from flexstate.readout import TimeReadout
 from flexstate.shapemes import ShapemeCodebook
@@ -115,6 +122,10 @@ def test_is_a_method_with_an_episode_reader(fitted):
     name, model, train, labels, test, _ = fitted
     assert isinstance(model, Method) and model.method == name.split(":")[0]
     assert METHODS[model.method] is type(model)
+    # the learning half: what the daemon's learner, the gate and the model file use
+    assert isinstance(model, LearningMethod)
+    assert isinstance(model.new_episode(record=True), LearningEpisodeReader)
+    assert set(model.refit_actions()) <= set(model.actions) | set(labels)
     assert model.actions == tuple(sorted(set(labels)))
     assert model.frame_shape == train[0].shape[1:] and model.stride == 1 and model.seed == 0
     assert isinstance(model.model_id, str) and len(model.model_id) == 12
