@@ -16,9 +16,11 @@ of episodes seen.
 
 The new-action case (on the dev set): the same start (2 success + 2 failure), then a third
 action first shown on-line, ``reverse`` (a dev-set sequence played backwards: the same cloth
-and camera, another motion), every third episode. Written: ``OUT/results.json``,
-``OUT/learning_curve.png`` and the section "On-line learning" of docs/results.md (replaced
-on every run).
+and camera, another motion), every third episode. The daemon learns a new action only when
+``--learn-actions`` names it (by default an outcome may carry only the model's own actions),
+so this run serves with ``--learn-actions`` set to the model's actions plus ``reverse``.
+Written: ``OUT/results.json``, ``OUT/learning_curve.png`` and the section "On-line learning"
+of docs/results.md (replaced on every run).
 """
 
 from __future__ import annotations
@@ -51,15 +53,21 @@ def order(ds, seed: int) -> list:
     return first + [s for s in seqs if s not in first]
 
 
-def start_daemon(model: Path, tmp: Path, refit_every: int) -> tuple[subprocess.Popen, str, str, Path]:
+def start_daemon(model: Path, tmp: Path, refit_every: int,
+                 learn_actions: list[str] | None = None) -> tuple[subprocess.Popen, str, str, Path]:
+    """``learn_actions``: the labels an outcome may carry (``--learn-actions``); None: the
+    daemon's default, the model's own actions."""
     from flexstate_clients._daemon_proc import DaemonProcess
     from flexstate_clients.zenoh_args import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     prefix = f"lc{uuid.uuid4().hex[:6]}"
     log = tmp / f"daemon-{prefix}.log"
-    proc = DaemonProcess(["--model", str(model), "--learn", "--refit-every", str(refit_every), "--listen", endpoint,
-                          "--prefix", prefix, "--preview-hz", "0"], log).proc
+    args = ["--model", str(model), "--learn", "--refit-every", str(refit_every), "--listen", endpoint,
+            "--prefix", prefix, "--preview-hz", "0"]
+    if learn_actions:
+        args += ["--learn-actions", ",".join(learn_actions)]
+    proc = DaemonProcess(args, log).proc
     return proc, endpoint, prefix, log
 
 
@@ -78,9 +86,11 @@ def wait_status(session, keys, pred, timeout: float) -> dict[str, Any]:
     raise TimeoutError(f"daemon status never matched; last: {st.get('learning')}")
 
 
-def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Path, load) -> list[dict]:
-    """Serve ``model`` with --learn, replay ``episodes`` [(path, label, name)] one by one with
-    feedback; per episode: label, final and first decision, the model that scored it."""
+def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Path, load,
+               learn_actions: list[str] | None = None) -> list[dict]:
+    """Serve ``model`` with --learn (and ``--learn-actions``, if given), replay ``episodes``
+    [(path, label, name)] one by one with feedback; per episode: label, final and first
+    decision, the model that scored it."""
     import zenoh
 
     from flexstate_clients import wire
@@ -88,7 +98,7 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
     from flexstate_clients.replay import ReplayOptions, ReplaySequence, replay
     from flexstate_clients.zenoh_args import zenoh_config
 
-    proc, endpoint, prefix, log = start_daemon(model, tmp, REFIT_EVERY)
+    proc, endpoint, prefix, log = start_daemon(model, tmp, REFIT_EVERY, learn_actions)
     keys = wire.Keys(prefix, "cam0")
     out = []
     try:
@@ -107,6 +117,8 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
                             "fitted_on": sum(before["learning"]["training_episodes"][a]
                                                                              for a in before["actions"]),
                             "refits": st["learning"]["refits"], "last_refit_s": st["learning"]["last_refit_s"],
+                            "refits_refused": st["learning"].get("refits_refused", 0),
+                            "rejected_reasons": st["learning"]["rejected_reasons"],
                             "latency_p99_ms": rep["latency_ms"]["p99"], "dropped": rep["dropped"],
                             "accounted": rep["accounted"]})
                 print(f"  {i + 1:3d} {name:28s} {label:9s} final={seq['final_decision']} "
@@ -184,7 +196,9 @@ def curve(name: str, ds_root: Path, tmp: Path, seed: int, new_action: bool = Fal
     m0_path = tmp / f"{name}-2+2.flexmodel"
     save_model(m0, m0_path)
     print(f"{name}: {len(plan)} episodes, initial model {m0.model_id} on 2 + 2", flush=True)
-    daemon = daemon_run(m0_path, plan[4:], tmp, load)
+    # A new action is learnt only when --learn-actions names it (the default: the model's own).
+    learn_actions = [*m0.actions, "reverse"] if new_action else None
+    daemon = daemon_run(m0_path, plan[4:], tmp, load, learn_actions)
     # The offline models where the daemon's served model changed (a refit swapped in: the
     # episodes before it were all learnt, the runs wait for the learner), and at the start.
     points = [4] + [4 + i for i in range(1, len(daemon)) if daemon[i]["model_id"] != daemon[i - 1]["model_id"]]
@@ -193,6 +207,7 @@ def curve(name: str, ds_root: Path, tmp: Path, seed: int, new_action: bool = Fal
     seen = list(range(4, 4 + len(per)))
     res = {
         "data": str(ds_root), "episodes": len(plan), "order_seed": seed, "refit_every": REFIT_EVERY,
+        "learn_actions": learn_actions,
         "per_episode": per,
         "daemon_blocks": blocks([(n, d["final"] == d["label"]) for n, d in zip(seen, per, strict=True)]),
         "offline_blocks": blocks([(n, bool(d["offline_right"])) for n, d in zip(seen, per, strict=True)]),
@@ -257,8 +272,12 @@ def write_section(results: dict[str, Any], out: Path) -> None:
             lines.append(f"| {s0}-{s0 + n - 1} | {a:.2f} | {b:.2f} | {n} |")
         lines.append("")
         refit_s = r["per_episode"][-1]["refit_seconds_all"] if r["per_episode"] else []
+        refused = r["per_episode"][-1].get("refits_refused", 0) if r["per_episode"] else 0
+        if refused:
+            lines.append(f"Refits the gate refused (never served): {refused}.")
+            lines.append("")
         if refit_s:
-            lines.append(f"Refits in the background: {len(refit_s)}, {min(refit_s):.1f}-{max(refit_s):.1f} s each "
+            lines.append(f"Refits served: {len(refit_s)}, {min(refit_s):.1f}-{max(refit_s):.1f} s each "
                          "(a spawned process at nice 19, the import included); the replay's capture->belief "
                          f"p99 per episode at most {max(d['latency_p99_ms'] or 0 for d in r['per_episode']):.1f} ms, "
                          f"frames dropped {sum(d['dropped'] for d in r['per_episode'])}, every frame accounted: "
@@ -270,10 +289,12 @@ def write_section(results: dict[str, Any], out: Path) -> None:
             lines.append("")
         if "reverse" in r:
             rv = r["reverse"]
-            lines.append("New action `reverse` (first shown on-line): its episodes, in order, decided "
+            lines.append("New action `reverse` (first shown on-line; the daemon serves with `--learn-actions` "
+                         "naming it beside the model's actions): its episodes, in order, decided "
                          + ", ".join(f"{x['final']}" for x in rv)
                          + f" ({sum(x['right'] for x in rv)} of {len(rv)} right; the first two cannot be: flex "
-                         "holds a new action until its second episode, then refits).")
+                         "holds a new action until its second episode, then refits; the refit is served only "
+                         "if the gate passes it).")
             lines.append("")
     lines.append("<!-- learning-curve:end -->")
     doc = ROOT / "docs" / "results.md"
