@@ -1,7 +1,8 @@
 """Many cameras in one daemon: ``flexstate serve --cam cam0,...`` fed at 1000 Hz per camera.
 
-    python bench/multicam.py [--cams 1,2,4] [--strides 3,1] [--seconds 20]
-                             [--threads off|on|both] [--busy-poll off|on|both] [--out FILE]
+    python bench/multicam.py [--cams 1,2,4] [--strides 3,1] [--seconds 20] [--repeat 3]
+                             [--threads auto|on|both] [--busy-poll off|on|both] [--flood HZ]
+                             [--profile DIR] [--out FILE]
 
 Each run starts one daemon serving N cameras (the shipped ``dynamic`` model, 256x256) and N
 ``flexstate replay`` processes, one per camera (``--cam camK``), each sending the same two
@@ -13,9 +14,16 @@ p99, max, as the replay client receives the beliefs). Per run: the daemon's CPU 
 yet) and at the end, and the machine's load average before and after (other jobs share the
 machine: the load says how much).
 
-By default the daemon chooses how its cameras share the pipeline (a thread per camera;
-one thread round-robin over them with ``--busy-poll``); ``--threads on|off|both`` forces
-one way or runs both (``Daemon.thread_per_camera``), to measure one against the other. ``--idle-rss 1,2,4,8`` (default) measures the resident
+Beside the sender, a process of its own subscribes to every camera's beliefs (the
+independent subscriber: its capture -> belief latency is reported beside the sender's).
+``--flood HZ`` adds a process sending 1x1 frames on the last camera's key (0: as fast as it
+goes); the run's totals and worst-camera latencies are then the other cameras'.
+``--profile DIR`` stamps the daemon's hot path (bench/multicam_profile.py: where a frame
+waits) and writes one JSON per run there.
+
+By default the daemon's one pipeline thread serves every camera (arrival order, a share
+each); ``--threads on|both`` runs the old way, a pipeline thread per camera
+(``Daemon.thread_per_camera``), instead or beside it, to measure one against the other. ``--idle-rss 1,2,4,8`` (default) measures the resident
 set of an idle daemon with that many cameras, and with every camera's ring written once
 (what a camera costs once it has run: its ring is preallocated but its pages are only
 touched by frames).
@@ -49,14 +57,17 @@ def _load() -> list[float]:
 
 
 def _daemon_cmd(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
-                thread_per_camera: bool | None, extra: list[str] = ()) -> list[str]:
+                thread_per_camera: bool | None, extra: list[str] = (), profile: Path | None = None) -> list[str]:
     flags = ["serve", "--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams),
              "--stride", str(stride), "--log-level", "warning", *(["--busy-poll"] if busy_poll else []), *extra]
     # The class attribute is the measurement's switch, not a user setting.
     code = ("import sys\nfrom flexstate_service.daemon import Daemon\n"
-            f"Daemon.thread_per_camera = {thread_per_camera!r}\n"
-            "from flexstate_service.cli import main\n"
-            f"sys.exit(main({flags!r}))\n")
+            f"Daemon.thread_per_camera = {thread_per_camera!r}\n")
+    if profile is not None:
+        code += (f"sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})\n"
+                 f"import multicam_profile\nmulticam_profile.install({str(profile)!r})\n")
+    code += ("from flexstate_service.cli import main\n"
+             f"sys.exit(main({flags!r}))\n")
     return [sys.executable, "-c", code]
 
 
@@ -92,19 +103,21 @@ def _stop(proc: subprocess.Popen) -> None:
 
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
             thread_per_camera: bool | None, sender: str = "one", daemon_args: tuple[str, ...] = (),
-            nice: int = 0) -> dict[str, Any]:
+            nice: int = 0, profile_dir: Path | None = None, flood: float | None = None,
+            label: str = "") -> dict[str, Any]:
     from flexstate_clients.zenoh_args import free_port
 
     cams = [f"cam{k}" for k in range(n_cams)]
     endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"mc{uuid.uuid4().hex[:6]}"
-    threads = (not busy_poll if thread_per_camera is None else thread_per_camera) and n_cams > 1
+    threads = bool(thread_per_camera) and n_cams > 1   # the daemon's default: one thread
     tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if threads else ''}"
-           f"{'-replays' if sender != 'one' else ''}")
+           f"{'-replays' if sender != 'one' else ''}{'-flood' if flood is not None else ''}{label}")
+    prof = None if profile_dir is None else profile_dir / f"profile-{tag}.json"
     loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
     load0 = _load()
     with open(tmp / f"daemon-{tag}.log", "wb") as log:
         daemon = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, stride, busy_poll, thread_per_camera,
-                                              list(daemon_args)),
+                                              list(daemon_args), prof),
                                   stdout=log, stderr=subprocess.STDOUT,
                                   preexec_fn=(lambda: os.nice(nice)) if nice else None)
     replays: list[subprocess.Popen] = []
@@ -112,6 +125,19 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         _wait_serving(endpoint, prefix, cams, daemon)
         time.sleep(1.0)
         rss_idle, cpu0 = rss_mb(daemon.pid), cpu_s(daemon.pid)
+        # An independent subscriber: a process of its own that only receives the beliefs.
+        listener = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "_listen", endpoint, prefix,
+                                     ",".join(cams), str(tmp / f"listen-{tag}.json")],
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert listener.stdout is not None and listener.stdout.readline().strip() == "ready"
+        flooder = None
+        if flood is not None:
+            # 1x1 frames on the last camera's key, as fast as one sender goes (flood=0) or at a rate.
+            flooder = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "_flood", endpoint, prefix,
+                                        cams[-1], str(flood), str(seconds + 30)],
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            assert flooder.stdout is not None and flooder.stdout.readline().strip() == "ready"
+            time.sleep(1.0)
         t0 = time.monotonic()
         if sender == "one":
             with open(tmp / f"sender-{tag}.log", "w") as out:
@@ -140,6 +166,14 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         wall = time.monotonic() - t0
         cpu_daemon = cpu_s(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
         replay_cpu = sum(last_cpu.values())
+        flood_sent = None
+        if flooder is not None:
+            flooder.terminate()
+            out_text, _ = flooder.communicate(timeout=20)
+            flood_sent = json.loads(out_text.strip().splitlines()[-1])
+        listener.terminate()
+        listener.wait(20)
+        independent = json.loads((tmp / f"listen-{tag}.json").read_text())
     finally:
         for r in replays:
             _stop(r)
@@ -166,20 +200,26 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     for c in per_cam:
         c["adds_up"] = c["sent"] == (c["processed"] + c["decimated"] + c["dropped"] + c["rejected"]
                                      + c["lost_in_transit"])
+        c["independent_latency_ms"] = independent.get(c["cam"])
+    if flood is not None:
+        per_cam[-1]["flooded"] = True   # its counts include the flood's frames (rejected)
     send_s = max(c["send_s"] for c in per_cam)
-    p99 = max(c["latency_ms"]["p99"] or float("nan") for c in per_cam)
+    judged = [c for c in per_cam if not c.get("flooded")]   # under a flood: the other cameras
+    p99 = max(c["latency_ms"]["p99"] or float("nan") for c in judged)
+    p99_ind = max((c["independent_latency_ms"] or {}).get("p99") or float("nan") for c in judged)
     row = {
         "cams": n_cams, "stride": stride, "busy_poll": busy_poll,
-        "pipeline": "thread per camera" if threads else "one thread, round-robin",
+        "pipeline": "thread per camera" if threads else "one thread, arrival order",
         "pipeline_chosen_by": "daemon" if thread_per_camera is None else "bench",
         "sender": "one process for every camera" if sender == "one" else "flexstate replay per camera",
         "daemon_args": list(daemon_args), "daemon_nice": nice, "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
-        "sent": sum(c["sent"] for c in per_cam), "dropped": sum(c["dropped"] for c in per_cam),
-        "lost_in_transit": sum(c["lost_in_transit"] for c in per_cam),
-        "all_decided": all(c["decided"] == c["episodes"] for c in per_cam),
-        "all_add_up": all(c["adds_up"] for c in per_cam),
-        "p99_ms_worst_cam": p99, "p50_ms_worst_cam": max(c["latency_ms"]["p50"] or float("nan") for c in per_cam),
-        "max_ms_worst_cam": max(c["latency_ms"]["max"] or float("nan") for c in per_cam),
+        "sent": sum(c["sent"] for c in judged), "dropped": sum(c["dropped"] for c in judged),
+        "lost_in_transit": sum(c["lost_in_transit"] for c in judged),
+        "all_decided": all(c["decided"] == c["episodes"] for c in judged),
+        "all_add_up": all(c["adds_up"] for c in judged),
+        "p99_ms_worst_cam": p99, "p50_ms_worst_cam": max(c["latency_ms"]["p50"] or float("nan") for c in judged),
+        "max_ms_worst_cam": max(c["latency_ms"]["max"] or float("nan") for c in judged),
+        "independent_p99_ms_worst_cam": p99_ind, "flood": flood_sent,
         "daemon_cpu_cores": round(cpu_daemon / send_s, 3), "sender_cpu_cores": round(replay_cpu / send_s, 3),
         "daemon_rss_mb_idle": round(rss_idle, 1), "daemon_rss_mb_end": round(rss[-1], 1),
         "daemon_rss_mb_max": round(max(rss), 1), "load_before": load0, "load_after": _load(),
@@ -187,7 +227,7 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     }
     print(f"{tag:28s} sent {row['sent']:7d} dropped {row['dropped']:5d} lost {row['lost_in_transit']:4d} "
           f"decided {'all' if row['all_decided'] else 'NOT all'} p50 {row['p50_ms_worst_cam']:.2f} "
-          f"p99 {p99:.2f} max {row['max_ms_worst_cam']:.1f} ms, daemon {row['daemon_cpu_cores']:.2f} cores, "
+          f"p99 {p99:.2f} (indep {p99_ind:.2f}) max {row['max_ms_worst_cam']:.1f} ms, daemon {row['daemon_cpu_cores']:.2f} cores, "
           f"senders {row['sender_cpu_cores']:.2f}, rss {row['daemon_rss_mb_idle']:.0f}->{row['daemon_rss_mb_end']:.0f}"
           f" MB, load {load0} -> {row['load_after']}", flush=True)
     return row
@@ -241,6 +281,79 @@ def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
         r["mb_per_extra_cam_idle"] = round((r["rss_mb_idle"] - base["rss_mb_idle"]) / extra, 1)
         r["mb_per_extra_cam_after_frames"] = round((r["rss_mb_after_frames"] - base["rss_mb_after_frames"]) / extra, 1)
     return rows
+
+
+# -- an independent subscriber, a flooder -----------------------------------------------------
+def listen(endpoint: str, prefix: str, cams: list[str], out: Path) -> None:
+    """Receive every camera's beliefs in a process of its own (not the sender's) until
+    SIGTERM; write capture -> belief latency per camera (p50, p99, max, n)."""
+    import signal
+    import threading
+
+    import msgpack
+    import numpy as np
+    import zenoh
+
+    from flexstate_clients.wire import Keys
+    from flexstate_clients.zenoh_args import zenoh_config
+
+    lat: dict[str, list[int]] = {c: [] for c in cams}
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+
+    def on_belief(cam: str):
+        arr = lat[cam]
+
+        def cb(sample: Any) -> None:
+            t = time.time_ns()
+            arr.append(t - msgpack.unpackb(sample.payload.to_bytes())["t_capture_ns"])
+        return cb
+
+    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+        subs = [s.declare_subscriber(Keys(prefix, c).belief, on_belief(c)) for c in cams]
+        time.sleep(0.5)
+        print("ready", flush=True)
+        done.wait()
+        for sub in subs:
+            sub.undeclare()
+    res = {}
+    for c in cams:
+        ms = np.asarray(lat[c], float) / 1e6
+        res[c] = None if not len(ms) else {
+            "p50": round(float(np.percentile(ms, 50)), 4), "p99": round(float(np.percentile(ms, 99)), 4),
+            "max": round(float(ms.max()), 4), "n": int(len(ms))}
+    out.write_text(json.dumps(res) + "\n")
+
+
+def flood(endpoint: str, prefix: str, cam: str, rate: float, seconds: float) -> None:
+    """1x1 frames with well-formed metadata on ``cam``'s frame key (congestion control DROP),
+    as fast as this one process goes (rate 0) or ``rate`` a second, until SIGTERM; prints
+    how many it sent and at what rate."""
+    import signal
+
+    import zenoh
+
+    from flexstate_clients import wire
+    from flexstate_clients.wire import Keys
+    from flexstate_clients.zenoh_args import zenoh_config
+
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+        pub = s.declare_publisher(Keys(prefix, cam).frames, congestion_control=zenoh.CongestionControl.DROP)
+        while not pub.matching_status.matching:
+            time.sleep(0.01)
+        print("ready", flush=True)
+        t0 = time.monotonic()
+        n = 0
+        while not stop and (now := time.monotonic()) < t0 + seconds:
+            if rate and n >= (now - t0) * rate:
+                time.sleep(0.0005)
+                continue
+            pub.put(b"\0", attachment=wire.frame_meta(n, time.time_ns(), 1, 1))
+            n += 1
+        dt = time.monotonic() - t0
+    print(json.dumps({"sent": n, "seconds": round(dt, 2), "rate_hz": round(n / dt)}), flush=True)
 
 
 # -- one sender for every camera ---------------------------------------------------------------
@@ -354,8 +467,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--strides", default="3", help="strides to run (default 3, the model's)")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of sending per run (default 20)")
     p.add_argument("--threads", choices=["auto", "off", "on", "both"], default="auto",
-                   help="auto: the daemon's choice (a pipeline thread per camera, round-robin with "
-                        "--busy-poll); on/off force a thread per camera or one round-robin thread")
+                   help="auto/off: the daemon's one pipeline thread for every camera; on: a pipeline "
+                        "thread per camera (the old way); both: one run of each, side by side")
     p.add_argument("--busy-poll", choices=["off", "on", "both"], default="off")
     p.add_argument("--idle-rss", default="1,2,4,8", help="camera counts for the memory rows ('' = none)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "multicam.json")
@@ -364,9 +477,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--daemon-nice", type=int, default=0, metavar="N",
                    help="start the daemon at this nice increment (negative: ahead of the machine's other jobs)")
     p.add_argument("--daemon-args", default="", help="more serve flags, e.g. '--preview-hz 0'")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="stamp the daemon's hot path (bench/multicam_profile.py) and write where frames wait to DIR")
+    p.add_argument("--flood", type=float, default=None, metavar="HZ",
+                   help="also flood the last camera's key with 1x1 frames (0 = as fast as one sender goes)")
+    p.add_argument("--repeat", type=int, default=1, help="runs of each setting, interleaved (default 1)")
     if argv is None and sys.argv[1:2] == ["_send"]:   # the sender subprocess
         a = sys.argv[2:]
         send_all(a[0], a[1], a[2].split(","), Path(a[3]), int(a[4]), float(a[5]), Path(a[6]))
+        return 0
+    if argv is None and sys.argv[1:2] == ["_listen"]:
+        a = sys.argv[2:]
+        listen(a[0], a[1], a[2].split(","), Path(a[3]))
+        return 0
+    if argv is None and sys.argv[1:2] == ["_flood"]:
+        a = sys.argv[2:]
+        flood(a[0], a[1], a[2], float(a[3]), float(a[4]))
         return 0
     args = p.parse_args(argv)
     pick = {"auto": [None], "off": [False], "on": [True], "both": [False, True]}
@@ -376,14 +502,20 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run([sys.executable, "-m", "flexstate_service.cli", "simulate", "dynamic", "-n", "2",
                         "-o", str(data), "--seed", "11"], check=True, stdout=subprocess.DEVNULL)
         runs = []
-        for stride in (int(x) for x in args.strides.split(",")):
-            for n in (int(x) for x in args.cams.split(",")):
-                for busy in pick[args.busy_poll]:
-                    for threads in pick[args.threads]:
-                        if threads and n == 1:
-                            continue   # one camera: one pipeline thread either way
-                        runs.append(run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
-                                            tuple(args.daemon_args.split()), args.daemon_nice))
+        if args.profile is not None:
+            args.profile.mkdir(parents=True, exist_ok=True)
+        for rep in range(args.repeat):
+            for stride in (int(x) for x in args.strides.split(",")):
+                for n in (int(x) for x in args.cams.split(",")):
+                    for busy in pick[args.busy_poll]:
+                        for threads in pick[args.threads]:
+                            if threads and n == 1:
+                                continue   # one camera: one pipeline thread either way
+                            row = run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
+                                          tuple(args.daemon_args.split()), args.daemon_nice, args.profile,
+                                          args.flood, f"-r{rep}" if args.repeat > 1 else "")
+                            row["repeat"] = rep
+                            runs.append(row)
         memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "processor": platform.processor()},

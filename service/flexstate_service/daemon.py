@@ -1,10 +1,11 @@
 """The daemon: one Zenoh session, the source, the cameras' rings and pipelines, the Zenoh I/O.
 
-Threads, not processes. The pipeline (with one camera it runs in the main thread) also
-pulls the Zenoh frames: Zenoh's own thread queues each sample in a bounded channel without
-the GIL, and the pipeline moves them into the ring (validated, counted) between batches, so no thread has to
-take the GIL from the pipeline once a frame. Zenoh's threads run the episode callback and
-the queryables (rare); a file or camera source has one reader thread feeding the ring.
+Threads, not processes. The pipeline (it runs in the main thread) also pulls the Zenoh
+frames and episode messages: Zenoh's own thread queues each sample in a bounded channel
+without the GIL, and the pipeline moves them into the ring and the inbox (validated,
+counted) between batches, so no thread has to take the GIL from the pipeline once a frame.
+Zenoh's threads run only the queryables (rare, throttled); a file or camera source has one
+reader thread feeding the ring.
 Measured on this 2-core machine (256x256 frames, the dynamic preset, M=128, numba): a frame
 costs the pipeline ~0.5-0.7 ms of CPU at 1000 Hz, features ~0.25-0.4 ms of it; BLAS and
 OpenCV run one thread each (``single_thread_pools``). A worker process would need ``spawn``
@@ -14,31 +15,28 @@ docs/performance.md.
 
 Several cameras (``--cam cam0,cam1,...``): one ``ServedCamera`` each (keys, ring, ingest,
 inbox, pipeline, sink, queryables, token, preview), one model, one session, one warm-up.
-How they share the cores, measured with bench/multicam.py (docs/performance.md, "Many
-cameras"; the machine shared with other jobs, load 2-8 on its 2 cores):
-- a pipeline thread per camera (the default): each pulls and scores its own camera, as the
-  single-camera daemon does. The flex model's per-frame work is mostly OpenCV's 256->64
-  reduction and numpy, which release the GIL, so two cameras' frames overlap on the two
-  cores: at the model's stride no drop in 6 of 6 runs with 4 cameras (one thread: 3 of 6
-  dropped) and a lower p50 in 5 of 6 paired runs (1.4-1.7 against 1.6-2.9 ms), for
-  0.02-0.25 core more; the tails were the machine's other jobs' either way.
-- one thread round-robin over the cameras (with ``--busy-poll``): a batch of each camera in
-  turn. Busy polling spins its thread, and a spinning thread per camera took 1.74 cores at 2
-  cameras and dropped 5x the frames of the one spinning round-robin thread; at every frame
-  of 3 cameras (CPU-bound) one thread also dropped fewer than a thread each.
-- not worker processes (not measured): each would load the model and the libraries again
-  (~265 MB resident a process, against ~34 MB for an extra camera here, its ring) and need
-  ``spawn`` and a shared-memory ring per camera, to win back only the Python part of a
-  frame's work from the GIL: the OpenCV and numpy part already runs beside the other
-  threads.
+How they share the cores (docs/multicam.md has the profile and the numbers): one pipeline
+thread serves every camera, in rounds (``_loop``): each camera's queued episode messages and
+frames are pulled (a bounded share of CPU each), then at most one batch of each camera is
+scored, the camera whose oldest waiting frame arrived first going first. No Python runs on
+Zenoh's threads for frames or episode messages (both wait in channels), so nothing waits
+for the GIL there, and no GIL passes between camera threads:
+- not a pipeline thread per camera (the old default; ``thread_per_camera = True`` keeps it
+  for bench/multicam.py): every release of the GIL (a numpy or OpenCV call, a belief put, a
+  sleep) became a hand-over to another camera's thread, and taking it back waited up to a
+  switch interval (5 ms) per thread in line: profiled with 4 cameras (a loaded machine), a
+  belief put's p99 was 17-23 ms against 3.5 ms with one thread, a frame's features 10 ms
+  against 3.2 ms.
+- not worker processes: each would load the model and the libraries again (~265 MB resident
+  a process, against ~34 MB for an extra camera here, its ring) and need ``spawn`` and a
+  shared-memory ring per camera, to win back only the Python part of a frame's work.
 - not one feature batch across cameras: a method's episode reader keeps per-episode state
   (flex: the episode's background masks), so evidence is per episode by the ``Method``
-  interface; batching across episodes would need a new interface for a per-call overhead
-  that is not where the time goes.
+  interface.
 
 Zenoh entities, per camera (``Keys(prefix, cam)``):
 - subscriber ``frames`` (Zenoh source only), a RingChannel pulled by the pipeline -> Ingest.offer_wire
-- subscriber ``episode`` (always) -> ControlInbox.offer_wire
+- subscriber ``episode`` (always), a RingChannel pulled by the pipeline -> ControlInbox.offer_wire
 - publisher ``belief``: congestion control DROP, so a slow subscriber never stalls us
 - publisher ``decision``: a zenoh.ext AdvancedPublisher, reliable, DROP at priority
   INTERACTIVE_HIGH, with a cache of the last ``decision_history`` decisions, sample-miss
@@ -85,7 +83,7 @@ __all__ = ["ZenohSink", "ServedCamera", "Daemon", "zenoh_message", "DEFAULT_FRAM
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
-PULL_BUDGET_S = 0.002  # one pull from the Zenoh channel moves frames for at most this long
+PULL_BUDGET_S = 0.002  # one camera's pull a round moves frames for at most this much of the thread's CPU
 LIVELINESS_CHECK_S = 1.0  # at start: how long the daemons already on the network have to say they serve a camera
 _rl = RateLimitedLog()
 
@@ -171,6 +169,7 @@ class ServedCamera:
         self.sink: ZenohSink | None = None
         self.pipeline: Pipeline | None = None
         self.frames_sub: Any = None
+        self.episode_sub: Any = None      # a channel the pipeline thread pulls (no Python on Zenoh's thread)
         self.entities: list[Any] = []
         self.status_throttle: StatusThrottle | None = None
 
@@ -179,9 +178,9 @@ class Daemon:
     """``flexstate serve``: build everything from a ServiceConfig and a loaded model; ``run``
     it with a ready ``zenoh.Config``. One ``ServedCamera`` per camera id in ``cfg.cams``."""
 
-    # Several cameras: a pipeline thread per camera, or one thread round-robin over them with
-    # --busy-poll (one spinning thread, not one a camera). None = that choice; True/False
-    # force one way (bench/multicam.py measures both; docs/performance.md, "Many cameras").
+    # Several cameras: one pipeline thread serves them all, in the order their frames arrived,
+    # a bounded share each a round (``_loop``). True: the old way, a pipeline thread per
+    # camera, kept only for bench/multicam.py to measure against (docs/multicam.md).
     thread_per_camera: bool | None = None
 
     def __init__(self, cfg: ServiceConfig, model: Method, model_path: str | Path) -> None:
@@ -317,10 +316,15 @@ class Daemon:
                 # Stop intake first, then score what is waiting, then say the final word.
                 n = len(self.cameras)
                 for cam in self.cameras:
+                    self._pull_episodes(cam)
                     if cam.frames_sub is not None:
                         # What Zenoh queued is scored in the drain (a last pull, bounded too).
-                        self._pull_frames(cam, budget_s=DRAIN_S / 5 / n)
+                        self._pull_frames(cam, budget_s=DRAIN_S / 5 / n, clock=time.monotonic)
                         cam.frames_sub.undeclare()
+                    self._pull_episodes(cam)
+                    if cam.episode_sub is not None:
+                        cam.episode_sub.undeclare()
+                        cam.episode_sub = None
                 if self.source is not None:
                     self.stop.set()
                     self.source.join(timeout=0.5)
@@ -402,8 +406,12 @@ class Daemon:
             session.declare_queryable(keys.status, on_status),
             session.declare_queryable(keys.belief, on_belief),
             session.declare_queryable(keys.decision, on_decision),
-            session.declare_subscriber(keys.episode, lambda s: inbox.offer_wire(s.payload.to_bytes())),
         ]
+        # Episode messages, like the frames, wait in a channel for the pipeline thread
+        # (``_pull_episodes``): a callback would run Python on Zenoh's thread, which waits for
+        # the GIL, and every sample behind it on that link waits too (docs/multicam.md).
+        # The channel holds the inbox's capacity; beyond that it drops its oldest.
+        cam.episode_sub = session.declare_subscriber(keys.episode, zenoh.handlers.RingChannel(inbox.capacity))
         learner = self.learner
         if learner is not None:
             # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
@@ -437,34 +445,43 @@ class Daemon:
                                        episode_per_stream=per_source, **kw)
         self.source.start()
 
+    def _pull_episodes(self, cam: ServedCamera) -> None:
+        """Move the episode messages Zenoh has queued for ``cam`` into its inbox (validated,
+        counted, stamped with their arrival there)."""
+        sub = cam.episode_sub
+        if sub is None:
+            return
+        offer = cam.inbox.offer_wire
+        while (sample := sub.try_recv()) is not None:
+            offer(sample.payload.to_bytes())
+
     def _pull_frames(self, cam: ServedCamera, budget_s: float = PULL_BUDGET_S,
-                     stop: threading.Event | None = None) -> None:
+                     stop: threading.Event | None = None, clock: Any = time.thread_time) -> None:
         """Move the frames Zenoh has queued for ``cam`` into its ring (validated and counted
         by Ingest; a full ring drops the newest, counted). The channel holds
         ``ring_capacity`` samples and drops its oldest beyond that; it only fills when this
         thread stalls for that long, and such frames show as holes in the sender's numbering
         (``seq_gaps``).
 
-        One pull moves frames for at most ``budget_s`` and ends when ``stop`` is set: a
-        sender that fills the channel as fast as we empty it must not keep the pipeline (or
-        the other cameras, or SIGTERM) waiting. The samples go to Ingest as Zenoh gave them
+        One pull moves frames for at most ``budget_s`` of ``clock`` (a camera's share of a
+        round: this thread's CPU time, so time the machine's other jobs take from us does
+        not shrink it) and ends when ``stop`` is set: a sender that fills the channel as fast as we empty it must not keep
+        the pipeline (or the other cameras, or SIGTERM) waiting; what it sends beyond its
+        share waits in its own channel, and that channel drops its oldest. The samples go to Ingest as Zenoh gave them
         (ZBytes): it checks their sizes before anything is copied or decoded."""
         frames_sub, offer = cam.frames_sub, cam.ingest.offer_wire
-        t_end = time.monotonic() + budget_s
+        t_end = clock() + budget_s
         n = 0
         while (sample := frames_sub.try_recv()) is not None:
             offer(sample.payload, sample.attachment)
             n += 1
-            if n % 16 == 0 and (time.monotonic() >= t_end or (stop is not None and stop.is_set())):
+            if n % 16 == 0 and (clock() >= t_end or (stop is not None and stop.is_set())):
                 return
 
     def _serve(self) -> None:
         if self.cfg.busy_poll:
             sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
-        threads = self.thread_per_camera
-        if threads is None:
-            threads = not self.cfg.busy_poll
-        if not threads or len(self.cameras) == 1:
+        if not self.thread_per_camera or len(self.cameras) == 1:
             self._loop(self.cameras)
             return
         failures: list[BaseException] = []
@@ -488,17 +505,30 @@ class Daemon:
             raise failures[0]
 
     def _loop(self, cameras: list[ServedCamera]) -> None:
-        """Round-robin over ``cameras`` until ``stop``: each camera's Zenoh frames pulled into
-        its ring, then at most one batch of its frames scored (``Pipeline.run_once``), so a
-        busy camera delays the others by one batch at most."""
+        """Rounds over ``cameras`` until ``stop``. A round: each camera's episode messages and
+        its Zenoh frames (for at most ``PULL_BUDGET_S`` of CPU) pulled into its inbox and
+        ring; then at most one batch of each camera scored
+        (``Pipeline.run_once``), the camera whose oldest waiting frame arrived first going
+        first. A camera that sends too much (or junk) fills its own channel and ring, and
+        costs the others one share a round at most; one thread, so no GIL hand-over
+        between cameras."""
         idle = 0
         stop, busy_poll = self.stop, self.cfg.busy_poll
-        steps = [(cam, cam.pipeline.run_once) for cam in cameras if cam.pipeline is not None]
+        steps = [(cam, cam.ring, cam.pipeline.run_once) for cam in cameras if cam.pipeline is not None]
+        never = 1 << 62
         while not stop.is_set():
             worked = False
-            for cam, run_once in steps:
+            for cam, _ring, _run in steps:
+                self._pull_episodes(cam)
                 if cam.frames_sub is not None:
                     self._pull_frames(cam, stop=stop)
+            if len(steps) > 1:
+                # Arrival order: the oldest waiting frame first (cameras with none last).
+                order = sorted(steps, key=lambda x: int(x[1].t_arrival_ns[x[1].slot(x[1].read_count)])
+                               if x[1].pending() else never)
+            else:
+                order = steps
+            for _cam, _ring, run_once in order:
                 if run_once():
                     worked = True
             if worked:

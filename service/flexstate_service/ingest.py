@@ -226,8 +226,8 @@ class ControlEvent:
 
 
 class ControlInbox:
-    """Bounded FIFO of episode events, written by the control callback (or a source), read
-    by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
+    """Bounded FIFO of episode events, written by the pipeline thread pulling Zenoh's episode
+    channel (or by a source's thread), read by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
 
     cam: str | None = None    # named in its log lines (the daemon sets it)
 

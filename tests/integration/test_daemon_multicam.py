@@ -31,10 +31,10 @@ def two_cam_daemon(daemon_factory):
     return daemon_factory("--cam", ",".join(CAMS))
 
 
-@pytest.fixture(params=[(), ("--busy-poll",)], ids=["thread-per-camera", "round-robin"])
+@pytest.fixture(params=[(), ("--busy-poll",)], ids=["sleeping", "busy-poll"])
 def either_daemon(request, daemon_factory):
-    """Both ways the cameras share the pipeline: a thread each (the default), one thread
-    round-robin over them (with --busy-poll)."""
+    """The one pipeline thread serving both cameras, waiting for frames in short sleeps (the
+    default) or spinning (--busy-poll)."""
     return daemon_factory("--cam", ",".join(CAMS), *request.param)
 
 
