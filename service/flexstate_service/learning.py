@@ -568,14 +568,15 @@ class Learner:
         if verdict["passed"]:
             new.meta = {k: v for k, v in new.meta.items() if k != "refit_pending"}
             new.meta["gate"] = self._last_gate
-            with self._lock:
-                self.counters.refits += 1
             event(logging.INFO, "refitted", model_id=new.model_id, learnt_from=sent.model_id,
                   seconds=self._last_refit_s, actions=",".join(new.actions), **estimates)
             self.model = new
             self._dirty()
             self._maybe_write(force=True, version=True)
             self._offer(new)
+            # Counted once written and offered: a status that shows the refit shows its model too.
+            with self._lock:
+                self.counters.refits += 1
             return
         # Refused: the model serving goes on, and says so in its file.
         with self._lock:
