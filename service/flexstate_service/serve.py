@@ -70,7 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--learn", action="store_const", const=True, default=None,
       help="on-line learning: fold the outcomes told on <prefix>/<cam>/outcome into the live model")
     a("--learn-to", default=None, metavar="FILE",
-      help="learn, and write every new version of the model to FILE atomically (serve FILE to go on)")
+      help="learn, and write the model to FILE in batches, atomically; served refits are also kept as "
+           "FILE.versions/vNNNN.flexmodel, and FILE's old content as a version before it is first replaced "
+           "(serve FILE, or a version, to go on)")
     a("--refit-every", type=int, default=None, metavar="N",
       help=f"refit the whole model in the background after every N learnt episodes (default {d.refit_every}; 0 = never)")
     a("--learn-actions", default=None, metavar="A,B,...",
