@@ -258,6 +258,41 @@ class FlexModel(MethodBase):
         """The paper's ``learn`` adds a new action at once (its counts need no minimum)."""
         return self.actions
 
+    # -- the model file ------------------------------------------------------------------
+    def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(header, arrays) of the model file: the config, the codebook, the state space
+        (PCA + GMM) and the HMMs."""
+        ss = self.state_space
+        return {"config": self.config.to_dict()}, {
+            "shapemes": self.shapemes, "pca_mean": ss.pca_mean_, "pca_components": ss.pca_components_,
+            "gmm_weights": ss.weights_, "gmm_means": ss.means_, "gmm_covariances": ss.covariances_,
+            "startprob": self.startprob, "transmat": self.transmat, "transition_counts": self.counts,
+        }
+
+    @classmethod
+    def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
+                    meta: dict[str, Any]) -> FlexModel:
+        """The model from ``to_arrays``' header and arrays, every shape checked against the config."""
+        config = ModelConfig.from_dict(header["config"])
+        K, D, Q, R, A = (config.n_shapemes, config.features.n_bins, config.n_components,
+                         config.n_states, len(actions))
+        expected = {"shapemes": (K, D), "pca_mean": (K,), "pca_components": (Q, K),
+                    "gmm_weights": (R,), "gmm_means": (R, Q), "gmm_covariances": (R, Q, Q),
+                    "startprob": (A, R), "transmat": (A, R, R), "transition_counts": (A, R, R)}
+        for name, shape in expected.items():
+            if name not in arrays:
+                raise ValueError(f"array {name!r} is missing")
+            if arrays[name].shape != shape:
+                raise ValueError(f"array {name!r} has shape {arrays[name].shape}, the config needs {shape}")
+            if not np.all(np.isfinite(arrays[name])):
+                raise ValueError(f"array {name!r} holds non-finite values")
+        ss = StateSpace(n_components=Q, n_states=R).set_params_from_arrays(
+            arrays["pca_mean"], arrays["pca_components"], arrays["gmm_weights"], arrays["gmm_means"],
+            arrays["gmm_covariances"])
+        return cls(config=config, actions=actions, shapemes=arrays["shapemes"], state_space=ss,
+                   startprob=arrays["startprob"], transmat=arrays["transmat"],
+                   counts=arrays["transition_counts"], meta=meta)
+
     def answer_recorded(self, data: dict[str, np.ndarray]) -> tuple[str | None, float]:
         """The final answer and its posterior on a recorded episode's shapeme histograms."""
         reader = PaperEpisode(self)

@@ -12,9 +12,10 @@ estimators share ``fit``/``predict``). Three methods implement it:
   folds on a still scene, which ``flexstate train --preset static`` serves where it wins out
   of fold (``flexstate.events``).
 
-A new method: a class with these members, registered in ``METHODS`` and in
-``flexstate.persist`` (its ``to_arrays``/``from_arrays``), and run through the contract
-tests in tests/models/test_method_contract.py.
+A new method: a class with these members (``Method``, ``LearningMethod``, and
+``to_arrays``/``from_arrays`` for the model file), registered once in ``registry()``, and run
+through the contract tests in tests/models/test_method_contract.py (which cover every
+registered method).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "LearningEpisodeReader",
-           "LearningMethod", "METHODS", "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step",
+           "LearningMethod", "METHODS", "registry", "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step",
            "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
@@ -254,7 +255,9 @@ def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
     return getattr(reader, "final_step", None) or last
 
 
-def _registry() -> dict[str, type]:
+def registry() -> dict[str, type]:
+    """Every method's class by its name (the model file's ``method``): the one place a method
+    is registered; ``persist`` saves and loads through it (``to_arrays``/``from_arrays``)."""
     from flexstate.classify import FlexModel
     from flexstate.eventmethod import EventMethodModel
     from flexstate.flexmethod import FlexMethodModel
@@ -270,7 +273,7 @@ class _Methods:
     def __getitem__(self, name: str) -> type:
         from flexstate.errors import ConfigError
 
-        reg = _registry()
+        reg = registry()
         if name not in reg:
             raise ConfigError(f"method={name!r}: choose one of {sorted(reg)}")
         return reg[name]

@@ -26,14 +26,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from flexstate.classify import FlexModel
-from flexstate.config import ModelConfig
 from flexstate.errors import FlexstateError, ModelFileError
-from flexstate.eventmethod import EventMethodModel
-from flexstate.flexmethod import FlexMethodModel
 from flexstate.learning import TrainingSet
-from flexstate.method import Method
-from flexstate.states import StateSpace
+from flexstate.method import Method, registry
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions",
            "model_bytes", "model_from_bytes"]
@@ -115,20 +110,15 @@ def _pieces(value: Any, out: list[bytes | memoryview]) -> None:
 
 def _document(model: Method) -> dict[str, Any]:
     doc_body: dict[str, Any] = {"method": model.method, "actions": list(model.actions), "meta": model.meta}
-    if isinstance(model, (FlexMethodModel, EventMethodModel)):
-        header, arrays = model.to_arrays()
+    cls = registry().get(model.method)
+    if cls is None or not isinstance(model, cls):
+        raise TypeError(f"cannot save a {type(model).__name__}: not a registered flexstate method")
+    header, arrays = model.to_arrays()
+    # The paper's files keep format 1's layout (its config in the body, no header), which
+    # every flexstate reads; the others carry their header, and the config beside it for info.
+    if model.method != "paper":
         doc_body["header"] = header
-        doc_body["config"] = header["config"]
-    elif isinstance(model, FlexModel):
-        ss = model.state_space
-        arrays = {
-            "shapemes": model.shapemes, "pca_mean": ss.pca_mean_, "pca_components": ss.pca_components_,
-            "gmm_weights": ss.weights_, "gmm_means": ss.means_, "gmm_covariances": ss.covariances_,
-            "startprob": model.startprob, "transmat": model.transmat, "transition_counts": model.counts,
-        }
-        doc_body["config"] = model.config.to_dict()
-    else:
-        raise TypeError(f"cannot save a {type(model).__name__}: not a flexstate method")
+    doc_body["config"] = header["config"]
     encoded = {k: _enc(v) for k, v in arrays.items()}
     training = getattr(model, "training", None)
     if training is not None:
@@ -252,43 +242,17 @@ def _training(body: dict[str, Any], arr: dict[str, np.ndarray], model: Any) -> N
 def _load(path: Path, raw: bytes | None) -> Method:
     body = _outer(path, raw)["body"]
     method = body.get("method", "paper")
-    if method not in ("paper", "flex", "events"):
+    methods = registry()
+    if method not in methods:
+        known = ", ".join(repr(m) for m in sorted(methods))
         raise ModelFileError(f"{path}: model method {method!r} is unknown to this flexstate (it knows "
-                             "'paper', 'flex' and 'events'); update flexstate or retrain the model")
-    if method in ("flex", "events"):
-        cls = FlexMethodModel if method == "flex" else EventMethodModel
-        try:
-            actions = [str(a) for a in body["actions"]]
-            arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
-            model = cls.from_arrays(body["header"], arr, actions, body.get("meta") or {})
-            _training(body, arr, model)
-            return model
-        except FlexstateError as exc:
-            raise ModelFileError(f"{path}: invalid model: {exc}") from None
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ModelFileError(f"{path}: invalid model contents ({exc}); retrain it with `flexstate train`") from None
+                             f"{known}); update flexstate or retrain the model")
     try:
-        config = ModelConfig.from_dict(body["config"])
         actions = [str(a) for a in body["actions"]]
         arr = {k: _dec(v, k) for k, v in body["arrays"].items()}
-        K, D, Q, R, A = (config.n_shapemes, config.features.n_bins, config.n_components,
-                         config.n_states, len(actions))
-        expected = {"shapemes": (K, D), "pca_mean": (K,), "pca_components": (Q, K),
-                    "gmm_weights": (R,), "gmm_means": (R, Q), "gmm_covariances": (R, Q, Q),
-                    "startprob": (A, R), "transmat": (A, R, R), "transition_counts": (A, R, R)}
-        for name, shape in expected.items():
-            if name not in arr:
-                raise ValueError(f"array {name!r} is missing")
-            if arr[name].shape != shape:
-                raise ValueError(f"array {name!r} has shape {arr[name].shape}, the config needs {shape}")
-            if not np.all(np.isfinite(arr[name])):
-                raise ValueError(f"array {name!r} holds non-finite values")
-        ss = StateSpace(n_components=Q, n_states=R).set_params_from_arrays(
-            arr["pca_mean"], arr["pca_components"], arr["gmm_weights"], arr["gmm_means"],
-            arr["gmm_covariances"])
-        model = FlexModel(config=config, actions=actions, shapemes=arr["shapemes"], state_space=ss,
-                          startprob=arr["startprob"], transmat=arr["transmat"],
-                          counts=arr["transition_counts"], meta=body.get("meta") or {})
+        # Files written before every method had a header kept the paper's config in the body.
+        header = body.get("header") or {"config": body["config"]}
+        model = methods[method].from_arrays(header, arr, actions, body.get("meta") or {})
         _training(body, arr, model)
         return model
     except FlexstateError as exc:

@@ -25,6 +25,7 @@ from flexstate.method import (
     LearningEpisodeReader,
     LearningMethod,
     Method,
+    registry,
     run_episode,
 )
 from flexstate.persist import load_model, read_header, save_model
@@ -88,6 +89,10 @@ SPECS = {
     "events:shape": (_shirt_data, lambda seqs, labels: EventMethodModel.fit(seqs, labels, reader="shape")),
 }
 _CACHE: dict[str, tuple] = {}
+
+
+def test_the_suite_covers_every_registered_method():
+    assert {name.split(":")[0] for name in SPECS} == set(registry())
 
 
 @pytest.fixture(params=sorted(SPECS), scope="module")
