@@ -47,7 +47,7 @@ __all__ = ["EpisodeRecord", "MethodSummary", "Comparison", "flex_numbers", "comp
            "first_decision", "tradeoff", "summarise", "write_comparison", "comparison_table",
            "THRESHOLDS"]
 
-METHODS = ("flex", "paper")
+COMPARED = ("flex", "paper")   # the methods a comparison puts side by side (not the registry)
 THRESHOLDS = np.r_[np.arange(0.50, 0.99, 0.01), 0.99, 0.995, 0.999]
 
 
@@ -307,7 +307,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     # The same draws as flexstate.evaluate.evaluate: the paper's numbers are its protocol's.
     rng = np.random.default_rng(seed)
     by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
-    records: dict[str, list[EpisodeRecord]] = {m: [] for m in METHODS}
+    records: dict[str, list[EpisodeRecord]] = {m: [] for m in COMPARED}
     estimates: list[dict[str, Any]] = []
     for rep in range(repeats):
         train, test = [], []
@@ -440,7 +440,7 @@ def _f(x: float | None, nd: int = 2) -> str:
 
 def comparison_table(c: Comparison) -> str:
     """Both methods side by side."""
-    ms = [c.methods[m] for m in METHODS]
+    ms = [c.methods[m] for m in COMPARED]
     rows = [
         ("final balanced accuracy (mean ± sd over splits)",
          [f"**{_f(m.final_balanced_accuracy)}** ± {_f(m.final_balanced_accuracy_sd)}" for m in ms]),
@@ -476,7 +476,7 @@ def plot_tradeoff(c: Comparison, path: Path) -> Path:
     operating rules marked."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=90)
-    for j, m in enumerate(METHODS):
+    for j, m in enumerate(COMPARED):
         s = c.methods[m]
         tr = s.tradeoff
         ax.plot(tr["earliness"], tr["accuracy"], marker="o", ms=2.5, lw=1.2, color=f"C{j}",
@@ -507,7 +507,7 @@ def plot_rate_over_time(c: Comparison, path: Path) -> Path:
     """Balanced rate of each method's argmax belief at each processed frame."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.6, 3.2), dpi=90)
-    for j, m in enumerate(METHODS):
+    for j, m in enumerate(COMPARED):
         r = c.methods[m].rate_over_time
         ax.plot(np.arange(len(r)) * c.stride, r, lw=1.5, color=f"C{j}", label=m)
     ax.axhline(1 / len(c.actions), color="grey", lw=0.8, ls=":", label="chance")
