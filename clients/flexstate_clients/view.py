@@ -930,7 +930,7 @@ def run(args: argparse.Namespace) -> int:
                                 name="http", daemon=True)
         http.start()
         # SIGTERM ends it like Ctrl-C: the session must close (a process that exits with a
-        # callback subscriber open hangs, DESIGN.md).
+        # callback subscriber open hangs: docs/design.md, "Design reasons").
         previous = signal.signal(signal.SIGTERM, lambda *_: stopping.set())
         try:
             while http.is_alive() and not stopping.is_set():

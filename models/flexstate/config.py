@@ -1,6 +1,6 @@
 """Configuration: frozen keyword-only dataclasses, validated on construction.
 
-Defaults are the paper's (METHOD.md); two presets carry its two experiments.
+Defaults are the paper's (docs/method.md); two presets carry its two experiments.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _check(cond: bool, name: str, value: Any, what: str) -> None:
 
 @dataclass(frozen=True, kw_only=True)
 class FeatureConfig:
-    """Edges -> key points -> shape contexts (METHOD.md steps 1-3).
+    """Edges -> key points -> shape contexts (docs/method.md, steps 1-3).
 
     hysteresis=False is the paper's Canny *without* the hysteresis step: one threshold
     (``canny_high``) on the non-maximum-suppressed gradient. hysteresis=True is full Canny
@@ -144,7 +144,7 @@ class ModelConfig:
             raise ConfigError(f"unknown or missing configuration field: {exc}") from exc
 
 
-# The paper's two experiments (METHOD.md, "Experiments to reproduce").
+# The paper's two experiments (docs/method.md, "Experiments and presets").
 PRESETS: dict[str, ModelConfig] = {
     "dynamic": ModelConfig(
         stride=3, n_shapemes=32, n_states=13, n_components=5,

@@ -31,7 +31,8 @@ __all__ = ["GridResult", "Evaluation", "evaluate", "write_report", "plot_rate_ov
            "plot_single_frame_probe", "probe_summary",
            "plot_state_distribution", "plot_pca_trajectories", "PAPER_TABLE_I"]
 
-# METHOD.md: paper Table I (dynamic), (R, Q) -> (TP = success recall, TN = failure recall).
+# The paper's Table I (dynamic; docs/method.md, "Experiments and presets"):
+# (R, Q) -> (TP = success recall, TN = failure recall).
 PAPER_TABLE_I: dict[tuple[int, int], tuple[float, float]] = {
     (9, 3): (0.72, 0.70), (9, 5): (0.75, 0.67), (9, 7): (0.70, 0.63), (9, 9): (0.67, 0.67),
     (11, 3): (0.74, 0.69), (11, 5): (0.77, 0.68), (11, 7): (0.70, 0.69), (11, 9): (0.77, 0.66),

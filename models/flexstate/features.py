@@ -1,4 +1,4 @@
-"""Per-frame features (METHOD.md steps 1-3): edges -> key points -> shape contexts.
+"""Per-frame features (docs/method.md, steps 1-3): edges -> key points -> shape contexts.
 
 Two implementations of the shape contexts, kept side by side on purpose:
 

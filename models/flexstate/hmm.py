@@ -1,4 +1,4 @@
-"""Count-based HMMs, one per action (METHOD.md steps 8-10), and the forward algorithm.
+"""Count-based HMMs, one per action (docs/method.md, steps 8-10), and the forward algorithm.
 
 Two implementations of the same recursion, kept side by side on purpose:
 
@@ -264,7 +264,7 @@ class ForwardFilter:
 
 def sample_states(startprob: np.ndarray, transmat: np.ndarray, n_steps: int,
                   rng: np.random.Generator) -> np.ndarray:
-    """A state sequence of one action's HMM (generative use, METHOD.md step 10); (n_steps,)."""
+    """A state sequence of one action's HMM (generative use, docs/method.md, step 10); (n_steps,)."""
     R = len(startprob)
     cum_T = np.cumsum(transmat, axis=1)
     s = np.empty(n_steps, dtype=np.int64)

@@ -1,4 +1,4 @@
-"""Shapemes (METHOD.md steps 4-5): a k-means codebook over shape contexts, and per-frame
+"""Shapemes (docs/method.md, steps 4-5): a k-means codebook over shape contexts, and per-frame
 shapeme histograms SH (counts of key points per nearest shapeme, divided by M)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The state space (METHOD.md steps 6-7): PCA of shapeme histograms to Q dimensions, an
+"""The state space (docs/method.md, steps 6-7): PCA of shapeme histograms to Q dimensions, an
 R-component full-covariance GMM over it, and the emission log-likelihoods of the HMMs.
 
 scikit-learn fits; the hot path (``log_emission``) is plain numpy on stored arrays, so it

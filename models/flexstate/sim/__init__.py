@@ -1,6 +1,6 @@
 """Cloth simulators that write datasets in the learning core's on-disk format.
 
-Two scenarios, the paper's two experiments (METHOD.md):
+Two scenarios, the paper's two experiments (docs/method.md, "Experiments and presets"):
 
 - ``dynamic``: a high-speed robot swings a thin cloth up and tries to grasp its lower rim
   in the air (``flexstate.sim.dynamic``); 1000 frames/s, labels decided by the physics.
