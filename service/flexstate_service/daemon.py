@@ -9,7 +9,7 @@ reader thread feeding the ring.
 Measured on this 2-core machine (256x256 frames, the dynamic preset, M=128, numba): a frame
 costs the pipeline ~0.5-0.7 ms of CPU at 1000 Hz, features ~0.25-0.4 ms of it; BLAS and
 OpenCV run one thread each (``single_thread_pools``). A worker process would need ``spawn``
-(``fork`` after a session is open breaks the child, DESIGN.md) and a shared-memory ring, for
+(``fork`` after a session is open breaks the child: docs/design.md) and a shared-memory ring, for
 little gain while Zenoh and the sender already use the second core. Numbers:
 docs/performance.md.
 
