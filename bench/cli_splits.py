@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""The hidden test sets' CLI protocol (``../shared/tools/cli_eval.py``) in-process, over many
-split seeds: the same halvings (``random.Random(seed)`` over each action's sorted videos, the
-first half trains), flexstate's method fitted on the training half
-(``FlexMethodModel.fit_from_numbers``, what ``flexstate train`` fits; the back-off is only
-counted, not fitted), every test video read online through ``FlexEpisode.step``. Silhouette
-numbers are computed once per video (both polarities), so 20 seeds take about a minute where
-the CLI takes twenty. The training videos are in ``train``'s order (its folds); the videos
-are decoded here with ``read_frames`` as ``train`` and ``classify`` do.
+"""The hidden test sets' CLI protocol (``../shared/tools/cli_eval.py``, the team's evaluation
+script; it and the independent dev sets under ``../shared/devsets`` are not in this
+repository) in-process, over many split seeds: the same halvings (``random.Random(seed)``
+over each action's sorted videos, the first half trains), flexstate's method fitted on the
+training half (``FlexMethodModel.fit_from_numbers``, what ``flexstate train`` fits; the
+back-off is only counted, not fitted), every test video read online through
+``FlexEpisode.step``. Silhouette numbers are computed once per video (both polarities), so
+20 seeds take about a minute where the CLI takes twenty. The training videos are in
+``train``'s order (its folds); the videos are decoded here with ``read_frames`` as ``train``
+and ``classify`` do.
 
     python bench/cli_splits.py ../shared/devsets/dynamic-mujoco --preset dynamic --seeds 20
     python bench/cli_splits.py DATA --preset dynamic --lags 4     # another FlexConfig.lags
