@@ -1,6 +1,9 @@
-"""The learning curve of on-line learning (issue 13), one command:
+"""The learning curve of on-line learning, one command:
 
     python bench/learning_curve.py [--sim DIR] [--dev DIR] [--out docs/results/learning]
+
+``--dev`` defaults to ``../shared/devsets/dynamic-mujoco`` beside the repository: the team's
+independent dev set, not in this repository.
 
 For each data set: a model trained on 2 + 2 episodes (flexstate's method, the dynamic preset)
 is served by a real daemon (``flexstate serve --learn --refit-every 10``, a subprocess on a

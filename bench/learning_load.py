@@ -1,4 +1,4 @@
-"""Does on-line learning cost the frame path anything? (issue 13)
+"""Does on-line learning cost the frame path anything?
 
     python bench/learning_load.py --model M --data DATA [--loop 2] [--out bench/results/daemon-learning.json]
 

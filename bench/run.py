@@ -414,7 +414,7 @@ def bench_filter(rep: Report, model, quick: bool) -> None:
 def bench_score(rep: Report, model, quick: bool) -> None:
     """Whole sequences: the filter stepped over them (``ForwardFilter.trace``) beside
     hmmlearn's ``score`` on the same model; the log-likelihoods must agree. (The fast
-    whole-sequence ``score`` had no caller outside tests and this suite: removed, issue 16.)"""
+    whole-sequence ``score`` had no caller outside tests and this suite: removed.)"""
     from hmmlearn.hmm import GaussianHMM
 
     ss = model.state_space

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Does the static simulator's scene carry the label, and in what form? (issue 11)
+"""Does the static simulator's scene carry the label, and in what form?
 
 The static label is the person's routine: a bad fold is done in a wrong course (``incomplete``,
 ``order``, ``redo``; docs/simulators.md), at the person's own pace (each fold 1-2.3 s, the

@@ -196,7 +196,7 @@ class FlexModel(MethodBase):
     def training_shapes(self) -> dict[str, tuple[int, ...]]:
         return {"sh": (len(self.shapemes),), "missing": ()}
 
-    # -- on-line learning (issue 13) -----------------------------------------------------
+    # -- on-line learning (docs/learning.md) ---------------------------------------------
     def episode_states(self, data: dict[str, np.ndarray]) -> np.ndarray:
         """Hard states (T,) of a recorded episode under this model's state space (-1 missing)."""
         return hard_states(self.state_space, data["sh"], np.asarray(data["missing"], bool))

@@ -1,4 +1,4 @@
-"""What a model keeps of its training episodes, so that it can go on learning (issue 13).
+"""What a model keeps of its training episodes, so that it can go on learning.
 
 The paper's title is *on-line learning*: a model learns from outcomes told while it serves,
 and a new action starts from its first episode. Each method keeps, per episode, only what its

@@ -166,7 +166,7 @@ class ServiceConfig:
                 raise ConfigError(f"{name}={getattr(self, name)!r}: {what}")
 
         # Types first, every field: a value of the wrong type (seed = "x", --seed -1 further
-        # down) passed here before and failed in the middle of serving (issue 12).
+        # down) passed here before and failed in the middle of serving.
         for name, test, what in _FIELD_TYPES:
             check(test(getattr(self, name)), name, what)
         spec = parse_source(self.source)  # a bad --source fails here, not when the daemon starts

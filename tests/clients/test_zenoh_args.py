@@ -63,7 +63,7 @@ def test_free_port_on_ipv6_loopback() -> None:
 
 
 # A bad Zenoh flag is the command line's one clear line (exit 2), never a traceback: the
-# flags are checked as the session configuration is built (issue 16).
+# flags are checked as the session configuration is built.
 BAD_FLAGS = [
     (["--cfg", "scouting/multicast/enabled:notjson"],
      "--cfg 'scouting/multicast/enabled:notjson': expected array, boolean, null, number, object, or string"),

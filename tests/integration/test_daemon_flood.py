@@ -1,5 +1,5 @@
 """One sender flooding the frame key must not take the camera's frames, the pipeline or
-SIGTERM with it (issue 12, items 1 and 8): what cannot be a frame of this camera is rejected
+SIGTERM with it: what cannot be a frame of this camera is rejected
 by its size alone, before anything is copied or decoded, and one pull from Zenoh's channel
 is bounded in time and looks at the stop flag.
 

@@ -1,4 +1,4 @@
-"""On-line learning (issue 13) with the real daemon: outcomes told on ``<prefix>/<cam>/outcome``
+"""On-line learning with the real daemon: outcomes told on ``<prefix>/<cam>/outcome``
 are learnt and counted, every version is written atomically to ``--learn-to`` and a restarted
 daemon goes on from it, every bad outcome is rejected by reason and changes nothing, a new
 label starts a new action, and a refit is swapped in between episodes while frames flow."""

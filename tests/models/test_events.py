@@ -142,7 +142,7 @@ def test_arrays_round_trip_and_bad_arrays_are_refused():
 
 
 def test_learning_adds_an_episode_and_a_refit_uses_it(tmp_path):
-    """On-line learning (issue 13) with the events method: an outcome adds the episode's four
+    """On-line learning with the events method: an outcome adds the episode's four
     numbers; a refit is the fit on all of them; both survive the model file."""
     from flexstate.eventmethod import EventMethodModel
     from flexstate.persist import load_model, save_model

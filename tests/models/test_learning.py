@@ -1,4 +1,4 @@
-"""On-line learning in the core (issue 13): what a model keeps of its training episodes, the
+"""On-line learning in the core: what a model keeps of its training episodes, the
 paper's count updates against an independent offline count, a new action, refits, and the
 model file carrying the episodes."""
 

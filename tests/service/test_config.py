@@ -39,7 +39,7 @@ def test_serve_table_is_accepted(tmp_path) -> None:
     ("[zenoh]\nport = 1", "zenoh.port"),
     ("stride = [", "not valid TOML"),
     ('busy_poll = "yes"', "busy_poll"),
-    # Each of these passed before and failed later, in the middle of serving (issue 12).
+    # Each of these passed before and failed later, in the middle of serving.
     ('seed = "x"', "seed='x'"),
     ("seed = -1", "seed=-1"),
     ("seed = 9223372036854775808", "seed="),

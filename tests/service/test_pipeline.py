@@ -419,7 +419,7 @@ def test_a_wall_clock_stepping_back_stalls_nothing() -> None:
 
 def test_a_flood_of_episode_starts_is_not_a_flood_of_log_lines(model) -> None:
     """Each start (and the final decision of the episode it supersedes) logs a line at a sane
-    rate, and a bounded number a second when a sender floods starts (issue 12: 20k starts
+    rate, and a bounded number a second when a sender floods starts (20k starts once
     wrote 14k lines)."""
     import logging
     import math

@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _learning(header: dict, model, meta: dict) -> None:
-    """What the model has learnt from (issue 13): per action every episode and those learnt
+    """What the model has learnt from: per action every episode and those learnt
     while serving, and its lineage (the model it was learnt from, and that one's ancestors)."""
     from flexstate.learning import episode_counts
 
