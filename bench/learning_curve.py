@@ -22,8 +22,8 @@ action first shown on-line, ``reverse`` (a dev-set sequence played backwards: th
 and camera, another motion), every third episode. The daemon learns a new action only when
 ``--learn-actions`` names it (by default an outcome may carry only the model's own actions),
 so this run serves with ``--learn-actions`` set to the model's actions plus ``reverse``.
-Written: ``OUT/results.json``, ``OUT/learning_curve.png`` and the section "On-line learning"
-of docs/results.md (replaced on every run).
+Written: ``OUT/results.json``, ``OUT/learning_curve.png`` and ``OUT/learning-curve.md`` (the
+section docs/results.md links; replaced on every run).
 """
 
 from __future__ import annotations
@@ -253,8 +253,8 @@ def plot(results: dict[str, Any], path: Path) -> None:
 
 
 def write_section(results: dict[str, Any], out: Path) -> None:
-    lines = ["<!-- learning-curve:begin (bench/learning_curve.py writes this section) -->",
-             "## On-line learning: the learning curve", "",
+    lines = ["<!-- written by bench/learning_curve.py on every run: edit the script, not this file -->",
+             "# On-line learning: the learning curve", "",
              "`python bench/learning_curve.py` (" + results["_meta"]["when"] + f", {results['_meta']['seconds']} s). "
              "A daemon serving flexstate's method trained on 2 + 2 episodes learns from the outcome "
              f"of every further episode (`serve --learn --refit-every {REFIT_EVERY}`, `replay --feedback`, "
@@ -262,7 +262,7 @@ def write_section(results: dict[str, Any], out: Path) -> None:
              "decided by the model learnt from the episodes before it. Offline: `FlexMethodModel.fit` "
              "on the same first n episodes wherever the daemon's served model changed (a refit swapped in), on the same next "
              f"episodes. Final decisions right, per block of {BLOCK} episodes:", "",
-             f"![learning curve]({out.relative_to(ROOT / 'docs').as_posix()}/learning_curve.png)", ""]
+             "![learning curve](learning_curve.png)", ""]
     for name in [k for k in results if not k.startswith("_")]:
         r = results[name]
         lines.append(f"**{name}** (`{r['data']}`, {r['episodes']} episodes, order seed {r['order_seed']}): "
@@ -299,15 +299,8 @@ def write_section(results: dict[str, Any], out: Path) -> None:
                          "holds a new action until its second episode, then refits; the refit is served only "
                          "if the gate passes it).")
             lines.append("")
-    lines.append("<!-- learning-curve:end -->")
-    doc = ROOT / "docs" / "results.md"
-    text = doc.read_text()
-    block = "\n".join(lines) + "\n"
-    if "<!-- learning-curve:begin" in text:
-        text = re.sub(r"<!-- learning-curve:begin.*?<!-- learning-curve:end -->\n", block, text, flags=re.S)
-    else:
-        text = text.rstrip("\n") + "\n\n" + block
-    doc.write_text(text)
+    # Its own file beside the run's results (docs/results.md, written by hand, links it).
+    (out / "learning-curve.md").write_text("\n".join(lines) + "\n")
 
 
 def main() -> None:
@@ -345,9 +338,9 @@ def main() -> None:
     plot(results, a.out / "learning_curve.png")
     if a.out.resolve().is_relative_to(ROOT / "docs"):
         write_section(results, a.out.resolve())
-        print(f"wrote {a.out / 'results.json'}, {a.out / 'learning_curve.png'} and docs/results.md")
+        print(f"wrote {a.out / 'results.json'}, {a.out / 'learning_curve.png'} and {a.out / 'learning-curve.md'}")
     else:
-        print(f"wrote {a.out / 'results.json'} and {a.out / 'learning_curve.png'} (docs/results.md only for --out under docs/)")
+        print(f"wrote {a.out / 'results.json'} and {a.out / 'learning_curve.png'} (learning-curve.md only for --out under docs/)")
 
 
 if __name__ == "__main__":

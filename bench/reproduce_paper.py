@@ -1,4 +1,4 @@
-"""Rerun the paper's experiments on simulated data and write docs/results.md.
+"""Rerun the paper's experiments on simulated data and write docs/results/reproduction.md.
 
     python bench/reproduce_paper.py                  # the paper's protocol: 100 repeats (~15 min)
     python bench/reproduce_paper.py --repeats 10     # a quicker look
@@ -8,8 +8,9 @@
 2. ``flexstate evaluate`` each with the paper's protocol (6 + 6 training sequences, the rest
    tested, everything refitted per split): dynamic over the (R, Q) grid of Table I, static
    at R = 11, Q = 7;
-3. assemble docs/results.md from the two reports, beside the paper's numbers, followed by
-   the notes in docs/results_notes.md (hand-written: where and why the reproduction differs).
+3. write docs/results/reproduction.md from the two reports, beside the paper's numbers (a
+   generated file of its own: where and why the reproduction differs is written by hand in
+   docs/results.md, which this script never touches).
 """
 
 from __future__ import annotations
@@ -99,11 +100,10 @@ def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Pa
              "![static: single-frame probe](results/static/single_frame_probe.png)",
              "![static: state distribution](results/static/state_distribution.png)",
              "![static: PCA trajectories](results/static/pca_trajectories.png)", ""]
-    notes = DOCS / "results_notes.md"
-    if notes.exists():
-        lines += [notes.read_text()]
-    (DOCS / "results.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {DOCS / 'results.md'}")
+    target = DOCS / "results" / "reproduction.md"
+    header = "<!-- written by bench/reproduce_paper.py on every run: edit the script, not this file -->"
+    target.write_text(header + "\n" + "\n".join(lines).replace("](results/", "](") + "\n")
+    print(f"wrote {target}")
 
 
 if __name__ == "__main__":
