@@ -32,13 +32,14 @@ import numpy as np
 from flexstate_service.ingest import ControlInbox, Ingest
 from flexstate_service.logs import RateLimitedLog, event
 
-__all__ = ["Source", "SourceStatus", "Backoff", "FileSource", "CameraSource", "to_grey"]
+__all__ = ["Source", "SourceStatus", "RetryDelay", "FileSource", "CameraSource", "to_grey"]
 
 _rl = RateLimitedLog()
 
 
-class Backoff:
-    """Exponential back-off: initial, 2x initial, ... capped at maximum; reset on success."""
+class RetryDelay:
+    """A reconnect's exponential delay: initial, 2x initial, ... capped at maximum; reset on
+    success (named apart from ``flexstate.backoff``, the read-out's back-off to the paper's HMM)."""
 
     def __init__(self, initial_s: float, maximum_s: float) -> None:
         self.initial_s = initial_s
@@ -92,7 +93,7 @@ class Source(abc.ABC):
         self.inbox = inbox
         self.stop = stop
         self.status = SourceStatus(spec)
-        self.backoff = Backoff(retry_initial_s, retry_max_s)
+        self.retry = RetryDelay(retry_initial_s, retry_max_s)
         self.finished = threading.Event()
         self._thread = threading.Thread(target=self._main, name=f"source:{spec}", daemon=True)
 
@@ -120,7 +121,7 @@ class Source(abc.ABC):
         self.status.state = "retrying"
         self.status.retries += 1
         self.status.last_error = error
-        delay = self.backoff.next()
+        delay = self.retry.next()
         _rl(logging.WARNING, "source_failed", "source", source=self.status.spec, error=error,
             retry_in_s=round(delay, 3), retries=self.status.retries)
         self.stop.wait(delay)
@@ -170,7 +171,7 @@ class FileSource(Source):
                 self._failed(str(exc) or type(exc).__name__)
                 continue
             self.status.state = "running"
-            self.backoff.reset()
+            self.retry.reset()
             base = p * (n_per_pass or 0)
             episode = f"{self.path.stem}#{p}"
             if self.episode_per_pass:
@@ -247,7 +248,7 @@ class CameraSource(Source):
                             break
                         continue
                     failures = 0
-                    self.backoff.reset()
+                    self.retry.reset()
                     self.ingest.offer_frame(to_grey(np.asarray(img)), seq, time.time_ns())
                     self.status.frames += 1
                     seq += 1

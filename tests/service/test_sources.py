@@ -16,7 +16,7 @@ from synthetic import SHAPE
 from flexstate_clients import wire
 from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.ring import FrameRing
-from flexstate_service.sources import Backoff, CameraSource, FileSource
+from flexstate_service.sources import CameraSource, FileSource, RetryDelay
 from synth import ellipse_sequence, write_video
 
 
@@ -157,7 +157,7 @@ def test_missing_file_is_retried_with_backoff_not_fatal(tmp_path) -> None:
 
 
 def test_backoff_doubles_to_the_cap() -> None:
-    b = Backoff(0.5, 3.0)
+    b = RetryDelay(0.5, 3.0)
     assert [b.next() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
     b.reset()
     assert b.next() == 0.5
