@@ -252,7 +252,7 @@ class FlexMethodModel(MethodBase):
         ``record`` keeps what learning needs of the episode (``learning_data``)."""
         return FlexEpisode(self, record)
 
-    # -- on-line learning (issue 13) -----------------------------------------------------
+    # -- on-line learning ---------------------------------------------------------------
     MIN_EPISODES = 2    # per action: the read-out's cross-validation needs two folds
 
     def training_shapes(self) -> dict[str, tuple[int, ...]]:
