@@ -1,6 +1,6 @@
 """What the gated on-line learning costs (docs/learning.md, *Costs*).
 
-    python bench/learning_gate.py [--sizes 8,16,24,32] [--flood 50000] [--out bench/results/learning-gate.json]
+    python bench/learning_gate.py [--sizes 8,16,24,32] [--flood 50000] [--out bench/results/<today>/learning-gate.json]
 
 1. ``refit``: flexstate's method on synthetic ellipse episodes of 128 steps of the model's
    clock (256 frames at stride 2, the length of a dynamic-preset episode's record), N kept
@@ -209,13 +209,15 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", default="8,16,24,32", help="kept episodes to refit ('' : skip)")
     p.add_argument("--flood", type=int, default=50_000, help="outcomes for unknown ids (0: skip the daemon part)")
-    p.add_argument("--out", default=str(ROOT / "bench" / "results" / "learning-gate.json"))
+    p.add_argument("--out", default=str(ROOT / "bench" / "results" / time.strftime("%Y-%m-%d", time.gmtime())
+                                        / "learning-gate.json"))
     args = p.parse_args()
     doc: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
                            "refit": refit_costs([int(x) for x in args.sizes.split(",")]) if args.sizes else []}
     if args.flood:
         with tempfile.TemporaryDirectory(prefix="flexstate-lg-") as tmp:
             doc["flood"] = flood(args.flood, Path(tmp))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
     print(json.dumps(doc, indent=2))
     return 0

@@ -2,7 +2,7 @@
 an honest one through? (docs/learning.md, *The gate on simulated episodes*)
 
     flexstate simulate dynamic -o DATA --seed 11 --per-class success=32,failure=32
-    python bench/learning_gate_sim.py DATA [--out bench/results/learning-gate-sim.json]
+    python bench/learning_gate_sim.py DATA [--out bench/results/<today>/learning-gate-sim.json]
 
 Per action, in file order: 12 episodes to train on (flexstate's method, the dynamic preset:
 a 12 + 12 model), 6 told with the other action's label (swapped), 6 told honestly, the rest
@@ -42,7 +42,9 @@ def _accuracy(model: Any, held: list[tuple[dict[str, Any], str]]) -> float:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data", type=Path)
-    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "learning-gate-sim.json")
+    p.add_argument("--out", type=Path,
+                   default=ROOT / "bench" / "results" / time.strftime("%Y-%m-%d", time.gmtime())
+                   / "learning-gate-sim.json")
     args = p.parse_args()
 
     from flexstate.config import flex_preset
@@ -89,6 +91,7 @@ def main() -> int:
     out["file_bytes"] = size
     out["numbers_bytes_per_episode"] = round(learnt.training.nbytes / n_kept)
     out["kept_episodes"] = n_kept
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps(out, indent=2))
     return 0

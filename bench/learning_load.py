@@ -1,6 +1,6 @@
 """Does on-line learning cost the frame path anything?
 
-    python bench/learning_load.py --model M --data DATA [--loop 2] [--out bench/results/daemon-learning.json]
+    python bench/learning_load.py --model M --data DATA [--loop 2] [--out bench/results/<today>/daemon-learning.json]
 
 Two runs of the real daemon fed by ``flexstate replay DATA --rate 1000 --feedback`` over
 loopback Zenoh, every frame processed (the model's stride must be 1), ``--busy-poll``: one
@@ -82,7 +82,9 @@ def main() -> None:
     ap.add_argument("--model", type=Path, required=True)
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--loop", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "daemon-learning.json")
+    ap.add_argument("--out", type=Path,
+                    default=Path(__file__).parent / "results" / time.strftime("%Y-%m-%d", time.gmtime())
+                    / "daemon-learning.json")
     a = ap.parse_args()
     out: dict[str, Any] = {"when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "model": str(a.model),
                            "data": str(a.data), "loop": a.loop, "load_before": os.getloadavg()}
@@ -95,6 +97,7 @@ def main() -> None:
                   f"{r['dropped']} p50 {lat['p50']} p99 {lat['p99']} max {lat['max']} ms, daemon "
                   f"{r['daemon_cpu_cores']} cores; {r['learning']}", flush=True)
     out["load_after"] = os.getloadavg()
+    a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {a.out}")
 

@@ -1,6 +1,9 @@
 """flexstate's benchmark suite: one command, every number side by side with its alternative.
 
-    python bench/run.py [--quick] [--out bench/results/latest.json] [--only features,gmm,...]
+    python bench/run.py [--quick] [--out FILE] [--only features,gmm,...]
+
+Writes bench/results/<today, UTC>/run-<sections>.json unless --out says otherwise
+(bench/results/README.md: one folder per date, and the index of what each file measured).
 
 Sections (``--only`` takes a comma-separated subset):
 
@@ -853,7 +856,8 @@ def bench_events(rep: Report, model, quick: bool) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer rounds and smaller data (a smoke run)")
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "latest.json")
+    p.add_argument("--out", type=Path, default=None,
+                   help="JSON to write (default bench/results/<today, UTC>/run-<sections>[-quick].json)")
     p.add_argument("--daemon-strides", default="1,3", metavar="N,N",
                    help="decimations of the daemon runs (default 1,3)")
     p.add_argument("--daemon-seconds", type=float, default=None, metavar="S",
@@ -869,6 +873,10 @@ def main(argv: list[str] | None = None) -> int:
     bad = sorted(set(only) - set(SECTIONS))
     if bad:
         p.error(f"unknown section(s): {', '.join(bad)}")
+    if args.out is None:
+        name = "all" if set(only) == set(SECTIONS) else "-".join(only)
+        args.out = (REPO / "bench" / "results" / time.strftime("%Y-%m-%d", time.gmtime())
+                    / f"run-{name}{'-quick' if args.quick else ''}.json")
     rep = Report()
     info = machine_info()
     print(f"# {info['cpu']}, {info['cores']} cores; python {info['python']}, numpy {info['numpy']}, "

@@ -1,6 +1,6 @@
 """Soak with faults: 1 kHz frames through the secured router for a while, faults on a schedule.
 
-    python bench/soak.py [--minutes 10] [--interval 20] [--model FILE] [--out bench/results/soak.json]
+    python bench/soak.py [--minutes 10] [--interval 20] [--model FILE] [--out bench/results/<today>/soak.json]
 
 Real processes only: a `flexstate router` (router.json5 from `flexstate keys`: mutual TLS,
 access control), `flexstate serve` (daemon.json5), a camera sender (camera.json5, this script
@@ -593,7 +593,8 @@ def main() -> int:
     p.add_argument("--router-down", type=float, default=2.0, help="seconds the router stays dead (default 2)")
     p.add_argument("--settle", type=float, default=1.5, help="seconds between the sender's pause and the count")
     p.add_argument("--rss-slack", type=float, default=20.0, help="MB a daemon's resident set may grow")
-    p.add_argument("--out", type=Path, default=REPO / "bench/results/soak.json")
+    p.add_argument("--out", type=Path,
+                   default=REPO / "bench" / "results" / time.strftime("%Y-%m-%d", time.gmtime()) / "soak.json")
     p.add_argument("--keep", type=Path, help="keep the logs in this directory")
     p.add_argument("--check", action="store_true", help="exit 1 unless every check holds")
     p.add_argument("--sender", nargs=7, help=argparse.SUPPRESS)

@@ -1,6 +1,6 @@
 """What mutual TLS through the router costs, beside plain TCP through the same router.
 
-    python bench/tls.py [--pings N] [--rounds R] [--daemon-seconds S] [--out bench/results/tls.json]
+    python bench/tls.py [--pings N] [--rounds R] [--daemon-seconds S] [--out bench/results/<today>/tls.json]
 
 Two measurements, each alternating TCP and TLS rounds (ABAB...) so both see the same machine:
 
@@ -217,7 +217,8 @@ def main() -> None:
                    help="Zenoh's shared memory for large payloads on one host, in every process "
                         "(default on, Zenoh's default); off: every byte goes through the link, as "
                         "from another host (and as the configs of flexstate keys have it)")
-    p.add_argument("--out", type=Path, default=REPO / "bench/results/tls.json")
+    p.add_argument("--out", type=Path,
+                   default=REPO / "bench" / "results" / time.strftime("%Y-%m-%d", time.gmtime()) / "tls.json")
     p.add_argument("--echo", nargs=3, metavar=("CONF", "ENDPOINT", "PREFIX"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.echo:
