@@ -347,7 +347,7 @@ def test_the_command_says_what_is_wrong_in_one_line(capsys: pytest.CaptureFixtur
 
 
 def test_the_tally_is_kept_in_step_and_forgets_the_oldest_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(view, "EPISODES_KEPT", 3)
+    monkeypatch.setattr(view.state, "EPISODES_KEPT", 3)
     st = view.LiveState("p")
     for i in range(6):
         ep = f"e{i}"
@@ -360,3 +360,75 @@ def test_the_tally_is_kept_in_step_and_forgets_the_oldest_episodes(monkeypatch: 
     # e3: fold_ok right; e4: no label; e5: told fold_fail, wrong
     assert c.tally()["early"] == {"right": 1, "wrong": 1, "abstained": 0, "unlabelled": 1}
     assert c.tally()["final"] == {"right": 0, "wrong": 0, "abstained": 0, "unlabelled": 0}
+
+
+# -- the reducer is pure ------------------------------------------------------------------
+def test_the_state_reducer_has_no_sockets_threads_or_zenoh() -> None:
+    import ast
+    import inspect
+
+    source = inspect.getsource(view.state)
+    tree = ast.parse(source)
+    imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module.split(".")[0] for n in ast.walk(tree)
+                 if isinstance(n, ast.ImportFrom) and n.module and not n.level}
+    assert not imported & {"zenoh", "http", "socket", "socketserver", "selectors", "asyncio"}, imported
+    assert "Thread(" not in source
+
+
+def test_messages_through_a_running_view_give_the_state_the_reducer_gives_them() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = wire.Keys("fstpure", "camP")
+    live, alone = view.LiveState("fstpure"), view.LiveState("fstpure")
+    steps = [   # (key, bytes on the wire, what the same message does to the reducer alone)
+        (keys.belief, wire.pack(b := belief("e1", 100, 0.6, cam="camP")), lambda m=b: alone.on_belief(m)),
+        (keys.belief, wire.pack(b := belief("e1", 101, 0.8, cam="camP",
+                                            decision={"action": "fold_ok", "probability": 0.9, "frame": 101})),
+         lambda m=b: alone.on_belief(m)),
+        (keys.episode, e := wire.episode_msg("start", "e1", 5, label="fold_ok", name="seq1"),
+         lambda m=e: alone.on_episode("camP", wire.check_episode_msg(m))),
+        (keys.decision, wire.pack(d := {**decision("e1", "early", "fold_ok", None), "cam": "camP"}),
+         lambda m=d: alone.on_decision(wire.check_decision(wire.pack(m)))),
+        (keys.outcome, o := wire.outcome_msg("e1", "fold_fail"),
+         lambda m=o: alone.on_outcome("camP", wire.check_outcome(m))),
+        (keys.belief, wire.pack(b := belief("e2", 200, 0.3, cam="camP")), lambda m=b: alone.on_belief(m)),
+    ]
+
+    def shown(st: view.LiveState) -> dict[str, Any]:
+        out = json.loads(st.to_json(st.snapshot()))
+        del out["zenoh"]      # whether the view's own session is linked: not the messages'
+        return out
+
+    def settle(what: str) -> None:
+        t_end = time.monotonic() + 15
+        while shown(live) != shown(alone):
+            assert time.monotonic() < t_end, f"{what}: {shown(live)} != {shown(alone)}"
+            time.sleep(0.02)
+
+    stopping = threading.Event()
+    srv = view.make_server(live, "127.0.0.1", free_port(), stopping=stopping)
+    threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+    with zenoh.open(peer_config(listen=endpoint)) as daemon_side, \
+            zenoh.open(peer_config(connect=endpoint)) as viewer:
+        vs = view.ViewSession(viewer, live, period_s=0.2)
+        try:
+            token = daemon_side.liveliness().declare_token(keys.alive)
+            alone.on_alive("camP", True)
+            settle("the camera alive")       # the view's subscribers reach the daemon side by now
+            for i, (key, payload, apply) in enumerate(steps):
+                daemon_side.put(key, payload)
+                apply()
+                settle(f"step {i} ({key})")
+            conn = http.client.HTTPConnection("127.0.0.1", srv.server_address[1], timeout=10)
+            conn.request("GET", "/api/state")
+            served = json.loads(conn.getresponse().read())
+            conn.close()
+            del served["zenoh"]
+            assert served == shown(alone) and served["bad"] == 0
+            assert served["cams"]["camP"]["decisions"][0]["label_from"] == "outcome"
+            token.undeclare()
+        finally:
+            vs.close()
+            stopping.set()
+            srv.shutdown()
+            srv.server_close()
