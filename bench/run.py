@@ -7,7 +7,7 @@ Writes bench/results/<today, UTC>/run-<sections>.json unless --out says otherwis
 
 Sections (``--only`` takes a comma-separated subset):
 
-- ``features``: ``FlexModel.frame_log_emissions`` (edges -> key points -> shape contexts ->
+- ``features``: ``PaperModel.frame_log_emissions`` (edges -> key points -> shape contexts ->
   shapeme histogram -> PCA -> emission log-likelihoods), batched, at 256x256 and 512x512,
   against the plain per-frame numpy version (``bench/plain.py``), plus a per-stage profile.
 - ``gmm``: the emission log-likelihoods of one frame vs scikit-learn's
@@ -188,7 +188,7 @@ def backends() -> list[str]:
 
 # -- the model the benchmarks run ---------------------------------------------------------------
 def bench_model(quick: bool):
-    """A FlexModel of the benchmark's size (M=128, 6x10 bins, K=32, R=13, Q=5, two actions),
+    """A PaperModel of the benchmark's size (M=128, 6x10 bins, K=32, R=13, Q=5, two actions),
     trained on cloth-like sequences."""
     from flexstate.classify import fit_model
     from flexstate.config import preset

@@ -24,7 +24,7 @@ import numpy as np
 from flexstate.config import DecisionConfig
 
 if TYPE_CHECKING:
-    from flexstate.classify import FlexModel
+    from flexstate.classify import PaperModel
     from flexstate.flexmethod import FlexMethodModel
 
 __all__ = ["BACKOFF_REASON", "NEVER", "carries_nothing", "final_only"]
@@ -39,7 +39,7 @@ def carries_nothing(model: FlexMethodModel) -> bool:
     return not bool(np.any(np.asarray(model.readout.q_) > 0))
 
 
-def final_only(paper: FlexModel, reason: str) -> FlexModel:
+def final_only(paper: PaperModel, reason: str) -> PaperModel:
     """The paper model with its early rule switched off (final decisions only) and
     ``meta["backoff"]`` saying why; ``paper`` is unchanged.
 

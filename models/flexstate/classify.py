@@ -47,7 +47,7 @@ __all__ = [
     "Decision",
     "EarlyDecision",
     "ClassifyResult",
-    "FlexModel",
+    "PaperModel",
     "extract_features",
     "hard_states",
     "fit_codebook",
@@ -107,7 +107,7 @@ class PaperEpisode:
     random generator (seeded by the model's seed, so an episode's key points do not depend
     on what came before it), the forward filter and the early-decision rule."""
 
-    def __init__(self, model: FlexModel, seed: int | None = None, record: bool = False) -> None:
+    def __init__(self, model: PaperModel, seed: int | None = None, record: bool = False) -> None:
         self.model = model
         self.rng = np.random.default_rng(model.config.seed if seed is None else seed)
         self.filter = model.new_filter()
@@ -154,7 +154,7 @@ class PaperEpisode:
         return Decision(a, self.model.actions[a], float(self._last.posterior[a]), int(frame or 0), "final")
 
 
-class FlexModel(MethodBase):
+class PaperModel(MethodBase):
     """A fitted flexstate model: everything the daemon needs, as plain arrays.
 
     Attributes
@@ -201,7 +201,7 @@ class FlexModel(MethodBase):
         """Hard states (T,) of a recorded episode under this model's state space (-1 missing)."""
         return hard_states(self.state_space, data["sh"], np.asarray(data["missing"], bool))
 
-    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> FlexModel:
+    def learn(self, data: dict[str, np.ndarray], label: str, suspect: bool = False) -> PaperModel:
         """A new model: this one plus the transition counts of one told episode, counted as
         offline training counts them (``transition_counts`` of its hard states under the
         state space, held fixed). A label the model does not know starts a new action from
@@ -211,7 +211,7 @@ class FlexModel(MethodBase):
         if suspect:
             kept = EpisodeData(label, {"sh": np.asarray(data["sh"]), "missing": np.asarray(data["missing"], bool)},
                                online=True, suspect=True, fitted=False)
-            return FlexModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
+            return PaperModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
                              state_space=self.state_space, startprob=self.startprob, transmat=self.transmat,
                              counts=self.counts, meta=self.meta,
                              training=(self.training or TrainingSet()).added(kept))
@@ -231,12 +231,12 @@ class FlexModel(MethodBase):
         training = (self.training or TrainingSet()).added(
             EpisodeData(label, {"sh": np.asarray(data["sh"]), "missing": np.asarray(data["missing"], bool)},
                         online=True))
-        return FlexModel(config=self.config, actions=actions, shapemes=self.shapemes,
+        return PaperModel(config=self.config, actions=actions, shapemes=self.shapemes,
                          state_space=self.state_space, startprob=startprob,
                          transmat=transition_matrix(counts, self.config.pseudo_count), counts=counts,
                          meta=with_lineage(self.meta, self.model_id), training=training)
 
-    def refit(self) -> FlexModel | None:
+    def refit(self) -> PaperModel | None:
         """The whole model refitted from every kept episode (PCA + GMM + counts; the shapeme
         codebook is kept: refitting it needs the shape contexts, which are not kept). None
         when the model keeps fewer episodes than it was fitted on (a model file written
@@ -271,7 +271,7 @@ class FlexModel(MethodBase):
 
     @classmethod
     def from_arrays(cls, header: dict[str, Any], arrays: dict[str, np.ndarray], actions: Sequence[str],
-                    meta: dict[str, Any]) -> FlexModel:
+                    meta: dict[str, Any]) -> PaperModel:
         """The model from ``to_arrays``' header and arrays, every shape checked against the config."""
         config = ModelConfig.from_dict(header["config"])
         K, D, Q, R, A = (config.n_shapemes, config.features.n_bins, config.n_components,
@@ -303,7 +303,7 @@ class FlexModel(MethodBase):
         d = reader.final(len(missing))
         return (None, 0.0) if d is None else (d.action, float(d.probability))
 
-    def cv_fit(self, training: TrainingSet) -> FlexModel:
+    def cv_fit(self, training: TrainingSet) -> PaperModel:
         """The counts (the supervised part) from ``training`` alone, for the gate's
         cross-validation; the state space (fitted without labels) is held."""
         R = self.n_states
@@ -317,7 +317,7 @@ class FlexModel(MethodBase):
                 counts[a] = transition_counts(seqs, R)
                 startprob[a] = start_distribution(seqs, R, learned=self.config.learned_prior,
                                                   pseudo_count=self.config.pseudo_count)
-        return FlexModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
+        return PaperModel(config=self.config, actions=self.actions, shapemes=self.shapemes,
                          state_space=self.state_space, startprob=startprob,
                          transmat=transition_matrix(counts, self.config.pseudo_count), counts=counts, meta={})
 
@@ -444,7 +444,7 @@ def fit_codebook(features: Sequence[SequenceFeatures], config: ModelConfig) -> n
 def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str],
                       config: ModelConfig, *, actions: Sequence[str] | None = None,
                       meta: dict[str, Any] | None = None,
-                      shapemes: np.ndarray | None = None) -> FlexModel:
+                      shapemes: np.ndarray | None = None) -> PaperModel:
     """Shapemes -> SH -> PCA + GMM -> counted HMM transitions, from cached shape contexts.
 
     ``shapemes`` (K, D) reuses a codebook fitted on the same training sequences (the
@@ -462,7 +462,7 @@ def fit_from_features(features: Sequence[SequenceFeatures], labels: Sequence[str
 def fit_from_histograms(sh: Sequence[np.ndarray], missing: Sequence[np.ndarray], labels: Sequence[str],
                         config: ModelConfig, *, shapemes: np.ndarray, actions: Sequence[str] | None = None,
                         meta: dict[str, Any] | None = None,
-                        online: Sequence[bool] | None = None) -> FlexModel:
+                        online: Sequence[bool] | None = None) -> PaperModel:
     """PCA + GMM -> counted HMM transitions from per-sequence shapeme histograms (T_i, K) and
     missing flags (T_i,); the model keeps them (``training``) to go on learning."""
     if not (len(sh) == len(missing) == len(labels)):
@@ -491,7 +491,7 @@ def fit_from_histograms(sh: Sequence[np.ndarray], missing: Sequence[np.ndarray],
     flags = list(online) if online is not None else [False] * len(labels)
     training = TrainingSet([EpisodeData(str(lab), {"sh": h, "missing": m}, bool(o))
                             for h, m, lab, o in zip(sh, missing, labels, flags, strict=True)])
-    model = FlexModel(config=config, actions=actions, shapemes=shapemes,
+    model = PaperModel(config=config, actions=actions, shapemes=shapemes,
                       state_space=state_space, startprob=startprob, transmat=transmat,
                       counts=counts, meta=meta, training=training)
     model.meta["fitted_episodes"] = len(labels)
@@ -500,7 +500,7 @@ def fit_from_histograms(sh: Sequence[np.ndarray], missing: Sequence[np.ndarray],
 
 def fit_model(sequences: Sequence[np.ndarray], labels: Sequence[str], config: ModelConfig, *,
               progress: Callable[[int], None] | None = None,
-              meta: dict[str, Any] | None = None) -> FlexModel:
+              meta: dict[str, Any] | None = None) -> PaperModel:
     """Fit the whole pipeline on (strided) frame sequences (T_i, H, W) uint8 with labels."""
     feats = extract_features(sequences, config, progress=progress)
     meta = dict(meta or {})

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
-from flexstate.classify import FlexModel, SequenceFeatures, fit_from_features
+from flexstate.classify import PaperModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
 from flexstate.eventmethod import best_reader
 from flexstate.events import CHOOSE_AT
@@ -396,7 +396,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                       records=records)
 
 
-def _paper_records(paper: FlexModel, rep: int, test: Sequence[int], y: np.ndarray,
+def _paper_records(paper: PaperModel, rep: int, test: Sequence[int], y: np.ndarray,
                    features: Sequence[SequenceFeatures], actions: Sequence[str]) -> list[EpisodeRecord]:
     out = []
     for i in test:

@@ -18,7 +18,7 @@ import numpy as np
 
 from flexstate.baselines import BagOfStatesSVM, LastFrameSVM, NearestSequenceDTW
 from flexstate.classify import (
-    FlexModel,
+    PaperModel,
     SequenceFeatures,
     fit_codebook,
     fit_from_features,
@@ -316,7 +316,7 @@ def plot_single_frame_probe(ev: Evaluation, path: Path) -> Path:
                            title="Single-frame probe")
 
 
-def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeatures],
+def plot_state_distribution(model: PaperModel, features: Sequence[SequenceFeatures],
                             labels: Sequence[str], path: Path) -> Path:
     """Paper Fig. 7: how often each state is visited, per action (nearly the same)."""
     plt = _pyplot()
@@ -341,7 +341,7 @@ def plot_state_distribution(model: FlexModel, features: Sequence[SequenceFeature
     return path
 
 
-def plot_pca_trajectories(model: FlexModel, features: Sequence[SequenceFeatures],
+def plot_pca_trajectories(model: PaperModel, features: Sequence[SequenceFeatures],
                           labels: Sequence[str], path: Path) -> Path:
     """Paper Fig. 4: the first three PCA components of SH over time, per action."""
     plt = _pyplot()

@@ -4,7 +4,7 @@ The daemon's pipeline, ``classify``, ``evaluate`` and the model file use a model
 through these members, so they never need to know which method is inside (as scikit-learn's
 estimators share ``fit``/``predict``). Three methods implement it:
 
-- ``paper`` (``flexstate.classify.FlexModel``): the paper's pipeline, kept exactly;
+- ``paper`` (``flexstate.classify.PaperModel``): the paper's pipeline, kept exactly;
 - ``flex`` (``flexstate.flexmethod.FlexMethodModel``): flexstate's own (object masks,
   silhouette numbers, a calibrated read-out over time, early decisions with a stated
   precision, novelty);
@@ -258,11 +258,11 @@ def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
 def registry() -> dict[str, type]:
     """Every method's class by its name (the model file's ``method``): the one place a method
     is registered; ``persist`` saves and loads through it (``to_arrays``/``from_arrays``)."""
-    from flexstate.classify import FlexModel
+    from flexstate.classify import PaperModel
     from flexstate.eventmethod import EventMethodModel
     from flexstate.flexmethod import FlexMethodModel
 
-    return {"paper": FlexModel, "flex": FlexMethodModel, "events": EventMethodModel}
+    return {"paper": PaperModel, "flex": FlexMethodModel, "events": EventMethodModel}
 
 
 class _Methods:

@@ -117,7 +117,7 @@ class MotionDetector:
 class Pipeline:
     """Parameters
     ----------
-    model : FlexModel; ring : FrameRing; inbox : ControlInbox; ingest_counters : the
+    model : the served Method; ring : FrameRing; inbox : ControlInbox; ingest_counters : the
     producer's counts (for status); sink : Sink.
     stride : process every stride-th source frame of an episode; batch : B.
     episode_mode : "control" | "source" | "motion"; motion thresholds as in ServiceConfig.

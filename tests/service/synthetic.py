@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flexstate.classify import FlexModel, fit_model
+from flexstate.classify import PaperModel, fit_model
 from flexstate.config import DecisionConfig, FeatureConfig, FlexConfig, ModelConfig
 from flexstate.flexmethod import FlexMethodModel
 from flexstate.persist import save_model
@@ -43,7 +43,7 @@ def train_sequences(n_per_action: int = 4, n_frames: int = 40, seed: int = 100
     return seqs, labels
 
 
-def train_tiny_model(path: str | Path | None = None, config: ModelConfig = TINY_CONFIG) -> FlexModel:
+def train_tiny_model(path: str | Path | None = None, config: ModelConfig = TINY_CONFIG) -> PaperModel:
     """Fit the tiny model on strided synthetic sequences; save it to ``path`` if given."""
     seqs, labels = train_sequences()
     strided = [s[:: config.stride] for s in seqs]
