@@ -71,7 +71,7 @@ from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_service.config import ServiceConfig
 from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
-from flexstate_service.learning import Learner
+from flexstate_service.learner import Learner
 from flexstate_service.logs import RateLimitedLog, event
 from flexstate_service.pipeline import Pipeline
 from flexstate_service.preview import with_preview

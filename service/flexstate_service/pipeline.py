@@ -13,7 +13,7 @@ early-decision rule sees each posterior, and a belief is handed to the sink per 
 Key-point sampling uses a generator seeded per episode, so the daemon's beliefs for an
 episode equal ``model.classify_frames(strided_frames)`` (the reader is seeded per episode).
 
-On-line learning (``learner``, flexstate_service.learning): each episode's reader records
+On-line learning (``learner``, flexstate_service.learner): each episode's reader records
 what learning needs of it, handed to the learner when the episode ends; a model the learner
 has made is taken when the next episode opens, so one model scores an episode from start to
 end and beliefs and decisions carry the ``model_id`` that made them. The learner's work

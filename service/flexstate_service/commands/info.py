@@ -82,7 +82,7 @@ def _versions(path: Path) -> list[dict]:
     """The numbered versions and refused refits kept beside a learnt file (``serve --learn-to``)."""
     from flexstate.errors import ModelFileError
     from flexstate.persist import read_header
-    from flexstate_service.learning import Versions
+    from flexstate_service.learner import Versions
 
     v = Versions(path)
     out = []
