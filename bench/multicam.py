@@ -78,7 +78,7 @@ def _wait_serving(endpoint: str, prefix: str, cams: list[str], proc: subprocess.
     from flexstate_clients.zenoh_args import zenoh_config
 
     t_end = time.monotonic() + timeout
-    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+    with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
         left = set(cams)
         while left and time.monotonic() < t_end:
             if proc.poll() is not None:
@@ -89,6 +89,24 @@ def _wait_serving(endpoint: str, prefix: str, cams: list[str], proc: subprocess.
             time.sleep(0.1)
         if left:
             raise RuntimeError(f"cameras {sorted(left)} did not answer status")
+
+
+def _threads_cpu(pids: list[int]) -> dict[str, float]:
+    """CPU seconds by thread name (the kernel's ``comm``: Zenoh's runtime names its threads,
+    Python's show as the program's name), summed over ``pids``' threads."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for pid in pids:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                raw = (task / "stat").read_text()
+            except OSError:
+                continue
+            name = raw[raw.index("(") + 1: raw.rindex(")")]
+            f = raw.rsplit(")", 1)[1].split()
+            name = name.rstrip("0123456789-") or name
+            out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / tick
+    return out
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -104,27 +122,45 @@ def _stop(proc: subprocess.Popen) -> None:
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
             thread_per_camera: bool | None, sender: str = "one", daemon_args: tuple[str, ...] = (),
             nice: int = 0, profile_dir: Path | None = None, flood: float | None = None,
-            label: str = "") -> dict[str, Any]:
+            label: str = "", processes: bool = False, links: str = "one") -> dict[str, Any]:
+    """One run. ``processes``: a daemon process per camera (what a worker process per camera
+    costs and gives, without the shared memory: each its own GIL, model and libraries),
+    the sender and the subscriber connected to all of them."""
     from flexstate_clients.zenoh_args import free_port
 
     cams = [f"cam{k}" for k in range(n_cams)]
-    endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"mc{uuid.uuid4().hex[:6]}"
-    threads = bool(thread_per_camera) and n_cams > 1   # the daemon's default: one thread
+    groups = [[c] for c in cams] if processes else [cams]
+    endpoints, prefix = [f"tcp/127.0.0.1:{free_port()}" for _ in groups], f"mc{uuid.uuid4().hex[:6]}"
+    endpoint = ",".join(endpoints)
+    threads = bool(thread_per_camera) and n_cams > 1 and not processes   # the daemon's default: one thread
     tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if threads else ''}"
-           f"{'-replays' if sender != 'one' else ''}{'-flood' if flood is not None else ''}{label}")
-    prof = None if profile_dir is None else profile_dir / f"profile-{tag}.json"
+           f"{'-processes' if processes else ''}{'-replays' if sender != 'one' else ''}"
+           f"{'-links' if links == 'cam' and sender == 'one' else ''}"
+           f"{'-flood' if flood is not None else ''}{label}")
     loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
     load0 = _load()
-    with open(tmp / f"daemon-{tag}.log", "wb") as log:
-        daemon = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, stride, busy_poll, thread_per_camera,
-                                              list(daemon_args), prof),
-                                  stdout=log, stderr=subprocess.STDOUT,
-                                  preexec_fn=(lambda: os.nice(nice)) if nice else None)
+    daemons = []
+    for k, (ep, group) in enumerate(zip(endpoints, groups, strict=True)):
+        prof = None if profile_dir is None else profile_dir / f"profile-{tag}{f'-d{k}' if processes else ''}.json"
+        with open(tmp / f"daemon-{tag}-{k}.log", "wb") as log:
+            daemons.append(subprocess.Popen(_daemon_cmd(ep, prefix, group, stride, busy_poll, thread_per_camera,
+                                                        list(daemon_args), prof),
+                                            stdout=log, stderr=subprocess.STDOUT,
+                                            preexec_fn=(lambda: os.nice(nice)) if nice else None))
     replays: list[subprocess.Popen] = []
+
+    def cpu_all() -> float:
+        return sum(cpu_s(d.pid) for d in daemons)
+
+    def rss_all() -> float:
+        return sum(rss_mb(d.pid) for d in daemons)
+
     try:
-        _wait_serving(endpoint, prefix, cams, daemon)
+        for ep, group, d in zip(endpoints, groups, daemons, strict=True):
+            _wait_serving(ep, prefix, group, d)
         time.sleep(1.0)
-        rss_idle, cpu0 = rss_mb(daemon.pid), cpu_s(daemon.pid)
+        rss_idle, cpu0 = rss_all(), cpu_all()
+        threads0 = _threads_cpu([d.pid for d in daemons])
         # An independent subscriber: a process of its own that only receives the beliefs.
         listener = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "_listen", endpoint, prefix,
                                      ",".join(cams), str(tmp / f"listen-{tag}.json")],
@@ -143,7 +179,16 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
             with open(tmp / f"sender-{tag}.log", "w") as out:
                 replays.append(subprocess.Popen(
                     [sys.executable, str(Path(__file__).resolve()), "_send", endpoint, prefix, ",".join(cams),
-                     str(data), str(loops), "1000", str(tmp / f"report-{tag}.json")],
+                     str(data), str(loops), "1000", str(tmp / f"report-{tag}.json"), links],
+                    stdout=out, stderr=subprocess.STDOUT))
+        elif sender == "replay-cams":
+            # ``flexstate replay --cams``: one process, one schedule, every camera (its report).
+            with open(tmp / f"replay-{tag}.log", "w") as out:
+                replays.append(subprocess.Popen(
+                    [sys.executable, "-m", "flexstate_service.cli", "replay", str(data), "-e", endpoints[0],
+                     "--prefix", prefix, "--cams", ",".join(cams), "--rate", "1000", "--loop", str(loops),
+                     "--report", str(tmp / f"report-{tag}.json"), "--quiet",
+                     "--connect-timeout", "30", "--settle", "5"],
                     stdout=out, stderr=subprocess.STDOUT))
         else:
             for cam in cams:
@@ -158,13 +203,14 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         last_cpu: dict[int, float] = {}    # the senders' CPU, read while they live
         while any(r.poll() is None for r in replays):
             time.sleep(1.0)
-            if daemon.poll() is None:
-                rss.append(rss_mb(daemon.pid))
+            if all(d.poll() is None for d in daemons):
+                rss.append(rss_all())
             for r in replays:
                 if r.poll() is None:
                     last_cpu[r.pid] = cpu_s(r.pid)
         wall = time.monotonic() - t0
-        cpu_daemon = cpu_s(daemon.pid) - cpu0 if daemon.poll() is None else float("nan")
+        cpu_daemon = cpu_all() - cpu0 if all(d.poll() is None for d in daemons) else float("nan")
+        threads1 = _threads_cpu([d.pid for d in daemons])
         replay_cpu = sum(last_cpu.values())
         flood_sent = None
         if flooder is not None:
@@ -177,7 +223,8 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     finally:
         for r in replays:
             _stop(r)
-        _stop(daemon)
+        for d in daemons:
+            _stop(d)
     for r in replays:
         if r.returncode != 0:
             logs = sorted(tmp.glob(f"*-{tag}*.log"))
@@ -186,6 +233,18 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     per_cam = []
     if sender == "one":
         per_cam = json.loads((tmp / f"report-{tag}.json").read_text())["cams"]
+    elif sender == "replay-cams":
+        rep = json.loads((tmp / f"report-{tag}.json").read_text())
+        for cam in cams:
+            c = rep["cams"][cam]
+            seqs = [x for x in rep["sequences"] if x.get("cam") == cam]
+            per_cam.append({
+                "cam": cam, "sent": c["sent"], "processed": c["processed"], "decimated": c["decimated"],
+                "dropped": c["dropped"], "rejected": c["rejected"], "lost_in_transit": c["lost_in_transit"],
+                "beliefs_received": c["beliefs_received"],
+                "episodes": len(seqs), "decided": sum(x["final_decision"] is not None for x in seqs),
+                "latency_ms": c["latency_ms"], "daemon_latency_ms": c.get("daemon_latency_ms"),
+                "achieved_hz": rep["rate"]["achieved_hz"], "send_s": rep["rate"]["send_s"]})
     else:
         for cam in cams:
             rep = json.loads((tmp / f"report-{tag}-{cam}.json").read_text())
@@ -209,9 +268,12 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     p99_ind = max((c["independent_latency_ms"] or {}).get("p99") or float("nan") for c in judged)
     row = {
         "cams": n_cams, "stride": stride, "busy_poll": busy_poll,
-        "pipeline": "thread per camera" if threads else "one thread, arrival order",
+        "pipeline": ("a daemon process per camera" if processes else "thread per camera" if threads
+                     else "one thread, arrival order"),
         "pipeline_chosen_by": "daemon" if thread_per_camera is None else "bench",
-        "sender": "one process for every camera" if sender == "one" else "flexstate replay per camera",
+        "sender": {"one": "one process for every camera (bench)", "replay-cams": "flexstate replay --cams",
+                   "replay": "flexstate replay per camera"}[sender],
+        "sender_links": links if sender == "one" else "one",
         "daemon_args": list(daemon_args), "daemon_nice": nice, "seconds": seconds, "loops": loops, "wall_s": round(wall, 2),
         "sent": sum(c["sent"] for c in judged), "dropped": sum(c["dropped"] for c in judged),
         "lost_in_transit": sum(c["lost_in_transit"] for c in judged),
@@ -220,7 +282,9 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         "p99_ms_worst_cam": p99, "p50_ms_worst_cam": max(c["latency_ms"]["p50"] or float("nan") for c in judged),
         "max_ms_worst_cam": max(c["latency_ms"]["max"] or float("nan") for c in judged),
         "independent_p99_ms_worst_cam": p99_ind, "flood": flood_sent,
-        "daemon_cpu_cores": round(cpu_daemon / send_s, 3), "sender_cpu_cores": round(replay_cpu / send_s, 3),
+        "daemon_cpu_cores": round(cpu_daemon / send_s, 3),
+        "daemon_threads_cores": {k: round((v - threads0.get(k, 0.0)) / send_s, 3)
+                                 for k, v in sorted(threads1.items()) if v - threads0.get(k, 0.0) > 0}, "sender_cpu_cores": round(replay_cpu / send_s, 3),
         "daemon_rss_mb_idle": round(rss_idle, 1), "daemon_rss_mb_end": round(rss[-1], 1),
         "daemon_rss_mb_max": round(max(rss), 1), "load_before": load0, "load_after": _load(),
         "per_cam": per_cam,
@@ -257,7 +321,7 @@ def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
             # Touch every ring slot: frames inside an episode, sent faster than they are scored
             # would drop; BLOCK keeps every one, the rings fill and drain.
             frame = np.random.default_rng(0).integers(0, 255, (256, 256), np.uint8)
-            with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+            with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
                 for cam in cams:
                     k = Keys(prefix, cam)
                     pub = s.declare_publisher(k.frames, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -309,7 +373,7 @@ def listen(endpoint: str, prefix: str, cams: list[str], out: Path) -> None:
             arr.append(t - msgpack.unpackb(sample.payload.to_bytes())["t_capture_ns"])
         return cb
 
-    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+    with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
         subs = [s.declare_subscriber(Keys(prefix, c).belief, on_belief(c)) for c in cams]
         time.sleep(0.5)
         print("ready", flush=True)
@@ -339,7 +403,7 @@ def flood(endpoint: str, prefix: str, cam: str, rate: float, seconds: float) -> 
 
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+    with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
         pub = s.declare_publisher(Keys(prefix, cam).frames, congestion_control=zenoh.CongestionControl.DROP)
         while not pub.matching_status.matching:
             time.sleep(0.01)
@@ -358,7 +422,7 @@ def flood(endpoint: str, prefix: str, cam: str, rate: float, seconds: float) -> 
 
 # -- one sender for every camera ---------------------------------------------------------------
 def send_all(endpoint: str, prefix: str, cams: list[str], data: Path, loops: int, rate: float,
-             report: Path, settle_s: float = 10.0) -> None:
+             report: Path, settle_s: float = 10.0, links: str = "one") -> None:
     """One process playing N cameras: every tick (1/rate s) one frame to each camera (the
     same frame, its own seq and capture stamp), each sequence wrapped in an episode on each
     camera; beliefs and decisions received per camera; the daemon's per-camera counters
@@ -406,11 +470,15 @@ def send_all(endpoint: str, prefix: str, cams: list[str], data: Path, loops: int
         raise RuntimeError(f"no status from {cam}")
 
     block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    with zenoh.open(zenoh_config(None, role="client", connect=[endpoint])) as s:
+    with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
         subs = [s.declare_subscriber(keys[c].belief, on_belief(c)) for c in cams]
         subs += [s.declare_subscriber(keys[c].decision, on_decision(c)) for c in cams]
-        fpub = {c: s.declare_publisher(keys[c].frames, **block) for c in cams}
-        epub = {c: s.declare_publisher(keys[c].episode, **block) for c in cams}
+        # links "cam": each camera's frames and episode messages on a session (a link) of its
+        # own, as separate cameras would send them; "one": every camera on this one session.
+        own = {c: (zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(",")))
+                   if links == "cam" else s) for c in cams}
+        fpub = {c: own[c].declare_publisher(keys[c].frames, **block) for c in cams}
+        epub = {c: own[c].declare_publisher(keys[c].episode, **block) for c in cams}
         while not all(p.matching_status.matching for p in [*fpub.values(), *epub.values()]):
             time.sleep(0.01)
         before = {c: status(s, c) for c in cams}
@@ -444,6 +512,9 @@ def send_all(endpoint: str, prefix: str, cams: list[str], data: Path, loops: int
         after = {c: status(s, c) for c in cams}
         for sub in subs:
             sub.undeclare()
+        for o in own.values():
+            if o is not s:
+                o.close()
     rows = []
     for c in cams:
         d = {k: after[c][k] - before[c][k] for k in ("received", "processed", "decimated", "dropped", "bad",
@@ -472,8 +543,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--busy-poll", choices=["off", "on", "both"], default="off")
     p.add_argument("--idle-rss", default="1,2,4,8", help="camera counts for the memory rows ('' = none)")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "multicam.json")
-    p.add_argument("--sender", choices=["one", "replay"], default="one",
-                   help="one sender process for every camera (default) or a flexstate replay per camera")
+    p.add_argument("--sender", choices=["one", "replay-cams", "replay"], default="one",
+                   help="one sender process for every camera (default), one `flexstate replay --cams` "
+                        "for every camera (its report), or a flexstate replay per camera")
     p.add_argument("--daemon-nice", type=int, default=0, metavar="N",
                    help="start the daemon at this nice increment (negative: ahead of the machine's other jobs)")
     p.add_argument("--daemon-args", default="", help="more serve flags, e.g. '--preview-hz 0'")
@@ -482,9 +554,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flood", type=float, default=None, metavar="HZ",
                    help="also flood the last camera's key with 1x1 frames (0 = as fast as one sender goes)")
     p.add_argument("--repeat", type=int, default=1, help="runs of each setting, interleaved (default 1)")
+    p.add_argument("--links", choices=["one", "cam", "both"], default="one",
+                   help="the bench's sender: every camera on one Zenoh session (one link into the daemon), "
+                        "a session per camera (a link each, as separate cameras), or both")
+    p.add_argument("--processes", choices=["off", "on", "both"], default="off",
+                   help="on: a daemon process per camera instead of one daemon (what worker processes "
+                        "would cost and give); both: side by side with the one daemon")
     if argv is None and sys.argv[1:2] == ["_send"]:   # the sender subprocess
         a = sys.argv[2:]
-        send_all(a[0], a[1], a[2].split(","), Path(a[3]), int(a[4]), float(a[5]), Path(a[6]))
+        send_all(a[0], a[1], a[2].split(","), Path(a[3]), int(a[4]), float(a[5]), Path(a[6]),
+                 links=a[7] if len(a) > 7 else "one")
         return 0
     if argv is None and sys.argv[1:2] == ["_listen"]:
         a = sys.argv[2:]
@@ -508,12 +587,17 @@ def main(argv: list[str] | None = None) -> int:
             for stride in (int(x) for x in args.strides.split(",")):
                 for n in (int(x) for x in args.cams.split(",")):
                     for busy in pick[args.busy_poll]:
-                        for threads in pick[args.threads]:
+                        settings = [(t, False) for t in pick[args.threads]] if args.processes != "on" else []
+                        if args.processes != "off" and n > 1:
+                            settings.append((None, True))
+                        for (threads, procs), links in ((x, lk) for x in settings
+                                                        for lk in {"one": ["one"], "cam": ["cam"],
+                                                                   "both": ["one", "cam"]}[args.links]):
                             if threads and n == 1:
                                 continue   # one camera: one pipeline thread either way
                             row = run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
                                           tuple(args.daemon_args.split()), args.daemon_nice, args.profile,
-                                          args.flood, f"-r{rep}" if args.repeat > 1 else "")
+                                          args.flood, f"-r{rep}" if args.repeat > 1 else "", procs, links)
                             row["repeat"] = rep
                             runs.append(row)
         memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []

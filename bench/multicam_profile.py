@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import resource
 import threading
 import time
 import types
@@ -52,8 +53,29 @@ def _summary(values: list[float]) -> dict[str, float]:
             "max": round(float(a.max()), 4), "sum": round(float(a.sum()), 2)}
 
 
+_timeline: list[tuple[int, int, str, str]] = []   # (start ns, end ns, what, cam): the main loop's steps
+
+
+def _gaps(k: int = 25) -> list[dict[str, Any]]:
+    """The ``k`` longest steps of the timeline, each with the steps around it."""
+    tl = _timeline
+    idx = sorted(range(len(tl)), key=lambda i: tl[i][1] - tl[i][0], reverse=True)[:k]
+    out = []
+    for i in sorted(idx):
+        ctx = [(round((tl[j][0] - tl[i][0]) / 1e6, 3), round((tl[j][1] - tl[j][0]) / 1e6, 3), tl[j][2], tl[j][3])
+               for j in range(max(0, i - 6), min(len(tl), i + 4))]
+        out.append({"ms": round((tl[i][1] - tl[i][0]) / 1e6, 3), "what": tl[i][2], "cam": tl[i][3], "around": ctx})
+    return out
+
+
 def install(out: str) -> None:
+    import os
+    import sys
+
     from flexstate_service import daemon as dmod
+
+    if os.environ.get("PROFILE_SWITCH_S"):
+        sys.setswitchinterval(float(os.environ["PROFILE_SWITCH_S"]))
     from flexstate_service import ingest as imod
     from flexstate_service import pipeline as pmod
 
@@ -94,8 +116,12 @@ def install(out: str) -> None:
         n = self._batch_len
         if n:
             now = time.monotonic_ns()
+            pos = self.episode.n_processed if self.episode is not None else -1
             for j in range(n):
-                _add(self.cam, "ring_ms", (now - int(self._batch_t_arrival_ns[j])) / 1e6)
+                w = (now - int(self._batch_t_arrival_ns[j])) / 1e6
+                _add(self.cam, "ring_ms", w)
+                if w > 3:
+                    _add(self.cam, "ring_over3ms_pos_in_episode", pos + j)
         t0 = time.perf_counter_ns()
         orig_flush(self)
         if n:
@@ -105,6 +131,42 @@ def install(out: str) -> None:
             _add(self.cam, "batch_n", n)
 
     pmod.Pipeline._flush = flush   # type: ignore[method-assign]
+
+    orig_run = pmod.Pipeline.run_once
+    slow: list[dict[str, Any]] = []
+
+    def run_once(self: Any) -> int:
+        ev0, ep0 = len(self.inbox.events), self.counters.episodes
+        t0 = time.perf_counter_ns()
+        n = orig_run(self)
+        t1 = time.perf_counter_ns()
+        dt = (t1 - t0) / 1e6
+        _timeline.append((t0, t1, "run_once", self.cam))
+        _add(self.cam, "run_once_ms", dt)
+        if dt > 10 and len(slow) < 200:
+            slow.append({"cam": self.cam, "ms": round(dt, 2), "consumed": n, "events_before": ev0,
+                         "events_after": len(self.inbox.events), "episodes_opened": self.counters.episodes - ep0,
+                         "t": time.monotonic()})
+        return n
+
+    pmod.Pipeline.run_once = run_once   # type: ignore[method-assign]
+
+    orig_close = pmod.Pipeline._close
+
+    def close(self: Any, reason: str) -> None:
+        t0 = time.perf_counter_ns()
+        orig_close(self, reason)
+        _add(self.cam, "close_ms", (time.perf_counter_ns() - t0) / 1e6)
+
+    pmod.Pipeline._close = close   # type: ignore[method-assign]
+    orig_open = pmod.Pipeline._open
+
+    def open_(self: Any, *a: Any, **k: Any) -> None:
+        t0 = time.perf_counter_ns()
+        orig_open(self, *a, **k)
+        _add(self.cam, "open_ms", (time.perf_counter_ns() - t0) / 1e6)
+
+    pmod.Pipeline._open = open_   # type: ignore[method-assign]
 
     orig_belief = dmod.ZenohSink.belief
 
@@ -120,8 +182,15 @@ def install(out: str) -> None:
     def pull(self: Any, cam: Any, *a: Any, **k: Any) -> None:
         w0 = cam.ingest_counters.received
         t0 = time.perf_counter_ns()
+        c0 = time.thread_time_ns()
+        r0 = resource.getrusage(resource.RUSAGE_THREAD)
         orig_pull(self, cam, *a, **k)
         n = cam.ingest_counters.received - w0
+        r1 = resource.getrusage(resource.RUSAGE_THREAD)
+        _timeline.append((t0, time.perf_counter_ns(),
+                          f"pull n={n} cpu={(time.thread_time_ns() - c0) / 1e6:.2f}ms sys={(r1.ru_stime - r0.ru_stime) * 1e3:.2f}ms "
+                          f"minflt={r1.ru_minflt - r0.ru_minflt} majflt={r1.ru_majflt - r0.ru_majflt} "
+                          f"nivcsw={r1.ru_nivcsw - r0.ru_nivcsw}", cam.cam))
         if n:
             _add(cam.cam, "pull_ms", (time.perf_counter_ns() - t0) / 1e6)
             _add(cam.cam, "pull_n", n)
@@ -136,7 +205,9 @@ def install(out: str) -> None:
     def sleep(s: float) -> None:
         t0 = time.perf_counter_ns()
         real_time.sleep(s)
-        over = (time.perf_counter_ns() - t0) / 1e3 - s * 1e6
+        t1 = time.perf_counter_ns()
+        _timeline.append((t0, t1, f"sleep {s * 1e6:.0f}us", threading.current_thread().name))
+        over = (t1 - t0) / 1e3 - s * 1e6
         _add(threading.current_thread().name, "sleep_over_us", over)
         _add(threading.current_thread().name, "sleep_asked_us", s * 1e6)
 
@@ -144,7 +215,9 @@ def install(out: str) -> None:
     dmod.time = proxy   # type: ignore[assignment]
 
     def dump() -> None:
-        res = {cam: {k: _summary(v) for k, v in d.items()} for cam, d in sorted(_data.items())}
+        res: dict[str, Any] = {cam: {k: _summary(v) for k, v in d.items()} for cam, d in sorted(_data.items())}
+        res["slow_run_once"] = slow
+        res["longest_steps"] = _gaps()
         Path(out).write_text(json.dumps(res, indent=1) + "\n")
 
     atexit.register(dump)
