@@ -39,6 +39,7 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
+from flexstate.readout import Streak
 from flexstate.shapemes import ShapemeCodebook, shapeme_histograms
 from flexstate.states import StateSpace
 
@@ -81,8 +82,7 @@ class EarlyDecision:
     def reset(self) -> None:
         self.decision: Decision | None = None
         self.n_seen = 0
-        self._streak = 0
-        self._leader = -1
+        self._streak = Streak()
 
     def update(self, posterior: np.ndarray, frame: int) -> Decision | None:
         """Feed the posterior after one processed frame; returns the Decision when it fires."""
@@ -91,12 +91,8 @@ class EarlyDecision:
             return None
         a = int(np.argmax(posterior))
         p = float(posterior[a])
-        if p >= self.config.threshold:
-            self._streak = self._streak + 1 if a == self._leader else 1
-            self._leader = a
-        else:
-            self._streak, self._leader = 0, -1
-        if self.n_seen >= self.config.min_frames and self._streak >= self.config.k:
+        run = self._streak.update(a, p >= self.config.threshold)
+        if self.n_seen >= self.config.min_frames and run >= self.config.k:
             self.decision = Decision(a, self.actions[a], p, int(frame))
             return self.decision
         return None

@@ -35,7 +35,7 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
-from flexstate.readout import StoppingRule, TimeReadout, clopper_pearson, velocity_features
+from flexstate.readout import StoppingRule, Streak, TimeReadout, clopper_pearson, velocity_features
 from flexstate.scene import N_FEATURES as N_SCENE
 from flexstate.scene import SceneModel, first_frames_features, scene_features
 from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
@@ -61,8 +61,7 @@ class FlexEpisode:
         self._lags = model.config.lags
         self._max_lag = max(self._lags)
         self.decision: Decision | None = None
-        self._streak = 0
-        self._leader = -1
+        self._streak = Streak()
         self._posterior = np.full(len(model.actions), 1.0 / len(model.actions))
         self._novel = False
         self._novel_run = 0
@@ -136,12 +135,9 @@ class FlexEpisode:
         top = max(pl)
         a = pl.index(top)
         if self.decision is None and not self._novel and not self._scene_novel:
-            if top >= rule.threshold and novelty <= 1.0:   # never decide on a strange-looking frame
-                self._streak = self._streak + 1 if a == self._leader else 1
-                self._leader = a
-            else:
-                self._streak, self._leader = 0, -1
-            if n >= rule.min_frames and self._streak >= rule.k:
+            # never decide on a strange-looking frame
+            run = self._streak.update(a, top >= rule.threshold and novelty <= 1.0)
+            if n >= rule.min_frames and run >= rule.k:
                 fired = self.decision = Decision(a, m.actions[a], top, int(frame), "early")
         self._last = OnlineStep(log_likelihood=self.state.evidence.copy(), posterior=p,
                                 state_posterior=p, map_state=a, novel=self._novel or self._scene_novel,

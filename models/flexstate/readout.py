@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["TimeReadout", "fit_logistic", "StoppingRule", "ReadoutState", "velocity_features", "fold_ids",
-           "clopper_pearson", "first_decision", "first_decisions"]
+           "clopper_pearson", "first_decision", "first_decisions", "Streak"]
 
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
 MIN_FIRED = 10                # a rule is only chosen on at least this many cross-validated decisions ...
@@ -408,11 +408,31 @@ def min_decisions(target: float) -> int:
     return max(MIN_FIRED, n)
 
 
+class Streak:
+    """The stopping rule's streak one frame at a time: how many processed frames in a row the
+    same leader has held its belief ``>= threshold`` (``above``). The online form of
+    ``_streaks``, which counts the same for whole traces at once (tested equal); both episode
+    readers (``FlexEpisode``, the paper's ``EarlyDecision``) count with it."""
+
+    __slots__ = ("count", "leader")
+
+    def __init__(self) -> None:
+        self.count, self.leader = 0, -1
+
+    def update(self, leader: int, above: bool) -> int:
+        if above:
+            self.count = self.count + 1 if leader == self.leader else 1
+            self.leader = leader
+        else:
+            self.count, self.leader = 0, -1
+        return self.count
+
+
 def _streaks(proba: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """For beliefs (N, T, A): how many frames in a row each episode's leader has held
     ``>= threshold`` (N, T), and the leader (N, T), for every episode at once (a NaN frame,
-    past an episode's end, breaks a streak). The stopping rule's one implementation, with
-    ``_first``; the daemon's online step (``FlexEpisode.step``) counts the same streak."""
+    past an episode's end, breaks a streak). The stopping rule's batch form, with ``_first``;
+    ``Streak`` counts the same one frame at a time."""
     N, T, _ = proba.shape
     lead = np.argmax(np.nan_to_num(proba, nan=-1.0), 2)
     above = np.take_along_axis(proba, lead[..., None], 2)[..., 0] >= threshold

@@ -8,6 +8,7 @@ from sklearn.linear_model import LogisticRegression
 
 from flexstate.readout import (
     StoppingRule,
+    Streak,
     TimeReadout,
     _first,
     _streaks,
@@ -141,6 +142,21 @@ def _first_by_loop(p, thr, k, m, blocked=None):
         if t + 1 >= m and streak >= k:
             return t, a
     return None
+
+
+def test_the_online_streak_counts_what_the_batch_streaks_count():
+    """``Streak`` (both episode readers' rule, one frame at a time) against ``_streaks``
+    (the stopping rule's choice over whole traces), leader changes and dips included."""
+    rng = np.random.default_rng(3)
+    p0 = np.clip(0.5 + np.cumsum(rng.normal(0, 0.1, (40, 50)), 1), 0, 1)
+    P = np.stack([p0, 1 - p0], 2)
+    for thr in (0.55, 0.8, 0.95):
+        streak, lead = _streaks(P, thr)
+        for i in range(len(P)):
+            s = Streak()
+            got = [s.update(int(np.argmax(P[i, t])), float(P[i, t].max()) >= thr) for t in range(P.shape[1])]
+            assert got == streak[i].tolist()
+    assert streak.max() > 5 and (streak == 0).any()
 
 
 def test_vectorised_first_decisions_equal_the_frame_by_frame_rule():
