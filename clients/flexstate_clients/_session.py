@@ -13,7 +13,7 @@ from typing import Any
 from flexstate.errors import FlexstateError
 
 from . import wire
-from .zenoh_args import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from .zenoh_args import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config, zenoh_reason
 
 __all__ = [
     "NoAnswerError",
@@ -90,7 +90,7 @@ def open_session(args: argparse.Namespace, timeout: float = 0.0):
             return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                reason = str(exc).split(" at /")[0].strip()  # drop Zenoh's source location
+                reason = zenoh_reason(exc)
                 raise NoAnswerError(f"cannot open a Zenoh session towards "
                                     f"{describe_endpoints(args)}: {reason}") from None
             time.sleep(0.5)

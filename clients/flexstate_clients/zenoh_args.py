@@ -91,8 +91,9 @@ def zenoh_config(args: argparse.Namespace | None = None, *, role: str = "client"
 
 def zenoh_reason(exc: BaseException) -> str:
     """One line of a Zenoh error: its message without the Rust source location and the
-    JSON5 parser's picture of the input (``Json5Err(Message { msg: "..." })`` -> the msg)."""
-    text = str(exc)
+    JSON5 parser's picture of the input (``Json5Err(Message { msg: "..." })`` -> the msg).
+    The one place a Zenoh error is cleaned for a user (the daemon, the router, the clients)."""
+    text = re.sub(r"\s+at \S+\.rs:\d+(?::\d+)?\.?", "", str(exc))
     m = re.search(r'(?:msg: |Str\()"((?:[^"\\]|\\.)*)"', text)
     if m:
         text = m.group(1).replace("\\n", "\n").replace('\\"', '"')

@@ -53,7 +53,6 @@ from __future__ import annotations
 import gc
 import json
 import logging
-import re
 import signal
 import sys
 import threading
@@ -69,6 +68,7 @@ from flexstate.errors import FlexstateError
 from flexstate.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
+from flexstate_clients.zenoh_args import zenoh_reason
 from flexstate_service.config import ServiceConfig
 from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.learner import Learner
@@ -79,7 +79,7 @@ from flexstate_service.ring import FrameRing
 from flexstate_service.sources import CameraSource, FileSource, Source, SourceStatus
 from flexstate_service.throttle import StatusThrottle
 
-__all__ = ["ZenohSink", "ServedCamera", "Daemon", "zenoh_message", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
+__all__ = ["ZenohSink", "ServedCamera", "Daemon", "DEFAULT_FRAME_SHAPE", "install_signal_handlers", "single_thread_pools"]
 
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
@@ -288,7 +288,7 @@ class Daemon:
         except zenoh.ZError as exc:   # a port in use, an endpoint that does not parse: one line
             ep = self.zenoh_effective
             raise FlexstateError(f"cannot open the Zenoh session (listen {ep.get('zenoh_listen')}, connect "
-                                 f"{ep.get('zenoh_connect')}): {zenoh_message(exc)}") from None
+                                 f"{ep.get('zenoh_connect')}): {zenoh_reason(exc)}") from None
         with opened as session:
             self._refuse_served_cameras(session)
             # Warmed up once the session is open: a port in use is said before any warm-up.
@@ -549,11 +549,6 @@ class Daemon:
             # path, ~0.1 ms extra latency when frames resume, a few % of a core when idle.
             idle = min(idle + 1, 20)
             time.sleep(0.00005 * idle)
-
-
-def zenoh_message(exc: Exception) -> str:
-    """A ZError's text without the Rust source locations it carries."""
-    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
 
 
 def single_thread_pools() -> None:

@@ -19,7 +19,7 @@ import threading
 from collections.abc import Sequence
 from types import FrameType
 
-from flexstate_clients.zenoh_args import DEFAULT_ENDPOINT, add_zenoh_arguments
+from flexstate_clients.zenoh_args import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_reason
 
 __all__ = ["HELP", "add_arguments", "run", "main"]
 
@@ -49,7 +49,7 @@ def router_conf(args: argparse.Namespace):
         try:
             conf = zenoh.Config.from_file(args.zenoh_config)
         except (zenoh.ZError, OSError, ValueError) as exc:
-            raise ConfigError(f"--zenoh-config {args.zenoh_config}: {_reason(exc)}") from None
+            raise ConfigError(f"--zenoh-config {args.zenoh_config}: {zenoh_reason(exc)}") from None
         mode = json.loads(conf.get_json("mode") or "null")
         if mode not in (None, "router"):
             raise ConfigError(f"--zenoh-config {args.zenoh_config}: a {mode}-mode configuration, not a "
@@ -60,7 +60,7 @@ def router_conf(args: argparse.Namespace):
     try:
         return zenoh_config(args, role="server", mode="router", listen=listen, connect=args.connect)
     except (zenoh.ZError, ValueError) as exc:
-        raise ConfigError(_reason(exc)) from None
+        raise ConfigError(zenoh_reason(exc)) from None
 
 
 def _why_not(conf) -> str:
@@ -82,10 +82,6 @@ def _why_not(conf) -> str:
                     f"an address of it, e.g. -l {str(ep).split('/')[0]}/0.0.0.0:{m['port']}, or add {host} "
                     "to /etc/hosts; the clients keep the name")
     return "is the port taken, or a certificate file unreadable?"
-
-
-def _reason(exc: BaseException) -> str:
-    return str(exc).split(" at /")[0].strip()   # drop Zenoh's source location
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise FlexstateError(f"cannot start the router: {_reason(exc)} ({_why_not(conf)})") from None
+        raise FlexstateError(f"cannot start the router: {zenoh_reason(exc)} ({_why_not(conf)})") from None
     with session:
         listen = json.loads(conf.get_json("listen/endpoints") or "[]")
         acl = json.loads(conf.get_json("access_control/enabled") or "false")

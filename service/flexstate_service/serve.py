@@ -106,8 +106,7 @@ def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = N
     import zenoh
 
     from flexstate.errors import ConfigError
-    from flexstate_clients.zenoh_args import zenoh_config
-    from flexstate_service.daemon import zenoh_message
+    from flexstate_clients.zenoh_args import zenoh_config, zenoh_reason
 
     try:
         return zenoh_config(args, role="server", mode=cfg.zenoh_mode,
@@ -115,7 +114,7 @@ def zenoh_session_config(cfg: ServiceConfig, args: argparse.Namespace | None = N
                             listen=list(cfg.zenoh_listen) if cfg.zenoh_listen else None,
                             zenoh_config=cfg.zenoh_config)
     except (zenoh.ZError, ValueError) as exc:
-        raise ConfigError(f"Zenoh configuration: {zenoh_message(exc)}") from None
+        raise ConfigError(f"Zenoh configuration: {zenoh_reason(exc)}") from None
 
 
 def _with_zenoh_flags(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceConfig:

@@ -22,7 +22,7 @@ import threading
 
 from .. import wire
 from .._session import NoAnswerError, client_config, describe_endpoints
-from ..zenoh_args import add_zenoh_arguments
+from ..zenoh_args import add_zenoh_arguments, zenoh_reason
 from .bus import STATUS_PERIOD_S, ViewSession
 from .server import make_server, sse_event
 from .state import FORGET_S, MAX_CAMS, Cursor, LiveState
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(client_config(args))
     except zenoh.ZError as exc:
         server.server_close()
-        reason = str(exc).split(" at /")[0].strip()
+        reason = zenoh_reason(exc)
         print(f"flexstate view: error: {NoAnswerError(reason)} (towards {describe_endpoints(args)})",
               file=sys.stderr)
         return 3
