@@ -52,7 +52,12 @@ class FrameRing:
         self.capacity = int(capacity)
         self.shape = (int(shape[0]), int(shape[1]))
         self.dtype = np.dtype(dtype)
-        self.frames = np.zeros((self.capacity, *self.shape), dtype=self.dtype)
+        # Touched once here, not by the first frames: a preallocated array is only mapped
+        # until written, and on this machine the first write into each of its (huge, 2 MB)
+        # pages cost the writer up to ~0.4 ms of kernel time a frame for the ring's whole
+        # first pass, 4.6 % of the frames of a 10 s run with four cameras (docs/multicam.md).
+        self.frames = np.empty((self.capacity, *self.shape), dtype=self.dtype)
+        self.frames.fill(0)
         self.seq = np.zeros(self.capacity, dtype=np.int64)
         self.t_capture_ns = np.zeros(self.capacity, dtype=np.int64)
         self.t_arrival_ns = np.zeros(self.capacity, dtype=np.int64)
