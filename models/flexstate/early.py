@@ -37,6 +37,7 @@ import numpy as np
 from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
 from flexstate.classify import PaperModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
+from flexstate.evaluate import random_splits
 from flexstate.eventmethod import best_reader
 from flexstate.events import CHOOSE_AT
 from flexstate.flexmethod import FlexMethodModel
@@ -304,17 +305,10 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     if len(features) != n_seq or len(frame_numbers) != n_seq:
         raise ValueError("features, frame_numbers and labels must have one entry per sequence")
     y = np.array([actions.index(lab) for lab in labels])
-    # The same draws as flexstate.evaluate.evaluate: the paper's numbers are its protocol's.
-    rng = np.random.default_rng(seed)
-    by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
     records: dict[str, list[EpisodeRecord]] = {m: [] for m in COMPARED}
     estimates: list[dict[str, Any]] = []
-    for rep in range(repeats):
-        train, test = [], []
-        for a in actions:
-            perm = rng.permutation(by_action[a])
-            train += [int(i) for i in perm[:train_per_class]]
-            test += [int(i) for i in perm[train_per_class:]]
+    # The same splits as flexstate.evaluate.evaluate: the paper's numbers are its protocol's.
+    for rep, (train, test) in enumerate(random_splits(labels, repeats, train_per_class, seed)):
         # flex
         fcfg = flex_config.replace(seed=flex_config.seed + rep)
         cut = min(len(numbers[next(iter(numbers))][i]) for i in train) if cut_training else None

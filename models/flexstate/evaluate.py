@@ -27,7 +27,7 @@ from flexstate.classify import (
 from flexstate.config import ModelConfig
 from flexstate.shapemes import shapeme_histograms
 
-__all__ = ["GridResult", "Evaluation", "evaluate", "write_report", "plot_rate_over_time",
+__all__ = ["GridResult", "Evaluation", "evaluate", "random_splits", "write_report", "plot_rate_over_time",
            "plot_single_frame_probe", "probe_summary",
            "plot_state_distribution", "plot_pca_trajectories", "PAPER_TABLE_I"]
 
@@ -109,6 +109,27 @@ def _balanced(rec: dict[str, float]) -> float:
     return float(np.nanmean(list(rec.values())))
 
 
+def random_splits(labels: Sequence[str], repeats: int, train_per_class: int, seed: int
+                  ) -> list[tuple[list[int], list[int]]]:
+    """The paper's repeated random splits: per repeat, ``train_per_class`` sequences of each
+    action (sorted by name) drawn to train, the rest tested, one generator seeded ``seed``
+    over all repeats. ``evaluate`` and ``early.compare`` share them, so the two protocols'
+    numbers come from the same splits."""
+    labels = list(labels)
+    actions = sorted(set(labels))
+    rng = np.random.default_rng(seed)
+    by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
+    out = []
+    for _ in range(repeats):
+        train, test = [], []
+        for a in actions:
+            perm = rng.permutation(by_action[a])
+            train += [int(i) for i in perm[:train_per_class]]
+            test += [int(i) for i in perm[train_per_class:]]
+        out.append((train, test))
+    return out
+
+
 def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config: ModelConfig, *,
              grid: Sequence[tuple[int, int]] | None = None, repeats: int = 100,
              train_per_class: int = 6, seed: int = 0, probe_positions: int = 21,
@@ -123,8 +144,6 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
             raise ValueError(f"action {a!r} has {n} sequences; need more than "
                              f"train_per_class={train_per_class} to leave some for testing")
     grid = list(grid) if grid else [(config.n_states, config.n_components)]
-    rng = np.random.default_rng(seed)
-    by_action = {a: [i for i, lab in enumerate(labels) if lab == a] for a in actions}
     T_max = max(len(f.missing) for f in features)
     acc: dict[tuple[int, int], dict[str, Any]] = {
         g: {"pred": [], "truth": [], "bos": [], "last": [], "dtw": [], "early": [],
@@ -136,12 +155,7 @@ def evaluate(features: Sequence[SequenceFeatures], labels: Sequence[str], config
     positions = np.linspace(0.0, 1.0, probe_positions) if probe_positions > 1 else np.ones(1)
     probe_pred: list[list[str]] = [[] for _ in positions]
     probe_truth: list[str] = []
-    for rep in range(repeats):
-        train, test = [], []
-        for a in actions:
-            perm = rng.permutation(by_action[a])
-            train += list(perm[:train_per_class])
-            test += list(perm[train_per_class:])
+    for rep, (train, test) in enumerate(random_splits(labels, repeats, train_per_class, seed)):
         cfg_split = config.replace(seed=config.seed + rep)
         tr_feats = [features[i] for i in train]
         tr_labels = [labels[i] for i in train]

@@ -47,3 +47,24 @@ def test_single_frame_probe_finds_the_telling_moment_and_ends_at_the_last_frame_
     # It survives the JSON round trip of results.json.
     back = Evaluation.from_dict(ev.to_dict())
     assert back.single_frame_rate == ev.single_frame_rate and back.best_single_frame() == (best_pos, best_rate)
+
+
+def test_random_splits_draw_each_action_apart_and_are_shared_by_both_protocols():
+    """The paper's splits: per repeat k of each action train, the rest test, disjoint, one
+    generator over all repeats (so seed s gives the same splits to evaluate and compare)."""
+    import inspect
+
+    from flexstate import early
+    from flexstate import evaluate as ev
+    from flexstate.evaluate import random_splits
+
+    labels = ["b"] * 9 + ["a"] * 12 + ["c"] * 7
+    splits = random_splits(labels, 6, 4, seed=5)
+    assert splits == random_splits(labels, 6, 4, seed=5) != random_splits(labels, 6, 4, seed=6)
+    for train, test in splits:
+        assert sorted(train + test) == list(range(len(labels)))
+        assert {a: sum(labels[i] == a for i in train) for a in "abc"} == {"a": 4, "b": 4, "c": 4}
+    assert len({tuple(t) for t, _ in splits}) == 6
+    # one implementation: the two protocols draw no splits of their own
+    assert "permutation" not in inspect.getsource(early.compare)
+    assert "permutation" not in inspect.getsource(ev.evaluate)
