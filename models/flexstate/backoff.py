@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from flexstate.classify import PaperModel
     from flexstate.flexmethod import FlexMethodModel
 
-__all__ = ["BACKOFF_REASON", "NEVER", "carries_nothing", "final_only"]
+__all__ = ["BACKOFF_REASON", "NEVER", "carries_nothing", "final_only", "served"]
 
 NEVER = 2**31 - 1     # min_frames of a rule that never fires early
 BACKOFF_REASON = ("the silhouette read-out gained no evidence out of fold at any time; the paper's shape "
@@ -37,6 +37,20 @@ BACKOFF_REASON = ("the silhouette read-out gained no evidence out of fold at any
 def carries_nothing(model: FlexMethodModel) -> bool:
     """True when no time of the read-out gained evidence out of fold (every q_t is 0)."""
     return not bool(np.any(np.asarray(model.readout.q_) > 0))
+
+
+def served(still_wins: bool, flex: FlexMethodModel, backoff: bool) -> str:
+    """What ``flexstate train`` (method flex) serves, and ``evaluate`` reads a split with: the
+    one place of that policy. ``"still"``: a still-scene reader (``--preset static``) that
+    wins out of fold; else ``"backoff"``: the paper's shape HMM, final only, where the
+    silhouette read-out carries nothing and the back-off is allowed; else ``"flex"``.
+
+    >>> served(True, None, True)
+    'still'
+    """
+    if still_wins:
+        return "still"
+    return "backoff" if backoff and carries_nothing(flex) else "flex"
 
 
 def final_only(paper: PaperModel, reason: str) -> PaperModel:

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
+from flexstate.backoff import BACKOFF_REASON, final_only, served
 from flexstate.classify import PaperModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
 from flexstate.evaluate import random_splits
@@ -325,7 +325,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
             kind, reader, _ = best_reader({k: X[train] for k, X in still.items()}, y[train], len(actions))
             if not reader.wins:
                 reader = kind = None
-        backed_off = reader is None and backoff and carries_nothing(flex)
+        backed_off = served(reader is not None, flex, backoff) == "backoff"   # as train decides
         estimates.append({"split": rep, "polarity": flex.polarity, "backoff": backed_off,
                           "events": reader is not None, "still_reader": kind, **flex.meta.get("estimates", {})})
         if reader is not None:      # what `flexstate train --preset static` serves then

@@ -122,7 +122,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _train_flex(args: argparse.Namespace, ds):
-    from flexstate.backoff import carries_nothing
+    from flexstate.backoff import served
     from flexstate.flexmethod import FlexMethodModel, describe_scenes
     from flexstate_service.commands._common import (
         flex_config_from_args,
@@ -158,13 +158,15 @@ def _train_flex(args: argparse.Namespace, ds):
     lines = [f"object polarity: {model.polarity}; cross-validated log loss {est['cv_log_loss']:.3f}", rule,
              describe_scenes(model)]
     summary = {"estimates": est, "polarity": model.polarity, "backoff": None, "events": None}
+    events = None
     if args.preset == "static" and not args.no_events:
         events, line = _events(args, ds, meta, cfg)
         summary["events"] = events.meta["estimates"]
-        if events.meta["estimates"]["chosen"]:
-            return events, {**summary, "_lines": [line], "_ds": ds}
         lines.append(line)
-    if not args.no_backoff and carries_nothing(model):
+    what = served(events is not None and events.meta["estimates"]["chosen"], model, not args.no_backoff)
+    if what == "still":
+        return events, {**summary, "_lines": lines[-1:], "_ds": ds}
+    if what == "backoff":
         paper, why = _backoff(args, ds, frames, meta)
         if paper is None:
             lines.append(f"back-off: not possible ({why}); the silhouette read-out answers, at 1/A throughout")
