@@ -1,6 +1,7 @@
-"""The README's Python examples, run as written against the real daemon (only the endpoint
-and the prefix are the test's own; the frame publisher plays the ``fold.avi`` it names, which
-the test writes in the folder it runs the example in)."""
+"""The README's and docs' Python examples, run as written against the real daemon (only the
+endpoint and the prefix are the test's own; the frame publisher, in docs/wire.md, plays the
+``fold.avi`` it names, which the test writes in the folder it runs the example in; the
+subscriber is the README's; the TOML file is docs/daemon.md's)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ from pathlib import Path
 
 from daemon_helpers import Collector, ellipse_sequence
 
-README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+ROOT = Path(__file__).resolve().parents[2]
+README = (ROOT / "README.md").read_text()
+WIRE = (ROOT / "docs" / "wire.md").read_text()
+DAEMON = (ROOT / "docs" / "daemon.md").read_text()
 
 
-def _python_block(after: str) -> str:
-    """The first ```python block after the text ``after``."""
-    tail = README[README.index(after):]
+def _python_block(after: str, page: str = README) -> str:
+    """The first ```python block after the text ``after`` on ``page``."""
+    tail = page[page.index(after):]
     return re.search(r"```python\n(.*?)```", tail, re.S).group(1)
 
 
@@ -32,7 +36,7 @@ def _run_publisher_example(daemon, frames, folder: Path, monkeypatch) -> None:
     ``frames`` as its ``fold.avi``."""
     from synth import write_video
 
-    code = _aimed_at(_python_block("Frames from a program of your own"), daemon)
+    code = _aimed_at(_python_block("Frames from a program of your own", WIRE), daemon)
     write_video(folder / "fold.avi", frames, fps=1000)
     monkeypatch.chdir(folder)
     exec(compile(code, "README.md", "exec"), {"__name__": "__main__"})
@@ -130,7 +134,7 @@ def test_the_subscriber_example_prints_decisions(daemon) -> None:
 
 
 def test_the_toml_example_as_pasted_starts_the_daemon(tmp_path) -> None:
-    """The README's TOML file as pasted, with a model of stride 3 (the shipped one) as its
+    """docs/daemon.md's TOML file as pasted, with a model of stride 3 (the shipped one) as its
     my.flexmodel: before, its `stride = 1` beside `learn = true` was refused at start. Only
     the endpoint is the test's (a flag over the file's 0.0.0.0:7447)."""
     import shutil
@@ -139,7 +143,7 @@ def test_the_toml_example_as_pasted_starts_the_daemon(tmp_path) -> None:
 
     from flexstate.zoo import default_model_path
 
-    block = re.search(r"```toml\n(.*?)```", README, re.S).group(1)
+    block = re.search(r"```toml\n(.*?)```", DAEMON, re.S).group(1)
     (tmp_path / "serve.toml").write_text(block)
     shutil.copy(default_model_path("dynamic"), tmp_path / "my.flexmodel")
     d = start_daemon(tmp_path, tmp_path / "my.flexmodel", "--config", str(tmp_path / "serve.toml"))
