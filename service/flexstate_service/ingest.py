@@ -119,7 +119,7 @@ class Ingest:
         can be a frame of this camera is copied and decoded. A payload of another size than
         H*W is no frame of ours, and an attachment over ``MAX_ATTACHMENT_BYTES`` is no frame
         metadata: decoding a 60 MB msgpack attachment first held the GIL for seconds and
-        froze the pipeline (issue 12)."""
+        froze the pipeline."""
         t_rx = self.clock()
         with self._lock:
             self.counters.received += 1
