@@ -113,6 +113,8 @@ class PaperEpisode:
         # frames (what learning needs of an episode, a few hundred bytes a frame).
         self._rec: list[tuple[np.ndarray, np.ndarray]] | None = [] if record else None
         self._rec_n = 0
+        self.unknown_reason: str | None = None      # the paper's method always answers early if it can
+        self.final_step: OnlineStep | None = None   # its end belief is its last step's
 
     @property
     def decision(self) -> Decision | None:

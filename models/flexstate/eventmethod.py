@@ -92,6 +92,7 @@ class EventEpisode:
         self._step = OnlineStep(np.zeros(A), np.full(A, 1.0 / A), np.full(A, 1.0 / A), 0)
         self._features: np.ndarray | None = None
         self.final_step: OnlineStep | None = None   # the belief at the end (method.end_step)
+        self.unknown_reason: str | None = None      # never early: "novel" is said at the end
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return small_frames(frames), np.zeros(len(frames), dtype=bool)

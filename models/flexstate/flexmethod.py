@@ -71,6 +71,7 @@ class FlexEpisode:
         # decision can come (NOVEL_SCENE), both known once the first frame is in.
         self.scene: np.ndarray | None = None
         self.unknown_reason: str | None = None
+        self.final_step: OnlineStep | None = None    # its end belief is its last step's
         self._known_scenes = model.scene
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -83,6 +83,9 @@ class EpisodeReader(Protocol):
     """One episode's online state: batched evidence from frames, then one step per frame."""
 
     decision: Decision | None               # the early decision once made
+    unknown_reason: str | None              # why no early decision can come ("novel_scene"), or None
+    final_step: OnlineStep | None           # after ``final``: the belief at the end, for a reader
+    #                                         that answers only then (events); None: the last step's
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W) uint8 frames, in order -> per-frame evidence (B, ...), missing (B,)."""
@@ -252,7 +255,7 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
 def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
     """The belief at an episode's end, after ``reader.final``: a reader that answers only then
     (events) sets ``final_step``; for the others it is the ``last`` step's."""
-    return getattr(reader, "final_step", None) or last
+    return reader.final_step or last
 
 
 def registry() -> dict[str, type]:

@@ -89,7 +89,7 @@ class Episode:
     start_t_ns: int | None = None    # the start message's t_ns (the sender's clock), if stamped
 
     def summary(self) -> dict[str, Any]:
-        why = getattr(self.reader, "unknown_reason", None)
+        why = self.reader.unknown_reason
         return {"id": self.id, "label": self.label, "origin": self.origin, "first_frame": self.first_seq,
                 "frames": self.n_frames, "n_processed": self.n_processed,
                 # "unknown" with unknown_reason "novel_scene": the first frames showed a scene
@@ -366,7 +366,7 @@ class Pipeline:
             end = end_step(ep.reader, step)     # events: its belief comes at the end
             self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.posterior,
                          final.action, final.probability, ep.last_seq, ep.last_t_capture_ns,
-                         getattr(ep.reader, "unknown_reason", None))
+                         ep.reader.unknown_reason)
 
     def _decide(self, ep: Episode, kind: str, reason: str, posterior: np.ndarray | None, action: str | None,
                 probability: float | None, frame: int | None, t_capture_ns: int | None,
