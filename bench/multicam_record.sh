@@ -22,6 +22,9 @@ run() {
   echo "== $name $(date -u +%H:%M:%S) load $(cut -d' ' -f1-3 /proc/loadavg)"
   $py bench/multicam.py --seconds "$secs" --out "$out/$name.json" "$@" 2>&1 | grep -v "simulate dynamic"
 }
+# 4 cameras by the bench's sender (0.4 core where replay --cams takes ~1.1): one thread (the default),
+# a thread per camera and a daemon process per camera (the workers' proxy), side by side.
+run 4cams-s3-layouts --cams 4 --strides 3 --threads both --processes both --repeat 3 --idle-rss ''
 # 4 cameras, the model's stride: one thread (the default) beside a thread per camera, by the
 # replay report (flexstate replay --cams) and the independent subscriber.
 run 4cams-s3-replay --cams 4 --strides 3 --threads both --sender replay-cams --repeat 3 --idle-rss ''
@@ -31,6 +34,4 @@ run 4cams-s3-flood --cams 4 --strides 3 --threads both --flood 0 --repeat 3 --id
 run 2cams-s1 --cams 2 --strides 1 --threads both --repeat 3 --idle-rss ''
 # 1 camera, every frame: the default beside --busy-poll (the README's advice); memory.
 run 1cam-s1 --cams 1 --strides 1 --busy-poll both --repeat 3 --idle-rss 1,2,4
-# 4 cameras: one daemon (the default) beside a daemon process per camera (the workers' proxy).
-run 4cams-s3-processes --cams 4 --strides 3 --processes both --repeat 3 --idle-rss ''
 $py bench/multicam_index.py "$out"
