@@ -36,16 +36,12 @@ leave-one-out balanced accuracy reaches ``CHOOSE_AT``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
-
 import cv2
 import numpy as np
 
 from flexstate.silhouette import SIZE, reduce_frame
 
-__all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout",
-           "features_of_videos"]
+__all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout"]
 
 SIDE = SIZE           # frames are read at SIDE x SIDE (64, as the silhouettes)
 BORDER = 4            # cells of the border watched for arms
@@ -234,50 +230,31 @@ class EventReadout:
     def is_novel(self, features: np.ndarray) -> bool:
         return self.distance(features) > float(self.novelty_[0])
 
+    # The model file's arrays: PREFIX.<name>, N_NUMBERS numbers an episode, at least MIN_KEPT
+    # episodes (a subclass with another classifier sets its own: flexstate.foldshape).
+    PREFIX, N_NUMBERS, MIN_KEPT = "events", N_FEATURES, K_NEIGHBOURS
+
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"events.X": self.X_, "events.y": self.y_, "events.mu": self.mu_, "events.sd": self.sd_,
-                "events.precision": self.precision_, "events.loo_pred": self.loo_pred_,
-                "events.novelty": self.novelty_}
+        q = self.PREFIX
+        return {f"{q}.X": self.X_, f"{q}.y": self.y_, f"{q}.mu": self.mu_, f"{q}.sd": self.sd_,
+                f"{q}.precision": self.precision_, f"{q}.loo_pred": self.loo_pred_, f"{q}.novelty": self.novelty_}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], n_actions: int) -> EventReadout:
+        q, d = cls.PREFIX, cls.N_NUMBERS
         r = cls()
-        r.X_, r.y_ = np.asarray(arrays["events.X"], np.float64), np.asarray(arrays["events.y"], np.int64)
-        r.mu_, r.sd_ = np.asarray(arrays["events.mu"], np.float64), np.asarray(arrays["events.sd"], np.float64)
-        r.precision_ = np.asarray(arrays["events.precision"], np.float64)
-        r.loo_pred_ = np.asarray(arrays["events.loo_pred"], np.int64)
-        r.novelty_ = np.asarray(arrays["events.novelty"], np.float64)
+        r.X_, r.y_ = np.asarray(arrays[f"{q}.X"], np.float64), np.asarray(arrays[f"{q}.y"], np.int64)
+        r.mu_, r.sd_ = np.asarray(arrays[f"{q}.mu"], np.float64), np.asarray(arrays[f"{q}.sd"], np.float64)
+        r.precision_ = np.asarray(arrays[f"{q}.precision"], np.float64)
+        r.loo_pred_ = np.asarray(arrays[f"{q}.loo_pred"], np.int64)
+        r.novelty_ = np.asarray(arrays[f"{q}.novelty"], np.float64)
         r.n_actions = int(n_actions)
         n = len(r.y_)
-        if r.X_.shape != (n, N_FEATURES) or r.mu_.shape != (N_FEATURES,) or r.sd_.shape != (N_FEATURES,) \
+        if r.X_.shape != (n, d) or r.mu_.shape != (d,) or r.sd_.shape != (d,) \
                 or r.precision_.shape != (n_actions,) or r.loo_pred_.shape != (n,) or r.novelty_.shape != (1,):
-            raise ValueError("event read-out arrays have inconsistent shapes")
-        if n < K_NEIGHBOURS or r.y_.min() < 0 or r.y_.max() >= n_actions or np.any(r.sd_ <= 0) or r.novelty_[0] <= 0:
-            raise ValueError("event read-out arrays are out of range")
+            raise ValueError(f"{q} read-out arrays have inconsistent shapes")
+        if n < cls.MIN_KEPT or r.y_.min() < 0 or r.y_.max() >= n_actions or np.any(r.sd_ <= 0) or r.novelty_[0] <= 0:
+            raise ValueError(f"{q} read-out arrays are out of range")
         recalls = [float(np.mean(r.loo_pred_[r.y_ == c] == c)) for c in range(n_actions) if np.any(r.y_ == c)]
         r.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)
         return r
-
-
-def features_of_videos(paths: Sequence[Any], progress: Callable[[int], None] | None = None
-                       ) -> tuple[np.ndarray, list[int], tuple[int, int] | None]:
-    """Event numbers of video files read at every frame, one video in memory at a time (at
-    SIDE x SIDE): ((N, N_FEATURES), frames per video, the first video's frame shape)."""
-    from flexstate.data import iter_frames
-    from flexstate.errors import DatasetError
-
-    X, lengths, first = [], [], None
-    for p in paths:
-        small, shape = [], None
-        for img in iter_frames(p, 1):
-            if shape is None:
-                shape = img.shape
-            elif img.shape != shape:
-                raise DatasetError(f"{p}: frame {len(small)} has shape {img.shape}, earlier frames {shape}")
-            small.append(reduce_frame(img))
-        first = first or (tuple(int(v) for v in shape[:2]) if shape is not None else None)
-        X.append(event_features(np.stack(small) if small else np.zeros((0, SIDE, SIDE), np.uint8)))
-        lengths.append(len(small))
-        if progress:
-            progress(1)
-    return np.array(X).reshape(len(paths), N_FEATURES), lengths, first

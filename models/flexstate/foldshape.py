@@ -35,7 +35,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from flexstate.events import NOVELTY_K
+from flexstate.events import EventReadout
 
 __all__ = ["N_SHAPE", "NAMES", "shape_features", "ShapeReadout", "object_masks", "plateaus"]
 
@@ -185,9 +185,10 @@ def shape_features(small: np.ndarray) -> np.ndarray:
                                      last_dy, last_dx, shaded, spread], _own(mT), [last_at]])
 
 
-class ShapeReadout:
-    """One diagonal Gaussian per action on standardised shape numbers; the same members as the
-    fold events' ``EventReadout`` (leave-one-out estimate, precision, novelty, arrays).
+class ShapeReadout(EventReadout):
+    """One diagonal Gaussian per action on standardised shape numbers. Everything but the
+    classifier is the fold events' ``EventReadout`` (standardising, the leave-one-out
+    estimate, the precision, novelty, the arrays under ``shape.``).
 
     >>> X = np.array([[1.0, 0.0], [1.1, 0.1], [0.9, -0.1], [1.0, 0.05],     # good: alike
     ...               [2.0, 1.0], [0.0, -1.5], [1.5, 2.0], [-0.5, 1.0]])    # bad: each its own way
@@ -196,26 +197,7 @@ class ShapeReadout:
     (0, 1)
     """
 
-    def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int) -> ShapeReadout:
-        X = np.asarray(X, dtype=np.float64)
-        self.y_ = np.asarray(y, dtype=np.int64)
-        self.n_actions = int(n_actions)
-        self.mu_ = X.mean(0)
-        self.sd_ = X.std(0)
-        self.sd_[self.sd_ < 1e-9] = 1.0
-        self.X_ = (X - self.mu_) / self.sd_
-        n = len(self.y_)
-        pred = np.array([int(np.argmax(self._proba(self.X_[i], np.arange(n) != i))) for i in range(n)])
-        self.loo_pred_ = pred
-        recalls = [float(np.mean(pred[self.y_ == c] == c)) for c in range(self.n_actions) if np.any(self.y_ == c)]
-        self.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)
-        self.precision_ = np.array([(np.sum((pred == c) & (self.y_ == c)) + 1) / (np.sum(pred == c) + 2)
-                                    for c in range(self.n_actions)])
-        D = np.sqrt(((self.X_[:, None] - self.X_[None]) ** 2).sum(-1))
-        np.fill_diagonal(D, np.inf)
-        nearest = D.min(1) if n > 1 else np.zeros(1)
-        self.novelty_ = np.array([NOVELTY_K * max(float(np.quantile(nearest, 0.95)), 0.5)])
-        return self
+    PREFIX, N_NUMBERS, MIN_KEPT = "shape", N_SHAPE, 2
 
     def _proba(self, z: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
         X, y = (self.X_, self.y_) if keep is None else (self.X_[keep], self.y_[keep])
@@ -230,43 +212,3 @@ class ShapeReadout:
                        - 0.5 * float(np.sum((z - mu) ** 2 / var)))
         p = np.exp(logp - logp.max())
         return p / p.sum()
-
-    @property
-    def wins(self) -> bool:
-        from flexstate.events import CHOOSE_AT
-
-        return self.loo_balanced_accuracy_ >= CHOOSE_AT
-
-    def predict_proba(self, features: np.ndarray) -> np.ndarray:
-        return self._proba((np.asarray(features, dtype=np.float64) - self.mu_) / self.sd_)
-
-    def distance(self, features: np.ndarray) -> float:
-        z = (np.asarray(features, dtype=np.float64) - self.mu_) / self.sd_
-        return float(np.sqrt(((self.X_ - z) ** 2).sum(1)).min())
-
-    def is_novel(self, features: np.ndarray) -> bool:
-        return self.distance(features) > float(self.novelty_[0])
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"shape.X": self.X_, "shape.y": self.y_, "shape.mu": self.mu_, "shape.sd": self.sd_,
-                "shape.precision": self.precision_, "shape.loo_pred": self.loo_pred_,
-                "shape.novelty": self.novelty_}
-
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], n_actions: int) -> ShapeReadout:
-        r = cls()
-        r.X_, r.y_ = np.asarray(arrays["shape.X"], np.float64), np.asarray(arrays["shape.y"], np.int64)
-        r.mu_, r.sd_ = np.asarray(arrays["shape.mu"], np.float64), np.asarray(arrays["shape.sd"], np.float64)
-        r.precision_ = np.asarray(arrays["shape.precision"], np.float64)
-        r.loo_pred_ = np.asarray(arrays["shape.loo_pred"], np.int64)
-        r.novelty_ = np.asarray(arrays["shape.novelty"], np.float64)
-        r.n_actions = int(n_actions)
-        n = len(r.y_)
-        if r.X_.shape != (n, N_SHAPE) or r.mu_.shape != (N_SHAPE,) or r.sd_.shape != (N_SHAPE,) \
-                or r.precision_.shape != (n_actions,) or r.loo_pred_.shape != (n,) or r.novelty_.shape != (1,):
-            raise ValueError("shape read-out arrays have inconsistent shapes")
-        if n < 2 or r.y_.min() < 0 or r.y_.max() >= n_actions or np.any(r.sd_ <= 0) or r.novelty_[0] <= 0:
-            raise ValueError("shape read-out arrays are out of range")
-        recalls = [float(np.mean(r.loo_pred_[r.y_ == c] == c)) for c in range(n_actions) if np.any(r.y_ == c)]
-        r.loo_balanced_accuracy_ = round(float(np.mean(recalls)), 4)
-        return r
