@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from flexstate.backoff import carries_nothing
 from flexstate.config import flex_preset
-from flexstate.data import read_frames
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.readout import velocity_features
-from flexstate.silhouette import POLARITIES, sequence_silhouettes
+from flexstate.io.data import read_frames
+from flexstate.methods.flex.backoff import carries_nothing
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.flex.readout import velocity_features
+from flexstate.methods.flex.silhouette import POLARITIES, sequence_silhouettes
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flexstate.data import write_video
+from flexstate.io.data import write_video
 
 __all__ = ["ACTIONS", "cloth_frame", "cloth_sequence", "cloth_frames", "write_dataset"]
 

@@ -138,7 +138,7 @@ def daemon_run(model: Path, episodes: list[tuple[str, str | None, str]], tmp: Pa
 def offline_curve(seqs: list, frames: dict[str, np.ndarray], cfg, points: list[int], labels: list[str]) -> dict:
     """FlexMethodModel.fit on the first n episodes at each n of ``points``; each model scores
     the episodes up to the next point (the ones the daemon scored with its model of n)."""
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
 
     right: dict[int, bool] = {}
     for j, n in enumerate(points):
@@ -165,9 +165,9 @@ def blocks(values: list[tuple[int, bool]], size: int = BLOCK) -> list[tuple[int,
 
 def curve(name: str, ds_root: Path, tmp: Path, seed: int, new_action: bool = False) -> dict[str, Any]:
     from flexstate.config import flex_preset
-    from flexstate.data import find_dataset, read_frames
-    from flexstate.flexmethod import FlexMethodModel
-    from flexstate.persist import save_model
+    from flexstate.io.data import find_dataset, read_frames
+    from flexstate.io.persist import save_model
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
 
     ds = find_dataset(ds_root)
     cfg = flex_preset("dynamic")

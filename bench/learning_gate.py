@@ -49,9 +49,9 @@ def _sequences(n: int, n_frames: int, seed: int) -> tuple[list[np.ndarray], list
 def refit_costs(sizes: list[int]) -> list[dict[str, Any]]:
     from synthetic import TINY_FLEX
 
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.io.persist import model_bytes
     from flexstate.learning import gate
-    from flexstate.persist import model_bytes
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
 
     out = []
     seqs, labels = _sequences(max(sizes), 256, 20_000)

@@ -48,10 +48,10 @@ def main() -> int:
     args = p.parse_args()
 
     from flexstate.config import flex_preset
-    from flexstate.data import read_frames
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.io.data import read_frames
+    from flexstate.io.persist import model_bytes
     from flexstate.learning import gate, is_suspect
-    from flexstate.persist import model_bytes
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
 
     cfg = flex_preset("dynamic")
     actions = sorted(d.name for d in args.data.iterdir() if d.is_dir())

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# How the shipped default models in models/flexstate/zoo/ were made (rerun to remake them).
+# How the shipped default models in models/flexstate/io/zoo/ were made (rerun to remake them).
 #   bash bench/make_zoo.sh [WORKDIR]
 # Training data: simulated, several lab setups (one per seed) so the model is not tied to one
 # camera and cloth; held-out test data: setups the model never saw (other seeds), as in the demo.
@@ -29,7 +29,7 @@ sim static 21 "$W/s21" --per-class good_fold=5,bad_fold=5
 merge "$W/dynamic-train" "$W/d11" "$W/d12" "$W/d13"
 merge "$W/dynamic-test" "$W/d21" "$W/d22"
 merge "$W/static-train" "$W/s11" "$W/s12"
-Z=models/flexstate/zoo
+Z=models/flexstate/io/zoo
 $F train "$W/dynamic-train" -o "$Z/dynamic.flexmodel" --preset dynamic --json > "$W/dynamic-train.json"
 $F train "$W/static-train" -o "$Z/static.flexmodel" --preset static --json > "$W/static-train.json"
 $F classify "$Z/dynamic.flexmodel" "$W"/dynamic-test/*/*.avi --json > "$W/dynamic-test.jsonl"

@@ -432,7 +432,7 @@ def send_all(endpoint: str, prefix: str, cams: list[str], data: Path, loops: int
     import numpy as np
     import zenoh
 
-    from flexstate.data import read_frames
+    from flexstate.io.data import read_frames
     from flexstate_clients import wire
     from flexstate_clients.wire import Keys
     from flexstate_clients.zenoh_args import zenoh_config

@@ -40,10 +40,10 @@ def main() -> None:
     from threadpoolctl import threadpool_limits
 
     from flexstate import accel
-    from flexstate.features import frame_edge_indices
-    from flexstate.method import episode_overlay
-    from flexstate.persist import load_model
-    from flexstate.zoo import default_model_path
+    from flexstate.io.persist import load_model
+    from flexstate.io.zoo import default_model_path
+    from flexstate.methods.method import episode_overlay
+    from flexstate.methods.paper.features import frame_edge_indices
     from flexstate_clients import wire
     from flexstate_service.preview import PreviewEncoder, PreviewTap, pack_mask, preview_features
     from flexstate_service.ring import FrameRing

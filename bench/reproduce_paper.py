@@ -60,7 +60,12 @@ def main() -> int:
 
 def write_results_md(out: Path, repeats: int, seconds: float, dyn: Path, sta: Path) -> None:
     sys.path.insert(0, str(ROOT / "models"))
-    from flexstate.evaluate import PAPER_TABLE_I, Evaluation, markdown_table, probe_summary
+    from flexstate.evaluation.evaluate import (
+        PAPER_TABLE_I,
+        Evaluation,
+        markdown_table,
+        probe_summary,
+    )
 
     d = Evaluation.from_dict(json.loads((out / "dynamic" / "results.json").read_text()))
     s = Evaluation.from_dict(json.loads((out / "static" / "results.json").read_text()))

@@ -190,8 +190,8 @@ def backends() -> list[str]:
 def bench_model(quick: bool):
     """A PaperModel of the benchmark's size (M=128, 6x10 bins, K=32, R=13, Q=5, two actions),
     trained on cloth-like sequences."""
-    from flexstate.classify import fit_model
     from flexstate.config import preset
+    from flexstate.methods.paper.classify import fit_model
 
     n_seq, n_frames = (3, 40) if quick else (6, 96)
     seqs, labels = [], []
@@ -204,7 +204,7 @@ def bench_model(quick: bool):
 
 # -- sections -----------------------------------------------------------------------------------
 def bench_features(rep: Report, model, quick: bool) -> None:
-    from flexstate.features import edge_map
+    from flexstate.methods.paper.features import edge_map
 
     batch = 64
     rounds = 3 if quick else 8
@@ -303,8 +303,13 @@ def _sim_frames(n: int) -> np.ndarray | None:
 def _stage_profile(rep: Report, model, frames: np.ndarray, size: int, batch: int,
                    rounds: int) -> None:
     """Where the time goes, stage by stage, on the same frames."""
-    from flexstate.features import edge_map, frame_edge_indices, frame_features, shape_contexts
-    from flexstate.shapemes import shapeme_histograms
+    from flexstate.methods.paper.features import (
+        edge_map,
+        frame_edge_indices,
+        frame_features,
+        shape_contexts,
+    )
+    from flexstate.methods.paper.shapemes import shapeme_histograms
 
     cfg = model.config.features
     frames = frames[:batch]
@@ -337,14 +342,14 @@ def _rescale(st: dict, factor: float) -> dict:
 
 
 def _sc(kp, cfg):
-    from flexstate import features
+    from flexstate.methods.paper import features
 
     fast = getattr(features, "shape_contexts_fast", None)
     return fast(kp, cfg) if fast is not None else features.shape_contexts(kp, cfg)
 
 
 def _key_points(frames, cfg):
-    from flexstate.features import frame_key_points
+    from flexstate.methods.paper.features import frame_key_points
 
     rng = np.random.default_rng(0)
     out = []
@@ -450,12 +455,12 @@ def bench_score(rep: Report, model, quick: bool) -> None:
 def bench_flex(rep: Report, model, quick: bool) -> None:
     """flexstate's own method stage by stage (the shipped ``dynamic`` model), beside the
     paper's stages on the same simulator frames, round-robin in one run: the silhouette
-    numbers of a frame (``flexstate.silhouette``, through the episode's ``evidence``) beside
+    numbers of a frame (``flexstate.methods.flex.silhouette``, through the episode's ``evidence``) beside
     the paper's features -> log emissions; one read-out step with the stopping rule
     (``FlexEpisode.step``, every call on the model's clock) beside the paper's filter step
     with its decision rule (``PaperEpisode.step``)."""
-    from flexstate.persist import load_model
-    from flexstate.zoo import default_model_path
+    from flexstate.io.persist import load_model
+    from flexstate.io.zoo import default_model_path
 
     flex = load_model(default_model_path("dynamic"))
     assert flex.method == "flex", flex.method
@@ -500,10 +505,10 @@ def bench_flex(rep: Report, model, quick: bool) -> None:
             vs={"paper filter step + decision rule": res["paper"]}, target="<= 20 us")
     rep.add("flex", "  paper: filter step + decision rule (PaperEpisode.step)", res["paper"], "step")
 
-    # The scene check (flexstate.scene): once an episode, on its first frame's 64x64 reduction
+    # The scene check (flexstate.methods.flex.scene): once an episode, on its first frame's 64x64 reduction
     # (the tracker's reference), against 48 known scenes: what that first frame pays on top.
-    from flexstate.scene import SceneModel, scene_features
-    from flexstate.silhouette import reduce_frame
+    from flexstate.methods.flex.scene import SceneModel, scene_features
+    from flexstate.methods.flex.silhouette import reduce_frame
 
     small = reduce_frame(frames[0])
     known = SceneModel().fit(scene_features(small) + np.random.default_rng(0).normal(0, 0.01, (48, 10)))
@@ -582,7 +587,7 @@ def bench_daemon(rep: Report, quick: bool, model, seconds: float | None = None,
     import resource
     import uuid
 
-    from flexstate.persist import save_model
+    from flexstate.io.persist import save_model
     from flexstate_clients.zenoh_args import free_port
 
     seconds = int(seconds or (10 if quick else 60))
@@ -663,8 +668,8 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
 
     import zenoh
 
-    from flexstate.data import VideoWriter, read_frames
-    from flexstate.persist import save_model
+    from flexstate.io.data import VideoWriter, read_frames
+    from flexstate.io.persist import save_model
     from flexstate_clients import wire
     from flexstate_clients.record import Recorder
     from flexstate_clients.zenoh_args import free_port, zenoh_config
@@ -796,16 +801,16 @@ PER_BACKEND = ("features", "filter", "score", "flex", "train")   # measured on n
 
 
 def bench_events(rep: Report, model, quick: bool) -> None:
-    """The fold-event method (``flexstate.events``, what ``train --preset static`` may serve)
+    """The fold-event method (``flexstate.methods.events.events``, what ``train --preset static`` may serve)
     on a simulated T-shirt fold (``flexstate.sim.static``, 256x256): its per-frame work (the
     episode's ``evidence``: an area resize to 64x64, one frame a call) beside the flex
     silhouette numbers of the same frames, and the work at the episode's end (the four event
     numbers of the whole episode, once) beside a plain numpy resize of the same frames."""
     import cv2
 
-    from flexstate.eventmethod import EventMethodModel
-    from flexstate.events import event_features, small_frames
-    from flexstate.silhouette import SilhouetteTracker
+    from flexstate.methods.events.eventmethod import EventMethodModel
+    from flexstate.methods.events.events import event_features, small_frames
+    from flexstate.methods.flex.silhouette import SilhouetteTracker
     from flexstate.sim import static as sim_static
 
     p = sim_static.StaticParams.sample(np.random.default_rng(3), "good_fold", scene_seed=1)
@@ -842,9 +847,9 @@ def bench_events(rep: Report, model, quick: bool) -> None:
             "frame", vs={"numpy 4x4 mean of the full frames": res["numpy"]})
     rep.add("events", "  the blur alone (cv2.GaussianBlur 5x5 at 64x64)", res["cv2"], "frame")
     rep.notes["events episode"] = f"{T} frames; the end-of-episode pass takes {res['features']['median_us'] * T / 1e3:.0f} ms"
-    # The folded-shape reader (flexstate.foldshape): the same per-frame evidence, its own
+    # The folded-shape reader (flexstate.methods.events.foldshape): the same per-frame evidence, its own
     # end-of-episode pass (masks, the upright angle, plateaus, the outline).
-    from flexstate.foldshape import shape_features
+    from flexstate.methods.events.foldshape import shape_features
 
     res = compare({"shape": lambda: shape_features(small), "events": lambda: event_features(small)},
                   rounds=rounds, items=T)

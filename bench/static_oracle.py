@@ -38,8 +38,8 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from flexstate.config import flex_preset
-from flexstate.data import read_frames
-from flexstate.silhouette import sequence_silhouettes
+from flexstate.io.data import read_frames
+from flexstate.methods.flex.silhouette import sequence_silhouettes
 from flexstate.sim.static import FoldTimeline, StaticParams, _pose, fold_program, make_shirt
 
 

@@ -6,13 +6,13 @@ import json
 import sys
 from pathlib import Path
 
-from flexstate.persist import read_header
+from flexstate.io.persist import read_header
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(name: str, work: Path) -> None:
-    model = ROOT / "models" / "flexstate" / "zoo" / f"{name}.flexmodel"
+    model = ROOT / "models" / "flexstate" / "io" / "zoo" / f"{name}.flexmodel"
     h = read_header(model)
     cfg, meta = h["config"], h["meta"]
     train = json.loads((work / f"{name}-train.json").read_text())
@@ -47,7 +47,7 @@ def main(name: str, work: Path) -> None:
         prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())
         config_lines = [
             "flexstate's fold-event reader (what `flexstate train --preset static` serves where it wins out "
-            "of fold, `flexstate.events`): every frame at 64×64, the hand-free stills between folds, four "
+            "of fold, `flexstate.methods.events.events`): every frame at 64×64, the hand-free stills between folds, four "
             "numbers of the course (folds, where the largest comes, changes with no arm at the border, the "
             "largest undoing within a fold), 3 nearest neighbours; final decisions only.", "",
             f"Cross-validated on its training data (leave one out, what `flexstate info` reports): balanced "
@@ -66,7 +66,7 @@ def main(name: str, work: Path) -> None:
             f"{cfg['pseudo_count']}; {rule}."]
         if meta.get("backoff"):
             config_lines += ["", f"Trained as flexstate's method (the default), which backed off to this: {meta['backoff']} "
-                             "(`flexstate.backoff`)."]
+                             "(`flexstate.methods.flex.backoff`)."]
         contexts = f", {meta['n_shape_contexts']} shape contexts" if "n_shape_contexts" in meta else ""
         data_line = (f"- training: {meta['n_sequences']} sequences ({', '.join(f'{a} {n}' for a, n in meta['counts'].items())}), "
                      f"{meta['n_frames']} frames at stride {cfg['stride']}{contexts};")

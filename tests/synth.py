@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flexstate.data import write_video as _write_video
+from flexstate.io.data import write_video as _write_video
 
 __all__ = ["ACTIONS", "ELLIPSE_ACTIONS", "ELLIPSE_SHAPE", "MOTIONS", "FOLD_ACTIONS", "make_folds", "make_sequence",
            "write_dataset", "ellipse_sequence", "texture", "square_path", "make_motion",
@@ -325,7 +325,7 @@ def lab_scene(rng: np.random.Generator, n_frames: int = 2, size: int = 128, *, r
               cloth: float = 190.0, distance: float = 1.0, dx: float = 0.0, dy: float = 0.0,
               backdrop: int = 0, relief: float = 20.0, noise: float = 2.0) -> np.ndarray:
     """(n_frames, size, size) uint8: a cloth at rest hanging in a lab, before anything moves
-    (what ``flexstate.scene`` reads). The lab's settings, each shifted alone by a test:
+    (what ``flexstate.methods.flex.scene`` reads). The lab's settings, each shifted alone by a test:
     ``room`` and ``cloth`` the grey levels of the room and the lit cloth (brightness),
     ``distance`` the camera's distance (the cloth's size and its offset from the centre scale
     by 1 / distance), ``dx``/``dy`` the camera's pose (where the cloth sits, fractions of the

@@ -68,7 +68,7 @@ def test_the_library_example_runs_on_what_train_writes_by_default(tmp_path, monk
 
 
 def test_a_value_from_the_config_file_is_named_as_its_key_not_a_flag(tmp_path, capsys):
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
     from flexstate_service.cli import main
 
     toml = tmp_path / "serve.toml"
@@ -80,9 +80,9 @@ def test_a_value_from_the_config_file_is_named_as_its_key_not_a_flag(tmp_path, c
 
 
 def test_facts_about_the_shipped_models_agree_with_the_files():
-    from flexstate.persist import read_header
+    from flexstate.io.persist import read_header
+    from flexstate.io.zoo import default_model_path
     from flexstate.sim.dataset import SCENARIOS
-    from flexstate.zoo import default_model_path
 
     versions = set(re.findall(r"simulator\s+version\s+(\d+)", FACTS))
     assert versions == {SCENARIOS["dynamic"].version}, versions     # both places speak of the dynamic model

@@ -1,6 +1,6 @@
 """``flexstate demo``: the whole system on one machine, in one command.
 
-1. picks the model (``--model``, else the shipped default ``flexstate.zoo.default_model_path()``);
+1. picks the model (``--model``, else the shipped default ``flexstate.io.zoo.default_model_path()``);
 2. simulates a few fresh sequences (``flexstate simulate dynamic``), unless ``--data`` names a
    dataset;
 3. starts ``flexstate serve`` as a subprocess on the embedded loopback endpoint
@@ -91,7 +91,7 @@ def _model_path(arg: str | None) -> Path:
         if not path.is_file():
             raise FlexstateError(f"--model {path}: no such file")
         return path
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
 
     return default_model_path("dynamic")
 
@@ -160,7 +160,7 @@ def summary_table(report: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from flexstate.data import read_frames  # OpenCV: only when the demo runs
+    from flexstate.io.data import read_frames  # OpenCV: only when the demo runs
 
     from .replay import ReplayOptions, find_sequences, replay
     from .zenoh_args import zenoh_config

@@ -293,7 +293,7 @@ class Recorder:
             self._fail(ep, exc)
 
     def _open(self, ep: _Episode) -> None:
-        from flexstate.data import VideoWriter  # OpenCV: only when recording
+        from flexstate.io.data import VideoWriter  # OpenCV: only when recording
 
         ep.fps = self.fps or _measured_fps(ep.t_captures)
         folder = self.root / _name(ep.label if ep.label is not None else self.unlabelled)

@@ -33,7 +33,7 @@ host clock); ``daemon_latency_ms`` is capture -> belief published, from the beli
 The report (rows, totals, table, ``--check``) is built in :mod:`.replay_report` from what
 this loop sent and collected; its names are re-exported here.
 
-OpenCV (to read videos) is imported only inside :func:`run`, through ``flexstate.data``.
+OpenCV (to read videos) is imported only inside :func:`run`, through ``flexstate.io.data``.
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ def find_sequences(data: str | os.PathLike[str], label: str | None = None) -> li
     """The sequences under ``data``: a dataset root (``DATA/<action>/<sequence>``), a single
     video file or frame folder, or a flat folder of them (``DATA/<sequence>``); the label of
     the last two from ``label`` (None: unlabelled)."""
-    from flexstate.data import find_dataset, is_sequence  # OpenCV: only when replaying
+    from flexstate.io.data import find_dataset, is_sequence  # OpenCV: only when replaying
 
     root = Path(data)
     if not root.exists():
@@ -631,7 +631,7 @@ def _check_role(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
 
-    from flexstate.data import read_frames  # OpenCV comes in here, never at import
+    from flexstate.io.data import read_frames  # OpenCV comes in here, never at import
 
     opts = ReplayOptions(rate=args.rate, speed=args.speed, loop=args.loop, settle=args.settle,
                          spin_us=args.spin_us, feedback=args.feedback,

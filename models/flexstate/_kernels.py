@@ -237,7 +237,7 @@ def filter_step(alpha, pred, transmat, loglik, le, has_emission, first, post,
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel with the types the library uses.
 
-    Called with small arrays of exactly the dtypes ``flexstate.features`` passes, so this
+    Called with small arrays of exactly the dtypes ``flexstate.methods.paper.features`` passes, so this
     module imports nothing of flexstate's (it is a leaf: no import circle through accel)."""
     half = 3
     stride = 2 * half - 1

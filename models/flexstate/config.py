@@ -166,7 +166,7 @@ def preset(name: str) -> ModelConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class FlexConfig:
-    """flexstate's own method (flexstate.flexmethod): object masks, silhouette numbers, the
+    """flexstate's own method (flexstate.methods.flex.flexmethod): object masks, silhouette numbers, the
     calibrated read-out over time, the early-decision target, novelty. Defaults measured on
     three data sets (docs/results.md, "flexstate's method")."""
 

@@ -115,7 +115,7 @@ def _optional(test: Callable[[Any], bool]) -> Callable[[Any], bool]:
 class ServiceConfig:
     """Everything ``flexstate serve`` needs besides the model file's own contents."""
 
-    model: str | None = None            # None: the shipped default (flexstate.zoo)
+    model: str | None = None            # None: the shipped default (flexstate.io.zoo)
     source: str = "zenoh"
     cam: str = DEFAULT_CAM              # one camera id, or several: "cam0,cam1" (a TOML list becomes this)
     prefix: str = DEFAULT_PREFIX

@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from flexstate.errors import FlexstateError
-from flexstate.method import Method
+from flexstate.methods.method import Method
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 from flexstate_clients.zenoh_args import zenoh_reason

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from flexstate.learning import GATE_TOLERANCE, episode_counts, episode_key, is_suspect
-from flexstate.method import LearningMethod
+from flexstate.methods.method import LearningMethod
 from flexstate_clients.wire import WireError, check_outcome
 from flexstate_service.logs import RateLimitedLog, event
 
@@ -106,8 +106,8 @@ def _refit_child(conn: Any) -> None:
     import msgpack
     from threadpoolctl import threadpool_limits
 
+    from flexstate.io.persist import load_model, model_bytes
     from flexstate.learning import gate
-    from flexstate.persist import load_model, model_bytes
 
     threadpool_limits(1)
     path, tolerance = conn.recv_bytes().decode().split("\n")
@@ -194,7 +194,7 @@ class Versions:
         return dst
 
     def refused(self, model: LearningMethod) -> Path:
-        from flexstate.persist import save_model
+        from flexstate.io.persist import save_model
 
         self.folder.mkdir(exist_ok=True)
         dst = save_model(model, self.folder / f"refused-{self.next_number():04d}.flexmodel")
@@ -493,7 +493,7 @@ class Learner:
 
         import msgpack
 
-        from flexstate.persist import save_model
+        from flexstate.io.persist import save_model
 
         self._since_refit = 0
         sent = self.model
@@ -555,7 +555,7 @@ class Learner:
 
     def _judged(self, sent: LearningMethod, doc: dict[str, Any]) -> None:
         """Serve a refit the gate passed; keep one it refused aside."""
-        from flexstate.persist import model_from_bytes
+        from flexstate.io.persist import model_from_bytes
 
         new = model_from_bytes(doc["model"], "refitted model")
         new.training = sent.training.with_fitted(doc["fitted"])
@@ -639,7 +639,7 @@ class Learner:
             return
         if not (force or self._unwritten >= self.write_every or self.clock() - self._dirty_since >= self.write_s):
             return
-        from flexstate.persist import save_model
+        from flexstate.io.persist import save_model
 
         assert self.versions is not None
         try:

@@ -6,7 +6,7 @@ sender's clock, see ``ingest.ControlEvent``; frames that arrive while no episode
 ``control_grace_s`` for a start still on its way), rejects a seq that
 does not increase (bad), counts it outside_episode when no episode is open, decimated when
 ``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
-most B frames, never spanning an episode change) goes through the episode reader's ``evidence`` (``flexstate.method``)
+most B frames, never spanning an episode change) goes through the episode reader's ``evidence`` (``flexstate.methods.method``)
 in one call; the episode reader (paper: its ForwardFilter, O(R^2)) then steps once per frame, the
 early-decision rule sees each posterior, and a belief is handed to the sink per frame.
 
@@ -33,7 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from flexstate.method import EpisodeReader, Method, end_step
+from flexstate.methods.method import EpisodeReader, Method, end_step
 from flexstate_clients import wire
 from flexstate_service.ingest import ControlEvent, ControlInbox, IngestCounters
 from flexstate_service.logs import RateLimitedLog

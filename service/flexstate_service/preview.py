@@ -5,7 +5,7 @@ into the ring) plus, after a frame is accepted, one clock read; when a preview i
 ``1/hz`` seconds) it copies the frame it just stored into the encoder's buffer (64 KiB for
 256x256, a few microseconds) and wakes the encoder thread. The encoder thread downscales
 (``cv2.resize``, INTER_AREA), encodes a JPEG, takes the frame's key points with the paper's
-edge detector and sampling (``flexstate.features``: the edge list of the model's fast path,
+edge detector and sampling (``flexstate.methods.paper.features``: the edge list of the model's fast path,
 ``key_point_indices``; its own random start,
 the same for every method: the view shows what the camera gives the model) and publishes
 with congestion control DROP at a low priority. OpenCV releases the GIL in all three image
@@ -17,7 +17,7 @@ preview rate bounds itself by the encoder's speed, and nothing queues.
 
 The overlay: when the daemon gives the tap a way to the open episode's reader
 (``start(..., reader=)``), the encoder thread also asks that reader for what its method sees
-of the object in this frame (``flexstate.method.episode_overlay``: flex's two 64x64 masks,
+of the object in this frame (``flexstate.methods.method.episode_overlay``: flex's two 64x64 masks,
 nothing for the paper method) and sends it bit-packed in the same message (``pack_mask``,
 1 KiB). It only reads the reader's state (the pipeline may step meanwhile: a mask a frame out
 of date), costs the encoder ~0.1 ms, and a failure drops the mask, never the preview.
@@ -96,10 +96,10 @@ class PreviewEncoder:
     def encode(self, frame: np.ndarray, seq: int, t_capture_ns: int,
                overlay: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
         """``frame`` : ndarray of shape (H, W), uint8; ``overlay`` : the method's masks for
-        it (``flexstate.method.episode_overlay``), sent bit-packed, or None."""
+        it (``flexstate.methods.method.episode_overlay``), sent bit-packed, or None."""
         import cv2
 
-        from flexstate.features import frame_edge_indices, key_point_indices
+        from flexstate.methods.paper.features import frame_edge_indices, key_point_indices
 
         h, w = frame.shape
         scale = min(1.0, self.side / max(h, w))
@@ -236,7 +236,7 @@ class PreviewTap:
         method without an overlay, or when asking failed (counted, logged; the preview goes)."""
         if self._reader is None:
             return None
-        from flexstate.method import episode_overlay
+        from flexstate.methods.method import episode_overlay
 
         try:
             reader = self._reader()
@@ -273,7 +273,7 @@ def preview_features(model: Any) -> Any:
     """The ``FeatureConfig`` whose key points the previews carry: the model's (paper); for a
     method without key points (flex reads masks, sent as the overlay) the paper's points,
     fewer, drawn for orientation only, on any frame with a few edges."""
-    from flexstate.features import FeatureConfig
+    from flexstate.methods.paper.features import FeatureConfig
 
     features = getattr(getattr(model, "config", None), "features", None)
     return features if features is not None else FeatureConfig(n_keypoints=48, min_edge_points=16)

@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from flexstate.errors import FlexstateError, ModelFileError
-    from flexstate.persist import load_model
+    from flexstate.io.persist import load_model
     from flexstate_service.config import load_config
     from flexstate_service.daemon import Daemon, install_signal_handlers
     from flexstate_service.logs import setup_logging
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     if spec.kind == "file" and not Path(str(spec.target)).exists():
         raise FlexstateError(f"--source file:{spec.target}: no such video file or frame folder")
     if cfg.model is None:
-        from flexstate.zoo import default_model_path
+        from flexstate.io.zoo import default_model_path
 
         try:
             model_path = default_model_path("dynamic")
@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
 
         h, w = cfg.frame_shape
         mh, mw = model.frame_shape
-        # The one frame-size rule (flexstate.data.frame_size_problem): never resized, so
+        # The one frame-size rule (flexstate.io.data.frame_size_problem): never resized, so
         # every frame of this size would be rejected; say it now, not in the counters.
         raise ConfigError(f"{_named(args, 'frame_shape', f'{h}x{w}')}: the model {model_path} was trained on "
                           f"{mh}x{mw} (HxW) frames and frames are not resized; {_drop(args, 'frame_shape')} (the model's "

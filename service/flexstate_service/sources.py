@@ -39,7 +39,7 @@ _rl = RateLimitedLog()
 
 class RetryDelay:
     """A reconnect's exponential delay: initial, 2x initial, ... capped at maximum; reset on
-    success (named apart from ``flexstate.backoff``, the read-out's back-off to the paper's HMM)."""
+    success (named apart from ``flexstate.methods.flex.backoff``, the read-out's back-off to the paper's HMM)."""
 
     def __init__(self, initial_s: float, maximum_s: float) -> None:
         self.initial_s = initial_s
@@ -149,7 +149,7 @@ class FileSource(Source):
         """Frames per second to emit at, None for as fast as possible."""
         if self.pace == "max":
             return None
-        from flexstate.data import source_fps
+        from flexstate.io.data import source_fps
 
         native = self.fps or source_fps(self.path)
         if native is None:
@@ -157,8 +157,8 @@ class FileSource(Source):
         return native * (1.0 if self.pace == "native" else float(self.pace))
 
     def run(self) -> None:
-        from flexstate.data import iter_frames
         from flexstate.errors import DatasetError
+        from flexstate.io.data import iter_frames
 
         n_per_pass: int | None = None
         p = 0

@@ -31,7 +31,7 @@ for module in sys.argv[1:]:
         m.add_arguments(argparse.ArgumentParser())
 # The poison entries themselves are None; anything else by those names got imported.
 heavy = sorted(n for n, m in sys.modules.items() if m is not None
-               and (n.split(".")[0] in ("cv2", "sklearn") or n in ("flexstate.data", "flexstate.classify")))
+               and (n.split(".")[0] in ("cv2", "sklearn") or n in ("flexstate.io.data", "flexstate.methods.paper.classify")))
 if heavy:
     raise SystemExit(f"heavy modules pulled in: {heavy}")
 print("ok")
@@ -49,7 +49,7 @@ def test_clients_import_without_opencv_or_sklearn() -> None:
     assert proc.stdout.strip() == "ok"
 
 
-@pytest.mark.parametrize("module", ["flexstate.data"])
+@pytest.mark.parametrize("module", ["flexstate.io.data"])
 def test_the_poison_catches_a_module_that_needs_opencv(module: str) -> None:
     # The check above could only pass vacuously if poisoning did nothing: show it bites.
     proc = _run([module])

@@ -12,7 +12,7 @@ import pytest
 import zenoh
 from daemon_helpers import Collector, DaemonProc, free_endpoint, peer_config, send_sequence
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from flexstate_clients import wire
 from flexstate_service.cli import main
 from synth import ellipse_sequence

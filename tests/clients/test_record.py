@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexstate.data import find_dataset, read_frames
+from flexstate.io.data import find_dataset, read_frames
 from flexstate_clients import wire
 from flexstate_clients.record import Recorder, read_recording
 

@@ -22,8 +22,8 @@ from daemon_helpers import (
     start_daemon,
 )
 
-from flexstate.data import find_dataset, read_frames
 from flexstate.errors import FlexstateError
+from flexstate.io.data import find_dataset, read_frames
 from flexstate_clients.replay import Pacer, check_report, find_sequences, report_table
 from flexstate_service.cli import main
 from synth import ELLIPSE_ACTIONS as ACTIONS

@@ -84,7 +84,7 @@ def test_a_bad_zenoh_flag_is_one_clear_line(command, flags, message) -> None:
 
 
 def test_the_daemon_refuses_a_bad_cfg_in_one_line() -> None:
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
 
     proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "serve", "--model",
                            str(default_model_path("dynamic")), "--cfg", "no/such/key:1"],

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from daemon_helpers import SHAPE, Collector, ellipse_sequence, send_sequence
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from flexstate_clients import wire
 
 BLOCK = {"congestion_control": zenoh.CongestionControl.BLOCK}

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flexstate.data import read_frames
-from flexstate.eventmethod import EventMethodModel
-from flexstate.persist import load_model, save_model
+from flexstate.io.data import read_frames
+from flexstate.io.persist import load_model, save_model
+from flexstate.methods.events.eventmethod import EventMethodModel
 from synth import FOLD_ACTIONS, make_folds, write_video
 
 

@@ -12,11 +12,11 @@ import numpy as np
 import zenoh
 from daemon_helpers import Collector, ellipse_sequence, send_sequence
 
-from flexstate.classify import hard_states
-from flexstate.features import frame_features
-from flexstate.hmm import transition_counts
-from flexstate.persist import load_model
-from flexstate.shapemes import shapeme_histograms
+from flexstate.io.persist import load_model
+from flexstate.methods.paper.classify import hard_states
+from flexstate.methods.paper.features import frame_features
+from flexstate.methods.paper.hmm import transition_counts
+from flexstate.methods.paper.shapemes import shapeme_histograms
 from flexstate_clients import wire
 
 N_FRAMES = 40

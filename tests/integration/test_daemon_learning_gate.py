@@ -18,7 +18,7 @@ import numpy as np
 import zenoh
 from daemon_helpers import Collector, ellipse_sequence, send_sequence
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from flexstate_clients import wire
 from synth import write_video
 

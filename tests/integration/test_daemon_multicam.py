@@ -12,7 +12,7 @@ import pytest
 import zenoh
 from daemon_helpers import Collector, ellipse_sequence
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from flexstate_clients import wire
 from flexstate_clients.wire import Keys
 

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 from daemon_helpers import Collector, ellipse_sequence, send_sequence
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from synth import write_video
 
 N_FRAMES = 40

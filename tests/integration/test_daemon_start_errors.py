@@ -49,7 +49,7 @@ def test_a_bad_value_in_the_config_file_is_one_line_at_start(tiny_model_path: Pa
 def test_an_events_model_refuses_a_stride_at_start() -> None:
     """The shipped static model reads every frame (method events): --stride 3 would count its
     still runs in the wrong unit, so the daemon says so and does not start."""
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
 
     rc, lines = _serve(default_model_path("static"), "--stride", "3")
     assert rc == 2

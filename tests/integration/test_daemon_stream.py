@@ -11,7 +11,7 @@ import zenoh
 from daemon_helpers import Collector, ellipse_sequence, send_sequence
 from zenoh import ext
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from flexstate_clients import wire
 
 N_FRAMES = 40

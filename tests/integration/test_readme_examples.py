@@ -141,7 +141,7 @@ def test_the_toml_example_as_pasted_starts_the_daemon(tmp_path) -> None:
 
     from daemon_helpers import start_daemon
 
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
 
     block = re.search(r"```toml\n(.*?)```", DAEMON, re.S).group(1)
     (tmp_path / "serve.toml").write_text(block)

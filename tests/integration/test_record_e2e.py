@@ -16,7 +16,7 @@ import pytest
 import zenoh
 from daemon_helpers import client_conf
 
-from flexstate.data import find_dataset, read_frames
+from flexstate.io.data import find_dataset, read_frames
 from flexstate_clients.record import read_recording
 from synth import ellipse_sequence, write_video
 

@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
 from synth import ellipse_sequence, write_video
 
 N_FRAMES = 30

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexstate.data import read_frames
-from flexstate.persist import load_model
+from flexstate.io.data import read_frames
+from flexstate.io.persist import load_model
 from synth import ELLIPSE_ACTIONS as ACTIONS
 from synth import ellipse_sequence, write_video
 

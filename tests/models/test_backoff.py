@@ -1,4 +1,4 @@
-"""The flex method's back-off to the paper's HMM (flexstate.backoff): when it happens, what is
+"""The flex method's back-off to the paper's HMM (flexstate.methods.flex.backoff): when it happens, what is
 served then (the paper's model, final decisions only), and that it survives the model file."""
 
 import json
@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from flexstate.backoff import BACKOFF_REASON, carries_nothing, final_only
-from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.persist import load_model, save_model
+from flexstate.io.persist import load_model, save_model
+from flexstate.methods.flex.backoff import BACKOFF_REASON, carries_nothing, final_only
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.paper.classify import fit_model
 from synth import ACTIONS, MOTIONS, make_motion, make_sequence, write_video
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=12, n_states=4, n_components=3,

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flexstate.data import BadSequence, read_frames
+from flexstate.io.data import BadSequence, read_frames
 from flexstate_service.cli import main
 from synth import MOTIONS, make_motion, write_video
 

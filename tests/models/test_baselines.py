@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from flexstate.baselines import BagOfStatesSVM, NearestSequenceDTW, dtw_distance, state_histograms
+from flexstate.methods.paper.baselines import (
+    BagOfStatesSVM,
+    NearestSequenceDTW,
+    dtw_distance,
+    state_histograms,
+)
 
 
 def test_bag_of_states_histograms_ignore_order():

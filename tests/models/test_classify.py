@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from flexstate.classify import (
+from flexstate.config import DecisionConfig, preset
+from flexstate.methods.paper.classify import (
     EarlyDecision,
     extract_features,
     fit_from_features,
     fit_model,
 )
-from flexstate.config import DecisionConfig, preset
 from synth import ACTIONS, make_sequence
 
 CFG = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,

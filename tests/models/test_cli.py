@@ -103,7 +103,7 @@ def test_evaluate_writes_table_plots_and_json(dataset, tmp_path):
     assert len(res["single_frame_rate"]) == len(res["single_frame_positions"]) == 21
     assert "Single-frame probe" in (out_dir / "results.md").read_text()
     # results.json reads back into the same Evaluation: its table is the one in results.md.
-    from flexstate.evaluate import Evaluation, markdown_table
+    from flexstate.evaluation.evaluate import Evaluation, markdown_table
 
     assert markdown_table(Evaluation.from_dict(res)) in (out_dir / "results.md").read_text()
     assert (out_dir / "rate_over_time.png").read_bytes()[:4] == b"\x89PNG"
@@ -130,7 +130,7 @@ def test_bad_dataset_folders_give_one_clear_error(tmp_path, model):
 
 def test_a_closed_pipe_ends_quietly():
     """`flexstate info MODEL | head -1`: the reader leaves early; no traceback, exit 141."""
-    from flexstate.zoo import default_model_path
+    from flexstate.io.zoo import default_model_path
 
     proc = subprocess.Popen([sys.executable, "-m", "flexstate_service.cli", "info", str(default_model_path("dynamic"))],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)

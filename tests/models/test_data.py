@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from flexstate.data import (
+from flexstate.errors import DatasetError
+from flexstate.io.data import (
     MAX_VIDEO_FPS,
     MIN_VIDEO_FPS,
     VideoWriter,
@@ -14,7 +15,6 @@ from flexstate.data import (
     source_fps,
     write_video,
 )
-from flexstate.errors import DatasetError
 from synth import make_sequence
 
 
@@ -90,7 +90,7 @@ signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 limit = int(sys.argv[1])
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 import numpy as np
-from flexstate.data import write_video
+from flexstate.io.data import write_video
 from flexstate.errors import DatasetError
 frames = np.random.default_rng(0).integers(0, 256, (int(sys.argv[3]), 64, 64), dtype=np.uint8)
 try:

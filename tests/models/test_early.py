@@ -1,4 +1,4 @@
-"""flexstate.early: both methods on the same splits, on tiny synthetic data (seconds)."""
+"""flexstate.evaluation.early: both methods on the same splits, on tiny synthetic data (seconds)."""
 
 import json
 import subprocess
@@ -7,9 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from flexstate.classify import extract_features
 from flexstate.config import FlexConfig, ModelConfig
-from flexstate.early import (
+from flexstate.evaluation.early import (
     THRESHOLDS,
     EpisodeRecord,
     _run_flex,
@@ -18,7 +17,8 @@ from flexstate.early import (
     flex_numbers,
     tradeoff,
 )
-from flexstate.flexmethod import FlexMethodModel
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.paper.classify import extract_features
 from synth import make_sequence, write_dataset
 
 # The tiny paper configuration of test_cli.py (stride 1 here: the frames are already strided).

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from flexstate.classify import SequenceFeatures
 from flexstate.config import preset
-from flexstate.evaluate import Evaluation, evaluate, probe_summary
+from flexstate.evaluation.evaluate import Evaluation, evaluate, probe_summary
+from flexstate.methods.paper.classify import SequenceFeatures
 
 CFG = preset("dynamic").replace(stride=1, n_shapemes=6, n_states=3, n_components=2)
 
@@ -54,9 +54,9 @@ def test_random_splits_draw_each_action_apart_and_are_shared_by_both_protocols()
     generator over all repeats (so seed s gives the same splits to evaluate and compare)."""
     import inspect
 
-    from flexstate import early
-    from flexstate import evaluate as ev
-    from flexstate.evaluate import random_splits
+    from flexstate.evaluation import early
+    from flexstate.evaluation import evaluate as ev
+    from flexstate.evaluation.evaluate import random_splits
 
     labels = ["b"] * 9 + ["a"] * 12 + ["c"] * 7
     splits = random_splits(labels, 6, 4, seed=5)

@@ -1,4 +1,4 @@
-"""The fold-event reader (flexstate.events): each of its four numbers on scenes built to have
+"""The fold-event reader (flexstate.methods.events.events): each of its four numbers on scenes built to have
 or lack what it measures, its independence of the pace, and its classifier against
 scikit-learn's nearest neighbours."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sklearn.neighbors import KNeighborsClassifier
 
-from flexstate.events import (
+from flexstate.methods.events.events import (
     N_FEATURES,
     SIDE,
     EventReadout,
@@ -42,7 +42,7 @@ def test_a_fold_left_out_is_one_fold_fewer(seed):
 
 def test_the_hand_free_stills_are_the_pauses_between_folds():
     frames = small_frames(make_folds("good", np.random.default_rng(7)))
-    from flexstate.events import _prepare
+    from flexstate.methods.events.events import _prepare
 
     x, a = _prepare(frames)
     runs = hand_free_stills(x, a)
@@ -65,7 +65,7 @@ def test_the_pace_does_not_change_the_course():
 def test_a_pause_shorter_than_a_still_run_is_not_seen():
     """The reader's limit (README): a pause between folds must outlast MIN_STILL frames plus
     the motion energy's LAG; at 0.6 x the pace (pauses of 5-10 frames) some folds merge."""
-    from flexstate.events import LAG, MIN_STILL
+    from flexstate.methods.events.events import LAG, MIN_STILL
 
     assert MIN_STILL + LAG == 8
     counts = [_features(seed, pace=0.6)[FOLDS] for seed in range(4)]
@@ -144,8 +144,8 @@ def test_arrays_round_trip_and_bad_arrays_are_refused():
 def test_learning_adds_an_episode_and_a_refit_uses_it(tmp_path):
     """On-line learning with the events method: an outcome adds the episode's four
     numbers; a refit is the fit on all of them; both survive the model file."""
-    from flexstate.eventmethod import EventMethodModel
-    from flexstate.persist import load_model, save_model
+    from flexstate.io.persist import load_model, save_model
+    from flexstate.methods.events.eventmethod import EventMethodModel
     from synth import FOLD_ACTIONS
 
     rng = np.random.default_rng(4)
@@ -173,7 +173,7 @@ def test_learning_adds_an_episode_and_a_refit_uses_it(tmp_path):
 def test_an_episode_unlike_every_training_episode_is_unknown():
     """Trained on five-fold routines: a table where nothing is folded, or one folded once,
     ends "unknown" (reason novel); new five-fold routines do not."""
-    from flexstate.eventmethod import EventMethodModel
+    from flexstate.methods.events.eventmethod import EventMethodModel
     from synth import FOLD_ACTIONS
 
     rng = np.random.default_rng(8)
@@ -191,7 +191,7 @@ def test_an_episode_unlike_every_training_episode_is_unknown():
 
 
 def test_an_episode_longer_than_the_cap_keeps_its_first_frames_and_counts_the_rest(monkeypatch):
-    import flexstate.eventmethod as em
+    import flexstate.methods.events.eventmethod as em
 
     rng = np.random.default_rng(9)
     model = em.EventMethodModel.fit([make_folds(a, rng) for a in ("bad", "good") for _ in range(3)],

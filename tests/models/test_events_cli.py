@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from flexstate.events import CHOOSE_AT
-from flexstate.persist import load_model
+from flexstate.io.persist import load_model
+from flexstate.methods.events.events import CHOOSE_AT
 from synth import FOLD_ACTIONS, make_folds, write_video
 
 

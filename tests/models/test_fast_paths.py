@@ -10,7 +10,7 @@ import pytest
 
 from flexstate import accel
 from flexstate.config import FeatureConfig
-from flexstate.features import (
+from flexstate.methods.paper.features import (
     _angle_bins,
     _mean_distance,
     _tables,
@@ -169,7 +169,7 @@ def test_frame_features_non_square_frames(backend):
 
 # -- shapemes --------------------------------------------------------------------------------
 def test_nearest_shapeme_equals_reference_ties_included():
-    from flexstate.shapemes import nearest_shapeme, nearest_shapeme_reference
+    from flexstate.methods.paper.shapemes import nearest_shapeme, nearest_shapeme_reference
 
     rng = np.random.default_rng(10)
     # Descriptors like the real ones: small integer counts / (M - 1).
@@ -184,7 +184,7 @@ def test_nearest_shapeme_equals_reference_ties_included():
 
 # -- state space ------------------------------------------------------------------------------
 def test_gaussian_log_density_matches_reference():
-    from flexstate.states import (
+    from flexstate.methods.paper.states import (
         gaussian_log_density,
         gaussian_log_density_reference,
         precision_cholesky,
@@ -202,7 +202,7 @@ def test_gaussian_log_density_matches_reference():
 
 
 def test_state_space_log_emission_matches_reference():
-    from flexstate.states import StateSpace
+    from flexstate.methods.paper.states import StateSpace
 
     rng = np.random.default_rng(12)
     x = rng.gamma(1.0, size=(600, 32)) * (1 + np.arange(32))
@@ -229,7 +229,7 @@ def _model(rng, A, R, pseudo=0.1, zeros=False):
     counts = rng.poisson(2.0, size=(A, R, R)).astype(float)
     if zeros:
         counts[:, :, ::3] = 0.0
-    from flexstate.hmm import transition_matrix
+    from flexstate.methods.paper.hmm import transition_matrix
 
     return np.full((A, R), 1.0 / R), transition_matrix(counts, pseudo)
 
@@ -238,7 +238,7 @@ def _model(rng, A, R, pseudo=0.1, zeros=False):
 @pytest.mark.parametrize("T", [1, 2, 3, 4, 5, 43, 128, 1000])
 def test_trace_equals_forward_log(backend, T, spread):
     # spread 3000: per-frame log emissions thousands of nats apart, like a fitted GMM's.
-    from flexstate.hmm import ForwardFilter, forward_log
+    from flexstate.methods.paper.hmm import ForwardFilter, forward_log
 
     rng = np.random.default_rng(T)
     start, trans = _model(rng, 2, 13)
@@ -253,7 +253,7 @@ def test_trace_equals_forward_log(backend, T, spread):
 
 
 def test_long_tiny_emissions_and_zero_probability_paths(backend):
-    from flexstate.hmm import ForwardFilter, forward_log
+    from flexstate.methods.paper.hmm import ForwardFilter, forward_log
 
     rng = np.random.default_rng(20)
     start, trans = _model(rng, 3, 9, pseudo=0.0, zeros=True)   # pure counts: impossible moves
@@ -276,7 +276,7 @@ def test_long_tiny_emissions_and_zero_probability_paths(backend):
 
 
 def test_stepping_equals_trace_and_log_space_posteriors(backend):
-    from flexstate.hmm import ForwardFilter, forward_log, logsumexp
+    from flexstate.methods.paper.hmm import ForwardFilter, forward_log, logsumexp
 
     rng = np.random.default_rng(21)
     start, trans = _model(rng, 2, 13)
@@ -301,7 +301,7 @@ def test_stepping_equals_trace_and_log_space_posteriors(backend):
 def test_numba_step_agrees_with_numpy_step():
     if not accel.numba_available():
         pytest.skip("numba not installed (the optional 'fast' extra)")
-    from flexstate.hmm import ForwardFilter
+    from flexstate.methods.paper.hmm import ForwardFilter
 
     rng = np.random.default_rng(22)
     start, trans = _model(rng, 2, 13)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from flexstate.config import FeatureConfig
-from flexstate.features import (
+from flexstate.methods.paper.features import (
     edge_map,
     frame_features,
     key_point_indices,

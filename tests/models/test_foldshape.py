@@ -1,4 +1,4 @@
-"""The folded-shape reader (flexstate.foldshape): its numbers on shirt scenes built to have or
+"""The folded-shape reader (flexstate.methods.events.foldshape): its numbers on shirt scenes built to have or
 lack what they measure, their independence of pose, distance, light and pace, its classifier
 against scikit-learn's GaussianNB, and the choice between the still-scene readers."""
 
@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 from sklearn.naive_bayes import GaussianNB
 
-from flexstate.events import small_frames
-from flexstate.foldshape import N_SHAPE, NAMES, VAR_FLOOR, ShapeReadout, plateaus, shape_features
+from flexstate.methods.events.events import small_frames
+from flexstate.methods.events.foldshape import (
+    N_SHAPE,
+    NAMES,
+    VAR_FLOOR,
+    ShapeReadout,
+    plateaus,
+    shape_features,
+)
 from synth import SHIRT_ACTIONS, make_folds, make_shirt_folds
 
 IX = {n: i for i, n in enumerate(NAMES)}
@@ -92,8 +99,8 @@ def _shirts(rng, n):
 
 
 def test_with_no_arm_in_view_the_shape_reader_is_chosen_and_reads_new_shirts(tmp_path):
-    from flexstate.eventmethod import EventMethodModel
-    from flexstate.persist import load_model, save_model
+    from flexstate.io.persist import load_model, save_model
+    from flexstate.methods.events.eventmethod import EventMethodModel
 
     rng = np.random.default_rng(11)
     seqs, labels = _shirts(rng, 5)
@@ -108,7 +115,7 @@ def test_with_no_arm_in_view_the_shape_reader_is_chosen_and_reads_new_shirts(tmp
 
 
 def test_with_arms_at_the_border_the_fold_events_stay_chosen():
-    from flexstate.eventmethod import EventMethodModel
+    from flexstate.methods.events.eventmethod import EventMethodModel
     from synth import FOLD_ACTIONS
 
     rng = np.random.default_rng(5)
@@ -118,7 +125,7 @@ def test_with_arms_at_the_border_the_fold_events_stay_chosen():
 
 
 def test_learning_with_the_shape_reader_keeps_its_numbers():
-    from flexstate.eventmethod import EventMethodModel
+    from flexstate.methods.events.eventmethod import EventMethodModel
 
     rng = np.random.default_rng(12)
     seqs, labels = _shirts(rng, 3)

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flexstate.io.persist import model_bytes, model_from_bytes
 from flexstate.learning import EpisodeData, TrainingSet, episode_key, gate, is_suspect
-from flexstate.persist import model_bytes, model_from_bytes
 from synth import ellipse_sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hmmlearn.hmm import GaussianHMM
 
-from flexstate.hmm import (
+from flexstate.methods.paper.hmm import (
     ForwardFilter,
     forward_log,
     sample_states,
@@ -12,7 +12,7 @@ from flexstate.hmm import (
     transition_counts,
     transition_matrix,
 )
-from flexstate.states import gaussian_log_density, precision_cholesky
+from flexstate.methods.paper.states import gaussian_log_density, precision_cholesky
 
 
 def _random_model(rng, R, Q):

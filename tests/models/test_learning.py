@@ -7,14 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexstate.classify import fit_model, hard_states
 from flexstate.config import FlexConfig, preset
 from flexstate.errors import ModelFileError
-from flexstate.features import frame_features
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.hmm import transition_counts, transition_matrix
-from flexstate.persist import load_model, model_bytes, model_from_bytes, save_model
-from flexstate.shapemes import shapeme_histograms
+from flexstate.io.persist import load_model, model_bytes, model_from_bytes, save_model
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.paper.classify import fit_model, hard_states
+from flexstate.methods.paper.features import frame_features
+from flexstate.methods.paper.hmm import transition_counts, transition_matrix
+from flexstate.methods.paper.shapemes import shapeme_histograms
 from synth import ACTIONS, MOTIONS, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,
@@ -75,7 +75,7 @@ def test_paper_new_action_starts_from_one_episode(paper):
 
 
 def test_paper_refit_equals_an_offline_fit_on_the_kept_histograms(paper):
-    from flexstate.classify import fit_from_histograms
+    from flexstate.methods.paper.classify import fit_from_histograms
 
     model, new = paper
     learnt = model
@@ -114,8 +114,8 @@ def flex():
 
 
 def test_flex_records_what_fit_takes_and_a_refit_equals_an_offline_fit(flex):
-    from flexstate.readout import velocity_features
-    from flexstate.silhouette import sequence_silhouettes
+    from flexstate.methods.flex.readout import velocity_features
+    from flexstate.methods.flex.silhouette import sequence_silhouettes
 
     model, seqs, new = flex
     learnt = model

@@ -14,12 +14,13 @@ import copy
 import numpy as np
 import pytest
 
-from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
 from flexstate.errors import DatasetError
-from flexstate.eventmethod import EventMethodModel
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.method import (
+from flexstate.io.persist import load_model, read_header, save_model
+from flexstate.methods.events.eventmethod import EventMethodModel
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.flex.readout import TimeReadout
+from flexstate.methods.method import (
     METHODS,
     EpisodeReader,
     LearningEpisodeReader,
@@ -28,10 +29,9 @@ from flexstate.method import (
     registry,
     run_episode,
 )
-from flexstate.persist import load_model, read_header, save_model
-from flexstate.readout import TimeReadout
-from flexstate.shapemes import ShapemeCodebook
-from flexstate.states import StateSpace
+from flexstate.methods.paper.classify import fit_model
+from flexstate.methods.paper.shapemes import ShapemeCodebook
+from flexstate.methods.paper.states import StateSpace
 from synth import (
     ACTIONS,
     FOLD_ACTIONS,
@@ -307,7 +307,7 @@ def test_state_space_arrays_round_trip():
 def test_an_overlay_if_any_is_within_bounds_and_does_not_change_the_answers(fitted):
     """The optional ``overlay(frame)`` of an episode reader (the live view's mask): asking it
     between steps, as the daemon's preview thread does, changes nothing the reader answers."""
-    from flexstate.method import MAX_OVERLAY_LAYERS, MAX_OVERLAY_SIDE, episode_overlay
+    from flexstate.methods.method import MAX_OVERLAY_LAYERS, MAX_OVERLAY_SIDE, episode_overlay
 
     name, model, _, _, test, _ = fitted
     frames = test[0]

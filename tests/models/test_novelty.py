@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from flexstate.config import FlexConfig
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.method import UNKNOWN
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.method import UNKNOWN
 from synth import MOTIONS, make_motion, make_novel
 
 FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0)
@@ -40,7 +40,7 @@ def test_fresh_episodes_of_the_trained_actions_are_not_flagged(model):
 def test_the_reader_flags_online_and_decides_nothing_after(model):
     """The daemon's path: novel shows in the step, no early decision on a novel episode."""
     frames = make_novel(np.random.default_rng(3), 30)
-    # Its scene is novel from the first frame (a bright room, flexstate.scene): that flag is
+    # Its scene is novel from the first frame (a bright room, flexstate.methods.flex.scene): that flag is
     # tested in test_scene.py; here the read-out's own novelty, without the scene check.
     assert model.new_episode().evidence(frames[:1]) is not None
     scene, model.scene = model.scene, None

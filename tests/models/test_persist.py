@@ -4,10 +4,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from flexstate.classify import fit_model
 from flexstate.config import preset
 from flexstate.errors import ModelFileError
-from flexstate.persist import load_model, read_header, save_model
+from flexstate.io.persist import load_model, read_header, save_model
+from flexstate.methods.paper.classify import fit_model
 from synth import ACTIONS, make_sequence
 
 CFG = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,

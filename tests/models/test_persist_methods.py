@@ -9,11 +9,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from flexstate.classify import fit_model
 from flexstate.config import FlexConfig, preset
 from flexstate.errors import ModelFileError
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.persist import load_model, read_header, save_model
+from flexstate.io.persist import load_model, read_header, save_model
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.paper.classify import fit_model
 from synth import ACTIONS, MOTIONS, make_motion, make_sequence
 
 PAPER = preset("dynamic").replace(stride=1, n_shapemes=10, n_states=4, n_components=3,

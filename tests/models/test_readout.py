@@ -1,4 +1,4 @@
-"""flexstate.readout against plain references and on sequences of known separability."""
+"""flexstate.methods.flex.readout against plain references and on sequences of known separability."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sklearn.linear_model import LogisticRegression
 
-from flexstate.readout import (
+from flexstate.methods.flex.readout import (
     StoppingRule,
     Streak,
     TimeReadout,
@@ -236,7 +236,7 @@ def test_cv_repeats_must_be_a_positive_integer(bad):
 
 def test_velocity_features_by_hand():
     """Each lag's change against the frame that many steps back, the first frame before it."""
-    from flexstate.readout import velocity_features
+    from flexstate.methods.flex.readout import velocity_features
 
     f = np.array([[0.0], [1.0], [3.0], [6.0], [10.0]])
     v = velocity_features(f, (1, 3))

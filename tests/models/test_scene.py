@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from flexstate.config import FlexConfig
-from flexstate.flexmethod import NOVEL_SCENE, FlexMethodModel
-from flexstate.persist import load_model, save_model
-from flexstate.scene import (
+from flexstate.io.persist import load_model, save_model
+from flexstate.methods.flex.flexmethod import NOVEL_SCENE, FlexMethodModel
+from flexstate.methods.flex.scene import (
     FEATURES,
     HEAD,
     MAX_KNOWN,

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from flexstate.config import FlexConfig
-from flexstate.flexmethod import NOVEL_SCENE, FlexMethodModel
 from flexstate.learning import gate, is_suspect
+from flexstate.methods.flex.flexmethod import NOVEL_SCENE, FlexMethodModel
 from synth import MOTIONS, make_motion
 
 FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0)

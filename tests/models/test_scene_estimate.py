@@ -11,11 +11,15 @@ import numpy as np
 import pytest
 
 from flexstate.config import FlexConfig
-from flexstate.data import find_dataset
-from flexstate.flexmethod import FlexMethodModel, leave_one_scene_out, pool_scene_outcomes
-from flexstate.readout import clopper_pearson, velocity_features
-from flexstate.scene import first_frames_features
-from flexstate.silhouette import sequence_silhouettes
+from flexstate.io.data import find_dataset
+from flexstate.methods.flex.flexmethod import (
+    FlexMethodModel,
+    leave_one_scene_out,
+    pool_scene_outcomes,
+)
+from flexstate.methods.flex.readout import clopper_pearson, velocity_features
+from flexstate.methods.flex.scene import first_frames_features
+from flexstate.methods.flex.silhouette import sequence_silhouettes
 from synth import MOTIONS, make_motion, write_video
 
 FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0, cv_repeats=1)

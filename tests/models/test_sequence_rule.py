@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flexstate.data import find_dataset, is_sequence
+from flexstate.io.data import find_dataset, is_sequence
 from flexstate_clients.replay import find_sequences
 from flexstate_service.cli import main
 from synth import MOTIONS, make_motion, write_video

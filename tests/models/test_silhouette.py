@@ -1,4 +1,4 @@
-"""flexstate.silhouette against brute-force numpy, and on a square of known position."""
+"""flexstate.methods.flex.silhouette against brute-force numpy, and on a square of known position."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flexstate.silhouette import (
+from flexstate.methods.flex.silhouette import (
     N_PER_MASK,
     SIZE,
     SilhouetteTracker,

@@ -11,8 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from flexstate.data import find_dataset, read_frames, source_fps, write_video
 from flexstate.errors import ConfigError, DatasetError
+from flexstate.io.data import find_dataset, read_frames, source_fps, write_video
 from flexstate.sim import parse_per_class, simulate_dataset
 from flexstate.sim.cloth import Cloth, ClothMaterial
 from flexstate.sim.dynamic import (

@@ -6,8 +6,8 @@ from scipy.special import logsumexp
 from sklearn.decomposition import PCA
 from sklearn.mixture import GaussianMixture
 
-from flexstate.shapemes import ShapemeCodebook, nearest_shapeme, shapeme_histograms
-from flexstate.states import StateSpace
+from flexstate.methods.paper.shapemes import ShapemeCodebook, nearest_shapeme, shapeme_histograms
+from flexstate.methods.paper.states import StateSpace
 
 
 def _sh(rng, n=400, K=16):

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from flexstate.classify import PaperModel, fit_model
 from flexstate.config import DecisionConfig, FeatureConfig, FlexConfig, ModelConfig
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.persist import save_model
+from flexstate.io.persist import save_model
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.paper.classify import PaperModel, fit_model
 from synth import ELLIPSE_ACTIONS, ELLIPSE_SHAPE, ellipse_sequence
 
 __all__ = ["ACTIONS", "SHAPE", "TINY_CONFIG", "TINY_FLEX", "train_tiny_model", "train_tiny_flex_model"]

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from flexstate import accel
-from flexstate.zoo import default_model_path
+from flexstate.io.zoo import default_model_path
 from flexstate_service.cli import set_backend_from_env
 
 

@@ -9,7 +9,7 @@ import time
 
 from synthetic import train_tiny_model
 
-from flexstate.persist import load_model, save_model
+from flexstate.io.persist import load_model, save_model
 from flexstate_clients import wire
 from flexstate_service.learner import Learner
 from flexstate_service.security import access_control

@@ -115,7 +115,7 @@ def test_flex_method_beliefs_and_decisions_match_classify(batch: int) -> None:
 def test_events_method_final_decisions_match_classify(batch: int) -> None:
     """The fold-event method in the daemon's path: a belief of 1/A on every frame, no early
     decision, and at the episode's end the decision and belief ``classify`` gives."""
-    from flexstate.eventmethod import EventMethodModel
+    from flexstate.methods.events.eventmethod import EventMethodModel
     from synth import FOLD_ACTIONS, make_folds
 
     rng = np.random.default_rng(5)

@@ -12,8 +12,8 @@ import zenoh
 from synthetic import SHAPE, ellipse_sequence, train_tiny_flex_model, train_tiny_model
 
 from flexstate.config import FeatureConfig
-from flexstate.features import frame_key_points
-from flexstate.method import episode_overlay
+from flexstate.methods.method import episode_overlay
+from flexstate.methods.paper.features import frame_key_points
 from flexstate_clients import wire
 from flexstate_clients.zenoh_args import free_port, zenoh_config
 from flexstate_service.ingest import Ingest, IngestCounters

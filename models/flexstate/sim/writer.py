@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flexstate.data import write_video  # the dataset format lives in one place
 from flexstate.errors import DatasetError
+from flexstate.io.data import write_video  # the dataset format lives in one place
 
 __all__ = ["VIDEO_SUFFIX", "write_video", "pick_frames", "contact_sheet", "write_contact_sheet"]
 

@@ -25,7 +25,7 @@ def per_cv(estimates: dict) -> str:
 
 def no_rule_reason(estimates: dict, target: float) -> str:
     """Why a flex model makes no early decision, in the words train and info print."""
-    from flexstate.readout import MIN_FIRED, min_decisions
+    from flexstate.methods.flex.readout import MIN_FIRED, min_decisions
 
     need, n = estimates.get("min_decisions"), estimates.get("n")
     if need is not None and n is not None and n < need:
@@ -139,7 +139,7 @@ def load_sequences(paths: Sequence[Path], stride: int, desc: str = "reading"):
     """Strided frames of each path, with a progress bar; (list of (T,H,W), list of frame numbers)."""
     import numpy as np
 
-    from flexstate.data import read_frames
+    from flexstate.io.data import read_frames
 
     frames, numbers = [], []
     with progress_bar(len(paths), desc) as bar:
@@ -165,8 +165,8 @@ def load_dataset(ds, stride: int, command: str = "train", desc: str = "reading")
 
     import numpy as np
 
-    from flexstate.data import BadSequence, frame_size_problem, read_frames, too_short
     from flexstate.errors import DatasetError
+    from flexstate.io.data import BadSequence, frame_size_problem, read_frames, too_short
 
     got: list[tuple] = []          # (ref, frames) read whole
     bad: list[BadSequence] = []

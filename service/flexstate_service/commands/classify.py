@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _expand(paths: list[Path]) -> list[Path]:
     """A folder that holds videos (not frames) stands for its videos; a dataset folder
     (DATA/<action>/<video>) for all of them."""
-    from flexstate.data import is_sequence
+    from flexstate.io.data import is_sequence
 
     out: list[Path] = []
     for p in paths:
@@ -49,15 +49,15 @@ def _expand(paths: list[Path]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flexstate.data import (
+    from flexstate.errors import ConfigError, FlexstateError
+    from flexstate.io.data import (
         BadSequence,
         frame_size_problem,
         read_frames,
         too_short,
         typical_frames,
     )
-    from flexstate.errors import ConfigError, FlexstateError
-    from flexstate.persist import load_model
+    from flexstate.io.persist import load_model
     from flexstate_service.commands._common import progress_bar, say_path
 
     model = load_model(args.model)
@@ -102,7 +102,7 @@ UNKNOWN_REASONS = ("damaged", "too_short")   # answered unknown; an unreadable f
 
 def _print_unknown(args, model, path, bad, stride, width) -> None:
     """The answer to a video with too little of it to read: unknown, and why."""
-    from flexstate.method import UNKNOWN
+    from flexstate.methods.method import UNKNOWN
 
     if args.json:
         print(json.dumps({

@@ -56,16 +56,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flexstate.classify import extract_features
-    from flexstate.data import find_dataset
     from flexstate.errors import ConfigError, DatasetError
-    from flexstate.evaluate import (
+    from flexstate.evaluation.evaluate import (
         PAPER_TABLE_I,
         evaluate,
         markdown_table,
         probe_summary,
         write_report,
     )
+    from flexstate.io.data import find_dataset
+    from flexstate.methods.paper.classify import extract_features
     from flexstate_service.commands._common import progress_bar
 
     if args.method == "flex":
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
 def _rule_needs(target: float, n_actions: int) -> tuple[int, int]:
     """Training episodes a flex rule needs at ``target`` (readout.min_decisions cross-validated
     decisions, one an episode), and of each action when they are spread evenly."""
-    from flexstate.readout import min_decisions
+    from flexstate.methods.flex.readout import min_decisions
 
     total = min_decisions(target)
     return total, -(-total // n_actions)
@@ -139,11 +139,11 @@ def _run_flex(args: argparse.Namespace) -> int:
     """flexstate's method beside the paper's (at the preset's R, Q), on the same splits."""
     import numpy as np
 
-    from flexstate.classify import extract_features
-    from flexstate.data import find_dataset
-    from flexstate.early import compare, comparison_table, flex_numbers, write_comparison
     from flexstate.errors import ConfigError, DatasetError
-    from flexstate.scene import first_frames_features
+    from flexstate.evaluation.early import compare, comparison_table, flex_numbers, write_comparison
+    from flexstate.io.data import find_dataset
+    from flexstate.methods.flex.scene import first_frames_features
+    from flexstate.methods.paper.classify import extract_features
     from flexstate_service.commands._common import flex_config_from_args, progress_bar
 
     if args.grid:
@@ -178,7 +178,7 @@ def _run_flex(args: argparse.Namespace) -> int:
     del frames
     events = None
     if args.preset == "static" and not args.no_events:
-        from flexstate.eventmethod import still_features_of_videos
+        from flexstate.methods.events.eventmethod import still_features_of_videos
 
         with progress_bar(len(ds.sequences), "still-scene readers (every frame)") as bar:
             events, _ = still_features_of_videos([s.path for s in ds.sequences], progress=bar.update)

@@ -17,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flexstate.persist import load_model, read_header
+    from flexstate.io.persist import load_model, read_header
 
     header = read_header(args.model)
     model = load_model(args.model)   # validates every array, not only the checksum
@@ -81,7 +81,7 @@ def _learning(header: dict, model, meta: dict) -> None:
 def _versions(path: Path) -> list[dict]:
     """The numbered versions and refused refits kept beside a learnt file (``serve --learn-to``)."""
     from flexstate.errors import ModelFileError
-    from flexstate.persist import read_header
+    from flexstate.io.persist import read_header
     from flexstate_service.learner import Versions
 
     v = Versions(path)
@@ -151,7 +151,7 @@ def _print_tail(header: dict, meta: dict, keys: tuple[str, ...] = (
 
 
 def _print_flex(args: argparse.Namespace, header: dict, model) -> None:
-    from flexstate.flexmethod import describe_scenes
+    from flexstate.methods.flex.flexmethod import describe_scenes
 
     cfg, meta = header["config"], header["meta"] or {}
     print(f"{args.model}: flexstate model {model.model_id} (method flex, format v{header['format_version']}, "

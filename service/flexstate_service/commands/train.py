@@ -48,7 +48,7 @@ def _check_output(path: Path) -> None:
 
 
 def _meta(args: argparse.Namespace, ds, frames) -> dict:
-    from flexstate.persist import library_versions
+    from flexstate.io.persist import library_versions
 
     meta = {
         "data": str(Path(args.data).resolve()),
@@ -76,8 +76,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from flexstate.data import find_dataset
-    from flexstate.persist import save_model
+    from flexstate.io.data import find_dataset
+    from flexstate.io.persist import save_model
     from flexstate_service.commands._common import flex_config_from_args
 
     _check_output(args.output)
@@ -122,8 +122,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _train_flex(args: argparse.Namespace, ds):
-    from flexstate.backoff import served
-    from flexstate.flexmethod import FlexMethodModel, describe_scenes
+    from flexstate.methods.flex.backoff import served
+    from flexstate.methods.flex.flexmethod import FlexMethodModel, describe_scenes
     from flexstate_service.commands._common import (
         flex_config_from_args,
         no_rule_reason,
@@ -182,12 +182,12 @@ def _train_flex(args: argparse.Namespace, ds):
 
 
 def _events(args: argparse.Namespace, ds, meta: dict, cfg):
-    """The fold-event reader fitted on every frame (flexstate.events), and the line that says
+    """The fold-event reader fitted on every frame (flexstate.methods.events.events), and the line that says
     whether train serves it (its leave-one-out balanced accuracy reaches CHOOSE_AT)."""
     import numpy as np
 
-    from flexstate.eventmethod import EventMethodModel, still_features_of_videos
-    from flexstate.events import CHOOSE_AT
+    from flexstate.methods.events.eventmethod import EventMethodModel, still_features_of_videos
+    from flexstate.methods.events.events import CHOOSE_AT
     from flexstate_service.commands._common import progress_bar
 
     with progress_bar(len(ds.sequences), "still-scene readers (every frame)") as bar:
@@ -210,12 +210,12 @@ def _events(args: argparse.Namespace, ds, meta: dict, cfg):
 
 
 def _backoff(args: argparse.Namespace, ds, frames, meta: dict):
-    """The paper's shape HMM on the same frames, final decisions only (flexstate.backoff), or
+    """The paper's shape HMM on the same frames, final decisions only (flexstate.methods.flex.backoff), or
     (None, why) where the frames have too few edges for it."""
     import numpy as np
 
-    from flexstate.backoff import BACKOFF_REASON, final_only
-    from flexstate.classify import extract_features, fit_from_features
+    from flexstate.methods.flex.backoff import BACKOFF_REASON, final_only
+    from flexstate.methods.paper.classify import extract_features, fit_from_features
     from flexstate_service.commands._common import progress_bar
 
     pcfg = config_from_args(args)
@@ -239,8 +239,8 @@ def _too_few_edges(feats, cfg) -> str | None:
 
 
 def _train_paper(args: argparse.Namespace, ds):
-    from flexstate.classify import extract_features, fit_from_features
     from flexstate.errors import DatasetError
+    from flexstate.methods.paper.classify import extract_features, fit_from_features
     from flexstate_service.commands._common import progress_bar, stage
 
     cfg = config_from_args(args)

@@ -39,7 +39,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from flexstate.silhouette import SIZE, reduce_frame
+from flexstate.methods.flex.silhouette import SIZE, reduce_frame
 
 __all__ = ["SIDE", "CHOOSE_AT", "N_FEATURES", "small_frames", "event_features", "hand_free_stills", "EventReadout"]
 
@@ -231,7 +231,7 @@ class EventReadout:
         return self.distance(features) > float(self.novelty_[0])
 
     # The model file's arrays: PREFIX.<name>, N_NUMBERS numbers an episode, at least MIN_KEPT
-    # episodes (a subclass with another classifier sets its own: flexstate.foldshape).
+    # episodes (a subclass with another classifier sets its own: flexstate.methods.events.foldshape).
     PREFIX, N_NUMBERS, MIN_KEPT = "events", N_FEATURES, K_NEIGHBOURS
 
     def to_arrays(self) -> dict[str, np.ndarray]:

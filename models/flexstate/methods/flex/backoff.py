@@ -1,6 +1,6 @@
 """The flex method's back-off: when the silhouettes carry nothing, the shapes answer.
 
-The silhouette read-out (``flexstate.readout``) prices every time's evidence out of fold; where
+The silhouette read-out (``flexstate.methods.flex.readout``) prices every time's evidence out of fold; where
 no time gains anything (every weight ``q_t`` is 0) its belief stays at 1/A for the whole
 episode and its final answer is a tie broken by the action's name. Then ``flexstate train``
 (method flex) fits the paper's shape HMM on the same episodes and serves that instead, with
@@ -24,8 +24,8 @@ import numpy as np
 from flexstate.config import DecisionConfig
 
 if TYPE_CHECKING:
-    from flexstate.classify import PaperModel
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
+    from flexstate.methods.paper.classify import PaperModel
 
 __all__ = ["BACKOFF_REASON", "NEVER", "carries_nothing", "final_only", "served"]
 

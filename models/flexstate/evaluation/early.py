@@ -1,6 +1,6 @@
 """Early decisions measured: flexstate's method beside the paper's, on the same splits.
 
-The paper's repeated-split protocol (``flexstate.evaluate``: ``train_per_class`` sequences
+The paper's repeated-split protocol (``flexstate.evaluation.evaluate``: ``train_per_class`` sequences
 of each action train, the rest test, everything that learns refitted per split), run for
 both methods on the *same* splits (the same random draws as ``flexstate evaluate --method
 paper``, so the paper's final accuracy here is that protocol's). The split-independent work
@@ -34,15 +34,20 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.backoff import BACKOFF_REASON, final_only, served
-from flexstate.classify import PaperModel, SequenceFeatures, fit_from_features
 from flexstate.config import FlexConfig, ModelConfig
-from flexstate.evaluate import random_splits
-from flexstate.eventmethod import best_reader
-from flexstate.events import CHOOSE_AT
-from flexstate.flexmethod import FlexMethodModel
-from flexstate.readout import clopper_pearson, first_decision, first_decisions, velocity_features
-from flexstate.silhouette import POLARITIES, sequence_silhouettes
+from flexstate.evaluation.evaluate import random_splits
+from flexstate.methods.events.eventmethod import best_reader
+from flexstate.methods.events.events import CHOOSE_AT
+from flexstate.methods.flex.backoff import BACKOFF_REASON, final_only, served
+from flexstate.methods.flex.flexmethod import FlexMethodModel
+from flexstate.methods.flex.readout import (
+    clopper_pearson,
+    first_decision,
+    first_decisions,
+    velocity_features,
+)
+from flexstate.methods.flex.silhouette import POLARITIES, sequence_silhouettes
+from flexstate.methods.paper.classify import PaperModel, SequenceFeatures, fit_from_features
 
 __all__ = ["EpisodeRecord", "MethodSummary", "Comparison", "flex_numbers", "compare",
            "first_decision", "tradeoff", "summarise", "write_comparison", "comparison_table",
@@ -271,12 +276,12 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     deadline_frame / deadline_fraction : "right by the deadline" = by that source frame / by
         that fraction of the sequence's source frames (at most one; neither: the end)
     backoff : where a split's silhouette read-out gains no evidence, read its test sequences
-        with the paper's model final-only, as ``flexstate train`` does (flexstate.backoff)
+        with the paper's model final-only, as ``flexstate train`` does (flexstate.methods.flex.backoff)
     events : the still-scene readers' numbers of every sequence at full rate, {reader: (N, n)}
-        (``flexstate.eventmethod.READERS``; an (N, 4) array: the fold events alone): the static
+        (``flexstate.methods.events.eventmethod.READERS``; an (N, 4) array: the fold events alone): the static
         preset. Where a split's better reader (``best_reader``) reaches CHOOSE_AT out of fold,
         its test sequences are read by it, final decisions only, as ``flexstate train`` serves it
-    scenes : (N, N_SCENE) each sequence's scene features (``flexstate.scene``): the flex model
+    scenes : (N, N_SCENE) each sequence's scene features (``flexstate.methods.flex.scene``): the flex model
         of a split knows its training scenes and reads a test sequence in a novel one with no
         early decision, as the served model does (None: no scene check)
     cut_training : cut the flex method's training sequences of each split to the shortest of
@@ -307,7 +312,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     y = np.array([actions.index(lab) for lab in labels])
     records: dict[str, list[EpisodeRecord]] = {m: [] for m in COMPARED}
     estimates: list[dict[str, Any]] = []
-    # The same splits as flexstate.evaluate.evaluate: the paper's numbers are its protocol's.
+    # The same splits as flexstate.evaluation.evaluate.evaluate: the paper's numbers are its protocol's.
     for rep, (train, test) in enumerate(random_splits(labels, repeats, train_per_class, seed)):
         # flex
         fcfg = flex_config.replace(seed=flex_config.seed + rep)
@@ -336,7 +341,7 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                 final = -1 if reader.is_novel(x) else int(np.argmax(reader.predict_proba(x)))
                 trace = np.full((len(fn), len(actions)), 1.0 / len(actions))
                 records["flex"].append(_record(rep, i, y[i], final, None, trace, np.zeros(len(fn), bool), fn))
-        elif backed_off:      # what `flexstate train` serves then (flexstate.backoff)
+        elif backed_off:      # what `flexstate train` serves then (flexstate.methods.flex.backoff)
             records["flex"] += _paper_records(final_only(paper, BACKOFF_REASON), rep, test, y, features, actions)
         else:
             for i in test:
@@ -460,7 +465,7 @@ def comparison_table(c: Comparison) -> str:
 
 
 def _pyplot():
-    from flexstate.evaluate import _pyplot as p
+    from flexstate.evaluation.evaluate import _pyplot as p
 
     return p()
 

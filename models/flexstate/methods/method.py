@@ -4,13 +4,13 @@ The daemon's pipeline, ``classify``, ``evaluate`` and the model file use a model
 through these members, so they never need to know which method is inside (as scikit-learn's
 estimators share ``fit``/``predict``). Three methods implement it:
 
-- ``paper`` (``flexstate.classify.PaperModel``): the paper's pipeline, kept exactly;
-- ``flex`` (``flexstate.flexmethod.FlexMethodModel``): flexstate's own (object masks,
+- ``paper`` (``flexstate.methods.paper.classify.PaperModel``): the paper's pipeline, kept exactly;
+- ``flex`` (``flexstate.methods.flex.flexmethod.FlexMethodModel``): flexstate's own (object masks,
   silhouette numbers, a calibrated read-out over time, early decisions with a stated
   precision, novelty);
-- ``events`` (``flexstate.eventmethod.EventMethodModel``): flex's reader of the course of
+- ``events`` (``flexstate.methods.events.eventmethod.EventMethodModel``): flex's reader of the course of
   folds on a still scene, which ``flexstate train --preset static`` serves where it wins out
-  of fold (``flexstate.events``).
+  of fold (``flexstate.methods.events.events``).
 
 A new method: a class with these members (``Method``, ``LearningMethod``, and
 ``to_arrays``/``from_arrays`` for the model file), registered once in ``registry()``, and run
@@ -199,7 +199,7 @@ def check_frames(frames: Any, frame_shape: tuple[int, int] | None, where: str = 
     if a.ndim != 3:
         raise DatasetError(f"{where}: shape {a.shape}, need (T, H, W) grey frames (one frame: frames[None])")
     if frame_shape is not None and tuple(a.shape[1:]) != tuple(frame_shape):
-        from flexstate.data import frame_size_problem  # the one frame-size rule's words
+        from flexstate.io.data import frame_size_problem  # the one frame-size rule's words
 
         why = frame_size_problem(a.shape[1:], frame_shape, "the model's training frames")
         raise DatasetError(f"{where}: {why}")
@@ -261,9 +261,9 @@ def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
 def registry() -> dict[str, type]:
     """Every method's class by its name (the model file's ``method``): the one place a method
     is registered; ``persist`` saves and loads through it (``to_arrays``/``from_arrays``)."""
-    from flexstate.classify import PaperModel
-    from flexstate.eventmethod import EventMethodModel
-    from flexstate.flexmethod import FlexMethodModel
+    from flexstate.methods.events.eventmethod import EventMethodModel
+    from flexstate.methods.flex.flexmethod import FlexMethodModel
+    from flexstate.methods.paper.classify import PaperModel
 
     return {"paper": PaperModel, "flex": FlexMethodModel, "events": EventMethodModel}
 

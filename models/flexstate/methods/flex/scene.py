@@ -5,7 +5,7 @@ A read-out fitted in one lab reads numbers (where the object is, how large, how 
 fractions of the image; masks against an absolute grey-level threshold) that another camera
 pose, lens, light or cloth changes: measured, a model trained on one simulator setup and run
 on another (a darker cloth) fired early on 16 of 16 episodes at a stated 0.9 and more and was
-right on 11, while its per-frame novelty (``flexstate.readout``) saw nothing strange.
+right on 11, while its per-frame novelty (``flexstate.methods.flex.readout``) saw nothing strange.
 
 So the model keeps, for each training episode, ``N_FEATURES`` cheap numbers of the episode's
 first frame (the 64 x 64 reduction the silhouette tracker takes as its reference, before the
@@ -96,7 +96,7 @@ def scene_features(small: np.ndarray) -> np.ndarray:
 def first_frames_features(first: np.ndarray) -> np.ndarray:
     """A whole (T, H, W) uint8 sequence (or its first frame (H, W)) -> the scene features of
     its first frame, reduced as the silhouette tracker reduces it."""
-    from flexstate.silhouette import reduce_frame
+    from flexstate.methods.flex.silhouette import reduce_frame
 
     f = np.asarray(first)
     return scene_features(reduce_frame(f[0] if f.ndim == 3 else f))

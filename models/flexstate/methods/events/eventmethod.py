@@ -1,6 +1,6 @@
 """The fold-event method (``method: "events"`` in a model file): what ``flexstate train
 --preset static`` serves where the course of the folds tells the actions apart out of fold
-(``flexstate.events``). It reads every frame (stride 1), keeps the episode's frames at 64 x 64
+(``flexstate.methods.events.events``). It reads every frame (stride 1), keeps the episode's frames at 64 x 64
 (4 KiB a frame, at most MAX_EVENT_FRAMES), and answers at the episode's end: the event
 numbers need the whole course. Until then its belief is 1/A and it makes no early decision;
 an episode unlike every training episode ends ``unknown`` (reason ``novel``).
@@ -15,10 +15,16 @@ from typing import Any
 import numpy as np
 
 from flexstate.config import FlexConfig
-from flexstate.events import N_FEATURES, SIDE, EventReadout, event_features, small_frames
-from flexstate.foldshape import N_SHAPE, ShapeReadout, shape_features
 from flexstate.learning import EpisodeData, TrainingSet, refit_actions, with_lineage
-from flexstate.method import (
+from flexstate.methods.events.events import (
+    N_FEATURES,
+    SIDE,
+    EventReadout,
+    event_features,
+    small_frames,
+)
+from flexstate.methods.events.foldshape import N_SHAPE, ShapeReadout, shape_features
+from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,
     Decision,
@@ -35,7 +41,7 @@ MAX_EVENT_FRAMES = 36_000     # 20 min at 30 frames/s (144 MiB); later frames ar
 
 # The still-scene readers, by name: (read-out class, numbers of an episode's 64 x 64 frames,
 # how many). "events": the course of folds seen through the arms at the border
-# (flexstate.events); "shape": the folded result against the flat object (flexstate.foldshape).
+# (flexstate.methods.events.events); "shape": the folded result against the flat object (flexstate.methods.events.foldshape).
 READERS: dict[str, tuple[Any, Any, int]] = {
     "events": (EventReadout, event_features, N_FEATURES),
     "shape": (ShapeReadout, shape_features, N_SHAPE),
@@ -56,9 +62,9 @@ def still_features_of_videos(paths: Sequence[Any], progress: Any = None, kinds: 
                              ) -> tuple[dict[str, np.ndarray], list[int]]:
     """Every reader's numbers of video files read at every frame, one video in memory at a
     time (at 64 x 64): ({kind: (N, n)}, frames per video)."""
-    from flexstate.data import iter_frames
     from flexstate.errors import DatasetError
-    from flexstate.silhouette import reduce_frame
+    from flexstate.io.data import iter_frames
+    from flexstate.methods.flex.silhouette import reduce_frame
 
     out: dict[str, list[np.ndarray]] = {k: [] for k in kinds}
     lengths = []

@@ -28,7 +28,7 @@ import numpy as np
 
 from flexstate.errors import FlexstateError, ModelFileError
 from flexstate.learning import TrainingSet
-from flexstate.method import Method, registry
+from flexstate.methods.method import Method, registry
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "save_model", "load_model", "read_header", "library_versions",
            "model_bytes", "model_from_bytes"]

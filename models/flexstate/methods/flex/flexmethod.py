@@ -2,10 +2,10 @@
 keep what decides the outcome, read it out over time with calibrated probabilities, decide
 early only with a stated precision, and say "unknown" for an episode unlike the training.
 
-Stages (each its own module): ``flexstate.silhouette`` (causal object masks, 16 numbers a
-frame), ``flexstate.readout`` (velocities, per-time regressions, weighted evidence,
+Stages (each its own module): ``flexstate.methods.flex.silhouette`` (causal object masks, 16 numbers a
+frame), ``flexstate.methods.flex.readout`` (velocities, per-time regressions, weighted evidence,
 calibration, the stopping rule, novelty). This module is the fitted whole behind the
-``flexstate.method.Method`` interface, and its per-episode reader.
+``flexstate.methods.method.Method`` interface, and its per-episode reader.
 """
 
 from __future__ import annotations
@@ -26,7 +26,17 @@ from flexstate.learning import (
     refit_actions,
     with_lineage,
 )
-from flexstate.method import (
+from flexstate.methods.flex.readout import (
+    StoppingRule,
+    Streak,
+    TimeReadout,
+    clopper_pearson,
+    velocity_features,
+)
+from flexstate.methods.flex.scene import N_FEATURES as N_SCENE
+from flexstate.methods.flex.scene import SceneModel, first_frames_features, scene_features
+from flexstate.methods.flex.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
+from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,
     Decision,
@@ -35,10 +45,6 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
-from flexstate.readout import StoppingRule, Streak, TimeReadout, clopper_pearson, velocity_features
-from flexstate.scene import N_FEATURES as N_SCENE
-from flexstate.scene import SceneModel, first_frames_features, scene_features
-from flexstate.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
 
 __all__ = ["FlexMethodModel", "FlexEpisode", "NOVEL_SCENE", "leave_one_scene_out", "pool_scene_outcomes",
            "describe_scenes"]
@@ -67,7 +73,7 @@ class FlexEpisode:
         self._novel_run = 0
         self._first_frame: int | None = None
         self._last: OnlineStep | None = None
-        # The scene of the episode's first frame (``flexstate.scene``), and why no early
+        # The scene of the episode's first frame (``flexstate.methods.flex.scene``), and why no early
         # decision can come (NOVEL_SCENE), both known once the first frame is in.
         self.scene: np.ndarray | None = None
         self.unknown_reason: str | None = None
@@ -187,7 +193,7 @@ class FlexMethodModel(MethodBase):
     config : FlexConfig; actions : A names; polarity : the mask polarity chosen;
     readout : fitted TimeReadout; rule : StoppingRule; meta : training metadata, with
     ``estimates`` (the cross-validated precision and earliness of the early decisions);
-    scene : the known scenes (``flexstate.scene.SceneModel``), or None (a model file of
+    scene : the known scenes (``flexstate.methods.flex.scene.SceneModel``), or None (a model file of
     before them: it never says novel_scene); scene_pending : (P, N_SCENE) scenes of episodes
     learnt on-line, known from the next ``refit`` on (with the read-out that learnt them).
 

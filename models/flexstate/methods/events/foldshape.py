@@ -1,6 +1,6 @@
 """The folded result against the flat object: a still-scene reader that needs no arms in view.
 
-The fold events (``flexstate.events``) find a still scene's folds by the arms that cross the
+The fold events (``flexstate.methods.events.events``) find a still scene's folds by the arms that cross the
 image border between them; a scene in which the cloth folds with no arm in view (another
 generator, a robot out of frame) gives them nothing to read. This reader takes the object's
 own outline instead, at the episode's pace:
@@ -35,7 +35,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from flexstate.events import EventReadout
+from flexstate.methods.events.events import EventReadout
 
 __all__ = ["N_SHAPE", "NAMES", "shape_features", "ShapeReadout", "object_masks", "plateaus"]
 

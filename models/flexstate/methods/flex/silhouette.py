@@ -13,7 +13,7 @@ own frames:
 - ``bright`` (or ``dark``): pixels brighter (darker) than the darkest (brightest) value the
   pixel has shown so far in the episode: an object brighter than what it passes over, found
   wherever it has been somewhere else before. Which polarity a model uses is chosen at
-  training by cross-validation (``flexstate.flexmethod``).
+  training by cross-validation (``flexstate.methods.flex.flexmethod``).
 
 Of each mask: area, centroid (x, y), spread (x, y), log elongation and orientation (two
 components), from its image moments: 8 numbers, so ``N_FEATURES = 16`` per frame. Cost

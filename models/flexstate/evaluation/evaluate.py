@@ -16,16 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from flexstate.baselines import BagOfStatesSVM, LastFrameSVM, NearestSequenceDTW
-from flexstate.classify import (
+from flexstate.config import ModelConfig
+from flexstate.methods.paper.baselines import BagOfStatesSVM, LastFrameSVM, NearestSequenceDTW
+from flexstate.methods.paper.classify import (
     PaperModel,
     SequenceFeatures,
     fit_codebook,
     fit_from_features,
     hard_states,
 )
-from flexstate.config import ModelConfig
-from flexstate.shapemes import shapeme_histograms
+from flexstate.methods.paper.shapemes import shapeme_histograms
 
 __all__ = ["GridResult", "Evaluation", "evaluate", "random_splits", "write_report", "plot_rate_over_time",
            "plot_single_frame_probe", "probe_summary",

@@ -1,5 +1,5 @@
 """The fitted pipeline (frames -> emissions -> per-action HMMs), its online read-out and the
-early-decision rule (the baselines it is compared with: ``flexstate.baselines``).
+early-decision rule (the baselines it is compared with: ``flexstate.methods.paper.baselines``).
 
 ``fit_model`` trains from frames; ``fit_from_features`` from cached shape contexts (the
 evaluation protocol computes those once and refits everything else per split).
@@ -15,14 +15,6 @@ from typing import Any
 import numpy as np
 
 from flexstate.config import DecisionConfig, ModelConfig
-from flexstate.features import frame_features
-from flexstate.hmm import (
-    ForwardFilter,
-    sample_states,
-    start_distribution,
-    transition_counts,
-    transition_matrix,
-)
 from flexstate.learning import (
     MAX_RECORD_FRAMES,
     EpisodeData,
@@ -31,7 +23,8 @@ from flexstate.learning import (
     order_actions,
     with_lineage,
 )
-from flexstate.method import (
+from flexstate.methods.flex.readout import Streak
+from flexstate.methods.method import (
     ClassifyResult,
     Decision,
     MethodBase,
@@ -39,9 +32,16 @@ from flexstate.method import (
     check_frames,
     run_episode,
 )
-from flexstate.readout import Streak
-from flexstate.shapemes import ShapemeCodebook, shapeme_histograms
-from flexstate.states import StateSpace
+from flexstate.methods.paper.features import frame_features
+from flexstate.methods.paper.hmm import (
+    ForwardFilter,
+    sample_states,
+    start_distribution,
+    transition_counts,
+    transition_matrix,
+)
+from flexstate.methods.paper.shapemes import ShapemeCodebook, shapeme_histograms
+from flexstate.methods.paper.states import StateSpace
 
 __all__ = [
     "SequenceFeatures",

@@ -1,0 +1,1 @@
+"""On disk: datasets (``data``), the model file (``persist``), the shipped models (``zoo``)."""

@@ -1,0 +1,1 @@
+"""The still-scene readers (method ``events``): the fold events and the folded shape."""
