@@ -75,7 +75,7 @@ def test_train_does_not_serve_it_where_it_does_not_win(folds, tmp_path):
 def test_with_no_arm_in_view_train_serves_the_folded_shape(tmp_path):
     """Shirts that fold by themselves (no arm crosses the border): the fold events read
     nothing, the folded shape wins out of fold and is served; info names it and classify
-    answers new shirts at the end with its stated precision."""
+    answers new shirts early, at a stage of the folds, and at the end with its stated precision."""
     from synth import SHIRT_ACTIONS, make_shirt_folds
 
     rng = np.random.default_rng(21)
@@ -94,6 +94,12 @@ def test_with_no_arm_in_view_train_serves_the_folded_shape(tmp_path):
     assert "the folded shape" in flexstate("info", model_path).stdout
     rows = [json.loads(line) for line in
             flexstate("classify", model_path, tmp_path / "test", "--json").stdout.splitlines()]
-    assert len(rows) == 4 and all(r["decision_frame"] is None for r in rows)
+    assert len(rows) == 4
+    # Early decisions at a stage of the folds, each stating that stage's precision out of fold.
+    stated = {round(p, 3) for by in est["early_by_stage"].values() for p in by.values()}
+    early = [r for r in rows if r["decision_frame"] is not None]
+    assert early and all(r["decision_frame"] < r["processed"] - 1 for r in early)
+    assert all(round(r["decision_probability"], 3) in stated and r["decision_probability"] >= 0.8 for r in early)
+    assert sum(r["decision_action"] == r["path"].split("/")[-2] for r in early) >= len(early) - 1
     assert sum(r["action"] == r["path"].split("/")[-2] for r in rows) >= 3
     assert all(r["probability"] == pytest.approx(est["precision_per_action"][r["action"]], abs=1e-4) for r in rows)

@@ -10,10 +10,16 @@ from sklearn.naive_bayes import GaussianNB
 
 from flexstate.methods.events.events import small_frames
 from flexstate.methods.events.foldshape import (
+    N_ALL,
     N_SHAPE,
+    N_STAGE,
     NAMES,
+    STAGES,
     VAR_FLOOR,
+    FoldWatch,
+    MaskTrack,
     ShapeReadout,
+    StageRule,
     plateaus,
     shape_features,
 )
@@ -59,9 +65,9 @@ def test_pose_distance_light_and_pace_leave_the_numbers(shift):
 
 
 def test_too_few_frames_or_no_object_give_zeros():
-    assert np.array_equal(shape_features(np.zeros((3, 64, 64), np.uint8)), np.zeros(N_SHAPE))
+    assert np.array_equal(shape_features(np.zeros((3, 64, 64), np.uint8)), np.zeros(N_ALL))
     flat = np.full((40, 64, 64), 90, np.uint8)
-    assert np.array_equal(shape_features(flat), np.zeros(N_SHAPE))
+    assert np.array_equal(shape_features(flat), np.zeros(N_ALL))
 
 
 def test_plateaus_are_runs_of_a_steady_area():
@@ -111,7 +117,10 @@ def test_with_no_arm_in_view_the_shape_reader_is_chosen_and_reads_new_shirts(tmp
     assert back.reader == "shape" and back.model_id == model.model_id
     for a in SHIRT_ACTIONS:
         r = back.classify_frames(make_shirt_folds(a, rng, angle=10.0))
-        assert r.action == a and r.final.reason == "final" and r.decision is None
+        assert r.action == a and r.final.reason == "final"
+        if r.decision is not None:      # early, at a stage of the folds, stating its record
+            assert r.decision.action == a and r.decision.reason == "early"
+            assert r.decision.probability in set(back.readout.stages_.stated_.ravel())
 
 
 def test_with_arms_at_the_border_the_fold_events_stay_chosen():
@@ -136,7 +145,113 @@ def test_learning_with_the_shape_reader_keeps_its_numbers():
     for t in range(len(frames)):
         reader.step(ev[t], t)
     data = reader.learning_data()
-    assert set(data) == {"shape"} and data["shape"].shape == (1, N_SHAPE)
+    assert set(data) == {"shape"} and data["shape"].shape == (1, N_ALL)
     np.testing.assert_array_equal(data["shape"][0], shape_features(small_frames(frames)))
     refit = model.learn(data, "bad").refit()
     assert refit.reader == "shape" and refit.meta["fitted_episodes"] == 7
+
+
+def _reference_masks(small: np.ndarray) -> np.ndarray:
+    """The object's masks computed all at once (the reader's first, vectorised form)."""
+    import cv2
+
+    x = np.stack([cv2.GaussianBlur(f.astype(np.float32), (5, 5), 1.0) for f in small])
+    ref = np.median(x[:5], 0)
+    thr = cv2.threshold(np.clip(ref, 0, 255).astype(np.uint8), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)[0]
+    above = ref > thr
+    bright = above.mean() <= 0.5
+    table = ~above if bright else above
+    g = np.median(x[:, table] / (ref[table] + 1e-3), axis=1)
+    x = x / np.maximum(g, 1e-3)[:, None, None]
+    return (x > thr) if bright else (x < thr)
+
+
+def test_the_masks_frame_by_frame_are_those_of_the_whole_episode_at_once():
+    small = small_frames(make_shirt_folds("good", np.random.default_rng(3), gain=0.8))
+    track = MaskTrack()
+    known = [track.add(f) for f in small]
+    assert known[:6] == [0, 0, 0, 0, 5, 6]          # the first five fix the threshold, then one a frame
+    np.testing.assert_array_equal(track.masks.astype(bool), _reference_masks(small))
+
+
+def test_each_stage_is_read_on_the_frames_so_far_as_the_end_is_on_all():
+    """On-line, a stage's numbers come at the first steady frame after its fold; they are the
+    numbers a whole episode cut at that frame gives (brute force: a fresh reader on the cut)."""
+    small = small_frames(make_shirt_folds("good", np.random.default_rng(8)))
+    watch, at = FoldWatch(), {}
+    for t, f in enumerate(small):
+        k = watch.add(f)
+        if k:
+            at[k] = t
+    assert sorted(at) == [1, 2, 3] and at[1] < at[2] < at[3] < len(small) - 1
+    for k, t in at.items():
+        cut = FoldWatch()
+        for f in small[:t + 1]:
+            cut.add(f)
+        np.testing.assert_array_equal(watch.stages[k - 1], np.r_[1.0, cut.numbers()])
+        assert watch.stages[k - 1, 1 + NAMES.index("folds")] == k
+    np.testing.assert_array_equal(shape_features(small), np.r_[watch.numbers(), watch.stages.ravel()])
+
+
+def _stage_block(rows: np.ndarray, stage: int) -> np.ndarray:
+    S = np.zeros((len(rows), STAGES * N_STAGE))
+    S[:, (stage - 1) * N_STAGE] = 1.0
+    S[:, (stage - 1) * N_STAGE + 1:stage * N_STAGE] = rows
+    return S
+
+
+def test_a_stage_decides_only_what_its_leave_one_out_record_vouches_for():
+    """Hand-made stage numbers: after one fold the good shirts and half of the bad ones look
+    alike (a bad fold that is not bad yet), the other bad ones are far off. The record: a
+    'bad' called there is right, a 'good' is not: only 'bad' may be decided at that stage, at
+    the precision its record shows, counted here by brute force with the same classifier."""
+    rng = np.random.default_rng(4)
+    good = rng.normal(0, 0.2, (10, N_SHAPE))
+    bad = np.r_[rng.normal(0, 0.2, (5, N_SHAPE)), rng.normal(3, 0.5, (5, N_SHAPE))]
+    X, y = np.r_[good, bad], np.r_[np.zeros(10, int), np.ones(10, int)]
+    rule = StageRule().fit(_stage_block(X, 1), y, 2, target=0.8)
+    assert rule.tau_[0, 0] > 1.0 and rule.tau_[0, 1] <= 1.0          # good never, bad may
+    assert rule.tau_[1:].min() > 1.0 and rule.readouts[1] is None      # no episode reached stage 2
+    loo = []
+    for i in range(len(y)):
+        keep = np.arange(len(y)) != i
+        r = ShapeReadout().fit(X[keep], y[keep], 2)
+        loo.append(r.predict_proba(X[i]))
+    loo = np.array(loo)
+    sel = (loo.argmax(1) == 1) & (loo[:, 1] >= rule.tau_[0, 1])
+    assert rule.stated_[0, 1] == pytest.approx((np.sum(sel & (y == 1)) + 1) / (sel.sum() + 2))
+    assert rule.decide(1, np.full(N_SHAPE, 3.0))[0] == 1
+    assert rule.decide(1, np.zeros(N_SHAPE)) is None       # looks good so far: not yet said
+    assert rule.decide(2, np.full(N_SHAPE, 3.0)) is None
+    back = StageRule.from_arrays(rule.to_arrays(), 2)
+    assert back.decide(1, np.full(N_SHAPE, 3.0)) == rule.decide(1, np.full(N_SHAPE, 3.0))
+
+
+def test_the_daemon_and_classify_make_the_same_early_decision_and_old_files_still_load(tmp_path):
+    from flexstate.io.persist import load_model, save_model
+    from flexstate.methods.events.eventmethod import EventMethodModel
+
+    rng = np.random.default_rng(11)
+    seqs, labels = _shirts(rng, 5)
+    model = EventMethodModel.fit(seqs, labels, reader="shape")
+    assert model.readout.stages_ is not None and model.readout.stages_.can_decide
+    frames = make_shirt_folds("bad", rng)
+    whole = model.classify_frames(frames)
+    reader = model.new_episode()
+    fired = []
+    for lo in range(0, len(frames), 7):        # batches as the daemon's pipeline makes them
+        ev, missing = reader.evidence(frames[lo:lo + 7])
+        for j in range(len(missing)):
+            step = reader.step(ev[j], lo + j)
+            if step.fired:
+                fired.append(step.fired)
+                assert step.posterior[step.fired.action_index] == pytest.approx(step.fired.probability)
+    assert len(fired) == 1 and fired[0] == whole.decision and fired[0].frame < len(frames) - 1
+    # A folded-shape file written before the stages: the final numbers only, no early decision.
+    old = EventMethodModel.fit_from_features(np.stack([shape_features(small_frames(s))[:N_SHAPE] for s in seqs]),
+                                             np.array([SHIRT_ACTIONS.index(a) for a in labels]),
+                                             actions=SHIRT_ACTIONS, reader="shape")
+    back = load_model(save_model(old, tmp_path / "old.flexmodel"))
+    assert back.readout.stages_ is None and back.n_numbers == N_SHAPE
+    r = back.classify_frames(frames)
+    assert r.decision is None and r.final.reason in ("final", "novel")

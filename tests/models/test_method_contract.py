@@ -216,17 +216,23 @@ def test_an_answer_does_not_depend_on_what_was_classified_before(fitted):
 
 
 def test_some_early_decisions_fire(fitted):
-    """The decision equalities above are only worth something if decisions fire. The
-    events method never decides early (its numbers need the whole course): its final
-    decision carries the answer's precision out of fold, and its belief is 1/A until then."""
+    """The decision equalities above are only worth something if decisions fire. The fold
+    events never decide early (their numbers need the whole course): the final decision
+    carries the answer's precision out of fold, and the belief is 1/A until then; the folded
+    shape decides at a stage of the folds, its belief then the decision's probability."""
     name, model, _, _, test, _ = fitted
     results = [model.classify_frames(f) for f in test]
     if model.method == "events":
-        assert all(r.decision is None for r in results)
         assert all(r.final.probability == model.readout.precision_[r.final.action_index] for r in results)
-        assert all(np.all(r.trace == 0.5) for r in results)
         assert all(max(r.posterior.values()) > 0.5 for r in results)
-        return
+        if model.reader == "events":
+            assert all(r.decision is None for r in results)
+            assert all(np.all(r.trace == 0.5) for r in results)
+            return
+        for r in results:
+            if r.decision is not None:
+                t = int(np.searchsorted(r.frame_numbers, r.decision.frame))
+                assert np.all(r.trace[:t] == 0.5) and r.trace[t, r.decision.action_index] == r.decision.probability
     assert any(r.decision is not None for r in results)
 
 

@@ -195,6 +195,10 @@ def _print_events(args: argparse.Namespace, header: dict, model) -> None:
           f"balanced accuracy {est.get('loo_balanced_accuracy')}{chosen}; novel beyond a standardised distance of "
           f"{float(model.readout.novelty_[0]):.2f} to the nearest")
     prec = est.get("precision_per_action") or {}
-    print("  decision: final only; its probability is the answer's precision out of fold ("
+    early = {k: v for k, v in (est.get("early_by_stage") or {}).items() if v}
+    print(("  decision: early " + "; ".join(f"{k}: " + ", ".join(f"{a} {p:.2f}" for a, p in v.items())
+                                            for k, v in early.items())
+           + " (the stage's precision out of fold); final" if early else "  decision: final only")
+          + "; its probability is the answer's precision out of fold ("
           + ", ".join(f"{a} {p:.2f}" for a, p in prec.items()) + ")")
     _print_tail(header, meta)

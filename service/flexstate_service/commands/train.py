@@ -201,9 +201,13 @@ def _events(args: argparse.Namespace, ds, meta: dict, cfg):
     cands = ", ".join(f"{k} {v:.2f}" for k, v in est["candidates"].items())
     name = {"events": "the fold-event reader", "shape": "the folded-shape reader"}[events.reader]
     if est["chosen"]:
+        early = {k: v for k, v in (est.get("early_by_stage") or {}).items() if v}
+        when = ("early decisions " + "; ".join(f"{k}: " + ", ".join(f"{a} {p:.2f}" for a, p in v.items())
+                                               for k, v in early.items()) + ", then final ones"
+                if early else "final decisions only")
         return events, (f"still-scene readers: leave-one-out balanced accuracy {cands}; serving {name} "
-                        f"({est['loo_balanced_accuracy']:.2f} >= {CHOOSE_AT}; every frame; final decisions "
-                        f"only, with the precision of the answer out of fold: {prec}); --no-events keeps the "
+                        f"({est['loo_balanced_accuracy']:.2f} >= {CHOOSE_AT}; every frame; {when}, "
+                        f"with the precision of the answer out of fold: {prec}); --no-events keeps the "
                         "silhouette read-out")
     return events, (f"still-scene readers: leave-one-out balanced accuracy {cands}; the best "
                     f"< {CHOOSE_AT}: not served")

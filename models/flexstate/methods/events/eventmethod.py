@@ -23,7 +23,7 @@ from flexstate.methods.events.events import (
     event_features,
     small_frames,
 )
-from flexstate.methods.events.foldshape import N_SHAPE, ShapeReadout, shape_features
+from flexstate.methods.events.foldshape import N_ALL, N_SHAPE, STAGE_TARGET, FoldWatch, ShapeReadout, shape_features
 from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,
@@ -44,7 +44,7 @@ MAX_EVENT_FRAMES = 36_000     # 20 min at 30 frames/s (144 MiB); later frames ar
 # (flexstate.methods.events.events); "shape": the folded result against the flat object (flexstate.methods.events.foldshape).
 READERS: dict[str, tuple[Any, Any, int]] = {
     "events": (EventReadout, event_features, N_FEATURES),
-    "shape": (ShapeReadout, shape_features, N_SHAPE),
+    "shape": (ShapeReadout, shape_features, N_ALL),
 }
 
 
@@ -86,14 +86,18 @@ def still_features_of_videos(paths: Sequence[Any], progress: Any = None, kinds: 
 
 
 class EventEpisode:
-    """One episode: its frames at 64 x 64 until the end, then the event numbers' answer."""
+    """One episode: its frames at 64 x 64 until the end, then the reader's answer. The folded
+    shape reads its folds as they happen (``FoldWatch``, no frames kept) and may decide early,
+    at a stage its training record vouches for (``StageRule``); the fold events never do."""
 
     def __init__(self, model: EventMethodModel, record: bool = False) -> None:
         self.model = model
         self._record = record
         self._frames: list[np.ndarray] = []
+        self._watch = FoldWatch() if model.reader == "shape" else None
+        self._seen = 0
         self.dropped = 0           # frames past MAX_EVENT_FRAMES
-        self.decision: Decision | None = None      # never early
+        self.decision: Decision | None = None
         A = len(model.actions)
         self._step = OnlineStep(np.zeros(A), np.full(A, 1.0 / A), np.full(A, 1.0 / A), 0)
         self._features: np.ndarray | None = None
@@ -104,29 +108,50 @@ class EventEpisode:
         return small_frames(frames), np.zeros(len(frames), dtype=bool)
 
     def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
-        if evidence is not None:
-            if len(self._frames) < MAX_EVENT_FRAMES:
-                self._frames.append(np.asarray(evidence, dtype=np.uint8))
-                self._features = None
-            else:
-                self.dropped += 1
-        return self._step
+        if evidence is None:
+            return self._step
+        if self._seen >= MAX_EVENT_FRAMES:
+            self.dropped += 1
+            return self._step
+        self._seen += 1
+        self._features = None
+        if self._watch is None:
+            self._frames.append(np.asarray(evidence, dtype=np.uint8))
+            return self._step
+        stage = self._watch.add(evidence)
+        rule = self.model.readout.stages_ if isinstance(self.model.readout, ShapeReadout) else None
+        if stage is None or rule is None or self.decision is not None:
+            return self._step
+        said = rule.decide(stage, self._watch.stages[stage - 1, 1:])
+        if said is None:
+            return self._step
+        c, probability = said
+        A = len(self.model.actions)
+        p = np.full(A, (1.0 - probability) / max(A - 1, 1))
+        p[c] = probability
+        self.decision = Decision(c, self.model.actions[c], probability, int(frame), "early")
+        self._step = OnlineStep(np.log(p), p, p, c)     # the belief the decision states, from now on
+        return OnlineStep(np.log(p), p, p, c, fired=self.decision)
 
     def features(self) -> np.ndarray:
         if self._features is None:
-            self._features = READERS[self.model.reader][1](np.stack(self._frames) if self._frames
-                                                           else np.zeros((0, SIDE, SIDE), np.uint8))
+            if self._watch is not None:
+                f = np.r_[self._watch.numbers(), self._watch.stages.ravel()]
+            else:
+                f = READERS[self.model.reader][1](np.stack(self._frames) if self._frames
+                                                  else np.zeros((0, SIDE, SIDE), np.uint8))
+            self._features = f[:self.model.n_numbers]
         return self._features
 
     def learning_data(self) -> dict[str, np.ndarray] | None:
         """``{reader: (1, n)}``: this episode's numbers (``{"events": (1, 4)}`` for the fold
         events); None when not recording or empty."""
-        if not self._record or not self._frames:
+        if not self._record or not self._seen:
             return None
         return {self.model.reader: self.features()[None, :]}
 
     def final(self, frame: int | None) -> Decision | None:
-        if not self._frames:
+        if not self._seen:
             return None
         m = self.model
         f = self.features()
@@ -166,6 +191,10 @@ class EventMethodModel(MethodBase):
 
     @property
     def n_numbers(self) -> int:
+        """An episode's numbers: the reader's, but only the final N_SHAPE for a folded-shape
+        model written before the stages (its kept episodes have no more)."""
+        if isinstance(self.readout, ShapeReadout) and self.readout.stages_ is None:
+            return N_SHAPE
         return READERS[self.reader][2]
 
     @property
@@ -199,7 +228,10 @@ class EventMethodModel(MethodBase):
         them, ``readout``: ``best_reader``'s)."""
         if reader not in READERS:
             raise ValueError(f"reader {reader!r} is not one of {sorted(READERS)}")
-        X = np.asarray(X, dtype=np.float64).reshape(len(y), READERS[reader][2])
+        X = np.asarray(X, dtype=np.float64).reshape(len(y), -1)
+        widths = {READERS[reader][2], N_SHAPE} if reader == "shape" else {READERS[reader][2]}
+        if X.shape[1] not in widths:       # the folded shape's numbers without stages: an older file's
+            raise ValueError(f"{reader} numbers are {X.shape[1]} wide, expected {sorted(widths)}")
         readout = readout if readout is not None else READERS[reader][0]().fit(X, y, len(actions))
         meta = dict(meta or {})
         meta["estimates"] = {"reader": reader, "loo_balanced_accuracy": readout.loo_balanced_accuracy_,
@@ -208,6 +240,10 @@ class EventMethodModel(MethodBase):
                              "feature_means": {a: X[np.asarray(y) == c].mean(0).round(3).tolist()
                                                for c, a in enumerate(actions) if np.any(np.asarray(y) == c)},
                              "target_precision": None, "threshold": None}
+        stages = getattr(readout, "stages_", None)
+        if stages is not None:     # the folded shape's early decisions, stage by stage
+            meta["estimates"]["early_by_stage"] = stages.summary(tuple(actions))
+            meta["estimates"]["target_precision"] = STAGE_TARGET
         meta["fitted_episodes"] = len(y)
         flags = list(online) if online is not None else [False] * len(y)
         training = TrainingSet([EpisodeData(actions[int(c)], {reader: X[i:i + 1]}, bool(o))
