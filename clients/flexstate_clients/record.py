@@ -7,8 +7,8 @@ reads -- and writes every episode as one lossless video, ``DIR/<label>/<episode>
 the holes in the sender's numbering (frames lost on the way) and the counters.
 
 Episodes and frames travel on different keys and Zenoh does not order across keys, so the
-recorder orders them by the sender's clock with the daemon's rules (``flexstate_service``'s
-``Pipeline._due``): episode messages apply one after the other in the order they came, each
+recorder orders them by the sender's clock with the daemon's rule (``wire.applies_before``,
+as ``flexstate_service``'s ``Pipeline._due``): episode messages apply one after the other in the order they came, each
 before the first frame captured at or after its ``t_ns``, or -- the bound on a sender's clock
 -- before any frame that arrived ``--grace`` seconds or more after it (a message without
 ``t_ns`` applies where it arrived among the frames). So one absurd stamp (a start at 2**63-1,
@@ -49,7 +49,7 @@ __all__ = ["HELP", "add_arguments", "run", "Recorder", "read_recording"]
 
 HELP = "record a Zenoh frame stream into a labelled dataset (one lossless video per episode)"
 
-GRACE_S = 0.5
+GRACE_S = wire.SENDER_CLOCK_BOUND_S   # the daemon's bound on a sender's clock, as the default --grace
 FPS_PROBE = 32             # frames buffered to measure an episode's frame rate before writing
 INBOX_BYTES = 512 * 2**20  # frames waiting for the recorder; beyond, new ones are dropped (counted)
 MANIFEST = "recording.json"       # the summary: runs and their counters
@@ -242,13 +242,14 @@ class Recorder:
         return done
 
     def _due(self, ev: _Event, arrival: float, idx: int, seq: int, t: int) -> bool:
-        """Does ``ev`` apply before this frame? The daemon's rule (``Pipeline._due``): by the
-        sender's clock, bounded by arrival: a frame that came ``grace_s`` after the message
-        comes after it whatever its stamp."""
+        """Does ``ev`` apply before this frame? The daemon's rule (``wire.applies_before``): by
+        the sender's clock, bounded by arrival: a frame that came ``grace_s`` after the message
+        comes after it whatever its stamp (one that came before it, by arrival, never by the
+        bound: with ``--grace 0`` a frame taken in at the message's instant but ahead of it)."""
         after = arrival > ev.arrival or (arrival == ev.arrival and idx >= ev.position)
         if ev.t_ns is None:
             return after
-        return t >= ev.t_ns or (after and arrival - ev.arrival >= self.grace_s)
+        return wire.applies_before(ev.t_ns, ev.arrival, t, arrival, self.grace_s if after else math.inf)
 
     def _apply(self, ev: _Event) -> None:
         ep = self.current

@@ -90,8 +90,9 @@ Frames and episodes, as the daemon reads them:
   ``t_ns`` = T applies before the first frame whose ``t_capture_ns`` >= T. So stamp frames
   and episode messages from one clock (the replay client's ``time.time_ns()``, or clocks
   synchronised to well under a frame period). With no frame waiting, a message applies 50 ms
-  after it arrived; frames that reach the daemon more than 0.5 s after the message come
-  after it whatever their stamp (clocks that disagree); frames that arrive with no episode
+  after it arrived; frames that reach the daemon 0.5 s or more after the message come
+  after it whatever their stamp (clocks that disagree; ``applies_before``,
+  ``SENDER_CLOCK_BOUND_S``); frames that arrive with no episode
   open are held 50 ms in case their ``start`` is on its way. An episode that ended by
   ``max_episode_frames`` makes its later ``end`` a rejected one.
 - ``start`` while another episode is open ends that one (final decision, reason
@@ -158,6 +159,8 @@ __all__ = [
     "MAX_ATTACHMENT_BYTES",
     "episode_msg",
     "check_episode_msg",
+    "SENDER_CLOCK_BOUND_S",
+    "applies_before",
     "check_label",
     "outcome_msg",
     "check_outcome",
@@ -194,6 +197,24 @@ MAX_FRAME_SIDE = 4096
 # and the recorder alike: a 60 MB msgpack attachment decoded first froze the daemon.
 MAX_ATTACHMENT_BYTES = 4096
 INT64_LIMIT = 2**63      # msgpack carries integers up to 2**64 - 1; seq and times are int64 here
+
+# The bound on a sender's clock in the ordering of episode messages and frames (below,
+# ``applies_before``): a frame that arrived this long after an episode message comes after it
+# whatever its stamp. The daemon's pipeline and its seq-gap count use it; ``flexstate record``
+# takes it as its default ``--grace``.
+SENDER_CLOCK_BOUND_S = 0.5
+
+
+def applies_before(event_t_ns: int, event_arrival: float, t_capture_ns: int, arrival: float,
+                   bound: float) -> bool:
+    """Does an episode message stamped ``event_t_ns`` apply before this frame? The one
+    ordering rule for both keys (Zenoh does not order samples of different keys): by the
+    sender's clock, bounded by arrival. It does when the frame was captured at or after the
+    message's stamp (one clock for both), or when the frame arrived ``bound`` or more after
+    the message did (clocks that disagree or stepped: one absurd stamp costs at most
+    ``bound`` of frames). ``event_arrival``, ``arrival`` and ``bound`` in one unit of the
+    receiver's monotonic clock (the daemon: ns; the recorder: s)."""
+    return t_capture_ns >= event_t_ns or arrival - event_arrival >= bound
 
 
 def _is_stamp(x: Any) -> bool:

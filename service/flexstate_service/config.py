@@ -123,6 +123,7 @@ class ServiceConfig:
     batch: int = 8                      # B: most frames per feature-extraction call (see README)
     ring_capacity: int = 512            # frame slots (0.5 s at 1 kHz)
     busy_poll: bool = False             # wait for frames spinning, not sleeping: a core for latency
+    thread_per_camera: bool = False     # several cameras: a pipeline thread each (the old way, to measure against)
     frame_shape: tuple[int, int] | None = None  # None: the model's meta["frame_shape"], else 256x256
     pace: str | float = "native"        # file source: "native", "max" or a multiple
     fps: float | None = None            # file source: rate of a frame folder (no rate of its own)
@@ -298,6 +299,7 @@ _FIELD_TYPES: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
     ("batch", _is_int, _INT),
     ("ring_capacity", _is_int, _INT),
     ("busy_poll", lambda x: isinstance(x, bool), "must be true or false"),
+    ("thread_per_camera", lambda x: isinstance(x, bool), "must be true or false"),
     ("frame_shape", lambda x: x is None or isinstance(x, str | list | tuple), "must be HEIGHTxWIDTH or [height, width]"),
     ("pace", lambda x: isinstance(x, str) or _is_number(x), "must be 'native', 'max' or a number"),
     ("fps", _optional(_is_number), _NUM),

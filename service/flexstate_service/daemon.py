@@ -21,8 +21,8 @@ frames are pulled (a bounded share of CPU each), then at most one batch of each 
 scored, the camera whose oldest waiting frame arrived first going first. No Python runs on
 Zenoh's threads for frames or episode messages (both wait in channels), so nothing waits
 for the GIL there, and no GIL passes between camera threads:
-- not a pipeline thread per camera (the old default; ``thread_per_camera = True`` keeps it
-  for bench/multicam.py): every release of the GIL (a numpy or OpenCV call, a belief put, a
+- not a pipeline thread per camera (the old default; ``--thread-per-camera`` keeps it
+  for bench/multicam.py to measure against): every release of the GIL (a numpy or OpenCV call, a belief put, a
   sleep) became a hand-over to another camera's thread, and taking it back waited up to a
   switch interval (5 ms) per thread in line: profiled with 4 cameras (a loaded machine), a
   belief put's p99 was 17-23 ms against 3.5 ms with one thread, a frame's features 10 ms
@@ -58,6 +58,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -73,7 +74,7 @@ from flexstate_service.config import ServiceConfig
 from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 from flexstate_service.learner import Learner
 from flexstate_service.logs import RateLimitedLog, event
-from flexstate_service.pipeline import Pipeline
+from flexstate_service.pipeline import Pipeline, PipelineConfig
 from flexstate_service.preview import with_preview
 from flexstate_service.ring import FrameRing
 from flexstate_service.sources import CameraSource, FileSource, Source, SourceStatus
@@ -150,38 +151,135 @@ class ZenohSink:
 
 
 class ServedCamera:
-    """What one camera has in the daemon: its keys, ring, ingest and control inbox, counters,
-    preview tap, and (once the session is open) its sink, pipeline, frame subscriber and
-    Zenoh entities. The model, the warm-up and the session are the daemon's, shared."""
+    """One camera in the daemon, built complete on an open session: its keys, ring, ingest and
+    control inbox, preview tap, sink, pipeline, Zenoh subscribers, queryables and (declared
+    last: the camera is up once every entity is) its liveliness token. The model, the
+    warm-up and the session are the daemon's, shared. ``status`` builds this camera's status
+    answer (the daemon's ``Daemon.status``)."""
 
-    def __init__(self, cfg: ServiceConfig, cam: str, model: Method, frame_shape: tuple[int, int]) -> None:
+    def __init__(self, session: Any, cfg: ServiceConfig, cam: str, model: Method, *,
+                 frame_shape: tuple[int, int], pipeline: PipelineConfig, learner: Learner | None,
+                 status: Callable[[ServedCamera], dict[str, Any]]) -> None:
+        import zenoh
+
         self.cam = cam
-        self.keys = Keys(cfg.prefix, cam)
+        self.keys = keys = Keys(cfg.prefix, cam)
         self.ring = FrameRing(cfg.ring_capacity, frame_shape)
         self.ingest_counters = IngestCounters()
-        ingest = Ingest(self.ring, self.ingest_counters)
         # The live view's frames: a tap on the ingest, encoded on a thread of its own (preview.py).
-        self.ingest, self.preview = with_preview(ingest, model, cam, cfg.preview_hz)
-        self.inbox = ControlInbox(self.ring, self.ingest_counters)
+        self.ingest, self.preview = with_preview(Ingest(self.ring, self.ingest_counters), model, cam, cfg.preview_hz)
+        self.inbox = ControlInbox(self.ingest)
         self.ingest.cam = self.inbox.cam = cam    # their log lines name the camera
-
         self.source_status = SourceStatus(str(cfg.source_spec), state="running")
-        self.sink: ZenohSink | None = None
-        self.pipeline: Pipeline | None = None
-        self.frames_sub: Any = None
-        self.episode_sub: Any = None      # a channel the pipeline thread pulls (no Python on Zenoh's thread)
-        self.entities: list[Any] = []
-        self.status_throttle: StatusThrottle | None = None
+        self.sink = sink = ZenohSink(session, keys, cfg.decision_history)
+        self.pipeline = pipe = Pipeline(model, self.ring, self.inbox, sink, pipeline, learner=learner)
+
+        # Built at most every status_interval_ms, answered at most status_max_hz a second:
+        # any reader may ask, and a flood of queries must not take the pipeline's GIL.
+        self.status_throttle = throttle = StatusThrottle(
+            lambda: wire.pack(status(self)), cfg.status_interval_ms / 1000.0, cfg.status_max_hz)
+        status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
+
+        def on_status(query: Any) -> None:
+            packed = throttle.answer()
+            if packed is not None:
+                query.reply(keys.status, packed, encoding=status_enc)
+
+        def on_belief(query: Any) -> None:
+            latest = sink.latest_belief
+            if latest is not None:
+                query.reply(keys.belief, latest, encoding=sink.belief_encoding)
+
+        def on_decision(query: Any) -> None:
+            for packed in list(sink.recent):
+                query.reply(keys.decision, packed, encoding=sink.decision_encoding)
+
+        self.entities: list[Any] = [
+            session.declare_queryable(keys.status, on_status),
+            session.declare_queryable(keys.belief, on_belief),
+            session.declare_queryable(keys.decision, on_decision),
+        ]
+        # Episode messages, like the frames, wait in a channel for the pipeline thread
+        # (``pull_episodes``): a callback would run Python on Zenoh's thread, which waits for
+        # the GIL, and every sample behind it on that link waits too (docs/multicam.md).
+        # The channel holds the inbox's capacity; beyond that it drops its oldest.
+        self.episode_sub = session.declare_subscriber(keys.episode, zenoh.handlers.RingChannel(self.inbox.capacity))
+        self._intake_open = True
+        if learner is not None:
+            # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
+            self.entities.append(session.declare_subscriber(
+                keys.outcome, lambda s: learner.offer_wire(s.payload.to_bytes())))
+        # Zenoh frames (not a file or camera source): pulled by the pipeline thread
+        # (``pull_frames``), not pushed by a callback: a callback runs on a Zenoh thread that
+        # must take the GIL from the pipeline for every frame, and those hand-overs cost more
+        # than the frames' own Python work (measured at 1000 Hz: the pipeline's CPU per frame
+        # and the latency tail both fell with pulling). Zenoh's thread only queues the sample.
+        self.frames_sub: Any = (session.declare_subscriber(
+            keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
+            if cfg.source_spec.kind == "zenoh" else None)
+        if self.preview is not None:
+            self.preview.start(session, keys, reader=lambda: getattr(pipe.episode, "reader", None))
+        self.token = session.liveliness().declare_token(keys.alive)
+
+    def pull_episodes(self) -> None:
+        """Move the episode messages Zenoh has queued into the inbox (validated, counted,
+        stamped with their arrival there)."""
+        if not self._intake_open:
+            return
+        sub, offer = self.episode_sub, self.inbox.offer_wire
+        while (sample := sub.try_recv()) is not None:
+            offer(sample.payload.to_bytes())
+
+    def pull_frames(self, budget_s: float = PULL_BUDGET_S, stop: threading.Event | None = None,
+                    clock: Callable[[], float] = time.thread_time) -> None:
+        """Move the frames Zenoh has queued into the ring (validated and counted by Ingest; a
+        full ring drops the newest, counted). The channel holds ``ring_capacity`` samples and
+        drops its oldest beyond that; it only fills when the pipeline thread stalls for that
+        long, and such frames show as holes in the sender's numbering (``seq_gaps``).
+
+        One pull moves frames for at most ``budget_s`` of ``clock`` (a camera's share of a
+        round: the thread's CPU time, so time the machine's other jobs take from it does not
+        shrink it) and ends when ``stop`` is set: a sender that fills the channel as fast as
+        it is emptied must not keep the pipeline (or the other cameras, or SIGTERM) waiting;
+        what it sends beyond its share waits in its own channel, and that channel drops its
+        oldest. The samples go to Ingest as Zenoh gave them (ZBytes): it checks their sizes
+        before anything is copied or decoded."""
+        frames_sub, offer = self.frames_sub, self.ingest.offer_wire
+        if frames_sub is None or not self._intake_open:
+            return
+        t_end = clock() + budget_s
+        n = 0
+        while (sample := frames_sub.try_recv()) is not None:
+            offer(sample.payload, sample.attachment)
+            n += 1
+            if n % 16 == 0 and (clock() >= t_end or (stop is not None and stop.is_set())):
+                return
+
+    def close_intake(self, budget_s: float) -> None:
+        """At stop: a last bounded pull of what Zenoh queued (scored in the drain), then the
+        frame and episode subscribers undeclared."""
+        self.pull_episodes()
+        if self.frames_sub is not None:
+            self.pull_frames(budget_s=budget_s, clock=time.monotonic)
+            self.frames_sub.undeclare()
+        self.pull_episodes()
+        self.episode_sub.undeclare()
+        self._intake_open = False
+
+    def undeclare(self) -> None:
+        """The rest of its Zenoh entities (after the token)."""
+        for e in self.entities:
+            e.undeclare()
+        self.sink.undeclare()
 
 
 class Daemon:
     """``flexstate serve``: build everything from a ServiceConfig and a loaded model; ``run``
-    it with a ready ``zenoh.Config``. One ``ServedCamera`` per camera id in ``cfg.cams``."""
-
-    # Several cameras: one pipeline thread serves them all, in the order their frames arrived,
-    # a bounded share each a round (``_loop``). True: the old way, a pipeline thread per
-    # camera, kept only for bench/multicam.py to measure against (docs/multicam.md).
-    thread_per_camera: bool | None = None
+    it with a ready ``zenoh.Config``. One ``ServedCamera`` per camera id in ``cfg.cams``,
+    built once the session is open. Several cameras: one pipeline thread serves them all, in
+    the order their frames arrived, a bounded share each a round (``_loop``);
+    ``cfg.thread_per_camera``: the old way, a pipeline thread per camera, kept only to
+    measure against (bench/multicam.py, docs/multicam.md)."""
 
     def __init__(self, cfg: ServiceConfig, model: Method, model_path: str | Path) -> None:
         self.cfg = cfg
@@ -191,7 +289,7 @@ class Daemon:
         self.frame_shape = (int(shape[0]), int(shape[1]))
         self.stride = cfg.stride or model.stride
         self.seed = cfg.seed if cfg.seed is not None else model.seed
-        self.cameras = [ServedCamera(cfg, cam, model, self.frame_shape) for cam in cfg.cams]
+        self.cameras: list[ServedCamera] = []   # built in run(), on the open session
         self.stop = threading.Event()
         self.t_start = time.monotonic()
         self.source_spec = cfg.source_spec
@@ -213,14 +311,13 @@ class Daemon:
         d.update(model=self.model_path, stride=self.stride, frame_shape=list(self.frame_shape),
                  seed=self.seed, episodes=self.cfg.episode_mode, **self.zenoh_effective)
         # What the model says of its own decisions (flex: cross-validated on its training data).
-        model = cam.pipeline.model if cam.pipeline is not None else self.model
+        model = cam.pipeline.model
         d.update(method=model.method, estimates=model.meta.get("estimates"))
         return d
 
     def status(self, cam: ServedCamera) -> dict[str, Any]:
         """One camera's status: its counters, episode, source and ring (no aggregate)."""
         pipe = cam.pipeline
-        assert pipe is not None
         counters = pipe.counter_snapshot()
         ep = pipe.episode
         src = self.source.status if self.source is not None else cam.source_status
@@ -234,11 +331,10 @@ class Daemon:
             actions=served.actions, config=self.resolved_config(cam), source=src.to_dict(),
             episode=None if ep is None else ep.summary(), counters=counters,
             ring={"capacity": cam.ring.capacity, "pending": cam.ring.pending()},
-            publish_errors=0 if cam.sink is None else cam.sink.publish_errors,
+            publish_errors=cam.sink.publish_errors,
             processed_per_s=pipe.processed_per_s(),
-            advanced_decisions=bool(cam.sink and cam.sink.advanced),
-            status_queries=None if cam.status_throttle is None else {
-                "answered": cam.status_throttle.answered, "refused": cam.status_throttle.refused},
+            advanced_decisions=cam.sink.advanced,
+            status_queries={"answered": cam.status_throttle.answered, "refused": cam.status_throttle.refused},
             certificates=None if self.cert_watch is None else self.cert_watch.summary(),
             **extra)
 
@@ -299,7 +395,7 @@ class Daemon:
             # 54 ms per full collection before, which every frame in flight waited out).
             gc.collect()
             gc.freeze()
-            tokens = [self._declare(session, cam) for cam in self.cameras]
+            self.cameras = [self._serve_camera(session, cam) for cam in cfg.cams]
             if self.learner is not None:
                 self.learner.start()
             self._start_source()
@@ -309,34 +405,24 @@ class Daemon:
                   model=self.model_path, model_id=self.model.model_id, stride=self.stride,
                   learn=cfg.learn, learn_to=cfg.learn_to,
                   frame_shape="x".join(map(str, self.frame_shape)), episodes=cfg.episode_mode,
-                  advanced_decisions=all(c.sink is not None and c.sink.advanced for c in self.cameras))
+                  advanced_decisions=all(c.sink.advanced for c in self.cameras))
             try:
                 self._serve()
             finally:
                 # Stop intake first, then score what is waiting, then say the final word.
                 n = len(self.cameras)
                 for cam in self.cameras:
-                    self._pull_episodes(cam)
-                    if cam.frames_sub is not None:
-                        # What Zenoh queued is scored in the drain (a last pull, bounded too).
-                        self._pull_frames(cam, budget_s=DRAIN_S / 5 / n, clock=time.monotonic)
-                        cam.frames_sub.undeclare()
-                    self._pull_episodes(cam)
-                    if cam.episode_sub is not None:
-                        cam.episode_sub.undeclare()
-                        cam.episode_sub = None
+                    # What Zenoh queued is scored in the drain (a last pull, bounded too).
+                    cam.close_intake(budget_s=DRAIN_S / 5 / n)
                 if self.source is not None:
                     self.stop.set()
                     self.source.join(timeout=0.5)
                 for cam in self.cameras:
-                    pipe = cam.pipeline
-                    assert pipe is not None
-                    pipe.drain(DRAIN_S / n)
+                    cam.pipeline.drain(DRAIN_S / n)
                 if self.learner is not None:
                     self.learner.stop()
                 for cam in self.cameras:
                     pipe = cam.pipeline
-                    assert pipe is not None and cam.sink is not None
                     rate = pipe.processed_per_s()
                     # With one camera the line is as it always was; with several it names its camera.
                     event(logging.INFO, "stopped", **({"cam": cam.cam} if n > 1 else {}),
@@ -344,20 +430,17 @@ class Daemon:
                           **{k: v for k, v in pipe.counter_snapshot().items() if not isinstance(v, dict)})
                     if cam.preview is not None:
                         cam.preview.stop()
-                for token in tokens:
-                    token.undeclare()
                 for cam in self.cameras:
-                    for e in cam.entities:
-                        e.undeclare()
-                    assert cam.sink is not None
-                    cam.sink.undeclare()
+                    cam.token.undeclare()
+                for cam in self.cameras:
+                    cam.undeclare()
         return 0
 
     def _refuse_served_cameras(self, session: Any) -> None:
         """Refuse to serve a camera another daemon serves (its ``alive`` token is up): two
         daemons on one camera doubled its beliefs and mixed two models' decisions."""
         alive = Keys.any_cam(self.cfg.prefix, "alive")
-        ours = {cam.keys.alive: cam.cam for cam in self.cameras}
+        ours = {Keys(self.cfg.prefix, cam).alive: cam for cam in self.cfg.cams}
         taken = sorted({ours[str(r.ok.key_expr)] for r in session.liveliness().get(alive, timeout=LIVELINESS_CHECK_S)
                         if r.ok is not None and str(r.ok.key_expr) in ours})
         if taken:
@@ -367,67 +450,11 @@ class Daemon:
                                  "(a daemon whose host or network went away keeps its token until its Zenoh lease ends, 10 s by "
                                  "default; one that exited or was killed here loses it at once)")
 
-    def _declare(self, session: Any, cam: ServedCamera) -> Any:
-        """One camera's sink, pipeline and Zenoh entities on its own keys; returns its
-        liveliness token (declared last: the camera is up once every entity is)."""
-        import zenoh
-
-        cfg, keys = self.cfg, cam.keys
-        cam.sink = sink = ZenohSink(session, keys, cfg.decision_history)
-        cam.pipeline = pipe = Pipeline(
-            self.model, cam.ring, cam.inbox, cam.ingest_counters, sink, cam=cam.cam,
-            stride=self.stride, batch=cfg.batch, seed=self.seed, episode_mode=cfg.episode_mode,
-            motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
-            still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames,
-            learner=self.learner)
-        status_enc = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_STATUS))
-
-        # Built at most every status_interval_ms, answered at most status_max_hz a second:
-        # any reader may ask, and a flood of queries must not take the pipeline's GIL.
-        cam.status_throttle = throttle = StatusThrottle(
-            lambda: wire.pack(self.status(cam)), cfg.status_interval_ms / 1000.0, cfg.status_max_hz)
-
-        def on_status(query: Any) -> None:
-            packed = throttle.answer()
-            if packed is not None:
-                query.reply(keys.status, packed, encoding=status_enc)
-
-        def on_belief(query: Any) -> None:
-            latest = sink.latest_belief
-            if latest is not None:
-                query.reply(keys.belief, latest, encoding=sink.belief_encoding)
-
-        def on_decision(query: Any) -> None:
-            for packed in list(sink.recent):
-                query.reply(keys.decision, packed, encoding=sink.decision_encoding)
-
-        inbox = cam.inbox
-        cam.entities = [
-            session.declare_queryable(keys.status, on_status),
-            session.declare_queryable(keys.belief, on_belief),
-            session.declare_queryable(keys.decision, on_decision),
-        ]
-        # Episode messages, like the frames, wait in a channel for the pipeline thread
-        # (``_pull_episodes``): a callback would run Python on Zenoh's thread, which waits for
-        # the GIL, and every sample behind it on that link waits too (docs/multicam.md).
-        # The channel holds the inbox's capacity; beyond that it drops its oldest.
-        cam.episode_sub = session.declare_subscriber(keys.episode, zenoh.handlers.RingChannel(inbox.capacity))
-        learner = self.learner
-        if learner is not None:
-            # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
-            cam.entities.append(session.declare_subscriber(
-                keys.outcome, lambda s: learner.offer_wire(s.payload.to_bytes())))
-        if self.source_spec.kind == "zenoh":
-            # Pulled by the pipeline thread (``_pull_frames``), not pushed by a callback:
-            # a callback runs on a Zenoh thread that must take the GIL from the pipeline
-            # for every frame, and those hand-overs cost more than the frames' own Python
-            # work (measured at 1000 Hz: the pipeline's CPU per frame and the latency
-            # tail both fell with pulling). Zenoh's thread only queues the sample.
-            cam.frames_sub = session.declare_subscriber(
-                keys.frames, zenoh.handlers.RingChannel(max(cam.ring.capacity, 64)))
-        if cam.preview is not None:
-            cam.preview.start(session, keys, reader=lambda: getattr(pipe.episode, "reader", None))
-        return session.liveliness().declare_token(keys.alive)
+    def _serve_camera(self, session: Any, cam: str) -> ServedCamera:
+        """One camera, complete, on its own keys (its liveliness token declared last)."""
+        config = PipelineConfig.for_camera(self.cfg, cam, stride=self.stride, seed=self.seed)
+        return ServedCamera(session, self.cfg, cam, self.model, frame_shape=self.frame_shape, pipeline=config,
+                            learner=self.learner, status=self.status)
 
     def _start_source(self) -> None:
         cfg, spec = self.cfg, self.source_spec
@@ -445,43 +472,10 @@ class Daemon:
                                        episode_per_stream=per_source, **kw)
         self.source.start()
 
-    def _pull_episodes(self, cam: ServedCamera) -> None:
-        """Move the episode messages Zenoh has queued for ``cam`` into its inbox (validated,
-        counted, stamped with their arrival there)."""
-        sub = cam.episode_sub
-        if sub is None:
-            return
-        offer = cam.inbox.offer_wire
-        while (sample := sub.try_recv()) is not None:
-            offer(sample.payload.to_bytes())
-
-    def _pull_frames(self, cam: ServedCamera, budget_s: float = PULL_BUDGET_S,
-                     stop: threading.Event | None = None, clock: Any = time.thread_time) -> None:
-        """Move the frames Zenoh has queued for ``cam`` into its ring (validated and counted
-        by Ingest; a full ring drops the newest, counted). The channel holds
-        ``ring_capacity`` samples and drops its oldest beyond that; it only fills when this
-        thread stalls for that long, and such frames show as holes in the sender's numbering
-        (``seq_gaps``).
-
-        One pull moves frames for at most ``budget_s`` of ``clock`` (a camera's share of a
-        round: this thread's CPU time, so time the machine's other jobs take from us does
-        not shrink it) and ends when ``stop`` is set: a sender that fills the channel as fast as we empty it must not keep
-        the pipeline (or the other cameras, or SIGTERM) waiting; what it sends beyond its
-        share waits in its own channel, and that channel drops its oldest. The samples go to Ingest as Zenoh gave them
-        (ZBytes): it checks their sizes before anything is copied or decoded."""
-        frames_sub, offer = cam.frames_sub, cam.ingest.offer_wire
-        t_end = clock() + budget_s
-        n = 0
-        while (sample := frames_sub.try_recv()) is not None:
-            offer(sample.payload, sample.attachment)
-            n += 1
-            if n % 16 == 0 and (clock() >= t_end or (stop is not None and stop.is_set())):
-                return
-
     def _serve(self) -> None:
         if self.cfg.busy_poll:
             sys.setswitchinterval(0.0005)   # Zenoh's callbacks wait at most ~0.5 ms for the GIL
-        if not self.thread_per_camera or len(self.cameras) == 1:
+        if not self.cfg.thread_per_camera or len(self.cameras) == 1:
             self._loop(self.cameras)
             return
         failures: list[BaseException] = []
@@ -514,14 +508,13 @@ class Daemon:
         between cameras."""
         idle = 0
         stop, busy_poll = self.stop, self.cfg.busy_poll
-        steps = [(cam, cam.ring, cam.pipeline.run_once) for cam in cameras if cam.pipeline is not None]
+        steps = [(cam, cam.ring, cam.pipeline.run_once) for cam in cameras]
         never = 1 << 62
         while not stop.is_set():
             worked = False
             for cam, _ring, _run in steps:
-                self._pull_episodes(cam)
-                if cam.frames_sub is not None:
-                    self._pull_frames(cam, stop=stop)
+                cam.pull_episodes()
+                cam.pull_frames(stop=stop)
             if len(steps) > 1:
                 # Arrival order: the oldest waiting frame first (cameras with none last).
                 order = sorted(steps, key=lambda x: int(x[1].t_arrival_ns[x[1].slot(x[1].read_count)])

@@ -7,7 +7,9 @@
   the subscriber's channel (``Ingest.offer_wire``, daemon.py); a file or camera source
   (sources.py) offers decoded frames from its own thread (``Ingest.offer_frame``).
 - ``ControlInbox``: episode start/end messages, validated, stamped with the ring position at
-  which they arrived, so the pipeline applies them in order with the frames around them.
+  which they arrived, so the pipeline applies them in order with the frames around them. It
+  is made for one ``Ingest`` (its ring and counters), which it tells of every episode message
+  from Zenoh (the frames' seq runs begin at starts).
 
 Ring overflow: live sources (camera, Zenoh, a file at a real-time pace) drop the newest
 frame when the ring is full (counted in ``dropped``); a file read at ``pace="max"`` waits
@@ -28,21 +30,23 @@ import numpy as np
 
 from flexstate_clients.wire import (
     MAX_ATTACHMENT_BYTES,
+    SENDER_CLOCK_BOUND_S,
     WireError,
+    applies_before,
     check_episode_msg,
     check_frame_meta,
 )
 from flexstate_service.logs import RateLimitedLog
 from flexstate_service.ring import FrameRing
 
-__all__ = ["MAX_ATTACHMENT_BYTES", "CONTROL_MAX_WAIT_NS", "IngestCounters", "Ingest", "ControlEvent",
+__all__ = ["MAX_ATTACHMENT_BYTES", "CLOCK_BOUND_NS", "IngestCounters", "Ingest", "ControlEvent",
            "ControlInbox"]
 
 _rl = RateLimitedLog()
 
-# The pipeline's bound on a sender's clock (Pipeline control_max_wait_s): a frame that
-# arrived this long after an episode message comes after it whatever its stamp.
-CONTROL_MAX_WAIT_NS = 500_000_000
+# The bound on a sender's clock (wire.applies_before), on the monotonic ns clock of the
+# arrival stamps: the pipeline's ordering and the seq runs here use this one value.
+CLOCK_BOUND_NS = int(SENDER_CLOCK_BOUND_S * 1e9)
 
 
 @dataclass
@@ -54,9 +58,6 @@ class IngestCounters:
     bad: dict[str, int] = field(default_factory=dict)
     control_rejected: int = 0
     control_received: int = 0
-    # Not a count: the Ingest that counts ``seq_gaps`` into these counters, told by the
-    # ControlInbox sharing them of every episode message it takes in (seq_gaps are per episode).
-    seq_runs: Ingest | None = field(default=None, repr=False, compare=False)
 
     def bad_total(self) -> int:
         return sum(self.bad.values())
@@ -81,14 +82,13 @@ class Ingest:
         self._lock = threading.Lock()
         # seq_gaps, per run: the frames since the last episode start (a publisher may restart
         # its numbering at every start). _recent: this run's frames of the last
-        # CONTROL_MAX_WAIT_NS (seq, t_capture_ns, arrival, gap counted, seq before).
+        # CLOCK_BOUND_NS (seq, t_capture_ns, arrival, gap counted, seq before).
         self._last_wire_seq: int | None = None
         self._run_episode: str | None = None    # the episode whose start began the run, open
         self._run_t_ns: int | None = None       # its start's stamp
         self._run_arrival = 0
         self._prev_last_seq: int | None = None  # the run before, for its late frames
         self._recent: deque[tuple[int, int, int, int, int | None]] = deque(maxlen=4096)
-        counters.seq_runs = self
 
     def _bad(self, reason: str, **fields: Any) -> bool:
         c = self.counters
@@ -156,8 +156,8 @@ class Ingest:
         pipeline rejects (``seq``) and moves nothing. A start that arrives after frames
         stamped after it (Zenoh does not order the two keys) takes their holes back: they
         were counted against the run before."""
-        if (self._run_t_ns is not None and t < self._run_t_ns
-                and t_rx - self._run_arrival < CONTROL_MAX_WAIT_NS):
+        if self._run_t_ns is not None and not applies_before(self._run_t_ns, self._run_arrival, t, t_rx,
+                                                             CLOCK_BOUND_NS):
             prev = self._prev_last_seq          # a late frame of the run before the start
             if prev is None or seq > prev:
                 self.counters.seq_gaps += 0 if prev is None else seq - prev - 1
@@ -169,12 +169,12 @@ class Ingest:
             self.counters.seq_gaps += gap
             self._last_wire_seq = seq
             recent = self._recent
-            while recent and t_rx - recent[0][2] >= CONTROL_MAX_WAIT_NS:
+            while recent and t_rx - recent[0][2] >= CLOCK_BOUND_NS:
                 recent.popleft()
             recent.append((seq, t, t_rx, gap, last))
 
     def episode_mark(self, kind: str, episode: str, t_ns: int | None, arrival: int) -> None:
-        """An episode message ControlInbox took in (its thread)."""
+        """An episode message this Ingest's ControlInbox took in (its thread)."""
         with self._lock:
             self._mark(kind, episode, t_ns, arrival)
 
@@ -187,11 +187,12 @@ class Ingest:
             return
         if episode == self._run_episode and (t_ns is None or self._run_t_ns is None or t_ns <= self._run_t_ns):
             return
-        # This run's frames that arrived shortly before the start but are stamped after it
-        # are the new run's first frames.
+        # This run's frames that arrived shortly before the start (within the bound) but that
+        # the start applies before (stamped after it) are the new run's first frames.
         moved, kept = [], []
         for r in self._recent if t_ns is not None else ():
-            (moved if r[1] >= t_ns and arrival - r[2] < CONTROL_MAX_WAIT_NS else kept).append(r)
+            (moved if applies_before(t_ns, arrival, r[1], r[2], CLOCK_BOUND_NS)
+             and arrival - r[2] < CLOCK_BOUND_NS else kept).append(r)
         self.counters.seq_gaps -= sum(r[3] for r in moved)
         self._prev_last_seq = (kept[-1][0] if kept else moved[0][4]) if moved else self._last_wire_seq
         self._recent.clear()
@@ -227,16 +228,20 @@ class ControlEvent:
 
 class ControlInbox:
     """Bounded FIFO of episode events, written by the pipeline thread pulling Zenoh's episode
-    channel (or by a source's thread), read by the pipeline. deque append/popleft are atomic in CPython; the bound is checked here."""
+    channel (or by a source's thread), read by the pipeline. deque append/popleft are atomic
+    in CPython; the bound is checked here. One ``Ingest``'s: its ring (an event's position),
+    its counters, and its seq runs, told of every episode message from Zenoh."""
 
     cam: str | None = None    # named in its log lines (the daemon sets it)
 
-    def __init__(self, ring: FrameRing, counters: IngestCounters, capacity: int = 1024,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
-        self.ring = ring
-        self.counters = counters
+    def __init__(self, ingest: Ingest, capacity: int = 1024,
+                 clock: Callable[[], int] | None = None) -> None:
+        self.ingest = ingest
+        self.ring = ingest.ring
+        self.counters = ingest.counters
         self.capacity = capacity
-        self.clock = clock   # arrival stamps, on the same monotonic clock as Ingest's
+        # Arrival stamps, on the ingest's monotonic clock (events are compared with frames).
+        self.clock = ingest.clock if clock is None else clock
         self.events: deque[ControlEvent] = deque()
 
     def offer_wire(self, payload: bytes) -> bool:
@@ -250,9 +255,7 @@ class ControlInbox:
         arrival = self.clock()
         if not self.offer(msg["kind"], msg["episode"], msg.get("label"), t_ns=t_ns, arrival_ns=arrival):
             return False
-        runs = self.counters.seq_runs   # Ingest's seq_gaps: the Zenoh frames' runs begin at starts
-        if runs is not None:
-            runs.episode_mark(msg["kind"], msg["episode"], t_ns, arrival)
+        self.ingest.episode_mark(msg["kind"], msg["episode"], t_ns, arrival)  # seq runs begin at starts
         return True
 
     def offer(self, kind: str, episode: str, label: str | None = None, origin: str = "control",

@@ -3,7 +3,7 @@
 One thread runs ``Pipeline.run_once`` in a loop. It walks the frames waiting in the ring in
 order and, for each: applies the episode events due before it (control messages by the
 sender's clock, see ``ingest.ControlEvent``; frames that arrive while no episode is open wait
-``control_grace_s`` for a start still on its way), rejects a seq that
+``PipelineConfig.control_grace_s`` for a start still on its way), rejects a seq that
 does not increase (bad), counts it outside_episode when no episode is open, decimated when
 ``(seq - first_seq) % stride != 0``, and otherwise copies it into the batch. A batch (at
 most B frames, never spanning an episode change) goes through the episode reader's ``evidence`` (``flexstate.methods.method``)
@@ -29,17 +29,20 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from flexstate.methods.method import EpisodeReader, Method, end_step
 from flexstate_clients import wire
-from flexstate_service.ingest import ControlEvent, ControlInbox, IngestCounters
+from flexstate_service.ingest import CLOCK_BOUND_NS, ControlEvent, ControlInbox
 from flexstate_service.logs import RateLimitedLog
 from flexstate_service.ring import FrameRing
 
-__all__ = ["Sink", "PipelineCounters", "Episode", "Pipeline", "MotionDetector"]
+if TYPE_CHECKING:
+    from flexstate_service.config import ServiceConfig
+
+__all__ = ["Sink", "PipelineConfig", "PipelineCounters", "Episode", "Pipeline", "MotionDetector"]
 
 _rl = RateLimitedLog()
 # Episode starts and decisions: a line each at any sane rate (a 1 kHz replay of short
@@ -53,6 +56,33 @@ class Sink(Protocol):
 
     def belief(self, msg: dict[str, Any], packed: bytes) -> None: ...
     def decision(self, msg: dict[str, Any], packed: bytes) -> None: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class PipelineConfig:
+    """How one camera's pipeline serves it (the daemon makes it from the ServiceConfig,
+    ``for_camera``; the fields' meaning is the ServiceConfig's)."""
+
+    cam: str                         # the camera id its messages and log lines carry
+    stride: int                      # process every stride-th source frame of an episode
+    batch: int = 8                   # B: most frames per evidence call
+    seed: int = 0                    # every episode reader is seeded with it
+    episode_mode: str = "control"    # "control" | "source" | "motion"
+    motion_threshold: float = 6.0    # motion mode, as in ServiceConfig
+    still_threshold: float = 1.5
+    still_frames: int = 20
+    max_episode_frames: int = 0      # 0 = off
+    # Control mode: a frame with no episode open waits this long for a start still on its
+    # way, and an event with no frame waiting applies this long after it arrived.
+    control_grace_s: float = 0.05
+
+    @classmethod
+    def for_camera(cls, cfg: ServiceConfig, cam: str, *, stride: int, seed: int) -> PipelineConfig:
+        """``cam``'s pipeline as ``cfg`` says, with the stride and seed resolved (the model's
+        unless the config sets them)."""
+        return cls(cam=cam, stride=stride, batch=cfg.batch, seed=seed, episode_mode=cfg.episode_mode,
+                   motion_threshold=cfg.motion_threshold, still_threshold=cfg.still_threshold,
+                   still_frames=cfg.still_frames, max_episode_frames=cfg.max_episode_frames)
 
 
 @dataclass
@@ -117,47 +147,41 @@ class MotionDetector:
 class Pipeline:
     """Parameters
     ----------
-    model : the served Method; ring : FrameRing; inbox : ControlInbox; ingest_counters : the
-    producer's counts (for status); sink : Sink.
-    stride : process every stride-th source frame of an episode; batch : B.
-    episode_mode : "control" | "source" | "motion"; motion thresholds as in ServiceConfig.
+    model : the served Method; ring : FrameRing; inbox : the ControlInbox of the Ingest that
+    fills ``ring`` (its counters are the producer's, for status); sink : Sink;
+    config : PipelineConfig; learner : the Learner with on-line learning, else None;
+    clock : the wall clock of the messages' times; monotonic : the clock of the arrival stamps.
     """
 
-    def __init__(self, model: Method, ring: FrameRing, inbox: ControlInbox, ingest_counters: IngestCounters,
-                 sink: Sink, *, cam: str, stride: int, batch: int = 8, seed: int = 0,
-                 episode_mode: str = "control", motion_threshold: float = 6.0, still_threshold: float = 1.5,
-                 still_frames: int = 20, max_episode_frames: int = 0, control_grace_s: float = 0.05,
-                 control_max_wait_s: float = 0.5, clock: Callable[[], int] = time.time_ns,
-                 monotonic: Callable[[], int] = time.monotonic_ns, learner: Any = None) -> None:
+    def __init__(self, model: Method, ring: FrameRing, inbox: ControlInbox, sink: Sink, config: PipelineConfig,
+                 *, learner: Any = None, clock: Callable[[], int] = time.time_ns,
+                 monotonic: Callable[[], int] = time.monotonic_ns) -> None:
+        if inbox.ring is not ring:
+            raise ValueError("the inbox must be the ControlInbox of the ring's Ingest")
         self.model = model
         self.learner = learner
         self.swaps = 0              # models taken from the learner
         self.ring = ring
         self.inbox = inbox
-        self.ingest_counters = ingest_counters
+        self.ingest_counters = inbox.counters
         self.sink = sink
-        self.cam = cam
-        self.stride = int(stride)
-        self.batch_size = int(batch)
-        self.seed = seed
-        self.episode_mode = episode_mode
-        self.motion_threshold = motion_threshold
-        self.still_threshold = still_threshold
-        self.still_frames = still_frames
-        self.max_episode_frames = max_episode_frames
-        self.control_grace_s = control_grace_s
-        self.control_max_wait_s = control_max_wait_s
-        self._hold_ns = int(control_grace_s * 1e9) if episode_mode == "control" else 0
-        self._max_wait_ns = int(control_max_wait_s * 1e9)
+        self.config = config
+        self.cam = config.cam
+        self.stride = int(config.stride)
+        self.batch_size = int(config.batch)
+        self.seed = config.seed
+        self.episode_mode = config.episode_mode
+        self.max_episode_frames = config.max_episode_frames
+        self._hold_ns = int(config.control_grace_s * 1e9) if config.episode_mode == "control" else 0
         self.clock = clock          # wall clock: the messages' t_publish_ns
         self.monotonic = monotonic  # every wait and grace window (the frames' arrival stamps)
-        self._grace_ns = int(control_grace_s * 1e9)
+        self._grace_ns = int(config.control_grace_s * 1e9)
         self.actions = list(model.actions)
         self.model_id = model.model_id
         self.counters = PipelineCounters()
         self.episode: Episode | None = None
         self.last_seq: int | None = None      # across the stream; reset by a start
-        self.motion = MotionDetector() if episode_mode == "motion" else None
+        self.motion = MotionDetector() if config.episode_mode == "motion" else None
         self._auto_n = 0
         H, W = ring.shape
         self._batch_frames = np.empty((self.batch_size, H, W), dtype=np.uint8)
@@ -230,11 +254,9 @@ class Pipeline:
         """Does ``ev`` apply before the frame at ring index ``idx``?"""
         if ev.t_ns is None:
             return ev.position <= idx
-        # A frame captured at/after the event's time comes after it (the sender's stamps, one
-        # clock). A frame that reached us long after the event did (clocks that disagree or
-        # stepped) comes after it too, by our monotonic clock. Frames that wait in a backlog
-        # are judged by their capture time alone, however late we are.
-        return t_capture_ns >= ev.t_ns or t_arrival_ns - ev.arrival_ns >= self._max_wait_ns
+        # The sender's clock, bounded by arrival (wire.applies_before). Frames that wait in a
+        # backlog are judged by their stamps and arrivals alone, however late we are.
+        return wire.applies_before(ev.t_ns, ev.arrival_ns, t_capture_ns, t_arrival_ns, CLOCK_BOUND_NS)
 
     def _take(self, frame: np.ndarray, seq: int, t_capture_ns: int, t_arrival_ns: int) -> None:
         c = self.counters
@@ -387,17 +409,17 @@ class Pipeline:
     def _motion_change(self, frame: np.ndarray) -> Callable[[], None] | None:
         """In motion mode: the episode change this frame causes, if any (applied by the caller)."""
         activity = self.motion.activity(frame)  # type: ignore[union-attr]
-        ep = self.episode
+        ep, cfg = self.episode, self.config
         if ep is None:
-            if activity >= self.motion_threshold:
+            if activity >= cfg.motion_threshold:
                 self._auto_n += 1
                 name = f"motion-{self._auto_n}"
                 return lambda: self._open(name, None, "motion")
             return None
         if ep.origin != "motion":
             return None
-        ep.still_run = ep.still_run + 1 if activity < self.still_threshold else 0
-        if ep.still_run >= self.still_frames:
+        ep.still_run = ep.still_run + 1 if activity < cfg.still_threshold else 0
+        if ep.still_run >= cfg.still_frames:
             return lambda: self._close("stillness")
         return None
 

@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--busy-poll", action="store_const", const=True, default=None,
       help="wait for the next frame by polling without sleeping: keeps a core busy (and its "
            "caches warm) for a shorter capture->belief time; for a core of its own")
+    a("--thread-per-camera", action="store_const", const=True, default=None,
+      help="several cameras: a pipeline thread each instead of one thread serving them all (slower: "
+           "kept to measure against, docs/multicam.md)")
     a("--frame-shape", default=None, metavar="HxW",
       help="frame size the daemon accepts (default: the model's training frames, else 256x256)")
     a("--pace", default=None, help="file source: native (default), max, or a multiple such as 2")

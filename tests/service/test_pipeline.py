@@ -11,8 +11,8 @@ import pytest
 from synthetic import SHAPE, train_tiny_flex_model, train_tiny_model
 
 from flexstate_clients import wire
-from flexstate_service.ingest import ControlInbox, IngestCounters
-from flexstate_service.pipeline import Pipeline
+from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
+from flexstate_service.pipeline import Pipeline, PipelineConfig
 from flexstate_service.ring import FrameRing
 from synth import ellipse_sequence
 
@@ -43,10 +43,11 @@ class Rig:
     def __init__(self, model, **kw: Any) -> None:
         self.ring = FrameRing(kw.pop("capacity", 256), SHAPE)
         self.counters = IngestCounters()
-        self.inbox = ControlInbox(self.ring, self.counters)
+        self.inbox = ControlInbox(Ingest(self.ring, self.counters))
         self.sink = ListSink()
-        self.pipe = Pipeline(model, self.ring, self.inbox, self.counters, self.sink, cam="c",
-                             stride=kw.pop("stride", model.config.stride), seed=model.config.seed, **kw)
+        config = PipelineConfig(cam="c", stride=kw.pop("stride", model.config.stride), seed=model.config.seed,
+                                **kw)
+        self.pipe = Pipeline(model, self.ring, self.inbox, self.sink, config)
 
     def push(self, frames: np.ndarray, seq0: int = 0, t0: int = 1000) -> None:
         for i, f in enumerate(frames):
@@ -351,7 +352,7 @@ def advance(ms):
     wall[0] += int(ms * 1e6)
     mono[0] += int(ms * 1e6)
 
-from flexstate_service.pipeline import Pipeline
+from flexstate_service.pipeline import Pipeline, PipelineConfig
 from flexstate_service.ring import FrameRing
 from flexstate_service.ingest import ControlInbox, Ingest, IngestCounters
 
@@ -362,8 +363,9 @@ class Sink:
 
 ring = FrameRing(32, SHAPE)
 counters = IngestCounters()
-ingest, inbox, sink = Ingest(ring, counters), ControlInbox(ring, counters), Sink()
-pipe = Pipeline(model, ring, inbox, counters, sink, cam="c", stride=1, seed=0)
+ingest = Ingest(ring, counters)
+inbox, sink = ControlInbox(ingest), Sink()
+pipe = Pipeline(model, ring, inbox, sink, PipelineConfig(cam="c", stride=1, seed=0))
 
 def run():
     while pipe.run_once():

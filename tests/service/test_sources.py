@@ -23,7 +23,8 @@ from synth import ellipse_sequence, write_video
 def make(capacity: int = 256, shape: tuple[int, int] = SHAPE):
     ring = FrameRing(capacity, shape)
     counters = IngestCounters()
-    return ring, counters, Ingest(ring, counters), ControlInbox(ring, counters)
+    ingest = Ingest(ring, counters)
+    return ring, counters, ingest, ControlInbox(ingest)
 
 
 def drain(ring: FrameRing) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +242,8 @@ def test_ingest_counts_seq_gaps_per_episode_never_from_a_rejected_frame() -> Non
     clock = _Clock()
     ring = FrameRing(256, SHAPE)
     counters = IngestCounters()
-    ingest, inbox = Ingest(ring, counters, clock=clock), ControlInbox(ring, counters, clock=clock)
+    ingest = Ingest(ring, counters, clock=clock)
+    inbox = ControlInbox(ingest)
     img = ellipse_sequence("widen", 1)[0].tobytes()
 
     def frame(seq: int, t: int, shape: tuple[int, int] = (H, W)) -> bool:
@@ -285,7 +287,8 @@ def test_ingest_seq_runs_follow_the_senders_clock_and_the_pipelines_start_rules(
     clock = _Clock()
     ring = FrameRing(256, SHAPE)
     counters = IngestCounters()
-    ingest, inbox = Ingest(ring, counters, clock=clock), ControlInbox(ring, counters, clock=clock)
+    ingest = Ingest(ring, counters, clock=clock)
+    inbox = ControlInbox(ingest)
     img = ellipse_sequence("widen", 1)[0].tobytes()
 
     def frame(seq: int, t: int) -> None:

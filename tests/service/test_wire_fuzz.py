@@ -54,7 +54,8 @@ def _pack(obj) -> bytes:
 def test_the_daemons_doors_take_anything(metas, controls) -> None:
     ring = FrameRing(16, SHAPE)
     counters = IngestCounters()
-    ingest, inbox = Ingest(ring, counters), ControlInbox(ring, counters)
+    ingest = Ingest(ring, counters)
+    inbox = ControlInbox(ingest)
     for msg in controls:
         assert inbox.offer_wire(_pack(msg)) in (True, False)
     accepted = sum(ingest.offer_wire(b"\x01" * n, _pack(meta)) for meta, n in metas)
