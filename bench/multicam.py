@@ -23,7 +23,7 @@ waits) and writes one JSON per run there.
 
 By default the daemon's one pipeline thread serves every camera (arrival order, a share
 each); ``--threads on|both`` runs the old way, a pipeline thread per camera
-(``Daemon.thread_per_camera``), instead or beside it, to measure one against the other. ``--idle-rss 1,2,4,8`` (default) measures the resident
+(``serve --thread-per-camera``), instead or beside it, to measure one against the other. ``--idle-rss 1,2,4,8`` (default) measures the resident
 set of an idle daemon with that many cameras, and with every camera's ring written once
 (what a camera costs once it has run: its ring is preallocated but its pages are only
 touched by frames).
@@ -43,12 +43,16 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from procstat import cpu_s, rss_mb
 
-REPO = Path(__file__).resolve().parent.parent
+from flexstate_clients._daemon_proc import DaemonProcess, stop_process
+
+BENCH = Path(__file__).resolve().parent
+REPO = BENCH.parent
 SEQ_FRAMES = 384        # one simulated dynamic sequence at 1000 fps
 
 
@@ -56,22 +60,29 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def _daemon_cmd(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
-                thread_per_camera: bool | None, extra: list[str] = (), profile: Path | None = None) -> list[str]:
-    flags = ["serve", "--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams),
-             "--stride", str(stride), "--log-level", "warning", *(["--busy-poll"] if busy_poll else []), *extra]
-    # The class attribute is the measurement's switch, not a user setting.
-    code = ("import sys\nfrom flexstate_service.daemon import Daemon\n"
-            f"Daemon.thread_per_camera = {thread_per_camera!r}\n")
-    if profile is not None:
-        code += (f"sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})\n"
-                 f"import multicam_profile\nmulticam_profile.install({str(profile)!r})\n")
-    code += ("from flexstate_service.cli import main\n"
-             f"sys.exit(main({flags!r}))\n")
-    return [sys.executable, "-c", code]
+def _start_daemon(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
+                  thread_per_camera: bool | None, log: Path, extra: Sequence[str] = (),
+                  profile: Path | None = None, nice: int = 0) -> DaemonProcess:
+    """``flexstate serve`` as the product starts it (``_daemon_proc.DaemonProcess``). With
+    ``profile``, the same command through bench/multicam_profile.py (its stamps installed
+    before ``serve`` runs, written to ``profile`` at exit). ``nice``: an increment, set on
+    the child as soon as it exists (before it starts any thread, which inherit it)."""
+    args = ["--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams), "--stride", str(stride),
+            "--log-level", "warning", *(["--busy-poll"] if busy_poll else []),
+            *(["--thread-per-camera"] if thread_per_camera else []), *extra]
+    if profile is None:
+        d = DaemonProcess(args, log)
+    else:
+        path = os.pathsep.join(x for x in (str(BENCH), os.environ.get("PYTHONPATH")) if x)
+        d = DaemonProcess(args, log, env=dict(os.environ, PYTHONPATH=path, FLEXSTATE_PROFILE_OUT=str(profile)),
+                          module="multicam_profile")
+    if nice:
+        os.setpriority(os.PRIO_PROCESS, d.pid, os.getpriority(os.PRIO_PROCESS, 0) + nice)
+    return d
 
 
-def _wait_serving(endpoint: str, prefix: str, cams: list[str], proc: subprocess.Popen, timeout: float = 60) -> None:
+def _wait_serving(endpoint: str, prefix: str, cams: list[str], d: DaemonProcess, timeout: float = 60) -> None:
+    """Until every camera's status answers (DaemonStartError, the daemon stopped, if not)."""
     import zenoh
 
     from flexstate_clients.wire import Keys
@@ -79,16 +90,8 @@ def _wait_serving(endpoint: str, prefix: str, cams: list[str], proc: subprocess.
 
     t_end = time.monotonic() + timeout
     with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
-        left = set(cams)
-        while left and time.monotonic() < t_end:
-            if proc.poll() is not None:
-                raise RuntimeError(f"daemon exited with {proc.returncode}")
-            for cam in sorted(left):
-                if any(r.ok is not None for r in s.get(Keys(prefix, cam).status, timeout=0.5)):
-                    left.discard(cam)
-            time.sleep(0.1)
-        if left:
-            raise RuntimeError(f"cameras {sorted(left)} did not answer status")
+        for cam in cams:
+            d.wait_ready(s, Keys(prefix, cam), max(1.0, t_end - time.monotonic()))
 
 
 def _threads_cpu(pids: list[int]) -> dict[str, float]:
@@ -109,14 +112,8 @@ def _threads_cpu(pids: list[int]) -> dict[str, float]:
     return out
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+def _stop(proc: subprocess.Popen | DaemonProcess) -> None:
+    stop_process(proc.proc if isinstance(proc, DaemonProcess) else proc, timeout=20)
 
 
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
@@ -142,11 +139,8 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     daemons = []
     for k, (ep, group) in enumerate(zip(endpoints, groups, strict=True)):
         prof = None if profile_dir is None else profile_dir / f"profile-{tag}{f'-d{k}' if processes else ''}.json"
-        with open(tmp / f"daemon-{tag}-{k}.log", "wb") as log:
-            daemons.append(subprocess.Popen(_daemon_cmd(ep, prefix, group, stride, busy_poll, thread_per_camera,
-                                                        list(daemon_args), prof),
-                                            stdout=log, stderr=subprocess.STDOUT,
-                                            preexec_fn=(lambda: os.nice(nice)) if nice else None))
+        daemons.append(_start_daemon(ep, prefix, group, stride, busy_poll, thread_per_camera,
+                                     tmp / f"daemon-{tag}-{k}.log", daemon_args, prof, nice))
     replays: list[subprocess.Popen] = []
 
     def cpu_all() -> float:
@@ -311,9 +305,7 @@ def idle_rss(tmp: Path, counts: list[int]) -> list[dict[str, Any]]:
     for n in counts:
         cams = [f"cam{k}" for k in range(n)]
         endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", f"rss{uuid.uuid4().hex[:6]}"
-        with open(tmp / f"daemon-rss-{n}.log", "wb") as log:
-            d = subprocess.Popen(_daemon_cmd(endpoint, prefix, cams, 3, False, False, ["--preview-hz", "0"]),
-                                 stdout=log, stderr=subprocess.STDOUT)
+        d = _start_daemon(endpoint, prefix, cams, 3, False, False, tmp / f"daemon-rss-{n}.log", ["--preview-hz", "0"])
         try:
             _wait_serving(endpoint, prefix, cams, d)
             time.sleep(1.0)

@@ -1,9 +1,11 @@
 """Where a frame waits in the daemon: perf_counter_ns-style stamps around the hot path.
 
-Installed into a daemon process by ``bench/multicam.py --profile`` (before ``serve`` runs):
+Installed into a daemon process by ``bench/multicam.py --profile``, which starts the daemon
+as ``python -P -m multicam_profile SERVE-ARGS`` (this file's ``__main__``: ``install``, then
+``flexstate serve``; ``FLEXSTATE_PROFILE_OUT`` names the JSON):
 it wraps, without changing them, ``Ingest.offer_wire`` (a frame pulled from Zenoh's channel),
 ``Pipeline._flush`` (a batch scored), the sink's ``belief`` put, ``ControlInbox.offer_wire``
-(the episode callback, on Zenoh's thread), ``Daemon._pull_frames`` and the loop's
+(an episode message into the inbox), ``ServedCamera.pull_frames`` and the loop's
 ``time.sleep``. At exit it writes one JSON of per-camera percentiles:
 
 - ``zenoh_ms``: the sender's capture stamp -> the frame taken out of Zenoh's channel (the
@@ -15,7 +17,7 @@ it wraps, without changing them, ``Ingest.offer_wire`` (a frame pulled from Zeno
 - ``episode_cb_ms``: an episode message's send stamp -> its callback running (Python on
   Zenoh's thread: it waits for the GIL, and so does everything behind it on that thread);
 - ``sleep_over_us``: how much longer the loop's sleeps took than asked (scheduler + GIL);
-- ``pull_ms``: one ``_pull_frames`` call, and the frames it moved.
+- ``pull_ms``: one ``pull_frames`` call, and the frames it moved.
 
 Costs ~2 us a frame; its numbers are for where the time goes, not for the record.
 """
@@ -177,14 +179,14 @@ def install(out: str) -> None:
 
     dmod.ZenohSink.belief = belief   # type: ignore[method-assign]
 
-    orig_pull = dmod.Daemon._pull_frames
+    orig_pull = dmod.ServedCamera.pull_frames
 
-    def pull(self: Any, cam: Any, *a: Any, **k: Any) -> None:
+    def pull(cam: Any, *a: Any, **k: Any) -> None:
         w0 = cam.ingest_counters.received
         t0 = time.perf_counter_ns()
         c0 = time.thread_time_ns()
         r0 = resource.getrusage(resource.RUSAGE_THREAD)
-        orig_pull(self, cam, *a, **k)
+        orig_pull(cam, *a, **k)
         n = cam.ingest_counters.received - w0
         r1 = resource.getrusage(resource.RUSAGE_THREAD)
         _timeline.append((t0, time.perf_counter_ns(),
@@ -195,8 +197,7 @@ def install(out: str) -> None:
             _add(cam.cam, "pull_ms", (time.perf_counter_ns() - t0) / 1e6)
             _add(cam.cam, "pull_n", n)
 
-    if hasattr(dmod.Daemon, "_pull_frames"):
-        dmod.Daemon._pull_frames = pull   # type: ignore[method-assign]
+    dmod.ServedCamera.pull_frames = pull   # type: ignore[method-assign]
 
     # The loop's sleeps: daemon.py calls time.sleep through its module global ``time``.
     real_time = dmod.time
@@ -221,3 +222,13 @@ def install(out: str) -> None:
         Path(out).write_text(json.dumps(res, indent=1) + "\n")
 
     atexit.register(dump)
+
+
+if __name__ == "__main__":   # python -P -m multicam_profile SERVE-ARGS (bench/multicam.py --profile)
+    import os
+    import sys
+
+    install(os.environ["FLEXSTATE_PROFILE_OUT"])
+    from flexstate_service.serve import main
+
+    sys.exit(main())

@@ -31,10 +31,12 @@ def two_cam_daemon(daemon_factory):
     return daemon_factory("--cam", ",".join(CAMS))
 
 
-@pytest.fixture(params=[(), ("--busy-poll",)], ids=["sleeping", "busy-poll"])
+@pytest.fixture(params=[(), ("--busy-poll",), ("--thread-per-camera",)],
+                ids=["sleeping", "busy-poll", "thread-per-camera"])
 def either_daemon(request, daemon_factory):
     """The one pipeline thread serving both cameras, waiting for frames in short sleeps (the
-    default) or spinning (--busy-poll)."""
+    default) or spinning (--busy-poll); or the old way kept to measure against, a pipeline
+    thread per camera (--thread-per-camera)."""
     return daemon_factory("--cam", ",".join(CAMS), *request.param)
 
 
