@@ -2,7 +2,7 @@
 
     python bench/multicam.py [--cams 1,2,4] [--strides 3,1] [--seconds 20] [--repeat 3]
                              [--threads auto|on|both] [--busy-poll off|on|both] [--flood HZ]
-                             [--profile DIR] [--out FILE]
+                             [--profile DIR] [--baseline CHECKOUT] [--out FILE]
 
 Each run starts one daemon serving N cameras (the shipped ``dynamic`` model, 256x256) and N
 ``flexstate replay`` processes, one per camera (``--cam camK``), each sending the same two
@@ -62,20 +62,25 @@ def _load() -> list[float]:
 
 def _start_daemon(endpoint: str, prefix: str, cams: list[str], stride: int, busy_poll: bool,
                   thread_per_camera: bool | None, log: Path, extra: Sequence[str] = (),
-                  profile: Path | None = None, nice: int = 0) -> DaemonProcess:
+                  profile: Path | None = None, nice: int = 0, code: Path | None = None) -> DaemonProcess:
     """``flexstate serve`` as the product starts it (``_daemon_proc.DaemonProcess``). With
     ``profile``, the same command through bench/multicam_profile.py (its stamps installed
     before ``serve`` runs, written to ``profile`` at exit). ``nice``: an increment, set on
-    the child as soon as it exists (before it starts any thread, which inherit it)."""
+    the child as soon as it exists (before it starts any thread, which inherit it). ``code``:
+    another checkout of this repository whose daemon runs instead (its packages first on
+    the path, ahead of the editable install: ``--baseline``)."""
     args = ["--listen", endpoint, "--prefix", prefix, "--cam", ",".join(cams), "--stride", str(stride),
             "--log-level", "warning", *(["--busy-poll"] if busy_poll else []),
             *(["--thread-per-camera"] if thread_per_camera else []), *extra]
-    if profile is None:
-        d = DaemonProcess(args, log)
-    else:
-        path = os.pathsep.join(x for x in (str(BENCH), os.environ.get("PYTHONPATH")) if x)
-        d = DaemonProcess(args, log, env=dict(os.environ, PYTHONPATH=path, FLEXSTATE_PROFILE_OUT=str(profile)),
-                          module="multicam_profile")
+    path = [str(code / d) for d in ("models", "clients", "service")] if code is not None else []
+    env: dict[str, str] = {}
+    if profile is not None:
+        path.append(str(BENCH))
+        env["FLEXSTATE_PROFILE_OUT"] = str(profile)
+    if path:
+        env["PYTHONPATH"] = os.pathsep.join([*path, *filter(None, [os.environ.get("PYTHONPATH")])])
+    d = DaemonProcess(args, log, env=dict(os.environ, **env) if env else None,
+                      module="flexstate_service.serve" if profile is None else "multicam_profile")
     if nice:
         os.setpriority(os.PRIO_PROCESS, d.pid, os.getpriority(os.PRIO_PROCESS, 0) + nice)
     return d
@@ -92,6 +97,16 @@ def _wait_serving(endpoint: str, prefix: str, cams: list[str], d: DaemonProcess,
     with zenoh.open(zenoh_config(None, role="client", connect=endpoint.split(","))) as s:
         for cam in cams:
             d.wait_ready(s, Keys(prefix, cam), max(1.0, t_end - time.monotonic()))
+
+
+def _describe(code: Path) -> str:
+    """A checkout as ``<path> @ <commit>``."""
+    try:
+        commit = subprocess.run(["git", "-C", str(code), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "?"
+    return f"{code} @ {commit}"
 
 
 def _threads_cpu(pids: list[int]) -> dict[str, float]:
@@ -119,10 +134,12 @@ def _stop(proc: subprocess.Popen | DaemonProcess) -> None:
 def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, busy_poll: bool,
             thread_per_camera: bool | None, sender: str = "one", daemon_args: tuple[str, ...] = (),
             nice: int = 0, profile_dir: Path | None = None, flood: float | None = None,
-            label: str = "", processes: bool = False, links: str = "one") -> dict[str, Any]:
+            label: str = "", processes: bool = False, links: str = "one",
+            code: Path | None = None) -> dict[str, Any]:
     """One run. ``processes``: a daemon process per camera (what a worker process per camera
     costs and gives, without the shared memory: each its own GIL, model and libraries),
-    the sender and the subscriber connected to all of them."""
+    the sender and the subscriber connected to all of them. ``code``: the daemon of another
+    checkout (``--baseline``)."""
     from flexstate_clients.zenoh_args import free_port
 
     cams = [f"cam{k}" for k in range(n_cams)]
@@ -133,14 +150,14 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
     tag = (f"{n_cams}cams-s{stride}{f'-nice{nice}' if nice else ''}{'-busy' if busy_poll else ''}{'-threads' if threads else ''}"
            f"{'-processes' if processes else ''}{'-replays' if sender != 'one' else ''}"
            f"{'-links' if links == 'cam' and sender == 'one' else ''}"
-           f"{'-flood' if flood is not None else ''}{label}")
+           f"{'-flood' if flood is not None else ''}{'-baseline' if code is not None else ''}{label}")
     loops = max(1, math.ceil(seconds * 1000 / (2 * SEQ_FRAMES)))
     load0 = _load()
     daemons = []
     for k, (ep, group) in enumerate(zip(endpoints, groups, strict=True)):
         prof = None if profile_dir is None else profile_dir / f"profile-{tag}{f'-d{k}' if processes else ''}.json"
         daemons.append(_start_daemon(ep, prefix, group, stride, busy_poll, thread_per_camera,
-                                     tmp / f"daemon-{tag}-{k}.log", daemon_args, prof, nice))
+                                     tmp / f"daemon-{tag}-{k}.log", daemon_args, prof, nice, code))
     replays: list[subprocess.Popen] = []
 
     def cpu_all() -> float:
@@ -265,6 +282,7 @@ def run_one(tmp: Path, data: Path, n_cams: int, stride: int, seconds: float, bus
         "pipeline": ("a daemon process per camera" if processes else "thread per camera" if threads
                      else "one thread, arrival order"),
         "pipeline_chosen_by": "daemon" if thread_per_camera is None else "bench",
+        "daemon_code": "this tree" if code is None else _describe(code),
         "sender": {"one": "one process for every camera (bench)", "replay-cams": "flexstate replay --cams",
                    "replay": "flexstate replay per camera"}[sender],
         "sender_links": links if sender == "one" else "one",
@@ -546,6 +564,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flood", type=float, default=None, metavar="HZ",
                    help="also flood the last camera's key with 1x1 frames (0 = as fast as one sender goes)")
     p.add_argument("--repeat", type=int, default=1, help="runs of each setting, interleaved (default 1)")
+    p.add_argument("--baseline", type=Path, default=None, metavar="CHECKOUT",
+                   help="also run every setting with the daemon of another checkout of this repository "
+                        "(e.g. a `git worktree` of the commit before a change), just before this tree's: "
+                        "the two side by side in one run")
     p.add_argument("--links", choices=["one", "cam", "both"], default="one",
                    help="the bench's sender: every camera on one Zenoh session (one link into the daemon), "
                         "a session per camera (a link each, as separate cameras), or both")
@@ -587,11 +609,13 @@ def main(argv: list[str] | None = None) -> int:
                                                                    "both": ["one", "cam"]}[args.links]):
                             if threads and n == 1:
                                 continue   # one camera: one pipeline thread either way
-                            row = run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
-                                          tuple(args.daemon_args.split()), args.daemon_nice, args.profile,
-                                          args.flood, f"-r{rep}" if args.repeat > 1 else "", procs, links)
-                            row["repeat"] = rep
-                            runs.append(row)
+                            for code in ([args.baseline, None] if args.baseline is not None else [None]):
+                                row = run_one(tmp, data, n, stride, args.seconds, busy, threads, args.sender,
+                                              tuple(args.daemon_args.split()), args.daemon_nice, args.profile,
+                                              args.flood, f"-r{rep}" if args.repeat > 1 else "", procs, links,
+                                              code)
+                                row["repeat"] = rep
+                                runs.append(row)
         memory = idle_rss(tmp, [int(x) for x in args.idle_rss.split(",")]) if args.idle_rss else []
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "processor": platform.processor()},
