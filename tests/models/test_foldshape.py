@@ -188,7 +188,7 @@ def test_each_stage_is_read_on_the_frames_so_far_as_the_end_is_on_all():
         cut = FoldWatch()
         for f in small[:t + 1]:
             cut.add(f)
-        np.testing.assert_array_equal(watch.stages[k - 1], np.r_[1.0, cut.numbers()])
+        np.testing.assert_array_equal(watch.stages[k - 1], np.r_[t + 1.0, cut.numbers()])
         assert watch.stages[k - 1, 1 + NAMES.index("folds")] == k
     np.testing.assert_array_equal(shape_features(small), np.r_[watch.numbers(), watch.stages.ravel()])
 
@@ -247,6 +247,9 @@ def test_the_daemon_and_classify_make_the_same_early_decision_and_old_files_stil
                 fired.append(step.fired)
                 assert step.posterior[step.fired.action_index] == pytest.approx(step.fired.probability)
     assert len(fired) == 1 and fired[0] == whole.decision and fired[0].frame < len(frames) - 1
+    # ... and the same as the stage blocks of the whole episode's numbers say at once (evaluate's way)
+    frame, c, p = model.readout.stages_.first(shape_features(small_frames(frames))[N_SHAPE:])
+    assert (frame, c, p) == (fired[0].frame, fired[0].action_index, fired[0].probability)
     # A folded-shape file written before the stages: the final numbers only, no early decision.
     old = EventMethodModel.fit_from_features(np.stack([shape_features(small_frames(s))[:N_SHAPE] for s in seqs]),
                                              np.array([SHIRT_ACTIONS.index(a) for a in labels]),

@@ -38,6 +38,7 @@ from flexstate.config import FlexConfig, ModelConfig
 from flexstate.evaluation.evaluate import random_splits
 from flexstate.methods.events.eventmethod import best_reader
 from flexstate.methods.events.events import CHOOSE_AT
+from flexstate.methods.events.foldshape import N_SHAPE
 from flexstate.methods.flex.backoff import BACKOFF_REASON, final_only, served
 from flexstate.methods.flex.flexmethod import FlexMethodModel
 from flexstate.methods.flex.readout import (
@@ -47,6 +48,7 @@ from flexstate.methods.flex.readout import (
     velocity_features,
 )
 from flexstate.methods.flex.silhouette import POLARITIES, sequence_silhouettes
+from flexstate.methods.method import Decision
 from flexstate.methods.paper.classify import PaperModel, SequenceFeatures, fit_from_features
 
 __all__ = ["EpisodeRecord", "MethodSummary", "Comparison", "flex_numbers", "compare",
@@ -340,7 +342,18 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
                 x = still[kind][i]
                 final = -1 if reader.is_novel(x) else int(np.argmax(reader.predict_proba(x)))
                 trace = np.full((len(fn), len(actions)), 1.0 / len(actions))
-                records["flex"].append(_record(rep, i, y[i], final, None, trace, np.zeros(len(fn), bool), fn))
+                # The folded shape's early decision at a stage of the folds: its numbers were
+                # read at every source frame, the trace is at the flex stride's frames.
+                dec, early_t = None, None
+                said = reader.stages_.first(x[N_SHAPE:]) if getattr(reader, "stages_", None) else None
+                if said is not None:
+                    frame, c, p = said
+                    dec = Decision(c, actions[c], p, int(frame), "early")
+                    early_t = min(int(np.searchsorted(fn, frame)), len(fn) - 1)
+                    trace[early_t:] = (1.0 - p) / max(len(actions) - 1, 1)
+                    trace[early_t:, c] = p
+                records["flex"].append(_record(rep, i, y[i], final, dec, trace, np.zeros(len(fn), bool), fn,
+                                               early_t))
         elif backed_off:      # what `flexstate train` serves then (flexstate.methods.flex.backoff)
             records["flex"] += _paper_records(final_only(paper, BACKOFF_REASON), rep, test, y, features, actions)
         else:

@@ -51,7 +51,8 @@ def add_model_flags(p: argparse.ArgumentParser, *, method: bool = True) -> None:
                         "may serve there reads every frame, stride 1) (default: dynamic)")
     p.add_argument("--target-precision", type=float,
                    help="flex: early decisions must be right this often, estimated by cross-validation "
-                        "on the training data; it abstains (only the final decision) otherwise (default 0.9)")
+                        "on the training data; it abstains (only the final decision) otherwise (default 0.9; "
+                        "the folded shape's early decisions on still scenes: 0.8)")
     p.add_argument("--stride", type=int, help="use every N-th source frame")
     p.add_argument("--keypoints", "-M", type=int, help="key points per frame (M)")
     p.add_argument("--shapemes", "-K", type=int, help="k-means codebook size (K)")

@@ -194,7 +194,8 @@ def _events(args: argparse.Namespace, ds, meta: dict, cfg):
         numbers, lengths = still_features_of_videos([s.path for s in ds.sequences], progress=bar.update)
     y = np.array([ds.actions.index(lab) for lab in ds.labels()])
     events = EventMethodModel.fit_best(numbers, y, actions=ds.actions, config=cfg,
-                                       meta=dict(meta, n_frames=int(sum(lengths))))
+                                       meta=dict(meta, n_frames=int(sum(lengths))),
+                                       target=getattr(args, "target_precision", None))
     est = events.meta["estimates"]
     est["chosen"] = events.readout.wins
     prec = ", ".join(f"{a} {p:.2f}" for a, p in est["precision_per_action"].items())

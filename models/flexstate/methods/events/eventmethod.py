@@ -48,11 +48,13 @@ READERS: dict[str, tuple[Any, Any, int]] = {
 }
 
 
-def best_reader(numbers: dict[str, np.ndarray], y: np.ndarray, n_actions: int) -> tuple[str, Any, dict[str, float]]:
+def best_reader(numbers: dict[str, np.ndarray], y: np.ndarray, n_actions: int,
+                target: float | None = None) -> tuple[str, Any, dict[str, float]]:
     """The reader with the highest leave-one-out balanced accuracy on the training episodes
     (the first named on a tie: the fold events), its fitted read-out, and every candidate's
-    estimate. What ``train --preset static`` serves and ``evaluate`` reads a split with."""
-    fitted = {kind: READERS[kind][0]().fit(X, y, n_actions) for kind, X in numbers.items()}
+    estimate. What ``train --preset static`` serves and ``evaluate`` reads a split with.
+    ``target``: the early decisions' precision (None: the reader's own default)."""
+    fitted = {kind: READERS[kind][0]().fit(X, y, n_actions, target) for kind, X in numbers.items()}
     loo = {kind: float(r.loo_balanced_accuracy_) for kind, r in fitted.items()}
     kind = max(loo, key=lambda k: (loo[k], -list(loo).index(k)))
     return kind, fitted[kind], loo
@@ -190,6 +192,11 @@ class EventMethodModel(MethodBase):
         self.reader = reader        # which still-scene reader (READERS)
 
     @property
+    def stage_target(self) -> float | None:
+        """The precision the folded shape's stages were chosen at (kept through refits)."""
+        return (self.meta.get("estimates") or {}).get("target_precision")
+
+    @property
     def n_numbers(self) -> int:
         """An episode's numbers: the reader's, but only the final N_SHAPE for a folded-shape
         model written before the stages (its kept episodes have no more)."""
@@ -223,7 +230,8 @@ class EventMethodModel(MethodBase):
     def fit_from_features(cls, X: np.ndarray, y: np.ndarray, *, actions: Sequence[str],
                           meta: dict[str, Any] | None = None, online: Sequence[bool] | None = None,
                           config: FlexConfig | None = None, reader: str = "events",
-                          readout: EventReadout | ShapeReadout | None = None) -> EventMethodModel:
+                          readout: EventReadout | ShapeReadout | None = None,
+                          target: float | None = None) -> EventMethodModel:
         """Fit ``reader``'s read-out on its numbers ``X`` (N, n) (or take one already fitted on
         them, ``readout``: ``best_reader``'s)."""
         if reader not in READERS:
@@ -232,7 +240,7 @@ class EventMethodModel(MethodBase):
         widths = {READERS[reader][2], N_SHAPE} if reader == "shape" else {READERS[reader][2]}
         if X.shape[1] not in widths:       # the folded shape's numbers without stages: an older file's
             raise ValueError(f"{reader} numbers are {X.shape[1]} wide, expected {sorted(widths)}")
-        readout = readout if readout is not None else READERS[reader][0]().fit(X, y, len(actions))
+        readout = readout if readout is not None else READERS[reader][0]().fit(X, y, len(actions), target)
         meta = dict(meta or {})
         meta["estimates"] = {"reader": reader, "loo_balanced_accuracy": readout.loo_balanced_accuracy_,
                              "precision_per_action": dict(zip(actions, readout.precision_.round(4).tolist(),
@@ -243,7 +251,7 @@ class EventMethodModel(MethodBase):
         stages = getattr(readout, "stages_", None)
         if stages is not None:     # the folded shape's early decisions, stage by stage
             meta["estimates"]["early_by_stage"] = stages.summary(tuple(actions))
-            meta["estimates"]["target_precision"] = STAGE_TARGET
+            meta["estimates"]["target_precision"] = STAGE_TARGET if target is None else target
         meta["fitted_episodes"] = len(y)
         flags = list(online) if online is not None else [False] * len(y)
         training = TrainingSet([EpisodeData(actions[int(c)], {reader: X[i:i + 1]}, bool(o))
@@ -278,13 +286,14 @@ class EventMethodModel(MethodBase):
 
     @classmethod
     def fit_best(cls, numbers: dict[str, np.ndarray], y: np.ndarray, *, actions: Sequence[str],
-                 meta: dict[str, Any] | None = None, config: FlexConfig | None = None) -> EventMethodModel:
+                 meta: dict[str, Any] | None = None, config: FlexConfig | None = None,
+                 target: float | None = None) -> EventMethodModel:
         """The model of the reader that wins out of fold (``best_reader``) on every reader's
         numbers; its estimates name each candidate's leave-one-out balanced accuracy."""
         y = np.asarray(y)
-        kind, readout, loo = best_reader(numbers, y, len(actions))
+        kind, readout, loo = best_reader(numbers, y, len(actions), target)
         model = cls.fit_from_features(numbers[kind], y, actions=actions, meta=meta, config=config,
-                                      reader=kind, readout=readout)
+                                      reader=kind, readout=readout, target=target)
         model.meta["estimates"]["candidates"] = loo
         return model
 
@@ -311,7 +320,7 @@ class EventMethodModel(MethodBase):
         y = np.array([actions.index(e.label) for e in eps])
         model = EventMethodModel.fit_from_features(X, y, actions=actions, meta=self.meta,
                                                    online=[e.online for e in eps], config=self.config,
-                                                   reader=self.reader)
+                                                   reader=self.reader, target=self.stage_target)
         model.training = self.training.with_fitted([e.label in actions for e in self.training.episodes])
         model.meta = with_lineage(model.meta, self.model_id)
         model.meta["refits"] = int(self.meta.get("refits", 0)) + 1
@@ -334,7 +343,8 @@ class EventMethodModel(MethodBase):
         eps = [e for e in training.episodes if e.label in actions]
         X = np.concatenate([e.arrays[self.reader] for e in eps])
         y = np.array([actions.index(e.label) for e in eps])
-        return EventMethodModel.fit_from_features(X, y, actions=actions, config=self.config, reader=self.reader)
+        return EventMethodModel.fit_from_features(X, y, actions=actions, config=self.config, reader=self.reader,
+                                                  target=self.stage_target)
 
     # -- the model file ------------------------------------------------------------------
     def to_arrays(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

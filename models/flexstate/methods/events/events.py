@@ -184,7 +184,8 @@ class EventReadout:
     (0, 0.75, [0, 0, 0, 0, 1, 0, 0, 1])
     """
 
-    def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int) -> EventReadout:
+    def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int, target: float | None = None) -> EventReadout:
+        """``target``: the early decisions' precision, for readers that make them (not this one)."""
         X = np.asarray(X, dtype=np.float64)
         self.y_ = np.asarray(y, dtype=np.int64)
         self.n_actions = int(n_actions)

@@ -58,7 +58,7 @@ REF_FRAMES = 5              # frames that fix the threshold, the table and the f
 LAST_GREY = 10              # frames whose grey levels tell the result's shading
 STAGES = 3                  # the stages an early decision may come at: after 1, 2, 3 or more folds
 STAGE_STILL = 15            # frames a plateau must have lasted before its stage is read (0.5 s at 30/s)
-N_STAGE = 1 + N_SHAPE       # a stage's block: reached (1) or not (0), then its numbers
+N_STAGE = 1 + N_SHAPE       # a stage's block: the frame it was reached at + 1 (0: not reached), its numbers
 N_ALL = N_SHAPE + STAGES * N_STAGE     # an episode's numbers: the final ones, then every stage's
 
 
@@ -264,7 +264,7 @@ class FoldWatch:
         k = min(folds, STAGES)
         if self.stages[k - 1, 0]:
             return None
-        self.stages[k - 1] = np.r_[1.0, self.numbers(t + 1)]
+        self.stages[k - 1] = np.r_[float(t + 1), self.numbers(t + 1)]
         return k
 
     def _read(self, T: int) -> tuple[Any, list[tuple[float, float, float]]]:
@@ -323,7 +323,8 @@ class FoldWatch:
 
 def shape_features(small: np.ndarray) -> np.ndarray:
     """The N_ALL numbers of one episode's frames at 64 x 64 (uint8): the final N_SHAPE
-    (``NAMES``), then for each stage whether it was reached and its N_SHAPE numbers then."""
+    (``NAMES``), then for each stage the frame it was reached at + 1 (0: not reached) and its
+    N_SHAPE numbers then."""
     watch = FoldWatch()
     for f in np.asarray(small):
         watch.add(f)
@@ -362,10 +363,12 @@ class ShapeReadout(EventReadout):
     # N_SHAPE are classified, the stages give the early decisions (``StageRule``).
     stages_: StageRule | None = None
 
-    def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int) -> ShapeReadout:
+    def fit(self, X: np.ndarray, y: np.ndarray, n_actions: int, target: float | None = None) -> ShapeReadout:
+        """``target``: the precision a stage's record must show (None: STAGE_TARGET)."""
         X = np.asarray(X, dtype=np.float64)
         if X.shape[1] == N_ALL:
-            self.stages_ = StageRule().fit(X[:, N_SHAPE:], y, n_actions)
+            self.stages_ = StageRule().fit(X[:, N_SHAPE:], y, n_actions,
+                                           STAGE_TARGET if target is None else target)
         super().fit(X[:, :N_SHAPE], y, n_actions)
         return self
 
@@ -441,6 +444,17 @@ class StageRule:
                         self.tau_[k, c], self.stated_[k, c] = g, (right + 1) / (fired + 2)
                         break
         return self
+
+    def first(self, stages: np.ndarray) -> tuple[int, int, float] | None:
+        """The first early decision an episode's stage blocks (STAGES * N_STAGE: ``shape_features``
+        after the final N_SHAPE) give, in the order they were reached: (frame index, action,
+        stated probability), or None. What the episode decides frame by frame, at once."""
+        S = np.asarray(stages, dtype=np.float64).reshape(STAGES, N_STAGE)
+        for k in sorted((k for k in range(STAGES) if S[k, 0] > 0), key=lambda k: S[k, 0]):
+            said = self.decide(k + 1, S[k, 1:])
+            if said is not None:
+                return int(S[k, 0]) - 1, said[0], said[1]
+        return None
 
     def decide(self, stage: int, numbers: np.ndarray) -> tuple[int, float] | None:
         """(action, stated probability) for a stage's numbers, or None: not at this stage."""
