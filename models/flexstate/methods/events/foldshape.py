@@ -112,14 +112,14 @@ class MaskTrack:
     def _push(self, x: np.ndarray) -> None:
         assert self.ref is not None and self._table is not None
         # The lamp's flicker: a gain fitted on the table as it was at the start.
-        g = np.median(x[self._table] / self._table_ref)
+        g = _median(x[self._table] / self._table_ref)
         x = x / np.maximum(g, 1e-3)
         m = (x > self.thr) if self.bright else (x < self.thr)
         T = len(self.area)
         if T == len(self._masks):
             self._masks = np.concatenate([self._masks, np.zeros_like(self._masks)]) if T else np.zeros((64, N, N), np.uint8)
         self._masks[T] = m
-        self.area.append(float(m.mean()))
+        self.area.append(np.count_nonzero(m) / m.size)
         self._grey.append(x)
         if len(self._grey) > LAST_GREY:
             del self._grey[0]
@@ -136,6 +136,15 @@ class MaskTrack:
     def grey(self) -> np.ndarray:
         """The last LAST_GREY frames' gain-corrected grey levels (n, 64, 64)."""
         return np.stack(self._grey)
+
+
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of a 1-d array, by one partition (a third of its time)."""
+    n = len(v)
+    if n % 2:
+        return float(np.partition(v, n // 2)[n // 2])
+    p = np.partition(v, (n // 2 - 1, n // 2))
+    return float((p[n // 2 - 1] + p[n // 2]) / 2)
 
 
 def object_masks(small: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool]:
@@ -237,6 +246,7 @@ class FoldWatch:
         self._steady = False
         self._folds = 0
         self._seen = 0
+        self._flat: float | None = None
 
     def add(self, frame: np.ndarray) -> int | None:
         """One 64 x 64 uint8 frame; the stage (1..STAGES) reached at it, if one was."""
@@ -252,7 +262,9 @@ class FoldWatch:
             return None
         area = self.track.area
         seg = area[t - STAGE_STILL:t + 1]
-        flat = float(np.mean(area[:REF_FRAMES]))
+        if self._flat is None:
+            self._flat = float(np.mean(area[:REF_FRAMES]))
+        flat = self._flat
         steady = max(seg) - min(seg) < PLATEAU_TOL * flat
         onset, self._steady = steady and not self._steady, steady
         if not onset or t + 1 != len(area):     # a stage is read on the frames so far only
