@@ -1,7 +1,8 @@
 """A new scene through a real daemon: its episodes get no early decision (beliefs and the final
 decision say ``novel_scene``, the final answer still comes); eight honest outcomes told over
 ``flexstate replay --feedback`` pass the refit gate and make it a known scene, whose next
-episode decides early again."""
+episode decides early again; told the swapped outcomes, the gate refuses that refit and the
+scene stays novel."""
 
 from __future__ import annotations
 
@@ -23,6 +24,24 @@ def _setup(frames: np.ndarray) -> np.ndarray:
     return (frames.astype(np.float32) * 0.7 + 45).astype(np.uint8)
 
 
+def _replay_setup(d, tmp_path, swap: bool) -> None:
+    """Eight episodes of the new setup replayed to the daemon with their outcomes (swapped:
+    each told as the other action), all learnt."""
+    root = tmp_path / ("swapped" if swap else "setup")
+    for i in range(8):
+        action = ("widen", "heighten")[i % 2]
+        told = ("heighten", "widen")[i % 2] if swap else action
+        (root / told).mkdir(parents=True, exist_ok=True)
+        write_video(root / told / f"s{i}.avi", _setup(ellipse_sequence(action, N_FRAMES, seed=7000 + i)))
+    report = tmp_path / f"report-{swap}.json"
+    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
+                           "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
+                           "--connect-timeout", "20", "--settle", "10"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
+    assert json.loads(report.read_text())["learning"]["learnt"] == 8
+
+
 def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_factory, tmp_path) -> None:
     from synthetic import train_tiny_flex_model
 
@@ -30,21 +49,10 @@ def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_f
     model = train_tiny_flex_model(model_path)
     out = tmp_path / "learnt.flexmodel"
     d = daemon_factory("--learn-to", str(out), "--refit-every", "8", model_path=model_path)
-    root = tmp_path / "setup"
-    for i in range(8):
-        action = ("widen", "heighten")[i % 2]
-        (root / action).mkdir(parents=True, exist_ok=True)
-        write_video(root / action / f"s{i}.avi", _setup(ellipse_sequence(action, N_FRAMES, seed=7000 + i)))
     col = Collector()
     with d.session() as s:
         col.subscribe(s, d.keys)
-        report = tmp_path / "report.json"
-        proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
-                               "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
-                               "--connect-timeout", "20", "--settle", "10"],
-                              capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
-        assert json.loads(report.read_text())["learning"]["learnt"] == 8
+        _replay_setup(d, tmp_path, swap=False)
         # Before the refit: no early decision in the new setup, the reason on every belief.
         finals = [x for x in col.decisions if x["kind"] == "final"]
         assert len(finals) == 8 and all(x["unknown_reason"] == "novel_scene" for x in finals), finals
@@ -65,3 +73,28 @@ def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_f
     assert d.stop() == 0
     learnt = load_model(out)
     assert len(learnt.scene.X_) == len(model.scene.X_) + 8 and len(learnt.scene_pending) == 0
+
+
+def test_an_adaptation_taught_wrong_outcomes_is_refused_by_the_gate_and_the_scene_stays_novel(
+        daemon_factory, tmp_path) -> None:
+    """The same new setup told the swapped outcomes: the refit that would make it known is
+    worse on the trusted training episodes, the gate refuses it (not served, counted), and the
+    setup's next episode is still refused an early decision."""
+    from synthetic import train_tiny_flex_model
+
+    model_path = tmp_path / "tiny-flex.flexmodel"
+    train_tiny_flex_model(model_path)
+    d = daemon_factory("--learn-to", str(tmp_path / "learnt.flexmodel"), "--refit-every", "8",
+                       model_path=model_path)
+    col = Collector()
+    with d.session() as s:
+        col.subscribe(s, d.keys)
+        _replay_setup(d, tmp_path, swap=True)
+        st = d.wait_status(s, lambda st: st["learning"]["refits"] + st["learning"]["refits_refused"] >= 1,
+                           timeout=90)
+        assert st["learning"]["refits"] == 0 and st["learning"]["refits_refused"] == 1, st["learning"]
+        send_sequence(s, d.keys, _setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
+        final = col.wait_final("after", timeout=20)
+        assert final is not None and final.get("unknown_reason") == "novel_scene", final
+        assert not [x for x in col.decisions if x["kind"] == "early"]
+    assert d.stop() == 0
