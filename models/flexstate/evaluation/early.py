@@ -282,7 +282,8 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     events : the still-scene readers' numbers of every sequence at full rate, {reader: (N, n)}
         (``flexstate.methods.events.eventmethod.READERS``; an (N, 4) array: the fold events alone): the static
         preset. Where a split's better reader (``best_reader``) reaches CHOOSE_AT out of fold,
-        its test sequences are read by it, final decisions only, as ``flexstate train`` serves it
+        its test sequences are read by it as ``flexstate train`` serves it (the fold events at
+        the end only, the folded shape early at a stage of the folds, ``StageRule.first``)
     scenes : (N, N_SCENE) each sequence's scene features (``flexstate.methods.flex.scene``): the flex model
         of a split knows its training scenes and reads a test sequence in a novel one with no
         early decision, as the served model does (None: no scene check)
@@ -376,11 +377,12 @@ def compare(labels: Sequence[str], *, flex_config: FlexConfig, paper_config: Mod
     flex_rule = (f"calibrated belief >= a threshold chosen per split by cross-validation for precision "
                  f"{flex_config.target_precision:.2f} (chosen: "
                  f"{_describe_thresholds(thr)}), held {flex_config.k} frames")
-    names = {"events": "the fold-event reader", "shape": "the folded-shape reader"}
+    names = {"events": "the fold-event reader (final decisions only)",
+             "shape": "the folded-shape reader (early at a stage of the folds its record vouches for)"}
     for kind, name in names.items():
         n_kind = sum(e.get("still_reader") == kind for e in estimates)
         if n_kind:
-            flex_rule += (f"; {name} (final decisions only) on {n_kind} of {repeats} splits "
+            flex_rule += (f"; {name} on {n_kind} of {repeats} splits "
                           f"(its leave-one-out balanced accuracy >= {CHOOSE_AT}, the better of the two)")
     n_back = sum(bool(e.get("backoff")) for e in estimates)
     if n_back:
