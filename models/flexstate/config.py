@@ -167,22 +167,23 @@ def preset(name: str) -> ModelConfig:
 @dataclass(frozen=True, kw_only=True)
 class FlexConfig:
     """flexstate's own method (flexstate.methods.flex.flexmethod): object masks, silhouette numbers, the
-    calibrated read-out over time, the early-decision target, novelty. Defaults measured on
-    three data sets (docs/results.md, "flexstate's method")."""
+    calibrated read-out over time, the early-decision target, novelty. The defaults and what
+    they were chosen on: docs/results.md, *Reading*."""
 
     stride: int = 3                 # use every stride-th source frame
     polarity: str = "auto"          # object brighter ("bright") or darker ("dark") than its
                                     # background; "auto": chosen by cross-validation
     mask_threshold: float = 12.0    # grey levels an object pixel differs by
     lags: tuple[int, ...] = (4, 12)  # each frame's numbers also as their change over these
-                                    # many processed frames (velocities; (4,) before 2026-12-23)
+                                    # many processed frames (velocities; older model files: (4,);
+                                    # why two: docs/results.md, *Reading*)
     C: float = 1.0                  # inverse L2 penalty of the per-time logistic regressions
     half: int = 2                   # frames each side pooled into one time's regression
     fit_every: int = 4              # a regression every fit_every frames (the weights hold between)
     smooth: int = 5                 # moving average (frames) over the per-time parameters
     n_folds: int = 6                # cross-validation folds for weights, calibration, rule
-    cv_repeats: int = 5             # ... repeated over this many fold assignments (1 before
-                                    # 2026-12-23: one assignment's luck moved early precision 0.89-0.92)
+    cv_repeats: int = 5             # ... repeated over this many fold assignments (older model
+                                    # files: 1; one assignment's luck: docs/results.md, *Reading*)
     evidence_penalty: float = 6.0   # nats (x 0.5 log N) a time must gain to add evidence
     novelty_margin: float = 4.0     # novel: running feature deviation > margin x its training median
     target_precision: float = 0.9   # early decisions must be right this often (cross-validated)

@@ -292,7 +292,7 @@ class VideoWriter:
 
     Two ways OpenCV's writer loses frames without an error, guarded here: a frame of another
     size is dropped (so the shape is checked), and above 1000 fps the AVI muxer drops frames
-    (measured: 1000.01 fps keeps 30 of 50, 2000 fps 17, and the file says 600 fps). Faster
+    (docs/performance.md, *The recorder*). Faster
     sources are written declaring ``MAX_VIDEO_FPS``, slower than ``MIN_VIDEO_FPS`` (a
     time-lapse; OpenCV will not open a writer at 0.001 fps) declaring that; ``self.fps`` is
     what the file declares. And a full disk: every write fails and nothing says so (200
@@ -341,7 +341,7 @@ class VideoWriter:
 def check_video(path: str | Path, n_frames: int) -> None:
     """Raise DatasetError unless the AVI at ``path`` holds ``n_frames`` frames whole. OpenCV's
     writer fails silently (a full disk: 200 frames written, the file decodes to 29). Two cheap
-    checks (4 ms, where decoding the last frame back took 65 ms, OpenCV's seek being slow):
+    checks (cheaper than decoding the last frame back, OpenCV's seek being slow):
     the file is exactly the RIFF chunks its headers announce (the muxer writes their sizes at
     the close, from what it believes it wrote), and the file's index lists every frame."""
     path = Path(path)

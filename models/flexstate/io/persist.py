@@ -94,8 +94,8 @@ def _bin_header(n: int) -> bytes:
 
 def _pieces(value: Any, out: list[bytes | memoryview]) -> None:
     """msgpack of ``value`` as a list of pieces: maps and array data piece by piece, so that a
-    big array is never copied into one bytes object (each copy held the GIL: saving a model
-    with 5 MB of training episodes stalled another thread up to 30 ms, measured)."""
+    big array is never copied into one bytes object (each copy holds the GIL and stalls the
+    daemon's other threads: docs/performance.md, *Small costs behind choices in the code*)."""
     if isinstance(value, _Blob):
         out.append(_bin_header(value.nbytes))
         out.extend(value.parts)

@@ -4,14 +4,10 @@ The silhouette read-out (``flexstate.methods.flex.readout``) prices every time's
 no time gains anything (every weight ``q_t`` is 0) its belief stays at 1/A for the whole
 episode and its final answer is a tie broken by the action's name. Then ``flexstate train``
 (method flex) fits the paper's shape HMM on the same episodes and serves that instead, with
-its final decision only: the paper's early rule (``p >= 0.9 for 5 frames``) was right 54-57 %
-of the time on the same data, so no early decision is made (abstaining is flex's answer
-when nothing it can measure says more).
-
-Measured (docs/results.md, "back-off"; 20 splits, final balanced accuracy): static simulator
-5 + 5 training 0.52 -> 0.57 (the back-off chosen on 9 of 20 splits; the paper alone 0.60),
-a new static draw 10 + 10 0.49 -> 0.55 (19 of 20; paper 0.56); the dev set and simulator v3
-never back off (0 of 20: 0.90 and 0.94 unchanged).
+its final decision only: the paper's early rule was hardly better than chance on the same
+data, so no early decision is made (abstaining is flex's answer when nothing it can measure
+says more). What it gains: docs/methods.md, *Back-off*, and docs/results.md, *Small choices
+in flex's code, measured*.
 """
 
 from __future__ import annotations

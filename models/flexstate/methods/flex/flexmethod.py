@@ -103,8 +103,8 @@ class FlexEpisode:
         frames since the episode's first: a daemon or ``classify`` that processes more often
         (``--stride 1`` with a model trained at 3) repeats the last belief between the
         model's frames, and a gap in the frame numbers advances the clock without evidence
-        (measured: stepping every frame of a stride-3 model at 1 kHz, 12 of 16 episodes
-        flagged novel)."""
+        (stepping on another clock reads as novel: docs/results.md, *Small choices in flex's
+        code, measured*)."""
         m = self.model
         if self._first_frame is None:
             self._first_frame = int(frame)

@@ -110,9 +110,9 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, n_classes: int, C: float,
     ``C * sum_i -log softmax(W x_i + b)[y_i] + ||W||^2 / 2`` (scikit-learn's convention,
     intercepts unpenalised). Returns W (A, d), b (A,).
 
-    For the small problems here (about a hundred rows, a few dozen features) this is 30-50x
-    faster than scikit-learn's lbfgs (measured: 0.3 vs 40 ms a fit on this machine) and
-    gives the same optimum (tests/models/test_readout.py compares them).
+    For the small problems here (about a hundred rows, a few dozen features) this is much
+    faster than scikit-learn's lbfgs (docs/performance.md, *Small costs behind choices in the
+    code*) and gives the same optimum (tests/models/test_readout.py compares them).
     """
     N, d = X.shape
     A = n_classes
@@ -199,8 +199,8 @@ class TimeReadout:
         lengths = np.array([len(s) for s in seqs])
         # The time axis runs while enough sequences of every action are still going.
         per_action = [np.sort(lengths[y == a])[::-1] for a in range(A)]
-        # None: every training sequence (the time axis ends with the shortest; measured on
-        # the static simulator, 408-598 frames: running on with 4 per action, 0.47; 0.62 so)
+        # None: every training sequence (the time axis ends with the shortest: running on
+        # with a few was worse, docs/results.md, *Small choices in flex's code, measured*)
         need = min(self.min_sequences or 10**9, min(len(p) for p in per_action))
         T = int(min(p[need - 1] for p in per_action))
         X = np.full((len(seqs), T, d), np.nan)                   # (N, T, d), NaN past an end
@@ -246,8 +246,8 @@ class TimeReadout:
     def _penalty(self, n: float) -> float:
         """evidence_penalty x the BIC price of one parameter, but never more than half of what
         a time can gain at most (n log A nats: every episode right for sure): with few
-        training episodes the full price would silence every time (measured: 12 episodes,
-        all weights 0)."""
+        training episodes the full price would silence every time (docs/results.md, *Small
+        choices in flex's code, measured*)."""
         return min(self.evidence_penalty * 0.5 * np.log(max(n, 2)), 0.5 * n * np.log(self.n_actions))
 
     @staticmethod
@@ -268,8 +268,8 @@ class TimeReadout:
         T = len(self.mu_)
         # Out-of-fold logits and novelty scores of every training sequence, for each of R
         # fold assignments (repeated k-fold): with two dozen episodes one assignment's luck
-        # decides which times count (dev set, 20 splits: early precision 0.89-0.92 over
-        # five assignments); R of them stacked, R N rows, average it out.
+        # decides which times count (docs/results.md, *Reading*); R of them stacked, R N
+        # rows, average it out.
         N = len(seqs)
         L = np.full((R * N, T, A), np.nan)
         nov = np.full((R * N, T), np.nan)
@@ -327,7 +327,8 @@ class TimeReadout:
 
     def _prepare(self) -> None:
         """Per-time rows as Python objects for ``step``: a list index and Python floats cost
-        less than numpy's view and scalar creation (measured: 16.8 -> 9.9 us a step)."""
+        less than numpy's view and scalar creation (docs/performance.md, *Small costs behind
+        choices in the code*)."""
         self._rows = list(zip(self.mu_, self.sd_, self.nsd_, self.W_, self.b_, self.q_.tolist(),
                               self.a_.tolist(), self.novelty_threshold_.tolist(), strict=True))
 
@@ -393,9 +394,8 @@ def min_decisions(target: float) -> int:
     """The fewest cross-validated decisions a stopping rule is chosen on: MIN_FIRED, or the
     fewest n for which n right of n shows precision >= ``target`` with probability
     CREDIBILITY (uniform prior: P = 1 - target^(n+1)), whichever is more: 15 at 0.9, 31 at
-    0.95. Fewer, all right, were not right on new episodes (CLI protocol, 20 splits: 10
-    static training episodes at 10 of 10 out of fold, 40-47 % right on test; 12 of
-    simulator v3 at 12 of 12, 87.5 %); the dev set's 24 are unaffected.
+    0.95. Fewer, all right out of fold, were not right on new episodes (docs/results.md,
+    *Small choices in flex's code, measured*).
 
     >>> min_decisions(0.9), min_decisions(0.95), min_decisions(0.6)
     (15, 31, 10)
@@ -495,7 +495,7 @@ class StoppingRule:
         """The rule (threshold, earliest frame) chosen on cross-validated beliefs (N, T, A):
         the threshold is never below the target (a calibrated belief of p is right with
         probability p; lower thresholds that looked right on the training episodes were not
-        on new ones: dev set, 0.6 chosen, 0.59 right before frame 150); among the pairs that
+        on new ones: docs/results.md, *Small choices in flex's code, measured*); among the pairs that
         fire on at least ``min_decisions(target)`` episodes and whose decisions are right with
         Laplace-corrected precision (right + 1) / (fired + 2) >= target, the one with the most right decisions, each
         worth more the earlier it comes (1 - t/T); none at all (threshold 2: only the final

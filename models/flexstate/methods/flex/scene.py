@@ -3,9 +3,9 @@
 
 A read-out fitted in one lab reads numbers (where the object is, how large, how it moves, as
 fractions of the image; masks against an absolute grey-level threshold) that another camera
-pose, lens, light or cloth changes: measured, a model trained on one simulator setup and run
-on another (a darker cloth) fired early on 16 of 16 episodes at a stated 0.9 and more and was
-right on 11, while its per-frame novelty (``flexstate.methods.flex.readout``) saw nothing strange.
+pose, lens, light or cloth changes, and the per-frame novelty (``flexstate.methods.flex.readout``)
+does not see it: a model run on another simulator setup fired early, confidently and often
+wrongly (docs/scene.md, *Across simulator setups*).
 
 So the model keeps, for each training episode, ``N_FEATURES`` cheap numbers of the episode's
 first frame (the 64 x 64 reduction the silhouette tracker takes as its reference, before the
@@ -21,7 +21,7 @@ probability at most 1 / (N + 1), the conformal argument, before the margin). Eac
 scaled by the known scenes' spread, never below a floor (``TOLERANCE``): a shift smaller than
 the floor is measurement noise, not another lab.
 
-Pure numpy/OpenCV; one call per episode, 39 us (``bench/run.py --only flex``).
+Pure numpy/OpenCV; one call per episode (its cost: docs/performance.md, *Performance now*).
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ __all__ = ["FEATURES", "N_FEATURES", "TOLERANCE", "MARGIN", "MIN_THRESHOLD", "MA
 FEATURES = ("brightness", "spread", "contrast", "area", "cx", "cy", "sx", "sy", "texture", "sharpness")
 N_FEATURES = len(FEATURES)
 # The floor of each number's scale (fractions of the grey range or of the image side): what
-# one lab's episodes differ by (camera shake, noise, where the cloth hangs), measured on the
-# simulator (docs/scene.md).
+# one lab's episodes differ by (camera shake, noise, where the cloth hangs), from the
+# simulator (docs/scene.md, *What the model keeps and checks*).
 TOLERANCE = np.array([0.03, 0.02, 0.03, 0.02, 0.03, 0.03, 0.015, 0.015, 0.01, 0.01])
 MARGIN = 1.5           # the threshold is this times the largest leave-one-out distance ...
 MIN_THRESHOLD = 2.0    # ... and never below two floors in any one number
@@ -55,9 +55,9 @@ def scene_features(small: np.ndarray) -> np.ndarray:
     texture (std) and the image's sharpness (mean |Laplacian|); grey values as fractions of 255.
 
     The object at rest is the largest connected part of the smaller of Otsu's two classes (a
-    cloth fills less of the view than the room; without the connected part, the dev set's
-    darker wall panels joined it and its own scenes spread 4x wider, docs/scene.md). OpenCV
-    reductions with masks throughout (numpy masking cost 30 us of 90).
+    cloth fills less of the view than the room; without the connected part, darker wall
+    panels join it: docs/scene.md, *Attempts*). OpenCV reductions with masks throughout
+    (cheaper than numpy masking: docs/performance.md, *Small costs behind choices in the code*).
 
     >>> f = np.full((64, 64), 50, np.uint8); f[20:40, 24:40] = 200
     >>> np.round(scene_features(f)[[2, 3, 4, 5]], 3).tolist()

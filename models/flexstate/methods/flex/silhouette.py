@@ -16,8 +16,8 @@ own frames:
   training by cross-validation (``flexstate.methods.flex.flexmethod``).
 
 Of each mask: area, centroid (x, y), spread (x, y), log elongation and orientation (two
-components), from its image moments: 8 numbers, so ``N_FEATURES = 16`` per frame. Cost
-measured on one core: ``bench/run.py --only flex`` (docs/performance.md).
+components), from its image moments: 8 numbers, so ``N_FEATURES = 16`` per frame. Cost:
+``bench/run.py --only flex`` (docs/performance.md, *Performance now*).
 """
 
 from __future__ import annotations
@@ -37,10 +37,10 @@ POLARITIES = ("bright", "dark")
 def reduce_frame(frame: np.ndarray) -> np.ndarray:
     """(H, W) uint8 -> (SIZE, SIZE) uint8 means (INTER_AREA), by exact halvings first.
 
-    OpenCV's INTER_AREA has a fast path for a factor of 2 and none for 4: 256 -> 64 in one
-    call took 57 us here, 256 -> 128 -> 64 takes 11 + 3 us. The result is the same 4 x 4
-    means up to one grey level of double rounding (``tests/models/test_silhouette.py``
-    checks both against a plain numpy mean).
+    OpenCV's INTER_AREA has a fast path for a factor of 2 and none for 4, so two halvings
+    are several times faster than one call (docs/performance.md, *Small costs behind choices
+    in the code*). The result is the same 4 x 4 means up to one grey level of double
+    rounding (``tests/models/test_silhouette.py`` checks both against a plain numpy mean).
     """
     h, w = frame.shape[:2]
     # only where every step is an integer factor (OpenCV's fractional area weights differ)
@@ -63,7 +63,7 @@ def mask_moments(mask: np.ndarray) -> np.ndarray:
     >>> np.round(mask_moments(m)[:3], 3).tolist()
     [0.01, 0.492, 0.227]
     """
-    mo = cv2.moments(mask)   # a 0/1 mask: the same moments as binaryImage=True, 6 vs 11 us here
+    mo = cv2.moments(mask)   # a 0/1 mask: the same moments as binaryImage=True, and cheaper
     n = mask.shape[0]
     a = mo["m00"]
     if a < 1.0:

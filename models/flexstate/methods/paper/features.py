@@ -79,7 +79,8 @@ def canny_threshold(cfg: FeatureConfig) -> int:
 
 class _EdgeBuffers:
     """Per-thread scratch arrays of the compiled edge path for one frame shape: reused, so a
-    frame does not pay fresh pages for ~0.7 MB of temporaries (measured ~40 us a call)."""
+    frame does not pay fresh pages for its temporaries (docs/performance.md, *Small costs
+    behind choices in the code*)."""
 
     def __init__(self, shape: tuple[int, int]) -> None:
         H, W = shape
@@ -126,7 +127,8 @@ def edge_points(edges: np.ndarray) -> np.ndarray:
 def edge_indices(edges: np.ndarray) -> np.ndarray:
     """Flat indices ``y * W + x`` of the edge pixels, in raster order (as ``edge_points``).
 
-    ``nonzero`` on a bool view is ~10x faster than on the uint8 mask itself.
+    ``nonzero`` on a bool view: much faster than on the uint8 mask itself
+    (docs/performance.md, *Small costs behind choices in the code*).
     """
     e = np.ascontiguousarray(edges)
     return np.flatnonzero(e.view(np.bool_) if e.dtype == np.uint8 else e)
@@ -146,7 +148,7 @@ def key_points(points: np.ndarray, n_keypoints: int, rng: np.random.Generator) -
 def radial_edges(cfg: FeatureConfig) -> np.ndarray:
     """The ``n_r`` log-spaced ring radii (normalised units): bin 0 is ``[0, r_inner)``,
     bin k is ``[edges[k-1], edges[k])``, and ``r >= r_outer`` falls outside. Read-only and
-    cached: ``logspace`` costs ~6 us, which the daemon would pay on every batch."""
+    cached: the daemon would pay ``logspace`` on every batch."""
     return _radial_edges(float(cfg.r_inner), float(cfg.r_outer), int(cfg.n_r))
 
 

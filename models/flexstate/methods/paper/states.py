@@ -118,7 +118,7 @@ class StateSpace:
             raise ValueError(f"need more training frames than n_states={self.n_states} "
                              f"and n_components={self.n_components}, got {len(SH)}")
         # One thread: these are 5x5 solves, and a multi-threaded BLAS waking workers for each
-        # took 8 ms a call on a busy 2-core machine (GMM fit 3.7 s vs 0.08 s; same result).
+        # costs far more than the solve (docs/performance.md, *Small costs behind choices in the code*).
         with threadpool_limits(1):
             pca = PCA(n_components=self.n_components, random_state=self.seed).fit(SH)
             gmm = GaussianMixture(n_components=self.n_states, covariance_type="full",
