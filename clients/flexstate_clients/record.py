@@ -375,8 +375,8 @@ class Recorder:
 
     def _append(self, entries: list[dict[str, Any]], video: Path | None = None) -> None:
         """One line per sequence at the end of recording.jsonl: the cost of an episode does
-        not grow with the recording (rewriting one JSON document per episode took 135 ms at
-        10k episodes, 652 ms at 50k, on the recorder's one thread)."""
+        not grow with the recording (rewriting one JSON document per episode did:
+        docs/performance.md, *Small costs behind choices in the code*)."""
         if self.sequences_file is None:
             self.root.mkdir(parents=True, exist_ok=True)
             path = self.root / SEQUENCES

@@ -20,11 +20,11 @@ out-of-order numbers sees none. ``t_capture_ns`` is ``time.time_ns()`` when the 
 sent: the replay plays the camera.
 
 Pacing: an absolute schedule (frame i is due at t0 + i/rate, so errors do not accumulate);
-the client sleeps until the deadline (``time.sleep`` overshoots by ~0.1 ms on this machine;
-the schedule is absolute, so that costs no rate) and, with ``--spin-us``, sleeps only until
-that long before it and spins on the clock for the rest: tighter timing for a core's worth of
-spinning (0.25 ms of spin per 1 ms frame took a quarter of a core from the daemon on a
-2-core machine). The achieved rate and the lateness of the frames are measured and reported.
+the client sleeps until the deadline (``time.sleep`` overshoots a little; the schedule is
+absolute, so that costs no rate) and, with ``--spin-us``, sleeps only until that long before
+it and spins on the clock for the rest: tighter timing for a core's worth of spinning, taken
+from the daemon on a small machine (docs/performance.md, *Session 2: the daemon's per-frame
+path*). The achieved rate and the lateness of the frames are measured and reported.
 
 Latency: ``latency_ms`` is capture -> belief received by this client (end to end, same
 host clock); ``daemon_latency_ms`` is capture -> belief published, from the belief's own
@@ -144,7 +144,7 @@ class Pacer:
     """Hands out send times on an absolute schedule at ``rate`` Hz (0: no pacing).
 
     Sleeps until ``spin_ns`` before each deadline, then spins on ``perf_counter_ns``:
-    ``time.sleep`` alone overshoots by ~0.1 ms here, a pure spin burns a core. A frame
+    ``time.sleep`` alone overshoots a little, a pure spin burns a core. A frame
     more than ``max_behind`` periods late re-anchors the schedule instead of bursting.
     """
 
@@ -253,7 +253,7 @@ class _Inbox:
             return
         with self.changed:
             # Recovery and the queryable fallback may bring a decision twice. A set, not a
-            # scan of the list: that took 5.3 ms a callback at 20k episodes.
+            # scan of the list (docs/performance.md, *Small costs behind choices in the code*).
             ident = (msg["episode"], msg["kind"])
             if ident in self.seen:
                 return

@@ -84,7 +84,8 @@ def latency_histogram(values_ms: Sequence[float]) -> dict[str, list[float] | lis
 
 class IntervalHistogram:
     """Frame intervals (ns) counted in log-spaced bins: constant memory and time per frame
-    (a list of every interval took 40 MB per million frames), percentiles within 1 % (a bin's
+    (a list of every interval grows with the run: docs/performance.md, *Small costs behind
+    choices in the code*), percentiles within 1 % (a bin's
     upper edge), the count, mean and maximum exact."""
 
     RATIO = 1.01            # bin width: 1 %

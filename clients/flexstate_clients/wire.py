@@ -85,8 +85,8 @@ Frames and episodes, as the daemon reads them:
   restart seq at 0 for every sequence. Decimation is counted from the episode's first frame:
   frames with ``(seq - first_seq) % stride == 0`` are processed.
 - Episode messages are ordered with the frames by the sender's clock, not by arrival:
-  Zenoh does not keep the order between samples of different keys (measured: an ``end``
-  put after 40 frames can be delivered before some of them). A ``start``/``end`` with
+  Zenoh does not keep the order between samples of different keys (an ``end`` can overtake
+  frames put before it: docs/design.md, *Design reasons*). A ``start``/``end`` with
   ``t_ns`` = T applies before the first frame whose ``t_capture_ns`` >= T. So stamp frames
   and episode messages from one clock (the replay client's ``time.time_ns()``, or clocks
   synchronised to well under a frame period). With no frame waiting, a message applies 50 ms

@@ -5,13 +5,10 @@ frames and episode messages: Zenoh's own thread queues each sample in a bounded 
 without the GIL, and the pipeline moves them into the ring and the inbox (validated,
 counted) between batches, so no thread has to take the GIL from the pipeline once a frame.
 Zenoh's threads run only the queryables (rare, throttled); a file or camera source has one
-reader thread feeding the ring.
-Measured on this 2-core machine (256x256 frames, the dynamic preset, M=128, numba): a frame
-costs the pipeline ~0.5-0.7 ms of CPU at 1000 Hz, features ~0.25-0.4 ms of it; BLAS and
-OpenCV run one thread each (``single_thread_pools``). A worker process would need ``spawn``
-(``fork`` after a session is open breaks the child: docs/design.md) and a shared-memory ring, for
-little gain while Zenoh and the sender already use the second core. Numbers:
-docs/performance.md.
+reader thread feeding the ring. BLAS and OpenCV run one thread each
+(``single_thread_pools``). A worker process would need ``spawn`` (``fork`` after a session is
+open breaks the child) and a shared-memory ring, for little gain while Zenoh and the sender
+already use the second core: docs/design.md, *Threads* (the numbers: docs/performance.md).
 
 Several cameras (``--cam cam0,cam1,...``): one ``ServedCamera`` each (keys, ring, ingest,
 inbox, pipeline, sink, queryables, token, preview), one model, one session, one warm-up.
@@ -24,12 +21,10 @@ for the GIL there, and no GIL passes between camera threads:
 - not a pipeline thread per camera (the old default; ``--thread-per-camera`` keeps it
   for bench/multicam.py to measure against): every release of the GIL (a numpy or OpenCV call, a belief put, a
   sleep) became a hand-over to another camera's thread, and taking it back waited up to a
-  switch interval (5 ms) per thread in line: profiled with 4 cameras (a loaded machine), a
-  belief put's p99 was 17-23 ms against 3.5 ms with one thread, a frame's features 10 ms
-  against 3.2 ms.
-- not worker processes: each would load the model and the libraries again (~265 MB resident
-  a process, against ~34 MB for an extra camera here, its ring) and need ``spawn`` and a
-  shared-memory ring per camera, to win back only the Python part of a frame's work.
+  switch interval (5 ms) per thread in line (the profile: docs/multicam.md, *Findings*).
+- not worker processes: each would load the model and the libraries again (several times
+  an extra camera's memory here, its ring: docs/design.md, *Threads*) and need ``spawn`` and
+  a shared-memory ring per camera, to win back only the Python part of a frame's work.
 - not one feature batch across cameras: a method's episode reader keeps per-episode state
   (flex: the episode's background masks), so evidence is per episode by the ``Method``
   interface.
@@ -100,15 +95,14 @@ class ZenohSink:
         self.keys = keys
         self.belief_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_BELIEF))
         self.decision_encoding = zenoh.Encoding(wire.encoding_for(wire.SCHEMA_DECISION))
-        # Not express: tried, and twice in two full test runs on the busy machine a belief of
-        # a burst was lost to DROP (express messages are not batched, so a burst needs many
-        # more slots of the transmission queue); batched, none was lost.
+        # Not express: express messages are not batched, so a burst needs many more slots of
+        # the transmission queue and loses beliefs to DROP (docs/design.md, *Design reasons*).
         self.belief_pub = session.declare_publisher(
             keys.belief, encoding=self.belief_encoding,
             congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
         # Decisions: DROP too, or one stuck subscriber (a suspended terminal) would hold up
-        # the decision for everyone, the robot controller included (measured: with BLOCK the
-        # pipeline stalled and dropped 688 frames). A higher priority than the beliefs keeps
+        # the decision for everyone, the robot controller included (docs/design.md, *Design
+        # reasons*). A higher priority than the beliefs keeps
         # them out of the beliefs' queue on links that keep up; a subscriber that was too
         # slow gets them back from the cache (history, or recovery on sporadic heartbeats).
         qos = dict(encoding=self.decision_encoding, congestion_control=zenoh.CongestionControl.DROP,
@@ -212,8 +206,8 @@ class ServedCamera:
         # Zenoh frames (not a file or camera source): pulled by the pipeline thread
         # (``pull_frames``), not pushed by a callback: a callback runs on a Zenoh thread that
         # must take the GIL from the pipeline for every frame, and those hand-overs cost more
-        # than the frames' own Python work (measured at 1000 Hz: the pipeline's CPU per frame
-        # and the latency tail both fell with pulling). Zenoh's thread only queues the sample.
+        # than the frames' own Python work (docs/design.md, *Design reasons*). Zenoh's thread
+        # only queues the sample.
         self.frames_sub: Any = (session.declare_subscriber(
             keys.frames, zenoh.handlers.RingChannel(max(self.ring.capacity, 64)))
             if cfg.source_spec.kind == "zenoh" else None)
@@ -343,8 +337,9 @@ class Daemon:
         """Run the whole per-frame path once on a synthetic frame before serving.
 
         The first call of each stage pays one-off costs (allocator growth, lazy imports, JIT
-        compilation when numba is installed): measured up to 78 ms, which a 1 kHz sender
-        would otherwise see as a stall on its first frames. Returns the seconds it took.
+        compilation when numba is installed), which a 1 kHz sender would otherwise see as a
+        stall on its first frames (docs/design.md, *Where a frame goes*, "Before serving").
+        Returns the seconds it took.
         Once for every camera: they share the model and its compiled kernels."""
         import cv2
 
@@ -391,8 +386,8 @@ class Daemon:
             single_thread_pools()
             event(logging.INFO, "warmed_up", seconds=round(self.warm_up(), 3), backend=accel.backend())
             # Everything made so far (modules, the model, tables) lives as long as the process:
-            # out of the collector's way, a full collection no longer walks it (measured: up to
-            # 54 ms per full collection before, which every frame in flight waited out).
+            # out of the collector's way, a full collection no longer walks it (every frame in
+            # flight waited one out: docs/performance.md, *Session 2: the daemon's per-frame path*).
             gc.collect()
             gc.freeze()
             self.cameras = [self._serve_camera(session, cam) for cam in cfg.cams]
@@ -534,8 +529,8 @@ class Daemon:
                 return
             if busy_poll:
                 # Spin without sleeping: a sleep, even sleep(0), hands the core to whoever
-                # waits and it comes back cold (measured: the features took 438 us a frame
-                # after a 0.7 ms sleep, 336 us after a spin). The episode callback and the
+                # waits and it comes back cold (docs/performance.md, *Small costs behind
+                # choices in the code*). The episode callback and the
                 # queryables get the GIL through the switch interval (set short in _serve).
                 continue
             # Poll with a short, growing sleep: no lock or condition variable on the hot
@@ -548,9 +543,9 @@ def single_thread_pools() -> None:
     """BLAS (the shapeme distances) and OpenCV (blur, Canny) to one thread each.
 
     The pipeline is one thread by design. Idle pool workers spin-wait after each call, and
-    here they took the second core from Zenoh's threads and the sender: measured at 1000 Hz,
-    stride 1, the daemon used 1.3-1.6 cores with the pools and 0.95 without, and the
-    capture->belief p99 fell from 30-110 ms to ~10 ms."""
+    here they took the second core from Zenoh's threads and the sender, and the latency tail
+    with it (docs/performance.md, *Session 2: the daemon's per-frame path* and *Small costs
+    behind choices in the code*)."""
     import cv2
     from threadpoolctl import threadpool_limits
 

@@ -212,7 +212,7 @@ class ControlEvent:
 
     With ``t_ns`` (a control message's send time) it applies before the first frame captured
     at or after ``t_ns``: Zenoh does not keep the order between samples of different keys
-    (measured here: an ``end`` put after 40 frames is delivered before some of them), so the
+    (docs/design.md, *Design reasons*), so the
     sender's clock, shared by its frames and its control messages, orders them. Without
     ``t_ns`` (events a source makes itself) it applies before ring index ``position``.
     """

@@ -47,7 +47,7 @@ __all__ = ["Sink", "PipelineConfig", "PipelineCounters", "Episode", "Pipeline", 
 _rl = RateLimitedLog()
 # Episode starts and decisions: a line each at any sane rate (a 1 kHz replay of short
 # sequences makes about 7 episodes a second), a bounded trickle when a sender floods starts
-# (20k starts in 3.5 s wrote 14k lines, 8.4 MB, before this limit).
+# (what a flood wrote before: docs/performance.md, *Small costs behind choices in the code*).
 _episode_log = RateLimitedLog(burst=20, interval_s=1.0)
 
 

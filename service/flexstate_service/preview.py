@@ -20,7 +20,8 @@ The overlay: when the daemon gives the tap a way to the open episode's reader
 of the object in this frame (``flexstate.methods.method.episode_overlay``: flex's two 64x64 masks,
 nothing for the paper method) and sends it bit-packed in the same message (``pack_mask``,
 1 KiB). It only reads the reader's state (the pipeline may step meanwhile: a mask a frame out
-of date), costs the encoder ~0.1 ms, and a failure drops the mask, never the preview.
+of date), costs the encoder little (docs/performance.md, *The overlay (the method's mask in
+the preview)*), and a failure drops the mask, never the preview.
 """
 
 from __future__ import annotations
@@ -111,8 +112,9 @@ class PreviewEncoder:
             ok, buf = cv2.imencode(".png", small, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise ValueError(f"OpenCV could not encode a {size} {self.fmt} preview")
-        # The edge list the model's fast path takes (numba, GIL released; 0.8 ms a frame
-        # through the reference edge_map), then the paper's key-point sampling on it.
+        # The edge list the model's fast path takes (numba, GIL released; the reference
+        # edge_map costs more: docs/performance.md, *The live view's previews*), then the
+        # paper's key-point sampling on it.
         cfg = self.feature_config
         flat = frame_edge_indices(frame, cfg)
         n = len(flat)

@@ -53,9 +53,8 @@ class FrameRing:
         self.shape = (int(shape[0]), int(shape[1]))
         self.dtype = np.dtype(dtype)
         # Touched once here, not by the first frames: a preallocated array is only mapped
-        # until written, and on this machine the first write into each of its (huge, 2 MB)
-        # pages cost the writer up to ~0.4 ms of kernel time a frame for the ring's whole
-        # first pass, 4.6 % of the frames of a 10 s run with four cameras (docs/multicam.md).
+        # until written, and the first write into each of its (huge, 2 MB) pages is a page
+        # fault on the hot path for the ring's whole first pass (docs/multicam.md, *Findings*).
         self.frames = np.empty((self.capacity, *self.shape), dtype=self.dtype)
         self.frames.fill(0)
         self.seq = np.zeros(self.capacity, dtype=np.int64)

@@ -187,8 +187,8 @@ def _b64(pem: bytes) -> str:
 
 # Zenoh's shared memory off in every role: on one host it hands payloads of 3 KiB and more
 # over in a 16 MiB pool per sending session, and the receiver keeps a dead sender's pool
-# mapped (measured with bench/soak.py: the daemon's resident set grew ~20 MB at every
-# restart of the camera sender, 5 restarts +82 MB; with it off +7 MB). Across hosts it is
+# mapped (the daemon's resident set grew at every restart of the camera sender:
+# docs/performance.md, *Soak with faults through the secured router*). Across hosts it is
 # never used, so off costs nothing there; on one host, a copy of each frame.
 _NO_SHM = {"enabled": False}
 

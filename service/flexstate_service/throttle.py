@@ -2,11 +2,11 @@
 ``max_hz`` answers a second.
 
 Any role that may read may ask for status, and each answer was built from scratch on a
-Zenoh thread that takes the GIL from the pipeline: 940 queries a second took the frame
-path's p99 from ~4 ms to 60-251 ms. Built from a snapshot at most every ``interval_s`` and
-answered at most ``max_hz`` times a second (a token bucket of one second's worth), a query
-flood costs the pipeline a bounded share; queries over the rate get no answer (the asker's
-get times out), counted in ``refused``.
+Zenoh thread that takes the GIL from the pipeline: a query flood took the frame path's tail
+with it (docs/performance.md, *Small costs behind choices in the code*). Built from a
+snapshot at most every ``interval_s`` and answered at most ``max_hz`` times a second (a token
+bucket of one second's worth), a query flood costs the pipeline a bounded share; queries over
+the rate get no answer (the asker's get times out), counted in ``refused``.
 """
 
 from __future__ import annotations
