@@ -296,7 +296,8 @@ def test_latency_histogram_buckets_by_hand():
 
 
 def test_frame_intervals_take_constant_memory_and_keep_their_percentiles() -> None:
-    """A histogram, not a list (about 40 MB per million frames): 200,000 intervals take the
+    """A histogram, not a list (docs/performance.md, *Small costs behind choices in the
+    code*): 200,000 intervals take the
     memory ten did (a list of them would be over 1.6 MB), and the percentiles stay within the
     1 % bins of the exact ones."""
     import tracemalloc
@@ -324,7 +325,8 @@ def test_frame_intervals_take_constant_memory_and_keep_their_percentiles() -> No
 
 def test_a_decision_brought_twice_is_kept_once_at_any_count() -> None:
     """Recovery and the queryable may bring a decision again; the check is a set lookup,
-    not a scan of every decision so far (5.3 ms a callback at 20k episodes)."""
+    not a scan of every decision so far (docs/performance.md, *Small costs behind choices in
+    the code*)."""
     from types import SimpleNamespace
 
     from flexstate_clients import wire

@@ -105,8 +105,8 @@ def test_a_flood_of_tiny_frames_does_not_crowd_out_the_camera(daemon_factory) ->
     with d.session() as s:
         col.subscribe(s, d.keys)
         d.status(s)
-        # 30k junk frames a second: measured here, the daemon rejects twice that without
-        # losing a camera frame (at 80k/s it lost 1 in 100; before the size check 23).
+        # 30k junk frames a second: well within what the daemon rejects without losing a
+        # camera frame (docs/daemon.md, "What one flooding sender can still do").
         flood = _flooder(d, "tiny", rate=30_000)
         try:
             d.wait_status(s, lambda st: st["counters"]["bad"] > 0)   # the flood reaches the daemon
