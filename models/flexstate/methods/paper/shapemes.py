@@ -96,8 +96,9 @@ class ShapemeCodebook:
                                  batch_size=4096, max_iter=100)
         else:
             km = KMeans(n_clusters=self.n_shapemes, random_state=self.seed, n_init=1)
-        # One thread: the same centres (checked), and on a busy 2-core machine OpenMP/BLAS
-        # workers spinning against other processes made this fit 8x slower (5 s vs 0.6 s).
+        # One thread: the same centres (checked), and OpenMP/BLAS workers spinning against
+        # other processes slow the fit down (docs/performance.md, *Small costs behind choices
+        # in the code*).
         with threadpool_limits(1):
             km.fit(X)
         self.shapemes_ = km.cluster_centers_.astype(np.float32)
