@@ -13,12 +13,12 @@ from flexstate.evaluation.early import (
     EpisodeRecord,
     _run_flex,
     compare,
-    first_decision,
     flex_numbers,
     tradeoff,
 )
 from flexstate.methods.flex.flexmethod import FlexMethodModel
 from flexstate.methods.paper.classify import extract_features
+from flexstate.methods.stopping import first_decision
 from synth import make_sequence, write_dataset
 
 # The tiny paper configuration of test_cli.py (stride 1 here: the frames are already strided).

@@ -17,9 +17,10 @@ from flexstate.methods.flex.flexmethod import (
     leave_one_scene_out,
     pool_scene_outcomes,
 )
-from flexstate.methods.flex.readout import clopper_pearson, velocity_features
+from flexstate.methods.flex.readout import velocity_features
 from flexstate.methods.flex.scene import first_frames_features
 from flexstate.methods.flex.silhouette import sequence_silhouettes
+from flexstate.methods.stopping import clopper_pearson
 from synth import MOTIONS, make_motion, write_video
 
 FLEX = FlexConfig(stride=1, n_folds=3, min_frames=4, k=2, evidence_penalty=1.0, cv_repeats=1)

@@ -55,7 +55,7 @@ def train_tiny_model(path: str | Path | None = None, config: ModelConfig = TINY_
 
 def train_tiny_flex_model(path: str | Path | None = None, config: FlexConfig = TINY_FLEX) -> FlexMethodModel:
     """The same data, flexstate's own method; saved to ``path`` if given. Eight episodes an
-    action: an early rule must fire on ``readout.min_decisions(0.9)`` = 15 of them out of fold
+    action: an early rule must fire on ``stopping.min_decisions(0.9)`` = 15 of them out of fold
     (with 6 an action no rule could be chosen, and the early path would go untested)."""
     seqs, labels = train_sequences(n_per_action=8)
     model = FlexMethodModel.fit([s[:: config.stride] for s in seqs], labels, config,

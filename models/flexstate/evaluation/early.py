@@ -41,18 +41,14 @@ from flexstate.methods.events.events import CHOOSE_AT
 from flexstate.methods.events.foldshape import N_SHAPE
 from flexstate.methods.flex.backoff import BACKOFF_REASON, final_only, served
 from flexstate.methods.flex.flexmethod import FlexMethodModel
-from flexstate.methods.flex.readout import (
-    clopper_pearson,
-    first_decision,
-    first_decisions,
-    velocity_features,
-)
+from flexstate.methods.flex.readout import velocity_features
 from flexstate.methods.flex.silhouette import POLARITIES, sequence_silhouettes
 from flexstate.methods.method import Decision
 from flexstate.methods.paper.classify import PaperModel, SequenceFeatures, fit_from_features
+from flexstate.methods.stopping import clopper_pearson, first_decisions
 
 __all__ = ["EpisodeRecord", "MethodSummary", "Comparison", "flex_numbers", "compare",
-           "first_decision", "tradeoff", "summarise", "write_comparison", "comparison_table",
+           "tradeoff", "summarise", "write_comparison", "comparison_table",
            "THRESHOLDS"]
 
 COMPARED = ("flex", "paper")   # the methods a comparison puts side by side (not the registry)

@@ -25,7 +25,7 @@ def per_cv(estimates: dict) -> str:
 
 def no_rule_reason(estimates: dict, target: float) -> str:
     """Why a flex model makes no early decision, in the words train and info print."""
-    from flexstate.methods.flex.readout import MIN_FIRED, min_decisions
+    from flexstate.methods.stopping import MIN_FIRED, min_decisions
 
     need, n = estimates.get("min_decisions"), estimates.get("n")
     if need is not None and n is not None and n < need:

@@ -108,9 +108,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _rule_needs(target: float, n_actions: int) -> tuple[int, int]:
-    """Training episodes a flex rule needs at ``target`` (readout.min_decisions cross-validated
+    """Training episodes a flex rule needs at ``target`` (stopping.min_decisions cross-validated
     decisions, one an episode), and of each action when they are spread evenly."""
-    from flexstate.methods.flex.readout import min_decisions
+    from flexstate.methods.stopping import min_decisions
 
     total = min_decisions(target)
     return total, -(-total // n_actions)

@@ -23,7 +23,14 @@ from flexstate.methods.events.events import (
     event_features,
     small_frames,
 )
-from flexstate.methods.events.foldshape import N_ALL, N_SHAPE, STAGE_TARGET, FoldWatch, ShapeReadout, shape_features
+from flexstate.methods.events.foldshape import (
+    N_ALL,
+    N_SHAPE,
+    STAGE_TARGET,
+    FoldWatch,
+    ShapeReadout,
+    shape_features,
+)
 from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,

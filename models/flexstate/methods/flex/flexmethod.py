@@ -26,13 +26,7 @@ from flexstate.learning import (
     refit_actions,
     with_lineage,
 )
-from flexstate.methods.flex.readout import (
-    StoppingRule,
-    Streak,
-    TimeReadout,
-    clopper_pearson,
-    velocity_features,
-)
+from flexstate.methods.flex.readout import TimeReadout, velocity_features
 from flexstate.methods.flex.scene import N_FEATURES as N_SCENE
 from flexstate.methods.flex.scene import SceneModel, first_frames_features, scene_features
 from flexstate.methods.flex.silhouette import POLARITIES, SilhouetteTracker, sequence_silhouettes
@@ -45,6 +39,7 @@ from flexstate.methods.method import (
     check_frames,
     run_episode,
 )
+from flexstate.methods.stopping import StoppingRule, Streak, clopper_pearson
 
 __all__ = ["FlexMethodModel", "FlexEpisode", "NOVEL_SCENE", "leave_one_scene_out", "pool_scene_outcomes",
            "describe_scenes"]

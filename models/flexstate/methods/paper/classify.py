@@ -23,7 +23,6 @@ from flexstate.learning import (
     order_actions,
     with_lineage,
 )
-from flexstate.methods.flex.readout import Streak
 from flexstate.methods.method import (
     ClassifyResult,
     Decision,
@@ -42,6 +41,7 @@ from flexstate.methods.paper.hmm import (
 )
 from flexstate.methods.paper.shapemes import ShapemeCodebook, shapeme_histograms
 from flexstate.methods.paper.states import StateSpace
+from flexstate.methods.stopping import Streak
 
 __all__ = [
     "SequenceFeatures",
