@@ -80,6 +80,7 @@ __all__ = ["ZenohSink", "ServedCamera", "Daemon", "DEFAULT_FRAME_SHAPE", "instal
 DEFAULT_FRAME_SHAPE = (256, 256)
 DRAIN_S = 0.5     # on shutdown, score what is waiting for at most this long
 PULL_BUDGET_S = 0.002  # one camera's pull a round moves frames for at most this much of the thread's CPU
+JUNK_PULL_BUDGET_S = 0.00025  # ... and a camera whose last pull was mostly rejected (junk), this much
 LIVELINESS_CHECK_S = 1.0  # at start: how long the daemons already on the network have to say they serve a camera
 _rl = RateLimitedLog()
 
@@ -199,6 +200,7 @@ class ServedCamera:
         # The channel holds the inbox's capacity; beyond that it drops its oldest.
         self.episode_sub = session.declare_subscriber(keys.episode, zenoh.handlers.RingChannel(self.inbox.capacity))
         self._intake_open = True
+        self._junk = False      # the last pull was mostly rejected samples (pull_frames)
         if learner is not None:
             # Zenoh's thread only validates and binds an outcome; the learner's thread learns.
             self.entities.append(session.declare_subscriber(
@@ -236,18 +238,18 @@ class ServedCamera:
         shrink it) and ends when ``stop`` is set: a sender that fills the channel as fast as
         it is emptied must not keep the pipeline (or the other cameras, or SIGTERM) waiting;
         what it sends beyond its share waits in its own channel, and that channel drops its
-        oldest. The samples go to Ingest as Zenoh gave them (ZBytes): it checks their sizes
-        before anything is copied or decoded."""
-        frames_sub, offer = self.frames_sub, self.ingest.offer_wire
-        if frames_sub is None or not self._intake_open:
+        oldest. A camera whose last pull was mostly rejected samples (a flood of junk on its
+        key) gets ``JUNK_PULL_BUDGET_S`` a round until a pull is not. The samples
+        go to Ingest as Zenoh gave them (ZBytes): it checks their sizes before anything is
+        copied or decoded (``Ingest.pull_wire``)."""
+        if self.frames_sub is None or not self._intake_open:
             return
-        t_end = clock() + budget_s
-        n = 0
-        while (sample := frames_sub.try_recv()) is not None:
-            offer(sample.payload, sample.attachment)
-            n += 1
-            if n % 16 == 0 and (clock() >= t_end or (stop is not None and stop.is_set())):
-                return
+        if self._junk:
+            budget_s = min(budget_s, JUNK_PULL_BUDGET_S)
+        counters = self.ingest_counters
+        bad0 = counters.bad_total()
+        n, _ = self.ingest.pull_wire(self.frames_sub, budget_s, stop, clock)
+        self._junk = n >= 16 and 2 * (counters.bad_total() - bad0) > n
 
     def close_intake(self, budget_s: float) -> None:
         """At stop: a last bounded pull of what Zenoh queued (scored in the drain), then the

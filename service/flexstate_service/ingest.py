@@ -111,6 +111,55 @@ class Ingest:
                     time.sleep(0.0005)
             return self.ring.try_push(frame, seq, t_capture_ns, self.clock())
 
+    def pull_wire(self, channel: Any, budget_s: float, stop: threading.Event | None = None,
+                  clock: Callable[[], float] = time.thread_time) -> tuple[int, int]:
+        """Offer the frame samples waiting in ``channel`` (a Zenoh handler with ``try_recv``)
+        for at most ``budget_s`` of ``clock``, looking at it and at ``stop`` every 16 samples.
+        Returns (samples taken, those rejected by their length alone).
+
+        A sample whose payload is not H*W bytes long is no frame of this camera whatever its
+        metadata (``offer_wire``'s first check): it is counted here, ``bad`` ``empty`` or
+        ``size``, in one step and one (rate-limited) log line a pull, not through a call of
+        ``offer_wire`` each: about 0.4 us a sample instead of ~2.5 (measured), the cheapest
+        path for a flood of junk on a camera's key. Every other sample goes through
+        ``offer_wire``."""
+        frame_bytes, offer = self._frame_bytes, self.offer_wire
+        t_end = clock() + budget_s
+        n = empty = wrong = 0
+        wrong_bytes = 0
+        while (sample := channel.try_recv()) is not None:
+            payload = sample.payload
+            size = len(payload)
+            if size == frame_bytes:
+                offer(payload, sample.attachment)
+            elif size == 0:
+                empty += 1
+            else:
+                wrong += 1
+                wrong_bytes = size
+            n += 1
+            if n % 16 == 0 and (clock() >= t_end or (stop is not None and stop.is_set())):
+                break
+        if empty or wrong:
+            self._bad_sizes(empty, wrong, wrong_bytes)
+        return n, empty + wrong
+
+    def _bad_sizes(self, empty: int, wrong: int, wrong_bytes: int) -> None:
+        """Count ``empty`` + ``wrong`` samples received and rejected (``received`` first,
+        then ``bad``, as ``offer_wire`` does: a status snapshot reads ``bad`` before
+        ``received``, so it never sees a reject it has not seen arrive)."""
+        with self._lock:
+            c = self.counters
+            c.received += empty + wrong
+            for reason, k in (("empty", empty), ("size", wrong)):
+                if k:
+                    c.bad[reason] = c.bad.get(reason, 0) + k
+            if empty:
+                _rl(logging.WARNING, "frame_rejected", "empty", bytes=0, frames=empty, cam=self.cam)
+            if wrong:
+                _rl(logging.WARNING, "frame_rejected", "size", bytes=wrong_bytes, expected=self._frame_bytes,
+                    frames=wrong, cam=self.cam)
+
     def offer_wire(self, payload: Sized, attachment: Sized | None) -> bool:
         """A frame sample from Zenoh: raw pixels + msgpack metadata (wire.check_frame_meta).
 

@@ -64,6 +64,49 @@ def test_the_daemons_doors_take_anything(metas, controls) -> None:
     assert ring.pending() == accepted
 
 
+class _Channel:
+    """What Ingest.pull_wire takes from Zenoh: samples with a payload and an attachment,
+    ``try_recv`` giving the next or None."""
+
+    class Sample:
+        def __init__(self, payload: bytes, attachment: bytes) -> None:
+            self.payload, self.attachment = payload, attachment
+
+    def __init__(self, samples: list[tuple[bytes, bytes]]) -> None:
+        self.samples = [self.Sample(*x) for x in samples]
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(metas=st.lists(st.tuples(frame_meta, payload_len), min_size=1, max_size=40))
+def test_a_pull_counts_every_sample_as_offering_them_one_by_one_does(metas) -> None:
+    """The pull's cheap path for samples of no frame size (counted in one step a pull) leaves
+    the same counters, by reason, and the same ring as offer_wire sample by sample."""
+    samples = [(b"\x01" * n, _pack(meta)) for meta, n in metas]
+    one, pulled = IngestCounters(), IngestCounters()
+    ring_one, ring_pulled = FrameRing(64, SHAPE), FrameRing(64, SHAPE)
+    by_one, by_pull = Ingest(ring_one, one), Ingest(ring_pulled, pulled)
+    for payload, att in samples:
+        by_one.offer_wire(payload, att)
+    n, by_length = by_pull.pull_wire(_Channel(samples), budget_s=10.0)
+    assert n == len(samples) and by_length == sum(len(p) != H * W for p, _ in samples)
+    assert pulled.received == one.received == len(samples)
+    assert pulled.bad == one.bad and pulled.seq_gaps == one.seq_gaps
+    assert ring_pulled.write_count == ring_one.write_count and ring_pulled.dropped == ring_one.dropped
+    assert list(ring_pulled.seq[:ring_pulled.write_count]) == list(ring_one.seq[:ring_one.write_count])
+
+
+def test_a_pull_stops_at_its_budget_and_leaves_the_rest_waiting() -> None:
+    """Checked every 16 samples: a budget already spent takes 16 and leaves the rest."""
+    channel = _Channel([(b"\0", b"") for _ in range(100)])
+    counters = IngestCounters()
+    n, rejected = Ingest(FrameRing(4, SHAPE), counters).pull_wire(channel, budget_s=0.0)
+    assert (n, rejected) == (16, 16) and len(channel.samples) == 84
+    assert counters.received == 16 and counters.bad == {"size": 16}
+
+
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                   HealthCheck.function_scoped_fixture])
 @given(metas=st.lists(st.tuples(frame_meta, payload_len), min_size=1, max_size=8),
