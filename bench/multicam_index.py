@@ -20,9 +20,15 @@ from pathlib import Path
 from typing import Any
 
 
+def _code(r: dict[str, Any]) -> str:
+    """The daemon's code: this tree, or the ``--baseline`` checkout (its commit)."""
+    code = r.get("daemon_code", "this tree")
+    return code if code == "this tree" else "baseline " + code.rsplit(" @ ", 1)[-1]
+
+
 def _key(r: dict[str, Any]) -> tuple:
     return (r["cams"], r["stride"], r["pipeline"], r["busy_poll"], r.get("flood") is not None,
-            r["sender"] + (", a link per camera" if r.get("sender_links") == "cam" else ""))
+            r["sender"] + (", a link per camera" if r.get("sender_links") == "cam" else ""), _code(r))
 
 
 def _mr(xs: list[float], nd: int = 2) -> str:
@@ -49,17 +55,17 @@ def main(folder: Path) -> int:
            "Latencies in ms, capture -> belief of the worst camera (under a flood: of the cameras not "
            "flooded); median (min-max) over the runs. `quiet`: runs whose 1-minute load average was "
            "below 1.0 before they started.", "",
-           "| cameras | stride | pipeline | busy-poll | flood | sender | runs (quiet) | p99 report | p99 independent "
-           "| p50 | dropped | lost | all decided | daemon cores | RSS end MB |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| cameras | stride | pipeline | busy-poll | flood | sender | daemon code | runs (quiet) | p99 report "
+           "| p99 independent | p50 | dropped | lost | all decided | daemon cores | RSS end MB |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for k, rs in sorted(groups.items(), key=lambda kv: (kv[0][0], -kv[0][1], kv[0][4], kv[0][2])):
-        cams, stride, pipe, busy, flood, sender = k
+        cams, stride, pipe, busy, flood, sender, code = k
         quiet = sum(r["load_before"][0] < 1.0 for r in rs)
         rate = ""
         if flood:
             rate = " " + _mr([r["flood"]["rate_hz"] / 1000 for r in rs if r.get("flood")], 0) + "k/s"
         out.append(f"| {cams} | {stride} | {pipe} | {'yes' if busy else 'no'} | {'yes' + rate if flood else 'no'} "
-                   f"| {sender} | {len(rs)} ({quiet}) | {_mr([r['p99_ms_worst_cam'] for r in rs])} "
+                   f"| {sender} | {code} | {len(rs)} ({quiet}) | {_mr([r['p99_ms_worst_cam'] for r in rs])} "
                    f"| {_mr([r.get('independent_p99_ms_worst_cam', float('nan')) for r in rs])} "
                    f"| {_mr([r['p50_ms_worst_cam'] for r in rs])} | {_mr([r['dropped'] for r in rs], 0)} "
                    f"| {_mr([r['lost_in_transit'] for r in rs], 0)} | {all(r['all_decided'] for r in rs)} "
@@ -75,7 +81,8 @@ def main(folder: Path) -> int:
             "| load before | load after |", "|---|---|---|---|---|---|---|---|"]
     for r in runs:
         setting = (f"{r['cams']} cams, stride {r['stride']}, {r['pipeline']}{', busy-poll' if r['busy_poll'] else ''}"
-                   f"{', flood' if r.get('flood') else ''}")
+                   f"{', flood' if r.get('flood') else ''}"
+                   f"{'' if _code(r) == 'this tree' else ', ' + _code(r)}")
         out.append(f"| {r['_file']} | {setting} | {r['p99_ms_worst_cam']:.2f} "
                    f"| {r.get('independent_p99_ms_worst_cam', float('nan')):.2f} | {r['dropped']} "
                    f"| {r['lost_in_transit']} | {r['load_before']} | {r['load_after']} |")
