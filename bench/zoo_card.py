@@ -24,7 +24,8 @@ def main(name: str, work: Path) -> None:
     fired = [(r, t) for r, t in zip(rows, truth, strict=True) if r["decision_frame"] is not None]
     early_acc = sum(r["decision_action"] == t for r, t in fired) / len(fired) if fired else None
     balanced = sum(recall.values()) / len(actions)
-    n_novel = sum(bool(r.get("novel")) for r in rows)
+    n_scene = sum(r.get("unknown_reason") == "novel_scene" for r in rows)
+    n_novel = sum(r["action"] == "unknown" for r in rows)
     early_right = sum(r["decision_action"] == t for r, t in fired)
     est = meta.get("estimates") or {}
     if h.get("method") == "flex":
@@ -87,7 +88,9 @@ def main(name: str, work: Path) -> None:
         + f" | {balanced:.2f} |", "",
         f"Early decision fired on {len(fired)} of {len(rows)}"
         + (f", right on {early_right} of those ({early_acc:.2f})." if fired else ".")
-        + (f" {n_novel} flagged novel (final answer `unknown`)." if n_novel else ""), "",
+        + (f" {n_scene} in a scene unlike every training scene (`novel_scene`: no early decision, "
+           "the final answer given)." if n_scene else "")
+        + (f" {n_novel} unlike every training episode (final answer `unknown`)." if n_novel else ""), "",
         "The model is shipped so the daemon and the demo run out of the box; train on your own "
         "recordings for real decisions.", "",
     ]
