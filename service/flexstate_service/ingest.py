@@ -120,8 +120,8 @@ class Ingest:
         A sample whose payload is not H*W bytes long is no frame of this camera whatever its
         metadata (``offer_wire``'s first check): it is counted here, ``bad`` ``empty`` or
         ``size``, in one step and one (rate-limited) log line a pull, not through a call of
-        ``offer_wire`` each: about 0.4 us a sample instead of ~2.5 (measured), the cheapest
-        path for a flood of junk on a camera's key. Every other sample goes through
+        ``offer_wire`` each (several times cheaper: docs/design.md, *Where a frame goes*), the
+        cheapest path for a flood of junk on a camera's key. Every other sample goes through
         ``offer_wire``."""
         frame_bytes, offer = self._frame_bytes, self.offer_wire
         t_end = clock() + budget_s
