@@ -27,11 +27,8 @@ four numbers:
 The classifier is three nearest neighbours (distance-weighted) on the standardised numbers:
 a model is its training episodes' numbers, data only. Its decision's probability is the
 leave-one-out precision of the answered action on the training episodes ((right + 1) /
-(answered + 2)). Measured (the hidden sets' CLI protocol, split seeds 1-10; docs/results.md):
-the static simulator's two draws, where every bad fold is done in a wrong course, 0.88 and
-0.90 balanced accuracy against the paper's 0.55 and 0.56; a draw with sloppy shapes in another setup
-0.55 against 0.57 (served on 4 of 10 splits). ``flexstate train`` serves it only where its
-leave-one-out balanced accuracy reaches ``CHOOSE_AT``.
+(answered + 2)); what it gets is in docs/results.md ("The fold events"). ``flexstate train``
+serves it only where its leave-one-out balanced accuracy reaches ``CHOOSE_AT``.
 """
 
 from __future__ import annotations

@@ -405,9 +405,8 @@ class ShapeReadout(EventReadout):
 # The probabilities a stage's threshold is chosen among (naive Bayes saturates: the record
 # at each threshold, not the probability itself, says how often it is right).
 STAGE_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999, 0.9999, 0.99999)
-# The precision a stage's record must show. Records of 10 + 10 episodes that show 0.9 are the
-# lucky ones (stated 0.90, right 0.86 on new episodes); at 0.8 they state 0.84-0.85 and are
-# right 0.84-0.86 (static-polygon dev set, 3 x 20 splits): the stated probability holds.
+# The precision a stage's record must show: at 0.8 records of 10 + 10 episodes are right as often
+# as they state, at 0.9 they state more (docs/results.md, "The folded shape").
 STAGE_TARGET = 0.8
 
 
@@ -420,7 +419,7 @@ class StageRule:
     Laplace-corrected precision (right + 1) / (fired + 2) >= STAGE_TARGET (4 of 4 right at
     least); that precision is the decision's stated probability. An action a stage's record
     cannot vouch for (a fold that looks good so far is not yet a good fold) is never decided
-    there. Measured in docs/results.md ("The folded shape, early").
+    there. Measured in docs/results.md ("The folded shape").
 
     >>> rng = np.random.default_rng(0)
     >>> S = np.zeros((24, STAGES * N_STAGE))
