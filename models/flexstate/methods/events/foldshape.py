@@ -32,8 +32,6 @@ ends ``unknown`` (``NOVELTY_K``). Measured in docs/results.md ("The folded shape
 
 from __future__ import annotations
 
-from typing import Any
-
 import cv2
 import numpy as np
 
@@ -242,7 +240,8 @@ class FoldWatch:
     def __init__(self) -> None:
         self.track = MaskTrack()
         self.stages = np.zeros((STAGES, N_STAGE))
-        self._frame0: tuple[float, float, float, float] | None = None
+        self._frame0: tuple[float, float, float, float] | None = None   # the flat object's frame
+        self._m0: np.ndarray | None = None                               # and its mask
         self._steady = False
         self._folds = 0
         self._seen = 0
@@ -279,7 +278,7 @@ class FoldWatch:
         self.stages[k - 1] = np.r_[float(t + 1), self.numbers(t + 1)]
         return k
 
-    def _read(self, T: int) -> tuple[Any, list[tuple[float, float, float]]]:
+    def _read(self, T: int) -> tuple[tuple[float, float, float, float] | None, list[tuple[float, float, float]]]:
         """The flat object's frame and the folds among the first T frames: (dx, dy of the
         vanished part, start of the plateau after it / T)."""
         track = self.track
