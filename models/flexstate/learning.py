@@ -39,7 +39,7 @@ MAX_RECORD_FRAMES = 16_384
 # probability: it is still kept (and learnt by a refit, which the gate judges), never evidence.
 SUSPECT_P = 0.9
 GATE_TOLERANCE = 0.05   # a candidate may be this much less accurate than the model it replaces
-GATE_FOLDS = 3
+GATE_FOLDS = 5          # folds of its cross-validation (3 refused honest adaptations: docs/scene.md)
 
 
 def episode_key(arrays: dict[str, np.ndarray]) -> str:
