@@ -2,8 +2,8 @@
 
     python bench/learning_curve.py [--sim DIR] [--dev DIR] [--out docs/results/learning]
 
-``--dev`` defaults to ``../shared/devsets/dynamic-mujoco`` beside the repository: the team's
-independent dev set, not in this repository.
+``--dev DIR``: an independent dynamic data set (``DIR/<action>/<video>``; none is in this
+repository); without it the ``dev`` and ``new`` runs are skipped.
 
 For each data set: a model trained on 2 + 2 episodes (flexstate's method, the dynamic preset)
 is served by a real daemon (``flexstate serve --learn --refit-every 10``, a subprocess on a
@@ -307,7 +307,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim", type=Path, default=None,
                     help="a flexstate dynamic simulated data set (default: simulate 16 + 16 into the temp folder)")
-    ap.add_argument("--dev", type=Path, default=ROOT.parent / "shared" / "devsets" / "dynamic-mujoco")
+    ap.add_argument("--dev", type=Path, default=None,
+                    help="an independent dynamic data set DIR/<action>/<video> (the dev and new runs; "
+                         "skipped without it)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "learning")
     ap.add_argument("--tmp", type=Path, default=Path("/tmp") / f"flexstate-lc-{os.getpid()}")
     ap.add_argument("--seed", type=int, default=1)
@@ -318,6 +320,9 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     runs = set(a.only.split(","))
+    if a.dev is None and runs & {"dev", "new"}:
+        print("learning_curve: no --dev data set: the dev and new runs are skipped", file=sys.stderr)
+        runs -= {"dev", "new"}
     global LIMIT
     LIMIT = a.limit
     sim = a.sim
