@@ -28,7 +28,8 @@ def _code(r: dict[str, Any]) -> str:
 
 def _key(r: dict[str, Any]) -> tuple:
     return (r["cams"], r["stride"], r["pipeline"], r["busy_poll"], r.get("flood") is not None,
-            r["sender"] + (", a link per camera" if r.get("sender_links") == "cam" else ""), _code(r))
+            r["sender"] + (", a link per camera" if r.get("sender_links") == "cam" else "")
+            + (f", daemon at nice {r['daemon_nice']}" if r.get("daemon_nice") else ""), _code(r))
 
 
 def _mr(xs: list[float], nd: int = 2) -> str:
@@ -82,6 +83,7 @@ def main(folder: Path) -> int:
     for r in runs:
         setting = (f"{r['cams']} cams, stride {r['stride']}, {r['pipeline']}{', busy-poll' if r['busy_poll'] else ''}"
                    f"{', flood' if r.get('flood') else ''}"
+                   f"{f', daemon at nice {nice}' if (nice := r.get('daemon_nice')) else ''}"
                    f"{'' if _code(r) == 'this tree' else ', ' + _code(r)}")
         out.append(f"| {r['_file']} | {setting} | {r['p99_ms_worst_cam']:.2f} "
                    f"| {r.get('independent_p99_ms_worst_cam', float('nan')):.2f} | {r['dropped']} "
