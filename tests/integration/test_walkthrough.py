@@ -165,8 +165,10 @@ def test_the_first_hour_runs_as_written(tmp_path: Path) -> None:
         finally:
             assert view.stop() == 0, "".join(view.lines)[-2000:]
     finally:
-        if watcher is not None:
-            watcher.stop()
-        code = daemon.stop()
+        try:
+            if watcher is not None:
+                watcher.stop()
+        finally:            # the daemon is stopped even when a client would not stop in time
+            code = daemon.stop()
     assert code == 0, "".join(daemon.lines)[-3000:]
     assert any("event=stopped" in x for x in daemon.lines), "".join(daemon.lines)[-2000:]
