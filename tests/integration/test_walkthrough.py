@@ -16,7 +16,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from daemon_helpers import free_port
+from daemon_helpers import free_port, interruptible
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
@@ -59,7 +59,8 @@ class _Lines:
     """A child process whose output lines are collected as they come."""
 
     def __init__(self, argv: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     preexec_fn=interruptible)   # stopped by Ctrl-C, as a user would
         self.lines: list[str] = []
         threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
 
