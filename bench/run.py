@@ -543,11 +543,12 @@ def bench_train(rep: Report, quick: bool, backend: str | None = None) -> None:
         summary = json.loads(out.stdout.strip().splitlines()[-1])
     cpu = (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system)
     st = {"median_us": wall * 1e6, "p99_us": wall * 1e6, "min_us": wall * 1e6,
-          "per_s": summary["frames"] / wall, "cpu_median_us": cpu * 1e6, "n": 1}
+          "per_s": summary.get("frames", 2 * n_seq * n_proc) / wall, "cpu_median_us": cpu * 1e6, "n": 1}
+    # The summary's fields are the served method's (shape contexts: the paper's only).
     rep.add("train", f"flexstate train, {2 * n_seq} videos x {n_proc} frames (end to end)", st,
-            "run", target="<= 20 s" if not quick else None,
-            shape_contexts=summary["shape_contexts"], train_accuracy=summary["train_accuracy"],
-            internal_seconds=summary["seconds"])
+            "run", target="<= 20 s" if not quick else None, method=summary.get("method"),
+            shape_contexts=summary.get("shape_contexts"), train_accuracy=summary.get("train_accuracy"),
+            internal_seconds=summary.get("seconds"))
 
 
 def _serve(model_path: Path, endpoint: str, prefix: str, stride: int, busy_poll: bool,
@@ -671,7 +672,7 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
     from flexstate.io.data import VideoWriter, read_frames
     from flexstate.io.persist import save_model
     from flexstate_clients import wire
-    from flexstate_clients.record import Recorder
+    from flexstate_clients.record import Recorder, read_recording
     from flexstate_clients.zenoh_args import free_port, zenoh_config
 
     n = 200 if quick else 1000
@@ -753,7 +754,7 @@ def bench_record(rep: Report, model, quick: bool, seconds: float | None = None) 
             for f in logs.values():
                 f.close()
         r = json.loads(report_path.read_text())
-        m = json.loads((out / "recording.json").read_text())
+        m = read_recording(out)
         active = (r.get("rate") or {}).get("send_s") or seconds
         # What the files hold, read back: the writer can drop frames without a word.
         recorded = sum(len(read_frames(out / x["path"])) for x in m["sequences"])
@@ -847,9 +848,19 @@ def bench_events(rep: Report, model, quick: bool) -> None:
             "frame", vs={"numpy 4x4 mean of the full frames": res["numpy"]})
     rep.add("events", "  the blur alone (cv2.GaussianBlur 5x5 at 64x64)", res["cv2"], "frame")
     rep.notes["events episode"] = f"{T} frames; the end-of-episode pass takes {res['features']['median_us'] * T / 1e3:.0f} ms"
-    # The folded-shape reader (flexstate.methods.events.foldshape): the same per-frame evidence, its own
-    # end-of-episode pass (masks, the upright angle, plateaus, the outline).
-    from flexstate.methods.events.foldshape import shape_features
+    # The folded-shape reader (flexstate.methods.events.foldshape): the same per-frame evidence, then
+    # its folds frame by frame (FoldWatch.add: the mask, and at a plateau's first frame the stage's
+    # numbers) and the end's numbers from what it kept; all of it at once is shape_features.
+    from flexstate.methods.events.foldshape import FoldWatch, shape_features
+
+    def watch_frames():
+        w = FoldWatch()
+        for f in small:
+            w.add(f)
+
+    res = compare({"watch": watch_frames}, rounds=rounds, items=T)
+    rep.add("events", "folded shape frame by frame (FoldWatch.add: mask, stages), one frame a call", res["watch"],
+            "frame", target="<= 50 us")
 
     res = compare({"shape": lambda: shape_features(small), "events": lambda: event_features(small)},
                   rounds=rounds, items=T)
@@ -889,6 +900,7 @@ def main(argv: list[str] | None = None) -> int:
     from flexstate import accel
 
     t0 = time.perf_counter()
+    failed: list[str] = []
     model = bench_model(args.quick) if set(only) - {"train"} else None
     for section in only:
         # The hot paths run on each backend in turn; the alternatives are measured alongside.
@@ -897,7 +909,14 @@ def main(argv: list[str] | None = None) -> int:
                 accel.set_backend(be)
                 accel.warm_up()
             rep.backend = be
-            SECTIONS[section](rep, model, args)
+            try:
+                SECTIONS[section](rep, model, args)
+            except Exception as exc:  # noqa: BLE001 - one broken section must not lose the others' numbers
+                import traceback
+
+                traceback.print_exc()
+                rep.notes[f"{section}{f' [{be}]' if be else ''} failed"] = f"{type(exc).__name__}: {exc}"
+                failed.append(section)
             print(f"# {section}{f' [{be}]' if be else ''} done ({time.perf_counter() - t0:.0f} s)",
                   file=sys.stderr, flush=True)
         accel.set_backend("auto")
@@ -911,7 +930,9 @@ def main(argv: list[str] | None = None) -> int:
               "rows": rep.rows, "notes": rep.notes}
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"# wrote {args.out}")
-    return 0
+    if failed:
+        print(f"# sections that failed: {', '.join(failed)} (tracebacks above)", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def _commit() -> str | None:
