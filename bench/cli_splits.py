@@ -73,7 +73,7 @@ def main() -> None:
                 ep.step(row, t * cfg.stride)
             c = actions.index(act)
             n[c] += 1
-            hit[c] += ep.final(len(sil) * cfg.stride).action == act
+            hit[c] += ep.final(len(sil) * cfg.stride).decision.action == act
             if ep.decision is not None:
                 fired += 1
                 right += ep.decision.action == act

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from flexstate.methods.method import EpisodeReader, Method, end_step
+from flexstate.methods.method import EpisodeReader, Method
 from flexstate_clients import wire
 from flexstate_service.ingest import CLOCK_BOUND_NS, ControlEvent, ControlInbox
 from flexstate_service.logs import RateLimitedLog
@@ -378,15 +378,15 @@ class Pipeline:
             return
         self.episode = None
         step = ep.last_step
-        final = ep.reader.final(ep.last_seq)
+        end = ep.reader.final(ep.last_seq)
         if self.learner is not None:
             self.learner.episode_closed(ep.id, ep.reader.learning_data())  # type: ignore[attr-defined]
-        if step is None or final is None:
+        if step is None or end is None:
             self._decide(ep, "final", reason, None, None, None, None, None)
         else:
             # An episode unlike every training episode ends with action "unknown", reason "novel".
-            end = end_step(ep.reader, step)     # events: its belief comes at the end
-            self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.posterior,
+            final = end.decision
+            self._decide(ep, "final", "novel" if final.reason == "novel" else reason, end.belief.posterior,
                          final.action, final.probability, ep.last_seq, ep.last_t_capture_ns,
                          ep.reader.unknown_reason)
 

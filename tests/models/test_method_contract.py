@@ -190,7 +190,9 @@ def test_classify_frames_is_the_daemons_path_frame_by_frame(fitted):
             posts.append(step.posterior)
             if step.fired is not None:
                 fired.append(step.fired)
-        final = reader.final(int(numbers[-1]))
+        end = reader.final(int(numbers[-1]))
+        final = end.decision
+        np.testing.assert_allclose(end.belief.posterior, list(ref.posterior.values()), rtol=0, atol=1e-12)
         # batches of one frame vs of 64: the same numbers up to the last bits of a matmul
         np.testing.assert_allclose(np.array(posts), ref.trace, rtol=0, atol=1e-12)
         _close_decision(final, ref.final)

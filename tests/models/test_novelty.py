@@ -54,5 +54,5 @@ def test_the_reader_flags_online_and_decides_nothing_after(model):
     assert first is not None and first >= model.rule.min_frames - 1
     assert all(s.novel for s in steps[first:])             # once novel, novel for the episode
     assert all(s.fired is None for s in steps[first:])
-    d = reader.final(29)
+    d = reader.final(29).decision
     assert d.action == UNKNOWN and d.reason == "novel" and d.frame == 29

@@ -158,7 +158,8 @@ def _run_flex(model: FlexMethodModel, numbers: np.ndarray, frame_numbers: np.nda
         st = reader.step(numbers[t, :d], int(frame_numbers[t]))
         trace[t] = st.posterior
         blocked[t] = st.novel
-    return trace, blocked, reader.decision, reader.final(int(frame_numbers[-1]))
+    end = reader.final(int(frame_numbers[-1]))
+    return trace, blocked, reader.decision, None if end is None else end.decision
 
 
 def _balanced_accuracy(pred: np.ndarray, truth: np.ndarray, n_actions: int) -> float:

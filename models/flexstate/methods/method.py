@@ -25,8 +25,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "LearningEpisodeReader",
-           "LearningMethod", "METHODS", "registry", "check_frames", "UNKNOWN", "MethodBase", "episode_overlay", "end_step",
+__all__ = ["EpisodeEnd", "Decision", "OnlineStep", "ClassifyResult", "EpisodeReader", "Method", "LearningEpisodeReader",
+           "LearningMethod", "METHODS", "registry", "check_frames", "UNKNOWN", "MethodBase", "episode_overlay",
            "MAX_OVERLAY_SIDE", "MAX_OVERLAY_LAYERS"]
 
 UNKNOWN = "unknown"   # the action of a decision on an episode unlike every training episode
@@ -65,6 +65,16 @@ class OnlineStep:
     unknown_reason: str | None = None
 
 
+@dataclass(frozen=True)
+class EpisodeEnd:
+    """What an episode's end says, in one value: the final decision and the belief it was
+    made on (the last step's for a reader that believes frame by frame; the only one for a
+    reader that answers at the end only, the fold events)."""
+
+    decision: Decision
+    belief: OnlineStep
+
+
 @dataclass
 class ClassifyResult:
     action: str
@@ -84,8 +94,6 @@ class EpisodeReader(Protocol):
 
     decision: Decision | None               # the early decision once made
     unknown_reason: str | None              # why no early decision can come ("novel_scene"), or None
-    final_step: OnlineStep | None           # after ``final``: the belief at the end, for a reader
-    #                                         that answers only then (events); None: the last step's
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W) uint8 frames, in order -> per-frame evidence (B, ...), missing (B,)."""
@@ -93,8 +101,8 @@ class EpisodeReader(Protocol):
     def step(self, evidence: np.ndarray | None, frame: int) -> OnlineStep:
         """Advance by one processed frame (evidence None when missing)."""
 
-    def final(self, frame: int | None) -> Decision | None:
-        """The decision at the episode's end (None when no frame was processed)."""
+    def final(self, frame: int | None) -> EpisodeEnd | None:
+        """The episode's end: its final decision and belief (None when no frame was processed)."""
 
     # Optional (not part of the protocol's isinstance check; ``episode_overlay`` calls it):
     # ``overlay(frame) -> dict[str, ndarray] | None``: what the method sees of the object in
@@ -240,8 +248,9 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
             trace[t] = step.posterior
             novel = step.novel
     assert step is not None
-    final = reader.final(int(frame_numbers[-1]))
-    end = end_step(reader, step)     # the trace stays what was believed frame by frame
+    last = reader.final(int(frame_numbers[-1]))
+    final = last.decision if last is not None else None
+    end = last.belief if last is not None else step     # the trace stays what was believed frame by frame
     novel = novel or end.novel
     a = int(np.argmax(end.posterior))
     return ClassifyResult(
@@ -250,12 +259,6 @@ def run_episode(reader: EpisodeReader, frames: np.ndarray, frame_numbers: np.nda
         log_likelihood=end.log_likelihood, decision=reader.decision, trace=trace,
         frame_numbers=np.asarray(frame_numbers), final=final, novel=novel,
         unknown_reason=end.unknown_reason)
-
-
-def end_step(reader: Any, last: OnlineStep) -> OnlineStep:
-    """The belief at an episode's end, after ``reader.final``: a reader that answers only then
-    (events) sets ``final_step``; for the others it is the ``last`` step's."""
-    return reader.final_step or last
 
 
 def registry() -> dict[str, type]:

@@ -35,6 +35,7 @@ from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,
     Decision,
+    EpisodeEnd,
     MethodBase,
     OnlineStep,
     check_frames,
@@ -110,7 +111,6 @@ class EventEpisode:
         A = len(model.actions)
         self._step = OnlineStep(np.zeros(A), np.full(A, 1.0 / A), np.full(A, 1.0 / A), 0)
         self._features: np.ndarray | None = None
-        self.final_step: OnlineStep | None = None   # the belief at the end (method.end_step)
         self.unknown_reason: str | None = None      # never early: "novel" is said at the end
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -159,7 +159,7 @@ class EventEpisode:
             return None
         return {self.model.reader: self.features()[None, :]}
 
-    def final(self, frame: int | None) -> Decision | None:
+    def final(self, frame: int | None) -> EpisodeEnd | None:
         if not self._seen:
             return None
         m = self.model
@@ -167,10 +167,11 @@ class EventEpisode:
         p = m.readout.predict_proba(f)
         a = int(np.argmax(p))
         novel = m.readout.is_novel(f)
-        self.final_step = OnlineStep(np.log(np.clip(p, 1e-12, 1)), p, p, a, novel=novel)
+        belief = OnlineStep(np.log(np.clip(p, 1e-12, 1)), p, p, a, novel=novel)   # its only one
         if novel:      # unlike every training episode: "I don't know"
-            return Decision(-1, UNKNOWN, float(p[a]), int(frame or 0), "novel")
-        return Decision(a, m.actions[a], float(m.readout.precision_[a]), int(frame or 0), "final")
+            return EpisodeEnd(Decision(-1, UNKNOWN, float(p[a]), int(frame or 0), "novel"), belief)
+        return EpisodeEnd(Decision(a, m.actions[a], float(m.readout.precision_[a]), int(frame or 0), "final"),
+                          belief)
 
 
 class EventMethodModel(MethodBase):

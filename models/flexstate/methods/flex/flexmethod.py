@@ -34,6 +34,7 @@ from flexstate.methods.method import (
     UNKNOWN,
     ClassifyResult,
     Decision,
+    EpisodeEnd,
     MethodBase,
     OnlineStep,
     check_frames,
@@ -72,7 +73,6 @@ class FlexEpisode:
         # decision can come (NOVEL_SCENE), both known once the first frame is in.
         self.scene: np.ndarray | None = None
         self.unknown_reason: str | None = None
-        self.final_step: OnlineStep | None = None    # its end belief is its last step's
         self._known_scenes = model.scene
 
     def evidence(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -171,13 +171,15 @@ class FlexEpisode:
             out["scene"] = self.scene.copy()
         return out
 
-    def final(self, frame: int | None) -> Decision | None:
-        if self.state.t == 0:
+    def final(self, frame: int | None) -> EpisodeEnd | None:
+        if self.state.t == 0 or self._last is None:
             return None
         if self._novel:
-            return Decision(-1, UNKNOWN, float(np.max(self._posterior)), int(frame or 0), "novel")
+            return EpisodeEnd(Decision(-1, UNKNOWN, float(np.max(self._posterior)), int(frame or 0), "novel"),
+                              self._last)
         a = int(np.argmax(self._posterior))
-        return Decision(a, self.model.actions[a], float(self._posterior[a]), int(frame or 0), "final")
+        return EpisodeEnd(Decision(a, self.model.actions[a], float(self._posterior[a]), int(frame or 0), "final"),
+                          self._last)
 
 
 class FlexMethodModel(MethodBase):
@@ -319,7 +321,8 @@ class FlexMethodModel(MethodBase):
         reader = FlexEpisode(self)
         for t, row in enumerate(numbers):
             reader.step(row[:d0], t * self.stride)
-        d = reader.final(len(numbers))
+        end = reader.final(len(numbers))
+        d = None if end is None else end.decision
         if d is None or d.action == UNKNOWN:
             return None, 0.0 if d is None else float(d.probability)
         return d.action, float(d.probability)

@@ -26,6 +26,7 @@ from flexstate.learning import (
 from flexstate.methods.method import (
     ClassifyResult,
     Decision,
+    EpisodeEnd,
     MethodBase,
     OnlineStep,
     check_frames,
@@ -114,7 +115,7 @@ class PaperEpisode:
         self._rec: list[tuple[np.ndarray, np.ndarray]] | None = [] if record else None
         self._rec_n = 0
         self.unknown_reason: str | None = None      # the paper's method always answers early if it can
-        self.final_step: OnlineStep | None = None   # its end belief is its last step's
+        self._last_step: OnlineStep | None = None
 
     @property
     def decision(self) -> Decision | None:
@@ -141,15 +142,17 @@ class PaperEpisode:
         st = self.filter.step(evidence)
         self._last = st
         fired = self.rule.update(st.posterior, frame)
-        return OnlineStep(st.log_likelihood, st.posterior, st.state_posterior, st.map_state,
-                          False, fired)
+        self._last_step = OnlineStep(st.log_likelihood, st.posterior, st.state_posterior, st.map_state,
+                                     False, fired)
+        return self._last_step
 
-    def final(self, frame: int | None) -> Decision | None:
-        if self._last is None:
+    def final(self, frame: int | None) -> EpisodeEnd | None:
+        if self._last is None or self._last_step is None:
             return None
         # The paper's class: argmax of the per-action likelihood (= of the posterior).
         a = int(np.argmax(self._last.log_likelihood))
-        return Decision(a, self.model.actions[a], float(self._last.posterior[a]), int(frame or 0), "final")
+        return EpisodeEnd(Decision(a, self.model.actions[a], float(self._last.posterior[a]), int(frame or 0), "final"),
+                          self._last_step)
 
 
 class PaperModel(MethodBase):
@@ -298,7 +301,8 @@ class PaperModel(MethodBase):
         missing = np.asarray(data["missing"], bool)
         for j, m in enumerate(missing):
             reader.step(None if m else ev[j], j)
-        d = reader.final(len(missing))
+        end = reader.final(len(missing))
+        d = None if end is None else end.decision
         return (None, 0.0) if d is None else (d.action, float(d.probability))
 
     def cv_fit(self, training: TrainingSet) -> PaperModel:
