@@ -46,6 +46,23 @@ __all__ = ["free_port", "free_endpoint", "client_conf", "peer_config", "wait_unt
 STARTUP_TIMEOUT_S = 30.0
 
 
+def replay_feedback(d: Any, root: Path, tmp: Path, *extra: str) -> dict:
+    """``flexstate replay ROOT --feedback`` to daemon ``d`` (a real process): every sequence in
+    ROOT/<label>/ is replayed and its folder's name told as its outcome; the replay's report."""
+    report = tmp / f"report-{time.monotonic_ns()}.json"
+    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
+                           "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
+                           *extra, "--connect-timeout", "20", "--settle", "10"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
+    return json.loads(report.read_text())
+
+
+def another_setup(frames: np.ndarray) -> np.ndarray:
+    """The same motion filmed in another setup: a grey background, less contrast."""
+    return (frames.astype(np.float32) * 0.7 + 45).astype(np.uint8)
+
+
 def free_endpoint() -> str:
     """A loopback TCP endpoint on a port nobody listens on right now."""
     return f"tcp/127.0.0.1:{free_port()}"

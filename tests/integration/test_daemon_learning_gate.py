@@ -14,9 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
-from daemon_helpers import Collector, ellipse_sequence, send_sequence
+from daemon_helpers import (
+    Collector,
+    another_setup,
+    ellipse_sequence,
+    replay_feedback,
+    send_sequence,
+)
 
 from flexstate.io.persist import load_model
 from flexstate_clients import wire
@@ -44,21 +49,11 @@ def _dataset(root: Path, n: int, seed: int, *, swapped: bool = False, setup: boo
         action = ("widen", "heighten")[i % 2]
         frames = ellipse_sequence(action, N_FRAMES, seed=seed + i)
         if setup:
-            frames = (frames.astype(np.float32) * 0.7 + 45).astype(np.uint8)
+            frames = another_setup(frames)
         folder = root / (OTHER[action] if swapped else action)
         folder.mkdir(parents=True, exist_ok=True)
         write_video(folder / f"s{seed}-{i}.avi", frames)
     return root
-
-
-def _replay(d, root: Path, tmp: Path) -> dict:
-    report = tmp / f"report-{time.monotonic_ns()}.json"
-    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
-                           "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
-                           "--connect-timeout", "20", "--settle", "10"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
-    return json.loads(report.read_text())
 
 
 def _conf(tmp: Path, text: str) -> tuple[str, str]:
@@ -84,7 +79,7 @@ def test_swapped_labels_are_refused_honest_ones_from_another_setup_pass_typos_an
     out = tmp_path / "learnt.flexmodel"
     d = daemon_factory("--learn-to", str(out), "--refit-every", "6", model_path=model_path)
     # 1. Six outcomes with swapped labels: the refit they bring is refused, never served.
-    report = _replay(d, _dataset(tmp_path / "swapped", 6, 4000, swapped=True), tmp_path)
+    report = replay_feedback(d, _dataset(tmp_path / "swapped", 6, 4000, swapped=True), tmp_path)
     assert report["learning"]["learnt"] == 6, report["learning"]
     with d.session() as s:
         st = d.wait_status(s, lambda st: learning(st)["refits_refused"] + learning(st)["refits"] >= 1
@@ -111,7 +106,7 @@ def test_swapped_labels_are_refused_honest_ones_from_another_setup_pass_typos_an
 
     # 2. Six honest outcomes filmed in another setup: the refit passes and is served.
     data = _dataset(tmp_path / "setup", 6, 5000, setup=True)
-    report = _replay(d, data, tmp_path)
+    report = replay_feedback(d, data, tmp_path)
     assert report["learning"]["learnt"] == 6 and report["learning"]["rejected"] == 0, report["learning"]
     with d.session() as s:
         st = d.wait_status(s, lambda st: learning(st)["refits"] == 1 and learning(st)["unwritten"] == 0, timeout=60)
@@ -121,7 +116,7 @@ def test_swapped_labels_are_refused_honest_ones_from_another_setup_pass_typos_an
         refitted = lr["learnt_model_id"]
         assert refitted != start_id
         # 3. The same videos again: the same numbers, not learnt twice; the swapped ones too.
-        again = _replay(d, data, tmp_path)["learning"]
+        again = replay_feedback(d, data, tmp_path)["learning"]
         assert again["learnt"] == 0 and again["rejected_reasons"] == {"duplicate_content": 6}, again
         # 4. A typo: refused by reason, the actions unchanged.
         col = Collector()

@@ -6,22 +6,18 @@ scene stays novel."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
-import numpy as np
-from daemon_helpers import Collector, ellipse_sequence, send_sequence
+from daemon_helpers import (
+    Collector,
+    another_setup,
+    ellipse_sequence,
+    replay_feedback,
+    send_sequence,
+)
 
 from flexstate.io.persist import load_model
 from synth import write_video
 
 N_FRAMES = 40
-
-
-def _setup(frames: np.ndarray) -> np.ndarray:
-    """The same motion filmed in another setup: a grey room, less contrast."""
-    return (frames.astype(np.float32) * 0.7 + 45).astype(np.uint8)
 
 
 def _replay_setup(d, tmp_path, swap: bool) -> None:
@@ -32,14 +28,8 @@ def _replay_setup(d, tmp_path, swap: bool) -> None:
         action = ("widen", "heighten")[i % 2]
         told = ("heighten", "widen")[i % 2] if swap else action
         (root / told).mkdir(parents=True, exist_ok=True)
-        write_video(root / told / f"s{i}.avi", _setup(ellipse_sequence(action, N_FRAMES, seed=7000 + i)))
-    report = tmp_path / f"report-{swap}.json"
-    proc = subprocess.run([sys.executable, "-m", "flexstate_service.cli", "replay", str(root), "-e", d.endpoint,
-                           "--prefix", d.prefix, "--cam", d.cam, "--feedback", "--report", str(report),
-                           "--connect-timeout", "20", "--settle", "10"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr + d.log()[-3000:]
-    assert json.loads(report.read_text())["learning"]["learnt"] == 8
+        write_video(root / told / f"s{i}.avi", another_setup(ellipse_sequence(action, N_FRAMES, seed=7000 + i)))
+    assert replay_feedback(d, root, tmp_path)["learning"]["learnt"] == 8
 
 
 def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_factory, tmp_path) -> None:
@@ -64,7 +54,7 @@ def test_a_new_scene_is_unknown_early_until_told_outcomes_make_it_known(daemon_f
                            and st["learning"]["unwritten"] == 0, timeout=90)
         assert st["learning"]["refits"] == 1, (st["learning"], d.log()[-3000:])
         # After it: the setup is known, its next episode decides early.
-        send_sequence(s, d.keys, _setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
+        send_sequence(s, d.keys, another_setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
         final = col.wait_final("after", timeout=20)
         assert final is not None and "unknown_reason" not in final, final
         early = [x for x in col.decisions if x["kind"] == "early" and x["episode"] == "after"]
@@ -93,7 +83,7 @@ def test_an_adaptation_taught_wrong_outcomes_is_refused_by_the_gate_and_the_scen
         st = d.wait_status(s, lambda st: st["learning"]["refits"] + st["learning"]["refits_refused"] >= 1,
                            timeout=90)
         assert st["learning"]["refits"] == 0 and st["learning"]["refits_refused"] == 1, st["learning"]
-        send_sequence(s, d.keys, _setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
+        send_sequence(s, d.keys, another_setup(ellipse_sequence("widen", N_FRAMES, seed=7100)), "after")
         final = col.wait_final("after", timeout=20)
         assert final is not None and final.get("unknown_reason") == "novel_scene", final
         assert not [x for x in col.decisions if x["kind"] == "early"]
