@@ -105,6 +105,8 @@ class EventEpisode:
         self._record = record
         self._frames: list[np.ndarray] = []
         self._watch = FoldWatch() if model.reader == "shape" else None
+        # The folded shape's early decisions at a stage of the folds (None: final only).
+        self._stages = model.readout.stages_ if isinstance(model.readout, ShapeReadout) else None
         self._seen = 0
         self.dropped = 0           # frames past MAX_EVENT_FRAMES
         self.decision: Decision | None = None
@@ -128,10 +130,9 @@ class EventEpisode:
             self._frames.append(np.asarray(evidence, dtype=np.uint8))
             return self._step
         stage = self._watch.add(evidence)
-        rule = self.model.readout.stages_ if isinstance(self.model.readout, ShapeReadout) else None
-        if stage is None or rule is None or self.decision is not None:
+        if stage is None or self._stages is None or self.decision is not None:
             return self._step
-        said = rule.decide(stage, self._watch.stages[stage - 1, 1:])
+        said = self._stages.decide(stage, self._watch.stages[stage - 1, 1:])
         if said is None:
             return self._step
         c, probability = said
