@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""The hidden test sets' CLI protocol (``../shared/tools/cli_eval.py``, the team's evaluation
-script; it and the independent dev sets under ``../shared/devsets`` are not in this
+"""The hidden test sets' CLI protocol (``cli_eval.py``, the team's evaluation
+script; it and the independent dev sets under ``DEVSETS`` are not in this
 repository) in-process, over many split seeds: the same halvings (``random.Random(seed)``
 over each action's sorted videos, the first half trains), flexstate's method fitted on the
 training half (``FlexMethodModel.fit_from_numbers``, what ``flexstate train`` fits; the
@@ -10,7 +10,7 @@ back-off is only counted, not fitted), every test video read online through
 ``train``'s order (its folds); the videos are decoded here with ``read_frames`` as ``train``
 and ``classify`` do.
 
-    python bench/cli_splits.py ../shared/devsets/dynamic-mujoco --preset dynamic --seeds 20
+    python bench/cli_splits.py DEVSETS/dynamic-mujoco --preset dynamic --seeds 20
     python bench/cli_splits.py DATA --preset dynamic --lags 4     # another FlexConfig.lags
 
 Prints one JSON line per seed and a summary: final balanced accuracy (mean, lowest), pooled
