@@ -20,14 +20,38 @@ def model():
     return FlexMethodModel.fit(train, [a for a in MOTIONS for _ in range(10)], FLEX)
 
 
+def _without_scene_check(model, frames):
+    scene, model.scene = model.scene, None
+    try:
+        return model.classify_frames(frames)
+    finally:
+        model.scene = scene
+
+
 def test_an_unseen_action_is_flagged_novel(model):
+    """The read-out's own novelty (the scene check off: make_novel's bright room is a novel
+    scene too, tested below and in test_scene.py)."""
     rng = np.random.default_rng(1)
-    results = [model.classify_frames(make_novel(rng, 30)) for _ in range(8)]
+    results = [_without_scene_check(model, make_novel(rng, 30)) for _ in range(8)]
     flagged = [r for r in results if r.novel]
     assert len(flagged) >= 7, f"{len(flagged)} of 8 unseen-action episodes flagged"
     for r in flagged:
         assert r.action == UNKNOWN
         assert r.final.action == UNKNOWN and r.final.reason == "novel" and r.final.action_index == -1
+
+
+def test_in_a_novel_scene_the_read_outs_novelty_does_not_veto_the_final_answer(model):
+    """A novel scene shifts the read-out's numbers as a whole, so its novelty fires there for
+    the scene, not the motion: no early decision (novel_scene), but the final answer comes, with
+    the read-out's posterior (a shifted lab's final answers held: docs/scene.md)."""
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        frames = make_novel(rng, 30)
+        assert _without_scene_check(model, frames).final.reason == "novel"   # the read-out flags it
+        r = model.classify_frames(frames)
+        assert r.unknown_reason == "novel_scene" and r.novel and r.decision is None
+        assert r.final.reason == "final" and r.action in MOTIONS and r.final.action_index >= 0
+        assert r.final.probability == pytest.approx(max(r.posterior.values()))
 
 
 def test_fresh_episodes_of_the_trained_actions_are_not_flagged(model):

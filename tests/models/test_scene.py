@@ -102,9 +102,10 @@ def test_a_novel_scene_gets_no_early_decision_but_its_final_answer(flex):
     for s in dark:
         r = flex.classify_frames(s)
         assert r.unknown_reason == NOVEL_SCENE and r.novel and r.decision is None
-        assert r.final is not None and r.final.reason in ("final", "novel")
-        answered += r.final.action in MOTIONS    # the read-out's own novelty may still say unknown
-    assert answered >= 6
+        # the read-out's own novelty does not veto the final answer in a novel scene
+        assert r.final is not None and r.final.reason == "final" and r.final.action in MOTIONS
+        answered += 1
+    assert answered == len(dark) == 8
     reader = flex.new_episode()
     ev, _ = reader.evidence(dark[0][:3])          # decided on the first frame
     steps = [reader.step(e, t) for t, e in enumerate(ev)]

@@ -170,18 +170,32 @@ def test_a_novel_episode_ends_unknown(model) -> None:
     square = np.zeros((40, *SHAPE), np.uint8)
     for t in range(40):
         square[t, 5:15, 2 + t:12 + t] = 200
-    rig = Rig(flex, stride=flex.stride)
-    rig.inbox.offer("start", "e")
-    rig.push(square)
-    rig.inbox.offer("end", "e")
-    rig.run()
-    (final,) = rig.sink.finals()
+
+    def run(model):
+        rig = Rig(model, stride=model.stride)
+        rig.inbox.offer("start", "e")
+        rig.push(square)
+        rig.inbox.offer("end", "e")
+        rig.run()
+        (final,) = rig.sink.finals()
+        return rig, final
+
+    # The read-out's own novelty (the scene check off).
+    scene, flex.scene = flex.scene, None
+    try:
+        rig, final = run(flex)
+    finally:
+        flex.scene = scene
     assert final["action"] == "unknown" and final["reason"] == "novel"
     assert rig.sink.beliefs[-1]["novel"] is True
     # Its scene (a dark frame, the object at the top) is unlike the ellipses' too: flagged from
-    # the first belief on, with the reason, which the final decision repeats.
+    # the first belief on, with the reason, which the final decision repeats; in a novel scene
+    # the final answer still comes (the read-out's novelty there is the scene's).
+    rig, final = run(flex)
     assert rig.sink.beliefs[0]["novel"] is True and rig.sink.beliefs[0]["unknown_reason"] == "novel_scene"
-    assert final["unknown_reason"] == "novel_scene"
+    assert final["unknown_reason"] == "novel_scene" and final["reason"] == "end"   # not "novel"
+    assert final["action"] in flex.actions
+    assert not any(d["kind"] == "early" for d in rig.sink.decisions)
 
 
 def test_control_events_are_ordered_by_sender_time(model) -> None:

@@ -174,7 +174,9 @@ class FlexEpisode:
     def final(self, frame: int | None) -> EpisodeEnd | None:
         if self.state.t == 0 or self._last is None:
             return None
-        if self._novel:
+        # In a novel scene the read-out's numbers are off by the scene, not the motion: its own
+        # novelty says nothing more there, and the final answer still comes (docs/scene.md).
+        if self._novel and not self._scene_novel:
             return EpisodeEnd(Decision(-1, UNKNOWN, float(np.max(self._posterior)), int(frame or 0), "novel"),
                               self._last)
         a = int(np.argmax(self._posterior))
