@@ -148,3 +148,36 @@ def test_velocity_features_by_hand():
     np.testing.assert_array_equal(v[:, 0], [0, 1, 3, 6, 10])
     np.testing.assert_array_equal(v[:, 1], [0, 1, 2, 3, 4])        # f_t - f_{t-1}
     np.testing.assert_array_equal(v[:, 2], [0, 1, 3, 6, 9])        # f_t - f_{t-3}, f_0 before t = 3
+
+
+def _novel_share(r: TimeReadout, seqs) -> float:
+    out = 0
+    for s in seqs:
+        st = r.new_state()
+        out += max(r.step(st, x)[1] for x in s) > 1.0
+    return out / len(seqs)
+
+
+def test_a_minority_of_training_episodes_from_another_scene_is_not_novel(monkeypatch):
+    """A fifth of the training episodes from another scene (every number shifted, as a camera
+    moved and a darker room shift the silhouette numbers): fresh episodes of that scene are
+    not novel (the threshold covers 1.5 x the 95th percentile out of fold), with the median rule
+    alone they were; episodes unlike both scenes still are, and a one-scene fit's threshold is
+    the median rule's."""
+    rng = np.random.default_rng(4)
+    main, y_main = _sequences(rng, 24, signal=2.0)
+    other, y_other = _sequences(rng, 6, signal=2.0)
+    shift = lambda seqs, by: [s + by for s in seqs]   # noqa: E731
+    seqs, y = main + shift(other, 3.0), np.r_[y_main, y_other]
+    fresh, _ = _sequences(rng, 20, signal=2.0)
+    r = TimeReadout(n_actions=2).fit(seqs, y)
+    assert _novel_share(r, shift(fresh, 3.0)) <= 0.1
+    assert _novel_share(r, shift(fresh, 9.0)) == 1.0
+    assert _novel_share(r, fresh) <= 0.1
+    import flexstate.methods.flex.readout as readout
+    monkeypatch.setattr(readout, "NOVELTY_Q_MARGIN", 0.0)      # the median rule alone
+    r0 = TimeReadout(n_actions=2).fit(seqs, y)
+    assert _novel_share(r0, shift(fresh, 3.0)) >= 0.5
+    one = TimeReadout(n_actions=2).fit(main, y_main)
+    monkeypatch.setattr(readout, "NOVELTY_Q_MARGIN", 1.5)
+    assert np.array_equal(TimeReadout(n_actions=2).fit(main, y_main).novelty_threshold_, one.novelty_threshold_)

@@ -39,6 +39,7 @@ __all__ = ["TimeReadout", "fit_logistic", "ReadoutState", "velocity_features", "
 ZCLIP = 3.0                   # standardised features are clipped to +-ZCLIP (bounded logits)
 NOVELTY_FLOOR = 0.25          # novelty's spread floor, as a share of the whole-episode spread
 NCLIP = 5.0                   # ... and to +-NCLIP for the novelty score (one wild number is not novelty)
+NOVELTY_QUANTILE, NOVELTY_Q_MARGIN = 0.95, 1.5   # the novelty threshold: at least 1.5 x the 95th percentile out of fold
 _TEMPS = np.r_[0.0, np.geomspace(0.01, 2.0, 40)]
 
 
@@ -273,11 +274,15 @@ class TimeReadout:
         self.q_, self.a_ = self._weights(L, ok, yy, R)
         # Novelty: running mean of the score; threshold = margin x its median out of fold (the
         # largest is a poor anchor with a few dozen episodes: one odd training episode, or the
-        # harsher fits of small folds, moved it by 2x on the synthetic sets), capped at half
-        # the largest score there is: a threshold beyond reach would flag nothing.
+        # harsher fits of small folds, moved it by 2x on the synthetic sets), or a margin over
+        # its 95th percentile where that is higher (a minority of the training episodes from
+        # another scene, as after an on-line adaptation, is not novel: docs/scene.md), capped
+        # at half the largest score there is: a threshold beyond reach would flag nothing.
         run = np.cumsum(np.nan_to_num(nov), 1) / np.arange(1, T + 1)
         run[~ok] = np.nan
-        self.novelty_threshold_ = np.clip(self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth),
+        typical = self.novelty_margin * _smooth(np.nanmedian(run, 0), self.smooth)
+        minority = NOVELTY_Q_MARGIN * _smooth(np.nanquantile(run, NOVELTY_QUANTILE, 0), self.smooth)
+        self.novelty_threshold_ = np.clip(np.maximum(typical, minority),
                                           1.0, NCLIP ** 2 / 2)   # >= 1: the score of a typical frame
         # Stability selection: a time adds evidence only if most of the fold-wise fits (on
         # the other folds' out-of-fold logits) find it worth something too.
