@@ -80,3 +80,25 @@ def test_the_reader_flags_online_and_decides_nothing_after(model):
     assert all(s.fired is None for s in steps[first:])
     d = reader.final(29).decision
     assert d.action == UNKNOWN and d.reason == "novel" and d.frame == 29
+
+
+def test_a_few_strange_frames_stop_early_decisions_but_not_the_final_answer(model):
+    """A bright bar crosses in front of the camera for six frames of a known motion in the
+    training scene: the read-out flags the episode (no early decision after that), but by the
+    end the episode as a whole is like the training ones again (its running score below the
+    threshold), so its final answer comes; an unseen action all through still ends unknown
+    (above)."""
+    rng = np.random.default_rng(11)
+    flagged = []
+    for i in range(6):
+        action = MOTIONS[i % 2]
+        frames = make_motion(action, rng, 30)
+        bar = make_novel(rng, 30)[2:8] < 100
+        frames[2:8] = np.clip(frames[2:8].astype(int) + 150 * bar, 0, 255)
+        r = model.classify_frames(frames)
+        assert r.unknown_reason is None                       # the scene is the training one
+        if r.novel:
+            flagged.append(r)
+            assert r.final.reason == "final" and r.action in MOTIONS
+            assert r.decision is None or r.decision.frame < 8
+    assert len(flagged) >= 2, "the crossing bar should flag some episodes"

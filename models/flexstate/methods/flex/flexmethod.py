@@ -67,6 +67,7 @@ class FlexEpisode:
         self._posterior = np.full(len(model.actions), 1.0 / len(model.actions))
         self._novel = False
         self._novel_run = 0
+        self._novelty = 0.0
         self._first_frame: int | None = None
         self._last: OnlineStep | None = None
         # The scene of the episode's first frame (``flexstate.methods.flex.scene``), and why no early
@@ -128,6 +129,7 @@ class FlexEpisode:
                 rec.append(x)
         p, novelty = m.readout.step(self.state, x)
         self._posterior = p
+        self._novelty = novelty
         rule = m.rule
         n = self.state.t
         self._novel_run = self._novel_run + 1 if (novelty > 1.0 and n >= rule.min_frames) else 0
@@ -176,7 +178,10 @@ class FlexEpisode:
             return None
         # In a novel scene the read-out's numbers are off by the scene, not the motion: its own
         # novelty says nothing more there, and the final answer still comes (docs/scene.md).
-        if self._novel and not self._scene_novel:
+        # Elsewhere the answer is withheld when the episode was flagged and is, as a whole
+        # (its running score at the end), still unlike the training episodes: a few strange
+        # frames stop early decisions, not the final answer.
+        if self._novel and not self._scene_novel and self._novelty > 1.0:
             return EpisodeEnd(Decision(-1, UNKNOWN, float(np.max(self._posterior)), int(frame or 0), "novel"),
                               self._last)
         a = int(np.argmax(self._posterior))
