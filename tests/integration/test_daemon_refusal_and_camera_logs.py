@@ -1,8 +1,8 @@
-"""Issue 27's audit, on one real two-camera daemon (real processes, real Zenoh on loopback):
+"""A second daemon's refusal and the per-camera log limits, on one real two-camera daemon (real processes, real Zenoh on loopback):
 
-- item 10: a second daemon on a camera served says so in exactly one line (its whole output)
+- a second daemon on a camera served says so in exactly one line (its whole output)
   and exits 2, naming only the camera taken among those it was asked for;
-- item 12: the episode lines (``episode_start``, ``decision``) are limited per camera: camera
+- the episode lines (``episode_start``, ``decision``) are limited per camera: camera
   cam0's flood of episode starts does not mute camera cam1's lines, which name cam1.
   (tests/integration/test_daemon_guard.py floods rejected frames and controls; this floods
   the episode path, whose limiter is another.)"""
@@ -24,7 +24,7 @@ from flexstate_clients.wire import Keys
 
 @pytest.fixture(scope="module")
 def two_cams(tmp_path_factory: pytest.TempPathFactory, tiny_model_path: Path) -> Iterator[DaemonProc]:
-    d = start_daemon(tmp_path_factory.mktemp("audit"), tiny_model_path, "--preview-hz", "0", "--cam", "cam0,cam1")
+    d = start_daemon(tmp_path_factory.mktemp("guard"), tiny_model_path, "--preview-hz", "0", "--cam", "cam0,cam1")
     try:
         yield d
     finally:

@@ -1,9 +1,9 @@
-"""Issue 27's audit, the parts no other test drove through the real thing:
+"""The view's link and a certificate's expiry, through the real thing:
 
-- item 6: the view's "connected" needs a Zenoh link: ``ViewSession`` reads it from a real
+- the view's "connected" needs a Zenoh link: ``ViewSession`` reads it from a real
   session (no peer: not linked; a peer comes: linked; it goes: not linked again). The page
   test (tests/clients/test_view_page.py) sets ``on_link`` by hand;
-- item 7: a certificate that expires while the process runs is said in an error line at
+- a certificate that expires while the process runs is said in an error line at
   that moment (not a day later), and the watch's summary (status) says it expired. The unit
   test (tests/service/test_keys.py) checks the watch's arithmetic on a fake clock; this runs
   its thread on the real clock."""

@@ -1,4 +1,4 @@
-"""Issue 26's points that no other test checks, on the daemon's learner without the daemon
+"""On-line learning's promises that no other test checks, on the daemon's learner without the daemon
 (real model files, real wire messages, the learner's own thread, a real refit child process):
 a batch written after ``write_s`` seconds and at stop; numbered versions pruned to the last
 ``keep`` with the start model never pruned and the refused ones to the last 3; a served refit's
