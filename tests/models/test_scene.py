@@ -35,7 +35,10 @@ def lab():
 @pytest.mark.parametrize("shift, moved, still, novel", [
     ({}, (), ("brightness", "contrast", "area", "cx", "texture"), False),
     ({"room": 62, "cloth": 192}, (), ("contrast", "area", "cx"), False),             # 2 grey levels: noise
-    ({"room": 36, "cloth": 114}, ("brightness", "contrast"), ("area", "cx", "cy"), True),   # a darker room
+    # a darker room: the light's floor is twice the others' (the read-out takes the light in its
+    # stride), so it is the object's contrast that moves past its floor and makes it novel
+    ({"room": 36, "cloth": 114}, ("contrast",), ("area", "cx", "cy"), True),
+    ({"room": 40, "cloth": 170}, (), ("contrast", "area", "cx"), False),             # the light alone, contrast held
     ({"cloth": 120}, ("contrast",), ("area", "cx"), True),                             # a darker cloth
     ({"distance": 0.7}, ("area", "sx", "sy"), ("cx",), True),                         # the camera closer
     ({"dx": 0.12}, ("cx",), ("area", "contrast", "cy"), True),                        # the camera turned

@@ -38,8 +38,10 @@ FEATURES = ("brightness", "spread", "contrast", "area", "cx", "cy", "sx", "sy", 
 N_FEATURES = len(FEATURES)
 # The floor of each number's scale (fractions of the grey range or of the image side): what
 # one lab's episodes differ by (camera shake, noise, where the cloth hangs), from the
-# simulator (docs/scene.md, *What the model keeps and checks*).
-TOLERANCE = np.array([0.03, 0.02, 0.03, 0.02, 0.03, 0.03, 0.015, 0.015, 0.01, 0.01])
+# simulator (docs/scene.md, *What the model keeps and checks*); the room's light twice that,
+# as the read-out takes a darker room in its stride where the object's contrast holds (the
+# contrast is checked on its own: docs/scene.md, *The room's light*).
+TOLERANCE = np.array([0.06, 0.04, 0.03, 0.02, 0.03, 0.03, 0.015, 0.015, 0.01, 0.01])
 MARGIN = 1.5           # the threshold is this times the largest leave-one-out distance ...
 MIN_THRESHOLD = 2.0    # ... and never below two floors in any one number
 # At most this many known scenes: the first HEAD (the trained ones, as a rule) always stay,
