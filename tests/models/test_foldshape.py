@@ -14,6 +14,7 @@ from flexstate.methods.events.foldshape import (
     N_SHAPE,
     N_STAGE,
     NAMES,
+    STAGE_COLS,
     STAGES,
     VAR_FLOOR,
     FoldWatch,
@@ -215,8 +216,8 @@ def test_a_stage_decides_only_what_its_leave_one_out_record_vouches_for():
     loo = []
     for i in range(len(y)):
         keep = np.arange(len(y)) != i
-        r = ShapeReadout().fit(X[keep], y[keep], 2)
-        loo.append(r.predict_proba(X[i]))
+        r = ShapeReadout().fit(X[keep][:, STAGE_COLS], y[keep], 2)     # a stage reads STAGE_NUMBERS
+        loo.append(r.predict_proba(X[i][STAGE_COLS]))
     loo = np.array(loo)
     sel = (loo.argmax(1) == 1) & (loo[:, 1] >= rule.tau_[0, 1])
     assert rule.stated_[0, 1] == pytest.approx((np.sum(sel & (y == 1)) + 1) / (sel.sum() + 2))
@@ -225,6 +226,20 @@ def test_a_stage_decides_only_what_its_leave_one_out_record_vouches_for():
     assert rule.decide(2, np.full(N_SHAPE, 3.0)) is None
     back = StageRule.from_arrays(rule.to_arrays(), 2)
     assert back.decide(1, np.full(N_SHAPE, 3.0)) == rule.decide(1, np.full(N_SHAPE, 3.0))
+    # A file whose stages read every number (written before STAGE_NUMBERS) loads and reads them all.
+    arrays = rule.to_arrays()
+    full = ShapeReadout().fit(X, y, 2)
+    old = {k: v for k, v in arrays.items() if not k.startswith("shape.stage1.")}
+    old.update({"shape.stage1." + k[len("shape."):]: v for k, v in full.to_arrays().items()})
+    was = StageRule.from_arrays(old, 2)
+    assert list(was.cols_) == list(range(N_SHAPE)) and isinstance(was.readouts[0], ShapeReadout)
+    x = np.full(N_SHAPE, 3.0)
+    p = full.predict_proba(x)
+    assert was.decide(1, x) == (1, float(rule.stated_[0, 1])) and p[1] >= rule.tau_[0, 1]
+    mixed = dict(arrays)
+    mixed.update({"shape.stage2." + k[len("shape."):]: v for k, v in full.to_arrays().items()})
+    with pytest.raises(ValueError, match="widths"):
+        StageRule.from_arrays(mixed, 2)
 
 
 def test_the_daemon_and_classify_make_the_same_early_decision_and_old_files_still_load(tmp_path):

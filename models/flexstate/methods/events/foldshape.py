@@ -38,7 +38,7 @@ import numpy as np
 from flexstate.methods.events.events import EventReadout
 
 __all__ = ["N_SHAPE", "N_ALL", "NAMES", "STAGES", "FoldWatch", "MaskTrack", "shape_features", "ShapeReadout",
-           "StageRule", "object_masks", "plateaus"]
+           "StageRule", "StageReadout", "STAGE_NUMBERS", "STAGE_COLS", "object_masks", "plateaus"]
 
 NAMES = ("area", "width", "height", "dx", "dy", "asymmetry", "solidity", "rect_fill", "edge_angle",
          "area_ratio", "folds", "top_last", "last_dy", "last_dx", "shaded", "grey_spread",
@@ -407,6 +407,19 @@ STAGE_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999, 0.9999, 0.99999)
 # The precision a stage's record must show: at 0.8 records of 10 + 10 episodes are right as often
 # as they state, at 0.9 they state more (docs/results.md, "The folded shape").
 STAGE_TARGET = 0.8
+# What a stage is read by: how lopsided the shape is, the angle of its edge, whether the last
+# fold came from the top, and how much of the flat object is left; the other numbers blurred
+# the stage records (docs/results.md, "The folded shape": right 0.87 against 0.85, a right
+# decision by 75 % on 0.40 against 0.36). Files written with all N_SHAPE numbers a stage
+# still load and read them all.
+STAGE_NUMBERS = ("asymmetry", "edge_angle", "top_last", "area_ratio")
+STAGE_COLS = np.array([NAMES.index(n) for n in STAGE_NUMBERS])
+
+
+class StageReadout(ShapeReadout):
+    """A stage's read-out: a ``ShapeReadout`` of the STAGE_NUMBERS only."""
+
+    N_NUMBERS = len(STAGE_NUMBERS)
 
 
 class StageRule:
@@ -433,6 +446,7 @@ class StageRule:
         S = np.asarray(S, dtype=np.float64).reshape(len(y), STAGES, N_STAGE)
         y = np.asarray(y, dtype=np.int64)
         self.n_actions = int(n_actions)
+        self.cols_ = STAGE_COLS
         self.readouts: list[ShapeReadout | None] = []
         self.tau_ = np.full((STAGES, n_actions), 2.0)       # 2: never at this stage
         self.stated_ = np.zeros((STAGES, n_actions))
@@ -442,7 +456,7 @@ class StageRule:
             if np.sum(counts >= 3) < 2:
                 self.readouts.append(None)
                 continue
-            r = ShapeReadout().fit(S[rows, k, 1:], y[rows], n_actions)
+            r = StageReadout().fit(S[rows, k, 1:][:, self.cols_], y[rows], n_actions)
             self.readouts.append(r)
             n = int(rows.sum())
             P = np.array([r._proba(r.X_[j], np.arange(n) != j) for j in range(n)])
@@ -471,9 +485,10 @@ class StageRule:
         r = self.readouts[stage - 1]
         if r is None:
             return None
-        p = r.predict_proba(numbers)
+        x = np.asarray(numbers, dtype=np.float64)[self.cols_]
+        p = r.predict_proba(x)
         c = int(np.argmax(p))
-        if p[c] < self.tau_[stage - 1, c] or r.is_novel(numbers):
+        if p[c] < self.tau_[stage - 1, c] or r.is_novel(x):
             return None
         return c, float(self.stated_[stage - 1, c])
 
@@ -507,10 +522,16 @@ class StageRule:
                 or np.any(rule.stated_ < 0) or np.any(rule.stated_ > 1):
             raise ValueError(f"{q} stage arrays have inconsistent shapes or values")
         rule.readouts = []
+        # The stages' width tells the layout: STAGE_NUMBERS, or every number (older files).
+        widths = {np.shape(a)[1] for name, a in arrays.items() if name.startswith(f"{q}.stage") and name.endswith(".X")}
+        if len(widths) > 1 or not widths <= {StageReadout.N_NUMBERS, N_SHAPE}:
+            raise ValueError(f"{q} stage read-outs have widths {sorted(widths)}, need {StageReadout.N_NUMBERS} or {N_SHAPE}")
+        full = widths == {N_SHAPE}
+        reader, rule.cols_ = (ShapeReadout, np.arange(N_SHAPE)) if full else (StageReadout, STAGE_COLS)
         for k in range(1, STAGES + 1):
             own = {f"{q}.{name[len(f'{q}.stage{k}.'):]}": a for name, a in arrays.items()
                    if name.startswith(f"{q}.stage{k}.")}
-            rule.readouts.append(ShapeReadout.from_arrays(own, n_actions) if own else None)
+            rule.readouts.append(reader.from_arrays(own, n_actions) if own else None)
             if rule.readouts[-1] is None and np.any(rule.tau_[k - 1] <= 1.0):
                 raise ValueError(f"{q} stage {k} decides but has no read-out")
         return rule
