@@ -63,3 +63,14 @@ def train_tiny_flex_model(path: str | Path | None = None, config: FlexConfig = T
     if path is not None:
         save_model(model, path)
     return model
+
+
+def recorded(model, frames: np.ndarray) -> dict[str, np.ndarray] | None:
+    """What the daemon's episode reader records of one episode (``learning_data``), frames
+    taken at the model's stride as the pipeline decimates them."""
+    reader = model.new_episode(None, record=True)
+    strided = frames[:: model.stride]
+    ev, missing = reader.evidence(strided)
+    for j in range(len(missing)):
+        reader.step(None if missing[j] else ev[j], j * model.stride)
+    return reader.learning_data()

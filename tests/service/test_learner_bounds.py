@@ -5,9 +5,8 @@ age with every one counted; the viewer role may read episodes and outcomes."""
 
 from __future__ import annotations
 
-import time
-
-from synthetic import train_tiny_model
+from daemon_helpers import wait_until
+from synthetic import recorded, train_tiny_model
 
 from flexstate.io.persist import load_model, save_model
 from flexstate_clients import wire
@@ -16,20 +15,8 @@ from flexstate_service.security import access_control
 from synth import ellipse_sequence
 
 
-def _record(model, frames):
-    reader = model.new_episode(None, record=True)
-    strided = frames[:: model.stride]
-    ev, missing = reader.evidence(strided)
-    for j in range(len(missing)):
-        reader.step(None if missing[j] else ev[j], j * model.stride)
-    return reader.learning_data()
-
-
 def _wait(pred, timeout: float = 60.0) -> None:
-    t_end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < t_end, "timed out"
-        time.sleep(0.01)
+    wait_until(pred, timeout, "the learner")
 
 
 def test_a_thousand_outcomes_are_written_once_a_batch_and_the_kept_set_is_capped(tmp_path) -> None:
@@ -39,7 +26,7 @@ def test_a_thousand_outcomes_are_written_once_a_batch_and_the_kept_set_is_capped
     out = tmp_path / "learnt.flexmodel"
     learner = Learner(load_model(start), learn_to=out, model_path=start, refit_every=0, keep_per_action=50,
                       write_every=100, write_s=3600.0)
-    base = {a: _record(model, ellipse_sequence(a, 40, seed=77 + i)) for i, a in enumerate(("widen", "heighten"))}
+    base = {a: recorded(model, ellipse_sequence(a, 40, seed=77 + i)) for i, a in enumerate(("widen", "heighten"))}
     learner.start()
     n = 1000
     for i in range(n):

@@ -17,7 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from synthetic import train_tiny_model
+from daemon_helpers import wait_until
+from synthetic import recorded, train_tiny_model
 
 from flexstate.io.persist import load_model, save_model
 from flexstate_clients import wire
@@ -28,25 +29,14 @@ from synth import ellipse_sequence
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _record(model, frames):
-    reader = model.new_episode(None, record=True)
-    strided = frames[:: model.stride]
-    ev, missing = reader.evidence(strided)
-    for j in range(len(missing)):
-        reader.step(None if missing[j] else ev[j], j * model.stride)
-    return reader.learning_data()
-
 
 def _wait(pred, timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < t_end, "timed out"
-        time.sleep(0.01)
+    wait_until(pred, timeout, "the learner")
 
 
 def _tell(learner: Learner, model, episode: str, action: str, seed: int) -> None:
     learner.episode_opened(episode)
-    learner.episode_closed(episode, _record(model, ellipse_sequence(action, 40, seed=seed)))
+    learner.episode_closed(episode, recorded(model, ellipse_sequence(action, 40, seed=seed)))
     learner.offer_wire(wire.pack({"v": 1, "episode": episode, "label": action}))
 
 
@@ -189,7 +179,7 @@ def test_a_refused_refit_is_a_warning_with_both_estimates_kept_aside_and_never_s
         for k in range(8):                     # swapped labels: each the other action
             action = ("widen", "heighten")[k % 2]
             learner.episode_opened(f"s{k}")
-            learner.episode_closed(f"s{k}", _record(model, ellipse_sequence(action, 40, seed=9000 + k)))
+            learner.episode_closed(f"s{k}", recorded(model, ellipse_sequence(action, 40, seed=9000 + k)))
             learner.offer_wire(wire.pack({"v": 1, "episode": f"s{k}", "label": ("heighten", "widen")[k % 2]}))
         _wait(lambda: (lambda s: s["refits"] + s["refits_refused"] + s["refit_failures"])(learner.status()) >= 1,
               timeout=60)
