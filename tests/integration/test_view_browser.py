@@ -164,10 +164,11 @@ def test_the_page_shows_a_live_replay_and_survives_a_daemon_restart(
                 }
                 return {lo, hi, pink, blue, orange, mask};
             }"""
-            # The mask of a frame early in an episode may be empty (nothing moved yet): a few tries.
+            # The masks of a frame early in an episode may be empty or small (nothing moved yet):
+            # a few tries, until a frame whose layers all show (the same checks as below).
             for _ in range(20):
                 drawn = page.evaluate(drawn_js, daemon.cam)
-                if drawn["mask"] > 100:
+                if drawn["mask"] > 100 and drawn["blue"] > 50 and drawn["orange"] > 50:
                     break
                 page.wait_for_timeout(250)
             assert drawn["hi"] - drawn["lo"] > 50 and drawn["pink"] > 20, drawn
